@@ -1,1 +1,13 @@
-pub fn version() -> &'static str { env!("CARGO_PKG_VERSION") }
+//! voxsim: physically-based animation of volumetric (voxel) objects.
+//!
+//! See ARCHITECTURE.md for the code map. Physics and image code never touch
+//! files; `io` owns every file layout; `app` holds what the tools share.
+
+pub mod app;
+pub mod io;
+pub mod model;
+
+/// The library (and tool) version.
+pub fn version() -> &'static str {
+    env!("CARGO_PKG_VERSION")
+}

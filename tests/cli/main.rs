@@ -1,1 +1,6 @@
+//! The one integration-test binary: runs the real tools, each test in its own
+//! temp dir. One module per stage.
 
+mod util;
+
+mod foundation;

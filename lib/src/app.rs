@@ -1,0 +1,168 @@
+//! What every tool shares: common options, the `main` -> `try_main` wrapper
+//! with exit codes, logging, the thread pool and progress bars.
+//!
+//! Exit codes: 0 success, 1 failure (bad input, numerical failure, I/O),
+//! 2 usage error (clap's own exit code for bad arguments).
+
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::Duration;
+
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::io::Provenance;
+
+/// Options every tool takes (flattened into each tool's arguments).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct CommonArgs {
+    /// Print nothing but errors; no progress bars.
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
+    /// More log output (-v info, -vv debug, -vvv trace).
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    /// Worker threads (default: all cores). Results are bit-for-bit
+    /// reproducible for a fixed thread count.
+    #[arg(long, global = true, value_name = "N")]
+    pub threads: Option<usize>,
+}
+
+/// Per-run context handed to a tool's `try_main`.
+#[derive(Debug, Clone)]
+pub struct Context {
+    pub tool: &'static str,
+    pub common: CommonArgs,
+    pub command_line: String,
+}
+
+impl Context {
+    /// Provenance for an output made from `inputs` (hashes them and collects
+    /// their histories).
+    pub fn provenance(&self, inputs: &[&Path]) -> anyhow::Result<Provenance> {
+        Provenance::for_tool(self.tool, &self.command_line, inputs)
+    }
+
+    /// A progress bar over `len` steps on stderr; hidden when stderr is not a
+    /// terminal or with `--quiet`.
+    pub fn progress(&self, len: u64, message: &str) -> ProgressBar {
+        let bar = ProgressBar::with_draw_target(Some(len), self.draw_target());
+        bar.set_style(
+            ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({eta})")
+                .expect("static template")
+                .progress_chars("=> "),
+        );
+        bar.set_message(message.to_string());
+        bar
+    }
+
+    /// A spinner for a step of unknown length.
+    pub fn spinner(&self, message: &str) -> ProgressBar {
+        let bar = ProgressBar::with_draw_target(None, self.draw_target());
+        bar.set_message(message.to_string());
+        bar.enable_steady_tick(Duration::from_millis(120));
+        bar
+    }
+
+    fn draw_target(&self) -> ProgressDrawTarget {
+        if self.common.quiet || !std::io::stderr().is_terminal() {
+            ProgressDrawTarget::hidden()
+        } else {
+            ProgressDrawTarget::stderr()
+        }
+    }
+}
+
+/// Tools whose arguments embed the common options.
+pub trait HasCommon {
+    fn common(&self) -> &CommonArgs;
+}
+
+/// Run a tool: parse arguments (clap exits 2 on usage errors), set up logging
+/// and threads, call `try_main`, and map an error to one line on stderr and
+/// exit status 1.
+pub fn run<A, F>(tool: &'static str, try_main: F) -> !
+where
+    A: Parser + HasCommon,
+    F: FnOnce(A, &Context) -> anyhow::Result<()>,
+{
+    let args = A::parse();
+    let common = args.common().clone();
+    init_logging(tool, &common);
+    if let Err(e) = init_threads(common.threads) {
+        eprintln!("{tool}: error: {e:#}");
+        std::process::exit(1);
+    }
+    let ctx = Context { tool, common, command_line: command_line() };
+    match try_main(args, &ctx) {
+        Ok(()) => std::process::exit(0),
+        Err(e) => {
+            eprintln!("{tool}: error: {}", one_line(&format!("{e:#}")));
+            std::process::exit(1);
+        }
+    }
+}
+
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+fn init_logging(tool: &str, common: &CommonArgs) {
+    let level = if common.quiet {
+        log::LevelFilter::Error
+    } else {
+        match common.verbose {
+            0 => log::LevelFilter::Warn,
+            1 => log::LevelFilter::Info,
+            2 => log::LevelFilter::Debug,
+            _ => log::LevelFilter::Trace,
+        }
+    };
+    let tool = tool.to_string();
+    let _ = env_logger::Builder::new()
+        .filter_level(level)
+        .format(move |buf, record| {
+            use std::io::Write;
+            writeln!(buf, "{tool}: {}: {}", record.level().as_str().to_lowercase(), record.args())
+        })
+        .try_init();
+}
+
+fn init_threads(threads: Option<usize>) -> anyhow::Result<()> {
+    let n = match threads {
+        Some(0) => anyhow::bail!("--threads must be at least 1"),
+        Some(n) => n,
+        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build_global()
+        .map_err(|e| anyhow::anyhow!("cannot start {n} worker threads: {e}"))
+}
+
+/// The command line as typed, shell-quoted where needed.
+pub fn command_line() -> String {
+    std::env::args().map(|a| shell_quote(&a)).collect::<Vec<_>>().join(" ")
+}
+
+fn shell_quote(arg: &str) -> String {
+    let plain = !arg.is_empty()
+        && arg.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@%".contains(c));
+    if plain {
+        arg.to_string()
+    } else {
+        format!("'{}'", arg.replace('\'', r"'\''"))
+    }
+}
+
+/// Implement [`HasCommon`] for a tool's argument struct with a `common` field.
+#[macro_export]
+macro_rules! impl_has_common {
+    ($t:ty) => {
+        impl $crate::app::HasCommon for $t {
+            fn common(&self) -> &$crate::app::CommonArgs {
+                &self.common
+            }
+        }
+    };
+}

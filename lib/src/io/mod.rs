@@ -1,0 +1,747 @@
+//! The only module that knows file layouts.
+//!
+//! Every schema of docs/formats.md is read and written here and nowhere
+//! else. Invariants:
+//! - every file gets the root attributes `schema`, `schema_version`,
+//!   `creator`, `command_line`, `created`, `inputs`, `history`;
+//! - outputs are written to a temporary file in the destination directory and
+//!   renamed into place on success ([`AtomicOutput`]), so a failure or Ctrl-C
+//!   leaves nothing behind and an existing output untouched;
+//! - readers validate schema, major version, shapes and dtypes and fail with
+//!   one line naming the file, the dataset, what was expected and what was
+//!   found; they never panic on bad files;
+//! - HDF5 object timestamps are off, so equal content gives equal bytes.
+
+pub mod hierarchy;
+pub mod inspect;
+pub mod labels;
+pub mod modes;
+pub mod springs;
+pub mod system;
+pub mod trajectory;
+
+use std::fmt::Display;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use anyhow::{anyhow, bail, Context as _, Result};
+use hdf5::types::{TypeDescriptor, VarLenUnicode};
+use hdf5::{Dataset, Group, H5Type, Location};
+use ndarray::{ArrayD, ArrayView, Dimension, IxDyn};
+use sha2::{Digest, Sha256};
+
+/// A schema name with its version.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Schema {
+    pub name: &'static str,
+    pub major: u32,
+    pub minor: u32,
+}
+
+pub const LABELS: Schema = Schema { name: "voxsim/labels", major: 1, minor: 0 };
+pub const HIERARCHY: Schema = Schema { name: "voxsim/hierarchy", major: 1, minor: 0 };
+pub const SYSTEM: Schema = Schema { name: "voxsim/system", major: 1, minor: 0 };
+pub const SPRINGS: Schema = Schema { name: "voxsim/springs", major: 1, minor: 0 };
+pub const MODES: Schema = Schema { name: "voxsim/modes", major: 1, minor: 0 };
+pub const TRAJECTORY: Schema = Schema { name: "voxsim/trajectory", major: 1, minor: 0 };
+
+/// Every schema this version knows.
+pub const ALL_SCHEMAS: [Schema; 6] = [LABELS, HIERARCHY, SYSTEM, SPRINGS, MODES, TRAJECTORY];
+
+/// Root attributes that describe how a file was made, not what it holds.
+pub const PROVENANCE_ATTRS: [&str; 7] =
+    ["schema_version", "creator", "command_line", "created", "inputs", "history", "schema"];
+
+// ---------------------------------------------------------------------------
+// Provenance
+
+/// Who made a file, from what (MRtrix3-style command history).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Provenance {
+    /// Tool name and version, e.g. "vx-pyramid 0.1.0".
+    pub creator: String,
+    pub command_line: String,
+    /// ISO 8601 UTC.
+    pub created: String,
+    /// (path, SHA-256 hex) per input file.
+    pub inputs: Vec<(String, String)>,
+    /// Command lines of the whole chain, oldest first, ending with this one.
+    pub history: Vec<String>,
+}
+
+impl Provenance {
+    /// Provenance of an output made by `tool` from `inputs`: hashes each
+    /// input and concatenates the inputs' histories, then this command.
+    pub fn for_tool(tool: &str, command_line: &str, inputs: &[&Path]) -> Result<Self> {
+        let mut history = Vec::new();
+        let mut records = Vec::new();
+        for input in inputs {
+            records.push((input.display().to_string(), sha256_file(input)?));
+            if is_hdf5(input) {
+                if let Ok(file) = hdf5::File::open(input) {
+                    for line in read_str_list_attr(&file, "history").unwrap_or_default() {
+                        if !history.contains(&line) {
+                            history.push(line);
+                        }
+                    }
+                }
+            }
+        }
+        history.push(command_line.to_string());
+        Ok(Provenance {
+            creator: format!("{tool} {}", env!("CARGO_PKG_VERSION")),
+            command_line: command_line.to_string(),
+            created: now_iso8601(),
+            inputs: records,
+            history,
+        })
+    }
+
+    /// Read the provenance attributes of an open file (missing ones empty).
+    pub fn read(file: &hdf5::File) -> Provenance {
+        let inputs = read_str_list_attr(file, "inputs")
+            .unwrap_or_default()
+            .into_iter()
+            .map(|s| match s.rsplit_once(' ') {
+                Some((p, h)) if h.starts_with("sha256:") => {
+                    (p.to_string(), h.trim_start_matches("sha256:").to_string())
+                }
+                _ => (s, String::new()),
+            })
+            .collect();
+        Provenance {
+            creator: read_str_attr(file, "creator").unwrap_or_default(),
+            command_line: read_str_attr(file, "command_line").unwrap_or_default(),
+            created: read_str_attr(file, "created").unwrap_or_default(),
+            inputs,
+            history: read_str_list_attr(file, "history").unwrap_or_default(),
+        }
+    }
+
+    fn write(&self, file: &hdf5::File) -> Result<()> {
+        write_str_attr(file, "creator", &self.creator)?;
+        write_str_attr(file, "command_line", &self.command_line)?;
+        write_str_attr(file, "created", &self.created)?;
+        let inputs: Vec<String> =
+            self.inputs.iter().map(|(p, h)| format!("{p} sha256:{h}")).collect();
+        write_str_list_attr(file, "inputs", &inputs)?;
+        write_str_list_attr(file, "history", &self.history)?;
+        Ok(())
+    }
+}
+
+/// SHA-256 of a file's bytes, hex.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use std::io::Read;
+    let mut f = std::fs::File::open(path)
+        .with_context(|| format!("{}: cannot open input", path.display()))?;
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).with_context(|| format!("{}: read failed", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buf[..n]);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Current UTC time as ISO 8601; `SOURCE_DATE_EPOCH` (seconds) overrides it
+/// for byte-reproducible outputs.
+pub fn now_iso8601() -> String {
+    let secs = std::env::var("SOURCE_DATE_EPOCH")
+        .ok()
+        .and_then(|s| s.trim().parse::<i64>().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_secs() as i64)
+                .unwrap_or(0)
+        });
+    let days = secs.div_euclid(86_400);
+    let rem = secs.rem_euclid(86_400);
+    // Civil-from-days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}Z",
+        rem / 3600,
+        (rem % 3600) / 60,
+        rem % 60
+    )
+}
+
+// ---------------------------------------------------------------------------
+// Atomic outputs
+
+static PENDING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+/// Remove every temporary output not yet committed (Ctrl-C handler).
+pub fn remove_pending_outputs() {
+    if let Ok(list) = PENDING.lock() {
+        for p in list.iter() {
+            let _ = std::fs::remove_file(p);
+            let _ = std::fs::remove_dir_all(p);
+        }
+    }
+}
+
+/// A file or directory written under a temporary name next to its
+/// destination and renamed into place by [`AtomicOutput::commit`]. Dropped
+/// without commit, it removes the temporary.
+#[derive(Debug)]
+pub struct AtomicOutput {
+    tmp: PathBuf,
+    dest: PathBuf,
+    committed: bool,
+}
+
+impl AtomicOutput {
+    pub fn new(dest: &Path) -> Result<Self> {
+        let name = dest
+            .file_name()
+            .ok_or_else(|| anyhow!("{}: output path has no file name", dest.display()))?
+            .to_string_lossy()
+            .to_string();
+        let dir = match dest.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !dir.is_dir() {
+            bail!("{}: output directory {} does not exist", dest.display(), dir.display());
+        }
+        let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+        let _ = std::fs::remove_file(&tmp);
+        let _ = std::fs::remove_dir_all(&tmp);
+        PENDING.lock().map_err(|_| anyhow!("output registry poisoned"))?.push(tmp.clone());
+        Ok(AtomicOutput { tmp, dest: dest.to_path_buf(), committed: false })
+    }
+
+    /// Where to write now.
+    pub fn path(&self) -> &Path {
+        &self.tmp
+    }
+
+    pub fn dest(&self) -> &Path {
+        &self.dest
+    }
+
+    /// Move the finished temporary into place (replacing an old output).
+    pub fn commit(mut self) -> Result<()> {
+        if self.dest.is_dir() && self.tmp.is_dir() {
+            std::fs::remove_dir_all(&self.dest)
+                .with_context(|| format!("{}: cannot replace old output", self.dest.display()))?;
+        }
+        std::fs::rename(&self.tmp, &self.dest)
+            .with_context(|| format!("{}: cannot move output into place", self.dest.display()))?;
+        self.committed = true;
+        self.unregister();
+        Ok(())
+    }
+
+    fn unregister(&self) {
+        if let Ok(mut list) = PENDING.lock() {
+            list.retain(|p| p != &self.tmp);
+        }
+    }
+}
+
+impl Drop for AtomicOutput {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_file(&self.tmp);
+            let _ = std::fs::remove_dir_all(&self.tmp);
+            self.unregister();
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Writing
+
+/// An HDF5 output being written: the open file plus its atomic guard.
+pub struct H5Writer {
+    pub file: hdf5::File,
+    guard: AtomicOutput,
+}
+
+impl H5Writer {
+    /// Create the temporary output and write schema and provenance.
+    pub fn create(dest: &Path, schema: Schema, prov: &Provenance) -> Result<Self> {
+        let guard = AtomicOutput::new(dest)?;
+        let file = hdf5::File::with_options()
+            .with_fcpl(|p| p.obj_track_times(false))
+            .create(guard.path())
+            .map_err(|e| anyhow!("{}: cannot create HDF5 file: {e}", dest.display()))?;
+        write_str_attr(&file, "schema", schema.name)?;
+        file.new_attr::<u32>()
+            .shape(2)
+            .create("schema_version")?
+            .write(&[schema.major, schema.minor])?;
+        prov.write(&file)?;
+        Ok(H5Writer { file, guard })
+    }
+
+    /// Close the file and rename it into place.
+    pub fn finish(self) -> Result<()> {
+        let H5Writer { file, guard } = self;
+        file.flush().map_err(|e| anyhow!("{}: flush failed: {e}", guard.dest().display()))?;
+        file.close().map_err(|e| anyhow!("{}: close failed: {e}", guard.dest().display()))?;
+        guard.commit()
+    }
+
+    pub fn dest(&self) -> &Path {
+        self.guard.dest()
+    }
+}
+
+/// Create (or open) the group at a slash-separated path, making parents.
+pub fn ensure_group(file: &hdf5::File, path: &str) -> Result<Group> {
+    let mut group: Group = file.as_group()?;
+    for part in path.split('/').filter(|p| !p.is_empty()) {
+        group = match group.group(part) {
+            Ok(g) => g,
+            Err(_) => group.create_group(part)?,
+        };
+    }
+    Ok(group)
+}
+
+/// Write an array dataset with an optional `units` attribute. Large arrays
+/// are chunked and deflated.
+pub fn write_array<'a, T, D>(
+    group: &Group,
+    name: &str,
+    data: ArrayView<'a, T, D>,
+    units: Option<&str>,
+) -> Result<Dataset>
+where
+    T: H5Type + Clone + 'a,
+    D: Dimension,
+{
+    let shape: Vec<usize> = data.shape().to_vec();
+    let n: usize = shape.iter().product();
+    let standard = data.as_standard_layout();
+    let mut builder = group.new_dataset_builder().obj_track_times(false);
+    if n * std::mem::size_of::<T>() > 1 << 16 && !shape.is_empty() {
+        // Chunk along the first axis, about 1 MiB a chunk.
+        let row: usize = shape[1..].iter().product::<usize>().max(1) * std::mem::size_of::<T>();
+        let rows = ((1usize << 20) / row).clamp(1, shape[0].max(1));
+        let mut chunk = shape.clone();
+        chunk[0] = rows;
+        builder = builder.chunk(chunk).deflate(4);
+    }
+    let ds = builder
+        .with_data(&standard.view().into_dyn())
+        .create(name)
+        .map_err(|e| anyhow!("cannot write dataset {name}: {e}"))?;
+    if let Some(u) = units {
+        write_str_attr(&ds, "units", u)?;
+    }
+    Ok(ds)
+}
+
+/// Write a 1-D dataset from a slice.
+pub fn write_vec<T: H5Type + Clone>(group: &Group, name: &str, data: &[T], units: Option<&str>) -> Result<Dataset> {
+    write_array(group, name, ArrayView::from(data), units)
+}
+
+/// Write rows of fixed width (e.g. points as N x 3).
+pub fn write_rows<T: H5Type + Copy, const W: usize>(
+    group: &Group,
+    name: &str,
+    rows: &[[T; W]],
+    units: Option<&str>,
+) -> Result<Dataset> {
+    let flat: Vec<T> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+    let view = ArrayView::from_shape((rows.len(), W), &flat)?;
+    write_array(group, name, view, units)
+}
+
+pub fn write_str_attr(loc: &Location, name: &str, value: &str) -> Result<()> {
+    let v: VarLenUnicode =
+        value.parse().map_err(|e| anyhow!("attribute {name}: cannot store string: {e}"))?;
+    loc.new_attr::<VarLenUnicode>()
+        .create(name)
+        .and_then(|a| a.write_scalar(&v))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+pub fn write_str_list_attr(loc: &Location, name: &str, values: &[String]) -> Result<()> {
+    let v: Vec<VarLenUnicode> = values
+        .iter()
+        .map(|s| s.parse().map_err(|e| anyhow!("attribute {name}: cannot store string: {e}")))
+        .collect::<Result<_>>()?;
+    loc.new_attr::<VarLenUnicode>()
+        .shape(v.len())
+        .create(name)
+        .and_then(|a| a.write(&v))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+pub fn write_f64_attr(loc: &Location, name: &str, value: f64) -> Result<()> {
+    loc.new_attr::<f64>()
+        .create(name)
+        .and_then(|a| a.write_scalar(&value))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+pub fn write_f64s_attr(loc: &Location, name: &str, values: &[f64]) -> Result<()> {
+    loc.new_attr::<f64>()
+        .shape(values.len())
+        .create(name)
+        .and_then(|a| a.write(values))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+pub fn write_u64s_attr(loc: &Location, name: &str, values: &[u64]) -> Result<()> {
+    loc.new_attr::<u64>()
+        .shape(values.len())
+        .create(name)
+        .and_then(|a| a.write(values))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+pub fn write_u64_attr(loc: &Location, name: &str, value: u64) -> Result<()> {
+    loc.new_attr::<u64>()
+        .create(name)
+        .and_then(|a| a.write_scalar(&value))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+// ---------------------------------------------------------------------------
+// Reading
+
+fn read_str_attr(loc: &Location, name: &str) -> Result<String> {
+    let a = loc.attr(name)?;
+    if let Ok(s) = a.read_scalar::<VarLenUnicode>() {
+        return Ok(s.as_str().to_string());
+    }
+    let s = a.read_scalar::<hdf5::types::VarLenAscii>()?;
+    Ok(s.as_str().to_string())
+}
+
+fn read_str_list_attr(loc: &Location, name: &str) -> Result<Vec<String>> {
+    let a = loc.attr(name)?;
+    if a.ndim() == 0 {
+        return Ok(vec![read_str_attr(loc, name)?]);
+    }
+    if let Ok(v) = a.read_raw::<VarLenUnicode>() {
+        return Ok(v.iter().map(|s| s.as_str().to_string()).collect());
+    }
+    let v = a.read_raw::<hdf5::types::VarLenAscii>()?;
+    Ok(v.iter().map(|s| s.as_str().to_string()).collect())
+}
+
+/// True when the file starts with the HDF5 signature (at 0 or a user block).
+pub fn is_hdf5(path: &Path) -> bool {
+    use std::io::{Read, Seek, SeekFrom};
+    const SIG: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
+    let Ok(mut f) = std::fs::File::open(path) else { return false };
+    let len = f.metadata().map(|m| m.len()).unwrap_or(0);
+    let mut off = 0u64;
+    while off + 8 <= len {
+        let mut buf = [0u8; 8];
+        if f.seek(SeekFrom::Start(off)).is_err() || f.read_exact(&mut buf).is_err() {
+            return false;
+        }
+        if buf == SIG {
+            return true;
+        }
+        off = if off == 0 { 512 } else { off * 2 };
+    }
+    false
+}
+
+/// Open any voxsim file read-only, without checking which schema it is.
+pub fn open_any(path: &Path) -> Result<H5Reader> {
+    if !path.exists() {
+        bail!("{}: no such file", path.display());
+    }
+    if !is_hdf5(path) {
+        bail!("{}: not an HDF5 file (expected a voxsim HDF5 file)", path.display());
+    }
+    let file = hdf5::File::open(path).map_err(|e| {
+        anyhow!("{}: cannot open as HDF5 (truncated or damaged file?): {}", path.display(), e)
+    })?;
+    let schema = read_str_attr(&file, "schema").ok();
+    let version = file.attr("schema_version").ok().and_then(|a| a.read_raw::<u32>().ok());
+    Ok(H5Reader { file, path: path.to_path_buf(), schema, version })
+}
+
+/// Open a file and check that it holds `expected` with a known major version.
+pub fn open(path: &Path, expected: Schema) -> Result<H5Reader> {
+    let r = open_any(path)?;
+    match &r.schema {
+        None => bail!(
+            "{}: root attribute schema: expected \"{}\", found none (not a voxsim file)",
+            path.display(),
+            expected.name
+        ),
+        Some(s) if s != expected.name => bail!(
+            "{}: root attribute schema: expected \"{}\", found \"{}\"",
+            path.display(),
+            expected.name,
+            s
+        ),
+        _ => {}
+    }
+    match r.version.as_deref() {
+        Some([major, minor]) => {
+            if *major != expected.major {
+                bail!(
+                    "{}: schema {} version {}.{} is not supported: this voxsim reads major version {} (found major {})",
+                    path.display(),
+                    expected.name,
+                    major,
+                    minor,
+                    expected.major,
+                    major
+                );
+            }
+        }
+        other => bail!(
+            "{}: root attribute schema_version: expected [major, minor], found {:?}",
+            path.display(),
+            other
+        ),
+    }
+    Ok(r)
+}
+
+/// An open input with helpers that turn every problem into one line naming
+/// file and dataset.
+pub struct H5Reader {
+    pub file: hdf5::File,
+    pub path: PathBuf,
+    pub schema: Option<String>,
+    pub version: Option<Vec<u32>>,
+}
+
+/// Expected extent of one axis.
+#[derive(Debug, Clone, Copy)]
+pub enum Dim {
+    /// Any length.
+    Any,
+    /// Exactly this length.
+    Is(usize),
+}
+
+fn shape_text(dims: &[Dim]) -> String {
+    let parts: Vec<String> = dims
+        .iter()
+        .map(|d| match d {
+            Dim::Any => "*".to_string(),
+            Dim::Is(n) => n.to_string(),
+        })
+        .collect();
+    format!("({})", parts.join(", "))
+}
+
+fn dtype_class(td: &TypeDescriptor) -> &'static str {
+    match td {
+        TypeDescriptor::Integer(_) => "int",
+        TypeDescriptor::Unsigned(_) => "uint",
+        TypeDescriptor::Float(_) => "float",
+        TypeDescriptor::Boolean => "bool",
+        TypeDescriptor::VarLenUnicode
+        | TypeDescriptor::VarLenAscii
+        | TypeDescriptor::FixedAscii(_)
+        | TypeDescriptor::FixedUnicode(_) => "string",
+        _ => "other",
+    }
+}
+
+fn dtype_name(td: &TypeDescriptor) -> String {
+    match td {
+        TypeDescriptor::Integer(s) => format!("i{}", *s as usize * 8),
+        TypeDescriptor::Unsigned(s) => format!("u{}", *s as usize * 8),
+        TypeDescriptor::Float(s) => format!("f{}", *s as usize * 8),
+        other => format!("{other}"),
+    }
+}
+
+impl H5Reader {
+    pub fn err(&self, what: impl Display) -> anyhow::Error {
+        anyhow!("{}: {}", self.path.display(), what)
+    }
+
+    pub fn has(&self, name: &str) -> bool {
+        self.file.link_exists(name)
+    }
+
+    pub fn dataset(&self, name: &str) -> Result<Dataset> {
+        if !self.file.link_exists(name) {
+            return Err(self.err(format!("dataset {name}: missing")));
+        }
+        self.file.dataset(name).map_err(|_| self.err(format!("dataset {name}: not a dataset")))
+    }
+
+    pub fn group(&self, name: &str) -> Result<Group> {
+        if !self.file.link_exists(name) {
+            return Err(self.err(format!("group {name}: missing")));
+        }
+        self.file.group(name).map_err(|_| self.err(format!("group {name}: not a group")))
+    }
+
+    /// Read a dataset as `T`, checking its shape against `dims` and that its
+    /// dtype is of the same class as `T` (float widths and integer widths
+    /// convert; int and float do not mix).
+    pub fn array<T: H5Type>(&self, name: &str, dims: &[Dim]) -> Result<ArrayD<T>> {
+        let ds = self.dataset(name)?;
+        let shape = ds.shape();
+        let want = T::type_descriptor();
+        let found = ds
+            .dtype()
+            .and_then(|t| t.to_descriptor())
+            .map_err(|e| self.err(format!("dataset {name}: unreadable dtype: {e}")))?;
+        let ok_shape = shape.len() == dims.len()
+            && shape.iter().zip(dims).all(|(s, d)| match d {
+                Dim::Any => true,
+                Dim::Is(n) => s == n,
+            });
+        let ok_dtype = dtype_class(&want) == dtype_class(&found)
+            || (dtype_class(&want) == "uint" && dtype_class(&found) == "int")
+            || (dtype_class(&want) == "int" && dtype_class(&found) == "uint");
+        if !ok_shape || !ok_dtype {
+            return Err(self.err(format!(
+                "dataset {name}: expected shape {} of {}, found shape {:?} of {}",
+                shape_text(dims),
+                dtype_name(&want),
+                shape,
+                dtype_name(&found)
+            )));
+        }
+        ds.as_reader()
+            .conversion(hdf5::Conversion::Hard)
+            .read_dyn::<T>()
+            .map_err(|e| self.err(format!("dataset {name}: cannot read: {e}")))
+    }
+
+    /// Read a 1-D dataset into a Vec, optionally of exact length.
+    pub fn vec<T: H5Type + Clone>(&self, name: &str, len: Option<usize>) -> Result<Vec<T>> {
+        let dim = len.map(Dim::Is).unwrap_or(Dim::Any);
+        Ok(self.array::<T>(name, &[dim])?.into_raw_vec_and_offset().0)
+    }
+
+    /// Read an N x W dataset into rows.
+    pub fn rows<T: H5Type + Copy + Default, const W: usize>(
+        &self,
+        name: &str,
+        len: Option<usize>,
+    ) -> Result<Vec<[T; W]>> {
+        let dim = len.map(Dim::Is).unwrap_or(Dim::Any);
+        let a = self.array::<T>(name, &[dim, Dim::Is(W)])?;
+        let flat = a.as_standard_layout();
+        let flat = flat.as_slice().ok_or_else(|| self.err(format!("dataset {name}: not contiguous")))?;
+        Ok(flat
+            .chunks_exact(W)
+            .map(|c| {
+                let mut r = [T::default(); W];
+                r.copy_from_slice(c);
+                r
+            })
+            .collect())
+    }
+
+    pub fn attr_f64(&self, obj: &str, name: &str) -> Result<f64> {
+        let loc = self.location(obj)?;
+        loc.attr(name)
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_scalar::<f64>())
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected a number")))
+    }
+
+    pub fn attr_f64s(&self, obj: &str, name: &str, len: Option<usize>) -> Result<Vec<f64>> {
+        let loc = self.location(obj)?;
+        let v = loc
+            .attr(name)
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_raw::<f64>())
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected numbers")))?;
+        if let Some(n) = len {
+            if v.len() != n {
+                return Err(self.err(format!(
+                    "attribute {name} of {obj}: expected {n} values, found {}",
+                    v.len()
+                )));
+            }
+        }
+        Ok(v)
+    }
+
+    pub fn attr_u64(&self, obj: &str, name: &str) -> Result<u64> {
+        let loc = self.location(obj)?;
+        loc.attr(name)
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_scalar::<u64>())
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected an integer")))
+    }
+
+    pub fn attr_u64s(&self, obj: &str, name: &str, len: Option<usize>) -> Result<Vec<u64>> {
+        let loc = self.location(obj)?;
+        let v = loc
+            .attr(name)
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_raw::<u64>())
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected integers")))?;
+        if let Some(n) = len {
+            if v.len() != n {
+                return Err(self.err(format!(
+                    "attribute {name} of {obj}: expected {n} values, found {}",
+                    v.len()
+                )));
+            }
+        }
+        Ok(v)
+    }
+
+    pub fn attr_str(&self, obj: &str, name: &str) -> Result<String> {
+        let loc = self.location(obj)?;
+        read_str_attr(&loc, name)
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected a string")))
+    }
+
+    pub fn attr_strs(&self, obj: &str, name: &str) -> Result<Vec<String>> {
+        let loc = self.location(obj)?;
+        read_str_list_attr(&loc, name)
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected strings")))
+    }
+
+    pub fn has_attr(&self, obj: &str, name: &str) -> bool {
+        self.location(obj).map(|l| l.attr(name).is_ok()).unwrap_or(false)
+    }
+
+    fn location(&self, obj: &str) -> Result<Location> {
+        if obj == "/" || obj.is_empty() {
+            return Ok((**self.file).clone());
+        }
+        if !self.file.link_exists(obj) {
+            return Err(self.err(format!("{obj}: missing")));
+        }
+        if let Ok(g) = self.file.group(obj) {
+            return Ok((*g).clone());
+        }
+        self.file
+            .dataset(obj)
+            .map(|d| (**d).clone())
+            .map_err(|_| self.err(format!("{obj}: not a group or dataset")))
+    }
+
+    pub fn provenance(&self) -> Provenance {
+        Provenance::read(&self.file)
+    }
+}
+
+/// Flatten an ndarray of any shape (helper for readers).
+pub fn to_shape<T: Clone, const N: usize>(a: ArrayD<T>, shape: [usize; N]) -> Result<ndarray::Array<T, ndarray::Dim<[usize; N]>>>
+where
+    ndarray::Dim<[usize; N]>: Dimension,
+{
+    let d = a.into_shape_with_order(IxDyn(&shape))?;
+    Ok(d.into_dimensionality()?)
+}

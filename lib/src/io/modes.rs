@@ -1,0 +1,1 @@
+//! Schema io: see docs/formats.md.

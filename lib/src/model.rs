@@ -1,0 +1,309 @@
+//! In-memory data model shared by every stage.
+//!
+//! These types are what the stages hand each other; `crate::io` maps each of
+//! them to exactly one HDF5 schema (see docs/formats.md). Nothing here knows
+//! about files.
+//!
+//! Conventions (all SI):
+//! - voxel-indexed arrays are `[z][y][x]` (C order), like the files;
+//! - points and vectors are `[x, y, z]` in metres;
+//! - `origin` is the position of the outer corner of voxel (0,0,0), so node
+//!   (i,j,k) of a level with voxel size h sits at `origin + (i,j,k) * h`;
+//! - DOF numbering is `3 * node + component`.
+
+use ndarray::{Array2, Array3, Array4};
+
+/// A labelled scan or voxelized model (schema `voxsim/labels`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Labels {
+    /// Input intensities, `[z][y][x]`.
+    pub intensity: Array3<f32>,
+    /// Class per voxel (0 = background class), `[z][y][x]`.
+    pub labels: Array3<u8>,
+    /// 1 where the target object is, else 0, `[z][y][x]`.
+    pub mask: Array3<u8>,
+    /// Fuzzy membership per class, `[class][z][y][x]`, when computed.
+    pub membership: Option<Array4<f32>>,
+    /// Scan voxel size (x, y, z), metres.
+    pub spacing: [f64; 3],
+    /// Outer corner of voxel (0,0,0), metres.
+    pub origin: [f64; 3],
+    /// Intensity thresholds that separated the classes (ascending).
+    pub thresholds: Vec<f64>,
+    /// How the labels were made: "fcm", "otsu", "threshold", "voxelize", "phantom".
+    pub method: String,
+}
+
+impl Labels {
+    /// Grid size as (nx, ny, nz).
+    pub fn dims_xyz(&self) -> [usize; 3] {
+        let (nz, ny, nx) = self.mask.dim();
+        [nx, ny, nz]
+    }
+}
+
+/// The multiresolution voxel hierarchy (schema `voxsim/hierarchy`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Hierarchy {
+    /// Scan voxel size (x, y, z), metres.
+    pub spacing: [f64; 3],
+    /// Outer corner of scan voxel (0,0,0), metres.
+    pub origin: [f64; 3],
+    /// Scan grid size (nx, ny, nz).
+    pub dims: [usize; 3],
+    /// Levels in ascending voxel size (finest first).
+    pub levels: Vec<Level>,
+}
+
+impl Hierarchy {
+    /// The level whose voxel size is `scale` scan voxels.
+    pub fn level(&self, scale: u32) -> Option<&Level> {
+        self.levels.iter().find(|l| l.scale == scale)
+    }
+}
+
+/// One level of the hierarchy: a hexahedral mesh of equal cubes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Level {
+    /// Voxel size in scan voxels (1, 2, 4, ...).
+    pub scale: u32,
+    /// Voxel edge lengths (x, y, z), metres.
+    pub voxel_size: [f64; 3],
+    /// Number of voxels of this level's grid along x, y, z.
+    pub grid_dims: [usize; 3],
+    /// Occupied voxels as grid indices (i, j, k), in order of increasing
+    /// (k, j, i) — z slowest.
+    pub voxels: Vec<[i32; 3]>,
+    /// Corner node indices per voxel, VTK_HEXAHEDRON order:
+    /// (0,0,0) (1,0,0) (1,1,0) (0,1,0) (0,0,1) (1,0,1) (1,1,1) (0,1,1).
+    pub elements: Vec<[u32; 8]>,
+    /// Node positions (x, y, z), metres.
+    pub nodes: Vec<[f64; 3]>,
+    /// Lattice index (i, j, k) of each node; nodes are numbered in order of
+    /// increasing (k, j, i).
+    pub node_grid: Vec<[i32; 3]>,
+    /// Mip-mapped mean intensity per voxel.
+    pub intensity: Vec<f32>,
+    /// Majority class label per voxel (material lookup).
+    pub material: Vec<u8>,
+    /// Node indices held fixed (boundary condition).
+    pub fixed_nodes: Vec<u32>,
+    /// Node indices that carry the applied load.
+    pub loaded_nodes: Vec<u32>,
+    /// Maps of this level's nodes into each coarser level.
+    pub maps: Vec<LevelMap>,
+}
+
+/// Where each node of a fine level lies in a coarser level.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LevelMap {
+    /// Scale of the coarser level.
+    pub coarse_scale: u32,
+    /// Containing (or nearest) coarse element per fine node.
+    pub element: Vec<u32>,
+    /// Trilinear local coordinates in [0,1]^3 per fine node.
+    pub local: Vec<[f64; 3]>,
+    /// True where the fine node lies inside the coarse occupancy (exact map).
+    pub inside: Vec<bool>,
+}
+
+/// An isotropic linear-elastic material.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Material {
+    pub name: String,
+    /// Class label this material applies to.
+    pub label: u8,
+    /// Young's modulus, Pa.
+    pub youngs_modulus: f64,
+    /// Poisson's ratio, dimensionless.
+    pub poisson_ratio: f64,
+    /// Density, kg/m^3.
+    pub density: f64,
+}
+
+/// Assembled finite-element system of one level (schema `voxsim/system`).
+#[derive(Debug, Clone)]
+pub struct FemSystem {
+    pub level: u32,
+    pub voxel_size: [f64; 3],
+    pub nodes: Vec<[f64; 3]>,
+    pub elements: Vec<[u32; 8]>,
+    /// Index into `materials` per element.
+    pub element_material: Vec<u16>,
+    pub materials: Vec<Material>,
+    /// Stiffness, CSR, ndof x ndof, N/m.
+    pub stiffness: sprs::CsMat<f64>,
+    /// Lumped mass per DOF, kg.
+    pub mass: Vec<f64>,
+    /// Rayleigh damping C = alpha M + beta K: alpha in 1/s.
+    pub alpha: f64,
+    /// Rayleigh damping beta in s.
+    pub beta: f64,
+    pub fixed_nodes: Vec<u32>,
+    /// Sorted DOF indices held at zero displacement.
+    pub fixed_dofs: Vec<u32>,
+    pub loaded_nodes: Vec<u32>,
+}
+
+impl FemSystem {
+    pub fn ndof(&self) -> usize {
+        3 * self.nodes.len()
+    }
+}
+
+/// Spring kinds of the paper's section 4.1.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[repr(u8)]
+pub enum SpringKind {
+    Structural = 0,
+    Shear = 1,
+    Flexion = 2,
+}
+
+impl SpringKind {
+    pub const ALL: [SpringKind; 3] = [SpringKind::Structural, SpringKind::Shear, SpringKind::Flexion];
+    pub fn from_code(code: u8) -> Option<Self> {
+        Self::ALL.get(code as usize).copied()
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            SpringKind::Structural => "structural",
+            SpringKind::Shear => "shear",
+            SpringKind::Flexion => "flexion",
+        }
+    }
+}
+
+/// A mass-spring lattice of one level (schema `voxsim/springs`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpringSystem {
+    pub level: u32,
+    pub voxel_size: [f64; 3],
+    pub nodes: Vec<[f64; 3]>,
+    pub node_grid: Vec<[i32; 3]>,
+    /// The level's voxels (for per-voxel stress density and rendering).
+    pub elements: Vec<[u32; 8]>,
+    /// Lumped mass per node, kg.
+    pub masses: Vec<f64>,
+    pub pairs: Vec<[u32; 2]>,
+    pub kind: Vec<SpringKind>,
+    /// Rest length per spring, m.
+    pub rest_length: Vec<f64>,
+    /// Stiffness per spring, N/m.
+    pub stiffness: Vec<f64>,
+    /// Velocity damping coefficient b of eq. 2, N s/m (per unit mass: see docs).
+    pub damping: f64,
+    pub fixed_nodes: Vec<u32>,
+    pub loaded_nodes: Vec<u32>,
+}
+
+/// Vibration modes (schema `voxsim/modes`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Modes {
+    pub level: u32,
+    /// Eigenvalues lambda = omega^2, rad^2/s^2, ascending.
+    pub eigenvalues: Vec<f64>,
+    /// Mode shapes, k x ndof, M-normalized, zero at fixed DOFs.
+    pub vectors: Array2<f64>,
+    /// ||K phi - lambda M phi|| / ||K phi|| per mode.
+    pub residuals: Vec<f64>,
+    /// Shift used by the shift-invert solve, rad^2/s^2.
+    pub sigma: f64,
+    /// Nodes of the region the modes live on (all nodes when `None`).
+    pub region_nodes: Option<Vec<u32>>,
+    /// Implicitly restarted Arnoldi iterations taken.
+    pub iterations: u32,
+    /// Operator applications (OP x) taken.
+    pub operations: u32,
+}
+
+impl Modes {
+    pub fn omega(&self) -> Vec<f64> {
+        self.eigenvalues.iter().map(|l| l.max(0.0).sqrt()).collect()
+    }
+    pub fn frequencies_hz(&self) -> Vec<f64> {
+        self.omega().iter().map(|w| w / (2.0 * std::f64::consts::PI)).collect()
+    }
+}
+
+/// Energies of one frame, joules.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Energy {
+    pub kinetic: f64,
+    /// Strain (FEM) or spring potential energy.
+    pub strain: f64,
+    /// Gravitational potential energy (springs; 0 for FEM without gravity).
+    pub gravitational: f64,
+    /// Work done by the applied loads since t = 0.
+    pub external_work: f64,
+    /// Energy dissipated by damping (and contact) since t = 0.
+    pub damping_loss: f64,
+}
+
+/// Which per-element field a trajectory carries for colouring.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StressField {
+    /// von Mises stress at the element centre, Pa (FEM).
+    VonMises,
+    /// Spring strain energy of the voxel's springs per unit volume, J/m^3.
+    Density,
+}
+
+impl StressField {
+    pub fn dataset(self) -> &'static str {
+        match self {
+            StressField::VonMises => "stress_von_mises",
+            StressField::Density => "stress_density",
+        }
+    }
+    pub fn units(self) -> &'static str {
+        match self {
+            StressField::VonMises => "Pa",
+            StressField::Density => "J/m^3",
+        }
+    }
+}
+
+/// Stored precision of trajectory frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    #[default]
+    F32,
+    F64,
+}
+
+/// Fixed facts about a trajectory (schema `voxsim/trajectory`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrajectoryHeader {
+    pub level: u32,
+    /// "static", "direct", "modal", "springs", "refined".
+    pub method: String,
+    /// Time-integration scheme ("newmark", "seed", "central", "euler", ...), or "".
+    pub scheme: String,
+    pub n_nodes: usize,
+    pub n_elements: usize,
+    pub stress_field: StressField,
+    pub precision: Precision,
+    pub with_velocity: bool,
+}
+
+/// One output frame.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Frame {
+    /// Time, s.
+    pub time: f64,
+    /// Displacement from the rest shape per node, m.
+    pub displacement: Vec<[f64; 3]>,
+    /// Velocity per node, m/s (when the header asks for it).
+    pub velocity: Option<Vec<[f64; 3]>>,
+    /// Per-element stress field (see `TrajectoryHeader::stress_field`).
+    pub stress: Vec<f64>,
+    pub energy: Energy,
+}
+
+/// A whole trajectory in memory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectory {
+    pub header: TrajectoryHeader,
+    pub frames: Vec<Frame>,
+}

@@ -1,0 +1,131 @@
+//! Test helpers: each test gets its own temp dir; every command's stdout and
+//! stderr are printed when an assertion fails (cargo shows them on failure).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// A per-test temporary directory (removed on success, kept on panic so the
+/// files can be inspected).
+pub struct TestDir {
+    dir: Option<tempfile::TempDir>,
+    pub path: PathBuf,
+}
+
+impl TestDir {
+    pub fn new(name: &str) -> Self {
+        let dir = tempfile::Builder::new().prefix(&format!("voxsim-{name}-")).tempdir().unwrap();
+        let path = dir.path().to_path_buf();
+        TestDir { dir: Some(dir), path }
+    }
+
+    pub fn join(&self, p: &str) -> PathBuf {
+        self.path.join(p)
+    }
+
+    /// Path as a string for command arguments.
+    pub fn arg(&self, p: &str) -> String {
+        self.join(p).display().to_string()
+    }
+}
+
+impl Drop for TestDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            if let Some(d) = self.dir.take() {
+                eprintln!("test files kept in {}", d.keep().display());
+            }
+        }
+    }
+}
+
+/// Path of one of this package's binaries.
+pub fn bin(name: &str) -> PathBuf {
+    let var = format!("CARGO_BIN_EXE_{name}");
+    match std::env::var_os(&var) {
+        Some(p) => PathBuf::from(p),
+        None => {
+            // Fallback for binaries not known at compile time of the test.
+            let mut p = std::env::current_exe().unwrap();
+            p.pop();
+            if p.ends_with("deps") {
+                p.pop();
+            }
+            p.join(name)
+        }
+    }
+}
+
+/// The result of running a tool, with everything needed to explain a failure.
+pub struct Run {
+    pub cmd: String,
+    pub out: Output,
+}
+
+impl Run {
+    pub fn stdout(&self) -> String {
+        String::from_utf8_lossy(&self.out.stdout).to_string()
+    }
+    pub fn stderr(&self) -> String {
+        String::from_utf8_lossy(&self.out.stderr).to_string()
+    }
+    pub fn code(&self) -> i32 {
+        self.out.status.code().unwrap_or(-1)
+    }
+    fn explain(&self) -> String {
+        format!(
+            "command: {}\nexit: {}\n--- stdout ---\n{}\n--- stderr ---\n{}",
+            self.cmd,
+            self.code(),
+            self.stdout(),
+            self.stderr()
+        )
+    }
+    /// Assert exit status 0.
+    pub fn ok(self) -> Self {
+        assert_eq!(self.code(), 0, "expected success\n{}", self.explain());
+        self
+    }
+    /// Assert exit status `code`.
+    pub fn fails_with(self, code: i32) -> Self {
+        assert_eq!(self.code(), code, "expected exit {code}\n{}", self.explain());
+        self
+    }
+    /// Assert a failure whose stderr is one line containing every needle.
+    pub fn one_line_error(self, needles: &[&str]) -> Self {
+        let self_ = self.fails_with(1);
+        let err = self_.stderr();
+        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
+        assert_eq!(lines.len(), 1, "expected a one-line error\n{}", self_.explain());
+        for n in needles {
+            assert!(err.contains(n), "error should mention {n:?}\n{}", self_.explain());
+        }
+        assert!(!err.contains("panicked"), "tool panicked\n{}", self_.explain());
+        self_
+    }
+}
+
+/// Run a tool with arguments (with a fixed SOURCE_DATE_EPOCH so outputs are
+/// byte-reproducible).
+pub fn run(tool: &str, args: &[&str]) -> Run {
+    run_in(tool, args, None)
+}
+
+pub fn run_in(tool: &str, args: &[&str], cwd: Option<&Path>) -> Run {
+    let mut c = Command::new(bin(tool));
+    c.args(args).env("SOURCE_DATE_EPOCH", "1700000000").env_remove("RUST_BACKTRACE");
+    if let Some(d) = cwd {
+        c.current_dir(d);
+    }
+    let out = c.output().unwrap_or_else(|e| panic!("cannot run {tool}: {e}"));
+    Run { cmd: format!("{tool} {}", args.join(" ")), out }
+}
+
+/// Files in a directory whose name contains ".tmp" (leftover partial outputs).
+pub fn leftovers(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.contains(".tmp"))
+        .collect()
+}
