@@ -1,0 +1,57 @@
+# voxsim: one command per job. See README.md.
+#   make deps    install the system libraries a fresh Debian machine lacks
+#   make build   build every tool (optimized)
+#   make test    the whole test suite
+#   make demo    run the muscle and chair pipelines on built-in phantom data
+#   make bench   benchmarks -> bench/results.json and bench/REPORT.md
+#   make golden  regenerate golden files in fixtures/ (on purpose only)
+#   make lint    rustfmt check and clippy with warnings as errors
+
+SHELL := /bin/bash
+.DELETE_ON_ERROR:
+.SUFFIXES:
+
+CARGO ?= cargo
+PROFILE ?= release
+BIN := $(CURDIR)/target/$(PROFILE)
+OUT ?= out
+STAMP := target/.deps-ok
+
+.PHONY: all deps build test demo bench golden lint clean muscle chair
+
+all: build
+
+# System packages the build needs (Debian names); installed only when missing.
+DEB_PACKAGES := libhdf5-dev libarpack2-dev pkg-config libclang-dev
+
+deps: $(STAMP)
+$(STAMP):
+	@missing=""; for p in $(DEB_PACKAGES); do \
+	  dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  echo "make deps: installing$$missing"; \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; \
+	else echo "make deps: system packages present"; fi
+	@command -v cargo >/dev/null || { echo "make deps: cargo not found; install Rust (rustup)"; exit 1; }
+	@mkdir -p target && touch $@
+
+build: deps
+	$(CARGO) build --$(PROFILE) --bins
+
+test: deps
+	$(CARGO) test --workspace --release
+
+lint: deps
+	$(CARGO) fmt --all -- --check
+	$(CARGO) clippy --workspace --all-targets --release -- -D warnings
+
+clean:
+	$(CARGO) clean
+	rm -rf $(OUT)
+
+include pipelines/muscle.mk
+include pipelines/chair.mk
+include pipelines/bench.mk
+
+demo: muscle chair

@@ -1,0 +1,3 @@
+# Benchmarks: bench/results.json (machine-readable) and bench/REPORT.md.
+bench: build
+	@mkdir -p bench
