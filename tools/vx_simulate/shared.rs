@@ -1,0 +1,36 @@
+//! Options of vx-simulate shared by the FEM methods and the mass-spring
+//! lattice. Model-specific options live in their own modules.
+
+use std::path::PathBuf;
+
+/// Run options common to every model (flags override scenario values).
+#[derive(clap::Args, Debug, Clone)]
+pub struct SimShared {
+    /// Input system: a voxsim/system (FEM) or voxsim/springs (mass-spring) file.
+    pub input: PathBuf,
+    /// Output voxsim/trajectory file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// TOML scenario file (see docs/formats.md); flags override its values.
+    #[arg(long, value_name = "TOML")]
+    pub scenario: Option<PathBuf>,
+    /// Time-integration scheme (FEM: newmark, seed, central; springs: euler,
+    /// midpoint, implicit).
+    #[arg(long)]
+    pub scheme: Option<String>,
+    /// Time step, s.
+    #[arg(long)]
+    pub dt: Option<f64>,
+    /// Simulated duration, s.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Write every n-th step as a frame.
+    #[arg(long, value_name = "N")]
+    pub frame_every: Option<usize>,
+    /// Stored precision of frames.
+    #[arg(long, value_parser = ["f32", "f64"], default_value = "f32")]
+    pub precision: String,
+    /// Also store per-node velocities.
+    #[arg(long)]
+    pub with_velocity: bool,
+}
