@@ -1,0 +1,1312 @@
+//! The multiresolution voxel hierarchy (paper section 3: "each voxel is
+//! subdivided into micro-voxels using mip-mapping, resulting in
+//! multiresolution voxel meshes"; Table 1).
+//!
+//! From a labelled scan, each level s (voxel size = s scan voxels) is built
+//! as follows:
+//! 1. the scan mask is reduced to its largest face-connected component
+//!    (unless `keep_all`): pieces joined only by an edge or a corner, or not
+//!    at all, would make the stiffness matrix singular;
+//! 2. a coarse voxel is occupied when at least `fill` of the s^3 scan voxels
+//!    it covers are occupied (scan voxels outside the volume count as empty);
+//!    it keeps the mean intensity and the majority class label of the object
+//!    voxels it covers;
+//! 3. the level is again reduced to its largest face-connected component;
+//! 4. voxels are listed in increasing (k, j, i) (z slowest), nodes (the
+//!    voxel corners, each shared corner once) in increasing (k, j, i) of
+//!    their lattice index, elements in VTK_HEXAHEDRON corner order;
+//! 5. fixed and loaded node sets come from [`Selector`]s in physical
+//!    coordinates, applied identically at every level;
+//! 6. every level gets a [`LevelMap`] into each coarser level: per fine node
+//!    the containing coarse element and trilinear local coordinates.
+
+use std::fmt;
+use std::str::FromStr;
+
+use anyhow::{anyhow, bail, Result};
+use rayon::prelude::*;
+
+use crate::model::{Hierarchy, Labels, Level, LevelMap};
+
+/// Corner offsets (di, dj, dk) of a voxel in VTK_HEXAHEDRON order.
+pub const VTK_HEX_CORNERS: [[i32; 3]; 8] = [
+    [0, 0, 0],
+    [1, 0, 0],
+    [1, 1, 0],
+    [0, 1, 0],
+    [0, 0, 1],
+    [1, 0, 1],
+    [1, 1, 1],
+    [0, 1, 1],
+];
+
+/// Default levels: the paper's voxel sizes 1, 2, 4, 8, 16.
+pub const DEFAULT_SCALES: [u32; 5] = [1, 2, 4, 8, 16];
+
+/// Default fixed set: the bottom end of the object along its longest axis.
+pub const DEFAULT_FIXED: &str = "bottom:long:0.6mm";
+/// Default loaded set: the top end of the object along its longest axis.
+pub const DEFAULT_LOADED: &str = "top:long:0.6mm";
+
+// ---------------------------------------------------------------------------
+// Selectors
+
+/// Comparison of a half-space selector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Cmp {
+    Lt,
+    Le,
+    Gt,
+    Ge,
+}
+
+/// Axis of an end selector.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndAxis {
+    /// x, y or z.
+    Grid(usize),
+    /// The axis along which the scan object is longest.
+    Long,
+}
+
+/// A node-set selector in physical coordinates (metres).
+///
+/// Syntax (lengths in metres, or with a `mm` suffix):
+/// - `none`: the empty set (allowed to be empty);
+/// - `z<0.004`, `x>=12mm` (also `<=`, `>`): a half-space;
+/// - `box:X0,Y0,Z0,X1,Y1,Z1`: an axis-aligned box, bounds inclusive;
+/// - `bottom:AXIS:D` / `top:AXIS:D` with AXIS one of x, y, z, long: the
+///   nodes within D of the level's lowest / highest node along AXIS (the
+///   end of the object as that level represents it; `long` is the scan
+///   object's longest extent, the same axis at every level);
+/// - `A&B`: nodes selected by both A and B.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Selector {
+    None,
+    HalfSpace {
+        axis: usize,
+        cmp: Cmp,
+        value: f64,
+    },
+    Box {
+        min: [f64; 3],
+        max: [f64; 3],
+    },
+    End {
+        axis: EndAxis,
+        top: bool,
+        depth: f64,
+    },
+    And(Vec<Selector>),
+}
+
+fn parse_length(s: &str) -> Result<f64> {
+    let t = s.trim();
+    let (num, scale) = match t.strip_suffix("mm") {
+        Some(n) => (n, 1e-3),
+        None => (t.strip_suffix('m').unwrap_or(t), 1.0),
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| anyhow!("expected a length such as 0.004 or 4mm, found {t:?}"))?;
+    if !v.is_finite() {
+        bail!("expected a finite length, found {t:?}");
+    }
+    Ok(v * scale)
+}
+
+fn parse_axis(s: &str) -> Option<usize> {
+    match s.trim() {
+        "x" | "X" => Some(0),
+        "y" | "Y" => Some(1),
+        "z" | "Z" => Some(2),
+        _ => None,
+    }
+}
+
+impl FromStr for Selector {
+    type Err = anyhow::Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let s = s.trim();
+        if s.contains('&') {
+            let parts = s
+                .split('&')
+                .map(Selector::from_str)
+                .collect::<Result<Vec<_>>>()?;
+            if parts.iter().any(|p| matches!(p, Selector::None)) {
+                bail!("selector {s:?}: \"none\" cannot be combined with &");
+            }
+            return Ok(Selector::And(parts));
+        }
+        if s == "none" {
+            return Ok(Selector::None);
+        }
+        if let Some(rest) = s.strip_prefix("box:") {
+            let v = rest
+                .split(',')
+                .map(parse_length)
+                .collect::<Result<Vec<_>>>()
+                .map_err(|e| anyhow!("selector {s:?}: {e}"))?;
+            if v.len() != 6 {
+                bail!(
+                    "selector {s:?}: a box needs 6 numbers X0,Y0,Z0,X1,Y1,Z1, found {}",
+                    v.len()
+                );
+            }
+            let min = [v[0].min(v[3]), v[1].min(v[4]), v[2].min(v[5])];
+            let max = [v[0].max(v[3]), v[1].max(v[4]), v[2].max(v[5])];
+            return Ok(Selector::Box { min, max });
+        }
+        for (prefix, top) in [("bottom:", false), ("top:", true)] {
+            if let Some(rest) = s.strip_prefix(prefix) {
+                let (axis, depth) = rest.split_once(':').ok_or_else(|| {
+                    anyhow!("selector {s:?}: expected {prefix}AXIS:DEPTH, e.g. {prefix}z:1mm")
+                })?;
+                let axis = match axis.trim() {
+                    "long" => EndAxis::Long,
+                    a => EndAxis::Grid(parse_axis(a).ok_or_else(|| {
+                        anyhow!("selector {s:?}: axis must be x, y, z or long, found {a:?}")
+                    })?),
+                };
+                let depth = parse_length(depth).map_err(|e| anyhow!("selector {s:?}: {e}"))?;
+                if depth < 0.0 {
+                    bail!("selector {s:?}: depth must not be negative");
+                }
+                return Ok(Selector::End { axis, top, depth });
+            }
+        }
+        for (op, cmp) in [
+            ("<=", Cmp::Le),
+            (">=", Cmp::Ge),
+            ("<", Cmp::Lt),
+            (">", Cmp::Gt),
+        ] {
+            if let Some((a, v)) = s.split_once(op) {
+                let axis = parse_axis(a).ok_or_else(|| {
+                    anyhow!(
+                        "selector {s:?}: expected x, y or z before {op}, found {:?}",
+                        a.trim()
+                    )
+                })?;
+                let value = parse_length(v).map_err(|e| anyhow!("selector {s:?}: {e}"))?;
+                return Ok(Selector::HalfSpace { axis, cmp, value });
+            }
+        }
+        bail!(
+            "selector {s:?}: expected none, a half-space like z<0.004, box:X0,Y0,Z0,X1,Y1,Z1, \
+             bottom:AXIS:DEPTH or top:AXIS:DEPTH"
+        )
+    }
+}
+
+impl fmt::Display for Selector {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        const AX: [&str; 3] = ["x", "y", "z"];
+        match self {
+            Selector::None => write!(f, "none"),
+            Selector::HalfSpace { axis, cmp, value } => {
+                let op = match cmp {
+                    Cmp::Lt => "<",
+                    Cmp::Le => "<=",
+                    Cmp::Gt => ">",
+                    Cmp::Ge => ">=",
+                };
+                write!(f, "{}{op}{value}", AX[*axis])
+            }
+            Selector::Box { min, max } => {
+                write!(
+                    f,
+                    "box:{},{},{},{},{},{}",
+                    min[0], min[1], min[2], max[0], max[1], max[2]
+                )
+            }
+            Selector::End { axis, top, depth } => {
+                let a = match axis {
+                    EndAxis::Grid(a) => AX[*a],
+                    EndAxis::Long => "long",
+                };
+                write!(f, "{}:{a}:{depth}", if *top { "top" } else { "bottom" })
+            }
+            Selector::And(parts) => {
+                let s: Vec<String> = parts.iter().map(|p| p.to_string()).collect();
+                write!(f, "{}", s.join("&"))
+            }
+        }
+    }
+}
+
+impl Selector {
+    /// Indices (ascending) of the nodes selected among `nodes`; `long_axis`
+    /// resolves [`EndAxis::Long`]; `tol` absorbs rounding on boundaries.
+    pub fn select(&self, nodes: &[[f64; 3]], long_axis: usize, tol: f64) -> Vec<u32> {
+        let mask = self.mask(nodes, long_axis, tol);
+        mask.iter()
+            .enumerate()
+            .filter(|(_, &m)| m)
+            .map(|(i, _)| i as u32)
+            .collect()
+    }
+
+    fn mask(&self, nodes: &[[f64; 3]], long_axis: usize, tol: f64) -> Vec<bool> {
+        match self {
+            Selector::None => vec![false; nodes.len()],
+            Selector::HalfSpace { axis, cmp, value } => nodes
+                .iter()
+                .map(|p| {
+                    let c = p[*axis];
+                    match cmp {
+                        Cmp::Lt => c < value - tol,
+                        Cmp::Le => c <= value + tol,
+                        Cmp::Gt => c > value + tol,
+                        Cmp::Ge => c >= value - tol,
+                    }
+                })
+                .collect(),
+            Selector::Box { min, max } => nodes
+                .iter()
+                .map(|p| (0..3).all(|a| p[a] >= min[a] - tol && p[a] <= max[a] + tol))
+                .collect(),
+            Selector::End { axis, top, depth } => {
+                let a = match axis {
+                    EndAxis::Grid(a) => *a,
+                    EndAxis::Long => long_axis,
+                };
+                let lo = nodes.iter().map(|p| p[a]).fold(f64::INFINITY, f64::min);
+                let hi = nodes.iter().map(|p| p[a]).fold(f64::NEG_INFINITY, f64::max);
+                nodes
+                    .iter()
+                    .map(|p| {
+                        if *top {
+                            p[a] >= hi - depth - tol
+                        } else {
+                            p[a] <= lo + depth + tol
+                        }
+                    })
+                    .collect()
+            }
+            Selector::And(parts) => {
+                let mut acc = vec![true; nodes.len()];
+                for part in parts {
+                    for (a, m) in acc.iter_mut().zip(part.mask(nodes, long_axis, tol)) {
+                        *a &= m;
+                    }
+                }
+                acc
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Settings and report
+
+/// What vx-pyramid builds.
+#[derive(Debug, Clone)]
+pub struct PyramidSettings {
+    /// Voxel sizes in scan voxels.
+    pub scales: Vec<u32>,
+    /// Minimum occupied fraction of a coarse voxel, in (0, 1].
+    pub fill: f64,
+    /// Keep every piece instead of the largest face-connected component.
+    pub keep_all: bool,
+    pub fixed: Selector,
+    pub loaded: Selector,
+}
+
+impl Default for PyramidSettings {
+    fn default() -> Self {
+        PyramidSettings {
+            scales: DEFAULT_SCALES.to_vec(),
+            fill: 0.5,
+            keep_all: false,
+            fixed: DEFAULT_FIXED.parse().expect("default selector parses"),
+            loaded: DEFAULT_LOADED.parse().expect("default selector parses"),
+        }
+    }
+}
+
+/// What was dropped while building.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PyramidReport {
+    /// Scan voxels outside the largest face-connected component.
+    pub scan_dropped: usize,
+    /// Face-connected pieces of the scan mask.
+    pub scan_components: usize,
+    /// Per level (same order as the hierarchy): (scale, voxels dropped after
+    /// mip-mapping, pieces found).
+    pub level_dropped: Vec<(u32, usize, usize)>,
+    /// Axis (0, 1, 2) along which the scan object is longest.
+    pub long_axis: usize,
+}
+
+// ---------------------------------------------------------------------------
+// Dense grids
+
+/// Linear indexing of an (nx, ny, nz) grid, x fastest.
+#[derive(Debug, Clone, Copy)]
+struct Grid {
+    dims: [usize; 3],
+}
+
+impl Grid {
+    fn len(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+    fn idx(&self, i: usize, j: usize, k: usize) -> usize {
+        i + self.dims[0] * (j + self.dims[1] * k)
+    }
+    fn ijk(&self, n: usize) -> [usize; 3] {
+        let i = n % self.dims[0];
+        let r = n / self.dims[0];
+        [i, r % self.dims[1], r / self.dims[1]]
+    }
+}
+
+/// Keep only the largest face-connected component of `occ` (ties: the
+/// piece holding the lowest linear index). Returns (dropped voxels, pieces).
+fn keep_largest_component(grid: Grid, occ: &mut [bool]) -> (usize, usize) {
+    const NONE: u32 = u32::MAX;
+    let mut comp = vec![NONE; grid.len()];
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut stack: Vec<usize> = Vec::new();
+    for start in 0..grid.len() {
+        if !occ[start] || comp[start] != NONE {
+            continue;
+        }
+        let id = sizes.len() as u32;
+        comp[start] = id;
+        stack.push(start);
+        let mut size = 0;
+        while let Some(n) = stack.pop() {
+            size += 1;
+            let [i, j, k] = grid.ijk(n);
+            let mut visit = |m: usize| {
+                if occ[m] && comp[m] == NONE {
+                    comp[m] = id;
+                    stack.push(m);
+                }
+            };
+            if i > 0 {
+                visit(n - 1);
+            }
+            if i + 1 < grid.dims[0] {
+                visit(n + 1);
+            }
+            if j > 0 {
+                visit(n - grid.dims[0]);
+            }
+            if j + 1 < grid.dims[1] {
+                visit(n + grid.dims[0]);
+            }
+            let plane = grid.dims[0] * grid.dims[1];
+            if k > 0 {
+                visit(n - plane);
+            }
+            if k + 1 < grid.dims[2] {
+                visit(n + plane);
+            }
+        }
+        sizes.push(size);
+    }
+    if sizes.len() <= 1 {
+        return (0, sizes.len());
+    }
+    let mut best = 0;
+    for (c, &s) in sizes.iter().enumerate() {
+        if s > sizes[best] {
+            best = c;
+        }
+    }
+    let mut dropped = 0;
+    for (o, &c) in occ.iter_mut().zip(&comp) {
+        if *o && c != best as u32 {
+            *o = false;
+            dropped += 1;
+        }
+    }
+    (dropped, sizes.len())
+}
+
+// ---------------------------------------------------------------------------
+// Building
+
+/// Build the hierarchy of `labels` (see the module docs).
+pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, PyramidReport)> {
+    let [nx, ny, nz] = labels.dims_xyz();
+    let scan = Grid { dims: [nx, ny, nz] };
+    if labels.intensity.dim() != labels.mask.dim() || labels.labels.dim() != labels.mask.dim() {
+        bail!(
+            "labels: intensity {:?}, labels {:?} and mask {:?} must have the same shape",
+            labels.intensity.dim(),
+            labels.labels.dim(),
+            labels.mask.dim()
+        );
+    }
+    if !(settings.fill > 0.0 && settings.fill <= 1.0) {
+        bail!("--fill must be in (0, 1], found {}", settings.fill);
+    }
+    let mut scales = settings.scales.clone();
+    scales.sort_unstable();
+    scales.dedup();
+    if scales.is_empty() {
+        bail!("--levels: expected at least one level");
+    }
+    let largest = nx.max(ny).max(nz);
+    for &s in &scales {
+        if s == 0 {
+            bail!("--levels: voxel sizes must be at least 1, found 0");
+        }
+        if s as usize > largest {
+            bail!(
+                "--levels: level {s} is coarser than the volume ({nx}x{ny}x{nz} voxels): use levels of at most {largest}"
+            );
+        }
+    }
+
+    // Scan occupancy, linear x-fastest, same as the [z][y][x] arrays.
+    let mask = labels.mask.as_standard_layout();
+    let mut occ: Vec<bool> = mask.iter().map(|&m| m != 0).collect();
+    if !occ.iter().any(|&o| o) {
+        bail!("labels: the mask is empty (no voxel of the object); check the segmentation");
+    }
+    let mut report = PyramidReport::default();
+    if !settings.keep_all {
+        let (dropped, pieces) = keep_largest_component(scan, &mut occ);
+        report.scan_dropped = dropped;
+        report.scan_components = pieces;
+    }
+    let intensity: Vec<f32> = labels
+        .intensity
+        .as_standard_layout()
+        .iter()
+        .copied()
+        .collect();
+    let classes: Vec<u8> = labels.labels.as_standard_layout().iter().copied().collect();
+
+    // Longest extent of the scan object (physical).
+    let mut lo = [usize::MAX; 3];
+    let mut hi = [0usize; 3];
+    for (n, _) in occ.iter().enumerate().filter(|(_, &o)| o) {
+        let ijk = scan.ijk(n);
+        for a in 0..3 {
+            lo[a] = lo[a].min(ijk[a]);
+            hi[a] = hi[a].max(ijk[a] + 1);
+        }
+    }
+    let extent: Vec<f64> = (0..3)
+        .map(|a| (hi[a] - lo[a]) as f64 * labels.spacing[a])
+        .collect();
+    let mut long_axis = 0;
+    for a in 1..3 {
+        if extent[a] > extent[long_axis] {
+            long_axis = a;
+        }
+    }
+    report.long_axis = long_axis;
+
+    let tol = 1e-6 * labels.spacing.iter().copied().fold(f64::INFINITY, f64::min);
+    let mut levels = Vec::with_capacity(scales.len());
+    for &s in &scales {
+        let (level, dropped, pieces) =
+            build_level(labels, scan, &occ, &intensity, &classes, s, settings)?;
+        let mut level = level;
+        for (name, sel, out) in [
+            ("fixed", &settings.fixed, &mut level.fixed_nodes),
+            ("loaded", &settings.loaded, &mut level.loaded_nodes),
+        ] {
+            *out = sel.select(&level.nodes, long_axis, tol);
+            if out.is_empty() && !matches!(sel, Selector::None) {
+                let (lo, hi) = bounds(&level.nodes);
+                bail!(
+                    "level {s}: the {name} selector \"{sel}\" selects no node (level {s} spans x {:.6}..{:.6}, y {:.6}..{:.6}, z {:.6}..{:.6} m); widen the selector or drop level {s}",
+                    lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]
+                );
+            }
+        }
+        report.level_dropped.push((s, dropped, pieces));
+        levels.push(level);
+    }
+
+    // Inter-level maps, each (fine, coarse) pair independent.
+    let pairs: Vec<(usize, usize)> = (0..levels.len())
+        .flat_map(|f| (f + 1..levels.len()).map(move |c| (f, c)))
+        .collect();
+    let maps: Vec<LevelMap> = pairs
+        .par_iter()
+        .map(|&(f, c)| map_level(&levels[f], &levels[c]))
+        .collect();
+    for ((f, _), map) in pairs.into_iter().zip(maps) {
+        levels[f].maps.push(map);
+    }
+
+    Ok((
+        Hierarchy {
+            spacing: labels.spacing,
+            origin: labels.origin,
+            dims: [nx, ny, nz],
+            levels,
+        },
+        report,
+    ))
+}
+
+fn bounds(nodes: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in nodes {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
+/// One level: mip-mapped occupancy, intensity and label, connectivity
+/// filter, then the mesh. Returns the level (node sets and maps empty), the
+/// voxels dropped and the pieces found.
+fn build_level(
+    labels: &Labels,
+    scan: Grid,
+    occ: &[bool],
+    intensity: &[f32],
+    classes: &[u8],
+    s: u32,
+    settings: &PyramidSettings,
+) -> Result<(Level, usize, usize)> {
+    let su = s as usize;
+    let grid = Grid {
+        dims: scan.dims.map(|n| n.div_ceil(su)),
+    };
+
+    // Occupied scan voxels per coarse voxel.
+    let mut count = vec![0u32; grid.len()];
+    for k in 0..scan.dims[2] {
+        for j in 0..scan.dims[1] {
+            let row = scan.idx(0, j, k);
+            let crow = grid.idx(0, j / su, k / su);
+            for i in 0..scan.dims[0] {
+                if occ[row + i] {
+                    count[crow + i / su] += 1;
+                }
+            }
+        }
+    }
+    let need = settings.fill * (su * su * su) as f64;
+    let mut cocc: Vec<bool> = count
+        .iter()
+        .map(|&c| c > 0 && c as f64 >= need - 1e-9)
+        .collect();
+    if !cocc.iter().any(|&o| o) {
+        bail!(
+            "level {s}: no voxel of size {s} is at least {} full (--fill); lower --fill or drop level {s} from --levels",
+            settings.fill
+        );
+    }
+    let (dropped, pieces) = if settings.keep_all {
+        (0, 0)
+    } else {
+        keep_largest_component(grid, &mut cocc)
+    };
+
+    // Voxels in (k, j, i) order with their mean intensity and majority label
+    // over the object voxels they cover.
+    let mut voxels = Vec::new();
+    let mut mean = Vec::new();
+    let mut material = Vec::new();
+    let mut hist: Vec<(u8, u32)> = Vec::new();
+    for n in 0..grid.len() {
+        if !cocc[n] {
+            continue;
+        }
+        let [ci, cj, ck] = grid.ijk(n);
+        voxels.push([ci as i32, cj as i32, ck as i32]);
+        let mut sum = 0.0f64;
+        let mut cnt = 0u32;
+        hist.clear();
+        for k in ck * su..((ck + 1) * su).min(scan.dims[2]) {
+            for j in cj * su..((cj + 1) * su).min(scan.dims[1]) {
+                for i in ci * su..((ci + 1) * su).min(scan.dims[0]) {
+                    let m = scan.idx(i, j, k);
+                    if !occ[m] {
+                        continue;
+                    }
+                    sum += intensity[m] as f64;
+                    cnt += 1;
+                    let c = classes[m];
+                    match hist.iter_mut().find(|(l, _)| *l == c) {
+                        Some(h) => h.1 += 1,
+                        None => hist.push((c, 1)),
+                    }
+                }
+            }
+        }
+        // A voxel kept only because of --keep-all always covers >= 1 object voxel.
+        mean.push(if cnt > 0 {
+            (sum / cnt as f64) as f32
+        } else {
+            0.0
+        });
+        let mut best = (0u8, 0u32);
+        for &(l, c) in &hist {
+            if c > best.1 || (c == best.1 && l < best.0) {
+                best = (l, c);
+            }
+        }
+        material.push(best.0);
+    }
+
+    // Nodes: every corner of an occupied voxel, numbered in lattice order.
+    let lattice = Grid {
+        dims: grid.dims.map(|n| n + 1),
+    };
+    const NONE: u32 = u32::MAX;
+    let mut node_id = vec![NONE; lattice.len()];
+    for v in &voxels {
+        for c in VTK_HEX_CORNERS {
+            let n = lattice.idx(
+                (v[0] + c[0]) as usize,
+                (v[1] + c[1]) as usize,
+                (v[2] + c[2]) as usize,
+            );
+            node_id[n] = 0;
+        }
+    }
+    let h = labels.spacing.map(|d| d * s as f64);
+    let mut nodes = Vec::new();
+    let mut node_grid = Vec::new();
+    for (n, id) in node_id.iter_mut().enumerate() {
+        if *id == NONE {
+            continue;
+        }
+        *id = node_grid.len() as u32;
+        let ijk = lattice.ijk(n);
+        node_grid.push(ijk.map(|x| x as i32));
+        nodes.push([
+            labels.origin[0] + ijk[0] as f64 * h[0],
+            labels.origin[1] + ijk[1] as f64 * h[1],
+            labels.origin[2] + ijk[2] as f64 * h[2],
+        ]);
+    }
+    if nodes.len() > u32::MAX as usize {
+        bail!(
+            "level {s}: {} nodes do not fit u32 node indices",
+            nodes.len()
+        );
+    }
+    let elements: Vec<[u32; 8]> = voxels
+        .iter()
+        .map(|v| {
+            VTK_HEX_CORNERS.map(|c| {
+                node_id[lattice.idx(
+                    (v[0] + c[0]) as usize,
+                    (v[1] + c[1]) as usize,
+                    (v[2] + c[2]) as usize,
+                )]
+            })
+        })
+        .collect();
+
+    Ok((
+        Level {
+            scale: s,
+            voxel_size: h,
+            grid_dims: grid.dims,
+            voxels,
+            elements,
+            nodes,
+            node_grid,
+            intensity: mean,
+            material,
+            fixed_nodes: Vec::new(),
+            loaded_nodes: Vec::new(),
+            maps: Vec::new(),
+        },
+        dropped,
+        pieces,
+    ))
+}
+
+// ---------------------------------------------------------------------------
+// Inter-level maps
+
+/// Trilinear shape-function weights of the 8 VTK-ordered corners at local
+/// coordinates `l` in [0,1]^3.
+pub fn trilinear_weights(l: [f64; 3]) -> [f64; 8] {
+    VTK_HEX_CORNERS.map(|c| {
+        (0..3)
+            .map(|a| if c[a] == 1 { l[a] } else { 1.0 - l[a] })
+            .product::<f64>()
+    })
+}
+
+/// Position at local coordinates `l` of element `e` of `level`.
+pub fn interpolate(level: &Level, e: u32, l: [f64; 3]) -> [f64; 3] {
+    let w = trilinear_weights(l);
+    let mut p = [0.0; 3];
+    for (c, &n) in level.elements[e as usize].iter().enumerate() {
+        for a in 0..3 {
+            p[a] += w[c] * level.nodes[n as usize][a];
+        }
+    }
+    p
+}
+
+/// Map every node of `fine` into `coarse` (a coarser level of the same
+/// hierarchy): the containing coarse element (the lowest-numbered one when
+/// the node lies on shared faces) and trilinear local coordinates; a node
+/// outside the coarse occupancy gets the nearest coarse element (ties: the
+/// lowest-numbered) with local coordinates clamped to [0,1] and
+/// `inside = false`.
+pub fn map_level(fine: &Level, coarse: &Level) -> LevelMap {
+    let (sf, sc) = (fine.scale as i64, coarse.scale as i64);
+    let gdims = coarse.grid_dims;
+    let grid = Grid { dims: gdims };
+    const NONE: u32 = u32::MAX;
+    let mut elem_at = vec![NONE; grid.len()];
+    for (e, v) in coarse.voxels.iter().enumerate() {
+        elem_at[grid.idx(v[0] as usize, v[1] as usize, v[2] as usize)] = e as u32;
+    }
+    let lookup = |c: [i64; 3]| -> u32 {
+        if (0..3).any(|a| c[a] < 0 || c[a] >= gdims[a] as i64) {
+            NONE
+        } else {
+            elem_at[grid.idx(c[0] as usize, c[1] as usize, c[2] as usize)]
+        }
+    };
+    // Physical length of one scan voxel along each axis.
+    let unit: [f64; 3] = [0, 1, 2].map(|a| coarse.voxel_size[a] / sc as f64);
+    let hmin = (0..3)
+        .map(|a| coarse.voxel_size[a])
+        .fold(f64::INFINITY, f64::min);
+    let max_ring = gdims.iter().copied().max().unwrap_or(1) as i64;
+
+    let n = fine.node_grid.len();
+    let mut element = Vec::with_capacity(n);
+    let mut local = Vec::with_capacity(n);
+    let mut inside = Vec::with_capacity(n);
+    for g in &fine.node_grid {
+        // Node position in scan-voxel units (exact integers).
+        let p = [g[0] as i64 * sf, g[1] as i64 * sf, g[2] as i64 * sf];
+        let q = p.map(|x| x.div_euclid(sc));
+        // Candidate cells per axis: the one holding p, and the lower
+        // neighbour when p lies on a cell face.
+        let mut best: Option<(u32, [i64; 3])> = None;
+        for dk in 0..2 {
+            for dj in 0..2 {
+                for di in 0..2 {
+                    let d = [di, dj, dk];
+                    if (0..3).any(|a| d[a] == 1 && p[a] != q[a] * sc) {
+                        continue;
+                    }
+                    let c = [q[0] - di, q[1] - dj, q[2] - dk];
+                    let e = lookup(c);
+                    if e != NONE && best.is_none_or(|(b, _)| e < b) {
+                        best = Some((e, c));
+                    }
+                }
+            }
+        }
+        if let Some((e, c)) = best {
+            element.push(e);
+            local.push([0, 1, 2].map(|a| (p[a] - c[a] * sc) as f64 / sc as f64));
+            inside.push(true);
+            continue;
+        }
+        // Nearest occupied cell: search Chebyshev rings around p's cell;
+        // ring r+1 and beyond are at least r * hmin away.
+        let c0 = [0, 1, 2].map(|a| q[a].clamp(0, gdims[a] as i64 - 1));
+        let mut found: Option<(f64, u32, [i64; 3])> = None;
+        let mut r = 0i64;
+        loop {
+            for ck in c0[2] - r..=c0[2] + r {
+                for cj in c0[1] - r..=c0[1] + r {
+                    for ci in c0[0] - r..=c0[0] + r {
+                        let c = [ci, cj, ck];
+                        if (0..3).map(|a| (c[a] - c0[a]).abs()).max() != Some(r) {
+                            continue;
+                        }
+                        let e = lookup(c);
+                        if e == NONE {
+                            continue;
+                        }
+                        let mut d2 = 0.0;
+                        for a in 0..3 {
+                            let gap = (c[a] * sc - p[a]).max(p[a] - (c[a] + 1) * sc).max(0);
+                            let d = gap as f64 * unit[a];
+                            d2 += d * d;
+                        }
+                        let better = match found {
+                            None => true,
+                            Some((bd, be, _)) => d2 < bd || (d2 == bd && e < be),
+                        };
+                        if better {
+                            found = Some((d2, e, c));
+                        }
+                    }
+                }
+            }
+            if let Some((d2, _, _)) = found {
+                let reach = r as f64 * hmin;
+                if d2 <= reach * reach || r >= max_ring {
+                    break;
+                }
+            } else if r >= max_ring {
+                break;
+            }
+            r += 1;
+        }
+        // The coarse level is never empty, so the search always finds one.
+        let (_, e, c) = found.unwrap_or((0.0, 0, [0; 3]));
+        element.push(e);
+        local.push([0, 1, 2].map(|a| ((p[a] - c[a] * sc) as f64 / sc as f64).clamp(0.0, 1.0)));
+        inside.push(false);
+    }
+    LevelMap {
+        coarse_scale: coarse.scale,
+        element,
+        local,
+        inside,
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Summary
+
+/// The paper's Table 1 for a hierarchy: voxel size, voxels, nodes, fixed
+/// points, loaded points; coarsest level first, as in the paper.
+pub fn summary_table(h: &Hierarchy) -> String {
+    let mut out = String::new();
+    out.push_str(&format!(
+        "{:<14} {:>16} {:>10} {:>10} {:>13} {:>14}\n",
+        "voxel size", "edge (mm)", "voxels", "nodes", "fixed points", "loaded points"
+    ));
+    for l in h.levels.iter().rev() {
+        let size = format!("{0} x {0} x {0}", l.scale);
+        let edge = format!(
+            "{:.3}x{:.3}x{:.3}",
+            l.voxel_size[0] * 1e3,
+            l.voxel_size[1] * 1e3,
+            l.voxel_size[2] * 1e3
+        );
+        out.push_str(&format!(
+            "{:<14} {:>16} {:>10} {:>10} {:>13} {:>14}\n",
+            size,
+            edge,
+            l.voxels.len(),
+            l.nodes.len(),
+            l.fixed_nodes.len(),
+            l.loaded_nodes.len()
+        ));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::Array3;
+    use std::collections::BTreeSet;
+
+    const H: f64 = 0.5e-3;
+
+    fn labels_from(mask: Array3<u8>) -> Labels {
+        let intensity = mask.mapv(|m| if m != 0 { 100.0 } else { 5.0 });
+        let labels = mask.mapv(|m| if m != 0 { 2 } else { 0 });
+        Labels {
+            intensity,
+            labels,
+            mask,
+            membership: None,
+            spacing: [H, 2.0 * H, 1.5 * H],
+            origin: [0.01, -0.02, 0.003],
+            thresholds: vec![],
+            method: "test".into(),
+        }
+    }
+
+    /// A box of voxels [x0, x0+a) x [y0, y0+b) x [z0, z0+c) in an (nx, ny, nz) grid.
+    fn boxed(dims: [usize; 3], lo: [usize; 3], size: [usize; 3]) -> Array3<u8> {
+        Array3::from_shape_fn((dims[2], dims[1], dims[0]), |(k, j, i)| {
+            let p = [i, j, k];
+            (0..3).all(|a| p[a] >= lo[a] && p[a] < lo[a] + size[a]) as u8
+        })
+    }
+
+    fn ball(n: usize, r: f64) -> Array3<u8> {
+        let c = n as f64 / 2.0;
+        Array3::from_shape_fn((n, n, n), |(k, j, i)| {
+            let d = [i, j, k].map(|x| x as f64 + 0.5 - c);
+            ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() <= r) as u8
+        })
+    }
+
+    fn settings(scales: &[u32]) -> PyramidSettings {
+        PyramidSettings {
+            scales: scales.to_vec(),
+            fill: 0.5,
+            keep_all: false,
+            fixed: "bottom:z:0".parse().unwrap(),
+            loaded: "top:z:0".parse().unwrap(),
+        }
+    }
+
+    #[test]
+    fn box_counts_at_every_level() {
+        // 16 x 8 x 24 voxels at offset (8, 0, 16): aligned to every level up to 8.
+        let l = labels_from(boxed([30, 12, 44], [8, 0, 16], [16, 8, 24]));
+        let (h, report) = build(&l, &settings(&[1, 2, 4, 8])).unwrap();
+        assert_eq!(report.scan_dropped, 0);
+        assert_eq!(report.long_axis, 2);
+        for level in &h.levels {
+            let s = level.scale as usize;
+            let (a, b, c) = (16 / s, 8 / s, 24 / s);
+            assert_eq!(level.voxels.len(), a * b * c, "level {s}");
+            assert_eq!(level.nodes.len(), (a + 1) * (b + 1) * (c + 1), "level {s}");
+            assert_eq!(
+                level.grid_dims,
+                [
+                    30usize.div_ceil(s),
+                    12usize.div_ceil(s),
+                    44usize.div_ceil(s)
+                ]
+            );
+            // Bottom and top faces of the box along z.
+            assert_eq!(level.fixed_nodes.len(), (a + 1) * (b + 1));
+            assert_eq!(level.loaded_nodes.len(), (a + 1) * (b + 1));
+            assert!(level.intensity.iter().all(|&v| v == 100.0));
+            assert!(level.material.iter().all(|&m| m == 2));
+        }
+        let t = summary_table(&h);
+        assert!(
+            t.contains("8 x 8 x 8") && t.contains(&format!("{}", 16 * 8 * 24)),
+            "{t}"
+        );
+    }
+
+    #[test]
+    fn elements_have_positive_volume_and_exact_corners() {
+        let l = labels_from(ball(20, 8.3));
+        let (h, _) = build(&l, &settings(&[1, 2, 4])).unwrap();
+        for level in &h.levels {
+            for (e, el) in level.elements.iter().enumerate() {
+                let p: Vec<[f64; 3]> = el.iter().map(|&n| level.nodes[n as usize]).collect();
+                let d = |a: usize, b: usize| [0, 1, 2].map(|x| p[b][x] - p[a][x]);
+                let (u, v, w) = (d(0, 1), d(0, 3), d(0, 4));
+                let vol = u[0] * (v[1] * w[2] - v[2] * w[1]) - u[1] * (v[0] * w[2] - v[2] * w[0])
+                    + u[2] * (v[0] * w[1] - v[1] * w[0]);
+                let expect = level.voxel_size.iter().product::<f64>();
+                assert!(
+                    (vol - expect).abs() < 1e-12 * expect,
+                    "level {} element {e}: volume {vol}",
+                    level.scale
+                );
+                // Each corner is at the lattice position VTK order says.
+                let vx = level.voxels[e];
+                for (c, off) in VTK_HEX_CORNERS.iter().enumerate() {
+                    let g = level.node_grid[el[c] as usize];
+                    assert_eq!(g, [vx[0] + off[0], vx[1] + off[1], vx[2] + off[2]]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn nodes_are_unique_used_and_ordered() {
+        let l = labels_from(ball(20, 8.3));
+        let (h, _) = build(&l, &settings(&[1, 2, 4])).unwrap();
+        for level in &h.levels {
+            let mut corners = BTreeSet::new();
+            for v in &level.voxels {
+                for c in VTK_HEX_CORNERS {
+                    corners.insert([v[2] + c[2], v[1] + c[1], v[0] + c[0]]);
+                }
+            }
+            assert_eq!(corners.len(), level.nodes.len());
+            let order: Vec<[i32; 3]> = corners.into_iter().map(|g| [g[2], g[1], g[0]]).collect();
+            assert_eq!(order, level.node_grid, "nodes sorted by (k, j, i)");
+            let mut vox = level.voxels.clone();
+            vox.sort_by_key(|v| (v[2], v[1], v[0]));
+            assert_eq!(vox, level.voxels);
+            for (n, g) in level.node_grid.iter().enumerate() {
+                for a in 0..3 {
+                    let want = l.origin[a] + g[a] as f64 * level.voxel_size[a];
+                    assert_eq!(level.nodes[n][a], want);
+                }
+            }
+        }
+    }
+
+    fn closed_box_dist2(coarse: &Level, e: usize, p: [f64; 3]) -> f64 {
+        let mut d2 = 0.0;
+        for a in 0..3 {
+            let lo = coarse.nodes[coarse.elements[e][0] as usize][a];
+            let hi = lo + coarse.voxel_size[a];
+            let g = (lo - p[a]).max(p[a] - hi).max(0.0);
+            d2 += g * g;
+        }
+        d2
+    }
+
+    #[test]
+    fn maps_reproduce_fine_nodes_and_find_nearest_outside() {
+        let l = labels_from(ball(24, 9.7));
+        let (h, _) = build(&l, &settings(&[1, 2, 4, 8])).unwrap();
+        let mut outside_seen = 0;
+        for (f, fine) in h.levels.iter().enumerate() {
+            assert_eq!(fine.maps.len(), h.levels.len() - f - 1);
+            for map in &fine.maps {
+                let coarse = h.level(map.coarse_scale).unwrap();
+                let tol = 1e-9 * H;
+                for (n, p) in fine.nodes.iter().enumerate() {
+                    let e = map.element[n] as usize;
+                    let l = map.local[n];
+                    assert!(l.iter().all(|x| (0.0..=1.0).contains(x)));
+                    // Independent inside test: some coarse closed box holds p.
+                    let best = (0..coarse.voxels.len())
+                        .map(|c| closed_box_dist2(coarse, c, *p))
+                        .fold(f64::INFINITY, f64::min);
+                    let inside = best <= tol * tol;
+                    assert_eq!(
+                        map.inside[n], inside,
+                        "fine {} node {n} in level {}",
+                        fine.scale, coarse.scale
+                    );
+                    let q = interpolate(coarse, e as u32, l);
+                    if inside {
+                        for a in 0..3 {
+                            assert!((q[a] - p[a]).abs() <= tol, "node {n}: {q:?} vs {p:?}");
+                        }
+                    } else {
+                        outside_seen += 1;
+                        // Nearest element, and the clamped point is its closest point.
+                        let d2 = closed_box_dist2(coarse, e, *p);
+                        assert!((d2 - best).abs() <= 1e-9 * best.max(1e-30) + tol * tol);
+                        let dq: f64 = (0..3).map(|a| (q[a] - p[a]).powi(2)).sum();
+                        assert!((dq - d2).abs() <= 1e-9 * d2 + tol * tol);
+                    }
+                }
+            }
+        }
+        assert!(
+            outside_seen > 0,
+            "the ball must have fine nodes outside coarse levels"
+        );
+    }
+
+    #[test]
+    fn selectors_pick_same_physical_region() {
+        let l = labels_from(ball(24, 9.7));
+        let zcut = l.origin[2] + 10.0 * l.spacing[2] * 1.0;
+        let mut s = settings(&[1, 2, 4]);
+        s.fixed = format!("z<{zcut}").parse().unwrap();
+        s.loaded = Selector::Box {
+            min: [0.0, -1.0, zcut],
+            max: [1.0, 1.0, 1.0],
+        };
+        let (h, _) = build(&l, &s).unwrap();
+        for level in &h.levels {
+            let fixed: Vec<u32> = (0..level.nodes.len() as u32)
+                .filter(|&n| level.nodes[n as usize][2] < zcut - 1e-12)
+                .collect();
+            assert_eq!(level.fixed_nodes, fixed);
+            assert!(!fixed.is_empty());
+            assert!(level
+                .loaded_nodes
+                .iter()
+                .all(|&n| level.nodes[n as usize][2] >= zcut - 1e-12));
+            assert!(!level.loaded_nodes.is_empty());
+        }
+        // End selectors on an aligned box pick the same plane at every level.
+        let l = labels_from(boxed([16, 16, 16], [4, 4, 0], [8, 8, 16]));
+        let mut s = settings(&[1, 2, 4]);
+        s.fixed = "bottom:long:0.1mm".parse().unwrap();
+        s.loaded = "top:x:0".parse().unwrap();
+        let (h, report) = build(&l, &s).unwrap();
+        assert_eq!(report.long_axis, 2);
+        for level in &h.levels {
+            assert!(level
+                .fixed_nodes
+                .iter()
+                .all(|&n| level.nodes[n as usize][2] == l.origin[2]));
+            let xmax = l.origin[0] + 12.0 * l.spacing[0];
+            assert!(level
+                .loaded_nodes
+                .iter()
+                .all(|&n| (level.nodes[n as usize][0] - xmax).abs() < 1e-12));
+            let per_side = 8 / level.scale as usize + 1;
+            assert_eq!(level.fixed_nodes.len(), per_side * per_side);
+            assert_eq!(
+                level.loaded_nodes.len(),
+                per_side * (16 / level.scale as usize + 1)
+            );
+        }
+    }
+
+    #[test]
+    fn disconnected_pieces_are_dropped_unless_keep_all() {
+        // A 4x4x4 block, a voxel touching it only by an edge, and a separate 2x2x2 block.
+        let mut mask = boxed([16, 8, 8], [0, 0, 0], [4, 4, 4]);
+        mask[[4, 4, 1]] = 1; // (i=1, j=4, k=4): edge contact with (1,3,3)
+        for k in 0..2 {
+            for j in 0..2 {
+                for i in 10..12 {
+                    mask[[k, j, i]] = 1;
+                }
+            }
+        }
+        let l = labels_from(mask);
+        let mut s = settings(&[1]);
+        let (h, report) = build(&l, &s).unwrap();
+        assert_eq!(report.scan_dropped, 9);
+        assert_eq!(report.scan_components, 3);
+        assert_eq!(h.levels[0].voxels.len(), 64);
+        s.keep_all = true;
+        let (h, report) = build(&l, &s).unwrap();
+        assert_eq!(report.scan_dropped, 0);
+        assert_eq!(h.levels[0].voxels.len(), 73);
+        // The edge-touching voxel shares two nodes with the block.
+        assert_eq!(h.levels[0].nodes.len(), 125 + 8 - 2 + 27);
+    }
+
+    #[test]
+    fn coarse_level_components_are_filtered() {
+        // Two blocks joined at level 1 by a thin bridge that vanishes at level 2.
+        let mut mask = boxed([20, 4, 4], [0, 0, 0], [4, 4, 4]);
+        for k in 0..4 {
+            for j in 0..4 {
+                for i in 10..16 {
+                    mask[[k, j, i]] = 1;
+                }
+            }
+        }
+        for i in 4..10 {
+            mask[[0, 0, i]] = 1;
+        }
+        let l = labels_from(mask);
+        let (h, report) = build(&l, &settings(&[1, 2])).unwrap();
+        assert_eq!(report.scan_dropped, 0);
+        assert_eq!(h.levels[0].voxels.len(), 64 + 96 + 6);
+        assert_eq!(report.level_dropped[1], (2, 8, 2));
+        assert_eq!(h.levels[1].voxels.len(), 12);
+    }
+
+    #[test]
+    fn fill_threshold_and_majority_label() {
+        // A 2x2x2 coarse block with 4 of 8 voxels set: kept at fill 0.5, not at 0.6.
+        let mut mask = Array3::<u8>::zeros((2, 2, 2));
+        for (k, j, i) in [(0, 0, 0), (0, 0, 1), (0, 1, 0), (1, 0, 0)] {
+            mask[[k, j, i]] = 1;
+        }
+        let mut l = labels_from(mask);
+        l.labels[[0, 0, 0]] = 7;
+        l.labels[[0, 0, 1]] = 5;
+        l.labels[[0, 1, 0]] = 5;
+        l.labels[[1, 0, 0]] = 7;
+        l.intensity[[1, 0, 0]] = 200.0;
+        let mut s = settings(&[1, 2]);
+        s.fixed = Selector::None;
+        s.loaded = Selector::None;
+        let (h, _) = build(&l, &s).unwrap();
+        let c = h.level(2).unwrap();
+        assert_eq!(c.voxels.len(), 1);
+        assert_eq!(c.intensity, vec![125.0]);
+        assert_eq!(c.material, vec![5], "ties go to the lower label");
+        assert!(c.fixed_nodes.is_empty());
+        s.fill = 0.6;
+        let err = build(&l, &s).unwrap_err().to_string();
+        assert!(err.contains("level 2") && err.contains("--fill"), "{err}");
+    }
+
+    fn err_of(r: Result<(Hierarchy, PyramidReport)>) -> String {
+        match r {
+            Ok(_) => panic!("expected an error"),
+            Err(e) => format!("{e:#}"),
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        let empty = labels_from(Array3::zeros((4, 4, 4)));
+        let err = err_of(build(&empty, &settings(&[1])));
+        assert!(err.contains("mask is empty"), "{err}");
+
+        let l = labels_from(boxed([8, 8, 8], [0, 0, 0], [8, 8, 8]));
+        let err = err_of(build(&l, &settings(&[1, 16])));
+        assert!(
+            err.contains("level 16") && err.contains("coarser than the volume"),
+            "{err}"
+        );
+
+        let mut s = settings(&[1, 2]);
+        s.loaded = "x<-1".parse().unwrap();
+        let err = err_of(build(&l, &s));
+        assert!(
+            err.contains("level 1") && err.contains("loaded") && err.contains("x<-1"),
+            "{err}"
+        );
+
+        // A slab holding a node plane of level 1 only: the error names level 2.
+        let x0 = l.origin[0];
+        s.loaded = format!("x>{}&x<{}", x0 + 0.5 * H, x0 + 1.5 * H)
+            .parse()
+            .unwrap();
+        let err = err_of(build(&l, &s));
+        assert!(err.starts_with("level 2"), "{err}");
+        assert_eq!(err.lines().count(), 1);
+    }
+
+    #[test]
+    fn selector_syntax() {
+        for s in [
+            "none",
+            "z<0.004",
+            "x>=0.001",
+            "y<=-0.5",
+            "x>2",
+            "box:0,0,0,1,1,1",
+            "bottom:long:0.001",
+            "top:z:0",
+            "z<0.004&x>0.001",
+        ] {
+            let sel: Selector = s.parse().unwrap();
+            assert_eq!(sel.to_string(), s);
+        }
+        assert_eq!(
+            "z<4mm".parse::<Selector>().unwrap(),
+            Selector::HalfSpace {
+                axis: 2,
+                cmp: Cmp::Lt,
+                value: 0.004
+            }
+        );
+        for bad in [
+            "",
+            "w<1",
+            "z<abc",
+            "box:1,2,3",
+            "bottom:q:1",
+            "bottom:z",
+            "top:z:-1",
+            "none&z<1",
+        ] {
+            assert!(bad.parse::<Selector>().is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn deterministic_across_threads() {
+        let l = labels_from(ball(24, 9.7));
+        let (a, _) = build(&l, &settings(&[1, 2, 4, 8])).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let (b, _) = pool
+            .install(|| build(&l, &settings(&[1, 2, 4, 8])))
+            .unwrap();
+        assert_eq!(a, b);
+    }
+}
