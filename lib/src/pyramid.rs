@@ -447,6 +447,12 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
     if !(settings.fill > 0.0 && settings.fill <= 1.0) {
         bail!("--fill must be in (0, 1], found {}", settings.fill);
     }
+    // Scan occupancy, linear x-fastest, same as the [z][y][x] arrays.
+    let mask = labels.mask.as_standard_layout();
+    let mut occ: Vec<bool> = mask.iter().map(|&m| m != 0).collect();
+    if !occ.iter().any(|&o| o) {
+        bail!("labels: the mask is empty (no voxel of the object); check the segmentation");
+    }
     let mut scales = settings.scales.clone();
     scales.sort_unstable();
     scales.dedup();
@@ -465,12 +471,6 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
         }
     }
 
-    // Scan occupancy, linear x-fastest, same as the [z][y][x] arrays.
-    let mask = labels.mask.as_standard_layout();
-    let mut occ: Vec<bool> = mask.iter().map(|&m| m != 0).collect();
-    if !occ.iter().any(|&o| o) {
-        bail!("labels: the mask is empty (no voxel of the object); check the segmentation");
-    }
     let mut report = PyramidReport::default();
     if !settings.keep_all {
         let (dropped, pieces) = keep_largest_component(scan, &mut occ);

@@ -1,0 +1,149 @@
+//! vx-pyramid: labelled voxels to a multiresolution hexahedral hierarchy.
+//! Implements: the mip-mapped hierarchical voxel mesh of the paper's
+//! section 3 and Table 1 (voxel sizes 1, 2, 4, 8, 16), with node sets and
+//! inter-level maps for vx-refine.
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::Parser;
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::pyramid::{self, PyramidSettings, Selector};
+
+/// Build the multiresolution voxel hierarchy (voxsim/hierarchy) of a labels file.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-pyramid",
+    version,
+    about,
+    long_about = "Build the multiresolution voxel hierarchy of a labelled object.\n\n\
+Input: a voxsim/labels file (vx-segment, vx-voxelize, vx-phantom). Output: a voxsim/hierarchy \
+file with one group /levels/<s> per level (s = voxel size in scan voxels) holding the voxels, \
+hexahedral elements (VTK_HEXAHEDRON corner order), shared nodes, mean intensity, majority label, \
+the fixed and loaded node sets and maps of every node into each coarser level; plus an XDMF \
+sidecar (same name, .xmf) that opens every level in ParaView or VisIt.\n\n\
+Method: a coarse voxel is occupied when at least --fill of the scan voxels it covers are (a \
+mip-map of the mask, paper section 3). Only the largest face-connected piece is kept at each \
+level (edge- or corner-connected pieces make the stiffness matrix singular); --keep-all keeps all.\n\n\
+Node-set selectors (lengths in metres or with a mm suffix): none; half-spaces such as z<0.004 or \
+x>=12mm; box:X0,Y0,Z0,X1,Y1,Z1; bottom:AXIS:D and top:AXIS:D, the nodes within D of the level's \
+lowest/highest node along AXIS (x, y, z, or long = the object's longest axis); A&B for both. \
+A selector that selects no node on some level is an error naming the level.\n\n\
+Reference: the paper's Table 1 (vx-info prints it for the output)."
+)]
+struct Args {
+    /// Input voxsim/labels file.
+    input: PathBuf,
+    /// Output voxsim/hierarchy file (the .xmf sidecar goes next to it).
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Voxel sizes of the levels, in scan voxels.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "1,2,4,8,16",
+        value_name = "S,S,..."
+    )]
+    levels: Vec<u32>,
+    /// Minimum occupied fraction of a coarse voxel's scan voxels, in (0, 1].
+    #[arg(long, default_value_t = 0.5)]
+    fill: f64,
+    /// Keep every piece instead of the largest face-connected one.
+    #[arg(long)]
+    keep_all: bool,
+    /// Selector of the fixed (clamped) nodes.
+    #[arg(long, default_value = pyramid::DEFAULT_FIXED, value_name = "SELECTOR")]
+    fixed: String,
+    /// Selector of the loaded nodes.
+    #[arg(long, default_value = pyramid::DEFAULT_LOADED, value_name = "SELECTOR")]
+    loaded: String,
+    /// Do not write the XDMF sidecar.
+    #[arg(long)]
+    no_xdmf: bool,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+fn main() {
+    app::run("vx-pyramid", try_main)
+}
+
+fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
+    let fixed: Selector = args.fixed.parse().context("--fixed")?;
+    let loaded: Selector = args.loaded.parse().context("--loaded")?;
+    let settings = PyramidSettings {
+        scales: args.levels.clone(),
+        fill: args.fill,
+        keep_all: args.keep_all,
+        fixed,
+        loaded,
+    };
+    let prov = ctx.provenance(&[&args.input])?;
+    let labels = read_labels(&args.input)?;
+
+    let spinner = ctx.spinner("pyramid");
+    let (hierarchy, report) =
+        pyramid::build(&labels, &settings).with_context(|| format!("{}", args.input.display()))?;
+    spinner.finish_and_clear();
+    if report.scan_dropped > 0 {
+        log::warn!(
+            "dropped {} scan voxels in {} pieces not face-connected to the largest piece (--keep-all keeps them)",
+            report.scan_dropped,
+            report.scan_components - 1
+        );
+    }
+    for &(s, dropped, pieces) in &report.level_dropped {
+        if dropped > 0 {
+            log::warn!(
+                "level {s}: dropped {dropped} voxels in {} pieces not face-connected to the largest piece",
+                pieces - 1
+            );
+        }
+    }
+    voxsim::io::hierarchy::write(&args.output, &hierarchy, &prov)?;
+    if !args.no_xdmf {
+        voxsim::io::xdmf::write_hierarchy(&args.output, &hierarchy)?;
+    }
+    if !ctx.common.quiet {
+        eprint!("{}", pyramid::summary_table(&hierarchy));
+    }
+    Ok(())
+}
+
+/// Stand-in for `voxsim::io::labels::read` until the segment branch lands:
+/// reads the datasets vx-pyramid needs, with the io module's validation.
+fn read_labels(path: &std::path::Path) -> anyhow::Result<voxsim::model::Labels> {
+    use voxsim::io::{open, to_shape, Dim, LABELS};
+    let r = open(path, LABELS)?;
+    let mask = r.array::<u8>("mask", &[Dim::Any, Dim::Any, Dim::Any])?;
+    let s = mask.shape().to_vec();
+    let dims = [s[0], s[1], s[2]];
+    let want = [Dim::Is(s[0]), Dim::Is(s[1]), Dim::Is(s[2])];
+    let intensity = r.array::<f32>("intensity", &want)?;
+    let labels = if r.has("labels") {
+        to_shape(r.array::<u8>("labels", &want)?, dims)?
+    } else {
+        to_shape(mask.clone(), dims)?
+    };
+    let v = |name: &str| -> anyhow::Result<[f64; 3]> {
+        let v = r.attr_f64s("/", name, Some(3))?;
+        Ok([v[0], v[1], v[2]])
+    };
+    let spacing = v("spacing")?;
+    if spacing.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
+        anyhow::bail!(
+            "{}: attribute spacing: expected 3 positive lengths (m), found {spacing:?}",
+            path.display()
+        );
+    }
+    Ok(voxsim::model::Labels {
+        intensity: to_shape(intensity, dims)?,
+        labels,
+        mask: to_shape(mask, dims)?,
+        membership: None,
+        spacing,
+        origin: v("origin")?,
+        thresholds: Vec::new(),
+        method: String::new(),
+    })
+}
