@@ -1,1 +1,3 @@
-fn main() { println!("{}", voxsim::version()); }
+fn main() {
+    println!("{}", voxsim::version());
+}

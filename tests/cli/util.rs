@@ -13,9 +13,15 @@ pub struct TestDir {
 
 impl TestDir {
     pub fn new(name: &str) -> Self {
-        let dir = tempfile::Builder::new().prefix(&format!("voxsim-{name}-")).tempdir().unwrap();
+        let dir = tempfile::Builder::new()
+            .prefix(&format!("voxsim-{name}-"))
+            .tempdir()
+            .unwrap();
         let path = dir.path().to_path_buf();
-        TestDir { dir: Some(dir), path }
+        TestDir {
+            dir: Some(dir),
+            path,
+        }
     }
 
     pub fn join(&self, p: &str) -> PathBuf {
@@ -87,7 +93,12 @@ impl Run {
     }
     /// Assert exit status `code`.
     pub fn fails_with(self, code: i32) -> Self {
-        assert_eq!(self.code(), code, "expected exit {code}\n{}", self.explain());
+        assert_eq!(
+            self.code(),
+            code,
+            "expected exit {code}\n{}",
+            self.explain()
+        );
         self
     }
     /// Assert a failure whose stderr is one line containing every needle.
@@ -95,11 +106,24 @@ impl Run {
         let self_ = self.fails_with(1);
         let err = self_.stderr();
         let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-        assert_eq!(lines.len(), 1, "expected a one-line error\n{}", self_.explain());
+        assert_eq!(
+            lines.len(),
+            1,
+            "expected a one-line error\n{}",
+            self_.explain()
+        );
         for n in needles {
-            assert!(err.contains(n), "error should mention {n:?}\n{}", self_.explain());
+            assert!(
+                err.contains(n),
+                "error should mention {n:?}\n{}",
+                self_.explain()
+            );
         }
-        assert!(!err.contains("panicked"), "tool panicked\n{}", self_.explain());
+        assert!(
+            !err.contains("panicked"),
+            "tool panicked\n{}",
+            self_.explain()
+        );
         self_
     }
 }
@@ -112,12 +136,19 @@ pub fn run(tool: &str, args: &[&str]) -> Run {
 
 pub fn run_in(tool: &str, args: &[&str], cwd: Option<&Path>) -> Run {
     let mut c = Command::new(bin(tool));
-    c.args(args).env("SOURCE_DATE_EPOCH", "1700000000").env_remove("RUST_BACKTRACE");
+    c.args(args)
+        .env("SOURCE_DATE_EPOCH", "1700000000")
+        .env_remove("RUST_BACKTRACE");
     if let Some(d) = cwd {
         c.current_dir(d);
     }
-    let out = c.output().unwrap_or_else(|e| panic!("cannot run {tool}: {e}"));
-    Run { cmd: format!("{tool} {}", args.join(" ")), out }
+    let out = c
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run {tool}: {e}"));
+    Run {
+        cmd: format!("{tool} {}", args.join(" ")),
+        out,
+    }
 }
 
 /// Files in a directory whose name contains ".tmp" (leftover partial outputs).
