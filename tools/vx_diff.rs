@@ -1,3 +1,88 @@
+//! vx-diff: compare two voxsim files within tolerances (golden-file tests).
+//! Implements: dataset-by-dataset comparison in the manner of MRtrix3's
+//! testing_diff_image, ignoring provenance attributes.
+//!
+//! Exit status: 0 equal within tolerance, 1 different, 2 error.
+use std::path::PathBuf;
+
+use clap::Parser;
+use voxsim::io::inspect;
+
+/// Compare two voxsim files of the same schema within tolerances.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-diff",
+    version,
+    about,
+    long_about = "Compare two voxsim HDF5 files of the same schema dataset by dataset (and \
+their non-provenance attributes). Values a, b are equal when |a - b| <= ABS + REL * |b|. \
+Provenance (creator, command_line, created, inputs, history) is ignored.\n\nExit status: 0 \
+when equal within tolerance, 1 when they differ (the first differing datasets are printed \
+with max abs/rel difference and the flat index of the first failing value), 2 on error."
+)]
+struct Args {
+    /// First file (e.g. the new output).
+    a: PathBuf,
+    /// Second file (e.g. the golden file).
+    b: PathBuf,
+    /// Absolute tolerance.
+    #[arg(long = "abs", default_value_t = 0.0)]
+    abs: f64,
+    /// Relative tolerance.
+    #[arg(long = "rel", default_value_t = 0.0)]
+    rel: f64,
+    /// Print nothing; only the exit status tells.
+    #[arg(short, long)]
+    quiet: bool,
+    /// How many differences to print at most.
+    #[arg(long, default_value_t = 10)]
+    max_report: usize,
+}
+
 fn main() {
-    println!("{}", voxsim::version());
+    let args = Args::parse();
+    if !(args.abs >= 0.0 && args.rel >= 0.0) {
+        eprintln!("vx-diff: error: --abs and --rel must be non-negative numbers");
+        std::process::exit(2);
+    }
+    match inspect::diff(&args.a, &args.b, args.abs, args.rel) {
+        Err(e) => {
+            eprintln!(
+                "vx-diff: error: {}",
+                format!("{e:#}")
+                    .split_whitespace()
+                    .collect::<Vec<_>>()
+                    .join(" ")
+            );
+            std::process::exit(2);
+        }
+        Ok(report) if report.differences.is_empty() => {
+            if !args.quiet {
+                println!(
+                    "equal: {} datasets within abs {} rel {}",
+                    report.compared, args.abs, args.rel
+                );
+            }
+            std::process::exit(0);
+        }
+        Ok(report) => {
+            if !args.quiet {
+                println!(
+                    "differ: {} of {} datasets/attributes",
+                    report.differences.len(),
+                    report.compared
+                );
+                for d in report.differences.iter().take(args.max_report) {
+                    match (d.max_abs, d.max_rel) {
+                        (Some(a), Some(r)) => println!(
+                            "  {}: {} (max abs {a:.3e}, max rel {r:.3e})",
+                            d.name, d.what
+                        ),
+                        _ => println!("  {}: {}", d.name, d.what),
+                    }
+                }
+            }
+            std::process::exit(1);
+        }
+    }
 }

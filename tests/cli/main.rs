@@ -1,6 +1,7 @@
 //! The one integration-test binary: runs the real tools, each test in its own
 //! temp dir. One module per stage.
 
+#[allow(dead_code)]
 mod util;
 
 mod foundation;

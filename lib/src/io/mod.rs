@@ -17,6 +17,7 @@ pub mod inspect;
 pub mod labels;
 pub mod modes;
 pub mod springs;
+pub mod summary;
 pub mod system;
 pub mod trajectory;
 
