@@ -12,8 +12,10 @@ SHELL := /bin/bash
 .SUFFIXES:
 
 CARGO ?= cargo
-PROFILE ?= release
-BIN := $(CURDIR)/target/$(PROFILE)
+# The dev profile is optimized (see Cargo.toml); tests and pipelines share it,
+# so one build serves both. `make bench` uses release.
+PROFILE ?= dev
+BIN := $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
 OUT ?= out
 STAMP := target/.deps-ok
 
@@ -37,14 +39,14 @@ $(STAMP):
 	@mkdir -p target && touch $@
 
 build: deps
-	$(CARGO) build --$(PROFILE) --bins
+	$(CARGO) build --profile $(PROFILE) --bins
 
 test: deps
-	$(CARGO) test --workspace --release
+	$(CARGO) test --workspace --profile $(PROFILE)
 
 lint: deps
 	$(CARGO) fmt --all -- --check
-	$(CARGO) clippy --workspace --all-targets --release -- -D warnings
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
 
 clean:
 	$(CARGO) clean
