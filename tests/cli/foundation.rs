@@ -134,3 +134,13 @@ fn every_tool_has_help_and_version() {
         );
     }
 }
+
+#[test]
+fn truncated_file_gives_one_line_and_no_hdf5_diagnostics() {
+    let d = TestDir::new("info-trunc");
+    let a = write(&d, "a.h5", &trajectory(1.0), &prov("a"));
+    let bytes = std::fs::read(&a).unwrap();
+    std::fs::write(d.join("cut.h5"), &bytes[..bytes.len() / 2]).unwrap();
+    let r = run("vx-info", &[&d.arg("cut.h5")]).one_line_error(&["cut.h5"]);
+    assert!(!r.stderr().contains("HDF5-DIAG"), "{}", r.stderr());
+}

@@ -12,6 +12,7 @@
 //!   found; they never panic on bad files;
 //! - HDF5 object timestamps are off, so equal content gives equal bytes.
 
+mod bad_input;
 pub mod hierarchy;
 pub mod inspect;
 pub mod labels;
