@@ -128,6 +128,18 @@ impl Run {
     }
 }
 
+/// HDF5 opens files without O_CLOEXEC: a tool spawned while this test
+/// process has an HDF5 file open inherits the descriptor and keeps the file
+/// locked. Spawning and in-process HDF5 writes therefore take turns.
+static SPAWN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+/// Run `f` (which writes HDF5 files in this process) without a tool being
+/// spawned meanwhile.
+pub fn hdf5_in_process<T>(f: impl FnOnce() -> T) -> T {
+    let _guard = SPAWN.lock().unwrap_or_else(|p| p.into_inner());
+    f()
+}
+
 /// Run a tool with arguments (with a fixed SOURCE_DATE_EPOCH so outputs are
 /// byte-reproducible).
 pub fn run(tool: &str, args: &[&str]) -> Run {
