@@ -4,3 +4,17 @@ CHAIR_OUT := $(OUT)/chair
 chair: build
 	@mkdir -p $(CHAIR_OUT)
 	@echo "chair pipeline: $(CHAIR_OUT)"
+
+# --- voxelize ---
+# The chair mesh (closed boxes, metres) voxelized at the default resolution
+# 21 (one voxel per 4.5 cm design unit: 924 lattice nodes).
+CHAIR_RESOLUTION ?= 21
+CHAIR_OBJ := $(CHAIR_OUT)/chair.obj
+CHAIR_LABELS := $(CHAIR_OUT)/labels.h5
+
+$(CHAIR_OBJ): $(BIN)/vx-phantom
+	@mkdir -p $(CHAIR_OUT)
+	$(BIN)/vx-phantom chair -o $@
+
+$(CHAIR_LABELS): $(CHAIR_OBJ) $(BIN)/vx-voxelize
+	$(BIN)/vx-voxelize $< -o $@ --resolution $(CHAIR_RESOLUTION)

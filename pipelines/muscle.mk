@@ -5,3 +5,22 @@ MUSCLE_OUT := $(OUT)/muscle
 muscle: build
 	@mkdir -p $(MUSCLE_OUT)
 	@echo "muscle pipeline: $(MUSCLE_OUT)"
+
+# --- segment ---
+# vx-phantom writes the MRI-like slice stack (0.33 x 0.33 x 1 mm, 140x220x71)
+# and its ground truth; phantom.txt (dims, spacing, seed voxel) is the stamp.
+MUSCLE_NOISE ?= 0.03
+MUSCLE_PHANTOM_SEED ?= 1
+MUSCLE_SPACING := 0.00033,0.00033,0.001
+MUSCLE_SLICES := $(MUSCLE_OUT)/slices
+MUSCLE_TRUTH := $(MUSCLE_OUT)/truth.h5
+MUSCLE_LABELS := $(MUSCLE_OUT)/labels.h5
+
+$(MUSCLE_OUT)/phantom.txt: $(BIN)/vx-phantom
+	@mkdir -p $(MUSCLE_OUT)
+	$(BIN)/vx-phantom muscle -o $(MUSCLE_SLICES) --truth $(MUSCLE_TRUTH) \
+	  --noise $(MUSCLE_NOISE) --seed $(MUSCLE_PHANTOM_SEED) > $@.tmp && mv $@.tmp $@
+
+$(MUSCLE_LABELS): $(MUSCLE_OUT)/phantom.txt $(BIN)/vx-segment
+	$(BIN)/vx-segment $(MUSCLE_SLICES) -o $@ --spacing $(MUSCLE_SPACING) \
+	  --seed $$(awk '/^seed /{print $$2}' $(MUSCLE_OUT)/phantom.txt)

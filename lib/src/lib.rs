@@ -6,6 +6,9 @@
 pub mod app;
 pub mod io;
 pub mod model;
+pub mod phantom;
+pub mod segment;
+pub mod voxelize;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

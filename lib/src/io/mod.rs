@@ -16,11 +16,13 @@ mod bad_input;
 pub mod hierarchy;
 pub mod inspect;
 pub mod labels;
+pub mod mesh;
 pub mod modes;
 pub mod springs;
 pub mod summary;
 pub mod system;
 pub mod trajectory;
+pub mod volume;
 
 use std::fmt::Display;
 use std::path::{Path, PathBuf};

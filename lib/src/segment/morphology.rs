@@ -1,0 +1,130 @@
+//! Binary morphology on `[z][y][x]` masks with a (2r+1)^3 cube: separable
+//! erosion/dilation; opening and closing; hole filling.
+
+use std::collections::VecDeque;
+
+use ndarray::{Array3, Axis};
+
+fn pass(a: &mut Array3<u8>, r: usize, dilate: bool) {
+    for axis in 0..3 {
+        let n = a.len_of(Axis(axis));
+        a.lanes_mut(Axis(axis)).into_iter().for_each(|mut lane| {
+            let src: Vec<u8> = lane.iter().copied().collect();
+            for i in 0..n {
+                let lo = i.saturating_sub(r);
+                let hi = (i + r).min(n - 1);
+                let w = &src[lo..=hi];
+                // Outside the volume counts as background for both.
+                let outside = i < r || i + r >= n;
+                lane[i] = if dilate {
+                    u8::from(w.contains(&1))
+                } else {
+                    u8::from(!outside && w.iter().all(|v| *v == 1))
+                };
+            }
+        });
+    }
+}
+
+pub fn erode(a: &Array3<u8>, r: usize) -> Array3<u8> {
+    let mut b = a.clone();
+    if r > 0 {
+        pass(&mut b, r, false);
+    }
+    b
+}
+
+pub fn dilate(a: &Array3<u8>, r: usize) -> Array3<u8> {
+    let mut b = a.clone();
+    if r > 0 {
+        pass(&mut b, r, true);
+    }
+    b
+}
+
+/// Opening (erode then dilate): removes parts thinner than 2r+1 voxels.
+pub fn open(a: &Array3<u8>, r: usize) -> Array3<u8> {
+    dilate(&erode(a, r), r)
+}
+
+/// Closing (dilate then erode): fills gaps narrower than 2r+1 voxels. The
+/// volume is padded by r so the object's border is not eroded away.
+pub fn close(a: &Array3<u8>, r: usize) -> Array3<u8> {
+    if r == 0 {
+        return a.clone();
+    }
+    let (nz, ny, nx) = a.dim();
+    let mut p = Array3::<u8>::zeros((nz + 2 * r, ny + 2 * r, nx + 2 * r));
+    p.slice_mut(ndarray::s![r..r + nz, r..r + ny, r..r + nx])
+        .assign(a);
+    let c = erode(&dilate(&p, r), r);
+    c.slice(ndarray::s![r..r + nz, r..r + ny, r..r + nx])
+        .to_owned()
+}
+
+/// Fill interior holes: background not 6-connected to the volume border
+/// becomes foreground (6-connected background is the dual of a
+/// 26-connected object).
+pub fn fill_holes(a: &Array3<u8>) -> Array3<u8> {
+    let (nz, ny, nx) = a.dim();
+    let mut outside = Array3::<u8>::zeros((nz, ny, nx));
+    let mut queue = VecDeque::new();
+    for ((z, y, x), v) in a.indexed_iter() {
+        let border = z == 0 || y == 0 || x == 0 || z + 1 == nz || y + 1 == ny || x + 1 == nx;
+        if border && *v == 0 {
+            outside[[z, y, x]] = 1;
+            queue.push_back([z, y, x]);
+        }
+    }
+    while let Some([z, y, x]) = queue.pop_front() {
+        let nbrs = [
+            (z.wrapping_sub(1), y, x),
+            (z + 1, y, x),
+            (z, y.wrapping_sub(1), x),
+            (z, y + 1, x),
+            (z, y, x.wrapping_sub(1)),
+            (z, y, x + 1),
+        ];
+        for (zz, yy, xx) in nbrs {
+            if zz < nz && yy < ny && xx < nx && a[[zz, yy, xx]] == 0 && outside[[zz, yy, xx]] == 0 {
+                outside[[zz, yy, xx]] = 1;
+                queue.push_back([zz, yy, xx]);
+            }
+        }
+    }
+    outside.mapv(|o| 1 - o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn opening_removes_thin_plate_and_keeps_block() {
+        let mut a = Array3::<u8>::zeros((12, 12, 12));
+        a.slice_mut(ndarray::s![2..9, 2..9, 2..9]).fill(1);
+        a.slice_mut(ndarray::s![5, 0..12, 9..12]).fill(1); // a 1-voxel plate
+        let o = open(&a, 1);
+        assert_eq!(o.iter().map(|v| *v as usize).sum::<usize>(), 343);
+        assert_eq!(o[[5, 5, 10]], 0);
+    }
+
+    #[test]
+    fn closing_fills_a_slot_and_keeps_border_objects() {
+        let mut a = Array3::<u8>::zeros((6, 8, 8));
+        a.fill(1);
+        a.slice_mut(ndarray::s![.., 4, 2..6]).fill(0); // a 1-voxel slot
+        let c = close(&a, 1);
+        assert!(c.iter().all(|v| *v == 1));
+    }
+
+    #[test]
+    fn fills_a_cavity_but_not_a_tunnel() {
+        let mut a = Array3::<u8>::zeros((7, 7, 7));
+        a.slice_mut(ndarray::s![1..6, 1..6, 1..6]).fill(1);
+        a[[3, 3, 3]] = 0;
+        assert_eq!(fill_holes(&a)[[3, 3, 3]], 1);
+        a.slice_mut(ndarray::s![3, 3, ..]).fill(0);
+        assert_eq!(fill_holes(&a)[[3, 3, 3]], 0);
+    }
+}

@@ -1,0 +1,274 @@
+//! vx-segment: scanned slices to a labelled voxel object. Implements: the
+//! paper's segmentation (section 5.1): wavelet-filtered histogram
+//! thresholds + fuzzy c-means (Bezdek 1981; spatial term after Chuang et
+//! al. 2006), object selection, morphology, 26-connected component, hole
+//! filling; multi-Otsu (Liao et al. 2001) and manual thresholds as baselines.
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail};
+use clap::{Parser, ValueEnum};
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::io::volume;
+use voxsim::segment::{self, Method, Selection};
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+enum MethodArg {
+    Fcm,
+    Otsu,
+    Threshold,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+enum Endian {
+    Little,
+    Big,
+}
+
+/// Segment a scanned volume into classes and one target object.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-segment",
+    version,
+    about,
+    long_about = "Segment a scanned volume into a voxsim/labels file.\n\n\
+Input: a directory of 8/16-bit PNG or TIFF slices, a glob pattern (e.g. 'slices/s*.png', quoted) or the \
+slice files themselves (natural order); a NIfTI-1 .nii/.nii.gz file; or a raw volume with --raw --dims \
+--dtype --endian. Spacing comes from the NIfTI header, else --spacing (metres).\n\n\
+Method fcm (default, the paper's section 5.1): the intensity histogram is filtered by the a trous wavelet \
+transform at several scales; thresholds are the valleys that persist from the coarse scale down to the fine \
+one, and give the class count unless --classes is set. Fuzzy c-means (m = 2) initialised from those \
+thresholds gives each voxel a membership per class, refined by a spatial neighbourhood term (--spatial \
+iterations); labels are the class of maximum membership. Method otsu: multi-level Otsu thresholds with the \
+same class count (baseline). Method threshold: the window [--low, --high] (class 1).\n\n\
+The object: the class of --seed x,y,z (voxel indices), or --class K, or the classes whose centre lies in \
+--range LO,HI; opened and closed with a (2r+1)^3 cube, restricted to the 26-connected component holding \
+the seed (else the largest), and its interior holes filled.\n\n\
+Output (voxsim/labels): /intensity, /labels, /mask, /membership (fcm; omit with --no-membership), \
+attributes spacing, origin, thresholds, method."
+)]
+struct Args {
+    /// Slice directory, glob pattern or slice files; a .nii/.nii.gz file; or a raw file with --raw.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Output voxsim/labels file.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Read the input as a raw volume (needs --dims and --dtype).
+    #[arg(long)]
+    raw: bool,
+    /// Raw volume size X,Y,Z in voxels.
+    #[arg(long, value_name = "X,Y,Z")]
+    dims: Option<String>,
+    /// Raw sample type: u8, u16, i16 or f32.
+    #[arg(long, default_value = "u16")]
+    dtype: String,
+    /// Raw byte order.
+    #[arg(long, value_enum, default_value_t = Endian::Little)]
+    endian: Endian,
+    /// Voxel size X,Y,Z in metres (when the input does not record one).
+    #[arg(long, value_name = "X,Y,Z")]
+    spacing: Option<String>,
+    /// Classification method.
+    #[arg(long, value_enum, default_value_t = MethodArg::Fcm)]
+    method: MethodArg,
+    /// Lower bound of the manual window (--method threshold).
+    #[arg(long)]
+    low: Option<f64>,
+    /// Upper bound of the manual window (--method threshold).
+    #[arg(long)]
+    high: Option<f64>,
+    /// Number of classes (default: from the histogram valleys).
+    #[arg(long)]
+    classes: Option<usize>,
+    /// Seed voxel x,y,z (indices along x, y, z of the input).
+    #[arg(long, value_name = "X,Y,Z", conflicts_with_all = ["class", "range"])]
+    seed: Option<String>,
+    /// Target class index (0 = darkest).
+    #[arg(long, conflicts_with = "range")]
+    class: Option<usize>,
+    /// Target intensity range LO,HI: classes whose centre lies in it.
+    #[arg(long, value_name = "LO,HI")]
+    range: Option<String>,
+    /// Opening radius in voxels (0 = none).
+    #[arg(long = "open", default_value_t = 1)]
+    open_radius: usize,
+    /// Closing radius in voxels (0 = none).
+    #[arg(long = "close", default_value_t = 1)]
+    close_radius: usize,
+    /// Do not fill interior holes.
+    #[arg(long)]
+    no_fill: bool,
+    /// Spatial FCM iterations (0 = intensity only).
+    #[arg(long, default_value_t = 2)]
+    spatial: usize,
+    /// Histogram bins.
+    #[arg(long, default_value_t = 256)]
+    bins: usize,
+    /// Do not store /membership.
+    #[arg(long)]
+    no_membership: bool,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+fn main() {
+    app::run("vx-segment", try_main)
+}
+
+fn parse_list<T: std::str::FromStr>(opt: &str, s: &str, n: usize) -> anyhow::Result<Vec<T>> {
+    let v: Vec<T> = s
+        .split(',')
+        .map(|t| t.trim().parse::<T>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow!("{opt}: expected {n} comma-separated numbers, found \"{s}\""))?;
+    if v.len() != n {
+        bail!("{opt}: expected {n} comma-separated numbers, found \"{s}\"");
+    }
+    Ok(v)
+}
+
+fn is_nifti(p: &Path) -> bool {
+    let n = p.to_string_lossy().to_ascii_lowercase();
+    n.ends_with(".nii") || n.ends_with(".nii.gz")
+}
+
+fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
+    // Validate options before any work.
+    let spacing_opt = match &args.spacing {
+        Some(s) => {
+            let v: Vec<f64> = parse_list("--spacing", s, 3)?;
+            if v.iter().any(|x| !x.is_finite() || *x <= 0.0) {
+                bail!("--spacing: expected 3 positive lengths in metres, found \"{s}\"");
+            }
+            if v.iter().any(|x| *x > 0.1) {
+                bail!("--spacing: {s} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)");
+            }
+            Some([v[0], v[1], v[2]])
+        }
+        None => None,
+    };
+    let method = match args.method {
+        MethodArg::Fcm => Method::Fcm,
+        MethodArg::Otsu => Method::Otsu,
+        MethodArg::Threshold => match (args.low, args.high) {
+            (Some(low), Some(high)) => Method::Threshold { low, high },
+            _ => bail!("--method threshold needs --low A and --high B"),
+        },
+    };
+    let selection = if let Some(s) = &args.seed {
+        let v: Vec<usize> = parse_list("--seed", s, 3)?;
+        Selection::Seed([v[0], v[1], v[2]])
+    } else if let Some(k) = args.class {
+        Selection::Class(k)
+    } else if let Some(r) = &args.range {
+        let v: Vec<f64> = parse_list("--range", r, 2)?;
+        if !(v[0] <= v[1]) {
+            bail!("--range: expected LO <= HI, found \"{r}\"");
+        }
+        Selection::Range(v[0], v[1])
+    } else if matches!(method, Method::Threshold { .. }) {
+        Selection::Class(1)
+    } else {
+        bail!("choose the target object with --seed X,Y,Z, --class K or --range LO,HI");
+    };
+    if args.bins < 16 || args.bins > 65536 {
+        bail!("--bins: expected 16..65536, found {}", args.bins);
+    }
+
+    // Read.
+    let (vol, input_files): (volume::Volume, Vec<PathBuf>) = if args.raw {
+        if args.inputs.len() != 1 {
+            bail!(
+                "--raw takes exactly one input file, found {}",
+                args.inputs.len()
+            );
+        }
+        let dims = args
+            .dims
+            .as_deref()
+            .ok_or_else(|| anyhow!("--raw needs --dims X,Y,Z"))?;
+        let d: Vec<usize> = parse_list("--dims", dims, 3)?;
+        let dtype: volume::Dtype = args.dtype.parse().map_err(|e| anyhow!("--dtype: {e}"))?;
+        let v = volume::read_raw(
+            &args.inputs[0],
+            [d[0], d[1], d[2]],
+            dtype,
+            args.endian == Endian::Big,
+        )?;
+        (v, args.inputs.clone())
+    } else if args.inputs.len() == 1 && is_nifti(&args.inputs[0]) {
+        (volume::read_nifti(&args.inputs[0])?, args.inputs.clone())
+    } else {
+        let files = if args.inputs.len() == 1 {
+            volume::slice_files(&args.inputs[0])?
+        } else {
+            let mut f = args.inputs.clone();
+            f.sort_by(|a, b| volume::natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
+            f
+        };
+        (volume::read_slices(&files)?, files)
+    };
+    let spacing = match (vol.spacing, spacing_opt) {
+        (_, Some(s)) => s,
+        (Some(s), None) => s,
+        (None, None) => bail!(
+            "{}: the input records no voxel size; give --spacing X,Y,Z in metres",
+            args.inputs[0].display()
+        ),
+    };
+    let refs: Vec<&Path> = input_files.iter().map(|p| p.as_path()).collect();
+    let prov = ctx.provenance(&refs)?;
+
+    let settings = segment::Settings {
+        method: method.clone(),
+        classes: args.classes,
+        selection,
+        bins: args.bins,
+        spatial: args.spatial,
+        open_radius: args.open_radius,
+        close_radius: args.close_radius,
+        fill_holes: !args.no_fill,
+        membership: !args.no_membership,
+        ..Default::default()
+    };
+    let spin = ctx.spinner("segment");
+    let seg = segment::segment(&vol.data, &settings)
+        .map_err(|e| anyhow!("{}: {e}", args.inputs[0].display()))?;
+    spin.finish_and_clear();
+    let voxels = seg.mask.iter().filter(|v| **v != 0).count();
+    log::info!(
+        "thresholds {:?}, centres {:?}, object {voxels} voxels",
+        seg.thresholds,
+        seg.centres
+    );
+    let labels = voxsim::model::Labels {
+        intensity: vol.data,
+        labels: seg.labels,
+        mask: seg.mask,
+        membership: seg.membership,
+        spacing,
+        origin: [0.0; 3],
+        thresholds: seg.thresholds.clone(),
+        method: match method {
+            Method::Fcm => "fcm",
+            Method::Otsu => "otsu",
+            Method::Threshold { .. } => "threshold",
+        }
+        .into(),
+    };
+    voxsim::io::labels::write(&args.output, &labels, &prov)?;
+    if !ctx.common.quiet {
+        println!("classes {}", seg.centres.len());
+        println!(
+            "thresholds {}",
+            seg.thresholds
+                .iter()
+                .map(|t| format!("{t:.4}"))
+                .collect::<Vec<_>>()
+                .join(",")
+        );
+        println!("object_voxels {voxels}");
+    }
+    Ok(())
+}
