@@ -6,3 +6,4 @@ mod util;
 
 mod foundation;
 mod pyramid;
+mod segment;
