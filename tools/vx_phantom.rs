@@ -49,7 +49,7 @@ enum What {
         #[arg(long, default_value_t = 0.03)]
         noise: f64,
         /// Peak-to-peak amplitude of the multiplicative bias field.
-        #[arg(long, default_value_t = 0.2)]
+        #[arg(long, default_value_t = 0.15)]
         bias: f64,
         /// Random seed (noise and bias field).
         #[arg(long, default_value_t = 1)]

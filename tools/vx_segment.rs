@@ -163,7 +163,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Selection::Class(k)
     } else if let Some(r) = &args.range {
         let v: Vec<f64> = parse_list("--range", r, 2)?;
-        if !(v[0] <= v[1]) {
+        if v[0].is_nan() || v[1].is_nan() || v[0] > v[1] {
             bail!("--range: expected LO <= HI, found \"{r}\"");
         }
         Selection::Range(v[0], v[1])

@@ -40,7 +40,7 @@ pub mod tissue {
         "fat",
     ];
     /// Mean intensity per tissue (full scale 1).
-    pub const INTENSITY: [f32; COUNT] = [0.02, 0.08, 0.34, 0.50, 0.55, 0.74, 0.88];
+    pub const INTENSITY: [f32; COUNT] = [0.02, 0.08, 0.34, 0.55, 0.60, 0.84, 0.90];
 }
 
 /// Settings of the muscle phantom.
@@ -208,13 +208,13 @@ fn in_bone(x: f64, y: f64, z: f64) -> Option<bool> {
     let (ux, uy) = (13.0 + 0.03 * z, 40.0 - 0.02 * z);
     let du = ((x - ux).powi(2) + (y - uy).powi(2)).sqrt();
     if du <= 6.5 {
-        return Some(du > 4.8);
+        return Some(du > 4.5);
     }
     // Humeral epicondyle: an ellipsoidal cap in the upper slices.
     let (hx, hy, hz) = (30.0, 44.0, 78.0);
     let s = ((x - hx) / 8.0).powi(2) + ((y - hy) / 9.0).powi(2) + ((z - hz) / 22.0).powi(2);
     if s <= 1.0 {
-        return Some(s > 0.62);
+        return Some(s > 0.55);
     }
     None
 }
@@ -228,8 +228,8 @@ fn tissue_at(x: f64, y: f64, z: f64) -> u8 {
         return tissue::AIR;
     }
     let e = e.sqrt();
-    // Skin about 1.2 mm, fat about 3.5 mm (in radial fraction terms).
-    if e > 0.955 {
+    // Skin about 0.8 mm, fat about 4 mm (in radial fraction terms).
+    if e > 0.97 {
         return tissue::SKIN;
     }
     if let Some(cortex) = in_bone(x, y, z) {

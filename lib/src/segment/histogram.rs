@@ -141,9 +141,10 @@ impl Default for ValleySettings {
 ///
 /// The histogram is square-rooted first (variance stabilising, so a small
 /// tissue's peak next to a huge background peak still makes a valley).
-/// Valleys are the significant minima at the coarse scale, each traced
-/// to the nearest minimum at every finer scale (within 2^j bins); a valley
-/// that loses its trace does not persist and is dropped.
+/// Valleys are the significant minima at the coarse scale that persist at
+/// the next finer scale (a minimum within 2^(j+1) bins); each is traced to
+/// the nearest minimum at finer scales while one lies within reach, and
+/// its position is read at the finest scale reached.
 pub fn persistent_valleys(h: &Histogram, s: &ValleySettings) -> Vec<usize> {
     let root: Vec<f64> = h.counts.iter().map(|c| c.sqrt()).collect();
     let coarse = s.coarse.max(1);
@@ -156,10 +157,12 @@ pub fn persistent_valleys(h: &Histogram, s: &ValleySettings) -> Vec<usize> {
         if depth < s.min_depth * peak {
             continue;
         }
+        // It must persist at the next finer scale; below that its
+        // position is refined while a minimum stays within reach.
         let mut p = pos;
         let mut alive = true;
         for j in (fine..coarse).rev() {
-            let window = 1usize << j;
+            let window = 2usize << j;
             let near = minima(&cs[j - 1])
                 .into_iter()
                 .map(|(m, _)| m)
@@ -168,7 +171,7 @@ pub fn persistent_valleys(h: &Histogram, s: &ValleySettings) -> Vec<usize> {
             match near {
                 Some(m) => p = m,
                 None => {
-                    alive = false;
+                    alive = j + 1 < coarse;
                     break;
                 }
             }

@@ -222,8 +222,10 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
     if raw.iter().all(|v| *v == 0) {
         bail!("the selected object is empty");
     }
-    let mut mask = morphology::open(&raw, s.open_radius);
-    mask = morphology::close(&mask, s.close_radius);
+    // Close first (noise pits inside the object would make the opening's
+    // erosion eat it), then open (cut thin bridges and partial-volume shells).
+    let mut mask = morphology::close(&raw, s.close_radius);
+    mask = morphology::open(&mask, s.open_radius);
     let kept = match seed {
         Some(p) => {
             if mask[p] == 0 {
@@ -299,6 +301,67 @@ mod tests {
     }
 
     #[test]
+    #[ignore]
+    fn debug_phantom() {
+        let p = phantom::muscle(&phantom::MuscleSettings::scaled(2.0));
+        let flat: Vec<f32> = p.truth.intensity.iter().copied().collect();
+        let h = Histogram::of(&flat, 256);
+        let t = auto_thresholds(&h, None, &ValleySettings::default());
+        eprintln!("valleys {t:?}");
+        let init = fcm::initial_centres(&h, &t);
+        let c = fcm::fcm_histogram(&h, &init, 300, 1e-7);
+        eprintln!("init {init:?} fcm {c:?}");
+        let [x, y, z] = p.seed_voxel;
+        eprintln!(
+            "seed {:?} intensity {} truth label {}",
+            p.seed_voxel,
+            p.truth.intensity[[z, y, x]],
+            p.truth.labels[[z, y, x]]
+        );
+        for tissue in 0..phantom::tissue::COUNT as u8 {
+            let v: Vec<f32> = p
+                .truth
+                .labels
+                .iter()
+                .zip(flat.iter())
+                .filter(|(l, _)| **l == tissue)
+                .map(|(_, v)| *v)
+                .collect();
+            let m = v.iter().sum::<f32>() / v.len().max(1) as f32;
+            eprintln!(
+                "tissue {} n {} mean {m:.3}",
+                phantom::tissue::NAMES[tissue as usize],
+                v.len()
+            );
+        }
+        let o = otsu::multi_otsu(&h, t.len() + 1);
+        eprintln!("otsu {o:?}");
+        let seg = segment(
+            &p.truth.intensity,
+            &Settings {
+                selection: Selection::Seed(p.seed_voxel),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let mut fp = [0usize; 8];
+        let mut fn_ = [0usize; 8];
+        let mut raw_fn = 0;
+        for ((idx, m), t) in seg.mask.indexed_iter().zip(p.truth.mask.iter()) {
+            if *m == 1 && *t == 0 {
+                fp[p.truth.labels[idx] as usize] += 1;
+            }
+            if *m == 0 && *t == 1 {
+                fn_[seg.labels[idx] as usize] += 1;
+                raw_fn += usize::from(seg.labels[idx] == 2);
+            }
+        }
+        eprintln!("dice {} fp by truth tissue {fp:?} fn by seg class {fn_:?} fn-in-class {raw_fn} centres {:?}", dice(&seg.mask, &p.truth.mask), seg.centres);
+        let bins: Vec<String> = h.counts.iter().map(|c| format!("{}", *c as u64)).collect();
+        eprintln!("hist lo {} hi {} {}", h.lo, h.hi, bins.join(" "));
+    }
+
+    #[test]
     fn bad_selections_are_errors() {
         let p = phantom::muscle(&phantom::MuscleSettings::scaled(4.0));
         let s = Settings {
@@ -328,5 +391,94 @@ mod tests {
         a.slice_mut(ndarray::s![.., .., 0..2]).fill(1);
         b.slice_mut(ndarray::s![.., .., 1..4]).fill(1);
         assert!((dice(&a, &b) - 2.0 / 5.0).abs() < 1e-12);
+    }
+}
+
+/// Benchmark entry points (for `make bench`; not run by the tests).
+pub mod bench {
+    use super::*;
+    use crate::phantom;
+    use std::time::Instant;
+
+    /// One row of the accuracy/speed benchmark on the muscle phantom.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct Row {
+        pub noise: f64,
+        pub dice_fcm: f64,
+        pub dice_otsu: f64,
+        /// Wall time of the FCM segmentation (seconds), phantom excluded.
+        pub seconds_fcm: f64,
+        pub seconds_otsu: f64,
+    }
+
+    /// Segment the phantom (reduced by `scale` per axis) at `noise` with
+    /// both methods from its seed voxel with `classes` classes (None: from
+    /// the histogram; at noise >= 0.05 the target peak is only a shoulder,
+    /// so give Some(4)); Dice against the ground truth.
+    pub fn phantom_row(noise: f64, scale: f64, classes: Option<usize>) -> Result<Row> {
+        let settings = phantom::MuscleSettings {
+            noise,
+            ..phantom::MuscleSettings::scaled(scale)
+        };
+        let p = phantom::muscle(&settings);
+        let mut out = [(0.0, 0.0); 2];
+        for (i, method) in [Method::Fcm, Method::Otsu].into_iter().enumerate() {
+            let s = Settings {
+                method,
+                classes,
+                selection: Selection::Seed(p.seed_voxel),
+                ..Default::default()
+            };
+            let t = Instant::now();
+            let seg = segment(&p.truth.intensity, &s)?;
+            out[i] = (dice(&seg.mask, &p.truth.mask), t.elapsed().as_secs_f64());
+        }
+        Ok(Row {
+            noise,
+            dice_fcm: out[0].0,
+            dice_otsu: out[1].0,
+            seconds_fcm: out[0].1,
+            seconds_otsu: out[1].1,
+        })
+    }
+}
+
+#[cfg(test)]
+mod bench_tests {
+    /// Full-size check: `cargo test -p voxsim --lib full_phantom -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn full_phantom_dice_and_time() {
+        for noise in [0.0, 0.02, 0.03, 0.05, 0.08] {
+            let r = super::bench::phantom_row(noise, 1.0, Some(4)).unwrap();
+            eprintln!("{r:?}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod debug_tests {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn debug_valleys() {
+        for noise in [0.0, 0.02, 0.03, 0.05, 0.08] {
+            let p = crate::phantom::muscle(&crate::phantom::MuscleSettings {
+                noise,
+                ..Default::default()
+            });
+            let flat: Vec<f32> = p.truth.intensity.iter().copied().collect();
+            let h = Histogram::of(&flat, 256);
+            let bins = histogram::persistent_valleys(&h, &ValleySettings::default());
+            let root: Vec<f64> = h.counts.iter().map(|c| c.sqrt()).collect();
+            let cs = histogram::a_trous(&root, 4);
+            let t: Vec<f64> = bins.iter().map(|&b| h.upper_edge(b)).collect();
+            eprintln!(
+                "noise {noise}: lo {} hi {} valleys {bins:?} {t:?}",
+                h.lo, h.hi
+            );
+            let c4: Vec<String> = cs[3].iter().map(|v| format!("{v:.0}")).collect();
+            eprintln!("  c4 {}", c4.join(" "));
+        }
     }
 }
