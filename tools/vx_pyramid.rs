@@ -79,7 +79,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         loaded,
     };
     let prov = ctx.provenance(&[&args.input])?;
-    let labels = read_labels(&args.input)?;
+    let labels = voxsim::io::labels::read(&args.input)?;
 
     let spinner = ctx.spinner("pyramid");
     let (hierarchy, report) =
@@ -108,42 +108,4 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         eprint!("{}", pyramid::summary_table(&hierarchy));
     }
     Ok(())
-}
-
-/// Stand-in for `voxsim::io::labels::read` until the segment branch lands:
-/// reads the datasets vx-pyramid needs, with the io module's validation.
-fn read_labels(path: &std::path::Path) -> anyhow::Result<voxsim::model::Labels> {
-    use voxsim::io::{open, to_shape, Dim, LABELS};
-    let r = open(path, LABELS)?;
-    let mask = r.array::<u8>("mask", &[Dim::Any, Dim::Any, Dim::Any])?;
-    let s = mask.shape().to_vec();
-    let dims = [s[0], s[1], s[2]];
-    let want = [Dim::Is(s[0]), Dim::Is(s[1]), Dim::Is(s[2])];
-    let intensity = r.array::<f32>("intensity", &want)?;
-    let labels = if r.has("labels") {
-        to_shape(r.array::<u8>("labels", &want)?, dims)?
-    } else {
-        to_shape(mask.clone(), dims)?
-    };
-    let v = |name: &str| -> anyhow::Result<[f64; 3]> {
-        let v = r.attr_f64s("/", name, Some(3))?;
-        Ok([v[0], v[1], v[2]])
-    };
-    let spacing = v("spacing")?;
-    if spacing.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
-        anyhow::bail!(
-            "{}: attribute spacing: expected 3 positive lengths (m), found {spacing:?}",
-            path.display()
-        );
-    }
-    Ok(voxsim::model::Labels {
-        intensity: to_shape(intensity, dims)?,
-        labels,
-        mask: to_shape(mask, dims)?,
-        membership: None,
-        spacing,
-        origin: v("origin")?,
-        thresholds: Vec::new(),
-        method: String::new(),
-    })
 }

@@ -6,8 +6,8 @@
 pub mod app;
 pub mod io;
 pub mod model;
-pub mod pyramid;
 pub mod phantom;
+pub mod pyramid;
 pub mod segment;
 pub mod voxelize;
 

@@ -3,24 +3,27 @@
 use std::path::Path;
 
 use ndarray::Array3;
-use voxsim::io::{self, write_array, write_f64s_attr, H5Writer, Provenance, LABELS};
+use voxsim::io::{self, Provenance};
+use voxsim::model::Labels;
 
 use crate::util::*;
 
 const SPACING: [f64; 3] = [0.5e-3, 0.5e-3, 1.0e-3];
 const ORIGIN: [f64; 3] = [0.0, 0.01, -0.02];
 
-/// Write a minimal voxsim/labels file holding `mask` ([z][y][x]).
+/// Write a voxsim/labels file holding `mask` ([z][y][x]).
 fn write_labels(path: &Path, mask: &Array3<u8>) {
-    let w = H5Writer::create(path, LABELS, &Provenance::default()).unwrap();
-    let root = w.file.as_group().unwrap();
-    let intensity = mask.mapv(|m| 20.0f32 + 100.0 * m as f32);
-    write_array(&root, "intensity", intensity.view(), None).unwrap();
-    write_array(&root, "labels", mask.view(), None).unwrap();
-    write_array(&root, "mask", mask.view(), None).unwrap();
-    write_f64s_attr(&root, "spacing", &SPACING).unwrap();
-    write_f64s_attr(&root, "origin", &ORIGIN).unwrap();
-    w.finish().unwrap();
+    let labels = Labels {
+        intensity: mask.mapv(|m| 20.0f32 + 100.0 * m as f32),
+        labels: mask.clone(),
+        mask: mask.clone(),
+        membership: None,
+        spacing: SPACING,
+        origin: ORIGIN,
+        thresholds: vec![],
+        method: "test".into(),
+    };
+    hdf5_in_process(|| io::labels::write(path, &labels, &Provenance::default())).unwrap();
 }
 
 /// Voxels [lo, lo+size) set in an (nx, ny, nz) grid.
@@ -55,7 +58,7 @@ fn box_levels_counts_and_sets() {
         ],
     )
     .ok();
-    let h = io::hierarchy::read(&t.join("h.h5")).unwrap();
+    let h = hdf5_in_process(|| io::hierarchy::read(&t.join("h.h5"))).unwrap();
     assert_eq!(
         h.levels.iter().map(|l| l.scale).collect::<Vec<_>>(),
         vec![1, 2, 4, 8]
@@ -84,9 +87,11 @@ fn box_levels_counts_and_sets() {
     assert!(t.join("h.xmf").exists());
     assert!(leftovers(&t.path).is_empty());
     // Provenance: the command is in the history and the input is hashed.
-    let prov = io::open(&t.join("h.h5"), io::HIERARCHY)
-        .unwrap()
-        .provenance();
+    let prov = hdf5_in_process(|| {
+        io::open(&t.join("h.h5"), io::HIERARCHY)
+            .unwrap()
+            .provenance()
+    });
     assert!(prov.history.last().unwrap().contains("vx-pyramid"));
     assert_eq!(prov.inputs.len(), 1);
     assert_eq!(
@@ -129,8 +134,8 @@ fn same_bytes_for_any_thread_count() {
         ],
     )
     .ok();
-    let a = io::hierarchy::read(&t.join("a.h5")).unwrap();
-    let b = io::hierarchy::read(&t.join("b.h5")).unwrap();
+    let a = hdf5_in_process(|| io::hierarchy::read(&t.join("a.h5"))).unwrap();
+    let b = hdf5_in_process(|| io::hierarchy::read(&t.join("b.h5"))).unwrap();
     assert_eq!(a, b);
 }
 
@@ -151,7 +156,7 @@ fn disconnected_pieces_dropped_with_warning_or_kept() {
         "{}",
         r.stderr()
     );
-    let a = io::hierarchy::read(&t.join("a.h5")).unwrap();
+    let a = hdf5_in_process(|| io::hierarchy::read(&t.join("a.h5"))).unwrap();
     assert_eq!(a.levels[0].voxels.len(), 64);
     run(
         "vx-pyramid",
@@ -166,7 +171,7 @@ fn disconnected_pieces_dropped_with_warning_or_kept() {
         ],
     )
     .ok();
-    let b = io::hierarchy::read(&t.join("b.h5")).unwrap();
+    let b = hdf5_in_process(|| io::hierarchy::read(&t.join("b.h5"))).unwrap();
     assert_eq!(b.levels[0].voxels.len(), 66);
     assert_eq!(b.levels[0].nodes.len(), 125 + 7 + 8);
 }
@@ -201,71 +206,73 @@ fn xdmf_sidecar_matches_hdf5() {
         ],
     )
     .ok();
-    let h = io::hierarchy::read(&t.join("hier.h5")).unwrap();
+    let h = hdf5_in_process(|| io::hierarchy::read(&t.join("hier.h5"))).unwrap();
     let text = std::fs::read_to_string(t.join("hier.xmf")).unwrap();
     let doc = roxmltree::Document::parse(&text).expect("well-formed XML");
-    let file = hdf5::File::open(t.join("hier.h5")).unwrap();
-    let root = doc.root_element();
-    assert_eq!(root.tag_name().name(), "Xdmf");
-    let grids: Vec<_> = root
-        .descendants()
-        .filter(|n| n.has_tag_name("Grid") && n.attribute("GridType") == Some("Uniform"))
-        .collect();
-    assert_eq!(grids.len(), h.levels.len());
-    for (g, level) in grids.iter().zip(&h.levels) {
-        assert_eq!(attr(*g, "Name"), format!("level_{}", level.scale));
-        let topo = g.children().find(|n| n.has_tag_name("Topology")).unwrap();
-        assert_eq!(attr(topo, "TopologyType"), "Hexahedron");
-        assert_eq!(
-            attr(topo, "NumberOfElements").parse::<usize>().unwrap(),
-            level.elements.len()
-        );
-        let mut centers = Vec::new();
-        for item in g.descendants().filter(|n| n.has_tag_name("DataItem")) {
-            let (fname, path) = item.text().unwrap().trim().split_once(':').unwrap();
-            assert_eq!(fname, "hier.h5");
-            let ds = file
-                .dataset(path)
-                .unwrap_or_else(|_| panic!("{path} missing"));
-            let dims: Vec<usize> = attr(item, "Dimensions")
-                .split(' ')
-                .map(|d| d.parse().unwrap())
-                .collect();
-            assert_eq!(dims, ds.shape(), "{path}");
-            let size = ds.dtype().unwrap().size();
-            assert_eq!(
-                attr(item, "Precision").parse::<usize>().unwrap(),
-                size,
-                "{path}"
-            );
-            let parent = item.parent_element().unwrap();
-            if parent.has_tag_name("Attribute") {
-                let center = attr(parent, "Center");
-                let n = if center == "Node" {
-                    level.nodes.len()
-                } else {
-                    level.elements.len()
-                };
-                assert_eq!(dims[0], n, "{path}");
-                centers.push((attr(parent, "Name").to_string(), center.to_string()));
-            }
-        }
-        assert!(centers.contains(&("fixed".into(), "Node".into())));
-        assert!(centers.contains(&("loaded".into(), "Node".into())));
-        assert!(centers.contains(&("intensity".into(), "Cell".into())));
-        // The 0/1 node flags the viewer shows are exactly the node sets.
-        let base = format!("levels/{}", level.scale);
-        let flags: Vec<u8> = file
-            .dataset(&format!("{base}/fixed_mask"))
-            .unwrap()
-            .read_raw()
-            .unwrap();
-        let set: Vec<u32> = (0..flags.len() as u32)
-            .filter(|&n| flags[n as usize] == 1)
+    hdf5_in_process(|| {
+        let file = hdf5::File::open(t.join("hier.h5")).unwrap();
+        let root = doc.root_element();
+        assert_eq!(root.tag_name().name(), "Xdmf");
+        let grids: Vec<_> = root
+            .descendants()
+            .filter(|n| n.has_tag_name("Grid") && n.attribute("GridType") == Some("Uniform"))
             .collect();
-        assert_eq!(set, level.fixed_nodes);
-        assert!(flags.iter().all(|&f| f <= 1));
-    }
+        assert_eq!(grids.len(), h.levels.len());
+        for (g, level) in grids.iter().zip(&h.levels) {
+            assert_eq!(attr(*g, "Name"), format!("level_{}", level.scale));
+            let topo = g.children().find(|n| n.has_tag_name("Topology")).unwrap();
+            assert_eq!(attr(topo, "TopologyType"), "Hexahedron");
+            assert_eq!(
+                attr(topo, "NumberOfElements").parse::<usize>().unwrap(),
+                level.elements.len()
+            );
+            let mut centers = Vec::new();
+            for item in g.descendants().filter(|n| n.has_tag_name("DataItem")) {
+                let (fname, path) = item.text().unwrap().trim().split_once(':').unwrap();
+                assert_eq!(fname, "hier.h5");
+                let ds = file
+                    .dataset(path)
+                    .unwrap_or_else(|_| panic!("{path} missing"));
+                let dims: Vec<usize> = attr(item, "Dimensions")
+                    .split(' ')
+                    .map(|d| d.parse().unwrap())
+                    .collect();
+                assert_eq!(dims, ds.shape(), "{path}");
+                let size = ds.dtype().unwrap().size();
+                assert_eq!(
+                    attr(item, "Precision").parse::<usize>().unwrap(),
+                    size,
+                    "{path}"
+                );
+                let parent = item.parent_element().unwrap();
+                if parent.has_tag_name("Attribute") {
+                    let center = attr(parent, "Center");
+                    let n = if center == "Node" {
+                        level.nodes.len()
+                    } else {
+                        level.elements.len()
+                    };
+                    assert_eq!(dims[0], n, "{path}");
+                    centers.push((attr(parent, "Name").to_string(), center.to_string()));
+                }
+            }
+            assert!(centers.contains(&("fixed".into(), "Node".into())));
+            assert!(centers.contains(&("loaded".into(), "Node".into())));
+            assert!(centers.contains(&("intensity".into(), "Cell".into())));
+            // The 0/1 node flags the viewer shows are exactly the node sets.
+            let base = format!("levels/{}", level.scale);
+            let flags: Vec<u8> = file
+                .dataset(&format!("{base}/fixed_mask"))
+                .unwrap()
+                .read_raw()
+                .unwrap();
+            let set: Vec<u32> = (0..flags.len() as u32)
+                .filter(|&n| flags[n as usize] == 1)
+                .collect();
+            assert_eq!(set, level.fixed_nodes);
+            assert!(flags.iter().all(|&f| f <= 1));
+        }
+    });
 }
 
 #[test]

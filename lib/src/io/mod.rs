@@ -22,8 +22,8 @@ pub mod springs;
 pub mod summary;
 pub mod system;
 pub mod trajectory;
-pub mod xdmf;
 pub mod volume;
+pub mod xdmf;
 
 use std::fmt::Display;
 use std::path::{Path, PathBuf};

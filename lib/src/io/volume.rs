@@ -333,9 +333,11 @@ pub fn read_nifti(path: &Path) -> Result<Volume> {
         4 | 512 => 2,
         8 | 16 | 768 => 4,
         64 => 8,
-        other => return Err(err(format!(
+        other => {
+            return Err(err(format!(
             "NIfTI datatype {other} is not supported (u8, i8, i16, u16, i32, u32, f32, f64 are)"
-        ))),
+        )))
+        }
     };
     if bytes.len() < off + n * size {
         return Err(err(format!(
