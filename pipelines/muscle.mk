@@ -9,7 +9,8 @@ muscle: build
 # --- pyramid ---
 # Multiresolution hierarchy of the segmented muscle (paper Table 1). The fixed
 # (bottom) and loaded (top) node sets use vx-pyramid's defaults: the nodes
-# within 0.6 mm of each end of the muscle along its long axis.
+# within 0.1 mm of each end of the muscle along its principal axis
+# (its lowest and highest points, as in the paper; counts resemble Table 1).
 MUSCLE_LEVELS ?= 1,2,4,8,16
 MUSCLE_PYRAMID_OPTS ?=
 $(MUSCLE_OUT)/hierarchy.h5: $(MUSCLE_OUT)/labels.h5 $(BIN)/vx-pyramid

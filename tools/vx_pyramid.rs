@@ -26,7 +26,7 @@ mip-map of the mask, paper section 3). Only the largest face-connected piece is 
 level (edge- or corner-connected pieces make the stiffness matrix singular); --keep-all keeps all.\n\n\
 Node-set selectors (lengths in metres or with a mm suffix): none; half-spaces such as z<0.004 or \
 x>=12mm; box:X0,Y0,Z0,X1,Y1,Z1; bottom:AXIS:D and top:AXIS:D, the nodes within D of the level's \
-lowest/highest node along AXIS (x, y, z, or long = the object's longest axis); A&B for both. \
+lowest/highest node along AXIS (x, y, z, or long = the principal axis of the object); A&B for both. \
 A selector that selects no node on some level is an error naming the level.\n\n\
 Reference: the paper's Table 1 (vx-info prints it for the output)."
 )]

@@ -43,10 +43,13 @@ pub const VTK_HEX_CORNERS: [[i32; 3]; 8] = [
 /// Default levels: the paper's voxel sizes 1, 2, 4, 8, 16.
 pub const DEFAULT_SCALES: [u32; 5] = [1, 2, 4, 8, 16];
 
-/// Default fixed set: the bottom end of the object along its longest axis.
-pub const DEFAULT_FIXED: &str = "bottom:long:0.6mm";
-/// Default loaded set: the top end of the object along its longest axis.
-pub const DEFAULT_LOADED: &str = "top:long:0.6mm";
+/// Default fixed set: the lowest points of the object along its principal
+/// axis (on the muscle phantom: 3, 4, 6, 13, 44 nodes at levels 16..1,
+/// close to the paper's Table 1: 4, 4, 9, 11, 31).
+pub const DEFAULT_FIXED: &str = "bottom:long:0.1mm";
+/// Default loaded set: the highest points of the object along its principal
+/// axis (muscle phantom: 2, 3, 6, 11, 25; Table 1: 4, 4, 4, 9, 22).
+pub const DEFAULT_LOADED: &str = "top:long:0.1mm";
 
 // ---------------------------------------------------------------------------
 // Selectors
@@ -78,7 +81,7 @@ pub enum EndAxis {
 /// - `bottom:AXIS:D` / `top:AXIS:D` with AXIS one of x, y, z, long: the
 ///   nodes within D of the level's lowest / highest node along AXIS (the
 ///   end of the object as that level represents it; `long` is the scan
-///   object's longest extent, the same axis at every level);
+///   object's principal axis, the same direction at every level);
 /// - `A&B`: nodes selected by both A and B.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Selector {
@@ -240,7 +243,7 @@ impl fmt::Display for Selector {
 impl Selector {
     /// Indices (ascending) of the nodes selected among `nodes`; `long_axis`
     /// resolves [`EndAxis::Long`]; `tol` absorbs rounding on boundaries.
-    pub fn select(&self, nodes: &[[f64; 3]], long_axis: usize, tol: f64) -> Vec<u32> {
+    pub fn select(&self, nodes: &[[f64; 3]], long_axis: [f64; 3], tol: f64) -> Vec<u32> {
         let mask = self.mask(nodes, long_axis, tol);
         mask.iter()
             .enumerate()
@@ -249,7 +252,7 @@ impl Selector {
             .collect()
     }
 
-    fn mask(&self, nodes: &[[f64; 3]], long_axis: usize, tol: f64) -> Vec<bool> {
+    fn mask(&self, nodes: &[[f64; 3]], long_axis: [f64; 3], tol: f64) -> Vec<bool> {
         match self {
             Selector::None => vec![false; nodes.len()],
             Selector::HalfSpace { axis, cmp, value } => nodes
@@ -269,19 +272,26 @@ impl Selector {
                 .map(|p| (0..3).all(|a| p[a] >= min[a] - tol && p[a] <= max[a] + tol))
                 .collect(),
             Selector::End { axis, top, depth } => {
-                let a = match axis {
-                    EndAxis::Grid(a) => *a,
+                let u = match axis {
+                    EndAxis::Grid(a) => {
+                        let mut u = [0.0; 3];
+                        u[*a] = 1.0;
+                        u
+                    }
                     EndAxis::Long => long_axis,
                 };
-                let lo = nodes.iter().map(|p| p[a]).fold(f64::INFINITY, f64::min);
-                let hi = nodes.iter().map(|p| p[a]).fold(f64::NEG_INFINITY, f64::max);
-                nodes
+                let t: Vec<f64> = nodes
                     .iter()
-                    .map(|p| {
+                    .map(|p| p[0] * u[0] + p[1] * u[1] + p[2] * u[2])
+                    .collect();
+                let lo = t.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = t.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                t.iter()
+                    .map(|&c| {
                         if *top {
-                            p[a] >= hi - depth - tol
+                            c >= hi - depth - tol
                         } else {
-                            p[a] <= lo + depth + tol
+                            c <= lo + depth + tol
                         }
                     })
                     .collect()
@@ -337,8 +347,9 @@ pub struct PyramidReport {
     /// Per level (same order as the hierarchy): (scale, voxels dropped after
     /// mip-mapping, pieces found).
     pub level_dropped: Vec<(u32, usize, usize)>,
-    /// Axis (0, 1, 2) along which the scan object is longest.
-    pub long_axis: usize,
+    /// Unit principal axis of the scan object (largest variance of its voxel
+    /// centres), signed so that its largest component is positive.
+    pub long_axis: [f64; 3],
 }
 
 // ---------------------------------------------------------------------------
@@ -485,25 +496,7 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
         .collect();
     let classes: Vec<u8> = labels.labels.as_standard_layout().iter().copied().collect();
 
-    // Longest extent of the scan object (physical).
-    let mut lo = [usize::MAX; 3];
-    let mut hi = [0usize; 3];
-    for (n, _) in occ.iter().enumerate().filter(|(_, &o)| o) {
-        let ijk = scan.ijk(n);
-        for a in 0..3 {
-            lo[a] = lo[a].min(ijk[a]);
-            hi[a] = hi[a].max(ijk[a] + 1);
-        }
-    }
-    let extent: Vec<f64> = (0..3)
-        .map(|a| (hi[a] - lo[a]) as f64 * labels.spacing[a])
-        .collect();
-    let mut long_axis = 0;
-    for a in 1..3 {
-        if extent[a] > extent[long_axis] {
-            long_axis = a;
-        }
-    }
+    let long_axis = principal_axis(scan, &occ, labels.spacing);
     report.long_axis = long_axis;
 
     let tol = 1e-6 * labels.spacing.iter().copied().fold(f64::INFINITY, f64::min);
@@ -550,6 +543,50 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
         },
         report,
     ))
+}
+
+/// Principal axis of the occupied voxel centres (physical coordinates):
+/// the eigenvector of the largest eigenvalue of their covariance, signed so
+/// that its largest component is positive. Sums run in voxel order, so the
+/// result does not depend on the thread count.
+fn principal_axis(scan: Grid, occ: &[bool], spacing: [f64; 3]) -> [f64; 3] {
+    let mut n = 0.0f64;
+    let mut sum = [0.0f64; 3];
+    let mut sq = [[0.0f64; 3]; 3];
+    for (m, _) in occ.iter().enumerate().filter(|(_, &o)| o) {
+        let ijk = scan.ijk(m);
+        let p = [0, 1, 2].map(|a| (ijk[a] as f64 + 0.5) * spacing[a]);
+        n += 1.0;
+        for a in 0..3 {
+            sum[a] += p[a];
+            for b in 0..3 {
+                sq[a][b] += p[a] * p[b];
+            }
+        }
+    }
+    let mean = sum.map(|s| s / n);
+    let cov = nalgebra::Matrix3::from_fn(|a, b| sq[a][b] / n - mean[a] * mean[b]);
+    let eig = nalgebra::SymmetricEigen::new(cov);
+    let mut best = 0;
+    for k in 1..3 {
+        if eig.eigenvalues[k] > eig.eigenvalues[best] {
+            best = k;
+        }
+    }
+    let v = eig.eigenvectors.column(best);
+    let mut u = [v[0], v[1], v[2]];
+    let norm = (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt();
+    let mut big = 0;
+    for a in 1..3 {
+        if u[a].abs() > u[big].abs() {
+            big = a;
+        }
+    }
+    let sign = if u[big] < 0.0 { -1.0 } else { 1.0 };
+    for c in u.iter_mut() {
+        *c *= sign / norm;
+    }
+    u
 }
 
 fn bounds(nodes: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
@@ -959,7 +996,11 @@ mod tests {
         let l = labels_from(boxed([30, 12, 44], [8, 0, 16], [16, 8, 24]));
         let (h, report) = build(&l, &settings(&[1, 2, 4, 8])).unwrap();
         assert_eq!(report.scan_dropped, 0);
-        assert_eq!(report.long_axis, 2);
+        assert!(
+            (report.long_axis[2] - 1.0).abs() < 1e-9,
+            "{:?}",
+            report.long_axis
+        );
         for level in &h.levels {
             let s = level.scale as usize;
             let (a, b, c) = (16 / s, 8 / s, 24 / s);
@@ -1125,7 +1166,11 @@ mod tests {
         s.fixed = "bottom:long:0.1mm".parse().unwrap();
         s.loaded = "top:x:0".parse().unwrap();
         let (h, report) = build(&l, &s).unwrap();
-        assert_eq!(report.long_axis, 2);
+        assert!(
+            (report.long_axis[2] - 1.0).abs() < 1e-9,
+            "{:?}",
+            report.long_axis
+        );
         for level in &h.levels {
             assert!(level
                 .fixed_nodes
