@@ -4,6 +4,8 @@
 //! files; `io` owns every file layout; `app` holds what the tools share.
 
 pub mod app;
+pub mod eigen;
+pub mod fem;
 pub mod io;
 pub mod model;
 

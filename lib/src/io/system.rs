@@ -1,1 +1,183 @@
-//! Schema io: see docs/formats.md.
+//! Schema `voxsim/system`: an assembled FEM system (see docs/formats.md).
+
+use std::path::Path;
+
+use anyhow::Result;
+use sprs::CsMat;
+
+use super::{
+    ensure_group, open, write_f64_attr, write_f64s_attr, write_rows, write_str_list_attr,
+    write_u64_attr, write_u64s_attr, write_vec, H5Reader, H5Writer, Provenance, SYSTEM,
+};
+use crate::model::{FemSystem, Material};
+
+/// Write a sparse CSR matrix as a group with `indptr`, `indices`, `data` and
+/// attribute `shape`.
+pub fn write_csr(file: &hdf5::File, path: &str, a: &CsMat<f64>, units: &str) -> Result<()> {
+    let g = ensure_group(file, path)?;
+    let indptr: Vec<u64> = a.indptr().raw_storage().iter().map(|&v| v as u64).collect();
+    let indices: Vec<u64> = a.indices().iter().map(|&v| v as u64).collect();
+    write_vec(&g, "indptr", &indptr, None)?;
+    write_vec(&g, "indices", &indices, None)?;
+    write_vec(&g, "data", a.data(), Some(units))?;
+    write_u64s_attr(&g, "shape", &[a.rows() as u64, a.cols() as u64])?;
+    Ok(())
+}
+
+/// Read and validate a CSR matrix group.
+pub fn read_csr(r: &H5Reader, path: &str) -> Result<CsMat<f64>> {
+    let shape = r.attr_u64s(path, "shape", Some(2))?;
+    let (rows, cols) = (shape[0] as usize, shape[1] as usize);
+    let indptr: Vec<u64> = r.vec(&format!("{path}/indptr"), Some(rows + 1))?;
+    let nnz = indptr.last().copied().unwrap_or(0) as usize;
+    let indices: Vec<u64> = r.vec(&format!("{path}/indices"), Some(nnz))?;
+    let data: Vec<f64> = r.vec(&format!("{path}/data"), Some(nnz))?;
+    if indptr.first() != Some(&0) || indptr.windows(2).any(|w| w[0] > w[1]) {
+        return Err(r.err(format!(
+            "dataset {path}/indptr: expected non-decreasing offsets starting at 0"
+        )));
+    }
+    if let Some(bad) = indices.iter().find(|&&j| j as usize >= cols) {
+        return Err(r.err(format!(
+            "dataset {path}/indices: column {bad} out of range (matrix has {cols} columns)"
+        )));
+    }
+    if data.iter().any(|v| !v.is_finite()) {
+        return Err(r.err(format!(
+            "dataset {path}/data: expected finite values, found NaN or infinity"
+        )));
+    }
+    let indptr: Vec<usize> = indptr.into_iter().map(|v| v as usize).collect();
+    let indices: Vec<usize> = indices.into_iter().map(|v| v as usize).collect();
+    CsMat::try_new((rows, cols), indptr, indices, data)
+        .map_err(|(_, _, _, e)| r.err(format!("group {path}: not a valid CSR matrix ({e}); column indices must be sorted and unique per row")))
+}
+
+pub fn write(path: &Path, s: &FemSystem, prov: &Provenance) -> Result<()> {
+    let w = H5Writer::create(path, SYSTEM, prov)?;
+    let f = &w.file;
+    let root = f.as_group()?;
+    write_u64_attr(f, "level", s.level as u64)?;
+    write_f64s_attr(f, "voxel_size", &s.voxel_size)?;
+    write_f64_attr(f, "alpha", s.alpha)?;
+    write_f64_attr(f, "beta", s.beta)?;
+    if let [m] = s.materials.as_slice() {
+        write_f64_attr(f, "youngs_modulus", m.youngs_modulus)?;
+        write_f64_attr(f, "poisson_ratio", m.poisson_ratio)?;
+        write_f64_attr(f, "density", m.density)?;
+    }
+    write_csr(f, "K", &s.stiffness, "N/m")?;
+    let mg = ensure_group(f, "M")?;
+    write_vec(&mg, "diagonal", &s.mass, Some("kg"))?;
+    write_rows(&root, "nodes", &s.nodes, Some("m"))?;
+    write_rows(&root, "elements", &s.elements, None)?;
+    write_vec(&root, "element_material", &s.element_material, None)?;
+    write_vec(&root, "fixed_dofs", &s.fixed_dofs, None)?;
+    write_vec(&root, "fixed_nodes", &s.fixed_nodes, None)?;
+    write_vec(&root, "loaded_nodes", &s.loaded_nodes, None)?;
+    let mat = ensure_group(f, "materials")?;
+    let names: Vec<String> = s.materials.iter().map(|m| m.name.clone()).collect();
+    write_str_list_attr(&mat, "names", &names)?;
+    let labels: Vec<u8> = s.materials.iter().map(|m| m.label).collect();
+    write_vec(&mat, "label", &labels, None)?;
+    let col = |g: fn(&Material) -> f64| s.materials.iter().map(g).collect::<Vec<f64>>();
+    write_vec(
+        &mat,
+        "youngs_modulus",
+        &col(|m| m.youngs_modulus),
+        Some("Pa"),
+    )?;
+    write_vec(&mat, "poisson_ratio", &col(|m| m.poisson_ratio), Some("1"))?;
+    write_vec(&mat, "density", &col(|m| m.density), Some("kg/m^3"))?;
+    w.finish()
+}
+
+pub fn read(path: &Path) -> Result<FemSystem> {
+    let r = open(path, SYSTEM)?;
+    let level = r.attr_u64("/", "level")? as u32;
+    let vs = r.attr_f64s("/", "voxel_size", Some(3))?;
+    let voxel_size = [vs[0], vs[1], vs[2]];
+    let alpha = r.attr_f64("/", "alpha")?;
+    let beta = r.attr_f64("/", "beta")?;
+    let nodes: Vec<[f64; 3]> = r.rows("nodes", None)?;
+    let n = nodes.len();
+    let ndof = 3 * n;
+    let stiffness = read_csr(&r, "K")?;
+    if stiffness.rows() != ndof || stiffness.cols() != ndof {
+        return Err(r.err(format!(
+            "group K: expected shape [{ndof}, {ndof}] (3 DOFs per node, {n} nodes), found [{}, {}]",
+            stiffness.rows(),
+            stiffness.cols()
+        )));
+    }
+    let mass: Vec<f64> = r.vec("M/diagonal", Some(ndof))?;
+    if mass.iter().any(|m| !(m.is_finite() && *m >= 0.0)) {
+        return Err(r.err("dataset M/diagonal: expected non-negative finite masses"));
+    }
+    let elements: Vec<[u32; 8]> = r.rows("elements", None)?;
+    if let Some((e, el)) = elements
+        .iter()
+        .enumerate()
+        .find(|(_, el)| el.iter().any(|&a| a as usize >= n))
+    {
+        return Err(r.err(format!(
+            "dataset elements: element {e} refers to node {el:?}, but there are {n} nodes"
+        )));
+    }
+    let element_material: Vec<u16> = r.vec("element_material", Some(elements.len()))?;
+    let names = r.attr_strs("materials", "names")?;
+    let nm = names.len();
+    let labels: Vec<u8> = r.vec("materials/label", Some(nm))?;
+    let youngs: Vec<f64> = r.vec("materials/youngs_modulus", Some(nm))?;
+    let poisson: Vec<f64> = r.vec("materials/poisson_ratio", Some(nm))?;
+    let density: Vec<f64> = r.vec("materials/density", Some(nm))?;
+    let materials: Vec<Material> = (0..nm)
+        .map(|i| Material {
+            name: names[i].clone(),
+            label: labels[i],
+            youngs_modulus: youngs[i],
+            poisson_ratio: poisson[i],
+            density: density[i],
+        })
+        .collect();
+    if let Some(bad) = element_material.iter().find(|&&m| m as usize >= nm) {
+        return Err(r.err(format!(
+            "dataset element_material: material {bad} out of range ({nm} materials)"
+        )));
+    }
+    let fixed_dofs: Vec<u32> = r.vec("fixed_dofs", None)?;
+    if let Some(bad) = fixed_dofs.iter().find(|&&d| d as usize >= ndof) {
+        return Err(r.err(format!(
+            "dataset fixed_dofs: DOF {bad} out of range ({ndof} DOFs)"
+        )));
+    }
+    if fixed_dofs.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(r.err("dataset fixed_dofs: expected strictly ascending DOF indices"));
+    }
+    let check_nodes = |name: &str| -> Result<Vec<u32>> {
+        let v: Vec<u32> = r.vec(name, None)?;
+        if let Some(bad) = v.iter().find(|&&a| a as usize >= n) {
+            return Err(r.err(format!(
+                "dataset {name}: node {bad} out of range ({n} nodes)"
+            )));
+        }
+        Ok(v)
+    };
+    let fixed_nodes = check_nodes("fixed_nodes")?;
+    let loaded_nodes = check_nodes("loaded_nodes")?;
+    Ok(FemSystem {
+        level,
+        voxel_size,
+        nodes,
+        elements,
+        element_material,
+        materials,
+        stiffness,
+        mass,
+        alpha,
+        beta,
+        fixed_nodes,
+        fixed_dofs,
+        loaded_nodes,
+    })
+}

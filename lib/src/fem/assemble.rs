@@ -1,0 +1,568 @@
+//! Global assembly of the stiffness K and lumped mass M of one hierarchy
+//! level into a [`FemSystem`].
+//!
+//! The sparsity pattern is computed once from the element-node incidence
+//! ([`Pattern::new`]); values are filled after ([`Pattern::fill_stiffness_into`]).
+//! Each node owns the three consecutive CSR rows of its DOFs and sums the
+//! contributions of its elements in ascending element order, so the result is
+//! bit-for-bit the same for any thread count.
+//!
+//! Mass is lumped by row sum: every element gives rho*V/8 to each of its 8
+//! nodes, so the total equals rho times the occupied volume. (The paper's
+//! M_ii = rho V / 3 does not conserve mass for this element.)
+
+use anyhow::{bail, Result};
+use rayon::prelude::*;
+use sprs::CsMat;
+
+use super::element::{brick_stiffness, ElementMatrix};
+use crate::model::{FemSystem, Level, Material};
+
+/// Materials by class label, plus an optional material for every label not
+/// listed.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct MaterialTable {
+    pub materials: Vec<Material>,
+    /// Index into `materials` used for labels without their own entry.
+    pub fallback: Option<usize>,
+}
+
+impl MaterialTable {
+    /// One material for every element.
+    pub fn homogeneous(material: Material) -> Self {
+        MaterialTable {
+            materials: vec![material],
+            fallback: Some(0),
+        }
+    }
+
+    /// Index of the material of class `label`.
+    pub fn lookup(&self, label: u8) -> Option<usize> {
+        self.materials
+            .iter()
+            .position(|m| m.label == label)
+            .or(self.fallback)
+    }
+
+    /// Check each material's values are physical.
+    pub fn validate(&self) -> Result<()> {
+        if self.materials.is_empty() {
+            bail!("material table is empty: give at least one material");
+        }
+        for m in &self.materials {
+            if !(m.youngs_modulus.is_finite() && m.youngs_modulus > 0.0) {
+                bail!(
+                    "material {:?}: Young's modulus must be a positive number of pascals, found {}",
+                    m.name,
+                    m.youngs_modulus
+                );
+            }
+            if !(m.poisson_ratio.is_finite() && m.poisson_ratio > -1.0 && m.poisson_ratio < 0.5) {
+                bail!(
+                    "material {:?}: Poisson's ratio must lie in (-1, 0.5), found {} (0.5 is incompressible and not supported by this displacement element)",
+                    m.name,
+                    m.poisson_ratio
+                );
+            }
+            if !(m.density.is_finite() && m.density > 0.0) {
+                bail!(
+                    "material {:?}: density must be positive (kg/m^3), found {}",
+                    m.name,
+                    m.density
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Node-level adjacency and the DOF-level CSR pattern of K.
+#[derive(Debug, Clone)]
+pub struct Pattern {
+    pub n_nodes: usize,
+    /// Elements touching each node, ascending (CSR over nodes).
+    pub node_elem_ptr: Vec<usize>,
+    pub node_elems: Vec<u32>,
+    /// Neighbour nodes of each node (sharing an element, itself included),
+    /// ascending (CSR over nodes).
+    pub node_nbr_ptr: Vec<usize>,
+    pub node_nbrs: Vec<u32>,
+    /// DOF-level CSR pattern of K.
+    pub indptr: Vec<usize>,
+    pub indices: Vec<usize>,
+}
+
+impl Pattern {
+    /// Build the pattern for `elements` over `n_nodes` nodes. Node indices
+    /// must be `< n_nodes` (checked).
+    pub fn new(n_nodes: usize, elements: &[[u32; 8]]) -> Result<Self> {
+        if let Some((e, el)) = elements
+            .iter()
+            .enumerate()
+            .find(|(_, el)| el.iter().any(|&n| n as usize >= n_nodes))
+        {
+            bail!(
+                "element {e} refers to node {:?} but there are only {n_nodes} nodes",
+                el
+            );
+        }
+        // Node -> elements, by counting sort (ascending element order).
+        let mut node_elem_ptr = vec![0usize; n_nodes + 1];
+        for el in elements {
+            for &n in el {
+                node_elem_ptr[n as usize + 1] += 1;
+            }
+        }
+        for i in 0..n_nodes {
+            node_elem_ptr[i + 1] += node_elem_ptr[i];
+        }
+        let mut fill = node_elem_ptr.clone();
+        let mut node_elems = vec![0u32; node_elem_ptr[n_nodes]];
+        for (e, el) in elements.iter().enumerate() {
+            for &n in el {
+                node_elems[fill[n as usize]] = e as u32;
+                fill[n as usize] += 1;
+            }
+        }
+        // Node neighbours: union of the element nodes, sorted, deduplicated.
+        let nbr_lists: Vec<Vec<u32>> = (0..n_nodes)
+            .into_par_iter()
+            .map(|n| {
+                let mut v: Vec<u32> = node_elems[node_elem_ptr[n]..node_elem_ptr[n + 1]]
+                    .iter()
+                    .flat_map(|&e| elements[e as usize])
+                    .collect();
+                if v.is_empty() {
+                    // An isolated node still gets its diagonal block.
+                    v.push(n as u32);
+                }
+                v.sort_unstable();
+                v.dedup();
+                v
+            })
+            .collect();
+        let mut node_nbr_ptr = Vec::with_capacity(n_nodes + 1);
+        node_nbr_ptr.push(0);
+        for l in &nbr_lists {
+            node_nbr_ptr.push(node_nbr_ptr.last().copied().unwrap_or(0) + l.len());
+        }
+        let node_nbrs: Vec<u32> = nbr_lists.into_iter().flatten().collect();
+        // DOF pattern: a dense 3x3 block per neighbouring node pair.
+        let ndof = 3 * n_nodes;
+        let mut indptr = Vec::with_capacity(ndof + 1);
+        indptr.push(0usize);
+        for n in 0..n_nodes {
+            let row_len = 3 * (node_nbr_ptr[n + 1] - node_nbr_ptr[n]);
+            for _ in 0..3 {
+                indptr.push(indptr.last().copied().unwrap_or(0) + row_len);
+            }
+        }
+        let mut indices = vec![0usize; indptr[ndof]];
+        let node_rows: Vec<(usize, &mut [usize])> = split_by_node(&indptr, &mut indices);
+        node_rows.into_par_iter().for_each(|(n, rows)| {
+            let nbrs = &node_nbrs[node_nbr_ptr[n]..node_nbr_ptr[n + 1]];
+            let len = 3 * nbrs.len();
+            for r in 0..3 {
+                for (k, &m) in nbrs.iter().enumerate() {
+                    for d in 0..3 {
+                        rows[r * len + 3 * k + d] = 3 * m as usize + d;
+                    }
+                }
+            }
+        });
+        Ok(Pattern {
+            n_nodes,
+            node_elem_ptr,
+            node_elems,
+            node_nbr_ptr,
+            node_nbrs,
+            indptr,
+            indices,
+        })
+    }
+
+    pub fn ndof(&self) -> usize {
+        3 * self.n_nodes
+    }
+
+    pub fn nnz(&self) -> usize {
+        self.indices.len()
+    }
+
+    /// Fill the CSR values of K (length `nnz`) from one element matrix per
+    /// material; `element_material[e]` indexes `matrices`.
+    pub fn fill_stiffness_into(
+        &self,
+        elements: &[[u32; 8]],
+        element_material: &[u16],
+        matrices: &[Box<ElementMatrix>],
+        values: &mut [f64],
+    ) {
+        assert_eq!(values.len(), self.nnz());
+        let node_rows = split_by_node(&self.indptr, values);
+        node_rows.into_par_iter().for_each(|(n, rows)| {
+            rows.iter_mut().for_each(|v| *v = 0.0);
+            let nbrs = &self.node_nbrs[self.node_nbr_ptr[n]..self.node_nbr_ptr[n + 1]];
+            let len = 3 * nbrs.len();
+            for &e in &self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]] {
+                let el = &elements[e as usize];
+                let ke = &matrices[element_material[e as usize] as usize];
+                let a = el.iter().position(|&x| x as usize == n).unwrap_or(0);
+                for (b, &nb) in el.iter().enumerate() {
+                    // nb is a neighbour of n by construction.
+                    let k = nbrs.binary_search(&nb).unwrap_or(0);
+                    for r in 0..3 {
+                        let krow = &ke[3 * a + r];
+                        let out = &mut rows[r * len + 3 * k..r * len + 3 * k + 3];
+                        out[0] += krow[3 * b];
+                        out[1] += krow[3 * b + 1];
+                        out[2] += krow[3 * b + 2];
+                    }
+                }
+            }
+        });
+    }
+
+    /// Lumped mass per DOF: each element adds `element_mass[e] / 8` to each
+    /// of its nodes (summed in ascending element order).
+    pub fn lumped_mass(&self, element_mass: &[f64]) -> Vec<f64> {
+        let per_node: Vec<f64> = (0..self.n_nodes)
+            .into_par_iter()
+            .map(|n| {
+                self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]]
+                    .iter()
+                    .map(|&e| element_mass[e as usize] / 8.0)
+                    .sum()
+            })
+            .collect();
+        per_node.iter().flat_map(|&m| [m, m, m]).collect()
+    }
+}
+
+/// Split a CSR array (values or indices) into the three-row chunk of each node.
+fn split_by_node<'a, T>(indptr: &[usize], mut data: &'a mut [T]) -> Vec<(usize, &'a mut [T])> {
+    let n_nodes = (indptr.len() - 1) / 3;
+    let mut out = Vec::with_capacity(n_nodes);
+    for n in 0..n_nodes {
+        let len = indptr[3 * n + 3] - indptr[3 * n];
+        let (head, tail) = std::mem::take(&mut data).split_at_mut(len);
+        out.push((n, head));
+        data = tail;
+    }
+    out
+}
+
+/// Timings of one assembly, seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AssemblyTimings {
+    pub pattern: f64,
+    pub values: f64,
+}
+
+/// Assemble the FEM system of `level`: K, lumped M, fixed DOFs, materials.
+pub fn assemble(level: &Level, table: &MaterialTable, alpha: f64, beta: f64) -> Result<FemSystem> {
+    assemble_timed(level, table, alpha, beta).map(|(s, _)| s)
+}
+
+/// [`assemble`] that also reports where the time went.
+pub fn assemble_timed(
+    level: &Level,
+    table: &MaterialTable,
+    alpha: f64,
+    beta: f64,
+) -> Result<(FemSystem, AssemblyTimings)> {
+    table.validate()?;
+    if !(alpha.is_finite() && alpha >= 0.0 && beta.is_finite() && beta >= 0.0) {
+        bail!("Rayleigh damping must be non-negative: found alpha = {alpha}, beta = {beta}");
+    }
+    let h = level.voxel_size;
+    if !h.iter().all(|v| v.is_finite() && *v > 0.0) {
+        bail!(
+            "level {}: voxel size must be positive, found {:?}",
+            level.scale,
+            h
+        );
+    }
+    if level.elements.is_empty() {
+        bail!("level {}: no elements to assemble", level.scale);
+    }
+    let n_nodes = level.nodes.len();
+    // Element materials; only materials in use are kept, in table order.
+    let n_el = level.elements.len();
+    let mut used = vec![false; table.materials.len()];
+    let mut raw = Vec::with_capacity(n_el);
+    for e in 0..n_el {
+        let label = level.material.get(e).copied().unwrap_or(0);
+        let Some(i) = table.lookup(label) else {
+            bail!(
+                "level {}: element {e} has class label {label} but the material table has no entry for it (add a material with label = {label}, or a default)",
+                level.scale
+            );
+        };
+        used[i] = true;
+        raw.push(i);
+    }
+    let mut remap = vec![u16::MAX; table.materials.len()];
+    let mut materials = Vec::new();
+    for (i, m) in table.materials.iter().enumerate() {
+        if used[i] {
+            remap[i] = materials.len() as u16;
+            materials.push(m.clone());
+        }
+    }
+    let element_material: Vec<u16> = raw.iter().map(|&i| remap[i]).collect();
+
+    let t0 = std::time::Instant::now();
+    let pattern = Pattern::new(n_nodes, &level.elements)?;
+    let t1 = std::time::Instant::now();
+    let matrices: Vec<Box<ElementMatrix>> = materials
+        .iter()
+        .map(|m| brick_stiffness(h, m.youngs_modulus, m.poisson_ratio))
+        .collect();
+    let mut values = vec![0.0; pattern.nnz()];
+    pattern.fill_stiffness_into(&level.elements, &element_material, &matrices, &mut values);
+    let volume = h[0] * h[1] * h[2];
+    let element_mass: Vec<f64> = element_material
+        .iter()
+        .map(|&m| materials[m as usize].density * volume)
+        .collect();
+    let mass = pattern.lumped_mass(&element_mass);
+    let t2 = std::time::Instant::now();
+
+    let ndof = pattern.ndof();
+    let Pattern {
+        indptr, indices, ..
+    } = pattern;
+    let stiffness = CsMat::new((ndof, ndof), indptr, indices, values);
+
+    let mut fixed_nodes = level.fixed_nodes.clone();
+    fixed_nodes.sort_unstable();
+    fixed_nodes.dedup();
+    if let Some(&bad) = fixed_nodes.iter().find(|&&n| n as usize >= n_nodes) {
+        bail!(
+            "level {}: fixed node {bad} out of range ({n_nodes} nodes)",
+            level.scale
+        );
+    }
+    if let Some(&bad) = level.loaded_nodes.iter().find(|&&n| n as usize >= n_nodes) {
+        bail!(
+            "level {}: loaded node {bad} out of range ({n_nodes} nodes)",
+            level.scale
+        );
+    }
+    let fixed_dofs: Vec<u32> = fixed_nodes
+        .iter()
+        .flat_map(|&n| [3 * n, 3 * n + 1, 3 * n + 2])
+        .collect();
+    let system = FemSystem {
+        level: level.scale,
+        voxel_size: h,
+        nodes: level.nodes.clone(),
+        elements: level.elements.clone(),
+        element_material,
+        materials,
+        stiffness,
+        mass,
+        alpha,
+        beta,
+        fixed_nodes,
+        fixed_dofs,
+        loaded_nodes: level.loaded_nodes.clone(),
+    };
+    Ok((
+        system,
+        AssemblyTimings {
+            pattern: (t1 - t0).as_secs_f64(),
+            values: (t2 - t1).as_secs_f64(),
+        },
+    ))
+}
+
+/// A box-shaped level of `nx x ny x nz` voxels of edge lengths `h`, nodes
+/// numbered with x fastest; for tests, examples and benchmarks.
+pub fn box_level(dims: [usize; 3], h: [f64; 3]) -> Level {
+    let [nx, ny, nz] = dims;
+    let node = |i: usize, j: usize, k: usize| (i + (nx + 1) * (j + (ny + 1) * k)) as u32;
+    let mut nodes = Vec::new();
+    let mut node_grid = Vec::new();
+    for k in 0..=nz {
+        for j in 0..=ny {
+            for i in 0..=nx {
+                nodes.push([i as f64 * h[0], j as f64 * h[1], k as f64 * h[2]]);
+                node_grid.push([i as i32, j as i32, k as i32]);
+            }
+        }
+    }
+    let mut voxels = Vec::new();
+    let mut elements = Vec::new();
+    for k in 0..nz {
+        for j in 0..ny {
+            for i in 0..nx {
+                voxels.push([i as i32, j as i32, k as i32]);
+                let mut el = [0u32; 8];
+                for (a, c) in super::element::CORNERS.iter().enumerate() {
+                    el[a] = node(i + c[0], j + c[1], k + c[2]);
+                }
+                elements.push(el);
+            }
+        }
+    }
+    let n_el = elements.len();
+    Level {
+        scale: 1,
+        voxel_size: h,
+        grid_dims: dims,
+        voxels,
+        elements,
+        nodes,
+        node_grid,
+        intensity: vec![1.0; n_el],
+        material: vec![1; n_el],
+        fixed_nodes: Vec::new(),
+        loaded_nodes: Vec::new(),
+        maps: Vec::new(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn steel() -> Material {
+        Material {
+            name: "test".into(),
+            label: 1,
+            youngs_modulus: 2e5,
+            poisson_ratio: 0.3,
+            density: 7800.0,
+        }
+    }
+
+    fn spmv(a: &CsMat<f64>, x: &[f64]) -> Vec<f64> {
+        let mut y = vec![0.0; a.rows()];
+        for (i, row) in a.outer_iterator().enumerate() {
+            y[i] = row.iter().map(|(j, v)| v * x[j]).sum();
+        }
+        y
+    }
+
+    #[test]
+    fn rigid_motions_are_in_the_kernel_and_mass_is_conserved() {
+        let level = box_level([3, 2, 4], [1e-3, 2e-3, 1.5e-3]);
+        let sys = assemble(&level, &MaterialTable::homogeneous(steel()), 0.0, 0.0).unwrap();
+        let k = &sys.stiffness;
+        // Symmetric.
+        let kt = k.transpose_view().to_csr();
+        let max = k.data().iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (i, row) in k.outer_iterator().enumerate() {
+            for (j, v) in row.iter() {
+                let w = kt.get(i, j).copied().unwrap_or(0.0);
+                assert!((v - w).abs() <= 1e-14 * max);
+            }
+        }
+        let n = sys.nodes.len();
+        let w = [0.2, -0.7, 0.4];
+        let mut motions: Vec<Vec<f64>> = Vec::new();
+        for c in 0..3 {
+            let mut t = vec![0.0; 3 * n];
+            for i in 0..n {
+                t[3 * i + c] = 1.0;
+            }
+            motions.push(t);
+        }
+        let mut r = vec![0.0; 3 * n];
+        for (i, x) in sys.nodes.iter().enumerate() {
+            r[3 * i] = w[1] * x[2] - w[2] * x[1];
+            r[3 * i + 1] = w[2] * x[0] - w[0] * x[2];
+            r[3 * i + 2] = w[0] * x[1] - w[1] * x[0];
+        }
+        motions.push(r);
+        for u in &motions {
+            let f = spmv(k, u);
+            let scale = max * u.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(f.iter().all(|v| v.abs() < 1e-11 * scale));
+        }
+        let total: f64 = sys.mass.iter().step_by(3).sum();
+        let vol = 3.0 * 2.0 * 4.0 * 1e-3 * 2e-3 * 1.5e-3;
+        assert!((total - 7800.0 * vol).abs() < 1e-12 * total);
+    }
+
+    #[test]
+    fn free_block_has_exactly_six_zero_eigenvalues() {
+        let level = box_level([2, 2, 3], [1.0, 1.0, 1.0]);
+        let sys = assemble(&level, &MaterialTable::homogeneous(steel()), 0.0, 0.0).unwrap();
+        let n = sys.ndof();
+        let dense = nalgebra::DMatrix::from_fn(n, n, |i, j| {
+            sys.stiffness.get(i, j).copied().unwrap_or(0.0)
+        });
+        let mut ev: Vec<f64> = dense
+            .symmetric_eigen()
+            .eigenvalues
+            .iter()
+            .copied()
+            .collect();
+        ev.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let max = ev[n - 1];
+        assert_eq!(
+            ev.iter().filter(|v| v.abs() < 1e-10 * max).count(),
+            6,
+            "{:?}",
+            &ev[..8]
+        );
+        assert!(ev[6] > 1e-6 * max);
+    }
+
+    #[test]
+    fn assembly_is_identical_for_any_thread_count() {
+        let mut level = box_level([5, 4, 6], [1e-3; 3]);
+        // Two materials to exercise the per-material matrices.
+        for (e, m) in level.material.iter_mut().enumerate() {
+            *m = if e % 3 == 0 { 2 } else { 1 };
+        }
+        let mut soft = steel();
+        soft.label = 2;
+        soft.youngs_modulus = 1e3;
+        let table = MaterialTable {
+            materials: vec![steel(), soft],
+            fallback: None,
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| assemble(&level, &table, 0.0, 0.0).unwrap())
+        };
+        let a = run(1);
+        let b = run(3);
+        assert_eq!(
+            a.stiffness.indptr().raw_storage(),
+            b.stiffness.indptr().raw_storage()
+        );
+        assert_eq!(a.stiffness.indices(), b.stiffness.indices());
+        let bits = |s: &FemSystem| {
+            s.stiffness
+                .data()
+                .iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&a), bits(&b));
+        assert_eq!(a.mass, b.mass);
+        assert_eq!(a.materials.len(), 2);
+    }
+
+    #[test]
+    fn missing_material_is_reported_by_label() {
+        let level = box_level([1, 1, 1], [1.0; 3]);
+        let table = MaterialTable {
+            materials: vec![Material {
+                label: 7,
+                ..steel()
+            }],
+            fallback: None,
+        };
+        let err = assemble(&level, &table, 0.0, 0.0).unwrap_err().to_string();
+        assert!(err.contains("label 1"), "{err}");
+    }
+}

@@ -1,0 +1,12 @@
+//! Linear-elastic finite elements on 8-node voxel bricks (the paper's
+//! muscle model): element matrices, global assembly, sparse Cholesky and the
+//! static solve.
+
+pub mod assemble;
+pub mod element;
+pub mod ordering;
+pub mod solver;
+pub mod statics;
+
+#[cfg(test)]
+mod verification;
