@@ -93,11 +93,7 @@ where
         eprintln!("{tool}: error: {e:#}");
         std::process::exit(1);
     }
-    let ctx = Context {
-        tool,
-        common,
-        command_line: command_line(),
-    };
+    let ctx = Context { tool, common, command_line: command_line() };
     match try_main(args, &ctx) {
         Ok(()) => std::process::exit(0),
         Err(e) => {
@@ -127,12 +123,7 @@ fn init_logging(tool: &str, common: &CommonArgs) {
         .filter_level(level)
         .format(move |buf, record| {
             use std::io::Write;
-            writeln!(
-                buf,
-                "{tool}: {}: {}",
-                record.level().as_str().to_lowercase(),
-                record.args()
-            )
+            writeln!(buf, "{tool}: {}: {}", record.level().as_str().to_lowercase(), record.args())
         })
         .try_init();
 }
@@ -141,9 +132,7 @@ fn init_threads(threads: Option<usize>) -> anyhow::Result<()> {
     let n = match threads {
         Some(0) => anyhow::bail!("--threads must be at least 1"),
         Some(n) => n,
-        None => std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1),
+        None => std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
     };
     rayon::ThreadPoolBuilder::new()
         .num_threads(n)
@@ -153,17 +142,12 @@ fn init_threads(threads: Option<usize>) -> anyhow::Result<()> {
 
 /// The command line as typed, shell-quoted where needed.
 pub fn command_line() -> String {
-    std::env::args()
-        .map(|a| shell_quote(&a))
-        .collect::<Vec<_>>()
-        .join(" ")
+    std::env::args().map(|a| shell_quote(&a)).collect::<Vec<_>>().join(" ")
 }
 
 fn shell_quote(arg: &str) -> String {
     let plain = !arg.is_empty()
-        && arg
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@%".contains(c));
+        && arg.chars().all(|c| c.is_ascii_alphanumeric() || "-_./=:,+@%".contains(c));
     if plain {
         arg.to_string()
     } else {

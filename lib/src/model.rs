@@ -161,11 +161,7 @@ pub enum SpringKind {
 }
 
 impl SpringKind {
-    pub const ALL: [SpringKind; 3] = [
-        SpringKind::Structural,
-        SpringKind::Shear,
-        SpringKind::Flexion,
-    ];
+    pub const ALL: [SpringKind; 3] = [SpringKind::Structural, SpringKind::Shear, SpringKind::Flexion];
     pub fn from_code(code: u8) -> Option<Self> {
         Self::ALL.get(code as usize).copied()
     }
@@ -226,10 +222,7 @@ impl Modes {
         self.eigenvalues.iter().map(|l| l.max(0.0).sqrt()).collect()
     }
     pub fn frequencies_hz(&self) -> Vec<f64> {
-        self.omega()
-            .iter()
-            .map(|w| w / (2.0 * std::f64::consts::PI))
-            .collect()
+        self.omega().iter().map(|w| w / (2.0 * std::f64::consts::PI)).collect()
     }
 }
 

@@ -38,50 +38,19 @@ pub struct Schema {
     pub minor: u32,
 }
 
-pub const LABELS: Schema = Schema {
-    name: "voxsim/labels",
-    major: 1,
-    minor: 0,
-};
-pub const HIERARCHY: Schema = Schema {
-    name: "voxsim/hierarchy",
-    major: 1,
-    minor: 0,
-};
-pub const SYSTEM: Schema = Schema {
-    name: "voxsim/system",
-    major: 1,
-    minor: 0,
-};
-pub const SPRINGS: Schema = Schema {
-    name: "voxsim/springs",
-    major: 1,
-    minor: 0,
-};
-pub const MODES: Schema = Schema {
-    name: "voxsim/modes",
-    major: 1,
-    minor: 0,
-};
-pub const TRAJECTORY: Schema = Schema {
-    name: "voxsim/trajectory",
-    major: 1,
-    minor: 0,
-};
+pub const LABELS: Schema = Schema { name: "voxsim/labels", major: 1, minor: 0 };
+pub const HIERARCHY: Schema = Schema { name: "voxsim/hierarchy", major: 1, minor: 0 };
+pub const SYSTEM: Schema = Schema { name: "voxsim/system", major: 1, minor: 0 };
+pub const SPRINGS: Schema = Schema { name: "voxsim/springs", major: 1, minor: 0 };
+pub const MODES: Schema = Schema { name: "voxsim/modes", major: 1, minor: 0 };
+pub const TRAJECTORY: Schema = Schema { name: "voxsim/trajectory", major: 1, minor: 0 };
 
 /// Every schema this version knows.
 pub const ALL_SCHEMAS: [Schema; 6] = [LABELS, HIERARCHY, SYSTEM, SPRINGS, MODES, TRAJECTORY];
 
 /// Root attributes that describe how a file was made, not what it holds.
-pub const PROVENANCE_ATTRS: [&str; 7] = [
-    "schema_version",
-    "creator",
-    "command_line",
-    "created",
-    "inputs",
-    "history",
-    "schema",
-];
+pub const PROVENANCE_ATTRS: [&str; 7] =
+    ["schema_version", "creator", "command_line", "created", "inputs", "history", "schema"];
 
 // ---------------------------------------------------------------------------
 // Provenance
@@ -153,11 +122,8 @@ impl Provenance {
         write_str_attr(file, "creator", &self.creator)?;
         write_str_attr(file, "command_line", &self.command_line)?;
         write_str_attr(file, "created", &self.created)?;
-        let inputs: Vec<String> = self
-            .inputs
-            .iter()
-            .map(|(p, h)| format!("{p} sha256:{h}"))
-            .collect();
+        let inputs: Vec<String> =
+            self.inputs.iter().map(|(p, h)| format!("{p} sha256:{h}")).collect();
         write_str_list_attr(file, "inputs", &inputs)?;
         write_str_list_attr(file, "history", &self.history)?;
         Ok(())
@@ -172,19 +138,13 @@ pub fn sha256_file(path: &Path) -> Result<String> {
     let mut hasher = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {
-        let n = f
-            .read(&mut buf)
-            .with_context(|| format!("{}: read failed", path.display()))?;
+        let n = f.read(&mut buf).with_context(|| format!("{}: read failed", path.display()))?;
         if n == 0 {
             break;
         }
         hasher.update(&buf[..n]);
     }
-    Ok(hasher
-        .finalize()
-        .iter()
-        .map(|b| format!("{b:02x}"))
-        .collect())
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
 }
 
 /// Current UTC time as ISO 8601; `SOURCE_DATE_EPOCH` (seconds) overrides it
@@ -256,24 +216,13 @@ impl AtomicOutput {
             _ => PathBuf::from("."),
         };
         if !dir.is_dir() {
-            bail!(
-                "{}: output directory {} does not exist",
-                dest.display(),
-                dir.display()
-            );
+            bail!("{}: output directory {} does not exist", dest.display(), dir.display());
         }
         let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
         let _ = std::fs::remove_file(&tmp);
         let _ = std::fs::remove_dir_all(&tmp);
-        PENDING
-            .lock()
-            .map_err(|_| anyhow!("output registry poisoned"))?
-            .push(tmp.clone());
-        Ok(AtomicOutput {
-            tmp,
-            dest: dest.to_path_buf(),
-            committed: false,
-        })
+        PENDING.lock().map_err(|_| anyhow!("output registry poisoned"))?.push(tmp.clone());
+        Ok(AtomicOutput { tmp, dest: dest.to_path_buf(), committed: false })
     }
 
     /// Where to write now.
@@ -344,10 +293,8 @@ impl H5Writer {
     /// Close the file and rename it into place.
     pub fn finish(self) -> Result<()> {
         let H5Writer { file, guard } = self;
-        file.flush()
-            .map_err(|e| anyhow!("{}: flush failed: {e}", guard.dest().display()))?;
-        file.close()
-            .map_err(|e| anyhow!("{}: close failed: {e}", guard.dest().display()))?;
+        file.flush().map_err(|e| anyhow!("{}: flush failed: {e}", guard.dest().display()))?;
+        file.close().map_err(|e| anyhow!("{}: close failed: {e}", guard.dest().display()))?;
         guard.commit()
     }
 
@@ -403,12 +350,7 @@ where
 }
 
 /// Write a 1-D dataset from a slice.
-pub fn write_vec<T: H5Type + Clone>(
-    group: &Group,
-    name: &str,
-    data: &[T],
-    units: Option<&str>,
-) -> Result<Dataset> {
+pub fn write_vec<T: H5Type + Clone>(group: &Group, name: &str, data: &[T], units: Option<&str>) -> Result<Dataset> {
     write_array(group, name, ArrayView::from(data), units)
 }
 
@@ -425,9 +367,8 @@ pub fn write_rows<T: H5Type + Copy, const W: usize>(
 }
 
 pub fn write_str_attr(loc: &Location, name: &str, value: &str) -> Result<()> {
-    let v: VarLenUnicode = value
-        .parse()
-        .map_err(|e| anyhow!("attribute {name}: cannot store string: {e}"))?;
+    let v: VarLenUnicode =
+        value.parse().map_err(|e| anyhow!("attribute {name}: cannot store string: {e}"))?;
     loc.new_attr::<VarLenUnicode>()
         .create(name)
         .and_then(|a| a.write_scalar(&v))
@@ -437,10 +378,7 @@ pub fn write_str_attr(loc: &Location, name: &str, value: &str) -> Result<()> {
 pub fn write_str_list_attr(loc: &Location, name: &str, values: &[String]) -> Result<()> {
     let v: Vec<VarLenUnicode> = values
         .iter()
-        .map(|s| {
-            s.parse()
-                .map_err(|e| anyhow!("attribute {name}: cannot store string: {e}"))
-        })
+        .map(|s| s.parse().map_err(|e| anyhow!("attribute {name}: cannot store string: {e}")))
         .collect::<Result<_>>()?;
     loc.new_attr::<VarLenUnicode>()
         .shape(v.len())
@@ -507,9 +445,7 @@ fn read_str_list_attr(loc: &Location, name: &str) -> Result<Vec<String>> {
 pub fn is_hdf5(path: &Path) -> bool {
     use std::io::{Read, Seek, SeekFrom};
     const SIG: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
-    let Ok(mut f) = std::fs::File::open(path) else {
-        return false;
-    };
+    let Ok(mut f) = std::fs::File::open(path) else { return false };
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
     let mut off = 0u64;
     while off + 8 <= len {
@@ -531,29 +467,14 @@ pub fn open_any(path: &Path) -> Result<H5Reader> {
         bail!("{}: no such file", path.display());
     }
     if !is_hdf5(path) {
-        bail!(
-            "{}: not an HDF5 file (expected a voxsim HDF5 file)",
-            path.display()
-        );
+        bail!("{}: not an HDF5 file (expected a voxsim HDF5 file)", path.display());
     }
     let file = hdf5::File::open(path).map_err(|e| {
-        anyhow!(
-            "{}: cannot open as HDF5 (truncated or damaged file?): {}",
-            path.display(),
-            e
-        )
+        anyhow!("{}: cannot open as HDF5 (truncated or damaged file?): {}", path.display(), e)
     })?;
     let schema = read_str_attr(&file, "schema").ok();
-    let version = file
-        .attr("schema_version")
-        .ok()
-        .and_then(|a| a.read_raw::<u32>().ok());
-    Ok(H5Reader {
-        file,
-        path: path.to_path_buf(),
-        schema,
-        version,
-    })
+    let version = file.attr("schema_version").ok().and_then(|a| a.read_raw::<u32>().ok());
+    Ok(H5Reader { file, path: path.to_path_buf(), schema, version })
 }
 
 /// Open a file and check that it holds `expected` with a known major version.
@@ -661,18 +582,14 @@ impl H5Reader {
         if !self.file.link_exists(name) {
             return Err(self.err(format!("dataset {name}: missing")));
         }
-        self.file
-            .dataset(name)
-            .map_err(|_| self.err(format!("dataset {name}: not a dataset")))
+        self.file.dataset(name).map_err(|_| self.err(format!("dataset {name}: not a dataset")))
     }
 
     pub fn group(&self, name: &str) -> Result<Group> {
         if !self.file.link_exists(name) {
             return Err(self.err(format!("group {name}: missing")));
         }
-        self.file
-            .group(name)
-            .map_err(|_| self.err(format!("group {name}: not a group")))
+        self.file.group(name).map_err(|_| self.err(format!("group {name}: not a group")))
     }
 
     /// Read a dataset as `T`, checking its shape against `dims` and that its
@@ -724,9 +641,7 @@ impl H5Reader {
         let dim = len.map(Dim::Is).unwrap_or(Dim::Any);
         let a = self.array::<T>(name, &[dim, Dim::Is(W)])?;
         let flat = a.as_standard_layout();
-        let flat = flat
-            .as_slice()
-            .ok_or_else(|| self.err(format!("dataset {name}: not contiguous")))?;
+        let flat = flat.as_slice().ok_or_else(|| self.err(format!("dataset {name}: not contiguous")))?;
         Ok(flat
             .chunks_exact(W)
             .map(|c| {
@@ -740,11 +655,7 @@ impl H5Reader {
     pub fn attr_f64(&self, obj: &str, name: &str) -> Result<f64> {
         let loc = self.location(obj)?;
         loc.attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_scalar::<f64>()
-            })
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_scalar::<f64>())
             .map_err(|_| self.err(format!("attribute {name} of {obj}: expected a number")))
     }
 
@@ -752,11 +663,7 @@ impl H5Reader {
         let loc = self.location(obj)?;
         let v = loc
             .attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_raw::<f64>()
-            })
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_raw::<f64>())
             .map_err(|_| self.err(format!("attribute {name} of {obj}: expected numbers")))?;
         if let Some(n) = len {
             if v.len() != n {
@@ -772,11 +679,7 @@ impl H5Reader {
     pub fn attr_u64(&self, obj: &str, name: &str) -> Result<u64> {
         let loc = self.location(obj)?;
         loc.attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_scalar::<u64>()
-            })
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_scalar::<u64>())
             .map_err(|_| self.err(format!("attribute {name} of {obj}: expected an integer")))
     }
 
@@ -784,11 +687,7 @@ impl H5Reader {
         let loc = self.location(obj)?;
         let v = loc
             .attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_raw::<u64>()
-            })
+            .and_then(|a| a.as_reader().conversion(hdf5::Conversion::Hard).read_raw::<u64>())
             .map_err(|_| self.err(format!("attribute {name} of {obj}: expected integers")))?;
         if let Some(n) = len {
             if v.len() != n {
@@ -814,9 +713,7 @@ impl H5Reader {
     }
 
     pub fn has_attr(&self, obj: &str, name: &str) -> bool {
-        self.location(obj)
-            .map(|l| l.attr(name).is_ok())
-            .unwrap_or(false)
+        self.location(obj).map(|l| l.attr(name).is_ok()).unwrap_or(false)
     }
 
     fn location(&self, obj: &str) -> Result<Location> {
@@ -841,10 +738,7 @@ impl H5Reader {
 }
 
 /// Flatten an ndarray of any shape (helper for readers).
-pub fn to_shape<T: Clone, const N: usize>(
-    a: ArrayD<T>,
-    shape: [usize; N],
-) -> Result<ndarray::Array<T, ndarray::Dim<[usize; N]>>>
+pub fn to_shape<T: Clone, const N: usize>(a: ArrayD<T>, shape: [usize; N]) -> Result<ndarray::Array<T, ndarray::Dim<[usize; N]>>>
 where
     ndarray::Dim<[usize; N]>: Dimension,
 {
