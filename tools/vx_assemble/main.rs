@@ -1,0 +1,223 @@
+//! vx-assemble: build the FEM system (K, M, Rayleigh C) or the mass-spring
+//! lattice of one hierarchy level. Implements: linear-elastic FEM on 8-node
+//! voxel bricks (the paper's section 4.2, eqs. 10-14), lumped mass.
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _};
+use clap::Parser;
+use serde::Deserialize;
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::fem::assemble::{assemble_timed, MaterialTable};
+use voxsim::model::Material;
+
+mod shared;
+use shared::{AssembleShared, Model};
+
+/// Default material: relaxed human skeletal muscle. Young's modulus 25 kPa:
+/// sonoelastography of relaxed quadriceps, 25 +- 6 kPa at 60 Hz (Levinson,
+/// Shinagawa & Sato 1995, J. Biomech. 28:1145); Poisson's ratio 0.45 (nearly
+/// incompressible; 0.5 is not admissible for this element); density 1060
+/// kg/m^3 (Mendez & Keys 1960, Metabolism 9:184).
+const MUSCLE_E: f64 = 25.0e3;
+const MUSCLE_NU: f64 = 0.45;
+const MUSCLE_RHO: f64 = 1060.0;
+
+/// Assemble the stiffness and mass matrices of one hierarchy level.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-assemble",
+    version,
+    about,
+    long_about = "Assemble one level of a voxsim/hierarchy into a voxsim/system (FEM: stiffness K of 8-node \
+trilinear bricks, 2x2x2 Gauss, isotropic linear elasticity; lumped mass rho V/8 per node per element; \
+Rayleigh damping C = alpha M + beta K stored as alpha, beta) or, with --model springs, a voxsim/springs \
+lattice. The default material is relaxed skeletal muscle (E = 25 kPa, nu = 0.45, rho = 1060 kg/m^3; \
+Levinson et al. 1995, Mendez & Keys 1960). A --material TOML file gives a table of materials by class label:\n\n\
+  default = \"muscle\"          # optional: material for labels without an entry\n\
+  [[material]]\n\
+  name = \"muscle\"\n\
+  label = 1\n\
+  youngs_modulus = 25e3       # Pa\n\
+  poisson_ratio = 0.45\n\
+  density = 1060.0            # kg/m^3"
+)]
+struct Args {
+    #[command(flatten)]
+    shared: AssembleShared,
+    #[command(flatten)]
+    fem: FemArgs,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+#[derive(clap::Args, Debug, Clone)]
+struct FemArgs {
+    /// Young's modulus, Pa (homogeneous material; default 25e3, relaxed muscle).
+    #[arg(long, value_name = "PA")]
+    youngs: Option<f64>,
+    /// Poisson's ratio (default 0.45).
+    #[arg(long, value_name = "NU")]
+    poisson: Option<f64>,
+    /// Density, kg/m^3 (default 1060).
+    #[arg(long, value_name = "KG_M3")]
+    density: Option<f64>,
+    /// Rayleigh mass-proportional damping alpha, 1/s (C = alpha M + beta K).
+    #[arg(long, default_value_t = 0.0)]
+    alpha: f64,
+    /// Rayleigh stiffness-proportional damping beta, s.
+    #[arg(long, default_value_t = 0.0)]
+    beta: f64,
+    /// TOML table of materials by class label (see --help); excludes
+    /// --youngs/--poisson/--density.
+    #[arg(long, value_name = "TOML", conflicts_with_all = ["youngs", "poisson", "density"])]
+    material: Option<PathBuf>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MaterialFile {
+    default: Option<String>,
+    material: Vec<MaterialEntry>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MaterialEntry {
+    name: String,
+    label: u8,
+    youngs_modulus: f64,
+    poisson_ratio: f64,
+    density: f64,
+}
+
+fn read_material_file(path: &std::path::Path) -> anyhow::Result<MaterialTable> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read material file", path.display()))?;
+    let file: MaterialFile = toml::from_str(&text).map_err(|e| {
+        anyhow::anyhow!("{}: invalid material file: {}", path.display(), e.message())
+    })?;
+    if file.material.is_empty() {
+        bail!("{}: no [[material]] entries", path.display());
+    }
+    let materials: Vec<Material> = file
+        .material
+        .into_iter()
+        .map(|m| Material {
+            name: m.name,
+            label: m.label,
+            youngs_modulus: m.youngs_modulus,
+            poisson_ratio: m.poisson_ratio,
+            density: m.density,
+        })
+        .collect();
+    for (i, m) in materials.iter().enumerate() {
+        if materials[..i].iter().any(|o| o.label == m.label) {
+            bail!(
+                "{}: label {} appears in more than one [[material]]",
+                path.display(),
+                m.label
+            );
+        }
+    }
+    let fallback = match file.default {
+        None => None,
+        Some(name) => match materials.iter().position(|m| m.name == name) {
+            Some(i) => Some(i),
+            None => bail!(
+                "{}: default = {name:?} names no [[material]] entry",
+                path.display()
+            ),
+        },
+    };
+    let table = MaterialTable {
+        materials,
+        fallback,
+    };
+    table
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(table)
+}
+
+fn material_table(args: &FemArgs) -> anyhow::Result<MaterialTable> {
+    if let Some(path) = &args.material {
+        return read_material_file(path);
+    }
+    let m = Material {
+        name: if args.youngs.is_none() && args.poisson.is_none() && args.density.is_none() {
+            "skeletal muscle (default)".into()
+        } else {
+            "homogeneous".into()
+        },
+        label: 1,
+        youngs_modulus: args.youngs.unwrap_or(MUSCLE_E),
+        poisson_ratio: args.poisson.unwrap_or(MUSCLE_NU),
+        density: args.density.unwrap_or(MUSCLE_RHO),
+    };
+    let table = MaterialTable::homogeneous(m);
+    table
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--youngs/--poisson/--density: {e}"))?;
+    Ok(table)
+}
+
+fn main() {
+    app::run("vx-assemble", try_main)
+}
+
+fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
+    match args.shared.model {
+        Model::Fem => run_fem(&args, ctx),
+        Model::Springs => bail!(
+            "--model springs: the mass-spring assembler is not built into this vx-assemble yet (use --model fem)"
+        ),
+    }
+}
+
+fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
+    let s = &args.shared;
+    for (name, v) in [("--alpha", args.fem.alpha), ("--beta", args.fem.beta)] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("{name} must be a non-negative number, found {v}");
+        }
+    }
+    let table = material_table(&args.fem)?;
+    let mut inputs = vec![s.input.as_path()];
+    if let Some(p) = &args.fem.material {
+        inputs.push(p.as_path());
+    }
+    let prov = ctx.provenance(&inputs)?;
+    let hierarchy = voxsim::io::hierarchy::read(&s.input)?;
+    let Some(level) = hierarchy.level(s.level) else {
+        let have: Vec<String> = hierarchy
+            .levels
+            .iter()
+            .map(|l| l.scale.to_string())
+            .collect();
+        bail!(
+            "{}: no level {} (the hierarchy has levels {}); choose one with --level",
+            s.input.display(),
+            s.level,
+            have.join(", ")
+        );
+    };
+    let t = std::time::Instant::now();
+    let (system, timings) = assemble_timed(level, &table, args.fem.alpha, args.fem.beta)
+        .map_err(|e| anyhow::anyhow!("{}: level {}: {e}", s.input.display(), s.level))?;
+    log::info!(
+        "level {}: {} nodes, {} elements, {} DOFs, nnz(K) = {}; pattern {:.3} s, values {:.3} s, total {:.3} s",
+        s.level,
+        system.nodes.len(),
+        system.elements.len(),
+        system.ndof(),
+        system.stiffness.nnz(),
+        timings.pattern,
+        timings.values,
+        t.elapsed().as_secs_f64()
+    );
+    if system.fixed_dofs.is_empty() {
+        log::warn!("level {}: no fixed nodes: static solves will refuse this system (modes need a negative --sigma)", s.level);
+    }
+    voxsim::io::system::write(&s.output, &system, &prov)
+}

@@ -1,0 +1,152 @@
+//! vx-modes: vibration modes K phi = lambda M phi of an assembled FEM system.
+//! Implements: modal analysis for modal superposition (the paper's section
+//! 4.3, eqs. 19-25) by ARPACK's implicitly restarted Lanczos method in
+//! shift-invert mode (Lehoucq, Sorensen & Yang 1998, ARPACK Users' Guide).
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _};
+use clap::Parser;
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::eigen::modes::{compute_modes, ModeSettings, Region};
+
+/// Compute the lowest vibration modes of a voxsim/system.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-modes",
+    version,
+    about,
+    long_about = "Compute the k eigenpairs of K phi = lambda M phi nearest the shift sigma (ARPACK dsaupd/dseupd, \
+bmat = G, mode 3: OP = (K - sigma M)^-1 M with a sparse Cholesky of K - sigma M) on the free DOFs of a \
+voxsim/system, and write voxsim/modes: eigenvalues (rad^2/s^2), omega, frequencies_hz, M-normalized vectors \
+(zero at fixed DOFs) and residuals ||K phi - lambda M phi|| / ||K phi||. A body without fixed nodes has 6 \
+zero-frequency rigid-body modes; the default shift is then slightly negative. --region limits the modes to \
+the elements inside a box (or a node set), with the region's boundary nodes held fixed (local deformation)."
+)]
+struct Args {
+    /// Input voxsim/system file.
+    input: PathBuf,
+    /// Output voxsim/modes file.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Number of modes.
+    #[arg(long = "modes", short = 'k', default_value_t = 20)]
+    modes: usize,
+    /// Shift sigma, rad^2/s^2 (default 0 for a constrained body, -1e-6 max(K_ii/M_ii) for a free one).
+    #[arg(long, allow_hyphen_values = true)]
+    sigma: Option<f64>,
+    /// Relative accuracy of ARPACK's Ritz values (0 = machine precision).
+    #[arg(long, default_value_t = 1e-12)]
+    tol: f64,
+    /// Maximum implicit restarts of ARPACK.
+    #[arg(long, default_value_t = 1000)]
+    max_iter: usize,
+    /// Lanczos basis size (default max(2k+1, 20)).
+    #[arg(long)]
+    ncv: Option<usize>,
+    /// Region: a box "XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX" in metres, or "nodes:FILE"
+    /// with node indices (whitespace or comma separated).
+    #[arg(long, allow_hyphen_values = true)]
+    region: Option<String>,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+fn main() {
+    app::run("vx-modes", try_main)
+}
+
+fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
+    if let Some(path) = text.strip_prefix("nodes:") {
+        let path = PathBuf::from(path);
+        let body = std::fs::read_to_string(&path)
+            .with_context(|| format!("--region: cannot read node file {}", path.display()))?;
+        let mut nodes = Vec::new();
+        for tok in body
+            .split(|c: char| c.is_whitespace() || c == ',')
+            .filter(|t| !t.is_empty())
+        {
+            let n: u32 = tok.parse().map_err(|_| {
+                anyhow::anyhow!(
+                    "--region: {}: expected node indices, found {tok:?}",
+                    path.display()
+                )
+            })?;
+            nodes.push(n);
+        }
+        if nodes.is_empty() {
+            bail!("--region: {}: no node indices", path.display());
+        }
+        return Ok((Region::Nodes(nodes), Some(path)));
+    }
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--region: expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {text:?}"))?;
+    if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
+        bail!("--region: expected 6 finite numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX, found {text:?}");
+    }
+    let (min, max) = ([v[0], v[1], v[2]], [v[3], v[4], v[5]]);
+    if (0..3).any(|c| min[c] > max[c]) {
+        bail!("--region: box minimum {min:?} exceeds maximum {max:?} on some axis");
+    }
+    Ok((Region::Box { min, max }, None))
+}
+
+fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
+    if args.modes == 0 {
+        bail!("--modes must be at least 1");
+    }
+    let (region, region_file) = match &args.region {
+        Some(t) => {
+            let (r, f) = parse_region(t)?;
+            (Some(r), f)
+        }
+        None => (None, None),
+    };
+    let mut inputs = vec![args.input.as_path()];
+    if let Some(f) = &region_file {
+        inputs.push(f.as_path());
+    }
+    let prov = ctx.provenance(&inputs)?;
+    let system = voxsim::io::system::read(&args.input)?;
+    let settings = ModeSettings {
+        k: args.modes,
+        sigma: args.sigma,
+        tol: args.tol,
+        max_iter: args.max_iter,
+        ncv: args.ncv,
+        region,
+    };
+    let spinner = ctx.spinner("modes");
+    let (modes, t) = compute_modes(&system, &settings)
+        .map_err(|e| anyhow::anyhow!("{}: {e:#}", args.input.display()))?;
+    spinner.finish_and_clear();
+    log::info!(
+        "{} free DOFs, sigma {:.6e}; ordering {:.3} s, symbolic {:.3} s, numeric {:.3} s, nnz(L) {}; ARPACK {:.3} s ({} iterations, {} OP x, {:.3} s in solves)",
+        t.n_free,
+        modes.sigma,
+        t.factor.ordering,
+        t.factor.symbolic,
+        t.factor.numeric,
+        t.nnz_l,
+        t.arpack,
+        modes.iterations,
+        modes.operations,
+        t.solves
+    );
+    for (i, (f, r)) in modes
+        .frequencies_hz()
+        .iter()
+        .zip(&modes.residuals)
+        .enumerate()
+    {
+        log::info!("mode {:2}: {:12.6} Hz  residual {:.2e}", i + 1, f, r);
+    }
+    let worst = modes.residuals.iter().fold(0.0f64, |m, r| m.max(*r));
+    if worst > 1e-8 {
+        log::warn!("largest residual {worst:.2e} exceeds 1e-8: tighten --tol or raise --ncv");
+    }
+    voxsim::io::modes::write(&args.output, &modes, &prov)
+}
