@@ -8,6 +8,10 @@ pub mod eigen;
 pub mod fem;
 pub mod io;
 pub mod model;
+pub mod pyramid;
+pub mod phantom;
+pub mod segment;
+pub mod voxelize;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

@@ -1,7 +1,10 @@
 //! The one integration-test binary: runs the real tools, each test in its own
 //! temp dir. One module per stage.
 
+#[allow(dead_code)]
 mod util;
 
 mod fem;
 mod foundation;
+mod pyramid;
+mod segment;
