@@ -4,6 +4,7 @@
 #[allow(dead_code)]
 mod util;
 
+mod fem;
 mod foundation;
 mod pyramid;
 mod segment;
