@@ -4,8 +4,11 @@
 //! files; `io` owns every file layout; `app` holds what the tools share.
 
 pub mod app;
+pub mod compare;
+pub mod dynamics;
 pub mod io;
 pub mod model;
+pub mod refine;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {
