@@ -12,11 +12,13 @@
 //!   found; they never panic on bad files;
 //! - HDF5 object timestamps are off, so equal content gives equal bytes.
 
+mod bad_input;
 pub mod hierarchy;
 pub mod inspect;
 pub mod labels;
 pub mod modes;
 pub mod springs;
+pub mod summary;
 pub mod system;
 pub mod trajectory;
 
