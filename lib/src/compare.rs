@@ -58,7 +58,9 @@ pub fn compare(a: &Trajectory, b: &Trajectory) -> Result<Comparison> {
     let mut b_at = Vec::with_capacity(a.frames.len());
     for (i, fa) in a.frames.iter().enumerate() {
         let ub = match b.frames.get(i) {
-            Some(fb) if (fb.time - fa.time).abs() <= 1e-9 * fa.time.abs().max(1e-9) => fb.displacement.clone(),
+            Some(fb) if (fb.time - fa.time).abs() <= 1e-9 * fa.time.abs().max(1e-9) => {
+                fb.displacement.clone()
+            }
             _ => interpolate_frames(b, fa.time),
         };
         let (mut diff2, mut ref2, mut maxe) = (0.0, 0.0, 0.0f64);
@@ -69,8 +71,18 @@ pub fn compare(a: &Trajectory, b: &Trajectory) -> Result<Comparison> {
             ref2 += y[0] * y[0] + y[1] * y[1] + y[2] * y[2];
             maxe = maxe.max(d2.sqrt());
         }
-        let rel_l2 = if diff2 == 0.0 { 0.0 } else if ref2 == 0.0 { f64::INFINITY } else { (diff2 / ref2).sqrt() };
-        frames.push(FrameError { time: fa.time, rel_l2, max_error: maxe });
+        let rel_l2 = if diff2 == 0.0 {
+            0.0
+        } else if ref2 == 0.0 {
+            f64::INFINITY
+        } else {
+            (diff2 / ref2).sqrt()
+        };
+        frames.push(FrameError {
+            time: fa.time,
+            rel_l2,
+            max_error: maxe,
+        });
         b_at.push(ub);
     }
     // Probe: the reference's largest displacement component.
@@ -87,12 +99,19 @@ pub fn compare(a: &Trajectory, b: &Trajectory) -> Result<Comparison> {
         }
     }
     let times: Vec<f64> = a.frames.iter().map(|f| f.time).collect();
-    let sa: Vec<f64> = a.frames.iter().map(|f| f.displacement[probe.0][probe.1]).collect();
+    let sa: Vec<f64> = a
+        .frames
+        .iter()
+        .map(|f| f.displacement[probe.0][probe.1])
+        .collect();
     let sb: Vec<f64> = b_at.iter().map(|u| u[probe.0][probe.1]).collect();
     Ok(Comparison {
         frames,
         probe,
-        frequency: (dominant_frequency(&times, &sa), dominant_frequency(&times, &sb)),
+        frequency: (
+            dominant_frequency(&times, &sa),
+            dominant_frequency(&times, &sb),
+        ),
         peak_time: (peak_time(&times, &sa), peak_time(&times, &sb)),
     })
 }
@@ -187,8 +206,13 @@ mod tests {
         let frames = (0..200)
             .map(|i| {
                 let t = i as f64 * 0.005;
-                let x = amp * (1.0 - (2.0 * std::f64::consts::PI * freq * t).cos());
-                Frame { time: t, displacement: vec![[0.0; 3], [x, 0.5 * x, 0.0]], ..Default::default() }
+                let x =
+                    amp * (1.0 - (-2.0 * t).exp() * (2.0 * std::f64::consts::PI * freq * t).cos());
+                Frame {
+                    time: t,
+                    displacement: vec![[0.0; 3], [x, 0.5 * x, 0.0]],
+                    ..Default::default()
+                }
             })
             .collect();
         Trajectory {
@@ -214,8 +238,12 @@ mod tests {
         assert_eq!(c.max_error(), 0.0);
         assert_eq!(c.frequency.0, c.frequency.1);
         assert!((c.frequency.0 - 7.0).abs() < 0.2, "{:?}", c.frequency);
-        // 1 - cos peaks at half a period.
-        assert!((c.peak_time.0 - 1.0 / 14.0).abs() < 0.006, "{:?}", c.peak_time);
+        // A damped 1 - cos peaks near half a period.
+        assert!(
+            (c.peak_time.0 - 1.0 / 14.0).abs() < 0.006,
+            "{:?}",
+            c.peak_time
+        );
     }
 
     #[test]
@@ -230,6 +258,15 @@ mod tests {
         let mut wrong = b.clone();
         wrong.header.n_nodes = 3;
         assert!(compare(&a, &wrong).is_err());
-        assert!(format_table(&[TableRow { label: "x".into(), level: 2, comparison: c }]).lines().count() == 2);
+        assert!(
+            format_table(&[TableRow {
+                label: "x".into(),
+                level: 2,
+                comparison: c
+            }])
+            .lines()
+            .count()
+                == 2
+        );
     }
 }

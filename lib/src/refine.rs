@@ -29,17 +29,34 @@ pub struct Refiner {
 pub fn trilinear_weights(l: [f64; 3]) -> [f64; 8] {
     let [x, y, z] = l;
     let (a, b, c) = (1.0 - x, 1.0 - y, 1.0 - z);
-    [a * b * c, x * b * c, x * y * c, a * y * c, a * b * z, x * b * z, x * y * z, a * y * z]
+    [
+        a * b * c,
+        x * b * c,
+        x * y * c,
+        a * y * c,
+        a * b * z,
+        x * b * z,
+        x * y * z,
+        a * y * z,
+    ]
 }
 
 impl Refiner {
     /// Map level `from` (coarse) to level `to` (finer or equal).
     pub fn new(h: &Hierarchy, from: u32, to: u32) -> Result<Self> {
         let scales: Vec<String> = h.levels.iter().map(|l| l.scale.to_string()).collect();
-        let coarse = h
-            .level(from)
-            .ok_or_else(|| anyhow!("level {from} (the trajectory's): not in the hierarchy (levels {})", scales.join(", ")))?;
-        let fine = h.level(to).ok_or_else(|| anyhow!("--to {to}: not a level of the hierarchy (levels {})", scales.join(", ")))?;
+        let coarse = h.level(from).ok_or_else(|| {
+            anyhow!(
+                "level {from} (the trajectory's): not in the hierarchy (levels {})",
+                scales.join(", ")
+            )
+        })?;
+        let fine = h.level(to).ok_or_else(|| {
+            anyhow!(
+                "--to {to}: not a level of the hierarchy (levels {})",
+                scales.join(", ")
+            )
+        })?;
         if to == from {
             return Ok(Refiner {
                 from,
@@ -68,9 +85,16 @@ impl Refiner {
         let mut stencil = Vec::with_capacity(fine.nodes.len());
         for (i, (&e, &l)) in map.element.iter().zip(&map.local).enumerate() {
             let nodes = *coarse.elements.get(e as usize).ok_or_else(|| {
-                anyhow!("hierarchy: map of level {to} node {i} names coarse element {e} of {}", coarse.elements.len())
+                anyhow!(
+                    "hierarchy: map of level {to} node {i} names coarse element {e} of {}",
+                    coarse.elements.len()
+                )
             })?;
-            let clamped = [l[0].clamp(0.0, 1.0), l[1].clamp(0.0, 1.0), l[2].clamp(0.0, 1.0)];
+            let clamped = [
+                l[0].clamp(0.0, 1.0),
+                l[1].clamp(0.0, 1.0),
+                l[2].clamp(0.0, 1.0),
+            ];
             stencil.push((nodes, trilinear_weights(clamped)));
         }
         Ok(Refiner {
@@ -175,11 +199,25 @@ pub(crate) mod tests {
             let cell = |x: f64| ((x / 2.0).floor() as usize).min(n - 1);
             let (i, j, k) = (cell(p[0]), cell(p[1]), cell(p[2]));
             element.push((i + n * (j + n * k)) as u32);
-            local.push([p[0] / 2.0 - i as f64, p[1] / 2.0 - j as f64, p[2] / 2.0 - k as f64]);
+            local.push([
+                p[0] / 2.0 - i as f64,
+                p[1] / 2.0 - j as f64,
+                p[2] / 2.0 - k as f64,
+            ]);
         }
         let inside = vec![true; element.len()];
-        fine.maps = vec![LevelMap { coarse_scale: 2, element, local, inside }];
-        Hierarchy { spacing: [1.0; 3], origin: [0.0; 3], dims: [2 * n; 3], levels: vec![fine, coarse] }
+        fine.maps = vec![LevelMap {
+            coarse_scale: 2,
+            element,
+            local,
+            inside,
+        }];
+        Hierarchy {
+            spacing: [1.0; 3],
+            origin: [0.0; 3],
+            dims: [2 * n; 3],
+            levels: vec![fine, coarse],
+        }
     }
 
     #[test]
@@ -207,7 +245,9 @@ pub(crate) mod tests {
     fn same_level_is_the_identity_and_bad_inputs_are_refused() {
         let h = two_level_hierarchy(2);
         let r = Refiner::new(&h, 2, 2).unwrap();
-        let coarse: Vec<[f64; 3]> = (0..27).map(|i| [i as f64, -(i as f64), 0.5 * i as f64]).collect();
+        let coarse: Vec<[f64; 3]> = (0..27)
+            .map(|i| [i as f64, -(i as f64), 0.5 * i as f64])
+            .collect();
         assert_eq!(r.map(&coarse).unwrap(), coarse);
         assert!(Refiner::new(&h, 1, 2).is_err());
         assert!(Refiner::new(&h, 2, 8).is_err());

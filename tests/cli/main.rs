@@ -4,4 +4,5 @@
 #[allow(dead_code)]
 mod util;
 
+mod dynamics;
 mod foundation;

@@ -45,7 +45,9 @@ impl Scheme {
             "newmark" => Ok(Scheme::Newmark),
             "seed" => Ok(Scheme::Seed),
             "central" => Ok(Scheme::Central),
-            other => bail!("--scheme {other}: expected one of newmark, seed, central for an FEM system"),
+            other => {
+                bail!("--scheme {other}: expected one of newmark, seed, central for an FEM system")
+            }
         }
     }
     pub fn name(self) -> &'static str {
@@ -87,7 +89,13 @@ impl Emitter<'_, '_> {
         let displacement = self.sys.expand(u);
         let stress = (self.out.stress)(&displacement);
         let velocity = self.out.with_velocity.then(|| self.sys.expand(v));
-        self.sink.push(Frame { time: t, displacement, velocity, stress, energy })?;
+        self.sink.push(Frame {
+            time: t,
+            displacement,
+            velocity,
+            stress,
+            energy,
+        })?;
         self.frames += 1;
         self.seconds += start.elapsed().as_secs_f64();
         Ok(())
@@ -105,7 +113,14 @@ pub fn simulate(
     sink: &mut dyn FrameSink,
 ) -> Result<RunStats> {
     let (u0, v0) = super::initial_state(sys, sc, factorizer)?;
-    let mut em = Emitter { sys, out, sink, frames: 0, seconds: 0.0, scratch: vec![0.0; sys.n()] };
+    let mut em = Emitter {
+        sys,
+        out,
+        sink,
+        frames: 0,
+        seconds: 0.0,
+        scratch: vec![0.0; sys.n()],
+    };
     let mut stats = match scheme {
         Scheme::Newmark => newmark(sys, loads, sc, factorizer, u0, v0, &mut em)?,
         Scheme::Seed => seed(sys, loads, sc, factorizer, u0, v0, &mut em)?,
@@ -119,15 +134,28 @@ pub fn simulate(
 }
 
 /// M^-1 (f - C v - K u) on the free DOFs.
-fn acceleration(sys: &FreeSystem, f: &[f64], u: &[f64], v: &[f64], scratch: &mut [f64]) -> Vec<f64> {
+fn acceleration(
+    sys: &FreeSystem,
+    f: &[f64],
+    u: &[f64],
+    v: &[f64],
+    scratch: &mut [f64],
+) -> Vec<f64> {
     let mut r: Vec<f64> = f.to_vec();
     sys.k_mul_into(u, scratch);
-    r.iter_mut().zip(scratch.iter()).for_each(|(r, ku)| *r -= ku);
+    r.iter_mut()
+        .zip(scratch.iter())
+        .for_each(|(r, ku)| *r -= ku);
     if sys.beta != 0.0 {
         sys.k_mul_into(v, scratch);
-        r.iter_mut().zip(scratch.iter()).for_each(|(r, kv)| *r -= sys.beta * kv);
+        r.iter_mut()
+            .zip(scratch.iter())
+            .for_each(|(r, kv)| *r -= sys.beta * kv);
     }
-    r.iter_mut().zip(v).zip(&sys.m).for_each(|((r, v), m)| *r = (*r - sys.alpha * m * v) / m);
+    r.iter_mut()
+        .zip(v)
+        .zip(&sys.m)
+        .for_each(|((r, v), m)| *r = (*r - sys.alpha * m * v) / m);
     r
 }
 
@@ -161,7 +189,10 @@ fn newmark(
     let mut f = vec![0.0; n];
     loads.force_into(0.0, &mut f);
     let mut a = acceleration(sys, &f, &u, &v, &mut scratch);
-    let mut stats = RunStats { setup_seconds: setup.elapsed().as_secs_f64(), ..Default::default() };
+    let mut stats = RunStats {
+        setup_seconds: setup.elapsed().as_secs_f64(),
+        ..Default::default()
+    };
     let loop_start = Instant::now();
     let (mut work, mut loss) = (0.0, 0.0);
     em.emit(0.0, &u, &v, work, loss)?;
@@ -180,7 +211,9 @@ fn newmark(
         }
         if sys.beta != 0.0 {
             sys.k_mul_into(&cterm, &mut scratch);
-            rhs.iter_mut().zip(&scratch).for_each(|(r, k)| *r += sys.beta * k);
+            rhs.iter_mut()
+                .zip(&scratch)
+                .for_each(|(r, k)| *r += sys.beta * k);
         }
         fac.solve_in_place(&mut rhs);
         let u_new = &rhs;
@@ -227,8 +260,13 @@ fn seed(
     loads.force_into(0.0, &mut f);
     // x(-dt) from a second-order Taylor step backwards.
     let a = acceleration(sys, &f, &u, &v0, &mut scratch);
-    let mut u_prev: Vec<f64> = (0..n).map(|i| u[i] - dt * v0[i] + 0.5 * dt * dt * a[i]).collect();
-    let mut stats = RunStats { setup_seconds: setup.elapsed().as_secs_f64(), ..Default::default() };
+    let mut u_prev: Vec<f64> = (0..n)
+        .map(|i| u[i] - dt * v0[i] + 0.5 * dt * dt * a[i])
+        .collect();
+    let mut stats = RunStats {
+        setup_seconds: setup.elapsed().as_secs_f64(),
+        ..Default::default()
+    };
     let loop_start = Instant::now();
     let (mut work, mut loss) = (0.0, 0.0);
     em.emit(0.0, &u, &v0, work, loss)?;
@@ -245,7 +283,9 @@ fn seed(
         }
         if sys.beta != 0.0 {
             sys.k_mul_into(&u_prev, &mut scratch);
-            rhs.iter_mut().zip(&scratch).for_each(|(r, k)| *r += sys.beta * c_c * k);
+            rhs.iter_mut()
+                .zip(&scratch)
+                .for_each(|(r, k)| *r += sys.beta * c_c * k);
         }
         fac.solve_in_place(&mut rhs);
         work += step_work(&f, &f_new, &u, &rhs);
@@ -277,7 +317,10 @@ pub fn max_eigenvalue(sys: &FreeSystem) -> f64 {
     // Gershgorin upper bound.
     let mut gersh: f64 = 0.0;
     for (r, row) in sys.k.outer_iterator().enumerate() {
-        let s: f64 = row.iter().map(|(c, v)| v.abs() * inv_sqrt_m[r] * inv_sqrt_m[c]).sum();
+        let s: f64 = row
+            .iter()
+            .map(|(c, v)| v.abs() * inv_sqrt_m[r] * inv_sqrt_m[c])
+            .sum();
         gersh = gersh.max(s);
     }
     // Deterministic start vector rich in high frequencies.
@@ -346,7 +389,9 @@ fn central(
     let mut f = vec![0.0; n];
     loads.force_into(0.0, &mut f);
     let a = acceleration(sys, &f, &u, &v0, &mut scratch);
-    let mut u_prev: Vec<f64> = (0..n).map(|i| u[i] - dt * v0[i] + 0.5 * dt * dt * a[i]).collect();
+    let mut u_prev: Vec<f64> = (0..n)
+        .map(|i| u[i] - dt * v0[i] + 0.5 * dt * dt * a[i])
+        .collect();
     let mut stats = RunStats {
         setup_seconds: setup.elapsed().as_secs_f64(),
         stable_dt: Some(limit),
@@ -373,7 +418,8 @@ fn central(
         }
         for i in 0..n {
             let m = sys.m[i];
-            let r = f[i] - scratch[i] - sys.beta * kv[i] + m * (2.0 * u[i] - u_prev[i]) * c_m
+            let r = f[i] - scratch[i] - sys.beta * kv[i]
+                + m * (2.0 * u[i] - u_prev[i]) * c_m
                 + sys.alpha * m * u_prev[i] * c_c;
             u_new[i] = r / (m * (c_m + sys.alpha * c_c));
         }
@@ -410,14 +456,22 @@ mod tests {
     fn run(sys: &FreeSystem, sc: &Scenario, scheme: Scheme) -> Result<Vec<Frame>> {
         let loads = LoadSet::new(sys, sc)?;
         let mut frames = Vec::new();
-        let out = Output { with_velocity: true, stress: &no_stress };
+        let out = Output {
+            with_velocity: true,
+            stress: &no_stress,
+        };
         simulate(sys, &loads, sc, scheme, &DenseCholesky, out, &mut frames)?;
         Ok(frames)
     }
 
     fn scenario(dt: f64, duration: f64, every: usize, force: Option<[f64; 3]>) -> Scenario {
         Scenario::default()
-            .with_overrides(&Overrides { dt: Some(dt), duration: Some(duration), frame_every: Some(every), force })
+            .with_overrides(&Overrides {
+                dt: Some(dt),
+                duration: Some(duration),
+                frame_every: Some(every),
+                force,
+            })
             .unwrap()
     }
 
@@ -430,18 +484,30 @@ mod tests {
         let fs = FreeSystem::new(&chain(8, 1.0e4, 0.1, 0.0, 0.0), None, None).unwrap();
         // Free vibration from a plucked shape...
         let mut sc = scenario(1e-3, 1.0, 1, None);
-        sc.initial = Initial { static_force: Some([50.0, 20.0, -10.0]), ..Default::default() };
+        sc.initial = Initial {
+            static_force: Some([50.0, 20.0, -10.0]),
+            ..Default::default()
+        };
         let frames = run(&fs, &sc, Scheme::Newmark).unwrap();
         assert_eq!(frames.len(), 1001);
         let e0 = total(&frames[0].energy);
         assert!(e0 > 0.0);
-        let worst = frames.iter().map(|f| (total(&f.energy) - e0).abs() / e0).fold(0.0, f64::max);
+        let worst = frames
+            .iter()
+            .map(|f| (total(&f.energy) - e0).abs() / e0)
+            .fold(0.0, f64::max);
         assert!(worst < 1e-6, "energy drift {worst}");
-        assert!(frames[500].energy.kinetic > 1e-3 * e0, "it should actually move");
+        assert!(
+            frames[500].energy.kinetic > 1e-3 * e0,
+            "it should actually move"
+        );
         // ...and under a step load: kinetic + strain = work of the load.
         let sc = scenario(1e-3, 1.0, 1, Some([30.0, 0.0, 10.0]));
         let frames = run(&fs, &sc, Scheme::Newmark).unwrap();
-        let wmax = frames.iter().map(|f| f.energy.external_work).fold(0.0, f64::max);
+        let wmax = frames
+            .iter()
+            .map(|f| f.energy.external_work)
+            .fold(0.0, f64::max);
         let worst = frames
             .iter()
             .map(|f| (total(&f.energy) - f.energy.external_work).abs() / wmax)
@@ -456,16 +522,23 @@ mod tests {
         let frames = run(&fs, &sc, Scheme::Newmark).unwrap();
         let last = frames.last().unwrap().energy;
         assert!(last.damping_loss > 0.0);
-        let err = (total(&last) + last.damping_loss - last.external_work).abs() / last.external_work;
+        let err =
+            (total(&last) + last.damping_loss - last.external_work).abs() / last.external_work;
         assert!(err < 1e-9, "{err}");
     }
 
     fn tip_history(frames: &[Frame]) -> Vec<f64> {
-        frames.iter().map(|f| f.displacement.last().unwrap()[0]).collect()
+        frames
+            .iter()
+            .map(|f| f.displacement.last().unwrap()[0])
+            .collect()
     }
 
     fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
     }
 
     #[test]
@@ -475,20 +548,41 @@ mod tests {
         let frame_dt = 0.02;
         let reference = {
             let dt = 1e-5;
-            tip_history(&run(&fs, &scenario(dt, duration, (frame_dt / dt) as usize, Some([10.0, 0.0, 0.0])), Scheme::Newmark).unwrap())
+            tip_history(
+                &run(
+                    &fs,
+                    &scenario(
+                        dt,
+                        duration,
+                        (frame_dt / dt).round() as usize,
+                        Some([10.0, 0.0, 0.0]),
+                    ),
+                    Scheme::Newmark,
+                )
+                .unwrap(),
+            )
         };
         let mut newmark_err = Vec::new();
         let mut seed_err = Vec::new();
         for dt in [2e-3, 1e-3, 5e-4, 2.5e-4] {
             let every = (frame_dt / dt).round() as usize;
             let sc = scenario(dt, duration, every, Some([10.0, 0.0, 0.0]));
-            newmark_err.push(max_diff(&tip_history(&run(&fs, &sc, Scheme::Newmark).unwrap()), &reference));
-            seed_err.push(max_diff(&tip_history(&run(&fs, &sc, Scheme::Seed).unwrap()), &reference));
+            newmark_err.push(max_diff(
+                &tip_history(&run(&fs, &sc, Scheme::Newmark).unwrap()),
+                &reference,
+            ));
+            seed_err.push(max_diff(
+                &tip_history(&run(&fs, &sc, Scheme::Seed).unwrap()),
+                &reference,
+            ));
         }
         let amplitude = reference.iter().map(|x| x.abs()).fold(0.0, f64::max);
         for w in newmark_err.windows(2) {
             let ratio = w[0] / w[1];
-            assert!((3.5..4.5).contains(&ratio), "Newmark ratio {ratio}: {newmark_err:?}");
+            assert!(
+                (3.5..4.5).contains(&ratio),
+                "Newmark ratio {ratio}: {newmark_err:?}"
+            );
         }
         for w in seed_err.windows(2) {
             assert!(w[1] < w[0], "seed error must shrink: {seed_err:?}");
@@ -506,11 +600,23 @@ mod tests {
         for scheme in [Scheme::Newmark, Scheme::Seed] {
             let frames = run(&fs, &sc, scheme).unwrap();
             let last = &frames.last().unwrap().displacement;
-            let scale = u_static.iter().flatten().map(|x| x.abs()).fold(0.0, f64::max);
-            let err = last.iter().flatten().zip(u_static.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            let scale = u_static
+                .iter()
+                .flatten()
+                .map(|x| x.abs())
+                .fold(0.0, f64::max);
+            let err = last
+                .iter()
+                .flatten()
+                .zip(u_static.iter().flatten())
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
             assert!(err < 1e-6 * scale, "{scheme:?}: {err} vs {scale}");
             // Mid-run it overshoots (it is a dynamic response).
-            let peak = frames.iter().map(|f| f.displacement[4][0]).fold(0.0, f64::max);
+            let peak = frames
+                .iter()
+                .map(|f| f.displacement[4][0])
+                .fold(0.0, f64::max);
             assert!(peak > 1.2 * u_static[4][0], "{scheme:?}: no overshoot");
         }
     }
@@ -527,14 +633,25 @@ mod tests {
         }
         let wmax = d.symmetric_eigenvalues().max().sqrt();
         assert!(w >= wmax * (1.0 - 1e-6) && w < wmax * 1.02, "{w} vs {wmax}");
-        let e = run(&fs, &scenario(1.5 * limit, 0.1, 1, Some([1.0, 0.0, 0.0])), Scheme::Central).unwrap_err();
+        let e = run(
+            &fs,
+            &scenario(1.5 * limit, 0.1, 1, Some([1.0, 0.0, 0.0])),
+            Scheme::Central,
+        )
+        .unwrap_err();
         let msg = format!("{e:#}");
-        assert!(msg.contains("stability limit") && msg.contains("--dt"), "{msg}");
+        assert!(
+            msg.contains("stability limit") && msg.contains("--dt"),
+            "{msg}"
+        );
         let dt = 0.5 * limit;
         let steps = (0.05 / dt).round() as usize;
         let sc = scenario(dt, steps as f64 * dt, steps, Some([10.0, 0.0, 0.0]));
         let c = tip_history(&run(&fs, &sc, Scheme::Central).unwrap());
         let nm = tip_history(&run(&fs, &sc, Scheme::Newmark).unwrap());
-        assert!(max_diff(&c, &nm) < 0.02 * nm.iter().map(|x| x.abs()).fold(0.0, f64::max), "{c:?} {nm:?}");
+        assert!(
+            max_diff(&c, &nm) < 0.02 * nm.iter().map(|x| x.abs()).fold(0.0, f64::max),
+            "{c:?} {nm:?}"
+        );
     }
 }

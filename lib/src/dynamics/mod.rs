@@ -116,7 +116,11 @@ impl FreeSystem {
         let k = sub_matrix(&sys.stiffness, &free, &free_of_dof);
         let m: Vec<f64> = free.iter().map(|&d| sys.mass[d]).collect();
         if let Some(i) = m.iter().position(|&x| !(x > 0.0 && x.is_finite())) {
-            bail!("system: mass of free DOF {} is {} (expected positive)", free[i], m[i]);
+            bail!(
+                "system: mass of free DOF {} is {} (expected positive)",
+                free[i],
+                m[i]
+            );
         }
         Ok(FreeSystem {
             n_nodes: sys.nodes.len(),
@@ -198,7 +202,12 @@ fn sub_matrix(a: &CsMat<f64>, keep: &[usize], new_index: &[usize]) -> CsMat<f64>
         if let Some(row) = a.outer_view(r) {
             let mut entries: Vec<(usize, f64)> = row
                 .iter()
-                .filter_map(|(c, &v)| new_index.get(c).filter(|&&j| j != usize::MAX).map(|&j| (j, v)))
+                .filter_map(|(c, &v)| {
+                    new_index
+                        .get(c)
+                        .filter(|&&j| j != usize::MAX)
+                        .map(|&j| (j, v))
+                })
                 .collect();
             entries.sort_by_key(|e| e.0);
             for (j, v) in entries {
@@ -280,10 +289,17 @@ impl LoadSet {
             laws.push(load.law.clone());
         }
         if sc.gravity.iter().any(|&g| g != 0.0) {
-            let shape: Vec<f64> =
-                sys.free.iter().zip(&sys.m).map(|(&d, &m)| m * sc.gravity[d % 3]).collect();
+            let shape: Vec<f64> = sys
+                .free
+                .iter()
+                .zip(&sys.m)
+                .map(|(&d, &m)| m * sc.gravity[d % 3])
+                .collect();
             shapes.push(shape);
-            laws.push(Law::Step { magnitude: 1.0, start: f64::NEG_INFINITY });
+            laws.push(Law::Step {
+                magnitude: 1.0,
+                start: f64::NEG_INFINITY,
+            });
         }
         Ok(LoadSet { shapes, laws })
     }
@@ -350,10 +366,22 @@ pub fn initial_state(
     sc: &Scenario,
     factorizer: &dyn Factorizer,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
-    let mut u: Vec<f64> = sys.free.iter().map(|&d| sc.initial.displacement[d % 3]).collect();
-    let v: Vec<f64> = sys.free.iter().map(|&d| sc.initial.velocity[d % 3]).collect();
+    let mut u: Vec<f64> = sys
+        .free
+        .iter()
+        .map(|&d| sc.initial.displacement[d % 3])
+        .collect();
+    let v: Vec<f64> = sys
+        .free
+        .iter()
+        .map(|&d| sc.initial.velocity[d % 3])
+        .collect();
     if let Some(f) = sc.initial.static_force {
-        let pluck = Scenario { loads: vec![scenario::Load::step_total(f)], gravity: [0.0; 3], ..Scenario::default() };
+        let pluck = Scenario {
+            loads: vec![scenario::Load::step_total(f)],
+            gravity: [0.0; 3],
+            ..Scenario::default()
+        };
         let ls = LoadSet::new(sys, &pluck)?;
         let mut x = vec![0.0; sys.n()];
         ls.force_into(0.0, &mut x);
@@ -433,7 +461,10 @@ mod tests {
         let fs = FreeSystem::new(&sys, None, None).unwrap();
         assert_eq!(fs.n(), 12);
         let sc = Scenario::default()
-            .with_overrides(&scenario::Overrides { force: Some([10.0, 0.0, 0.0]), ..Default::default() })
+            .with_overrides(&scenario::Overrides {
+                force: Some([10.0, 0.0, 0.0]),
+                ..Default::default()
+            })
             .unwrap();
         let loads = LoadSet::new(&fs, &sc).unwrap();
         let u = fs.expand(&static_solve(&fs, &loads, 0.0, &DenseCholesky).unwrap());

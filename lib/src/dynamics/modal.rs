@@ -64,7 +64,10 @@ impl ModalBasis {
             bail!("modes: the file holds no modes");
         }
         if modes.eigenvalues.len() != k {
-            bail!("modes: {} eigenvalues for {k} vectors", modes.eigenvalues.len());
+            bail!(
+                "modes: {} eigenvalues for {k} vectors",
+                modes.eigenvalues.len()
+            );
         }
         let ndof = 3 * sys.n_nodes;
         // Full DOF of each column.
@@ -74,7 +77,10 @@ impl ModalBasis {
             let mut v = Vec::with_capacity(cols);
             for &node in region {
                 if node as usize >= sys.n_nodes {
-                    bail!("modes: region node {node} does not exist in the system ({} nodes)", sys.n_nodes);
+                    bail!(
+                        "modes: region node {node} does not exist in the system ({} nodes)",
+                        sys.n_nodes
+                    );
                 }
                 v.extend((0..3).map(|c| 3 * node as usize + c));
             }
@@ -102,11 +108,13 @@ impl ModalBasis {
                 }
             }
             let mnorm: f64 = row.iter().zip(&sys.m).map(|(p, m)| m * p * p).sum();
-            if !(mnorm > 0.0) {
+            if mnorm.is_nan() || mnorm <= 0.0 {
                 bail!("modes: mode {i} is zero on the free DOFs of this system");
             }
             if (mnorm - 1.0).abs() > 1e-6 {
-                log::warn!("mode {i}: phi^T M phi = {mnorm:.6} with this system's mass; re-normalized");
+                log::warn!(
+                    "mode {i}: phi^T M phi = {mnorm:.6} with this system's mass; re-normalized"
+                );
             }
             let s = 1.0 / mnorm.sqrt();
             row.iter_mut().for_each(|p| *p *= s);
@@ -134,7 +142,16 @@ impl ModalBasis {
 
     /// `phi_i^T M x` per mode.
     pub fn project_mass(&self, sys: &FreeSystem, x: &[f64]) -> Vec<f64> {
-        (0..self.k()).map(|i| self.mode(i).iter().zip(&sys.m).zip(x).map(|((p, m), x)| p * m * x).sum()).collect()
+        (0..self.k())
+            .map(|i| {
+                self.mode(i)
+                    .iter()
+                    .zip(&sys.m)
+                    .zip(x)
+                    .map(|((p, m), x)| p * m * x)
+                    .sum()
+            })
+            .collect()
     }
 
     /// `phi_i^T f` per mode.
@@ -171,7 +188,12 @@ impl Transition {
             let e = (-sigma * t).exp();
             (e, e * t)
         };
-        Transition { a11: ec + sigma * es, a12: es, a21: -w * w * es, a22: ec - sigma * es }
+        Transition {
+            a11: ec + sigma * es,
+            a12: es,
+            a21: -w * w * es,
+            a22: ec - sigma * es,
+        }
     }
 }
 
@@ -185,7 +207,10 @@ pub fn sigma(w: f64, alpha: f64, beta: f64) -> f64 {
 pub fn step_response(w: f64, sigma: f64, p: f64, t: f64) -> (f64, f64) {
     if w == 0.0 {
         if sigma != 0.0 {
-            return (p * (t / (2.0 * sigma) - (1.0 - (-2.0 * sigma * t).exp()) / (4.0 * sigma * sigma)), p * (1.0 - (-2.0 * sigma * t).exp()) / (2.0 * sigma));
+            return (
+                p * (t / (2.0 * sigma) - (1.0 - (-2.0 * sigma * t).exp()) / (4.0 * sigma * sigma)),
+                p * (1.0 - (-2.0 * sigma * t).exp()) / (2.0 * sigma),
+            );
         }
         return (0.5 * p * t * t, p * t);
     }
@@ -208,7 +233,12 @@ impl ModeStepper {
         if w == 0.0 && sigma != 0.0 {
             bail!("a rigid-body mode (omega = 0) with mass-proportional damping is not supported: drop the zero modes or fix the body");
         }
-        Ok(ModeStepper { w, sigma, h, tr: Transition::new(w, sigma, h) })
+        Ok(ModeStepper {
+            w,
+            sigma,
+            h,
+            tr: Transition::new(w, sigma, h),
+        })
     }
 
     /// (q, q') after one step.
@@ -216,14 +246,20 @@ impl ModeStepper {
         let h = self.h;
         let s = (p1 - p0) / h;
         if self.w == 0.0 {
-            return (q + v * h + p0 * h * h / 2.0 + s * h * h * h / 6.0, v + p0 * h + s * h * h / 2.0);
+            return (
+                q + v * h + p0 * h * h / 2.0 + s * h * h * h / 6.0,
+                v + p0 * h + s * h * h / 2.0,
+            );
         }
         let w2 = self.w * self.w;
         // Particular solution for the linear load: (p + s t)/w^2 - 2 sigma s / w^4.
         let shift = 2.0 * self.sigma * s / (w2 * w2);
         let (x0, v0) = (q - (p0 / w2 - shift), v - s / w2);
         let tr = &self.tr;
-        (tr.a11 * x0 + tr.a12 * v0 + p1 / w2 - shift, tr.a21 * x0 + tr.a22 * v0 + s / w2)
+        (
+            tr.a11 * x0 + tr.a12 * v0 + p1 / w2 - shift,
+            tr.a21 * x0 + tr.a22 * v0 + s / w2,
+        )
     }
 }
 
@@ -253,11 +289,21 @@ pub fn interpolate_frames(traj: &Trajectory, t: f64) -> Vec<[f64; 3]> {
         return f[i - 1].displacement.clone();
     }
     let (a, b) = (&f[i - 1], &f[i]);
-    let s = if b.time > a.time { (t - a.time) / (b.time - a.time) } else { 0.0 };
+    let s = if b.time > a.time {
+        (t - a.time) / (b.time - a.time)
+    } else {
+        0.0
+    };
     a.displacement
         .iter()
         .zip(&b.displacement)
-        .map(|(x, y)| [x[0] + s * (y[0] - x[0]), x[1] + s * (y[1] - x[1]), x[2] + s * (y[2] - x[2])])
+        .map(|(x, y)| {
+            [
+                x[0] + s * (y[0] - x[0]),
+                x[1] + s * (y[1] - x[1]),
+                x[2] + s * (y[2] - x[2]),
+            ]
+        })
         .collect()
 }
 
@@ -276,7 +322,11 @@ pub fn simulate(
 ) -> Result<RunStats> {
     let setup = Instant::now();
     let k = basis.k();
-    let sig: Vec<f64> = basis.omega.iter().map(|&w| sigma(w, sys.alpha, sys.beta)).collect();
+    let sig: Vec<f64> = basis
+        .omega
+        .iter()
+        .map(|&w| sigma(w, sys.alpha, sys.beta))
+        .collect();
     // Projected load patterns P[l][i] = phi_i^T F_l.
     let proj: Vec<Vec<f64>> = loads.shapes.iter().map(|s| basis.project(s)).collect();
     let modal_load = |g: &[f64]| -> Vec<f64> {
@@ -293,7 +343,11 @@ pub fn simulate(
         for (shape, pl) in loads.shapes.iter().zip(&proj) {
             let mut r = shape.clone();
             fac.solve_in_place(&mut r);
-            let coeff: Vec<f64> = pl.iter().zip(&basis.omega).map(|(p, w)| if *w > 0.0 { p / (w * w) } else { 0.0 }).collect();
+            let coeff: Vec<f64> = pl
+                .iter()
+                .zip(&basis.omega)
+                .map(|(p, w)| if *w > 0.0 { p / (w * w) } else { 0.0 })
+                .collect();
             let mut modal = vec![0.0; basis.n];
             basis.superpose_into(&coeff, &mut modal);
             r.iter_mut().zip(&modal).for_each(|(r, m)| *r -= m);
@@ -310,9 +364,16 @@ pub fn simulate(
         let (u0, v0) = super::initial_state(sys, sc, factorizer)?;
         (basis.project_mass(sys, &u0), basis.project_mass(sys, &v0))
     };
-    let steppers: Vec<ModeStepper> =
-        basis.omega.iter().zip(&sig).map(|(&w, &s)| ModeStepper::new(w, s, sc.dt)).collect::<Result<_>>()?;
-    let mut stats = RunStats { setup_seconds: setup.elapsed().as_secs_f64(), ..Default::default() };
+    let steppers: Vec<ModeStepper> = basis
+        .omega
+        .iter()
+        .zip(&sig)
+        .map(|(&w, &s)| ModeStepper::new(w, s, sc.dt))
+        .collect::<Result<_>>()?;
+    let mut stats = RunStats {
+        setup_seconds: setup.elapsed().as_secs_f64(),
+        ..Default::default()
+    };
 
     let mut u = vec![0.0; basis.n];
     let mut vel = vec![0.0; basis.n];
@@ -330,7 +391,11 @@ pub fn simulate(
         if let Some(base) = base {
             let b = base(t);
             if b.len() != displacement.len() {
-                bail!("--base: trajectory has {} nodes, the system {}", b.len(), displacement.len());
+                bail!(
+                    "--base: trajectory has {} nodes, the system {}",
+                    b.len(),
+                    displacement.len()
+                );
             }
             for (d, b) in displacement.iter_mut().zip(&b) {
                 d[0] += b[0];
@@ -345,10 +410,26 @@ pub fn simulate(
             None
         };
         let kinetic = 0.5 * qd.iter().map(|v| v * v).sum::<f64>();
-        let strain = 0.5 * q.iter().zip(&basis.omega).map(|(q, w)| w * w * q * q).sum::<f64>();
+        let strain = 0.5
+            * q.iter()
+                .zip(&basis.omega)
+                .map(|(q, w)| w * w * q * q)
+                .sum::<f64>();
         let stress = (out.stress)(&displacement);
-        let energy = Energy { kinetic, strain, gravitational: 0.0, external_work: work, damping_loss: loss };
-        sink.push(Frame { time: t, displacement, velocity, stress, energy })?;
+        let energy = Energy {
+            kinetic,
+            strain,
+            gravitational: 0.0,
+            external_work: work,
+            damping_loss: loss,
+        };
+        sink.push(Frame {
+            time: t,
+            displacement,
+            velocity,
+            stress,
+            energy,
+        })?;
         frames += 1;
         frame_seconds += start.elapsed().as_secs_f64();
         Ok(())
@@ -366,7 +447,11 @@ pub fn simulate(
             }
             let work: f64 = p.iter().zip(&q).map(|(p, q)| p * q).sum();
             let ke = 0.5 * qd.iter().map(|v| v * v).sum::<f64>();
-            let se = 0.5 * q.iter().zip(&basis.omega).map(|(q, w)| w * w * q * q).sum::<f64>();
+            let se = 0.5
+                * q.iter()
+                    .zip(&basis.omega)
+                    .map(|(q, w)| w * w * q * q)
+                    .sum::<f64>();
             emit(t, &q, &qd, &g, work, (work - ke - se).max(0.0))?;
         }
     } else {
@@ -403,7 +488,7 @@ pub fn simulate(
 #[cfg(test)]
 mod tests {
     use super::super::direct::{self, Scheme};
-    use super::super::scenario::{Load, Law, Overrides};
+    use super::super::scenario::{Law, Load, Overrides};
     use super::super::testing::chain;
     use super::super::{no_stress, DenseCholesky};
     use super::*;
@@ -440,25 +525,58 @@ mod tests {
 
     fn scenario(dt: f64, duration: f64, every: usize, force: Option<[f64; 3]>) -> Scenario {
         Scenario::default()
-            .with_overrides(&Overrides { dt: Some(dt), duration: Some(duration), frame_every: Some(every), force })
+            .with_overrides(&Overrides {
+                dt: Some(dt),
+                duration: Some(duration),
+                frame_every: Some(every),
+                force,
+            })
             .unwrap()
     }
 
     fn out() -> Output<'static> {
-        Output { with_velocity: true, stress: &no_stress }
+        Output {
+            with_velocity: true,
+            stress: &no_stress,
+        }
     }
 
-    fn run_modal(fs: &FreeSystem, basis: &ModalBasis, sc: &Scenario, settings: ModalSettings) -> Vec<Frame> {
+    fn run_modal(
+        fs: &FreeSystem,
+        basis: &ModalBasis,
+        sc: &Scenario,
+        settings: ModalSettings,
+    ) -> Vec<Frame> {
         let loads = LoadSet::new(fs, sc).unwrap();
         let mut frames = Vec::new();
-        simulate(fs, basis, &loads, sc, settings, &DenseCholesky, None, out(), &mut frames).unwrap();
+        simulate(
+            fs,
+            basis,
+            &loads,
+            sc,
+            settings,
+            &DenseCholesky,
+            None,
+            out(),
+            &mut frames,
+        )
+        .unwrap();
         frames
     }
 
     fn run_direct(fs: &FreeSystem, sc: &Scenario) -> Vec<Frame> {
         let loads = LoadSet::new(fs, sc).unwrap();
         let mut frames = Vec::new();
-        direct::simulate(fs, &loads, sc, Scheme::Newmark, &DenseCholesky, out(), &mut frames).unwrap();
+        direct::simulate(
+            fs,
+            &loads,
+            sc,
+            Scheme::Newmark,
+            &DenseCholesky,
+            out(),
+            &mut frames,
+        )
+        .unwrap();
         frames
     }
 
@@ -467,7 +585,12 @@ mod tests {
         let mut scale: f64 = 0.0;
         for (fa, fb) in a.iter().zip(b) {
             assert!((fa.time - fb.time).abs() < 1e-12);
-            for (x, y) in fa.displacement.iter().flatten().zip(fb.displacement.iter().flatten()) {
+            for (x, y) in fa
+                .displacement
+                .iter()
+                .flatten()
+                .zip(fb.displacement.iter().flatten())
+            {
                 err = err.max((x - y).abs());
                 scale = scale.max(y.abs());
             }
@@ -477,7 +600,13 @@ mod tests {
 
     #[test]
     fn recurrence_reproduces_the_closed_form_step_response() {
-        for (w, xi) in [(10.0, 0.0), (10.0, 0.05), (10.0, 1.0), (10.0, 3.0), (1e4, 0.3)] {
+        for (w, xi) in [
+            (10.0, 0.0),
+            (10.0, 0.05),
+            (10.0, 1.0),
+            (10.0, 3.0),
+            (1e4, 0.3),
+        ] {
             let s = xi * w;
             let st = ModeStepper::new(w, s, 1e-3).unwrap();
             let (mut q, mut v) = (0.0, 0.0);
@@ -487,14 +616,20 @@ mod tests {
                     let (qe, ve) = step_response(w, s, 2.5, n as f64 * 1e-3);
                     let scale = 2.5 / (w * w);
                     assert!((q - qe).abs() < 1e-9 * scale, "w={w} xi={xi}: {q} vs {qe}");
-                    assert!((v - ve).abs() < 1e-9 * scale * w, "w={w} xi={xi}: {v} vs {ve}");
+                    assert!(
+                        (v - ve).abs() < 1e-9 * scale * w,
+                        "w={w} xi={xi}: {v} vs {ve}"
+                    );
                 }
             }
             // Closed form: the paper's eq. 23 written out for xi < 1.
             if xi < 1.0 {
                 let t = 0.37;
                 let wd = w * (1.0f64 - xi * xi).sqrt();
-                let q = 2.5 / (w * w) * (1.0 - (-xi * w * t).exp() * ((wd * t).cos() + xi / (1.0f64 - xi * xi).sqrt() * (wd * t).sin()));
+                let q = 2.5 / (w * w)
+                    * (1.0
+                        - (-xi * w * t).exp()
+                            * ((wd * t).cos() + xi / (1.0f64 - xi * xi).sqrt() * (wd * t).sin()));
                 assert!((step_response(w, s, 2.5, t).0 - q).abs() < 1e-14);
             }
         }
@@ -523,9 +658,14 @@ mod tests {
         assert_eq!(basis.k(), fs.n());
         let duration = 0.3;
         // Closed form (step from rest) vs Newmark at two time steps.
-        let modal = run_modal(&fs, &basis, &scenario(1e-3, duration, 10, Some([10.0, 3.0, 0.0])), ModalSettings::default());
+        let modal = run_modal(
+            &fs,
+            &basis,
+            &scenario(1e-3, duration, 10, Some([10.0, 3.0, 0.0])),
+            ModalSettings::default(),
+        );
         let mut errs = Vec::new();
-        for dt in [1e-3, 5e-4] {
+        for dt in [1e-3f64, 5e-4] {
             let every = (0.01 / dt).round() as usize;
             let d = run_direct(&fs, &scenario(dt, duration, every, Some([10.0, 3.0, 0.0])));
             let (err, scale) = max_field_diff(&d, &modal);
@@ -548,13 +688,31 @@ mod tests {
         let basis = ModalBasis::new(&all_modes(&fs), &fs).unwrap();
         let sc = scenario(1e-3, 0.2, 10, Some([5.0, 0.0, 1.0]));
         let a = run_modal(&fs, &basis, &sc, ModalSettings::default());
-        let b = run_modal(&fs, &basis, &sc, ModalSettings { force_recurrence: true, ..Default::default() });
+        let b = run_modal(
+            &fs,
+            &basis,
+            &sc,
+            ModalSettings {
+                force_recurrence: true,
+                ..Default::default()
+            },
+        );
         let (err, scale) = max_field_diff(&a, &b);
         assert!(err < 1e-10 * scale, "{err} {scale}");
         // A sinusoidal load: modal is exact for piecewise-linear loads, so it
         // is insensitive to dt, and agrees with a fine-step Newmark.
         let mut sc = scenario(2e-3, 0.2, 5, None);
-        sc.loads = vec![Load { direction: [1.0, 0.0, 0.0], nodes: None, law: Law::Sinusoid { magnitude: 4.0, frequency: 8.0, phase: 0.0, offset: 0.0, start: 0.0 } }];
+        sc.loads = vec![Load {
+            direction: [1.0, 0.0, 0.0],
+            nodes: None,
+            law: Law::Sinusoid {
+                magnitude: 4.0,
+                frequency: 8.0,
+                phase: 0.0,
+                offset: 0.0,
+                start: 0.0,
+            },
+        }];
         let coarse = run_modal(&fs, &basis, &sc, ModalSettings::default());
         let mut fine_sc = sc.clone();
         fine_sc.dt = 2.5e-4;
@@ -577,14 +735,35 @@ mod tests {
         let basis = ModalBasis::new(&modes, &fs).unwrap();
         let sc = scenario(1e-3, 4.0, 4000, Some([0.0, 0.0, 7.0]));
         let loads = LoadSet::new(&fs, &sc).unwrap();
-        let u_static = fs.expand(&super::super::static_solve(&fs, &loads, 0.0, &DenseCholesky).unwrap());
+        let u_static =
+            fs.expand(&super::super::static_solve(&fs, &loads, 0.0, &DenseCholesky).unwrap());
         let plain = run_modal(&fs, &basis, &sc, ModalSettings::default());
-        let corrected = run_modal(&fs, &basis, &sc, ModalSettings { static_correction: true, ..Default::default() });
+        let corrected = run_modal(
+            &fs,
+            &basis,
+            &sc,
+            ModalSettings {
+                static_correction: true,
+                ..Default::default()
+            },
+        );
         let diff = |f: &Frame| {
-            f.displacement.iter().flatten().zip(u_static.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max)
+            f.displacement
+                .iter()
+                .flatten()
+                .zip(u_static.iter().flatten())
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
         };
-        let scale = u_static.iter().flatten().map(|x| x.abs()).fold(0.0, f64::max);
-        assert!(diff(plain.last().unwrap()) > 1e-3 * scale, "truncation should show");
+        let scale = u_static
+            .iter()
+            .flatten()
+            .map(|x| x.abs())
+            .fold(0.0, f64::max);
+        assert!(
+            diff(plain.last().unwrap()) > 1e-3 * scale,
+            "truncation should show"
+        );
         assert!(diff(corrected.last().unwrap()) < 1e-8 * scale);
     }
 
@@ -604,11 +783,24 @@ mod tests {
         let base_field: Vec<[f64; 3]> = (0..6).map(|i| [0.0, 0.0, 1e-3 * i as f64]).collect();
         let base = |_t: f64| base_field.clone();
         let mut frames = Vec::new();
-        simulate(&fs, &basis, &loads, &sc, ModalSettings::default(), &DenseCholesky, Some(&base), out(), &mut frames)
-            .unwrap();
+        simulate(
+            &fs,
+            &basis,
+            &loads,
+            &sc,
+            ModalSettings::default(),
+            &DenseCholesky,
+            Some(&base),
+            out(),
+            &mut frames,
+        )
+        .unwrap();
         let last = frames.last().unwrap();
         for i in 0..4 {
-            assert_eq!(last.displacement[i], base_field[i], "node {i} outside the region moved");
+            assert_eq!(
+                last.displacement[i], base_field[i],
+                "node {i} outside the region moved"
+            );
         }
         assert!(last.displacement[5][0] > 0.0);
         assert_eq!(last.displacement[5][2], base_field[5][2]);

@@ -91,17 +91,25 @@ impl MuscleParams {
             }
         }
         if self.y > 1.0 {
-            bail!("muscle parameter y: the contractile fraction must be in (0, 1], found {}", self.y);
+            bail!(
+                "muscle parameter y: the contractile fraction must be in (0, 1], found {}",
+                self.y
+            );
         }
         if !(0.0..=1.0).contains(&self.activation) {
-            bail!("muscle parameter activation: expected a value in [0, 1], found {}", self.activation);
+            bail!(
+                "muscle parameter activation: expected a value in [0, 1], found {}",
+                self.activation
+            );
         }
         Ok(())
     }
 
     /// Muscle length at joint angle `theta` (rad).
     pub fn length(&self, theta: f64) -> f64 {
-        (self.b * self.b + self.c * self.c - 2.0 * self.b * self.c * theta.cos()).max(0.0).sqrt()
+        (self.b * self.b + self.c * self.c - 2.0 * self.b * self.c * theta.cos())
+            .max(0.0)
+            .sqrt()
     }
 
     /// Shortening velocity (m/s, positive when shortening) at angle `theta`
@@ -146,7 +154,10 @@ impl MuscleParams {
 
     /// Force at joint angle `theta` moving at `theta_rate`.
     pub fn force_at_angle(&self, theta: f64, theta_rate: f64) -> f64 {
-        self.force(self.length(theta), self.shortening_velocity(theta, theta_rate))
+        self.force(
+            self.length(theta),
+            self.shortening_velocity(theta, theta_rate),
+        )
     }
 }
 
@@ -166,7 +177,10 @@ mod tests {
         for l_rel in [0.6, 0.8, 1.0, 1.2, 1.4] {
             let l = l_rel * m.l0;
             let p = m.force(l, 0.0);
-            assert!((p - m.p0 * force_length(l_rel)).abs() < 1e-12 * m.p0, "l={l_rel}: {p}");
+            assert!(
+                (p - m.p0 * force_length(l_rel)).abs() < 1e-12 * m.p0,
+                "l={l_rel}: {p}"
+            );
         }
         assert!((m.force(m.l0, 0.0) - m.p0).abs() < 1e-12);
         // A fixed joint (theta' = 0) is isometric too.
@@ -214,12 +228,20 @@ mod tests {
 
     #[test]
     fn activation_scales_and_lengthening_is_capped() {
-        let mut m = MuscleParams { activation: 0.5, ..Default::default() };
+        let mut m = MuscleParams {
+            activation: 0.5,
+            ..Default::default()
+        };
         assert!((m.force(m.l0, 0.0) - 0.5 * m.p0).abs() < 1e-12);
         m.activation = 1.0;
         let p = m.force(m.l0, -10.0 * m.hill_b());
         assert!((p - ECCENTRIC_CAP * m.p0).abs() < 1e-12);
         assert!(m.force(m.l0, -0.01 * m.hill_b()) > m.p0);
-        assert!(MuscleParams { y: 1.5, ..Default::default() }.validate().is_err());
+        assert!(MuscleParams {
+            y: 1.5,
+            ..Default::default()
+        }
+        .validate()
+        .is_err());
     }
 }

@@ -58,9 +58,19 @@ pub enum Law {
     /// `magnitude` for t >= start, else 0.
     Step { magnitude: f64, start: f64 },
     /// 0 before `start`, rises linearly to `magnitude` over `rise`, then holds.
-    Ramp { magnitude: f64, start: f64, rise: f64 },
+    Ramp {
+        magnitude: f64,
+        start: f64,
+        rise: f64,
+    },
     /// `offset + magnitude sin(2 pi frequency (t - start) + phase)` for t >= start.
-    Sinusoid { magnitude: f64, frequency: f64, phase: f64, offset: f64, start: f64 },
+    Sinusoid {
+        magnitude: f64,
+        frequency: f64,
+        phase: f64,
+        offset: f64,
+        start: f64,
+    },
     /// Piecewise linear through (times, values), held constant outside.
     Table { times: Vec<f64>, values: Vec<f64> },
     /// Stern's muscle force at joint angle theta(t).
@@ -116,7 +126,11 @@ impl Law {
                     0.0
                 }
             }
-            Law::Ramp { magnitude, start, rise } => {
+            Law::Ramp {
+                magnitude,
+                start,
+                rise,
+            } => {
                 if t <= *start {
                     0.0
                 } else if t >= start + rise {
@@ -125,7 +139,13 @@ impl Law {
                     magnitude * (t - start) / rise
                 }
             }
-            Law::Sinusoid { magnitude, frequency, phase, offset, start } => {
+            Law::Sinusoid {
+                magnitude,
+                frequency,
+                phase,
+                offset,
+                start,
+            } => {
                 if t < *start {
                     0.0
                 } else {
@@ -178,8 +198,8 @@ impl Default for Scenario {
 impl Scenario {
     /// Parse TOML text; `origin` names the file in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let raw: RawScenario = toml::from_str(text)
-            .map_err(|e| anyhow!("{origin}: {}", one_line(&e.to_string())))?;
+        let raw: RawScenario =
+            toml::from_str(text).map_err(|e| anyhow!("{origin}: {}", one_line(&e.to_string())))?;
         raw.into_scenario().with_context(|| origin.to_string())
     }
 
@@ -204,10 +224,16 @@ impl Scenario {
     /// Check ranges; messages name the option / key.
     pub fn validate(&self) -> Result<()> {
         if !(self.dt.is_finite() && self.dt > 0.0) {
-            bail!("dt (--dt): expected a positive time step in seconds, found {}", self.dt);
+            bail!(
+                "dt (--dt): expected a positive time step in seconds, found {}",
+                self.dt
+            );
         }
         if !(self.duration.is_finite() && self.duration >= 0.0) {
-            bail!("duration (--duration): expected a non-negative time in seconds, found {}", self.duration);
+            bail!(
+                "duration (--duration): expected a non-negative time in seconds, found {}",
+                self.duration
+            );
         }
         if self.frame_every == 0 {
             bail!("frame_every (--frame-every): expected at least 1, found 0");
@@ -248,8 +274,19 @@ impl Load {
     /// A step of total force `f` (N) on the loaded nodes from t = 0.
     pub fn step_total(f: [f64; 3]) -> Load {
         let m = norm(f);
-        let direction = if m > 0.0 { [f[0] / m, f[1] / m, f[2] / m] } else { [0.0, 0.0, 1.0] };
-        Load { direction, nodes: None, law: Law::Step { magnitude: m, start: 0.0 } }
+        let direction = if m > 0.0 {
+            [f[0] / m, f[1] / m, f[2] / m]
+        } else {
+            [0.0, 0.0, 1.0]
+        };
+        Load {
+            direction,
+            nodes: None,
+            law: Law::Step {
+                magnitude: m,
+                start: 0.0,
+            },
+        }
     }
 }
 
@@ -347,7 +384,10 @@ impl RawScenario {
             .load
             .into_iter()
             .enumerate()
-            .map(|(i, l)| l.into_load().with_context(|| format!("[[load]] number {}", i + 1)))
+            .map(|(i, l)| {
+                l.into_load()
+                    .with_context(|| format!("[[load]] number {}", i + 1))
+            })
             .collect::<Result<Vec<_>>>()?;
         let s = Scenario {
             duration: self.duration.unwrap_or(d.duration),
@@ -363,7 +403,11 @@ impl RawScenario {
             },
             loads,
         };
-        for (name, v) in [("gravity", s.gravity), ("initial.displacement", s.initial.displacement), ("initial.velocity", s.initial.velocity)] {
+        for (name, v) in [
+            ("gravity", s.gravity),
+            ("initial.displacement", s.initial.displacement),
+            ("initial.velocity", s.initial.velocity),
+        ] {
             if v.iter().any(|x| !x.is_finite()) {
                 bail!("{name}: expected finite numbers, found {v:?}");
             }
@@ -380,7 +424,9 @@ fn check_table(tkey: &str, vkey: &str, times: &[f64], values: &[f64]) -> Result<
             values.len()
         );
     }
-    if times.windows(2).any(|w| !(w[1] > w[0])) || times.iter().chain(values).any(|x| !x.is_finite()) {
+    if times.windows(2).any(|w| w[1].is_nan() || w[1] <= w[0])
+        || times.iter().chain(values).any(|x| !x.is_finite())
+    {
         bail!("{tkey}: expected strictly increasing finite times (and finite {vkey})");
     }
     Ok(())
@@ -402,8 +448,16 @@ impl RawLoad {
                 ("offset", self.offset.is_some(), &[Sinusoid]),
                 ("times", self.times.is_some(), &[Table]),
                 ("values", self.values.is_some(), &[Table]),
-                ("magnitude", self.magnitude.is_some(), &[Step, Ramp, Sinusoid]),
-                ("force", self.force.is_some(), &[Step, Ramp, Sinusoid, Table]),
+                (
+                    "magnitude",
+                    self.magnitude.is_some(),
+                    &[Step, Ramp, Sinusoid],
+                ),
+                (
+                    "force",
+                    self.force.is_some(),
+                    &[Step, Ramp, Sinusoid, Table],
+                ),
                 ("p0", self.p0.is_some(), &[Muscle]),
                 ("b", self.b.is_some(), &[Muscle]),
                 ("c", self.c.is_some(), &[Muscle]),
@@ -414,7 +468,11 @@ impl RawLoad {
                 ("activation", self.activation.is_some(), &[Muscle]),
                 ("theta0", self.theta0.is_some(), &[Muscle]),
                 ("theta_rate", self.theta_rate.is_some(), &[Muscle]),
-                ("theta_times", self.theta_times.is_some() || self.theta_values.is_some(), &[Muscle]),
+                (
+                    "theta_times",
+                    self.theta_times.is_some() || self.theta_values.is_some(),
+                    &[Muscle],
+                ),
             ]
         };
         for (key, present, kinds) in given {
@@ -423,10 +481,14 @@ impl RawLoad {
             }
         }
         // Direction (and, with `force`, the magnitude).
-        let n_dir = [self.force.is_some(), self.direction.is_some(), self.line_of_action.is_some()]
-            .iter()
-            .filter(|&&b| b)
-            .count();
+        let n_dir = [
+            self.force.is_some(),
+            self.direction.is_some(),
+            self.line_of_action.is_some(),
+        ]
+        .iter()
+        .filter(|&&b| b)
+        .count();
         if n_dir != 1 {
             bail!("expected exactly one of force, direction, line_of_action; found {n_dir}");
         }
@@ -454,8 +516,12 @@ impl RawLoad {
         let magnitude = || -> Result<f64> {
             match (force_mag, self.magnitude) {
                 (Some(m), _) | (None, Some(m)) if m.is_finite() => Ok(m),
-                (None, None) => bail!("key magnitude: missing (total newtons), or give force = [fx, fy, fz]"),
-                (_, Some(m)) | (Some(m), None) => bail!("key magnitude: expected a finite number, found {m}"),
+                (None, None) => {
+                    bail!("key magnitude: missing (total newtons), or give force = [fx, fy, fz]")
+                }
+                (_, Some(m)) | (Some(m), None) => {
+                    bail!("key magnitude: expected a finite number, found {m}")
+                }
             }
         };
         let start = self.start.unwrap_or(0.0);
@@ -463,17 +529,27 @@ impl RawLoad {
             bail!("key start: expected a finite time, found {start}");
         }
         let law = match kind {
-            LoadKind::Step => Law::Step { magnitude: magnitude()?, start },
+            LoadKind::Step => Law::Step {
+                magnitude: magnitude()?,
+                start,
+            },
             LoadKind::Ramp => {
-                let rise = self.rise.ok_or_else(|| anyhow!("key rise: missing (ramp duration, s)"))?;
+                let rise = self
+                    .rise
+                    .ok_or_else(|| anyhow!("key rise: missing (ramp duration, s)"))?;
                 if !(rise.is_finite() && rise > 0.0) {
                     bail!("key rise: expected a positive duration in seconds, found {rise}");
                 }
-                Law::Ramp { magnitude: magnitude()?, start, rise }
+                Law::Ramp {
+                    magnitude: magnitude()?,
+                    start,
+                    rise,
+                }
             }
             LoadKind::Sinusoid => {
-                let frequency =
-                    self.frequency.ok_or_else(|| anyhow!("key frequency: missing (Hz)"))?;
+                let frequency = self
+                    .frequency
+                    .ok_or_else(|| anyhow!("key frequency: missing (Hz)"))?;
                 if !(frequency.is_finite() && frequency >= 0.0) {
                     bail!("key frequency: expected a non-negative number of Hz, found {frequency}");
                 }
@@ -486,8 +562,12 @@ impl RawLoad {
                 }
             }
             LoadKind::Table => {
-                let times = self.times.ok_or_else(|| anyhow!("key times: missing (s)"))?;
-                let mut values = self.values.ok_or_else(|| anyhow!("key values: missing (N)"))?;
+                let times = self
+                    .times
+                    .ok_or_else(|| anyhow!("key times: missing (s)"))?;
+                let mut values = self
+                    .values
+                    .ok_or_else(|| anyhow!("key values: missing (N)"))?;
                 check_table("times", "values", &times, &values)?;
                 // With `force`, values scale the force vector.
                 if let Some(m) = force_mag {
@@ -515,7 +595,10 @@ impl RawLoad {
                             bail!("keys theta0/theta_rate: not allowed together with theta_times/theta_values");
                         }
                         check_table("theta_times", "theta_values", &t, &v)?;
-                        Angle::Table { times: t, values: v }
+                        Angle::Table {
+                            times: t,
+                            values: v,
+                        }
                     }
                     (None, None) => Angle::Linear {
                         theta0: self.theta0.unwrap_or(std::f64::consts::FRAC_PI_2),
@@ -531,7 +614,11 @@ impl RawLoad {
                 bail!("key nodes: empty list (omit it to use the system's loaded nodes)");
             }
         }
-        Ok(Load { direction, nodes: self.nodes, law })
+        Ok(Load {
+            direction,
+            nodes: self.nodes,
+            law,
+        })
     }
 }
 
@@ -562,13 +649,19 @@ mod tests {
         let e = Scenario::from_toml("durration = 1.0\n", "s.toml").unwrap_err();
         let msg = format!("{e:#}");
         assert!(msg.contains("durration") && msg.contains("s.toml"), "{msg}");
-        let e = Scenario::from_toml("[[load]]\nkind = \"step\"\nforce = [0,0,1]\nfrequncy = 3\n", "s.toml")
-            .unwrap_err();
+        let e = Scenario::from_toml(
+            "[[load]]\nkind = \"step\"\nforce = [0,0,1]\nfrequncy = 3\n",
+            "s.toml",
+        )
+        .unwrap_err();
         assert!(format!("{e:#}").contains("frequncy"), "{e:#}");
         let e = Scenario::from_toml("[damping]\ngamma = 1\n", "s.toml").unwrap_err();
         assert!(format!("{e:#}").contains("gamma"), "{e:#}");
-        let e = Scenario::from_toml("[[load]]\nkind = \"step\"\nforce = [0,0,1]\nrise = 3\n", "s.toml")
-            .unwrap_err();
+        let e = Scenario::from_toml(
+            "[[load]]\nkind = \"step\"\nforce = [0,0,1]\nrise = 3\n",
+            "s.toml",
+        )
+        .unwrap_err();
         assert!(format!("{e:#}").contains("rise"), "{e:#}");
     }
 
@@ -624,14 +717,24 @@ mod tests {
 
     #[test]
     fn overrides_replace_file_values() {
-        let s = Scenario::from_toml("dt = 0.01\n[[load]]\nkind = \"ramp\"\nforce = [1,0,0]\nrise = 1\n", "s")
-            .unwrap();
-        let o = Overrides { dt: Some(0.002), force: Some([0.0, 0.0, 500.0]), ..Default::default() };
+        let s = Scenario::from_toml(
+            "dt = 0.01\n[[load]]\nkind = \"ramp\"\nforce = [1,0,0]\nrise = 1\n",
+            "s",
+        )
+        .unwrap();
+        let o = Overrides {
+            dt: Some(0.002),
+            force: Some([0.0, 0.0, 500.0]),
+            ..Default::default()
+        };
         let s = s.with_overrides(&o).unwrap();
         assert_eq!(s.dt, 0.002);
         assert_eq!(s.loads, vec![Load::step_total([0.0, 0.0, 500.0])]);
         assert!(Scenario::default()
-            .with_overrides(&Overrides { dt: Some(-1.0), ..Default::default() })
+            .with_overrides(&Overrides {
+                dt: Some(-1.0),
+                ..Default::default()
+            })
             .is_err());
     }
 }

@@ -1,0 +1,114 @@
+//! vx-refine: map a trajectory from a coarse level to a finer one.
+//! Implements the paper's hierarchical scheme (sections 3 and 6): simulate
+//! coarse, show fine — trilinear interpolation through the hierarchy's
+//! inter-level maps, stresses recomputed on the fine level.
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::Parser;
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::io::trajectory::{TrajectoryReader, TrajectoryWriter};
+use voxsim::model::{Precision, StressField, TrajectoryHeader};
+use voxsim::refine::Refiner;
+
+#[path = "vx_simulate/fem_glue.rs"]
+mod fem_glue;
+
+/// Map a trajectory from a coarse level of the hierarchy to a finer level.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-refine",
+    version,
+    about,
+    long_about = "Map a voxsim/trajectory simulated at a coarse level onto a finer level of the \
+same voxsim/hierarchy: every fine node takes the trilinear interpolation of the coarse element \
+containing it (the nearest element, with clamped local coordinates, outside the coarse \
+occupancy). Linear fields are reproduced exactly; --to the trajectory's own level copies it. \
+Per-element von Mises stresses are recomputed on the fine level (material from --system, the \
+fine level's voxsim/system, else the default muscle material). Output: a trajectory at the fine \
+level with its XDMF sidecar, ready for the renderer."
+)]
+struct Args {
+    /// Input voxsim/trajectory (at a coarse level).
+    input: PathBuf,
+    /// The voxsim/hierarchy the trajectory's level belongs to.
+    #[arg(long, value_name = "HIERARCHY")]
+    hierarchy: PathBuf,
+    /// Target level (voxel scale, e.g. 1 for the scan resolution).
+    #[arg(long, value_name = "LEVEL")]
+    to: u32,
+    /// voxsim/system of the target level (materials for the stresses).
+    #[arg(long, value_name = "SYSTEM")]
+    system: Option<PathBuf>,
+    /// Output voxsim/trajectory file.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Stored precision (default: the input's).
+    #[arg(long, value_parser = ["f32", "f64"])]
+    precision: Option<String>,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+fn main() {
+    app::run("vx-refine", try_main)
+}
+
+fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
+    let reader = TrajectoryReader::open(&args.input)?;
+    let hier = fem_glue::read_hierarchy(&args.hierarchy)?;
+    let refiner = Refiner::new(&hier, reader.header.level, args.to)
+        .with_context(|| format!("{} with {}", args.input.display(), args.hierarchy.display()))?;
+    if refiner.n_coarse_nodes != reader.header.n_nodes {
+        anyhow::bail!(
+            "{}: {} nodes, but level {} of {} has {}: wrong hierarchy?",
+            args.input.display(),
+            reader.header.n_nodes,
+            reader.header.level,
+            args.hierarchy.display(),
+            refiner.n_coarse_nodes
+        );
+    }
+    let level = hier
+        .level(args.to)
+        .ok_or_else(|| anyhow::anyhow!("--to {}: no such level", args.to))?;
+    let stress = fem_glue::level_stress_fn(level, args.system.as_deref())?;
+    let mut inputs: Vec<&std::path::Path> = vec![&args.input, &args.hierarchy];
+    if let Some(s) = &args.system {
+        inputs.push(s);
+    }
+    let prov = ctx.provenance(&inputs)?;
+    let precision = match args.precision.as_deref() {
+        Some("f64") => Precision::F64,
+        Some(_) => Precision::F32,
+        None => reader.header.precision,
+    };
+    let header = TrajectoryHeader {
+        level: args.to,
+        method: "refined".to_string(),
+        scheme: reader.header.scheme.clone(),
+        n_nodes: level.nodes.len(),
+        n_elements: level.elements.len(),
+        stress_field: StressField::VonMises,
+        precision,
+        with_velocity: reader.header.with_velocity,
+    };
+    let mut writer = TrajectoryWriter::create(&args.output, &header, &prov)?;
+    writer.set_geometry(&level.nodes, &level.elements)?;
+    let bar = ctx.progress(reader.n_frames() as u64, "refine");
+    for i in 0..reader.n_frames() {
+        let mut frame = reader.frame(i)?;
+        frame.displacement = refiner
+            .map(&frame.displacement)
+            .with_context(|| args.input.display().to_string())?;
+        if let Some(v) = &frame.velocity {
+            frame.velocity = Some(refiner.map(v)?);
+        }
+        frame.stress = stress(&frame.displacement);
+        writer.push(&frame)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    writer.finish()
+}

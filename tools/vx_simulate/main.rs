@@ -1,0 +1,395 @@
+//! vx-simulate: dynamic (and static) response of a voxel model. Implements
+//! the paper's section 5: direct integration (eqs. 15-18, plus Newmark and
+//! central difference), modal superposition (eqs. 20-25) with local
+//! deformation, Stern's muscle force (eq. 26); and section 4 for
+//! mass-spring lattices (springs module).
+use std::path::PathBuf;
+
+use anyhow::{anyhow, bail, Context as _};
+use clap::Parser;
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::dynamics::direct::{self, Output, Scheme};
+use voxsim::dynamics::modal::{self, ModalBasis, ModalSettings};
+use voxsim::dynamics::scenario::{Overrides, Scenario};
+use voxsim::dynamics::{FrameSink, FreeSystem, LoadSet};
+use voxsim::io::trajectory::TrajectoryWriter;
+use voxsim::model::{
+    Energy, FemSystem, Frame, Precision, StressField, Trajectory, TrajectoryHeader,
+};
+
+mod fem_glue;
+mod shared;
+
+use shared::SimShared;
+
+/// Simulate a voxsim/system (FEM) or voxsim/springs (mass-spring) model.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-simulate",
+    version,
+    about,
+    long_about = "Simulate the response of an assembled model and write a voxsim/trajectory \
+(with an XDMF sidecar for ParaView).\n\n\
+FEM systems (voxsim/system): --method static solves K u = f (one frame); --method direct \
+integrates M x'' + C x' + K x = f(t) with one factorization (--scheme newmark: average \
+acceleration, the default; seed: the paper's eqs. 15-18; central: explicit, refuses a dt above \
+its stability limit); --method modal superposes the modes of --modes (closed form for step \
+loads from rest, exact piecewise-linear recurrence otherwise; --static-correction adds the \
+truncated modes' static part; region modes animate only their region on top of --base).\n\n\
+Loads: --force FX,FY,FZ is a step of that total force (N) on the loaded nodes from t = 0; a \
+--scenario TOML file gives ramps, sinusoids, tables, Stern's muscle force, gravity, damping and \
+initial conditions (docs/formats.md). Flags override the file."
+)]
+struct Args {
+    #[command(flatten)]
+    shared: SimShared,
+    /// Solution method for FEM systems.
+    #[arg(long, value_parser = ["static", "direct", "modal"], default_value = "direct")]
+    method: String,
+    /// Step load: total force (N) on the loaded nodes from t = 0; replaces
+    /// the scenario's loads.
+    #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = parse_vec3)]
+    force: Option<[f64; 3]>,
+    /// voxsim/modes file for --method modal.
+    #[arg(long, value_name = "MODES")]
+    modes: Option<PathBuf>,
+    /// Add the mode-acceleration static correction for truncated modes.
+    #[arg(long)]
+    static_correction: bool,
+    /// Local deformation: the modes must live on a region of the mesh; only
+    /// the region moves by modal superposition, the rest follows --base.
+    #[arg(long)]
+    region: bool,
+    /// Global trajectory (same level, or coarser with --hierarchy) under
+    /// the local modal deformation.
+    #[arg(long, value_name = "TRAJECTORY")]
+    base: Option<PathBuf>,
+    /// Hierarchy file, to map a coarser --base onto this system's level.
+    #[arg(long, value_name = "HIERARCHY")]
+    hierarchy: Option<PathBuf>,
+    /// Rayleigh damping alpha (1/s), overriding the system and scenario.
+    #[arg(long)]
+    alpha: Option<f64>,
+    /// Rayleigh damping beta (s), overriding the system and scenario.
+    #[arg(long)]
+    beta: Option<f64>,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    if parts.len() != 3 {
+        return Err(format!(
+            "expected three comma-separated numbers FX,FY,FZ, found {s:?}"
+        ));
+    }
+    let mut v = [0.0; 3];
+    for (i, p) in parts.iter().enumerate() {
+        v[i] = p
+            .parse::<f64>()
+            .map_err(|_| format!("{p:?} is not a number"))?;
+        if !v[i].is_finite() {
+            return Err(format!("{p:?} is not finite"));
+        }
+    }
+    Ok(v)
+}
+
+fn main() {
+    app::run("vx-simulate", try_main)
+}
+
+fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
+    let input = &args.shared.input;
+    let schema = voxsim::io::open_any(input)?.schema.unwrap_or_default();
+    match schema.as_str() {
+        "voxsim/system" => simulate_fem(&args, ctx),
+        "voxsim/springs" => bail!(
+            "{}: mass-spring systems (voxsim/springs) are simulated by the springs module, \
+             which is not part of this build",
+            input.display()
+        ),
+        "" => bail!(
+            "{}: root attribute schema: missing (not a voxsim file)",
+            input.display()
+        ),
+        other => bail!(
+            "{}: schema {other} cannot be simulated: expected voxsim/system or voxsim/springs",
+            input.display()
+        ),
+    }
+}
+
+/// Streams frames into the trajectory writer.
+struct WriterSink(TrajectoryWriter);
+
+impl FrameSink for WriterSink {
+    fn push(&mut self, frame: Frame) -> anyhow::Result<()> {
+        self.0.push(&frame)
+    }
+}
+
+fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
+    let s = &args.shared;
+    let base = match &s.scenario {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("{}: cannot read scenario", p.display()))?;
+            Scenario::from_toml(&text, &p.display().to_string())?
+        }
+        None => Scenario::default(),
+    };
+    let mut sc = base.with_overrides(&Overrides {
+        dt: s.dt,
+        duration: s.duration,
+        frame_every: s.frame_every,
+        force: args.force,
+    })?;
+    for (name, v) in [("--alpha", args.alpha), ("--beta", args.beta)] {
+        if let Some(v) = v {
+            if !(v.is_finite() && v >= 0.0) {
+                bail!("{name} {v}: expected a non-negative number");
+            }
+        }
+    }
+    if args.alpha.is_some() {
+        sc.alpha = args.alpha;
+    }
+    if args.beta.is_some() {
+        sc.beta = args.beta;
+    }
+    Ok(sc)
+}
+
+fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
+    let s = &args.shared;
+    let method = args.method.as_str();
+    if method != "modal" {
+        for (flag, given) in [
+            ("--modes", args.modes.is_some()),
+            ("--static-correction", args.static_correction),
+            ("--region", args.region),
+            ("--base", args.base.is_some()),
+        ] {
+            if given {
+                bail!("{flag} applies to --method modal only (found --method {method})");
+            }
+        }
+    }
+    let scheme = match (&s.scheme, method) {
+        (None, _) => Scheme::Newmark,
+        (Some(name), "direct") => Scheme::parse(name)?,
+        (Some(_), m) => bail!("--scheme applies to --method direct only (found --method {m})"),
+    };
+    let sc = load_scenario(args)?;
+    let sys: FemSystem = fem_glue::read_system(&s.input)?;
+    let free =
+        FreeSystem::new(&sys, sc.alpha, sc.beta).with_context(|| s.input.display().to_string())?;
+    let loads = LoadSet::new(&free, &sc).with_context(|| {
+        format!(
+            "{}",
+            s.scenario
+                .as_ref()
+                .map(|p| p.display().to_string())
+                .unwrap_or_else(|| "--force".into())
+        )
+    })?;
+    if sc.loads.is_empty() && sc.gravity == [0.0; 3] && sc.initial == Default::default() {
+        log::warn!(
+            "no loads, gravity or initial motion: the body stays at rest (give --force FX,FY,FZ)"
+        );
+    }
+    let mut inputs: Vec<&std::path::Path> = vec![&s.input];
+    for p in [&s.scenario, &args.modes, &args.base, &args.hierarchy]
+        .into_iter()
+        .flatten()
+    {
+        inputs.push(p);
+    }
+    let prov = ctx.provenance(&inputs)?;
+    let precision = if s.precision == "f64" {
+        Precision::F64
+    } else {
+        Precision::F32
+    };
+    let header = TrajectoryHeader {
+        level: sys.level,
+        method: method.to_string(),
+        scheme: match method {
+            "direct" => scheme.name().to_string(),
+            "modal" => "modal-exact".to_string(),
+            _ => String::new(),
+        },
+        n_nodes: sys.nodes.len(),
+        n_elements: sys.elements.len(),
+        stress_field: StressField::VonMises,
+        precision,
+        with_velocity: s.with_velocity,
+    };
+    let mut writer = TrajectoryWriter::create(&s.output, &header, &prov)?;
+    writer.set_geometry(&sys.nodes, &sys.elements)?;
+    let mut sink = WriterSink(writer);
+    let stress_fn = fem_glue::stress_fn(&sys)?;
+    let out = Output {
+        with_velocity: s.with_velocity,
+        stress: &stress_fn,
+    };
+    let factorizer = fem_glue::factorizer();
+    let bar = ctx.spinner(&format!("{method} solve"));
+    let stats = match method {
+        "static" => {
+            let t0 = std::time::Instant::now();
+            let u = voxsim::dynamics::static_solve(&free, &loads, 0.0, factorizer.as_ref())
+                .with_context(|| s.input.display().to_string())?;
+            let mut scratch = vec![0.0; free.n()];
+            let strain = free.strain(&u, &mut scratch);
+            let displacement = free.expand(&u);
+            let stress = stress_fn(&displacement);
+            let velocity = s.with_velocity.then(|| vec![[0.0; 3]; sys.nodes.len()]);
+            // A quasi-static load does work equal to the strain energy.
+            let energy = Energy {
+                strain,
+                external_work: strain,
+                ..Default::default()
+            };
+            sink.push(Frame {
+                time: 0.0,
+                displacement,
+                velocity,
+                stress,
+                energy,
+            })?;
+            log::info!("static solve: {:.3} s", t0.elapsed().as_secs_f64());
+            None
+        }
+        "direct" => Some(
+            direct::simulate(
+                &free,
+                &loads,
+                &sc,
+                scheme,
+                factorizer.as_ref(),
+                out,
+                &mut sink,
+            )
+            .with_context(|| s.input.display().to_string())?,
+        ),
+        _ => {
+            let modes_path = args
+                .modes
+                .as_ref()
+                .ok_or_else(|| anyhow!("--method modal needs --modes MODES.h5 (from vx-modes)"))?;
+            let modes = fem_glue::read_modes(modes_path)?;
+            if args.region && modes.region_nodes.is_none() {
+                bail!(
+                    "--region: {} holds modes of the whole mesh; compute region modes with vx-modes --region",
+                    modes_path.display()
+                );
+            }
+            if modes.level != sys.level {
+                bail!(
+                    "{}: modes of level {}, but {} is level {}",
+                    modes_path.display(),
+                    modes.level,
+                    s.input.display(),
+                    sys.level
+                );
+            }
+            let basis =
+                ModalBasis::new(&modes, &free).with_context(|| modes_path.display().to_string())?;
+            let base_traj = match &args.base {
+                Some(p) => Some(load_base(p, &sys, args.hierarchy.as_ref())?),
+                None => None,
+            };
+            let base_fn = base_traj
+                .as_ref()
+                .map(|t| move |time: f64| modal::interpolate_frames(t, time));
+            let settings = ModalSettings {
+                static_correction: args.static_correction,
+                force_recurrence: false,
+            };
+            Some(
+                modal::simulate(
+                    &free,
+                    &basis,
+                    &loads,
+                    &sc,
+                    settings,
+                    factorizer.as_ref(),
+                    base_fn
+                        .as_ref()
+                        .map(|f| f as &(dyn Fn(f64) -> Vec<[f64; 3]> + Sync)),
+                    out,
+                    &mut sink,
+                )
+                .with_context(|| s.input.display().to_string())?,
+            )
+        }
+    };
+    bar.finish_and_clear();
+    if let Some(st) = stats {
+        log::info!(
+            "{} steps, {} frames: setup {:.3} s, steps {:.3} s ({:.3e} s/step), frames {:.3} s ({:.3e} s/frame){}",
+            st.steps,
+            st.frames,
+            st.setup_seconds,
+            st.step_seconds,
+            st.step_seconds / st.steps.max(1) as f64,
+            st.frame_seconds,
+            st.frame_seconds / st.frames.max(1) as f64,
+            st.stable_dt.map(|d| format!(", stable dt {d:.3e} s")).unwrap_or_default()
+        );
+    }
+    sink.0.finish()
+}
+
+/// The --base trajectory at this system's level (refined through the
+/// hierarchy when it is coarser).
+fn load_base(
+    path: &std::path::Path,
+    sys: &FemSystem,
+    hierarchy: Option<&PathBuf>,
+) -> anyhow::Result<Trajectory> {
+    let mut t = voxsim::io::trajectory::read(path)?;
+    if t.header.level == sys.level {
+        if t.header.n_nodes != sys.nodes.len() {
+            bail!(
+                "{}: {} nodes, the system has {}",
+                path.display(),
+                t.header.n_nodes,
+                sys.nodes.len()
+            );
+        }
+        return Ok(t);
+    }
+    let h = hierarchy.ok_or_else(|| {
+        anyhow!(
+            "--base {} is level {} but the system is level {}: give --hierarchy to map it",
+            path.display(),
+            t.header.level,
+            sys.level
+        )
+    })?;
+    let hier = fem_glue::read_hierarchy(h)?;
+    let r = voxsim::refine::Refiner::new(&hier, t.header.level, sys.level)
+        .with_context(|| h.display().to_string())?;
+    if r.n_fine_nodes != sys.nodes.len() {
+        bail!(
+            "{}: level {} has {} nodes, the system {}",
+            h.display(),
+            sys.level,
+            r.n_fine_nodes,
+            sys.nodes.len()
+        );
+    }
+    for f in &mut t.frames {
+        f.displacement = r
+            .map(&f.displacement)
+            .with_context(|| path.display().to_string())?;
+    }
+    t.header.n_nodes = sys.nodes.len();
+    t.header.level = sys.level;
+    Ok(t)
+}
