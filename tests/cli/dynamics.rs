@@ -71,7 +71,8 @@ fn compare_measures_a_scaled_trajectory_and_tabulates() {
         &[&d.arg("ref.h5"), &d.arg("a.h5"), &d.arg("b.h5"), "--table"],
     )
     .ok();
-    let rows: Vec<&str> = r.stdout().lines().collect::<Vec<_>>();
+    let out = r.stdout();
+    let rows: Vec<&str> = out.lines().collect();
     assert_eq!(rows.len(), 3, "{}", r.stdout());
     let rel = |row: &str| row.split('\t').nth(2).unwrap().parse::<f64>().unwrap();
     assert!(
