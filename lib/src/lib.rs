@@ -6,9 +6,15 @@
 pub mod app;
 pub mod compare;
 pub mod dynamics;
+pub mod eigen;
+pub mod fem;
 pub mod io;
 pub mod model;
+pub mod phantom;
+pub mod pyramid;
 pub mod refine;
+pub mod segment;
+pub mod voxelize;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

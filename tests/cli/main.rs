@@ -5,4 +5,7 @@
 mod util;
 
 mod dynamics;
+mod fem;
 mod foundation;
+mod pyramid;
+mod segment;

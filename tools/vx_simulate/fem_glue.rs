@@ -1,52 +1,92 @@
-//! The FEM pieces vx-simulate needs from other modules: the system, modes
-//! and hierarchy readers, the sparse factorization and element stresses.
-//! (One place to wire them, so the dynamics code stays independent.)
+//! The FEM pieces vx-simulate and vx-refine take from other modules: the
+//! system, modes and hierarchy readers, the sparse factorization and the
+//! element stresses (one place to wire them, so `voxsim::dynamics` stays
+//! independent of the solver).
 #![allow(dead_code)]
 
 use std::path::Path;
 
-use anyhow::{bail, Result};
-use voxsim::dynamics::{DenseCholesky, Factorizer};
-use voxsim::model::{FemSystem, Hierarchy, Modes};
+use anyhow::Result;
+use sprs::CsMat;
+use voxsim::dynamics::{Factorized, Factorizer};
+use voxsim::fem::solver::{Ordering, SparseCholesky};
+use voxsim::model::{FemSystem, Hierarchy, Level, Modes};
 
 pub fn read_system(path: &Path) -> Result<FemSystem> {
-    bail!(
-        "{}: reading voxsim/system needs the FEM module, which is not part of this build",
-        path.display()
-    )
+    voxsim::io::system::read(path)
 }
 
 pub fn read_modes(path: &Path) -> Result<Modes> {
-    bail!(
-        "{}: reading voxsim/modes needs the FEM module, which is not part of this build",
-        path.display()
-    )
+    voxsim::io::modes::read(path)
 }
 
 pub fn read_hierarchy(path: &Path) -> Result<Hierarchy> {
-    bail!(
-        "{}: reading voxsim/hierarchy needs the hierarchy io, which is not part of this build",
-        path.display()
-    )
+    voxsim::io::hierarchy::read(path)
 }
 
-pub fn factorizer() -> Box<dyn Factorizer> {
-    Box::new(DenseCholesky)
+/// Supernodal sparse Cholesky (faer) with the mesh's nested-dissection
+/// ordering of the free DOFs, reused for every matrix of the run.
+struct FemFactorizer {
+    ordering: Ordering,
+}
+
+struct FemFactor(SparseCholesky);
+
+impl Factorized for FemFactor {
+    fn solve_in_place(&self, b: &mut [f64]) {
+        self.0.solve_in_place(b)
+    }
+}
+
+impl Factorizer for FemFactorizer {
+    fn factor(&self, a: &CsMat<f64>) -> Result<Box<dyn Factorized>> {
+        Ok(Box::new(FemFactor(SparseCholesky::factor_with(
+            a,
+            &self.ordering,
+        )?)))
+    }
+}
+
+/// The factorizer for `sys` (refuses floating pieces with the FEM module's
+/// message naming the count of floating DOFs).
+pub fn factorizer(sys: &FemSystem) -> Result<Box<dyn Factorizer>> {
+    voxsim::fem::solver::check_attached(sys)?;
+    let free = voxsim::fem::solver::reduce(sys)?;
+    Ok(Box::new(FemFactorizer {
+        ordering: free.ordering,
+    }))
 }
 
 /// Per-element von Mises stress of a displacement field.
-pub fn stress_fn(sys: &FemSystem) -> Result<impl Fn(&[[f64; 3]]) -> Vec<f64> + Sync> {
-    let n = sys.elements.len();
-    Ok(move |_u: &[[f64; 3]]| vec![0.0; n])
+pub fn stress_fn(sys: &FemSystem) -> Result<impl Fn(&[[f64; 3]]) -> Vec<f64> + Sync + '_> {
+    Ok(move |u: &[[f64; 3]]| voxsim::fem::element::von_mises_per_element(sys, u.as_flattened()))
 }
 
-/// Per-element von Mises stress on a hierarchy level (material from the
-/// level's system file when given).
-#[allow(dead_code)]
+/// Per-element von Mises stress on a hierarchy level, with the materials of
+/// that level's system file (zero stress, with a warning, without one).
 pub fn level_stress_fn(
-    level: &voxsim::model::Level,
-    _system: Option<&Path>,
-) -> Result<impl Fn(&[[f64; 3]]) -> Vec<f64> + Sync> {
-    let n = level.elements.len();
-    Ok(move |_u: &[[f64; 3]]| vec![0.0; n])
+    level: &Level,
+    system: Option<&Path>,
+) -> Result<Box<dyn Fn(&[[f64; 3]]) -> Vec<f64> + Sync>> {
+    let n_elements = level.elements.len();
+    let Some(path) = system else {
+        log::warn!("no --system given: stresses of the refined trajectory are set to zero");
+        return Ok(Box::new(move |_u: &[[f64; 3]]| vec![0.0; n_elements]));
+    };
+    let sys = read_system(path)?;
+    if sys.nodes.len() != level.nodes.len() || sys.elements.len() != n_elements {
+        anyhow::bail!(
+            "{}: {} nodes / {} elements, but level {} of the hierarchy has {} / {}: give the system of level {}",
+            path.display(),
+            sys.nodes.len(),
+            sys.elements.len(),
+            level.scale,
+            level.nodes.len(),
+            n_elements,
+            level.scale
+        );
+    }
+    Ok(Box::new(move |u: &[[f64; 3]]| {
+        voxsim::fem::element::von_mises_per_element(&sys, u.as_flattened())
+    }))
 }

@@ -228,6 +228,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         precision,
         with_velocity: s.with_velocity,
     };
+    let factorizer = fem_glue::factorizer(&sys).with_context(|| s.input.display().to_string())?;
     let mut writer = TrajectoryWriter::create(&s.output, &header, &prov)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
     let mut sink = WriterSink(writer);
@@ -236,7 +237,6 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         with_velocity: s.with_velocity,
         stress: &stress_fn,
     };
-    let factorizer = fem_glue::factorizer();
     let bar = ctx.spinner(&format!("{method} solve"));
     let stats = match method {
         "static" => {
