@@ -4,12 +4,15 @@
 //! files; `io` owns every file layout; `app` holds what the tools share.
 
 pub mod app;
+pub mod compare;
+pub mod dynamics;
 pub mod eigen;
 pub mod fem;
 pub mod io;
 pub mod model;
 pub mod phantom;
 pub mod pyramid;
+pub mod refine;
 pub mod segment;
 pub mod voxelize;
 
