@@ -6,6 +6,7 @@
 pub mod app;
 pub mod io;
 pub mod model;
+pub mod springs;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

@@ -1,0 +1,1110 @@
+//! Dynamics of the mass-spring lattice (the paper's sections 4.2-4.4).
+//!
+//! Forces per node i (eqs. 1-4): gravity m_i g, damping -b m_i v_i (the
+//! system's `damping` b is per unit mass, 1/s, so the damping rate does not
+//! depend on the level), and the springs, f = k (l - L) d/l along each spring
+//! (eq. 3). Newton's law (eqs. 5-7) is integrated by
+//!
+//! - [`Scheme::Euler`]: the paper's eqs. 8-9, velocity first, then position
+//!   with the new velocity (symplectic Euler);
+//! - [`Scheme::Midpoint`]: the paper's modified midpoint method (eqs. 10-13,
+//!   Gragg's method) on the state (x, v) with n substeps h = dt/n;
+//! - [`Scheme::Implicit`]: linearly implicit (backward) Euler as in Baraff and
+//!   Witkin, "Large steps in cloth simulation" (SIGGRAPH 1998): one linear
+//!   solve per step, (M (1 + h b) - h^2 K) dv = h (f + h K v), with K the
+//!   spring Jacobian (its compressive geometric part clamped so the matrix
+//!   stays positive definite), by matrix-free Jacobi-preconditioned
+//!   conjugate gradients. Stable at frame-sized steps; numerically damped.
+//!
+//! Explicit schemes refuse a dt above the stiffest-spring bound: by
+//! Gershgorin, omega_max^2 <= max_i 2 sum_{s at i} k_s / m_i, and symplectic
+//! Euler with damping b is stable for omega^2 dt^2 + 2 b dt < 4; the modified
+//! midpoint's leapfrog substeps need h omega_max < 1.
+//!
+//! Ground: the plane z = 0 by projection after every step (a node below is
+//! put back on the plane, so none ever ends a step below it), with a normal
+//! restitution coefficient e (0 for slow, resting contacts) and a Coulomb
+//! friction impulse (the tangential velocity change is at most mu times the
+//! normal one).
+//!
+//! Energies per frame: kinetic, spring potential sum 1/2 k (l - L)^2,
+//! gravitational -sum m g.x, and dissipated = damping work + kinetic and
+//! gravitational energy removed by the ground (the implicit scheme's
+//! numerical damping is not counted).
+
+use anyhow::{bail, Result};
+use rayon::prelude::*;
+
+use crate::model::{Energy, Frame, SpringSystem};
+use crate::springs::lattice::spring_voxel_weights;
+
+/// Time-integration scheme.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scheme {
+    /// Symplectic Euler, the paper's eqs. 8-9.
+    Euler,
+    /// The paper's modified midpoint method (eqs. 10-13) with n substeps.
+    Midpoint(usize),
+    /// Linearly implicit Euler, one conjugate-gradient solve per step.
+    Implicit,
+}
+
+impl Scheme {
+    pub fn name(self) -> &'static str {
+        match self {
+            Scheme::Euler => "euler",
+            Scheme::Midpoint(_) => "midpoint",
+            Scheme::Implicit => "implicit",
+        }
+    }
+}
+
+/// Ground contact parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Ground {
+    /// Coefficient of restitution of the normal velocity, in [0, 1].
+    pub restitution: f64,
+    /// Coulomb friction coefficient, >= 0.
+    pub friction: f64,
+}
+
+/// Run settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimSettings {
+    pub scheme: Scheme,
+    /// Time step, s.
+    pub dt: f64,
+    /// Steps per output frame.
+    pub frame_every: usize,
+    /// Number of frames written, the first at t = 0.
+    pub frames: usize,
+    /// Gravitational acceleration, m/s^2.
+    pub gravity: [f64; 3],
+    /// The plane z = 0, or none.
+    pub ground: Option<Ground>,
+    /// Store velocities in the frames.
+    pub with_velocity: bool,
+    /// Relative residual of the implicit scheme's solve.
+    pub cg_tolerance: f64,
+    pub cg_max_iterations: usize,
+}
+
+impl Default for SimSettings {
+    fn default() -> Self {
+        SimSettings {
+            scheme: Scheme::Euler,
+            dt: 1e-4,
+            frame_every: 1,
+            frames: 2,
+            gravity: [0.0, 0.0, -9.81],
+            ground: None,
+            with_velocity: false,
+            cg_tolerance: 1e-8,
+            cg_max_iterations: 1000,
+        }
+    }
+}
+
+/// Initial placement of the rest shape.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Placement {
+    /// Rotation about the centre of mass: (axis, angle in radians).
+    pub tilt: Option<([f64; 3], f64)>,
+    /// Height of the lowest node above z = 0 after the tilt, m (none: keep).
+    pub height: Option<f64>,
+    /// Initial velocity of every node, m/s.
+    pub velocity: [f64; 3],
+    /// Initial angular velocity about the centre of mass, rad/s.
+    pub spin: [f64; 3],
+}
+
+/// Positions and velocities of every node.
+#[derive(Debug, Clone, PartialEq)]
+pub struct State {
+    pub x: Vec<[f64; 3]>,
+    pub v: Vec<[f64; 3]>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RunSummary {
+    pub steps: usize,
+    /// Spring force evaluations (springs x force evaluations).
+    pub spring_updates: u64,
+    /// Deepest any node ended a step below z = 0, m (0 with the ground on).
+    pub max_depth: f64,
+    /// Conjugate-gradient iterations (implicit scheme), total.
+    pub cg_iterations: u64,
+    /// The explicit stability limit of dt, s (infinite for implicit).
+    pub dt_limit: f64,
+}
+
+type V3 = [f64; 3];
+
+#[inline]
+fn sub(a: V3, b: V3) -> V3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+#[inline]
+fn dot3(a: V3, b: V3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn cross(a: V3, b: V3) -> V3 {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// Centre of mass.
+pub fn centre_of_mass(masses: &[f64], x: &[V3]) -> V3 {
+    let mut c = [0.0; 3];
+    let mut m = 0.0;
+    for (mi, xi) in masses.iter().zip(x) {
+        m += mi;
+        for a in 0..3 {
+            c[a] += mi * xi[a];
+        }
+    }
+    c.map(|s| if m > 0.0 { s / m } else { 0.0 })
+}
+
+/// Place the rest shape: tilt about the centre of mass, lift so the lowest
+/// node is `height` above the ground, set the initial velocity and spin.
+pub fn place(sys: &SpringSystem, p: &Placement) -> Result<State> {
+    let mut x = sys.nodes.clone();
+    let c = centre_of_mass(&sys.masses, &x);
+    if let Some((axis, angle)) = p.tilt {
+        let n = dot3(axis, axis).sqrt();
+        if !(n.is_finite() && n > 0.0) || !angle.is_finite() {
+            bail!("tilt axis must be a nonzero vector and the angle finite, found {axis:?}, {angle}");
+        }
+        let k = axis.map(|a| a / n);
+        let (s, co) = angle.sin_cos();
+        for xi in &mut x {
+            // Rodrigues' rotation of xi - c about k.
+            let r = sub(*xi, c);
+            let kxr = cross(k, r);
+            let kr = dot3(k, r);
+            for a in 0..3 {
+                xi[a] = c[a] + r[a] * co + kxr[a] * s + k[a] * kr * (1.0 - co);
+            }
+        }
+    }
+    if let Some(h) = p.height {
+        if !h.is_finite() {
+            bail!("height must be finite, found {h}");
+        }
+        let zmin = x.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min);
+        for xi in &mut x {
+            xi[2] += h - zmin;
+        }
+    }
+    let c = centre_of_mass(&sys.masses, &x);
+    let v = x
+        .iter()
+        .map(|xi| {
+            let w = cross(p.spin, sub(*xi, c));
+            [0, 1, 2].map(|a| p.velocity[a] + w[a])
+        })
+        .collect();
+    Ok(State { x, v })
+}
+
+/// Gershgorin bound on the squared highest angular frequency, with the
+/// node where it is reached.
+pub fn omega_max_squared(sys: &SpringSystem) -> (f64, usize) {
+    let mut sum_k = vec![0.0; sys.nodes.len()];
+    for (s, [a, b]) in sys.pairs.iter().enumerate() {
+        sum_k[*a as usize] += sys.stiffness[s];
+        sum_k[*b as usize] += sys.stiffness[s];
+    }
+    let mut best = (0.0, 0);
+    for (i, k) in sum_k.iter().enumerate() {
+        let w2 = 2.0 * k / sys.masses[i];
+        if w2 > best.0 {
+            best = (w2, i);
+        }
+    }
+    best
+}
+
+/// Largest stable time step of an explicit scheme, s (infinite for the
+/// implicit scheme or a system without springs).
+pub fn stability_limit(sys: &SpringSystem, scheme: Scheme) -> f64 {
+    let (w2, _) = omega_max_squared(sys);
+    let b = sys.damping;
+    match scheme {
+        Scheme::Implicit => f64::INFINITY,
+        _ if w2 <= 0.0 => {
+            if b > 0.0 {
+                2.0 / b
+            } else {
+                f64::INFINITY
+            }
+        }
+        // Root of w2 dt^2 + 2 b dt = 4.
+        Scheme::Euler => (-b + (b * b + 4.0 * w2).sqrt()) / w2,
+        Scheme::Midpoint(n) => n as f64 / w2.sqrt(),
+    }
+}
+
+/// Springs below this count are handled on one thread (rayon's overhead
+/// would dominate); both paths give identical bits.
+const PARALLEL_SPRINGS: usize = 40_000;
+const CHUNK: usize = 4096;
+
+/// Precomputed, read-only view of a system for stepping.
+struct Model<'a> {
+    sys: &'a SpringSystem,
+    pinned: Vec<bool>,
+    /// Node -> incident springs as CSR; entry = 2 * spring + (0 at a, 1 at b),
+    /// ascending spring order.
+    inc_offsets: Vec<u32>,
+    inc: Vec<u32>,
+    parallel: bool,
+    gravity: V3,
+}
+
+impl<'a> Model<'a> {
+    fn new(sys: &'a SpringSystem, gravity: V3) -> Self {
+        let n = sys.nodes.len();
+        let mut count = vec![0u32; n + 1];
+        for [a, b] in &sys.pairs {
+            count[*a as usize + 1] += 1;
+            count[*b as usize + 1] += 1;
+        }
+        for i in 0..n {
+            count[i + 1] += count[i];
+        }
+        let mut fill = count.clone();
+        let mut inc = vec![0u32; 2 * sys.pairs.len()];
+        for (s, [a, b]) in sys.pairs.iter().enumerate() {
+            for (side, node) in [(0u32, *a), (1, *b)] {
+                let slot = &mut fill[node as usize];
+                inc[*slot as usize] = 2 * s as u32 + side;
+                *slot += 1;
+            }
+        }
+        let mut pinned = vec![false; n];
+        for f in &sys.fixed_nodes {
+            if let Some(p) = pinned.get_mut(*f as usize) {
+                *p = true;
+            }
+        }
+        Model {
+            sys,
+            pinned,
+            inc_offsets: count,
+            inc,
+            parallel: sys.pairs.len() >= PARALLEL_SPRINGS,
+            gravity,
+        }
+    }
+
+    #[inline]
+    fn spring_force(&self, s: usize, x: &[V3]) -> V3 {
+        let [a, b] = self.sys.pairs[s];
+        let d = sub(x[b as usize], x[a as usize]);
+        let l = dot3(d, d).sqrt();
+        let c = self.sys.stiffness[s] * (l - self.sys.rest_length[s]) / l;
+        [c * d[0], c * d[1], c * d[2]]
+    }
+
+    /// Sum per-spring vectors `w` (acting +w on a, -w on b) into per-node
+    /// `out`, in ascending spring order per node.
+    fn gather_into(&self, w: &[V3], out: &mut [V3]) {
+        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+            for (k, o) in chunk.iter_mut().enumerate() {
+                let i = c * CHUNK + k;
+                let mut acc = [0.0; 3];
+                for e in &self.inc[self.inc_offsets[i] as usize..self.inc_offsets[i + 1] as usize] {
+                    let wv = w[(*e >> 1) as usize];
+                    if e & 1 == 0 {
+                        for a in 0..3 {
+                            acc[a] += wv[a];
+                        }
+                    } else {
+                        for a in 0..3 {
+                            acc[a] -= wv[a];
+                        }
+                    }
+                }
+                *o = acc;
+            }
+        });
+    }
+
+    /// Spring force on each node.
+    fn spring_forces_into(&self, x: &[V3], fbuf: &mut Vec<V3>, out: &mut [V3]) {
+        if self.parallel {
+            fbuf.resize(self.sys.pairs.len(), [0.0; 3]);
+            fbuf.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+                for (k, f) in chunk.iter_mut().enumerate() {
+                    *f = self.spring_force(c * CHUNK + k, x);
+                }
+            });
+            self.gather_into(fbuf, out);
+        } else {
+            out.fill([0.0; 3]);
+            for s in 0..self.sys.pairs.len() {
+                let f = self.spring_force(s, x);
+                let [a, b] = self.sys.pairs[s];
+                let (a, b) = (a as usize, b as usize);
+                for k in 0..3 {
+                    out[a][k] += f[k];
+                }
+                for k in 0..3 {
+                    out[b][k] -= f[k];
+                }
+            }
+        }
+    }
+
+    /// Accelerations: springs / m + g - b v; zero at pinned nodes.
+    fn accel_into(&self, x: &[V3], v: &[V3], fbuf: &mut Vec<V3>, acc: &mut [V3]) {
+        self.spring_forces_into(x, fbuf, acc);
+        let (g, b) = (self.gravity, self.sys.damping);
+        for i in 0..acc.len() {
+            if self.pinned[i] {
+                acc[i] = [0.0; 3];
+                continue;
+            }
+            let inv_m = 1.0 / self.sys.masses[i];
+            for k in 0..3 {
+                acc[i][k] = acc[i][k] * inv_m + g[k] - b * v[i][k];
+            }
+        }
+    }
+
+    fn energy(&self, x: &[V3], v: &[V3]) -> (f64, f64, f64) {
+        let m = &self.sys.masses;
+        let mut kinetic = 0.0;
+        let mut grav = 0.0;
+        for i in 0..x.len() {
+            kinetic += 0.5 * m[i] * dot3(v[i], v[i]);
+            grav -= m[i] * dot3(self.gravity, x[i]);
+        }
+        (kinetic, self.spring_energies(x).iter().sum(), grav)
+    }
+
+    fn spring_energies(&self, x: &[V3]) -> Vec<f64> {
+        let sys = self.sys;
+        (0..sys.pairs.len())
+            .map(|s| {
+                let [a, b] = sys.pairs[s];
+                let d = sub(x[b as usize], x[a as usize]);
+                let e = dot3(d, d).sqrt() - sys.rest_length[s];
+                0.5 * sys.stiffness[s] * e * e
+            })
+            .collect()
+    }
+}
+
+/// Apply the ground to every node below z = 0; returns the kinetic plus
+/// gravitational energy removed and the deepest penetration before the fix.
+fn ground_contact(
+    x: &mut [V3],
+    v: &mut [V3],
+    masses: &[f64],
+    gravity: V3,
+    ground: &Ground,
+    slow: f64,
+) -> (f64, f64) {
+    let mut removed = 0.0;
+    let mut depth: f64 = 0.0;
+    for i in 0..x.len() {
+        if x[i][2] >= 0.0 {
+            continue;
+        }
+        let m = masses[i];
+        let before = 0.5 * m * dot3(v[i], v[i]) - m * dot3(gravity, x[i]);
+        depth = depth.max(-x[i][2]);
+        x[i][2] = 0.0;
+        let vn = v[i][2];
+        if vn < 0.0 {
+            let e = if -vn < slow { 0.0 } else { ground.restitution };
+            let dvn = -(1.0 + e) * vn;
+            v[i][2] = -e * vn;
+            let vt = (v[i][0] * v[i][0] + v[i][1] * v[i][1]).sqrt();
+            if vt > 0.0 {
+                let scale = (1.0 - ground.friction * dvn / vt).max(0.0);
+                v[i][0] *= scale;
+                v[i][1] *= scale;
+            }
+        }
+        let after = 0.5 * m * dot3(v[i], v[i]) - m * dot3(gravity, x[i]);
+        removed += before - after;
+    }
+    (removed, depth)
+}
+
+fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
+    if !(s.dt.is_finite() && s.dt > 0.0) {
+        bail!("time step must be a positive number of seconds, found {}", s.dt);
+    }
+    if s.frame_every == 0 || s.frames == 0 {
+        bail!("frame interval (steps) and frame count must be at least 1");
+    }
+    if let Scheme::Midpoint(n) = s.scheme {
+        if n == 0 {
+            bail!("--substeps must be at least 1");
+        }
+    }
+    if let Some(g) = &s.ground {
+        if !(0.0..=1.0).contains(&g.restitution) {
+            bail!("restitution must be in [0, 1], found {}", g.restitution);
+        }
+        if !(g.friction.is_finite() && g.friction >= 0.0) {
+            bail!("friction must be >= 0, found {}", g.friction);
+        }
+    }
+    if !s.gravity.iter().all(|g| g.is_finite()) {
+        bail!("gravity must be finite, found {:?}", s.gravity);
+    }
+    if sys.masses.len() != sys.nodes.len() || sys.masses.iter().any(|m| !(m.is_finite() && *m > 0.0)) {
+        bail!("every node needs a positive mass");
+    }
+    let limit = stability_limit(sys, s.scheme);
+    if s.dt > limit {
+        let (w2, node) = omega_max_squared(sys);
+        let what = match s.scheme {
+            Scheme::Midpoint(n) => format!("the midpoint scheme with {n} substeps (substep h = dt/n below 1/omega_max)"),
+            _ => "the euler scheme (omega_max^2 dt^2 + 2 b dt < 4)".to_string(),
+        };
+        bail!(
+            "time step dt = {:e} s is above the stability limit {:.4e} s of {} for the stiffest node {} (omega_max = {:.4e} rad/s from its springs); use --dt at most {:.4e}, more --substeps, or --scheme implicit",
+            s.dt,
+            limit,
+            what,
+            node,
+            w2.sqrt(),
+            limit
+        );
+    }
+    Ok(limit)
+}
+
+/// Simulate `sys` from `state`, calling `on_frame` with every output frame
+/// (the first at t = 0). Fails with a clear message on an unstable dt, a
+/// non-converged solve or non-finite values.
+pub fn run(
+    sys: &SpringSystem,
+    settings: &SimSettings,
+    mut state: State,
+    mut on_frame: impl FnMut(Frame) -> Result<()>,
+) -> Result<RunSummary> {
+    let dt_limit = check_settings(sys, settings)?;
+    let n = sys.nodes.len();
+    if state.x.len() != n || state.v.len() != n {
+        bail!("initial state has {} positions and {} velocities for {n} nodes", state.x.len(), state.v.len());
+    }
+    let model = Model::new(sys, settings.gravity);
+    let (w_off, w_ent) = spring_voxel_weights(sys)?;
+    let volume = sys.voxel_size.iter().product::<f64>();
+    let dt = settings.dt;
+    let slow = 2.0 * dot3(settings.gravity, settings.gravity).sqrt() * dt;
+    let mut summary = RunSummary { dt_limit, ..Default::default() };
+    let mut dissipated = 0.0;
+
+    let make_frame = |step: usize, st: &State, dissipated: f64| -> Result<Frame> {
+        let finite = st.x.iter().chain(&st.v).all(|p| p.iter().all(|c| c.is_finite()));
+        if !finite {
+            bail!(
+                "simulation diverged (non-finite position or velocity) at step {step}, t = {:.6} s: reduce --dt or use --scheme implicit",
+                step as f64 * dt
+            );
+        }
+        let (kinetic, strain, gravitational) = model.energy(&st.x, &st.v);
+        let se = model.spring_energies(&st.x);
+        let mut stress = vec![0.0; sys.elements.len()];
+        for s in 0..se.len() {
+            for &(e, w) in &w_ent[w_off[s] as usize..w_off[s + 1] as usize] {
+                stress[e as usize] += w * se[s] / volume;
+            }
+        }
+        Ok(Frame {
+            time: step as f64 * dt,
+            displacement: st.x.iter().zip(&sys.nodes).map(|(p, r)| sub(*p, *r)).collect(),
+            velocity: settings.with_velocity.then(|| st.v.clone()),
+            stress,
+            energy: Energy { kinetic, strain, gravitational, external_work: 0.0, damping_loss: dissipated },
+        })
+    };
+
+    on_frame(make_frame(0, &state, 0.0)?)?;
+    let mut fbuf = Vec::new();
+    let mut acc = vec![[0.0; 3]; n];
+    let mut scratch = Scratch::default();
+    let b = sys.damping;
+    let springs = sys.pairs.len() as u64;
+    for frame in 1..settings.frames {
+        for k in 0..settings.frame_every {
+            let step = (frame - 1) * settings.frame_every + k + 1;
+            match settings.scheme {
+                Scheme::Euler => {
+                    model.accel_into(&state.x, &state.v, &mut fbuf, &mut acc);
+                    let mut pw = 0.0;
+                    for i in 0..n {
+                        for c in 0..3 {
+                            state.v[i][c] += dt * acc[i][c];
+                            state.x[i][c] += dt * state.v[i][c];
+                        }
+                        pw += sys.masses[i] * dot3(state.v[i], state.v[i]);
+                    }
+                    dissipated += b * pw * dt;
+                    summary.spring_updates += springs;
+                }
+                Scheme::Midpoint(sub_n) => {
+                    let before: f64 = kinetic_2(&sys.masses, &state.v);
+                    midpoint_step(&model, &mut state, dt, sub_n, &mut fbuf, &mut scratch);
+                    let after = kinetic_2(&sys.masses, &state.v);
+                    dissipated += b * 0.5 * (before + after) * dt;
+                    summary.spring_updates += springs * (sub_n as u64 + 1);
+                }
+                Scheme::Implicit => {
+                    let its = implicit_step(&model, &mut state, dt, settings, &mut scratch, step)?;
+                    summary.cg_iterations += its as u64;
+                    dissipated += b * kinetic_2(&sys.masses, &state.v) * dt;
+                    summary.spring_updates += springs * (its as u64 + 2);
+                }
+            }
+            for (i, p) in model.pinned.iter().enumerate() {
+                if *p {
+                    state.v[i] = [0.0; 3];
+                }
+            }
+            if let Some(g) = &settings.ground {
+                let (removed, _) = ground_contact(&mut state.x, &mut state.v, &sys.masses, settings.gravity, g, slow);
+                dissipated += removed;
+            } else {
+                let zmin = state.x.iter().map(|p| p[2]).fold(0.0, f64::min);
+                summary.max_depth = summary.max_depth.max(-zmin);
+            }
+            summary.steps = step;
+        }
+        on_frame(make_frame(summary.steps, &state, dissipated)?)?;
+    }
+    Ok(summary)
+}
+
+/// sum m v.v
+fn kinetic_2(m: &[f64], v: &[V3]) -> f64 {
+    m.iter().zip(v).map(|(m, v)| m * dot3(*v, *v)).sum()
+}
+
+#[derive(Default)]
+struct Scratch {
+    bufs: Vec<Vec<V3>>,
+    jac: Vec<[f64; 6]>,
+}
+
+impl Scratch {
+    fn take(&mut self, count: usize, n: usize) -> Vec<Vec<V3>> {
+        while self.bufs.len() < count {
+            self.bufs.push(Vec::new());
+        }
+        self.bufs.iter_mut().take(count).for_each(|b| b.resize(n, [0.0; 3]));
+        self.bufs.drain(..count).collect()
+    }
+    fn give(&mut self, bufs: Vec<Vec<V3>>) {
+        self.bufs.splice(0..0, bufs);
+    }
+}
+
+/// One step of the modified midpoint method (eqs. 10-13) on (x, v):
+/// z0 = y, z1 = z0 + h f(z0), z_{q+1} = z_{q-1} + 2 h f(z_q),
+/// y(t + dt) = (z_n + z_{n-1} + h f(z_n)) / 2.
+fn midpoint_step(model: &Model, st: &mut State, dt: f64, n_sub: usize, fbuf: &mut Vec<V3>, scratch: &mut Scratch) {
+    let n = st.x.len();
+    let h = dt / n_sub as f64;
+    let mut b = scratch.take(5, n);
+    let [xp, vp, xc, vc, acc] = &mut b[..] else { unreachable!() };
+    // z_{q-1} = (xp, vp), z_q = (xc, vc).
+    xp.copy_from_slice(&st.x);
+    vp.copy_from_slice(&st.v);
+    model.accel_into(xp, vp, fbuf, acc);
+    for i in 0..n {
+        for c in 0..3 {
+            xc[i][c] = xp[i][c] + h * vp[i][c];
+            vc[i][c] = vp[i][c] + h * acc[i][c];
+        }
+    }
+    for _q in 1..n_sub {
+        model.accel_into(xc, vc, fbuf, acc);
+        for i in 0..n {
+            for c in 0..3 {
+                let xn = xp[i][c] + 2.0 * h * vc[i][c];
+                let vn = vp[i][c] + 2.0 * h * acc[i][c];
+                xp[i][c] = xc[i][c];
+                vp[i][c] = vc[i][c];
+                xc[i][c] = xn;
+                vc[i][c] = vn;
+            }
+        }
+    }
+    model.accel_into(xc, vc, fbuf, acc);
+    for i in 0..n {
+        for c in 0..3 {
+            st.x[i][c] = 0.5 * (xc[i][c] + xp[i][c] + h * vc[i][c]);
+            st.v[i][c] = 0.5 * (vc[i][c] + vp[i][c] + h * acc[i][c]);
+        }
+    }
+    scratch.give(b);
+}
+
+/// Per-spring Jacobian block J (symmetric, 6 entries xx yy zz xy xz yz) of
+/// the force on a with respect to the position of b, with the compressive
+/// geometric term clamped at zero.
+fn spring_jacobian(model: &Model, s: usize, x: &[V3]) -> [f64; 6] {
+    let sys = model.sys;
+    let [a, b] = sys.pairs[s];
+    let d = sub(x[b as usize], x[a as usize]);
+    let l = dot3(d, d).sqrt();
+    let k = sys.stiffness[s];
+    let u = d.map(|c| c / l);
+    let g = (1.0 - sys.rest_length[s] / l).max(0.0);
+    // k [u u^T + g (I - u u^T)] = k [(1 - g) u u^T + g I]
+    let p = k * (1.0 - g);
+    let q = k * g;
+    [
+        p * u[0] * u[0] + q,
+        p * u[1] * u[1] + q,
+        p * u[2] * u[2] + q,
+        p * u[0] * u[1],
+        p * u[0] * u[2],
+        p * u[1] * u[2],
+    ]
+}
+
+#[inline]
+fn jmul(j: &[f64; 6], w: V3) -> V3 {
+    [
+        j[0] * w[0] + j[3] * w[1] + j[4] * w[2],
+        j[3] * w[0] + j[1] * w[1] + j[5] * w[2],
+        j[4] * w[0] + j[5] * w[1] + j[2] * w[2],
+    ]
+}
+
+/// out = G(u): per node, sum over springs of +-J (u_a - u_b) (= -K u).
+fn apply_g(model: &Model, jac: &[[f64; 6]], u: &[V3], wbuf: &mut Vec<V3>, out: &mut [V3]) {
+    let sys = model.sys;
+    wbuf.resize(sys.pairs.len(), [0.0; 3]);
+    let one = |s: usize| {
+        let [a, b] = sys.pairs[s];
+        jmul(&jac[s], sub(u[a as usize], u[b as usize]))
+    };
+    if model.parallel {
+        wbuf.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+            for (k, w) in chunk.iter_mut().enumerate() {
+                *w = one(c * CHUNK + k);
+            }
+        });
+    } else {
+        for (s, w) in wbuf.iter_mut().enumerate() {
+            *w = one(s);
+        }
+    }
+    model.gather_into(wbuf, out);
+}
+
+/// Deterministic dot product over node vectors (fixed chunks, ordered sum).
+fn dotv(a: &[V3], b: &[V3], parallel: bool) -> f64 {
+    if parallel {
+        let parts: Vec<f64> = a
+            .par_chunks(CHUNK)
+            .zip(b.par_chunks(CHUNK))
+            .map(|(x, y)| x.iter().zip(y).map(|(p, q)| dot3(*p, *q)).sum::<f64>())
+            .collect();
+        parts.iter().sum()
+    } else {
+        a.chunks(CHUNK).zip(b.chunks(CHUNK)).map(|(x, y)| x.iter().zip(y).map(|(p, q)| dot3(*p, *q)).sum::<f64>()).sum()
+    }
+}
+
+/// One linearly implicit Euler step; returns the CG iterations taken.
+fn implicit_step(
+    model: &Model,
+    st: &mut State,
+    h: f64,
+    settings: &SimSettings,
+    scratch: &mut Scratch,
+    step: usize,
+) -> Result<usize> {
+    let sys = model.sys;
+    let n = st.x.len();
+    let bdamp = sys.damping;
+    let mut jac = std::mem::take(&mut scratch.jac);
+    jac.resize(sys.pairs.len(), [0.0; 6]);
+    if model.parallel {
+        jac.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
+            for (k, j) in chunk.iter_mut().enumerate() {
+                *j = spring_jacobian(model, c * CHUNK + k, &st.x);
+            }
+        });
+    } else {
+        for (s, j) in jac.iter_mut().enumerate() {
+            *j = spring_jacobian(model, s, &st.x);
+        }
+    }
+    let mut b = scratch.take(7, n);
+    let [rhs, dv, r, z, p, ap, wbuf] = &mut b[..] else { unreachable!() };
+    // rhs = h (f + h K v) = h (f - h G(v)), f the total force.
+    model.accel_into(&st.x, &st.v, wbuf, r); // r = a = f / m
+    apply_g(model, &jac, &st.v, wbuf, ap);
+    let mut diag = vec![[0.0; 3]; n];
+    for (s, [a, bb]) in sys.pairs.iter().enumerate() {
+        let j = &jac[s];
+        for node in [*a as usize, *bb as usize] {
+            for c in 0..3 {
+                diag[node][c] += h * h * j[c];
+            }
+        }
+    }
+    for i in 0..n {
+        let m = sys.masses[i];
+        for c in 0..3 {
+            rhs[i][c] = if model.pinned[i] { 0.0 } else { h * (m * r[i][c] - h * ap[i][c]) };
+            diag[i][c] += m * (1.0 + h * bdamp);
+        }
+    }
+    // PCG from zero.
+    dv.fill([0.0; 3]);
+    r.copy_from_slice(rhs);
+    let par = model.parallel;
+    let rhs_norm = dotv(rhs, rhs, par).sqrt();
+    let mut its = 0;
+    if rhs_norm > 0.0 {
+        for i in 0..n {
+            for c in 0..3 {
+                z[i][c] = r[i][c] / diag[i][c];
+            }
+        }
+        p.copy_from_slice(z);
+        let mut rz = dotv(r, z, par);
+        loop {
+            if dotv(r, r, par).sqrt() <= settings.cg_tolerance * rhs_norm {
+                break;
+            }
+            if its >= settings.cg_max_iterations {
+                bail!(
+                    "implicit step {step}: conjugate gradients did not converge in {} iterations (relative residual {:.3e} > {:.1e}); reduce --dt",
+                    settings.cg_max_iterations,
+                    dotv(r, r, par).sqrt() / rhs_norm,
+                    settings.cg_tolerance
+                );
+            }
+            its += 1;
+            apply_g(model, &jac, p, wbuf, ap);
+            for i in 0..n {
+                let m = sys.masses[i] * (1.0 + h * bdamp);
+                for c in 0..3 {
+                    ap[i][c] = if model.pinned[i] { 0.0 } else { m * p[i][c] + h * h * ap[i][c] };
+                }
+            }
+            let pap = dotv(p, ap, par);
+            if !(pap.is_finite() && pap > 0.0) {
+                bail!("implicit step {step}: system matrix not positive definite or non-finite (p.Ap = {pap:e}); reduce --dt");
+            }
+            let alpha = rz / pap;
+            for i in 0..n {
+                for c in 0..3 {
+                    dv[i][c] += alpha * p[i][c];
+                    r[i][c] -= alpha * ap[i][c];
+                    z[i][c] = r[i][c] / diag[i][c];
+                }
+            }
+            let rz_new = dotv(r, z, par);
+            let beta = rz_new / rz;
+            rz = rz_new;
+            for i in 0..n {
+                for c in 0..3 {
+                    p[i][c] = z[i][c] + beta * p[i][c];
+                }
+            }
+        }
+    }
+    for i in 0..n {
+        for c in 0..3 {
+            st.v[i][c] += dv[i][c];
+            st.x[i][c] += h * st.v[i][c];
+        }
+    }
+    scratch.give(b);
+    scratch.jac = jac;
+    Ok(its)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::SpringKind;
+    use crate::springs::lattice::{block_level, build, chair_level, LatticeSettings, Stiffness};
+
+    fn two_masses(m1: f64, m2: f64, k: f64, stretch: f64) -> (SpringSystem, State) {
+        let sys = SpringSystem {
+            level: 1,
+            voxel_size: [1.0; 3],
+            nodes: vec![[0.0; 3], [1.0, 0.0, 0.0]],
+            node_grid: vec![[0, 0, 0], [1, 0, 0]],
+            elements: vec![],
+            masses: vec![m1, m2],
+            pairs: vec![[0, 1]],
+            kind: vec![SpringKind::Structural],
+            rest_length: vec![1.0],
+            stiffness: vec![k],
+            damping: 0.0,
+            fixed_nodes: vec![],
+            loaded_nodes: vec![],
+        };
+        let st = State { x: vec![[0.0; 3], [1.0 + stretch, 0.0, 0.0]], v: vec![[0.0; 3]; 2] };
+        (sys, st)
+    }
+
+    fn collect(sys: &SpringSystem, s: &SimSettings, st: State) -> (Vec<Frame>, RunSummary) {
+        let mut frames = Vec::new();
+        let sum = run(sys, s, st, |f| {
+            frames.push(f);
+            Ok(())
+        })
+        .unwrap();
+        (frames, sum)
+    }
+
+    fn no_gravity(scheme: Scheme, dt: f64, frames: usize) -> SimSettings {
+        SimSettings { scheme, dt, frames, gravity: [0.0; 3], ..Default::default() }
+    }
+
+    /// Extension of the spring over time from the frames.
+    fn extension(frames: &[Frame]) -> Vec<(f64, f64)> {
+        frames.iter().map(|f| (f.time, 1.0 + f.displacement[1][0] - f.displacement[0][0] - 1.0)).collect()
+    }
+
+    #[test]
+    fn single_spring_frequency_is_sqrt_k_over_mu() {
+        let (m1, m2, k) = (2.0, 3.0, 600.0);
+        let omega = (k / (m1 * m2 / (m1 + m2))).sqrt();
+        let (sys, st) = two_masses(m1, m2, k, 0.01);
+        let dt = 0.002 / omega;
+        let periods = 20.0;
+        let steps = (periods * 2.0 * std::f64::consts::PI / omega / dt) as usize;
+        let (frames, _) = collect(&sys, &no_gravity(Scheme::Euler, dt, steps + 1), st);
+        // Upward zero crossings of the extension, linearly interpolated.
+        let e = extension(&frames);
+        let mut ups = Vec::new();
+        for w in e.windows(2) {
+            if w[0].1 < 0.0 && w[1].1 >= 0.0 {
+                ups.push(w[0].0 + (w[1].0 - w[0].0) * (-w[0].1) / (w[1].1 - w[0].1));
+            }
+        }
+        assert!(ups.len() >= 15);
+        let period = (ups[ups.len() - 1] - ups[0]) / (ups.len() - 1) as f64;
+        let measured = 2.0 * std::f64::consts::PI / period;
+        assert!((measured / omega - 1.0).abs() < 1e-3, "omega {measured} vs {omega}");
+    }
+
+    #[test]
+    fn lattice_at_rest_without_gravity_stays_exactly_at_rest() {
+        let lvl = chair_level(4, 3, 3, 0.02);
+        let ls = LatticeSettings { density: 500.0, stiffness: Stiffness::Youngs(1e5), damping: 0.5 };
+        let sys = build(&lvl, &ls).unwrap();
+        for scheme in [Scheme::Euler, Scheme::Midpoint(4), Scheme::Implicit] {
+            let dt = 0.5 * stability_limit(&sys, Scheme::Euler);
+            let st = place(&sys, &Placement::default()).unwrap();
+            let (frames, _) = collect(&sys, &SimSettings { frame_every: 10, ..no_gravity(scheme, dt, 20) }, st);
+            for f in &frames {
+                assert!(f.displacement.iter().all(|d| *d == [0.0; 3]), "{scheme:?}");
+                assert_eq!(f.energy.strain, 0.0);
+                assert!(f.stress.iter().all(|s| *s == 0.0));
+            }
+        }
+    }
+
+    fn chair(e: f64, damping: f64) -> SpringSystem {
+        let ls = LatticeSettings { density: 600.0, stiffness: Stiffness::Youngs(e), damping };
+        build(&chair_level(5, 4, 5, 0.02), &ls).unwrap()
+    }
+
+    #[test]
+    fn free_flight_com_follows_the_parabola_and_energy_stays_bounded() {
+        let sys = chair(2e5, 0.0);
+        let dt = 0.5 * stability_limit(&sys, Scheme::Euler);
+        let pl = Placement {
+            tilt: Some(([1.0, 1.0, 0.0], 0.4)),
+            height: Some(1.0),
+            velocity: [0.3, 0.0, 2.0],
+            spin: [0.0, 3.0, 1.0],
+        };
+        let st = place(&sys, &pl).unwrap();
+        let c0 = centre_of_mass(&sys.masses, &st.x);
+        let g = [0.0, 0.0, -9.81];
+        let s = SimSettings { dt, frame_every: 20, frames: 50, gravity: g, ..Default::default() };
+        let (frames, _) = collect(&sys, &s, st);
+        let e0 = frames[0].energy;
+        let total0 = e0.kinetic + e0.strain + e0.gravitational;
+        let mut worst: f64 = 0.0;
+        for f in &frames {
+            let x: Vec<V3> = f.displacement.iter().zip(&sys.nodes).map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a])).collect();
+            let c = centre_of_mass(&sys.masses, &x);
+            // Symplectic Euler: v_n = v0 + n dt g, x_n = x0 + n dt v0 + n (n+1)/2 dt^2 g.
+            let nn = (f.time / dt).round();
+            for a in 0..3 {
+                let want = c0[a] + nn * dt * pl.velocity[a] + 0.5 * nn * (nn + 1.0) * dt * dt * g[a];
+                assert!((c[a] - want).abs() < 1e-11, "axis {a}: {} vs {want}", c[a]);
+            }
+            let e = f.energy;
+            worst = worst.max(((e.kinetic + e.strain + e.gravitational) - total0).abs());
+        }
+        // Bounded energy error: below 1% of the kinetic energy at start.
+        assert!(worst < 1e-2 * e0.kinetic, "energy drift {worst} vs {}", e0.kinetic);
+    }
+
+    #[test]
+    fn modified_midpoint_is_second_order_in_the_substep() {
+        let (m1, m2, k) = (1.0, 1.0, 50.0);
+        let omega = (k / 0.5f64).sqrt();
+        let a0 = 0.05;
+        let t_end = 1.0;
+        let mut errs = Vec::new();
+        for n_sub in [2usize, 4, 8, 16] {
+            let (sys, st) = two_masses(m1, m2, k, a0);
+            let steps = 10;
+            let s = SimSettings { frame_every: steps, ..no_gravity(Scheme::Midpoint(n_sub), t_end / steps as f64, 2) };
+            let (frames, _) = collect(&sys, &s, st);
+            let f = frames.last().unwrap();
+            let ext = f.displacement[1][0] - f.displacement[0][0];
+            errs.push((ext - a0 * (omega * f.time).cos()).abs());
+        }
+        for w in errs.windows(2) {
+            let ratio = w[0] / w[1];
+            assert!((3.5..4.6).contains(&ratio), "error ratio {ratio} ({errs:?})");
+        }
+    }
+
+    #[test]
+    fn with_damping_energy_decreases_monotonically() {
+        let sys = chair(2e5, 2.0);
+        let pl = Placement { tilt: Some(([0.0, 1.0, 0.0], 0.3)), spin: [2.0, 0.0, 0.0], ..Default::default() };
+        for scheme in [Scheme::Euler, Scheme::Midpoint(2), Scheme::Implicit] {
+            let dt = 0.5 * stability_limit(&sys, Scheme::Euler);
+            let mut st = place(&sys, &pl).unwrap();
+            // Add a deformation so the springs carry energy too.
+            for (i, x) in st.x.iter_mut().enumerate() {
+                x[0] += 1e-3 * ((i * 7919) % 13) as f64 / 13.0;
+            }
+            let s = SimSettings { scheme, dt, frame_every: 10, frames: 60, ..Default::default() };
+            let (frames, _) = collect(&sys, &s, st);
+            let total = |f: &Frame| f.energy.kinetic + f.energy.strain + f.energy.gravitational;
+            for w in frames.windows(2) {
+                assert!(total(&w[1]) < total(&w[0]), "{scheme:?} at t = {}", w[1].time);
+            }
+            // The dissipated-energy bookkeeping accounts for the loss (explicit
+            // schemes; the implicit one also damps numerically).
+            if scheme != Scheme::Implicit {
+                let last = frames.last().unwrap();
+                let lost = total(&frames[0]) - total(last);
+                assert!((last.energy.damping_loss - lost).abs() < 0.05 * lost, "{scheme:?}: {} vs {lost}", last.energy.damping_loss);
+            }
+        }
+    }
+
+    #[test]
+    fn unstable_dt_is_refused_with_the_limit() {
+        let sys = chair(2e5, 0.0);
+        let limit = stability_limit(&sys, Scheme::Euler);
+        let st = place(&sys, &Placement::default()).unwrap();
+        let s = SimSettings { dt: 1.01 * limit, ..Default::default() };
+        let err = run(&sys, &s, st.clone(), |_| Ok(())).unwrap_err().to_string();
+        assert!(err.contains("stability limit") && err.contains(&format!("{limit:.4e}")), "{err}");
+        // The bound is real: just above the exact limit of one spring diverges.
+        let (one, st1) = two_masses(1.0, 1.0, 100.0, 0.1);
+        let lim = stability_limit(&one, Scheme::Euler);
+        assert!((lim - 2.0 / (200.0f64).sqrt()).abs() < 1e-12);
+        let s = SimSettings { dt: lim * 0.999, frames: 2000, gravity: [0.0; 3], ..Default::default() };
+        let (frames, _) = collect(&one, &s, st1);
+        assert!(frames.last().unwrap().displacement[1][0].abs() < 1.0);
+        let _ = run(&sys, &SimSettings { scheme: Scheme::Midpoint(2), dt: 2.01 * limit, ..Default::default() }, st, |_| Ok(()))
+            .unwrap_err();
+    }
+
+    #[test]
+    fn dropped_chair_bounces_comes_to_rest_and_never_sinks() {
+        let sys = chair(2e5, 1.0);
+        let pl = Placement { tilt: Some(([1.0, 0.3, 0.0], 0.35)), height: Some(0.15), ..Default::default() };
+        for scheme in [Scheme::Euler, Scheme::Implicit] {
+            let dt = match scheme {
+                Scheme::Implicit => 1e-3,
+                _ => 0.5 * stability_limit(&sys, Scheme::Euler),
+            };
+            let frame_every = (0.004 / dt).ceil() as usize;
+            let s = SimSettings {
+                scheme,
+                dt,
+                frame_every,
+                frames: (4.0 / (dt * frame_every as f64)) as usize,
+                ground: Some(Ground { restitution: 0.5, friction: 0.6 }),
+                ..Default::default()
+            };
+            let st = place(&sys, &pl).unwrap();
+            let mut com_z = Vec::new();
+            let mut min_z = f64::INFINITY;
+            let mut last = Frame::default();
+            run(&sys, &s, st, |f| {
+                let x: Vec<V3> = f.displacement.iter().zip(&sys.nodes).map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a])).collect();
+                com_z.push(centre_of_mass(&sys.masses, &x)[2]);
+                min_z = min_z.min(x.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min));
+                assert!(f.stress.iter().all(|s| s.is_finite() && *s >= 0.0));
+                last = f;
+                Ok(())
+            })
+            .unwrap();
+            // Never below the ground (projection: exactly 0 at step ends).
+            assert!(min_z >= 0.0, "{scheme:?}: node at z = {min_z}");
+            // Bounces: after the first local minimum of the COM height, it rises.
+            let first_min = (1..com_z.len() - 1).find(|&i| com_z[i] < com_z[i - 1] && com_z[i] <= com_z[i + 1]).unwrap();
+            let rise = com_z[first_min..].iter().cloned().fold(f64::MIN, f64::max) - com_z[first_min];
+            assert!(rise > 1e-3, "{scheme:?}: COM rises only {rise} m after impact");
+            // Comes to rest on the ground.
+            let speed = last.energy.kinetic;
+            assert!(speed < 1e-6, "{scheme:?}: kinetic energy {speed} J at the end");
+            assert!(min_z < 1e-6);
+        }
+    }
+
+    #[test]
+    fn stress_density_integrates_to_the_spring_energy() {
+        let sys = build(&block_level([3, 2, 2], 0.01), &LatticeSettings { density: 1e3, stiffness: Stiffness::Youngs(1e5), damping: 0.0 }).unwrap();
+        let mut st = place(&sys, &Placement::default()).unwrap();
+        for (i, x) in st.x.iter_mut().enumerate() {
+            x[(i % 3) as usize] += 1e-4 * (i % 5) as f64;
+        }
+        let (frames, _) = collect(&sys, &no_gravity(Scheme::Euler, 1e-9, 1), st);
+        let f = &frames[0];
+        let total: f64 = f.stress.iter().sum::<f64>() * 1e-6;
+        assert!((total - f.energy.strain).abs() < 1e-12 * f.energy.strain.max(1e-30));
+        assert!(f.energy.strain > 0.0);
+    }
+
+    #[test]
+    fn parallel_and_serial_force_paths_agree_bit_for_bit() {
+        let sys = build(&block_level([20, 20, 12], 0.01), &LatticeSettings { density: 1e3, stiffness: Stiffness::Youngs(1e5), damping: 0.0 }).unwrap();
+        assert!(sys.pairs.len() >= PARALLEL_SPRINGS);
+        let mut x = sys.nodes.clone();
+        for (i, p) in x.iter_mut().enumerate() {
+            p[i % 3] += 1e-4 * ((i * 31) % 7) as f64;
+        }
+        let mut par = Model::new(&sys, [0.0; 3]);
+        let mut a = vec![[0.0; 3]; x.len()];
+        par.spring_forces_into(&x, &mut Vec::new(), &mut a);
+        par.parallel = false;
+        let mut b = vec![[0.0; 3]; x.len()];
+        par.spring_forces_into(&x, &mut Vec::new(), &mut b);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn nan_is_a_clear_error() {
+        let (mut sys, st) = two_masses(1.0, 1.0, 100.0, 0.1);
+        sys.stiffness[0] = f64::NAN; // stiffness bound is NaN, so dt passes the check
+        let s = SimSettings { dt: 1e-3, frames: 3, ..Default::default() };
+        let err = run(&sys, &s, st, |_| Ok(())).unwrap_err().to_string();
+        assert!(err.contains("non-finite"), "{err}");
+    }
+}
