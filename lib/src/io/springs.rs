@@ -121,6 +121,36 @@ pub fn read(path: &Path) -> Result<SpringSystem> {
     })
 }
 
+/// vx-info summary: node, voxel and per-kind spring counts, mass, stiffness.
+pub fn summary(path: &Path) -> Result<String> {
+    let sys = read(path)?;
+    let mut count = [0usize; 3];
+    let mut k = [f64::NAN; 3];
+    for (s, kind) in sys.kind.iter().enumerate() {
+        count[*kind as usize] += 1;
+        k[*kind as usize] = sys.stiffness[s];
+    }
+    let mass: f64 = sys.masses.iter().sum();
+    Ok(format!(
+        "springs: level {}, voxel size {:?} m\n  {} nodes, {} voxels, {} springs ({} structural, {} shear, {} flexion)\n  total mass {:.6e} kg, stiffness (structural, shear, flexion) {:.4e} {:.4e} {:.4e} N/m, damping {} 1/s\n  {} fixed, {} loaded nodes\n",
+        sys.level,
+        sys.voxel_size,
+        sys.nodes.len(),
+        sys.elements.len(),
+        sys.pairs.len(),
+        count[0],
+        count[1],
+        count[2],
+        mass,
+        k[0],
+        k[1],
+        k[2],
+        sys.damping,
+        sys.fixed_nodes.len(),
+        sys.loaded_nodes.len()
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -135,10 +165,15 @@ mod tests {
         sys.fixed_nodes = vec![0, 3];
         write(&p, &sys, &Provenance::default()).unwrap();
         assert_eq!(read(&p).unwrap(), sys);
+        let good = sys.pairs[5][1];
         sys.pairs[5][1] = sys.nodes.len() as u32;
         write(&p, &sys, &Provenance::default()).unwrap();
         let e = read(&p).unwrap_err().to_string();
         assert!(e.contains("springs/pairs") && e.contains("nodes"), "{e}");
         assert!(!e.contains('\n'));
+        sys.pairs[5][1] = good;
+        write(&p, &sys, &Provenance::default()).unwrap();
+        assert!(summary(&p).unwrap().contains("springs"));
+        crate::io::bad_input::check_reader(&p, SPRINGS, "springs/rest_length", read);
     }
 }

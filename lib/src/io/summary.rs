@@ -12,6 +12,7 @@ use super::trajectory::TrajectoryReader;
 pub fn summary(path: &Path, schema: &str) -> Result<Option<String>> {
     Ok(match schema {
         "voxsim/trajectory" => Some(trajectory(path)?),
+        "voxsim/springs" => Some(super::springs::summary(path)?),
         _ => None,
     })
 }

@@ -164,7 +164,7 @@ fn index_lattice(level: &Lattice) -> Result<(GridIndex, Vec<[i32; 3]>)> {
     }
     let mut lo = [i32::MAX; 3];
     let mut hi = [i32::MIN; 3];
-    for g in &level.node_grid {
+    for g in level.node_grid {
         for a in 0..3 {
             lo[a] = lo[a].min(g[a]);
             hi[a] = hi[a].max(g[a]);

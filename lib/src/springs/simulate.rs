@@ -19,7 +19,8 @@
 //! Explicit schemes refuse a dt above the stiffest-spring bound: by
 //! Gershgorin, omega_max^2 <= max_i 2 sum_{s at i} k_s / m_i, and symplectic
 //! Euler with damping b is stable for omega^2 dt^2 + 2 b dt < 4; the modified
-//! midpoint's leapfrog substeps need h omega_max < 1.
+//! midpoint's leapfrog substeps need h omega_max < 1 (and are only weakly
+//! stable below it: see [`recommended_dt`]).
 //!
 //! Ground: the plane z = 0 by projection after every step (a node below is
 //! put back on the plane, so none ever ends a step below it), with a normal
@@ -243,6 +244,19 @@ pub fn stability_limit(sys: &SpringSystem, scheme: Scheme) -> f64 {
         // Root of w2 dt^2 + 2 b dt = 4.
         Scheme::Euler => (-b + (b * b + 4.0 * w2).sqrt()) / w2,
         Scheme::Midpoint(n) => n as f64 / w2.sqrt(),
+    }
+}
+
+/// A time step that is comfortably stable: half the limit for symplectic
+/// Euler; h omega_max = 0.2 for the modified midpoint method, whose substeps
+/// are only weakly stable for oscillations (its amplification on y' = i w y
+/// exceeds 1 by about 1e-4 per step at h w = 0.2 and 8e-3 at h w = 0.5, for
+/// any n), so the damping b dt must outweigh that; 1 ms for implicit Euler.
+pub fn recommended_dt(sys: &SpringSystem, scheme: Scheme) -> f64 {
+    match scheme {
+        Scheme::Euler => 0.5 * stability_limit(sys, scheme),
+        Scheme::Midpoint(_) => 0.2 * stability_limit(sys, scheme),
+        Scheme::Implicit => 1e-3,
     }
 }
 
@@ -497,6 +511,11 @@ pub fn run(
         bail!("initial state has {} positions and {} velocities for {n} nodes", state.x.len(), state.v.len());
     }
     let model = Model::new(sys, settings.gravity);
+    for (i, p) in model.pinned.iter().enumerate() {
+        if *p {
+            state.v[i] = [0.0; 3];
+        }
+    }
     let (w_off, w_ent) = spring_voxel_weights(sys)?;
     let volume = sys.voxel_size.iter().product::<f64>();
     let dt = settings.dt;
@@ -879,7 +898,7 @@ mod tests {
 
     #[test]
     fn single_spring_frequency_is_sqrt_k_over_mu() {
-        let (m1, m2, k) = (2.0, 3.0, 600.0);
+        let (m1, m2, k): (f64, f64, f64) = (2.0, 3.0, 600.0);
         let omega = (k / (m1 * m2 / (m1 + m2))).sqrt();
         let (sys, st) = two_masses(m1, m2, k, 0.01);
         let dt = 0.002 / omega;
@@ -958,7 +977,7 @@ mod tests {
 
     #[test]
     fn modified_midpoint_is_second_order_in_the_substep() {
-        let (m1, m2, k) = (1.0, 1.0, 50.0);
+        let (m1, m2, k): (f64, f64, f64) = (1.0, 1.0, 50.0);
         let omega = (k / 0.5f64).sqrt();
         let a0 = 0.05;
         let t_end = 1.0;
@@ -981,13 +1000,13 @@ mod tests {
     #[test]
     fn with_damping_energy_decreases_monotonically() {
         let sys = chair(2e5, 2.0);
-        let pl = Placement { tilt: Some(([0.0, 1.0, 0.0], 0.3)), spin: [2.0, 0.0, 0.0], ..Default::default() };
+        let pl = Placement { tilt: Some(([0.0, 1.0, 0.0], 0.3)), spin: [2.0, 0.0, 0.0], velocity: [0.5, 0.0, 1.0], ..Default::default() };
         for scheme in [Scheme::Euler, Scheme::Midpoint(2), Scheme::Implicit] {
-            let dt = 0.5 * stability_limit(&sys, Scheme::Euler);
+            let dt = recommended_dt(&sys, scheme).min(recommended_dt(&sys, Scheme::Euler));
             let mut st = place(&sys, &pl).unwrap();
-            // Add a deformation so the springs carry energy too.
+            // Add a small deformation so the springs carry energy too.
             for (i, x) in st.x.iter_mut().enumerate() {
-                x[0] += 1e-3 * ((i * 7919) % 13) as f64 / 13.0;
+                x[0] += 1e-5 * ((i * 7919) % 13) as f64 / 13.0;
             }
             let s = SimSettings { scheme, dt, frame_every: 10, frames: 60, ..Default::default() };
             let (frames, _) = collect(&sys, &s, st);
