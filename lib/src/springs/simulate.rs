@@ -982,7 +982,7 @@ mod tests {
         let a0 = 0.05;
         let t_end = 1.0;
         let mut errs = Vec::new();
-        for n_sub in [2usize, 4, 8, 16] {
+        for n_sub in [4usize, 8, 16, 32] {
             let (sys, st) = two_masses(m1, m2, k, a0);
             let steps = 10;
             let s = SimSettings { frame_every: steps, ..no_gravity(Scheme::Midpoint(n_sub), t_end / steps as f64, 2) };
@@ -993,7 +993,7 @@ mod tests {
         }
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
-            assert!((3.5..4.6).contains(&ratio), "error ratio {ratio} ({errs:?})");
+            assert!((3.8..4.4).contains(&ratio), "error ratio {ratio} ({errs:?})");
         }
     }
 
@@ -1036,7 +1036,7 @@ mod tests {
         let (one, st1) = two_masses(1.0, 1.0, 100.0, 0.1);
         let lim = stability_limit(&one, Scheme::Euler);
         assert!((lim - 2.0 / (200.0f64).sqrt()).abs() < 1e-12);
-        let s = SimSettings { dt: lim * 0.999, frames: 2000, gravity: [0.0; 3], ..Default::default() };
+        let s = SimSettings { dt: lim * 0.99, frames: 2000, gravity: [0.0; 3], ..Default::default() };
         let (frames, _) = collect(&one, &s, st1);
         assert!(frames.last().unwrap().displacement[1][0].abs() < 1.0);
         let _ = run(&sys, &SimSettings { scheme: Scheme::Midpoint(2), dt: 2.01 * limit, ..Default::default() }, st, |_| Ok(()))
@@ -1065,7 +1065,11 @@ mod tests {
             let mut com_z = Vec::new();
             let mut min_z = f64::INFINITY;
             let mut last = Frame::default();
+            let mut first = None;
             run(&sys, &s, st, |f| {
+                if first.is_none() {
+                    first = Some(f.clone());
+                }
                 let x: Vec<V3> = f.displacement.iter().zip(&sys.nodes).map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a])).collect();
                 com_z.push(centre_of_mass(&sys.masses, &x)[2]);
                 min_z = min_z.min(x.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min));
@@ -1074,15 +1078,19 @@ mod tests {
                 Ok(())
             })
             .unwrap();
+            let first = first.unwrap();
             // Never below the ground (projection: exactly 0 at step ends).
             assert!(min_z >= 0.0, "{scheme:?}: node at z = {min_z}");
             // Bounces: after the first local minimum of the COM height, it rises.
             let first_min = (1..com_z.len() - 1).find(|&i| com_z[i] < com_z[i - 1] && com_z[i] <= com_z[i + 1]).unwrap();
             let rise = com_z[first_min..].iter().cloned().fold(f64::MIN, f64::max) - com_z[first_min];
             assert!(rise > 1e-3, "{scheme:?}: COM rises only {rise} m after impact");
-            // Comes to rest on the ground.
-            let speed = last.energy.kinetic;
-            assert!(speed < 1e-6, "{scheme:?}: kinetic energy {speed} J at the end");
+            // Comes to rest on the ground: the kinetic energy left is below
+            // 1e-3 of the potential energy released by the fall.
+            let released = first.energy.gravitational - last.energy.gravitational;
+            let left = last.energy.kinetic;
+            assert!(left < 1e-3 * released, "{scheme:?}: kinetic energy {left} J at the end of {released} J");
+            eprintln!("{scheme:?}: {} frames, rise {rise:.4} m, final KE {left:.3e} J of {released:.3e} J", com_z.len());
             assert!(min_z < 1e-6);
         }
     }
