@@ -9,7 +9,9 @@
 use std::time::Instant;
 
 use voxsim::springs::lattice::{block_level, build, chair_level, LatticeSettings, Stiffness};
-use voxsim::springs::simulate::{place, run, stability_limit, Ground, Placement, Scheme, SimSettings};
+use voxsim::springs::simulate::{
+    place, recommended_dt, run, stability_limit, Ground, Placement, Scheme, SimSettings,
+};
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -19,9 +21,17 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
     let reps = if quick { 1 } else { 5 };
-    let ls = LatticeSettings { density: 600.0, stiffness: Stiffness::Youngs(2e5), damping: 1.0 };
+    let ls = LatticeSettings {
+        density: 600.0,
+        stiffness: Stiffness::Youngs(2e5),
+        damping: 1.0,
+    };
     let chair = build(&chair_level(12, 13, 13, 0.02), &ls).expect("chair lattice");
-    let pl = Placement { tilt: Some(([1.0, 1.0, 0.0], 0.35)), height: Some(0.3), ..Default::default() };
+    let pl = Placement {
+        tilt: Some(([1.0, 1.0, 0.0], 0.35)),
+        height: Some(0.3),
+        ..Default::default()
+    };
     let mut chair_runs = Vec::new();
     let mut chair_rate = Vec::new();
     let mut steps = 0;
@@ -32,7 +42,7 @@ fn main() {
         let mut rates = Vec::new();
         for _ in 0..reps {
             let interval = 0.004;
-            let target = if scheme == Scheme::Implicit { 1e-3 } else { 0.5 * stability_limit(&chair, scheme) };
+            let target = recommended_dt(&chair, scheme);
             frame_every = (interval / target).ceil() as usize;
             dt = interval / frame_every as f64;
             let s = SimSettings {
@@ -40,7 +50,10 @@ fn main() {
                 dt,
                 frame_every,
                 frames: 936,
-                ground: Some(Ground { restitution: 0.5, friction: 0.5 }),
+                ground: Some(Ground {
+                    restitution: 0.5,
+                    friction: 0.5,
+                }),
                 ..Default::default()
             };
             let st = place(&chair, &pl).expect("placement");
@@ -66,8 +79,21 @@ fn main() {
     let mut step_ms = Vec::new();
     for _ in 0..reps.min(3) {
         let dt = 0.5 * stability_limit(&big, Scheme::Euler);
-        let s = SimSettings { dt, frame_every: 20, frames: 2, ..Default::default() };
-        let st = place(&big, &Placement { height: Some(1.0), spin: [0.0, 1.0, 0.0], ..Default::default() }).expect("placement");
+        let s = SimSettings {
+            dt,
+            frame_every: 20,
+            frames: 2,
+            ..Default::default()
+        };
+        let st = place(
+            &big,
+            &Placement {
+                height: Some(1.0),
+                spin: [0.0, 1.0, 0.0],
+                ..Default::default()
+            },
+        )
+        .expect("placement");
         let t0 = Instant::now();
         let sum = run(&big, &s, st, |_| Ok(())).expect("block run");
         let secs = t0.elapsed().as_secs_f64();

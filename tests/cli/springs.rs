@@ -5,7 +5,11 @@ use voxsim::io::Provenance;
 use voxsim::springs::lattice::{build, chair_level, LatticeSettings, Stiffness};
 
 fn springs_file(dir: &TestDir) -> String {
-    let ls = LatticeSettings { density: 600.0, stiffness: Stiffness::Youngs(2e5), damping: 1.0 };
+    let ls = LatticeSettings {
+        density: 600.0,
+        stiffness: Stiffness::Youngs(2e5),
+        damping: 1.0,
+    };
     let sys = build(&chair_level(4, 3, 3, 0.02), &ls).unwrap();
     let p = dir.join("springs.h5");
     voxsim::io::springs::write(&p, &sys, &Provenance::default()).unwrap();
@@ -20,7 +24,10 @@ fn simulate_chair_writes_a_trajectory_above_the_ground() {
     for scheme in ["euler", "midpoint", "implicit"] {
         run(
             "vx-simulate",
-            &[&input, "-o", &out, "--scheme", scheme, "--frames", "60", "--height", "0.05", "--tilt", "x,20"],
+            &[
+                &input, "-o", &out, "--scheme", scheme, "--frames", "60", "--height", "0.05",
+                "--tilt", "x,20",
+            ],
         )
         .ok();
         let t = voxsim::io::trajectory::read(std::path::Path::new(&out)).unwrap();
@@ -43,10 +50,25 @@ fn simulate_refuses_an_unstable_dt_and_bad_flags() {
     let dir = TestDir::new("springs-bad");
     let input = springs_file(&dir);
     let out = dir.arg("traj.h5");
-    run("vx-simulate", &[&input, "-o", &out, "--dt", "0.01", "--frame-every", "1", "--frames", "3"])
-        .one_line_error(&["stability limit", "--dt"]);
+    run(
+        "vx-simulate",
+        &[
+            &input,
+            "-o",
+            &out,
+            "--dt",
+            "0.01",
+            "--frame-every",
+            "1",
+            "--frames",
+            "3",
+        ],
+    )
+    .one_line_error(&["stability limit", "--dt"]);
     run("vx-simulate", &[&input, "-o", &out, "--tilt", "w,10"]).one_line_error(&["--tilt"]);
-    run("vx-simulate", &[&input, "-o", &out, "--scheme", "newmark"]).one_line_error(&["--scheme", "euler"]);
-    run("vx-simulate", &[&input, "-o", &out, "--substeps", "3"]).one_line_error(&["--substeps", "midpoint"]);
+    run("vx-simulate", &[&input, "-o", &out, "--scheme", "newmark"])
+        .one_line_error(&["--scheme", "euler"]);
+    run("vx-simulate", &[&input, "-o", &out, "--substeps", "3"])
+        .one_line_error(&["--substeps", "midpoint"]);
     assert_eq!(leftovers(&dir.path), Vec::<String>::new());
 }

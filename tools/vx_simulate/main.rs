@@ -39,7 +39,9 @@ fn main() {
 }
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
-    let schema = voxsim::io::open_any(&args.shared.input)?.schema.unwrap_or_default();
+    let schema = voxsim::io::open_any(&args.shared.input)?
+        .schema
+        .unwrap_or_default();
     match schema.as_str() {
         "voxsim/springs" => springs::run(&args.shared, &args.springs, ctx),
         other => bail!(

@@ -94,7 +94,9 @@ fn parse_vec3(flag: &str, s: &str) -> Result<[f64; 3]> {
 
 fn parse_tilt(s: &str) -> Result<([f64; 3], f64)> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    let bad = || anyhow!("--tilt {s}: expected AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25)");
+    let bad = || {
+        anyhow!("--tilt {s}: expected AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25)")
+    };
     let (axis, deg) = match parts[..] {
         [a, d] => {
             let axis = match a {
@@ -119,7 +121,8 @@ fn parse_tilt(s: &str) -> Result<([f64; 3], f64)> {
 }
 
 fn read_scenario(path: &Path) -> Result<Scenario> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read scenario", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read scenario", path.display()))?;
     toml::from_str::<Scenario>(&text).map_err(|e| {
         anyhow!("{}: scenario for a springs system: {} (keys: scheme, dt, duration, frame_every, frames, substeps, height, tilt_axis, tilt_degrees, velocity, spin, gravity, damping, restitution, friction, ground)", path.display(), e.message())
     })
@@ -144,7 +147,11 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         sys.damping = b;
     }
 
-    let scheme_name = shared.scheme.clone().or(sc.scheme.clone()).unwrap_or_else(|| "euler".into());
+    let scheme_name = shared
+        .scheme
+        .clone()
+        .or(sc.scheme.clone())
+        .unwrap_or_else(|| "euler".into());
     let substeps = args.substeps.or(sc.substeps);
     let scheme = match scheme_name.as_str() {
         "euler" => Scheme::Euler,
@@ -193,7 +200,9 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
             (dt, every, frames.max(2))
         }
         _ => {
-            let interval = duration.map(|d| d / (frames - 1) as f64).unwrap_or(DEFAULT_FRAME_INTERVAL);
+            let interval = duration
+                .map(|d| d / (frames - 1) as f64)
+                .unwrap_or(DEFAULT_FRAME_INTERVAL);
             let every = match (dt_given, every_given) {
                 (Some(dt), _) => ((interval / dt).round() as usize).max(1),
                 (None, Some(e)) => e,
@@ -248,7 +257,11 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         with_velocity: shared.with_velocity,
         ..Default::default()
     };
-    let precision = if shared.precision == "f64" { Precision::F64 } else { Precision::F32 };
+    let precision = if shared.precision == "f64" {
+        Precision::F64
+    } else {
+        Precision::F32
+    };
     let header = TrajectoryHeader {
         level: sys.level,
         method: "springs".into(),

@@ -11,7 +11,7 @@ use std::path::Path;
 
 use anyhow::Result;
 
-use crate::io::{self, Provenance, H5Writer, SPRINGS};
+use crate::io::{self, H5Writer, Provenance, SPRINGS};
 use crate::model::{SpringKind, SpringSystem};
 
 /// Write `sys` to `path`.
@@ -31,7 +31,10 @@ pub fn write(path: &Path, sys: &SpringSystem, prov: &Provenance) -> Result<()> {
     io::write_rows(&g, "pairs", &sys.pairs, None)?;
     let codes: Vec<u8> = sys.kind.iter().map(|k| *k as u8).collect();
     let kind = io::write_vec(&g, "kind", &codes, None)?;
-    let names: Vec<String> = SpringKind::ALL.iter().map(|k| k.name().to_string()).collect();
+    let names: Vec<String> = SpringKind::ALL
+        .iter()
+        .map(|k| k.name().to_string())
+        .collect();
     io::write_str_list_attr(&kind, "kind_names", &names)?;
     io::write_vec(&g, "rest_length", &sys.rest_length, Some("m"))?;
     io::write_vec(&g, "stiffness", &sys.stiffness, Some("N/m"))?;
@@ -42,15 +45,20 @@ pub fn write(path: &Path, sys: &SpringSystem, prov: &Provenance) -> Result<()> {
 pub fn read(path: &Path) -> Result<SpringSystem> {
     let r = io::open(path, SPRINGS)?;
     let level = r.attr_u64("/", "level")?;
-    let level = u32::try_from(level).map_err(|_| r.err(format!("attribute level: {level} too large")))?;
+    let level =
+        u32::try_from(level).map_err(|_| r.err(format!("attribute level: {level} too large")))?;
     let voxel_size = r.attr_f64s("/", "voxel_size", Some(3))?;
     let voxel_size = [voxel_size[0], voxel_size[1], voxel_size[2]];
     if !voxel_size.iter().all(|h| h.is_finite() && *h > 0.0) {
-        return Err(r.err(format!("attribute voxel_size: expected 3 positive lengths, found {voxel_size:?}")));
+        return Err(r.err(format!(
+            "attribute voxel_size: expected 3 positive lengths, found {voxel_size:?}"
+        )));
     }
     let damping = r.attr_f64("/", "damping")?;
     if !(damping.is_finite() && damping >= 0.0) {
-        return Err(r.err(format!("attribute damping: expected a number >= 0 (1/s), found {damping}")));
+        return Err(r.err(format!(
+            "attribute damping: expected a number >= 0 (1/s), found {damping}"
+        )));
     }
     let nodes: Vec<[f64; 3]> = r.rows("nodes", None)?;
     let n = nodes.len();
@@ -69,14 +77,23 @@ pub fn read(path: &Path) -> Result<SpringSystem> {
     let stiffness: Vec<f64> = r.vec("springs/stiffness", Some(s))?;
 
     if let Some(i) = nodes.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
-        return Err(r.err(format!("dataset nodes: row {i} is not finite: {:?}", nodes[i])));
+        return Err(r.err(format!(
+            "dataset nodes: row {i} is not finite: {:?}",
+            nodes[i]
+        )));
     }
     if let Some(i) = masses.iter().position(|m| !(m.is_finite() && *m > 0.0)) {
-        return Err(r.err(format!("dataset masses: expected positive masses (kg), found {} at node {i}", masses[i])));
+        return Err(r.err(format!(
+            "dataset masses: expected positive masses (kg), found {} at node {i}",
+            masses[i]
+        )));
     }
     let in_range = |name: &str, v: &[u32]| -> Result<()> {
         match v.iter().position(|x| *x as usize >= n) {
-            Some(i) => Err(r.err(format!("dataset {name}: entry {i} is node {} but there are {n} nodes", v[i]))),
+            Some(i) => Err(r.err(format!(
+                "dataset {name}: entry {i} is node {} but there are {n} nodes",
+                v[i]
+            ))),
             None => Ok(()),
         }
     };
@@ -85,7 +102,10 @@ pub fn read(path: &Path) -> Result<SpringSystem> {
     in_range("fixed_nodes", &fixed_nodes)?;
     in_range("loaded_nodes", &loaded_nodes)?;
     if let Some(i) = pairs.iter().position(|[a, b]| a == b) {
-        return Err(r.err(format!("dataset springs/pairs: spring {i} links node {} to itself", pairs[i][0])));
+        return Err(r.err(format!(
+            "dataset springs/pairs: spring {i} links node {} to itself",
+            pairs[i][0]
+        )));
     }
     let mut kind = Vec::with_capacity(s);
     for (i, c) in codes.iter().enumerate() {
@@ -98,11 +118,20 @@ pub fn read(path: &Path) -> Result<SpringSystem> {
             }
         }
     }
-    if let Some(i) = rest_length.iter().position(|l| !(l.is_finite() && *l > 0.0)) {
-        return Err(r.err(format!("dataset springs/rest_length: expected positive lengths (m), found {} at spring {i}", rest_length[i])));
+    if let Some(i) = rest_length
+        .iter()
+        .position(|l| !(l.is_finite() && *l > 0.0))
+    {
+        return Err(r.err(format!(
+            "dataset springs/rest_length: expected positive lengths (m), found {} at spring {i}",
+            rest_length[i]
+        )));
     }
     if let Some(i) = stiffness.iter().position(|k| !(k.is_finite() && *k >= 0.0)) {
-        return Err(r.err(format!("dataset springs/stiffness: expected stiffness >= 0 (N/m), found {} at spring {i}", stiffness[i])));
+        return Err(r.err(format!(
+            "dataset springs/stiffness: expected stiffness >= 0 (N/m), found {} at spring {i}",
+            stiffness[i]
+        )));
     }
     Ok(SpringSystem {
         level,
@@ -160,7 +189,11 @@ mod tests {
     fn round_trip_and_bad_indices() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("s.h5");
-        let ls = LatticeSettings { density: 700.0, stiffness: Stiffness::Youngs(1e5), damping: 0.5 };
+        let ls = LatticeSettings {
+            density: 700.0,
+            stiffness: Stiffness::Youngs(1e5),
+            damping: 0.5,
+        };
         let mut sys = build(&chair_level(4, 3, 3, 0.02), &ls).unwrap();
         sys.fixed_nodes = vec![0, 3];
         write(&p, &sys, &Provenance::default()).unwrap();

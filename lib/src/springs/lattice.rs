@@ -69,7 +69,11 @@ pub fn derived_stiffness(e: f64, voxel_size: [f64; 3]) -> [f64; 3] {
 /// block of voxels.
 pub fn block_counts(n: usize) -> [usize; 3] {
     let m = n + 1;
-    [3 * n * m * m, 4 * n * n * n, 3 * n.saturating_sub(1) * m * m]
+    [
+        3 * n * m * m,
+        4 * n * n * n,
+        3 * n.saturating_sub(1) * m * m,
+    ]
 }
 
 /// Number of springs of each kind (structural, shear, flexion).
@@ -136,9 +140,17 @@ fn unit(axis: usize) -> [i32; 3] {
 /// Check the level's node/element tables and index its lattice.
 fn index_level(level: &Level) -> Result<(GridIndex, Vec<[i32; 3]>)> {
     if level.elements.is_empty() {
-        bail!("level {}: no voxels: nothing to build a lattice from", level.scale);
+        bail!(
+            "level {}: no voxels: nothing to build a lattice from",
+            level.scale
+        );
     }
-    index_lattice(&Lattice { scale: level.scale, n: level.nodes.len(), node_grid: &level.node_grid, elements: &level.elements })
+    index_lattice(&Lattice {
+        scale: level.scale,
+        n: level.nodes.len(),
+        node_grid: &level.node_grid,
+        elements: &level.elements,
+    })
 }
 
 /// The parts of a level or spring system that define the lattice.
@@ -171,16 +183,33 @@ fn index_lattice(level: &Lattice) -> Result<(GridIndex, Vec<[i32; 3]>)> {
         }
     }
     let dims = [0, 1, 2].map(|a| (hi[a] as i64 - lo[a] as i64 + 1) as usize);
-    let total = dims[0].checked_mul(dims[1]).and_then(|x| x.checked_mul(dims[2]));
+    let total = dims[0]
+        .checked_mul(dims[1])
+        .and_then(|x| x.checked_mul(dims[2]));
     let total = match total {
         Some(t) if t <= 1 << 31 => t,
-        _ => bail!("level {}: node lattice {:?} too large to index", level.scale, dims),
+        _ => bail!(
+            "level {}: node lattice {:?} too large to index",
+            level.scale,
+            dims
+        ),
     };
-    let mut grid = GridIndex { lo, dims, node: vec![0; total], cell: vec![0; total] };
+    let mut grid = GridIndex {
+        lo,
+        dims,
+        node: vec![0; total],
+        cell: vec![0; total],
+    };
     for (i, g) in level.node_grid.iter().enumerate() {
         let f = grid.flat(*g).expect("inside bounding box");
         if grid.node[f] != 0 {
-            bail!("level {}: nodes {} and {} share lattice index {:?}", level.scale, grid.node[f] - 1, i, g);
+            bail!(
+                "level {}: nodes {} and {} share lattice index {:?}",
+                level.scale,
+                grid.node[f] - 1,
+                i,
+                g
+            );
         }
         grid.node[f] = i as u32 + 1;
     }
@@ -189,7 +218,10 @@ fn index_lattice(level: &Lattice) -> Result<(GridIndex, Vec<[i32; 3]>)> {
         let first = el[0];
         let base = match level.node_grid.get(first as usize) {
             Some(g) => *g,
-            None => bail!("level {}: element {e} refers to node {first} of {n}", level.scale),
+            None => bail!(
+                "level {}: element {e} refers to node {first} of {n}",
+                level.scale
+            ),
         };
         for (c, off) in CORNERS.iter().enumerate() {
             let want = add(base, *off);
@@ -204,7 +236,11 @@ fn index_lattice(level: &Lattice) -> Result<(GridIndex, Vec<[i32; 3]>)> {
         }
         let f = grid.flat(base).expect("checked via corners");
         if grid.cell[f] != 0 {
-            bail!("level {}: elements {} and {e} are the same voxel", level.scale, grid.cell[f] - 1);
+            bail!(
+                "level {}: elements {} and {e} are the same voxel",
+                level.scale,
+                grid.cell[f] - 1
+            );
         }
         grid.cell[f] = e as u32 + 1;
         voxels.push(base);
@@ -295,14 +331,21 @@ pub fn spring_voxel_weights(sys: &SpringSystem) -> Result<(Vec<u32>, Vec<(u32, f
 /// Build the lattice of `level`.
 pub fn build(level: &Level, settings: &LatticeSettings) -> Result<SpringSystem> {
     if !(settings.density.is_finite() && settings.density > 0.0) {
-        bail!("density must be a positive number of kg/m^3, found {}", settings.density);
+        bail!(
+            "density must be a positive number of kg/m^3, found {}",
+            settings.density
+        );
     }
     if !(settings.damping.is_finite() && settings.damping >= 0.0) {
         bail!("damping must be >= 0 (1/s), found {}", settings.damping);
     }
     let h = level.voxel_size;
     if !h.iter().all(|x| x.is_finite() && *x > 0.0) {
-        bail!("level {}: voxel_size must be positive, found {:?}", level.scale, h);
+        bail!(
+            "level {}: voxel_size must be positive, found {:?}",
+            level.scale,
+            h
+        );
     }
     let k_kind = match settings.stiffness {
         Stiffness::PerKind(k) => k,
@@ -378,8 +421,15 @@ pub fn build(level: &Level, settings: &LatticeSettings) -> Result<SpringSystem> 
             ((q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) + (q[2] - p[2]).powi(2)).sqrt()
         })
         .collect();
-    if let Some(s) = rest_length.iter().position(|l| !(l.is_finite() && *l > 0.0)) {
-        bail!("level {}: spring {s} has rest length {} (node positions coincide?)", level.scale, rest_length[s]);
+    if let Some(s) = rest_length
+        .iter()
+        .position(|l| !(l.is_finite() && *l > 0.0))
+    {
+        bail!(
+            "level {}: spring {s} has rest length {} (node positions coincide?)",
+            level.scale,
+            rest_length[s]
+        );
     }
     let stiffness = kind.iter().map(|k| k_kind[*k as usize]).collect();
     Ok(SpringSystem {
@@ -407,11 +457,20 @@ pub fn level_from_voxels(voxels: &[[i32; 3]], voxel_size: [f64; 3], origin: [f64
     let zyx = |p: &[i32; 3]| (p[2], p[1], p[0]);
     vox.sort_by_key(zyx);
     vox.dedup();
-    let mut pts: Vec<[i32; 3]> = vox.iter().flat_map(|v| CORNERS.iter().map(move |c| add(*v, *c))).collect();
+    let mut pts: Vec<[i32; 3]> = vox
+        .iter()
+        .flat_map(|v| CORNERS.iter().map(move |c| add(*v, *c)))
+        .collect();
     pts.sort_by_key(zyx);
     pts.dedup();
-    let index = |p: [i32; 3]| pts.binary_search_by_key(&zyx(&p), zyx).expect("corner listed") as u32;
-    let elements = vox.iter().map(|v| CORNERS.map(|c| index(add(*v, c)))).collect();
+    let index = |p: [i32; 3]| {
+        pts.binary_search_by_key(&zyx(&p), zyx)
+            .expect("corner listed") as u32
+    };
+    let elements = vox
+        .iter()
+        .map(|v| CORNERS.map(|c| index(add(*v, c))))
+        .collect();
     let nodes = pts
         .iter()
         .map(|p| [0, 1, 2].map(|a| origin[a] + p[a] as f64 * voxel_size[a]))
@@ -477,7 +536,11 @@ mod tests {
     use std::collections::BTreeSet;
 
     fn settings() -> LatticeSettings {
-        LatticeSettings { density: 1000.0, stiffness: Stiffness::PerKind([3.0, 2.0, 1.0]), damping: 0.0 }
+        LatticeSettings {
+            density: 1000.0,
+            stiffness: Stiffness::PerKind([3.0, 2.0, 1.0]),
+            damping: 0.0,
+        }
     }
 
     #[test]
@@ -551,11 +614,20 @@ mod tests {
     fn bad_levels_are_errors() {
         let mut lvl = block_level([2, 2, 2], 0.01);
         lvl.elements[3].swap(0, 1);
-        assert!(build(&lvl, &settings()).unwrap_err().to_string().contains("VTK_HEXAHEDRON"));
+        assert!(build(&lvl, &settings())
+            .unwrap_err()
+            .to_string()
+            .contains("VTK_HEXAHEDRON"));
         let empty = Level::default();
         assert!(build(&empty, &settings()).is_err());
         let lvl = block_level([1, 1, 1], 0.01);
-        let bad = LatticeSettings { density: -1.0, ..settings() };
-        assert!(build(&lvl, &bad).unwrap_err().to_string().contains("density"));
+        let bad = LatticeSettings {
+            density: -1.0,
+            ..settings()
+        };
+        assert!(build(&lvl, &bad)
+            .unwrap_err()
+            .to_string()
+            .contains("density"));
     }
 }

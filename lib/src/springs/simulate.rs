@@ -100,7 +100,7 @@ impl Default for SimSettings {
             gravity: [0.0, 0.0, -9.81],
             ground: None,
             with_velocity: false,
-            cg_tolerance: 1e-8,
+            cg_tolerance: 1e-6,
             cg_max_iterations: 1000,
         }
     }
@@ -151,7 +151,11 @@ fn dot3(a: V3, b: V3) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 fn cross(a: V3, b: V3) -> V3 {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 
 /// Centre of mass.
@@ -175,7 +179,9 @@ pub fn place(sys: &SpringSystem, p: &Placement) -> Result<State> {
     if let Some((axis, angle)) = p.tilt {
         let n = dot3(axis, axis).sqrt();
         if !(n.is_finite() && n > 0.0) || !angle.is_finite() {
-            bail!("tilt axis must be a nonzero vector and the angle finite, found {axis:?}, {angle}");
+            bail!(
+                "tilt axis must be a nonzero vector and the angle finite, found {axis:?}, {angle}"
+            );
         }
         let k = axis.map(|a| a / n);
         let (s, co) = angle.sin_cos();
@@ -247,16 +253,16 @@ pub fn stability_limit(sys: &SpringSystem, scheme: Scheme) -> f64 {
     }
 }
 
-/// A time step that is comfortably stable: half the limit for symplectic
-/// Euler; h omega_max = 0.2 for the modified midpoint method, whose substeps
+/// A time step that is comfortably stable: 0.8 of the (already
+/// conservative, Gershgorin) limit for symplectic Euler; h omega_max = 0.2 for the modified midpoint method, whose substeps
 /// are only weakly stable for oscillations (its amplification on y' = i w y
 /// exceeds 1 by about 1e-4 per step at h w = 0.2 and 8e-3 at h w = 0.5, for
-/// any n), so the damping b dt must outweigh that; 1 ms for implicit Euler.
+/// any n), so the damping b dt must outweigh that; 2 ms for implicit Euler.
 pub fn recommended_dt(sys: &SpringSystem, scheme: Scheme) -> f64 {
     match scheme {
-        Scheme::Euler => 0.5 * stability_limit(sys, scheme),
+        Scheme::Euler => 0.8 * stability_limit(sys, scheme),
         Scheme::Midpoint(_) => 0.2 * stability_limit(sys, scheme),
-        Scheme::Implicit => 1e-3,
+        Scheme::Implicit => 2e-3,
     }
 }
 
@@ -325,36 +331,42 @@ impl<'a> Model<'a> {
     /// Sum per-spring vectors `w` (acting +w on a, -w on b) into per-node
     /// `out`, in ascending spring order per node.
     fn gather_into(&self, w: &[V3], out: &mut [V3]) {
-        out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-            for (k, o) in chunk.iter_mut().enumerate() {
-                let i = c * CHUNK + k;
-                let mut acc = [0.0; 3];
-                for e in &self.inc[self.inc_offsets[i] as usize..self.inc_offsets[i + 1] as usize] {
-                    let wv = w[(*e >> 1) as usize];
-                    if e & 1 == 0 {
-                        for a in 0..3 {
-                            acc[a] += wv[a];
-                        }
-                    } else {
-                        for a in 0..3 {
-                            acc[a] -= wv[a];
+        out.par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, o) in chunk.iter_mut().enumerate() {
+                    let i = c * CHUNK + k;
+                    let mut acc = [0.0; 3];
+                    for e in
+                        &self.inc[self.inc_offsets[i] as usize..self.inc_offsets[i + 1] as usize]
+                    {
+                        let wv = w[(*e >> 1) as usize];
+                        if e & 1 == 0 {
+                            for a in 0..3 {
+                                acc[a] += wv[a];
+                            }
+                        } else {
+                            for a in 0..3 {
+                                acc[a] -= wv[a];
+                            }
                         }
                     }
+                    *o = acc;
                 }
-                *o = acc;
-            }
-        });
+            });
     }
 
     /// Spring force on each node.
     fn spring_forces_into(&self, x: &[V3], fbuf: &mut Vec<V3>, out: &mut [V3]) {
         if self.parallel {
             fbuf.resize(self.sys.pairs.len(), [0.0; 3]);
-            fbuf.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-                for (k, f) in chunk.iter_mut().enumerate() {
-                    *f = self.spring_force(c * CHUNK + k, x);
-                }
-            });
+            fbuf.par_chunks_mut(CHUNK)
+                .enumerate()
+                .for_each(|(c, chunk)| {
+                    for (k, f) in chunk.iter_mut().enumerate() {
+                        *f = self.spring_force(c * CHUNK + k, x);
+                    }
+                });
             self.gather_into(fbuf, out);
         } else {
             out.fill([0.0; 3]);
@@ -452,7 +464,10 @@ fn ground_contact(
 
 fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
     if !(s.dt.is_finite() && s.dt > 0.0) {
-        bail!("time step must be a positive number of seconds, found {}", s.dt);
+        bail!(
+            "time step must be a positive number of seconds, found {}",
+            s.dt
+        );
     }
     if s.frame_every == 0 || s.frames == 0 {
         bail!("frame interval (steps) and frame count must be at least 1");
@@ -473,14 +488,18 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
     if !s.gravity.iter().all(|g| g.is_finite()) {
         bail!("gravity must be finite, found {:?}", s.gravity);
     }
-    if sys.masses.len() != sys.nodes.len() || sys.masses.iter().any(|m| !(m.is_finite() && *m > 0.0)) {
+    if sys.masses.len() != sys.nodes.len()
+        || sys.masses.iter().any(|m| !(m.is_finite() && *m > 0.0))
+    {
         bail!("every node needs a positive mass");
     }
     let limit = stability_limit(sys, s.scheme);
     if s.dt > limit {
         let (w2, node) = omega_max_squared(sys);
         let what = match s.scheme {
-            Scheme::Midpoint(n) => format!("the midpoint scheme with {n} substeps (substep h = dt/n below 1/omega_max)"),
+            Scheme::Midpoint(n) => format!(
+                "the midpoint scheme with {n} substeps (substep h = dt/n below 1/omega_max)"
+            ),
             _ => "the euler scheme (omega_max^2 dt^2 + 2 b dt < 4)".to_string(),
         };
         bail!(
@@ -508,7 +527,11 @@ pub fn run(
     let dt_limit = check_settings(sys, settings)?;
     let n = sys.nodes.len();
     if state.x.len() != n || state.v.len() != n {
-        bail!("initial state has {} positions and {} velocities for {n} nodes", state.x.len(), state.v.len());
+        bail!(
+            "initial state has {} positions and {} velocities for {n} nodes",
+            state.x.len(),
+            state.v.len()
+        );
     }
     let model = Model::new(sys, settings.gravity);
     for (i, p) in model.pinned.iter().enumerate() {
@@ -520,11 +543,17 @@ pub fn run(
     let volume = sys.voxel_size.iter().product::<f64>();
     let dt = settings.dt;
     let slow = 2.0 * dot3(settings.gravity, settings.gravity).sqrt() * dt;
-    let mut summary = RunSummary { dt_limit, ..Default::default() };
+    let mut summary = RunSummary {
+        dt_limit,
+        ..Default::default()
+    };
     let mut dissipated = 0.0;
 
     let make_frame = |step: usize, st: &State, dissipated: f64| -> Result<Frame> {
-        let finite = st.x.iter().chain(&st.v).all(|p| p.iter().all(|c| c.is_finite()));
+        let finite =
+            st.x.iter()
+                .chain(&st.v)
+                .all(|p| p.iter().all(|c| c.is_finite()));
         if !finite {
             bail!(
                 "simulation diverged (non-finite position or velocity) at step {step}, t = {:.6} s: reduce --dt or use --scheme implicit",
@@ -541,10 +570,21 @@ pub fn run(
         }
         Ok(Frame {
             time: step as f64 * dt,
-            displacement: st.x.iter().zip(&sys.nodes).map(|(p, r)| sub(*p, *r)).collect(),
+            displacement: st
+                .x
+                .iter()
+                .zip(&sys.nodes)
+                .map(|(p, r)| sub(*p, *r))
+                .collect(),
             velocity: settings.with_velocity.then(|| st.v.clone()),
             stress,
-            energy: Energy { kinetic, strain, gravitational, external_work: 0.0, damping_loss: dissipated },
+            energy: Energy {
+                kinetic,
+                strain,
+                gravitational,
+                external_work: 0.0,
+                damping_loss: dissipated,
+            },
         })
     };
 
@@ -591,7 +631,14 @@ pub fn run(
                 }
             }
             if let Some(g) = &settings.ground {
-                let (removed, _) = ground_contact(&mut state.x, &mut state.v, &sys.masses, settings.gravity, g, slow);
+                let (removed, _) = ground_contact(
+                    &mut state.x,
+                    &mut state.v,
+                    &sys.masses,
+                    settings.gravity,
+                    g,
+                    slow,
+                );
                 dissipated += removed;
             } else {
                 let zmin = state.x.iter().map(|p| p[2]).fold(0.0, f64::min);
@@ -620,7 +667,10 @@ impl Scratch {
         while self.bufs.len() < count {
             self.bufs.push(Vec::new());
         }
-        self.bufs.iter_mut().take(count).for_each(|b| b.resize(n, [0.0; 3]));
+        self.bufs
+            .iter_mut()
+            .take(count)
+            .for_each(|b| b.resize(n, [0.0; 3]));
         self.bufs.drain(..count).collect()
     }
     fn give(&mut self, bufs: Vec<Vec<V3>>) {
@@ -631,11 +681,20 @@ impl Scratch {
 /// One step of the modified midpoint method (eqs. 10-13) on (x, v):
 /// z0 = y, z1 = z0 + h f(z0), z_{q+1} = z_{q-1} + 2 h f(z_q),
 /// y(t + dt) = (z_n + z_{n-1} + h f(z_n)) / 2.
-fn midpoint_step(model: &Model, st: &mut State, dt: f64, n_sub: usize, fbuf: &mut Vec<V3>, scratch: &mut Scratch) {
+fn midpoint_step(
+    model: &Model,
+    st: &mut State,
+    dt: f64,
+    n_sub: usize,
+    fbuf: &mut Vec<V3>,
+    scratch: &mut Scratch,
+) {
     let n = st.x.len();
     let h = dt / n_sub as f64;
     let mut b = scratch.take(5, n);
-    let [xp, vp, xc, vc, acc] = &mut b[..] else { unreachable!() };
+    let [xp, vp, xc, vc, acc] = &mut b[..] else {
+        unreachable!()
+    };
     // z_{q-1} = (xp, vp), z_q = (xc, vc).
     xp.copy_from_slice(&st.x);
     vp.copy_from_slice(&st.v);
@@ -711,11 +770,13 @@ fn apply_g(model: &Model, jac: &[[f64; 6]], u: &[V3], wbuf: &mut Vec<V3>, out: &
         jmul(&jac[s], sub(u[a as usize], u[b as usize]))
     };
     if model.parallel {
-        wbuf.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-            for (k, w) in chunk.iter_mut().enumerate() {
-                *w = one(c * CHUNK + k);
-            }
-        });
+        wbuf.par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, w) in chunk.iter_mut().enumerate() {
+                    *w = one(c * CHUNK + k);
+                }
+            });
     } else {
         for (s, w) in wbuf.iter_mut().enumerate() {
             *w = one(s);
@@ -734,7 +795,10 @@ fn dotv(a: &[V3], b: &[V3], parallel: bool) -> f64 {
             .collect();
         parts.iter().sum()
     } else {
-        a.chunks(CHUNK).zip(b.chunks(CHUNK)).map(|(x, y)| x.iter().zip(y).map(|(p, q)| dot3(*p, *q)).sum::<f64>()).sum()
+        a.chunks(CHUNK)
+            .zip(b.chunks(CHUNK))
+            .map(|(x, y)| x.iter().zip(y).map(|(p, q)| dot3(*p, *q)).sum::<f64>())
+            .sum()
     }
 }
 
@@ -753,18 +817,22 @@ fn implicit_step(
     let mut jac = std::mem::take(&mut scratch.jac);
     jac.resize(sys.pairs.len(), [0.0; 6]);
     if model.parallel {
-        jac.par_chunks_mut(CHUNK).enumerate().for_each(|(c, chunk)| {
-            for (k, j) in chunk.iter_mut().enumerate() {
-                *j = spring_jacobian(model, c * CHUNK + k, &st.x);
-            }
-        });
+        jac.par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, j) in chunk.iter_mut().enumerate() {
+                    *j = spring_jacobian(model, c * CHUNK + k, &st.x);
+                }
+            });
     } else {
         for (s, j) in jac.iter_mut().enumerate() {
             *j = spring_jacobian(model, s, &st.x);
         }
     }
     let mut b = scratch.take(7, n);
-    let [rhs, dv, r, z, p, ap, wbuf] = &mut b[..] else { unreachable!() };
+    let [rhs, dv, r, z, p, ap, wbuf] = &mut b[..] else {
+        unreachable!()
+    };
     // rhs = h (f + h K v) = h (f - h G(v)), f the total force.
     model.accel_into(&st.x, &st.v, wbuf, r); // r = a = f / m
     apply_g(model, &jac, &st.v, wbuf, ap);
@@ -780,7 +848,11 @@ fn implicit_step(
     for i in 0..n {
         let m = sys.masses[i];
         for c in 0..3 {
-            rhs[i][c] = if model.pinned[i] { 0.0 } else { h * (m * r[i][c] - h * ap[i][c]) };
+            rhs[i][c] = if model.pinned[i] {
+                0.0
+            } else {
+                h * (m * r[i][c] - h * ap[i][c])
+            };
             diag[i][c] += m * (1.0 + h * bdamp);
         }
     }
@@ -815,7 +887,11 @@ fn implicit_step(
             for i in 0..n {
                 let m = sys.masses[i] * (1.0 + h * bdamp);
                 for c in 0..3 {
-                    ap[i][c] = if model.pinned[i] { 0.0 } else { m * p[i][c] + h * h * ap[i][c] };
+                    ap[i][c] = if model.pinned[i] {
+                        0.0
+                    } else {
+                        m * p[i][c] + h * h * ap[i][c]
+                    };
                 }
             }
             let pap = dotv(p, ap, par);
@@ -873,7 +949,10 @@ mod tests {
             fixed_nodes: vec![],
             loaded_nodes: vec![],
         };
-        let st = State { x: vec![[0.0; 3], [1.0 + stretch, 0.0, 0.0]], v: vec![[0.0; 3]; 2] };
+        let st = State {
+            x: vec![[0.0; 3], [1.0 + stretch, 0.0, 0.0]],
+            v: vec![[0.0; 3]; 2],
+        };
         (sys, st)
     }
 
@@ -888,12 +967,26 @@ mod tests {
     }
 
     fn no_gravity(scheme: Scheme, dt: f64, frames: usize) -> SimSettings {
-        SimSettings { scheme, dt, frames, gravity: [0.0; 3], ..Default::default() }
+        SimSettings {
+            scheme,
+            dt,
+            frames,
+            gravity: [0.0; 3],
+            ..Default::default()
+        }
     }
 
     /// Extension of the spring over time from the frames.
     fn extension(frames: &[Frame]) -> Vec<(f64, f64)> {
-        frames.iter().map(|f| (f.time, 1.0 + f.displacement[1][0] - f.displacement[0][0] - 1.0)).collect()
+        frames
+            .iter()
+            .map(|f| {
+                (
+                    f.time,
+                    1.0 + f.displacement[1][0] - f.displacement[0][0] - 1.0,
+                )
+            })
+            .collect()
     }
 
     #[test]
@@ -916,18 +1009,32 @@ mod tests {
         assert!(ups.len() >= 15);
         let period = (ups[ups.len() - 1] - ups[0]) / (ups.len() - 1) as f64;
         let measured = 2.0 * std::f64::consts::PI / period;
-        assert!((measured / omega - 1.0).abs() < 1e-3, "omega {measured} vs {omega}");
+        assert!(
+            (measured / omega - 1.0).abs() < 1e-3,
+            "omega {measured} vs {omega}"
+        );
     }
 
     #[test]
     fn lattice_at_rest_without_gravity_stays_exactly_at_rest() {
         let lvl = chair_level(4, 3, 3, 0.02);
-        let ls = LatticeSettings { density: 500.0, stiffness: Stiffness::Youngs(1e5), damping: 0.5 };
+        let ls = LatticeSettings {
+            density: 500.0,
+            stiffness: Stiffness::Youngs(1e5),
+            damping: 0.5,
+        };
         let sys = build(&lvl, &ls).unwrap();
         for scheme in [Scheme::Euler, Scheme::Midpoint(4), Scheme::Implicit] {
             let dt = 0.5 * stability_limit(&sys, Scheme::Euler);
             let st = place(&sys, &Placement::default()).unwrap();
-            let (frames, _) = collect(&sys, &SimSettings { frame_every: 10, ..no_gravity(scheme, dt, 20) }, st);
+            let (frames, _) = collect(
+                &sys,
+                &SimSettings {
+                    frame_every: 10,
+                    ..no_gravity(scheme, dt, 20)
+                },
+                st,
+            );
             for f in &frames {
                 assert!(f.displacement.iter().all(|d| *d == [0.0; 3]), "{scheme:?}");
                 assert_eq!(f.energy.strain, 0.0);
@@ -937,7 +1044,11 @@ mod tests {
     }
 
     fn chair(e: f64, damping: f64) -> SpringSystem {
-        let ls = LatticeSettings { density: 600.0, stiffness: Stiffness::Youngs(e), damping };
+        let ls = LatticeSettings {
+            density: 600.0,
+            stiffness: Stiffness::Youngs(e),
+            damping,
+        };
         build(&chair_level(5, 4, 5, 0.02), &ls).unwrap()
     }
 
@@ -954,25 +1065,41 @@ mod tests {
         let st = place(&sys, &pl).unwrap();
         let c0 = centre_of_mass(&sys.masses, &st.x);
         let g = [0.0, 0.0, -9.81];
-        let s = SimSettings { dt, frame_every: 20, frames: 50, gravity: g, ..Default::default() };
+        let s = SimSettings {
+            dt,
+            frame_every: 20,
+            frames: 50,
+            gravity: g,
+            ..Default::default()
+        };
         let (frames, _) = collect(&sys, &s, st);
         let e0 = frames[0].energy;
         let total0 = e0.kinetic + e0.strain + e0.gravitational;
         let mut worst: f64 = 0.0;
         for f in &frames {
-            let x: Vec<V3> = f.displacement.iter().zip(&sys.nodes).map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a])).collect();
+            let x: Vec<V3> = f
+                .displacement
+                .iter()
+                .zip(&sys.nodes)
+                .map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a]))
+                .collect();
             let c = centre_of_mass(&sys.masses, &x);
             // Symplectic Euler: v_n = v0 + n dt g, x_n = x0 + n dt v0 + n (n+1)/2 dt^2 g.
             let nn = (f.time / dt).round();
             for a in 0..3 {
-                let want = c0[a] + nn * dt * pl.velocity[a] + 0.5 * nn * (nn + 1.0) * dt * dt * g[a];
+                let want =
+                    c0[a] + nn * dt * pl.velocity[a] + 0.5 * nn * (nn + 1.0) * dt * dt * g[a];
                 assert!((c[a] - want).abs() < 1e-11, "axis {a}: {} vs {want}", c[a]);
             }
             let e = f.energy;
             worst = worst.max(((e.kinetic + e.strain + e.gravitational) - total0).abs());
         }
         // Bounded energy error: below 1% of the kinetic energy at start.
-        assert!(worst < 1e-2 * e0.kinetic, "energy drift {worst} vs {}", e0.kinetic);
+        assert!(
+            worst < 1e-2 * e0.kinetic,
+            "energy drift {worst} vs {}",
+            e0.kinetic
+        );
     }
 
     #[test]
@@ -985,7 +1112,10 @@ mod tests {
         for n_sub in [4usize, 8, 16, 32] {
             let (sys, st) = two_masses(m1, m2, k, a0);
             let steps = 10;
-            let s = SimSettings { frame_every: steps, ..no_gravity(Scheme::Midpoint(n_sub), t_end / steps as f64, 2) };
+            let s = SimSettings {
+                frame_every: steps,
+                ..no_gravity(Scheme::Midpoint(n_sub), t_end / steps as f64, 2)
+            };
             let (frames, _) = collect(&sys, &s, st);
             let f = frames.last().unwrap();
             let ext = f.displacement[1][0] - f.displacement[0][0];
@@ -993,14 +1123,22 @@ mod tests {
         }
         for w in errs.windows(2) {
             let ratio = w[0] / w[1];
-            assert!((3.8..4.4).contains(&ratio), "error ratio {ratio} ({errs:?})");
+            assert!(
+                (3.8..4.4).contains(&ratio),
+                "error ratio {ratio} ({errs:?})"
+            );
         }
     }
 
     #[test]
     fn with_damping_energy_decreases_monotonically() {
         let sys = chair(2e5, 2.0);
-        let pl = Placement { tilt: Some(([0.0, 1.0, 0.0], 0.3)), spin: [2.0, 0.0, 0.0], velocity: [0.5, 0.0, 1.0], ..Default::default() };
+        let pl = Placement {
+            tilt: Some(([0.0, 1.0, 0.0], 0.3)),
+            spin: [2.0, 0.0, 0.0],
+            velocity: [0.5, 0.0, 1.0],
+            ..Default::default()
+        };
         for scheme in [Scheme::Euler, Scheme::Midpoint(2), Scheme::Implicit] {
             let dt = recommended_dt(&sys, scheme).min(recommended_dt(&sys, Scheme::Euler));
             let mut st = place(&sys, &pl).unwrap();
@@ -1008,18 +1146,32 @@ mod tests {
             for (i, x) in st.x.iter_mut().enumerate() {
                 x[0] += 1e-5 * ((i * 7919) % 13) as f64 / 13.0;
             }
-            let s = SimSettings { scheme, dt, frame_every: 10, frames: 60, ..Default::default() };
+            let s = SimSettings {
+                scheme,
+                dt,
+                frame_every: 10,
+                frames: 60,
+                ..Default::default()
+            };
             let (frames, _) = collect(&sys, &s, st);
             let total = |f: &Frame| f.energy.kinetic + f.energy.strain + f.energy.gravitational;
             for w in frames.windows(2) {
-                assert!(total(&w[1]) < total(&w[0]), "{scheme:?} at t = {}", w[1].time);
+                assert!(
+                    total(&w[1]) < total(&w[0]),
+                    "{scheme:?} at t = {}",
+                    w[1].time
+                );
             }
             // The dissipated-energy bookkeeping accounts for the loss (explicit
             // schemes; the implicit one also damps numerically).
             if scheme != Scheme::Implicit {
                 let last = frames.last().unwrap();
                 let lost = total(&frames[0]) - total(last);
-                assert!((last.energy.damping_loss - lost).abs() < 0.05 * lost, "{scheme:?}: {} vs {lost}", last.energy.damping_loss);
+                assert!(
+                    (last.energy.damping_loss - lost).abs() < 0.05 * lost,
+                    "{scheme:?}: {} vs {lost}",
+                    last.energy.damping_loss
+                );
             }
         }
     }
@@ -1029,24 +1181,50 @@ mod tests {
         let sys = chair(2e5, 0.0);
         let limit = stability_limit(&sys, Scheme::Euler);
         let st = place(&sys, &Placement::default()).unwrap();
-        let s = SimSettings { dt: 1.01 * limit, ..Default::default() };
-        let err = run(&sys, &s, st.clone(), |_| Ok(())).unwrap_err().to_string();
-        assert!(err.contains("stability limit") && err.contains(&format!("{limit:.4e}")), "{err}");
+        let s = SimSettings {
+            dt: 1.01 * limit,
+            ..Default::default()
+        };
+        let err = run(&sys, &s, st.clone(), |_| Ok(()))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("stability limit") && err.contains(&format!("{limit:.4e}")),
+            "{err}"
+        );
         // The bound is real: just above the exact limit of one spring diverges.
         let (one, st1) = two_masses(1.0, 1.0, 100.0, 0.1);
         let lim = stability_limit(&one, Scheme::Euler);
         assert!((lim - 2.0 / (200.0f64).sqrt()).abs() < 1e-12);
-        let s = SimSettings { dt: lim * 0.99, frames: 2000, gravity: [0.0; 3], ..Default::default() };
+        let s = SimSettings {
+            dt: lim * 0.99,
+            frames: 2000,
+            gravity: [0.0; 3],
+            ..Default::default()
+        };
         let (frames, _) = collect(&one, &s, st1);
         assert!(frames.last().unwrap().displacement[1][0].abs() < 1.0);
-        let _ = run(&sys, &SimSettings { scheme: Scheme::Midpoint(2), dt: 2.01 * limit, ..Default::default() }, st, |_| Ok(()))
-            .unwrap_err();
+        let _ = run(
+            &sys,
+            &SimSettings {
+                scheme: Scheme::Midpoint(2),
+                dt: 2.01 * limit,
+                ..Default::default()
+            },
+            st,
+            |_| Ok(()),
+        )
+        .unwrap_err();
     }
 
     #[test]
     fn dropped_chair_bounces_comes_to_rest_and_never_sinks() {
         let sys = chair(2e5, 1.0);
-        let pl = Placement { tilt: Some(([1.0, 0.3, 0.0], 0.35)), height: Some(0.15), ..Default::default() };
+        let pl = Placement {
+            tilt: Some(([1.0, 0.3, 0.0], 0.35)),
+            height: Some(0.15),
+            ..Default::default()
+        };
         for scheme in [Scheme::Euler, Scheme::Implicit] {
             let dt = match scheme {
                 Scheme::Implicit => 1e-3,
@@ -1058,7 +1236,10 @@ mod tests {
                 dt,
                 frame_every,
                 frames: (4.0 / (dt * frame_every as f64)) as usize,
-                ground: Some(Ground { restitution: 0.5, friction: 0.6 }),
+                ground: Some(Ground {
+                    restitution: 0.5,
+                    friction: 0.6,
+                }),
                 ..Default::default()
             };
             let st = place(&sys, &pl).unwrap();
@@ -1070,7 +1251,12 @@ mod tests {
                 if first.is_none() {
                     first = Some(f.clone());
                 }
-                let x: Vec<V3> = f.displacement.iter().zip(&sys.nodes).map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a])).collect();
+                let x: Vec<V3> = f
+                    .displacement
+                    .iter()
+                    .zip(&sys.nodes)
+                    .map(|(d, r)| [0, 1, 2].map(|a| d[a] + r[a]))
+                    .collect();
                 com_z.push(centre_of_mass(&sys.masses, &x)[2]);
                 min_z = min_z.min(x.iter().map(|p| p[2]).fold(f64::INFINITY, f64::min));
                 assert!(f.stress.iter().all(|s| s.is_finite() && *s >= 0.0));
@@ -1082,14 +1268,23 @@ mod tests {
             // Never below the ground (projection: exactly 0 at step ends).
             assert!(min_z >= 0.0, "{scheme:?}: node at z = {min_z}");
             // Bounces: after the first local minimum of the COM height, it rises.
-            let first_min = (1..com_z.len() - 1).find(|&i| com_z[i] < com_z[i - 1] && com_z[i] <= com_z[i + 1]).unwrap();
-            let rise = com_z[first_min..].iter().cloned().fold(f64::MIN, f64::max) - com_z[first_min];
-            assert!(rise > 1e-3, "{scheme:?}: COM rises only {rise} m after impact");
+            let first_min = (1..com_z.len() - 1)
+                .find(|&i| com_z[i] < com_z[i - 1] && com_z[i] <= com_z[i + 1])
+                .unwrap();
+            let rise =
+                com_z[first_min..].iter().cloned().fold(f64::MIN, f64::max) - com_z[first_min];
+            assert!(
+                rise > 1e-3,
+                "{scheme:?}: COM rises only {rise} m after impact"
+            );
             // Comes to rest on the ground: the kinetic energy left is below
             // 1e-3 of the potential energy released by the fall.
             let released = first.energy.gravitational - last.energy.gravitational;
             let left = last.energy.kinetic;
-            assert!(left < 1e-3 * released, "{scheme:?}: kinetic energy {left} J at the end of {released} J");
+            assert!(
+                left < 1e-3 * released,
+                "{scheme:?}: kinetic energy {left} J at the end of {released} J"
+            );
             eprintln!("{scheme:?}: {} frames, rise {rise:.4} m, final KE {left:.3e} J of {released:.3e} J", com_z.len());
             assert!(min_z < 1e-6);
         }
@@ -1097,7 +1292,15 @@ mod tests {
 
     #[test]
     fn stress_density_integrates_to_the_spring_energy() {
-        let sys = build(&block_level([3, 2, 2], 0.01), &LatticeSettings { density: 1e3, stiffness: Stiffness::Youngs(1e5), damping: 0.0 }).unwrap();
+        let sys = build(
+            &block_level([3, 2, 2], 0.01),
+            &LatticeSettings {
+                density: 1e3,
+                stiffness: Stiffness::Youngs(1e5),
+                damping: 0.0,
+            },
+        )
+        .unwrap();
         let mut st = place(&sys, &Placement::default()).unwrap();
         for (i, x) in st.x.iter_mut().enumerate() {
             x[(i % 3) as usize] += 1e-4 * (i % 5) as f64;
@@ -1111,7 +1314,15 @@ mod tests {
 
     #[test]
     fn parallel_and_serial_force_paths_agree_bit_for_bit() {
-        let sys = build(&block_level([20, 20, 12], 0.01), &LatticeSettings { density: 1e3, stiffness: Stiffness::Youngs(1e5), damping: 0.0 }).unwrap();
+        let sys = build(
+            &block_level([20, 20, 12], 0.01),
+            &LatticeSettings {
+                density: 1e3,
+                stiffness: Stiffness::Youngs(1e5),
+                damping: 0.0,
+            },
+        )
+        .unwrap();
         assert!(sys.pairs.len() >= PARALLEL_SPRINGS);
         let mut x = sys.nodes.clone();
         for (i, p) in x.iter_mut().enumerate() {
@@ -1130,7 +1341,11 @@ mod tests {
     fn nan_is_a_clear_error() {
         let (mut sys, st) = two_masses(1.0, 1.0, 100.0, 0.1);
         sys.stiffness[0] = f64::NAN; // stiffness bound is NaN, so dt passes the check
-        let s = SimSettings { dt: 1e-3, frames: 3, ..Default::default() };
+        let s = SimSettings {
+            dt: 1e-3,
+            frames: 3,
+            ..Default::default()
+        };
         let err = run(&sys, &s, st, |_| Ok(())).unwrap_err().to_string();
         assert!(err.contains("non-finite"), "{err}");
     }
