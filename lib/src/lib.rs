@@ -6,7 +6,11 @@
 pub mod app;
 pub mod io;
 pub mod model;
+pub mod phantom;
+pub mod pyramid;
+pub mod segment;
 pub mod springs;
+pub mod voxelize;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

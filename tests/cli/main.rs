@@ -5,4 +5,6 @@
 mod util;
 
 mod foundation;
+mod pyramid;
+mod segment;
 mod springs;
