@@ -14,6 +14,7 @@ pub mod phantom;
 pub mod pyramid;
 pub mod refine;
 pub mod segment;
+pub mod springs;
 pub mod voxelize;
 
 /// The library (and tool) version.

@@ -9,3 +9,4 @@ mod fem;
 mod foundation;
 mod pyramid;
 mod segment;
+mod springs;

@@ -11,6 +11,7 @@ use voxsim::fem::assemble::{assemble_timed, MaterialTable};
 use voxsim::model::Material;
 
 mod shared;
+mod springs;
 use shared::{AssembleShared, Model};
 
 /// Default material: relaxed human skeletal muscle. Young's modulus 25 kPa:
@@ -46,6 +47,8 @@ struct Args {
     shared: AssembleShared,
     #[command(flatten)]
     fem: FemArgs,
+    #[command(flatten, next_help_heading = "Mass-spring options (--model springs)")]
+    springs: springs::SpringArgs,
     #[command(flatten)]
     common: CommonArgs,
 }
@@ -169,9 +172,7 @@ fn main() {
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     match args.shared.model {
         Model::Fem => run_fem(&args, ctx),
-        Model::Springs => bail!(
-            "--model springs: the mass-spring assembler is not built into this vx-assemble yet (use --model fem)"
-        ),
+        Model::Springs => springs::run(&args.shared, &args.springs, ctx),
     }
 }
 

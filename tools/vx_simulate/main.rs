@@ -19,6 +19,7 @@ use voxsim::model::{
 
 mod fem_glue;
 mod shared;
+mod springs;
 
 use shared::SimShared;
 
@@ -73,6 +74,8 @@ struct Args {
     /// Rayleigh damping beta (s), overriding the system and scenario.
     #[arg(long)]
     beta: Option<f64>,
+    #[command(flatten, next_help_heading = "Mass-spring options (voxsim/springs input)")]
+    springs: springs::SpringArgs,
     #[command(flatten)]
     common: CommonArgs,
 }
@@ -106,11 +109,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let schema = voxsim::io::open_any(input)?.schema.unwrap_or_default();
     match schema.as_str() {
         "voxsim/system" => simulate_fem(&args, ctx),
-        "voxsim/springs" => bail!(
-            "{}: mass-spring systems (voxsim/springs) are simulated by the springs module, \
-             which is not part of this build",
-            input.display()
-        ),
+        "voxsim/springs" => springs::run(&args.shared, &args.springs, ctx),
         "" => bail!(
             "{}: root attribute schema: missing (not a voxsim file)",
             input.display()
