@@ -6,6 +6,8 @@
 pub mod app;
 pub mod io;
 pub mod model;
+pub mod plot;
+pub mod render;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

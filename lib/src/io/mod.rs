@@ -13,6 +13,7 @@
 //! - HDF5 object timestamps are off, so equal content gives equal bytes.
 
 pub mod hierarchy;
+pub mod image_out;
 pub mod inspect;
 pub mod labels;
 pub mod modes;

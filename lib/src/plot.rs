@@ -1,0 +1,508 @@
+//! PNG-ready line plots drawn with the crate's own rasterizer and bitmap
+//! font (no font files, works on a fresh machine): energies vs time, node
+//! displacement vs time, a modes spectrum, a convergence table. Pure: makes
+//! an [`Image`]; `io::image_out` writes it.
+
+use anyhow::{bail, Result};
+
+use crate::model::{Modes, Trajectory};
+use crate::render::font;
+use crate::render::raster::{to_f32, Canvas, ScreenVert};
+use crate::render::Image;
+
+/// How a series is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Style {
+    Line,
+    /// Vertical lines from the x axis (spectra).
+    Stems,
+    /// Line with a dot at each point.
+    LinePoints,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    pub name: String,
+    pub points: Vec<[f64; 2]>,
+    pub color: [u8; 3],
+    pub style: Style,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plot {
+    pub title: String,
+    /// Axis labels with units, e.g. "time [s]".
+    pub x_label: String,
+    pub y_label: String,
+    pub series: Vec<Series>,
+    pub log_x: bool,
+    pub log_y: bool,
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Distinct series colours.
+pub const PALETTE: [[u8; 3]; 6] =
+    [[31, 119, 180], [214, 39, 40], [44, 160, 44], [255, 127, 14], [148, 103, 189], [140, 86, 75]];
+
+/// "Nice" tick positions covering [lo, hi] (steps 1, 2, 5 x 10^k).
+pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
+    let span = (hi - lo).abs().max(1e-300);
+    let raw = span / target.max(1) as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
+    let first = (lo / step).ceil() as i64;
+    let last = (hi / step).floor() as i64;
+    (first..=last).map(|k| k as f64 * step).map(|v| if v.abs() < step * 1e-9 { 0.0 } else { v }).collect()
+}
+
+/// A tick label: 4 significant digits, exponent form for big/small numbers.
+pub fn tick_label(v: f64) -> String {
+    if v == 0.0 {
+        return "0".into();
+    }
+    let a = v.abs();
+    if (1e-3..1e5).contains(&a) {
+        let s = format!("{v:.4}");
+        let s = s.trim_end_matches('0').trim_end_matches('.');
+        // Keep at most 4 significant digits.
+        let digits = (4 - a.log10().floor() as i32 - 1).clamp(0, 6) as usize;
+        let t = format!("{v:.digits$}");
+        let t = if t.contains('.') { t.trim_end_matches('0').trim_end_matches('.').to_string() } else { t };
+        if t.len() < s.len() { t } else { s.to_string() }
+    } else {
+        let e = a.log10().floor() as i32;
+        let m = v / 10f64.powi(e);
+        let ms = format!("{m:.2}");
+        let ms = ms.trim_end_matches('0').trim_end_matches('.');
+        format!("{ms}e{e}")
+    }
+}
+
+struct Axis {
+    lo: f64,
+    hi: f64,
+    log: bool,
+}
+
+impl Axis {
+    fn fit(values: impl Iterator<Item = f64>, log: bool) -> Result<Axis> {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for v in values {
+            if !v.is_finite() || (log && v <= 0.0) {
+                continue;
+            }
+            let v = if log { v.log10() } else { v };
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+        if !lo.is_finite() {
+            bail!("nothing to plot: no finite{} values", if log { " positive" } else { "" });
+        }
+        if hi - lo < 1e-12 * lo.abs().max(1e-300) || hi == lo {
+            let pad = if log { 0.5 } else { (lo.abs() * 0.1).max(1e-12) };
+            lo -= pad;
+            hi += pad;
+        } else if !log {
+            let pad = 0.04 * (hi - lo);
+            lo -= pad;
+            hi += pad;
+        }
+        if log {
+            lo = lo.floor();
+            hi = hi.ceil();
+        }
+        Ok(Axis { lo, hi, log })
+    }
+
+    /// Fraction along the axis of a data value (None if not plottable).
+    fn frac(&self, v: f64) -> Option<f64> {
+        let v = if self.log {
+            if v <= 0.0 {
+                return None;
+            }
+            v.log10()
+        } else {
+            v
+        };
+        v.is_finite().then(|| (v - self.lo) / (self.hi - self.lo))
+    }
+
+    fn ticks(&self, target: usize) -> Vec<(f64, String)> {
+        if self.log {
+            (self.lo as i64..=self.hi as i64).map(|e| (e as f64, format!("1e{e}"))).map(|(p, l)| (10f64.powf(p), l)).collect()
+        } else {
+            nice_ticks(self.lo, self.hi, target).into_iter().map(|v| (v, tick_label(v))).collect()
+        }
+    }
+}
+
+/// Draw a plot.
+pub fn render(plot: &Plot) -> Result<Image> {
+    if plot.width < 160 || plot.height < 120 || plot.width > 8192 || plot.height > 8192 {
+        bail!("--size: plots need 160x120 to 8192x8192 pixels, found {}x{}", plot.width, plot.height);
+    }
+    if plot.series.iter().all(|s| s.points.is_empty()) {
+        bail!("nothing to plot: every series is empty");
+    }
+    let pts = || plot.series.iter().flat_map(|s| s.points.iter());
+    let xa = Axis::fit(pts().map(|p| p[0]), plot.log_x)?;
+    let mut ya_values: Vec<f64> = pts().map(|p| p[1]).collect();
+    if plot.series.iter().any(|s| s.style == Style::Stems) && !plot.log_y {
+        ya_values.push(0.0);
+    }
+    let ya = Axis::fit(ya_values.into_iter(), plot.log_y)?;
+    let (w, h) = (plot.width as usize, plot.height as usize);
+    let s = ((h.min(w)) / 300).max(1);
+    let si = s as i64;
+    let mut c = Canvas::new(w, h, [255, 255, 255]);
+    let black = [0.0f32; 3];
+    let grid = [0.88f32; 3];
+    let yticks = ya.ticks(6);
+    let ylab_w = yticks.iter().map(|(_, l)| font::text_size(l, s).0).max().unwrap_or(0) as i64;
+    let gh = (font::GLYPH_H * s) as i64;
+    let left = ylab_w + gh + 14 * si;
+    let right = w as i64 - 12 * si;
+    let top = gh + 14 * si;
+    let bottom = h as i64 - 2 * gh - 16 * si;
+    if right - left < 40 || bottom - top < 40 {
+        bail!("--size: {}x{} is too small for this plot's labels", w, h);
+    }
+    let to_px = |p: [f64; 2]| -> Option<(f64, f64)> {
+        let fx = xa.frac(p[0])?;
+        let fy = ya.frac(p[1])?;
+        Some((left as f64 + fx * (right - left) as f64, bottom as f64 - fy * (bottom - top) as f64))
+    };
+    let sv = |x: f64, y: f64| ScreenVert { x, y, z: 1.0 };
+    let xticks = xa.ticks(7);
+    for (v, label) in &xticks {
+        if let Some(fx) = xa.frac(*v) {
+            let x = left as f64 + fx * (right - left) as f64;
+            c.rect(x as i64, top, 1, bottom - top, grid);
+            c.rect(x as i64, bottom, 1, 4 * si, black);
+            let (tw, _) = font::text_size(label, s);
+            c.text(label, x as i64 - tw as i64 / 2, bottom + 6 * si, s, false, black);
+        }
+    }
+    for (v, label) in &yticks {
+        if let Some(fy) = ya.frac(*v) {
+            let y = bottom as f64 - fy * (bottom - top) as f64;
+            c.rect(left, y as i64, right - left, 1, grid);
+            c.rect(left - 4 * si, y as i64, 4 * si, 1, black);
+            let (tw, _) = font::text_size(label, s);
+            c.text(label, left - 6 * si - tw as i64, y as i64 - gh / 2, s, false, black);
+        }
+    }
+    // Zero line on linear y axes.
+    if !ya.log && ya.lo < 0.0 && ya.hi > 0.0 {
+        if let Some((_, y)) = to_px([xa_first(&xa), 0.0]) {
+            c.rect(left, y as i64, right - left, 1, [0.6; 3]);
+        }
+    }
+    for sr in &plot.series {
+        let col = to_f32(sr.color);
+        let mut prev: Option<(f64, f64)> = None;
+        for p in &sr.points {
+            let q = to_px(*p);
+            match (sr.style, q) {
+                (Style::Stems, Some((x, y))) => {
+                    let y0 = if ya.log { bottom as f64 } else { to_px([p[0], 0.0]).map(|v| v.1).unwrap_or(bottom as f64) };
+                    for dx in 0..s {
+                        c.line(sv(x + dx as f64, y0), sv(x + dx as f64, y), 1.0, |_| col);
+                    }
+                    c.disc(sv(x, y), 2.0 * s as f64, 1.0, col);
+                }
+                (_, Some((x, y))) => {
+                    if let Some((px, py)) = prev {
+                        for d in 0..s {
+                            let o = d as f64 - 0.5 * (s - 1) as f64;
+                            c.line(sv(px, py + o), sv(x, y + o), 1.0, |_| col);
+                        }
+                    }
+                    if sr.style == Style::LinePoints {
+                        c.disc(sv(x, y), 2.0 * s as f64, 1.0, col);
+                    }
+                    prev = Some((x, y));
+                }
+                (_, None) => prev = None,
+            }
+        }
+    }
+    // Frame, labels, title.
+    c.rect(left, top, right - left, 1, black);
+    c.rect(left, bottom, right - left + 1, 1, black);
+    c.rect(left, top, 1, bottom - top, black);
+    c.rect(right, top, 1, bottom - top, black);
+    let (tw, _) = font::text_size(&plot.x_label, s);
+    c.text(&plot.x_label, (left + right) / 2 - tw as i64 / 2, bottom + gh + 12 * si, s, false, black);
+    let (tw, _) = font::text_size(&plot.y_label, s);
+    c.text(&plot.y_label, 4 * si, (top + bottom) / 2 - tw as i64 / 2, s, true, black);
+    let (tw, _) = font::text_size(&plot.title, s);
+    c.text(&plot.title, (left + right) / 2 - tw as i64 / 2, 6 * si, s, false, black);
+    // Legend (top right, inside the frame) when there is more than one series.
+    if plot.series.len() > 1 {
+        let lw = plot.series.iter().map(|sr| font::text_size(&sr.name, s).0).max().unwrap_or(0) as i64 + 20 * si;
+        let lx = right - lw - 6 * si;
+        let mut ly = top + 6 * si;
+        c.rect(lx - 4 * si, ly - 3 * si, lw + 6 * si, plot.series.len() as i64 * (gh + 4 * si) + 4 * si, [1.0; 3]);
+        for sr in &plot.series {
+            c.rect(lx, ly + gh / 2 - si, 12 * si, 2 * si, to_f32(sr.color));
+            c.text(&sr.name, lx + 16 * si, ly, s, false, black);
+            ly += gh + 4 * si;
+        }
+    }
+    Ok(c.to_image())
+}
+
+fn xa_first(xa: &Axis) -> f64 {
+    if xa.log {
+        10f64.powf(xa.lo)
+    } else {
+        xa.lo
+    }
+}
+
+/// Energies of a trajectory vs time (kinetic, strain, gravitational,
+/// external work, damping loss, and the balance).
+pub fn energies(traj: &Trajectory, width: u32, height: u32) -> Result<Plot> {
+    if traj.frames.is_empty() {
+        bail!("trajectory has no frames to plot");
+    }
+    let f = &traj.frames;
+    let mk = |name: &str, k: usize, get: &dyn Fn(&crate::model::Energy) -> f64| Series {
+        name: name.into(),
+        points: f.iter().map(|fr| [fr.time, get(&fr.energy)]).collect(),
+        color: PALETTE[k],
+        style: Style::Line,
+    };
+    let mut series = vec![
+        mk("kinetic", 0, &|e| e.kinetic),
+        mk("strain", 1, &|e| e.strain),
+        mk("external work", 2, &|e| e.external_work),
+        mk("damping loss", 3, &|e| e.damping_loss),
+    ];
+    if f.iter().any(|fr| fr.energy.gravitational != 0.0) {
+        series.push(mk("gravitational", 4, &|e| e.gravitational));
+    }
+    series.push(mk("K+U+D-W", 5, &|e| e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work));
+    Ok(Plot {
+        title: format!("energies, level {} ({})", traj.header.level, traj.header.method),
+        x_label: "time [s]".into(),
+        y_label: "energy [J]".into(),
+        series,
+        log_x: false,
+        log_y: false,
+        width,
+        height,
+    })
+}
+
+/// Displacement component (0..3 = x, y, z; 3 = magnitude) vs time, of each
+/// node (up to 6) or, for a larger set, the set's mean.
+pub fn displacement(traj: &Trajectory, nodes: &[u32], component: usize, width: u32, height: u32) -> Result<Plot> {
+    if nodes.is_empty() {
+        bail!("--nodes: no nodes selected");
+    }
+    if component > 3 {
+        bail!("--component: expected x, y, z or mag");
+    }
+    let n = traj.header.n_nodes;
+    if let Some(bad) = nodes.iter().find(|&&k| k as usize >= n) {
+        bail!("--nodes: node {bad} out of range: the trajectory has {n} nodes (0..{})", n.saturating_sub(1));
+    }
+    if traj.frames.is_empty() {
+        bail!("trajectory has no frames to plot");
+    }
+    let value = |u: [f64; 3]| if component == 3 { (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt() } else { u[component] };
+    let get = |fr: &crate::model::Frame, k: u32| fr.displacement.get(k as usize).copied().unwrap_or([f64::NAN; 3]);
+    let comp = ["x", "y", "z", "magnitude"][component];
+    let series = if nodes.len() <= 6 {
+        nodes
+            .iter()
+            .enumerate()
+            .map(|(i, &k)| Series {
+                name: format!("node {k}"),
+                points: traj.frames.iter().map(|fr| [fr.time, value(get(fr, k))]).collect(),
+                color: PALETTE[i % PALETTE.len()],
+                style: Style::Line,
+            })
+            .collect()
+    } else {
+        vec![Series {
+            name: format!("mean of {} nodes", nodes.len()),
+            points: traj
+                .frames
+                .iter()
+                .map(|fr| [fr.time, nodes.iter().map(|&k| value(get(fr, k))).sum::<f64>() / nodes.len() as f64])
+                .collect(),
+            color: PALETTE[0],
+            style: Style::Line,
+        }]
+    };
+    Ok(Plot {
+        title: format!("displacement {comp}, level {}", traj.header.level),
+        x_label: "time [s]".into(),
+        y_label: format!("displacement {comp} [m]"),
+        series,
+        log_x: false,
+        log_y: false,
+        width,
+        height,
+    })
+}
+
+/// Natural frequencies as a stem plot over mode number.
+pub fn spectrum_from_hz(freqs_hz: &[f64], title: &str, width: u32, height: u32) -> Result<Plot> {
+    if freqs_hz.is_empty() {
+        bail!("no frequencies to plot");
+    }
+    Ok(Plot {
+        title: title.into(),
+        x_label: "mode number".into(),
+        y_label: "frequency [Hz]".into(),
+        series: vec![Series {
+            name: "modes".into(),
+            points: freqs_hz.iter().enumerate().map(|(i, f)| [(i + 1) as f64, *f]).collect(),
+            color: PALETTE[0],
+            style: Style::Stems,
+        }],
+        log_x: false,
+        log_y: false,
+        width,
+        height,
+    })
+}
+
+pub fn spectrum(modes: &Modes, width: u32, height: u32) -> Result<Plot> {
+    spectrum_from_hz(&modes.frequencies_hz(), &format!("spectrum, level {}", modes.level), width, height)
+}
+
+/// A whitespace- or comma-separated numeric table with a header row.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Table {
+    pub columns: Vec<String>,
+    pub rows: Vec<Vec<f64>>,
+}
+
+/// Parse a table (lines starting with '#' are comments). `source` names
+/// the input in errors.
+pub fn parse_table(text: &str, source: &str) -> Result<Table> {
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+    let split = |l: &str| -> Vec<String> {
+        l.split(|c: char| c == ',' || c == '\t' || c == ' ').filter(|s| !s.is_empty()).map(|s| s.trim().to_string()).collect()
+    };
+    let Some((_, head)) = lines.next() else { bail!("{source}: empty table (expected a header row and numeric rows)") };
+    let columns = split(head);
+    if columns.len() < 2 {
+        bail!("{source}: header has {} column(s); expected at least 2 (x and one y)", columns.len());
+    }
+    let mut rows = Vec::new();
+    for (i, l) in lines {
+        let cells = split(l);
+        if cells.len() != columns.len() {
+            bail!("{source}: line {}: {} values, expected {} (one per header column)", i + 1, cells.len(), columns.len());
+        }
+        let row = cells
+            .iter()
+            .map(|c| c.parse::<f64>().map_err(|_| anyhow::anyhow!("{source}: line {}: {c:?} is not a number", i + 1)))
+            .collect::<Result<Vec<f64>>>()?;
+        rows.push(row);
+    }
+    if rows.is_empty() {
+        bail!("{source}: table has a header but no rows");
+    }
+    Ok(Table { columns, rows })
+}
+
+/// Convergence plot: the first column (e.g. voxel size) against each other
+/// column (errors), log-log.
+pub fn convergence(table: &Table, width: u32, height: u32) -> Result<Plot> {
+    let series = (1..table.columns.len())
+        .map(|c| Series {
+            name: table.columns[c].clone(),
+            points: table.rows.iter().map(|r| [r[0], r[c]]).collect(),
+            color: PALETTE[(c - 1) % PALETTE.len()],
+            style: Style::LinePoints,
+        })
+        .collect();
+    Ok(Plot {
+        title: "convergence".into(),
+        x_label: table.columns[0].clone(),
+        y_label: "error".into(),
+        series,
+        log_x: true,
+        log_y: true,
+        width,
+        height,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_are_nice_and_cover() {
+        assert_eq!(nice_ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
+        assert_eq!(nice_ticks(-0.03, 0.07, 5), vec![-0.02, 0.0, 0.02, 0.04, 0.06]);
+        assert_eq!(tick_label(0.25), "0.25");
+        assert_eq!(tick_label(120000.0), "1.2e5");
+        assert_eq!(tick_label(2e-5), "2e-5");
+    }
+
+    fn sample_plot(style: Style, log: bool) -> Plot {
+        Plot {
+            title: "test".into(),
+            x_label: "time [s]".into(),
+            y_label: "y [m]".into(),
+            series: vec![
+                Series { name: "a".into(), points: (1..50).map(|i| [i as f64 * 0.01, (i as f64).sqrt()]).collect(), color: PALETTE[0], style },
+                Series { name: "b".into(), points: (1..50).map(|i| [i as f64 * 0.01, 1.0 + (i as f64 * 0.2).sin().abs()]).collect(), color: PALETTE[1], style },
+            ],
+            log_x: log,
+            log_y: log,
+            width: 320,
+            height: 240,
+        }
+    }
+
+    #[test]
+    fn plot_draws_series_colours_and_is_deterministic() {
+        for (style, log) in [(Style::Line, false), (Style::Stems, false), (Style::LinePoints, true)] {
+            let p = sample_plot(style, log);
+            let img = render(&p).unwrap();
+            assert_eq!(img, render(&p).unwrap());
+            let near = |c: [u8; 3], t: [u8; 3]| (0..3).all(|k| (c[k] as i32 - t[k] as i32).abs() < 40);
+            assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[0])).count() > 30);
+            assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[1])).count() > 30);
+            assert!(img.pixels.iter().any(|c| *c == [0, 0, 0]), "axes and text");
+        }
+    }
+
+    #[test]
+    fn bad_plots_are_errors() {
+        let mut p = sample_plot(Style::Line, false);
+        p.width = 10;
+        assert!(render(&p).is_err());
+        let mut p = sample_plot(Style::Line, true);
+        for s in &mut p.series {
+            for q in &mut s.points {
+                q[1] = -1.0;
+            }
+        }
+        assert!(render(&p).unwrap_err().to_string().contains("positive"));
+        assert!(spectrum_from_hz(&[], "x", 300, 200).is_err());
+    }
+
+    #[test]
+    fn table_parsing() {
+        let t = parse_table("# c\nh, e1, e2\n1 0.1 0.2\n0.5,0.025,0.1\n", "t.csv").unwrap();
+        assert_eq!(t.columns, vec!["h", "e1", "e2"]);
+        assert_eq!(t.rows[1], vec![0.5, 0.025, 0.1]);
+        assert!(parse_table("h e\n1 x\n", "t").unwrap_err().to_string().contains("line 2"));
+        assert!(parse_table("h e\n1 2 3\n", "t").is_err());
+        assert!(parse_table("", "t").is_err());
+        let img = render(&convergence(&t, 300, 200).unwrap()).unwrap();
+        assert_eq!(img.width, 300);
+    }
+}

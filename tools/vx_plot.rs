@@ -1,0 +1,133 @@
+//! vx-plot: PNG plots of a trajectory's energies, node displacements over
+//! time, a modes file's spectrum, or a convergence table.
+//! Implements: the result plots of the paper's sections 5-6 (responses over
+//! time, natural frequencies), drawn with voxsim's own rasterizer and font.
+use std::path::PathBuf;
+
+use anyhow::{bail, Context as _};
+use clap::{Parser, Subcommand};
+use voxsim::app::{self, CommonArgs, Context};
+use voxsim::plot;
+
+/// Plot energies, displacements, spectra or convergence tables to PNG.
+#[derive(Parser, Debug)]
+#[command(
+    name = "vx-plot",
+    version,
+    about,
+    long_about = "Draw a PNG plot with axes, labels and units. Subcommands: energies TRAJECTORY \
+(kinetic, strain, external work, damping loss and their balance vs time); displacement TRAJECTORY \
+--nodes 1,2,3 or --set fixed|loaded --hierarchy H (a component or the magnitude vs time; the mean \
+for more than 6 nodes); spectrum MODES (natural frequencies per mode, from a voxsim/modes file \
+or a text file of frequencies in Hz); convergence TABLE (first column against the others, log-log)."
+)]
+struct Args {
+    #[command(subcommand)]
+    what: What,
+    /// Output PNG file.
+    #[arg(short, long, global = true)]
+    output: Option<PathBuf>,
+    /// Image size WxH, pixels.
+    #[arg(long, default_value = "800x500", global = true)]
+    size: String,
+    #[command(flatten)]
+    common: CommonArgs,
+}
+voxsim::impl_has_common!(Args);
+
+#[derive(Subcommand, Debug)]
+enum What {
+    /// Energies of a trajectory vs time.
+    Energies {
+        /// Input voxsim/trajectory file.
+        trajectory: PathBuf,
+    },
+    /// Displacement of nodes vs time.
+    Displacement {
+        /// Input voxsim/trajectory file.
+        trajectory: PathBuf,
+        /// Node indices, comma separated.
+        #[arg(long, value_delimiter = ',')]
+        nodes: Vec<u32>,
+        /// A node set of the trajectory's level instead: fixed or loaded (needs --hierarchy).
+        #[arg(long)]
+        set: Option<String>,
+        /// voxsim/hierarchy file (for --set).
+        #[arg(long)]
+        hierarchy: Option<PathBuf>,
+        /// x, y, z or mag.
+        #[arg(long, default_value = "mag")]
+        component: String,
+    },
+    /// Natural frequencies of a modes file (or a text list of Hz values).
+    Spectrum {
+        /// voxsim/modes file, or a text file with one frequency (Hz) per line.
+        modes: PathBuf,
+    },
+    /// A convergence table (text: header row, then numbers), log-log.
+    Convergence {
+        /// Table file (whitespace or comma separated).
+        table: PathBuf,
+    },
+}
+
+fn main() {
+    app::run("vx-plot", try_main)
+}
+
+fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
+    let Some(output) = args.output.clone() else { bail!("--output: give the PNG file to write (-o plot.png)") };
+    let (w, h) = voxsim::render::parse_size(&args.size)?;
+    let p = match &args.what {
+        What::Energies { trajectory } => plot::energies(&voxsim::io::trajectory::read(trajectory)?, w, h)?,
+        What::Displacement { trajectory, nodes, set, hierarchy, component } => {
+            let comp = match component.as_str() {
+                "x" => 0,
+                "y" => 1,
+                "z" => 2,
+                "mag" | "magnitude" => 3,
+                c => bail!("--component: expected x, y, z or mag, found {c:?}"),
+            };
+            let traj = voxsim::io::trajectory::read(trajectory)?;
+            let nodes = match (set.as_deref(), nodes.is_empty()) {
+                (Some(s), true) => {
+                    let Some(hp) = hierarchy else { bail!("--set {s}: needs --hierarchy HIERARCHY") };
+                    let hier = voxsim::io::hierarchy::read(hp)?;
+                    let level = hier.level(traj.header.level).ok_or_else(|| {
+                        anyhow::anyhow!("{}: no level {} (the trajectory's level)", hp.display(), traj.header.level)
+                    })?;
+                    match s {
+                        "fixed" => level.fixed_nodes.clone(),
+                        "loaded" => level.loaded_nodes.clone(),
+                        _ => bail!("--set: expected fixed or loaded, found {s:?}"),
+                    }
+                }
+                (None, false) => nodes.clone(),
+                (Some(_), false) => bail!("--nodes and --set: give one of them"),
+                (None, true) => bail!("--nodes: give node indices (e.g. --nodes 0,17) or --set loaded --hierarchy H"),
+            };
+            plot::displacement(&traj, &nodes, comp, w, h)?
+        }
+        What::Spectrum { modes } => {
+            if voxsim::io::is_hdf5(modes) {
+                plot::spectrum(&voxsim::io::modes::read(modes)?, w, h)?
+            } else {
+                let text = std::fs::read_to_string(modes).with_context(|| format!("{}: cannot read", modes.display()))?;
+                let mut f = Vec::new();
+                for (i, l) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim().starts_with('#')) {
+                    let v: f64 = l.trim().parse().map_err(|_| {
+                        anyhow::anyhow!("{}: line {}: expected a frequency in Hz, found {:?}", modes.display(), i + 1, l.trim())
+                    })?;
+                    f.push(v);
+                }
+                plot::spectrum_from_hz(&f, "spectrum", w, h).with_context(|| modes.display().to_string())?
+            }
+        }
+        What::Convergence { table } => {
+            let text = std::fs::read_to_string(table).with_context(|| format!("{}: cannot read", table.display()))?;
+            plot::convergence(&plot::parse_table(&text, &table.display().to_string())?, w, h)?
+        }
+    };
+    let img = plot::render(&p)?;
+    voxsim::io::image_out::write_png(&output, &img)
+}
