@@ -167,10 +167,11 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
 
     let hierarchy = voxsim::io::hierarchy::read(&args.hierarchy)?;
-    let header = match &args.trajectory {
-        Some(t) => Some(voxsim::io::trajectory::read_header(t)?),
+    let reader = match &args.trajectory {
+        Some(t) => Some(voxsim::io::trajectory::TrajectoryReader::open(t)?),
         None => None,
     };
+    let header = reader.as_ref().map(|r| r.header.clone());
     let scale = args.level.or(header.as_ref().map(|h| h.level)).or(hierarchy.levels.first().map(|l| l.scale));
     let Some(scale) = scale else { bail!("{}: the hierarchy has no levels", args.hierarchy.display()) };
     let level: &Level = hierarchy.level(scale).ok_or_else(|| {
@@ -185,10 +186,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             );
         }
     }
-    let n_frames = match &args.trajectory {
-        Some(t) => voxsim::io::trajectory::n_frames(t)?,
-        None => 1,
-    };
+    let n_frames = reader.as_ref().map(|r| r.n_frames()).unwrap_or(1);
     let selection = if args.trajectory.is_some() { render::parse_frames(&args.frames, n_frames)? } else {
         if args.frames != "all" && args.frames != "0" {
             bail!("--frames: without a TRAJECTORY there is only the rest shape (frame 0)");
@@ -207,8 +205,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
 
     // Loads the selected frames in chunks; `None` = rest shape.
     let load = |i: usize| -> anyhow::Result<Option<voxsim::model::Frame>> {
-        match &args.trajectory {
-            Some(t) => Ok(Some(voxsim::io::trajectory::read_frame(t, i)?)),
+        match &reader {
+            Some(r) => Ok(Some(r.frame(i)?)),
             None => Ok(None),
         }
     };

@@ -444,7 +444,10 @@ mod tests {
     #[test]
     fn ticks_are_nice_and_cover() {
         assert_eq!(nice_ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
-        assert_eq!(nice_ticks(-0.03, 0.07, 5), vec![-0.02, 0.0, 0.02, 0.04, 0.06]);
+        let t = nice_ticks(-0.03, 0.07, 5);
+        let want = [-0.02, 0.0, 0.02, 0.04, 0.06];
+        assert_eq!(t.len(), want.len());
+        assert!(t.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{t:?}");
         assert_eq!(tick_label(0.25), "0.25");
         assert_eq!(tick_label(120000.0), "1.2e5");
         assert_eq!(tick_label(2e-5), "2e-5");

@@ -34,7 +34,7 @@ fn write_inputs(t: &TestDir, frames: usize) -> (String, String) {
             }
         })
         .collect();
-    voxsim::io::trajectory::write(&t.join("t.h5"), &Trajectory { header, frames }, &prov).unwrap();
+    voxsim::io::trajectory::write(&t.join("t.h5"), &Trajectory { header, frames }, None, &prov).unwrap();
     (t.arg("h.h5"), t.arg("t.h5"))
 }
 

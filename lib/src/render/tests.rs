@@ -76,15 +76,20 @@ fn unit_cube_oblique_covers_the_projected_hull() {
             let mut opts = plain(mode, 160, 120);
             opts.camera.azimuth_deg = az;
             opts.camera.elevation_deg = el;
+            // Volume: rays shorter than half a step near the silhouette get
+            // no sample, so sample finely and allow a wider rim.
+            let mut rim = 0.5;
             if mode == Mode::Volume {
-                opts.volume.opacity = 0.9;
+                opts.volume.opacity = 0.95;
+                opts.volume.step = 0.05;
+                rim = 1.5;
             }
             let r = Renderer::new(&level, opts, None, bbox_of(&level)).unwrap();
             let img = r.render(&rest()).unwrap();
             let pts = level.nodes.iter().map(|p| { let s = r.camera.project(*p); [s[0], s[1]] }).collect();
             let (area, perim) = hull_area(pts);
             let got = covered(&img) as f64;
-            assert!((got - area).abs() <= 0.5 * perim + 4.0, "{mode:?} az {az} el {el}: covered {got}, hull {area}");
+            assert!((got - area).abs() <= rim * perim + 4.0, "{mode:?} az {az} el {el}: covered {got}, hull {area}");
         }
     }
 }
