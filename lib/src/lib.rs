@@ -6,8 +6,12 @@
 pub mod app;
 pub mod io;
 pub mod model;
+pub mod phantom;
 pub mod plot;
+pub mod pyramid;
 pub mod render;
+pub mod segment;
+pub mod voxelize;
 
 /// The library (and tool) version.
 pub fn version() -> &'static str {

@@ -17,11 +17,14 @@ pub mod hierarchy;
 pub mod image_out;
 pub mod inspect;
 pub mod labels;
+pub mod mesh;
 pub mod modes;
 pub mod springs;
 pub mod summary;
 pub mod system;
 pub mod trajectory;
+pub mod volume;
+pub mod xdmf;
 
 use std::fmt::Display;
 use std::path::{Path, PathBuf};
