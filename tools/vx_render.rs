@@ -272,7 +272,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         None => None,
     };
     let bar = ctx.progress(selection.len() as u64, "rendering");
-    let chunk = 2 * rayon::current_num_threads().max(1);
+    let chunk = 2 * render::worker_threads().max(1);
     let mut number = 1;
     for ids in selection.chunks(chunk) {
         let frames: Vec<Option<voxsim::model::Frame>> = ids.iter().map(|&i| load(i)).collect::<anyhow::Result<_>>()?;

@@ -7,3 +7,4 @@ mod util;
 mod foundation;
 mod pyramid;
 mod segment;
+mod render;

@@ -434,7 +434,7 @@ impl<'a> Renderer<'a> {
         for (k, l) in labels.iter().enumerate() {
             let y = y0 + k as i64 * (bar_h - 1) / 2 - gh / 2;
             canvas.text(l, x0 + bar_w + 3 * s, y, s as usize, false, tc);
-            canvas.rect(x0 + bar_w, y0 + k as i64 * (bar_h - 1) / 2, 2 * s, s.max(1), tc);
+            canvas.rect(x0 - 3 * s, y0 + k as i64 * (bar_h - 1) / 2, 2 * s, s.max(1), tc);
         }
         if let Some(f) = &self.field {
             let (tw, _) = font::text_size(&f.name, s as usize);
@@ -442,6 +442,11 @@ impl<'a> Renderer<'a> {
             canvas.text(&f.name, tx, y0 - gh - 4 * s, s as usize, false, tc);
         }
     }
+}
+
+/// Threads of the global pool (frames are rendered this many at a time).
+pub fn worker_threads() -> usize {
+    rayon::current_num_threads()
 }
 
 /// Integer text scale for an image height.
