@@ -76,11 +76,21 @@ fn main() {
 }
 
 fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
-    let Some(output) = args.output.clone() else { bail!("--output: give the PNG file to write (-o plot.png)") };
+    let Some(output) = args.output.clone() else {
+        bail!("--output: give the PNG file to write (-o plot.png)")
+    };
     let (w, h) = voxsim::render::parse_size(&args.size)?;
     let p = match &args.what {
-        What::Energies { trajectory } => plot::energies(&voxsim::io::trajectory::read(trajectory)?, w, h)?,
-        What::Displacement { trajectory, nodes, set, hierarchy, component } => {
+        What::Energies { trajectory } => {
+            plot::energies(&voxsim::io::trajectory::read(trajectory)?, w, h)?
+        }
+        What::Displacement {
+            trajectory,
+            nodes,
+            set,
+            hierarchy,
+            component,
+        } => {
             let comp = match component.as_str() {
                 "x" => 0,
                 "y" => 1,
@@ -91,10 +101,16 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
             let traj = voxsim::io::trajectory::read(trajectory)?;
             let nodes = match (set.as_deref(), nodes.is_empty()) {
                 (Some(s), true) => {
-                    let Some(hp) = hierarchy else { bail!("--set {s}: needs --hierarchy HIERARCHY") };
+                    let Some(hp) = hierarchy else {
+                        bail!("--set {s}: needs --hierarchy HIERARCHY")
+                    };
                     let hier = voxsim::io::hierarchy::read(hp)?;
                     let level = hier.level(traj.header.level).ok_or_else(|| {
-                        anyhow::anyhow!("{}: no level {} (the trajectory's level)", hp.display(), traj.header.level)
+                        anyhow::anyhow!(
+                            "{}: no level {} (the trajectory's level)",
+                            hp.display(),
+                            traj.header.level
+                        )
                     })?;
                     match s {
                         "fixed" => level.fixed_nodes.clone(),
@@ -104,7 +120,9 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                 }
                 (None, false) => nodes.clone(),
                 (Some(_), false) => bail!("--nodes and --set: give one of them"),
-                (None, true) => bail!("--nodes: give node indices (e.g. --nodes 0,17) or --set loaded --hierarchy H"),
+                (None, true) => bail!(
+                    "--nodes: give node indices (e.g. --nodes 0,17) or --set loaded --hierarchy H"
+                ),
             };
             plot::displacement(&traj, &nodes, comp, w, h)?
         }
@@ -117,20 +135,36 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                     modes.display()
                 )
             } else {
-                let text = std::fs::read_to_string(modes).with_context(|| format!("{}: cannot read", modes.display()))?;
+                let text = std::fs::read_to_string(modes)
+                    .with_context(|| format!("{}: cannot read", modes.display()))?;
                 let mut f = Vec::new();
-                for (i, l) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim().starts_with('#')) {
+                for (i, l) in text
+                    .lines()
+                    .enumerate()
+                    .filter(|(_, l)| !l.trim().is_empty() && !l.trim().starts_with('#'))
+                {
                     let v: f64 = l.trim().parse().map_err(|_| {
-                        anyhow::anyhow!("{}: line {}: expected a frequency in Hz, found {:?}", modes.display(), i + 1, l.trim())
+                        anyhow::anyhow!(
+                            "{}: line {}: expected a frequency in Hz, found {:?}",
+                            modes.display(),
+                            i + 1,
+                            l.trim()
+                        )
                     })?;
                     f.push(v);
                 }
-                plot::spectrum_from_hz(&f, "spectrum", w, h).with_context(|| modes.display().to_string())?
+                plot::spectrum_from_hz(&f, "spectrum", w, h)
+                    .with_context(|| modes.display().to_string())?
             }
         }
         What::Convergence { table } => {
-            let text = std::fs::read_to_string(table).with_context(|| format!("{}: cannot read", table.display()))?;
-            plot::convergence(&plot::parse_table(&text, &table.display().to_string())?, w, h)?
+            let text = std::fs::read_to_string(table)
+                .with_context(|| format!("{}: cannot read", table.display()))?;
+            plot::convergence(
+                &plot::parse_table(&text, &table.display().to_string())?,
+                w,
+                h,
+            )?
         }
     };
     let img = plot::render(&p)?;

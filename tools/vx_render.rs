@@ -10,7 +10,9 @@ use clap::Parser;
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::io::image_out::{FrameDir, GifWriter};
 use voxsim::model::{Level, StressField};
-use voxsim::render::{self, CameraSpec, ColorMap, FieldInfo, FrameInput, Mode, Range, RenderOptions, Renderer};
+use voxsim::render::{
+    self, CameraSpec, ColorMap, FieldInfo, FrameInput, Mode, Range, RenderOptions, Renderer,
+};
 
 /// Render frames (PNG per frame, optional animated GIF) of a voxel mesh.
 #[derive(Parser, Debug)]
@@ -144,9 +146,15 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let base_color = render::parse_color(&args.color).context("--color")?;
     let target = match &args.target {
         Some(t) => {
-            let v: Vec<f64> = t.split(',').map(|c| c.trim().parse::<f64>()).collect::<Result<_, _>>()
+            let v: Vec<f64> = t
+                .split(',')
+                .map(|c| c.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
                 .map_err(|_| anyhow::anyhow!("--target: expected X,Y,Z in metres, found {t:?}"))?;
-            Some(<[f64; 3]>::try_from(v).map_err(|_| anyhow::anyhow!("--target: expected 3 values, found {t:?}"))?)
+            Some(
+                <[f64; 3]>::try_from(v)
+                    .map_err(|_| anyhow::anyhow!("--target: expected 3 values, found {t:?}"))?,
+            )
         }
         None => None,
     };
@@ -163,7 +171,10 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Some(f) => bail!("--field: expected stress, displacement, intensity or none, found {f:?}"),
     };
     if args.trajectory.is_none() && matches!(field, Field::Stress | Field::Displacement) {
-        bail!("--field {}: needs a TRAJECTORY argument (or use --field intensity/none)", args.field.as_deref().unwrap_or(""));
+        bail!(
+            "--field {}: needs a TRAJECTORY argument (or use --field intensity/none)",
+            args.field.as_deref().unwrap_or("")
+        );
     }
 
     let hierarchy = voxsim::io::hierarchy::read(&args.hierarchy)?;
@@ -172,14 +183,30 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         None => None,
     };
     let header = reader.as_ref().map(|r| r.header.clone());
-    let scale = args.level.or(header.as_ref().map(|h| h.level)).or(hierarchy.levels.first().map(|l| l.scale));
-    let Some(scale) = scale else { bail!("{}: the hierarchy has no levels", args.hierarchy.display()) };
+    let scale = args
+        .level
+        .or(header.as_ref().map(|h| h.level))
+        .or(hierarchy.levels.first().map(|l| l.scale));
+    let Some(scale) = scale else {
+        bail!("{}: the hierarchy has no levels", args.hierarchy.display())
+    };
     let level: &Level = hierarchy.level(scale).ok_or_else(|| {
-        let have: Vec<String> = hierarchy.levels.iter().map(|l| l.scale.to_string()).collect();
-        anyhow::anyhow!("{}: no level {scale} (levels: {}); choose --level", args.hierarchy.display(), have.join(", "))
+        let have: Vec<String> = hierarchy
+            .levels
+            .iter()
+            .map(|l| l.scale.to_string())
+            .collect();
+        anyhow::anyhow!(
+            "{}: no level {scale} (levels: {}); choose --level",
+            args.hierarchy.display(),
+            have.join(", ")
+        )
     })?;
     if let (Some(h), Some(t)) = (&header, &args.trajectory) {
-        if h.level != scale || h.n_nodes != level.nodes.len() || h.n_elements != level.elements.len() {
+        if h.level != scale
+            || h.n_nodes != level.nodes.len()
+            || h.n_elements != level.elements.len()
+        {
             bail!(
                 "{}: trajectory is at level {} with {} nodes and {} elements, but --level {scale} of {} has {} nodes and {} elements; render it with --level {}",
                 t.display(), h.level, h.n_nodes, h.n_elements, args.hierarchy.display(), level.nodes.len(), level.elements.len(), h.level
@@ -187,7 +214,9 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         }
     }
     let n_frames = reader.as_ref().map(|r| r.n_frames()).unwrap_or(1);
-    let selection = if args.trajectory.is_some() { render::parse_frames(&args.frames, n_frames)? } else {
+    let selection = if args.trajectory.is_some() {
+        render::parse_frames(&args.frames, n_frames)?
+    } else {
         if args.frames != "all" && args.frames != "0" {
             bail!("--frames: without a TRAJECTORY there is only the rest shape (frame 0)");
         }
@@ -195,11 +224,21 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     };
     let info = match (field, &header) {
         (Field::Stress, Some(h)) => Some(FieldInfo {
-            name: match h.stress_field { StressField::VonMises => "von Mises stress", StressField::Density => "stress density" }.into(),
+            name: match h.stress_field {
+                StressField::VonMises => "von Mises stress",
+                StressField::Density => "stress density",
+            }
+            .into(),
             units: h.stress_field.units().into(),
         }),
-        (Field::Displacement, _) => Some(FieldInfo { name: "displacement".into(), units: "m".into() }),
-        (Field::Intensity, _) => Some(FieldInfo { name: "intensity".into(), units: String::new() }),
+        (Field::Displacement, _) => Some(FieldInfo {
+            name: "displacement".into(),
+            units: "m".into(),
+        }),
+        (Field::Intensity, _) => Some(FieldInfo {
+            name: "intensity".into(),
+            units: String::new(),
+        }),
         _ => None,
     };
 
@@ -214,7 +253,15 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Ok(match (field, f) {
             (Field::Stress, Some(f)) => Some(f.stress.clone()),
             (Field::Displacement, Some(f)) => {
-                render::check_frame(level, &FrameInput { displacement: Some(&f.displacement), values: None, max: 0.0, time: None })?;
+                render::check_frame(
+                    level,
+                    &FrameInput {
+                        displacement: Some(&f.displacement),
+                        values: None,
+                        max: 0.0,
+                        time: None,
+                    },
+                )?;
                 Some(render::element_displacement(level, &f.displacement))
             }
             (Field::Intensity, _) => Some(level.intensity.iter().map(|&v| v as f64).collect()),
@@ -230,8 +277,16 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     for &i in &selection {
         let f = load(i)?;
         if let Some(fr) = &f {
-            render::check_frame(level, &FrameInput { displacement: Some(&fr.displacement), values: None, max: 0.0, time: None })
-                .with_context(|| format!("frame {i}"))?;
+            render::check_frame(
+                level,
+                &FrameInput {
+                    displacement: Some(&fr.displacement),
+                    values: None,
+                    max: 0.0,
+                    time: None,
+                },
+            )
+            .with_context(|| format!("frame {i}"))?;
         }
         let b = render::trajectory_bbox(level, [f.as_ref().map(|fr| &fr.displacement[..])]);
         render::camera::bbox_add(&mut bbox, b.0);
@@ -245,7 +300,15 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
 
     let options = RenderOptions {
         mode,
-        camera: CameraSpec { azimuth_deg: args.azimuth, elevation_deg: args.elevation, distance: args.distance, fov_deg: args.fov, target, width, height },
+        camera: CameraSpec {
+            azimuth_deg: args.azimuth,
+            elevation_deg: args.elevation,
+            distance: args.distance,
+            fov_deg: args.fov,
+            target,
+            width,
+            height,
+        },
         background,
         colormap,
         base_color,
@@ -257,7 +320,11 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         shadow: args.shadow,
         legend: !args.no_legend,
         time_label: !args.no_time && args.trajectory.is_some(),
-        volume: render::volume::VolumeOptions { opacity: args.opacity, step: args.step, ..Default::default() },
+        volume: render::volume::VolumeOptions {
+            opacity: args.opacity,
+            step: args.step,
+            ..Default::default()
+        },
     };
     let renderer = Renderer::new(level, options, info, bbox)?;
 
@@ -265,7 +332,10 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let delay_ms = (1000.0 / args.fps).round() as u32;
     let mut gif_inside = None;
     if args.gif {
-        gif_inside = Some(GifWriter::create(&out.temp_path().join("animation.gif"), delay_ms)?);
+        gif_inside = Some(GifWriter::create(
+            &out.temp_path().join("animation.gif"),
+            delay_ms,
+        )?);
     }
     let mut gif_outside = match &args.animation {
         Some(p) => Some(GifWriter::create(p, delay_ms)?),
@@ -275,8 +345,14 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let chunk = 2 * render::worker_threads().max(1);
     let mut number = 1;
     for ids in selection.chunks(chunk) {
-        let frames: Vec<Option<voxsim::model::Frame>> = ids.iter().map(|&i| load(i)).collect::<anyhow::Result<_>>()?;
-        let values: Vec<Option<Vec<f64>>> = frames.iter().map(&values_of).collect::<anyhow::Result<_>>()?;
+        let frames: Vec<Option<voxsim::model::Frame>> = ids
+            .iter()
+            .map(|&i| load(i))
+            .collect::<anyhow::Result<_>>()?;
+        let values: Vec<Option<Vec<f64>>> = frames
+            .iter()
+            .map(&values_of)
+            .collect::<anyhow::Result<_>>()?;
         let inputs: Vec<FrameInput> = frames
             .iter()
             .zip(&values)
@@ -284,14 +360,19 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
                 displacement: f.as_ref().map(|f| &f.displacement[..]),
                 values: v.as_deref(),
                 max: match range {
-                    Range::Frame => v.as_deref().map(render::colormap::max_finite).unwrap_or(0.0),
+                    Range::Frame => v
+                        .as_deref()
+                        .map(render::colormap::max_finite)
+                        .unwrap_or(0.0),
                     Range::Global => global_max,
                     Range::Fixed(m) => m,
                 },
                 time: f.as_ref().map(|f| f.time),
             })
             .collect();
-        let images = renderer.render_all(&inputs).with_context(|| format!("frames {ids:?}"))?;
+        let images = renderer
+            .render_all(&inputs)
+            .with_context(|| format!("frames {ids:?}"))?;
         for img in &images {
             out.write_frame(number, img)?;
             if let Some(g) = gif_inside.as_mut() {

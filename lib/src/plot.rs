@@ -42,18 +42,31 @@ pub struct Plot {
 }
 
 /// Distinct series colours.
-pub const PALETTE: [[u8; 3]; 6] =
-    [[31, 119, 180], [214, 39, 40], [44, 160, 44], [255, 127, 14], [148, 103, 189], [140, 86, 75]];
+pub const PALETTE: [[u8; 3]; 6] = [
+    [31, 119, 180],
+    [214, 39, 40],
+    [44, 160, 44],
+    [255, 127, 14],
+    [148, 103, 189],
+    [140, 86, 75],
+];
 
 /// "Nice" tick positions covering [lo, hi] (steps 1, 2, 5 x 10^k).
 pub fn nice_ticks(lo: f64, hi: f64, target: usize) -> Vec<f64> {
     let span = (hi - lo).abs().max(1e-300);
     let raw = span / target.max(1) as f64;
     let mag = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag);
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * mag)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * mag);
     let first = (lo / step).ceil() as i64;
     let last = (hi / step).floor() as i64;
-    (first..=last).map(|k| k as f64 * step).map(|v| if v.abs() < step * 1e-9 { 0.0 } else { v }).collect()
+    (first..=last)
+        .map(|k| k as f64 * step)
+        .map(|v| if v.abs() < step * 1e-9 { 0.0 } else { v })
+        .collect()
 }
 
 /// A tick label: 4 significant digits, exponent form for big/small numbers.
@@ -68,8 +81,16 @@ pub fn tick_label(v: f64) -> String {
         // Keep at most 4 significant digits.
         let digits = (4 - a.log10().floor() as i32 - 1).clamp(0, 6) as usize;
         let t = format!("{v:.digits$}");
-        let t = if t.contains('.') { t.trim_end_matches('0').trim_end_matches('.').to_string() } else { t };
-        if t.len() < s.len() { t } else { s.to_string() }
+        let t = if t.contains('.') {
+            t.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            t
+        };
+        if t.len() < s.len() {
+            t
+        } else {
+            s.to_string()
+        }
     } else {
         let e = a.log10().floor() as i32;
         let m = v / 10f64.powi(e);
@@ -97,10 +118,17 @@ impl Axis {
             hi = hi.max(v);
         }
         if !lo.is_finite() {
-            bail!("nothing to plot: no finite{} values", if log { " positive" } else { "" });
+            bail!(
+                "nothing to plot: no finite{} values",
+                if log { " positive" } else { "" }
+            );
         }
         if hi - lo < 1e-12 * lo.abs().max(1e-300) || hi == lo {
-            let pad = if log { 0.5 } else { (lo.abs() * 0.1).max(1e-12) };
+            let pad = if log {
+                0.5
+            } else {
+                (lo.abs() * 0.1).max(1e-12)
+            };
             lo -= pad;
             hi += pad;
         } else if !log {
@@ -130,9 +158,15 @@ impl Axis {
 
     fn ticks(&self, target: usize) -> Vec<(f64, String)> {
         if self.log {
-            (self.lo as i64..=self.hi as i64).map(|e| (e as f64, format!("1e{e}"))).map(|(p, l)| (10f64.powf(p), l)).collect()
+            (self.lo as i64..=self.hi as i64)
+                .map(|e| (e as f64, format!("1e{e}")))
+                .map(|(p, l)| (10f64.powf(p), l))
+                .collect()
         } else {
-            nice_ticks(self.lo, self.hi, target).into_iter().map(|v| (v, tick_label(v))).collect()
+            nice_ticks(self.lo, self.hi, target)
+                .into_iter()
+                .map(|v| (v, tick_label(v)))
+                .collect()
         }
     }
 }
@@ -140,7 +174,11 @@ impl Axis {
 /// Draw a plot.
 pub fn render(plot: &Plot) -> Result<Image> {
     if plot.width < 160 || plot.height < 120 || plot.width > 8192 || plot.height > 8192 {
-        bail!("--size: plots need 160x120 to 8192x8192 pixels, found {}x{}", plot.width, plot.height);
+        bail!(
+            "--size: plots need 160x120 to 8192x8192 pixels, found {}x{}",
+            plot.width,
+            plot.height
+        );
     }
     if plot.series.iter().all(|s| s.points.is_empty()) {
         bail!("nothing to plot: every series is empty");
@@ -159,7 +197,11 @@ pub fn render(plot: &Plot) -> Result<Image> {
     let black = [0.0f32; 3];
     let grid = [0.88f32; 3];
     let yticks = ya.ticks(6);
-    let ylab_w = yticks.iter().map(|(_, l)| font::text_size(l, s).0).max().unwrap_or(0) as i64;
+    let ylab_w = yticks
+        .iter()
+        .map(|(_, l)| font::text_size(l, s).0)
+        .max()
+        .unwrap_or(0) as i64;
     let gh = (font::GLYPH_H * s) as i64;
     let left = ylab_w + gh + 14 * si;
     let right = w as i64 - 12 * si;
@@ -171,7 +213,10 @@ pub fn render(plot: &Plot) -> Result<Image> {
     let to_px = |p: [f64; 2]| -> Option<(f64, f64)> {
         let fx = xa.frac(p[0])?;
         let fy = ya.frac(p[1])?;
-        Some((left as f64 + fx * (right - left) as f64, bottom as f64 - fy * (bottom - top) as f64))
+        Some((
+            left as f64 + fx * (right - left) as f64,
+            bottom as f64 - fy * (bottom - top) as f64,
+        ))
     };
     let sv = |x: f64, y: f64| ScreenVert { x, y, z: 1.0 };
     let xticks = xa.ticks(7);
@@ -181,7 +226,14 @@ pub fn render(plot: &Plot) -> Result<Image> {
             c.rect(x as i64, top, 1, bottom - top, grid);
             c.rect(x as i64, bottom, 1, 4 * si, black);
             let (tw, _) = font::text_size(label, s);
-            c.text(label, x as i64 - tw as i64 / 2, bottom + 6 * si, s, false, black);
+            c.text(
+                label,
+                x as i64 - tw as i64 / 2,
+                bottom + 6 * si,
+                s,
+                false,
+                black,
+            );
         }
     }
     for (v, label) in &yticks {
@@ -190,7 +242,14 @@ pub fn render(plot: &Plot) -> Result<Image> {
             c.rect(left, y as i64, right - left, 1, grid);
             c.rect(left - 4 * si, y as i64, 4 * si, 1, black);
             let (tw, _) = font::text_size(label, s);
-            c.text(label, left - 6 * si - tw as i64, y as i64 - gh / 2, s, false, black);
+            c.text(
+                label,
+                left - 6 * si - tw as i64,
+                y as i64 - gh / 2,
+                s,
+                false,
+                black,
+            );
         }
     }
     // Zero line on linear y axes.
@@ -206,7 +265,11 @@ pub fn render(plot: &Plot) -> Result<Image> {
             let q = to_px(*p);
             match (sr.style, q) {
                 (Style::Stems, Some((x, y))) => {
-                    let y0 = if ya.log { bottom as f64 } else { to_px([p[0], 0.0]).map(|v| v.1).unwrap_or(bottom as f64) };
+                    let y0 = if ya.log {
+                        bottom as f64
+                    } else {
+                        to_px([p[0], 0.0]).map(|v| v.1).unwrap_or(bottom as f64)
+                    };
                     for dx in 0..s {
                         c.line(sv(x + dx as f64, y0), sv(x + dx as f64, y), 1.0, |_| col);
                     }
@@ -234,17 +297,50 @@ pub fn render(plot: &Plot) -> Result<Image> {
     c.rect(left, top, 1, bottom - top, black);
     c.rect(right, top, 1, bottom - top, black);
     let (tw, _) = font::text_size(&plot.x_label, s);
-    c.text(&plot.x_label, (left + right) / 2 - tw as i64 / 2, bottom + gh + 12 * si, s, false, black);
+    c.text(
+        &plot.x_label,
+        (left + right) / 2 - tw as i64 / 2,
+        bottom + gh + 12 * si,
+        s,
+        false,
+        black,
+    );
     let (tw, _) = font::text_size(&plot.y_label, s);
-    c.text(&plot.y_label, 4 * si, (top + bottom) / 2 - tw as i64 / 2, s, true, black);
+    c.text(
+        &plot.y_label,
+        4 * si,
+        (top + bottom) / 2 - tw as i64 / 2,
+        s,
+        true,
+        black,
+    );
     let (tw, _) = font::text_size(&plot.title, s);
-    c.text(&plot.title, (left + right) / 2 - tw as i64 / 2, 6 * si, s, false, black);
+    c.text(
+        &plot.title,
+        (left + right) / 2 - tw as i64 / 2,
+        6 * si,
+        s,
+        false,
+        black,
+    );
     // Legend (top right, inside the frame) when there is more than one series.
     if plot.series.len() > 1 {
-        let lw = plot.series.iter().map(|sr| font::text_size(&sr.name, s).0).max().unwrap_or(0) as i64 + 20 * si;
+        let lw = plot
+            .series
+            .iter()
+            .map(|sr| font::text_size(&sr.name, s).0)
+            .max()
+            .unwrap_or(0) as i64
+            + 20 * si;
         let lx = right - lw - 6 * si;
         let mut ly = top + 6 * si;
-        c.rect(lx - 4 * si, ly - 3 * si, lw + 6 * si, plot.series.len() as i64 * (gh + 4 * si) + 4 * si, [1.0; 3]);
+        c.rect(
+            lx - 4 * si,
+            ly - 3 * si,
+            lw + 6 * si,
+            plot.series.len() as i64 * (gh + 4 * si) + 4 * si,
+            [1.0; 3],
+        );
         for sr in &plot.series {
             c.rect(lx, ly + gh / 2 - si, 12 * si, 2 * si, to_f32(sr.color));
             c.text(&sr.name, lx + 16 * si, ly, s, false, black);
@@ -284,9 +380,14 @@ pub fn energies(traj: &Trajectory, width: u32, height: u32) -> Result<Plot> {
     if f.iter().any(|fr| fr.energy.gravitational != 0.0) {
         series.push(mk("gravitational", 4, &|e| e.gravitational));
     }
-    series.push(mk("K+U+D-W", 5, &|e| e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work));
+    series.push(mk("K+U+D-W", 5, &|e| {
+        e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work
+    }));
     Ok(Plot {
-        title: format!("energies, level {} ({})", traj.header.level, traj.header.method),
+        title: format!(
+            "energies, level {} ({})",
+            traj.header.level, traj.header.method
+        ),
         x_label: "time [s]".into(),
         y_label: "energy [J]".into(),
         series,
@@ -299,7 +400,13 @@ pub fn energies(traj: &Trajectory, width: u32, height: u32) -> Result<Plot> {
 
 /// Displacement component (0..3 = x, y, z; 3 = magnitude) vs time, of each
 /// node (up to 6) or, for a larger set, the set's mean.
-pub fn displacement(traj: &Trajectory, nodes: &[u32], component: usize, width: u32, height: u32) -> Result<Plot> {
+pub fn displacement(
+    traj: &Trajectory,
+    nodes: &[u32],
+    component: usize,
+    width: u32,
+    height: u32,
+) -> Result<Plot> {
     if nodes.is_empty() {
         bail!("--nodes: no nodes selected");
     }
@@ -308,13 +415,27 @@ pub fn displacement(traj: &Trajectory, nodes: &[u32], component: usize, width: u
     }
     let n = traj.header.n_nodes;
     if let Some(bad) = nodes.iter().find(|&&k| k as usize >= n) {
-        bail!("--nodes: node {bad} out of range: the trajectory has {n} nodes (0..{})", n.saturating_sub(1));
+        bail!(
+            "--nodes: node {bad} out of range: the trajectory has {n} nodes (0..{})",
+            n.saturating_sub(1)
+        );
     }
     if traj.frames.is_empty() {
         bail!("trajectory has no frames to plot");
     }
-    let value = |u: [f64; 3]| if component == 3 { (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt() } else { u[component] };
-    let get = |fr: &crate::model::Frame, k: u32| fr.displacement.get(k as usize).copied().unwrap_or([f64::NAN; 3]);
+    let value = |u: [f64; 3]| {
+        if component == 3 {
+            (u[0] * u[0] + u[1] * u[1] + u[2] * u[2]).sqrt()
+        } else {
+            u[component]
+        }
+    };
+    let get = |fr: &crate::model::Frame, k: u32| {
+        fr.displacement
+            .get(k as usize)
+            .copied()
+            .unwrap_or([f64::NAN; 3])
+    };
     let comp = ["x", "y", "z", "magnitude"][component];
     let series = if nodes.len() <= 6 {
         nodes
@@ -322,7 +443,11 @@ pub fn displacement(traj: &Trajectory, nodes: &[u32], component: usize, width: u
             .enumerate()
             .map(|(i, &k)| Series {
                 name: format!("node {k}"),
-                points: traj.frames.iter().map(|fr| [fr.time, value(get(fr, k))]).collect(),
+                points: traj
+                    .frames
+                    .iter()
+                    .map(|fr| [fr.time, value(get(fr, k))])
+                    .collect(),
                 color: PALETTE[i % PALETTE.len()],
                 style: Style::Line,
             })
@@ -333,7 +458,12 @@ pub fn displacement(traj: &Trajectory, nodes: &[u32], component: usize, width: u
             points: traj
                 .frames
                 .iter()
-                .map(|fr| [fr.time, nodes.iter().map(|&k| value(get(fr, k))).sum::<f64>() / nodes.len() as f64])
+                .map(|fr| {
+                    [
+                        fr.time,
+                        nodes.iter().map(|&k| value(get(fr, k))).sum::<f64>() / nodes.len() as f64,
+                    ]
+                })
                 .collect(),
             color: PALETTE[0],
             style: Style::Line,
@@ -362,7 +492,11 @@ pub fn spectrum_from_hz(freqs_hz: &[f64], title: &str, width: u32, height: u32) 
         y_label: "frequency [Hz]".into(),
         series: vec![Series {
             name: "modes".into(),
-            points: freqs_hz.iter().enumerate().map(|(i, f)| [(i + 1) as f64, *f]).collect(),
+            points: freqs_hz
+                .iter()
+                .enumerate()
+                .map(|(i, f)| [(i + 1) as f64, *f])
+                .collect(),
             color: PALETTE[0],
             style: Style::Stems,
         }],
@@ -374,7 +508,12 @@ pub fn spectrum_from_hz(freqs_hz: &[f64], title: &str, width: u32, height: u32) 
 }
 
 pub fn spectrum(modes: &Modes, width: u32, height: u32) -> Result<Plot> {
-    spectrum_from_hz(&modes.frequencies_hz(), &format!("spectrum, level {}", modes.level), width, height)
+    spectrum_from_hz(
+        &modes.frequencies_hz(),
+        &format!("spectrum, level {}", modes.level),
+        width,
+        height,
+    )
 }
 
 /// A whitespace- or comma-separated numeric table with a header row.
@@ -387,24 +526,43 @@ pub struct Table {
 /// Parse a table (lines starting with '#' are comments). `source` names
 /// the input in errors.
 pub fn parse_table(text: &str, source: &str) -> Result<Table> {
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
     let split = |l: &str| -> Vec<String> {
-        l.split(|c: char| c == ',' || c == '\t' || c == ' ').filter(|s| !s.is_empty()).map(|s| s.trim().to_string()).collect()
+        l.split(|c: char| c == ',' || c == '\t' || c == ' ')
+            .filter(|s| !s.is_empty())
+            .map(|s| s.trim().to_string())
+            .collect()
     };
-    let Some((_, head)) = lines.next() else { bail!("{source}: empty table (expected a header row and numeric rows)") };
+    let Some((_, head)) = lines.next() else {
+        bail!("{source}: empty table (expected a header row and numeric rows)")
+    };
     let columns = split(head);
     if columns.len() < 2 {
-        bail!("{source}: header has {} column(s); expected at least 2 (x and one y)", columns.len());
+        bail!(
+            "{source}: header has {} column(s); expected at least 2 (x and one y)",
+            columns.len()
+        );
     }
     let mut rows = Vec::new();
     for (i, l) in lines {
         let cells = split(l);
         if cells.len() != columns.len() {
-            bail!("{source}: line {}: {} values, expected {} (one per header column)", i + 1, cells.len(), columns.len());
+            bail!(
+                "{source}: line {}: {} values, expected {} (one per header column)",
+                i + 1,
+                cells.len(),
+                columns.len()
+            );
         }
         let row = cells
             .iter()
-            .map(|c| c.parse::<f64>().map_err(|_| anyhow::anyhow!("{source}: line {}: {c:?} is not a number", i + 1)))
+            .map(|c| {
+                c.parse::<f64>()
+                    .map_err(|_| anyhow::anyhow!("{source}: line {}: {c:?} is not a number", i + 1))
+            })
             .collect::<Result<Vec<f64>>>()?;
         rows.push(row);
     }
@@ -443,11 +601,17 @@ mod tests {
 
     #[test]
     fn ticks_are_nice_and_cover() {
-        assert_eq!(nice_ticks(0.0, 10.0, 5), vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]);
+        assert_eq!(
+            nice_ticks(0.0, 10.0, 5),
+            vec![0.0, 2.0, 4.0, 6.0, 8.0, 10.0]
+        );
         let t = nice_ticks(-0.03, 0.07, 5);
         let want = [-0.02, 0.0, 0.02, 0.04, 0.06];
         assert_eq!(t.len(), want.len());
-        assert!(t.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{t:?}");
+        assert!(
+            t.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12),
+            "{t:?}"
+        );
         assert_eq!(tick_label(0.25), "0.25");
         assert_eq!(tick_label(120000.0), "1.2e5");
         assert_eq!(tick_label(2e-5), "2e-5");
@@ -459,8 +623,22 @@ mod tests {
             x_label: "time [s]".into(),
             y_label: "y [m]".into(),
             series: vec![
-                Series { name: "a".into(), points: (1..50).map(|i| [i as f64 * 0.01, (i as f64).sqrt()]).collect(), color: PALETTE[0], style },
-                Series { name: "b".into(), points: (1..50).map(|i| [i as f64 * 0.01, 1.0 + (i as f64 * 0.2).sin().abs()]).collect(), color: PALETTE[1], style },
+                Series {
+                    name: "a".into(),
+                    points: (1..50)
+                        .map(|i| [i as f64 * 0.01, (i as f64).sqrt()])
+                        .collect(),
+                    color: PALETTE[0],
+                    style,
+                },
+                Series {
+                    name: "b".into(),
+                    points: (1..50)
+                        .map(|i| [i as f64 * 0.01, 1.0 + (i as f64 * 0.2).sin().abs()])
+                        .collect(),
+                    color: PALETTE[1],
+                    style,
+                },
             ],
             log_x: log,
             log_y: log,
@@ -471,11 +649,16 @@ mod tests {
 
     #[test]
     fn plot_draws_series_colours_and_is_deterministic() {
-        for (style, log) in [(Style::Line, false), (Style::Stems, false), (Style::LinePoints, true)] {
+        for (style, log) in [
+            (Style::Line, false),
+            (Style::Stems, false),
+            (Style::LinePoints, true),
+        ] {
             let p = sample_plot(style, log);
             let img = render(&p).unwrap();
             assert_eq!(img, render(&p).unwrap());
-            let near = |c: [u8; 3], t: [u8; 3]| (0..3).all(|k| (c[k] as i32 - t[k] as i32).abs() < 40);
+            let near =
+                |c: [u8; 3], t: [u8; 3]| (0..3).all(|k| (c[k] as i32 - t[k] as i32).abs() < 40);
             assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[0])).count() > 30);
             assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[1])).count() > 30);
             assert!(img.pixels.iter().any(|c| *c == [0, 0, 0]), "axes and text");
@@ -502,7 +685,10 @@ mod tests {
         let t = parse_table("# c\nh, e1, e2\n1 0.1 0.2\n0.5,0.025,0.1\n", "t.csv").unwrap();
         assert_eq!(t.columns, vec!["h", "e1", "e2"]);
         assert_eq!(t.rows[1], vec![0.5, 0.025, 0.1]);
-        assert!(parse_table("h e\n1 x\n", "t").unwrap_err().to_string().contains("line 2"));
+        assert!(parse_table("h e\n1 x\n", "t")
+            .unwrap_err()
+            .to_string()
+            .contains("line 2"));
         assert!(parse_table("h e\n1 2 3\n", "t").is_err());
         assert!(parse_table("", "t").is_err());
         let img = render(&convergence(&t, 300, 200).unwrap()).unwrap();

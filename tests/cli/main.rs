@@ -6,5 +6,5 @@ mod util;
 
 mod foundation;
 mod pyramid;
-mod segment;
 mod render;
+mod segment;

@@ -1,17 +1,30 @@
 //! vx-render and vx-plot end to end: frames and GIF written atomically,
 //! deterministic across thread counts, clear errors for mismatched inputs.
 
-use crate::util::{leftovers, run, TestDir};
+use crate::util::{hdf5_in_process, leftovers, Run, TestDir};
+
+/// Spawn a tool while no in-process HDF5 write is running (a child would
+/// inherit the open descriptor and keep the file locked).
+fn run(tool: &str, args: &[&str]) -> Run {
+    hdf5_in_process(|| crate::util::run(tool, args))
+}
 use voxsim::io::Provenance;
-use voxsim::model::{Energy, Frame, Hierarchy, Precision, StressField, Trajectory, TrajectoryHeader};
+use voxsim::model::{
+    Energy, Frame, Hierarchy, Precision, StressField, Trajectory, TrajectoryHeader,
+};
 use voxsim::render::testmesh::block;
 
 fn write_inputs(t: &TestDir, frames: usize) -> (String, String) {
     let mut level = block(2, 2, 4, 0.01);
     level.scale = 2;
-    let hier = Hierarchy { spacing: [0.005; 3], origin: [0.0; 3], dims: [4, 4, 8], levels: vec![level.clone()] };
+    let hier = Hierarchy {
+        spacing: [0.005; 3],
+        origin: [0.0; 3],
+        dims: [4, 4, 8],
+        levels: vec![level.clone()],
+    };
     let prov = Provenance::default();
-    voxsim::io::hierarchy::write(&t.join("h.h5"), &hier, &prov).unwrap();
+    hdf5_in_process(|| voxsim::io::hierarchy::write(&t.join("h.h5"), &hier, &prov)).unwrap();
     let header = TrajectoryHeader {
         level: 2,
         method: "direct".into(),
@@ -27,14 +40,25 @@ fn write_inputs(t: &TestDir, frames: usize) -> (String, String) {
             let a = f as f64 * 0.1;
             Frame {
                 time: f as f64 * 0.01,
-                displacement: level.nodes.iter().map(|p| [a * p[2] * p[2] * 10.0, 0.0, 0.0]).collect(),
+                displacement: level
+                    .nodes
+                    .iter()
+                    .map(|p| [a * p[2] * p[2] * 10.0, 0.0, 0.0])
+                    .collect(),
                 velocity: None,
-                stress: (0..level.elements.len()).map(|e| 1e3 * (e as f64 + a)).collect(),
-                energy: Energy { kinetic: a, strain: 2.0 * a, ..Default::default() },
+                stress: (0..level.elements.len())
+                    .map(|e| 1e3 * (e as f64 + a))
+                    .collect(),
+                energy: Energy {
+                    kinetic: a,
+                    strain: 2.0 * a,
+                    ..Default::default()
+                },
             }
         })
         .collect();
-    voxsim::io::trajectory::write(&t.join("t.h5"), &Trajectory { header, frames }, None, &prov).unwrap();
+    let traj = Trajectory { header, frames };
+    hdf5_in_process(|| voxsim::io::trajectory::write(&t.join("t.h5"), &traj, None, &prov)).unwrap();
     (t.arg("h.h5"), t.arg("t.h5"))
 }
 
@@ -45,16 +69,71 @@ fn renders_frames_and_gif_deterministically() {
     for mode in ["wireframe", "surface", "volume"] {
         let a = t.arg(&format!("{mode}-a"));
         let b = t.arg(&format!("{mode}-b"));
-        run("vx-render", &[&h, &tr, "--mode", mode, "--size", "64x48", "-o", &a, "--gif", "--threads", "1"]).ok();
-        run("vx-render", &[&h, &tr, "--mode", mode, "--size", "64x48", "-o", &b, "--gif", "--threads", "2"]).ok();
-        for f in ["frame_00001.png", "frame_00002.png", "frame_00003.png", "animation.gif"] {
-            let (x, y) = (std::fs::read(t.join(&format!("{mode}-a/{f}"))).unwrap(), std::fs::read(t.join(&format!("{mode}-b/{f}"))).unwrap());
+        run(
+            "vx-render",
+            &[
+                &h,
+                &tr,
+                "--mode",
+                mode,
+                "--size",
+                "64x48",
+                "-o",
+                &a,
+                "--gif",
+                "--threads",
+                "1",
+            ],
+        )
+        .ok();
+        run(
+            "vx-render",
+            &[
+                &h,
+                &tr,
+                "--mode",
+                mode,
+                "--size",
+                "64x48",
+                "-o",
+                &b,
+                "--gif",
+                "--threads",
+                "2",
+            ],
+        )
+        .ok();
+        for f in [
+            "frame_00001.png",
+            "frame_00002.png",
+            "frame_00003.png",
+            "animation.gif",
+        ] {
+            let (x, y) = (
+                std::fs::read(t.join(&format!("{mode}-a/{f}"))).unwrap(),
+                std::fs::read(t.join(&format!("{mode}-b/{f}"))).unwrap(),
+            );
             assert_eq!(x, y, "{mode} {f} differs between thread counts");
         }
         assert!(!t.join(&format!("{mode}-a/frame_00004.png")).exists());
     }
     // Frame selection and a separate animation file.
-    run("vx-render", &[&h, &tr, "--frames", "2", "--size", "32x32", "-o", &t.arg("sel"), "--animation", &t.arg("a.gif")]).ok();
+    run(
+        "vx-render",
+        &[
+            &h,
+            &tr,
+            "--frames",
+            "2",
+            "--size",
+            "32x32",
+            "-o",
+            &t.arg("sel"),
+            "--animation",
+            &t.arg("a.gif"),
+        ],
+    )
+    .ok();
     assert!(t.join("sel/frame_00001.png").is_file() && !t.join("sel/frame_00002.png").exists());
     assert!(t.join("a.gif").is_file());
     // Rest shape without a trajectory.
@@ -68,7 +147,8 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
     let t = TestDir::new("render-bad");
     let (h, tr) = write_inputs(&t, 2);
     let out = t.arg("out");
-    run("vx-render", &[&h, &tr, "--frames", "5", "-o", &out]).one_line_error(&["--frames", "5", "2 frames"]);
+    run("vx-render", &[&h, &tr, "--frames", "5", "-o", &out])
+        .one_line_error(&["--frames", "5", "2 frames"]);
     run("vx-render", &[&h, &tr, "--level", "1", "-o", &out]).one_line_error(&["no level 1"]);
     run("vx-render", &[&h, &tr, "--mode", "ray", "-o", &out]).one_line_error(&["--mode"]);
     run("vx-render", &[&h, &tr, "--bias", "300", "-o", &out]).one_line_error(&["--bias"]);
@@ -77,8 +157,16 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
     // A trajectory of another mesh (more nodes) at the same level number.
     let mut other = block(3, 2, 4, 0.01);
     other.scale = 2;
-    let hier = Hierarchy { spacing: [0.005; 3], origin: [0.0; 3], dims: [6, 4, 8], levels: vec![other] };
-    voxsim::io::hierarchy::write(&t.join("h2.h5"), &hier, &Provenance::default()).unwrap();
+    let hier = Hierarchy {
+        spacing: [0.005; 3],
+        origin: [0.0; 3],
+        dims: [6, 4, 8],
+        levels: vec![other],
+    };
+    hdf5_in_process(|| {
+        voxsim::io::hierarchy::write(&t.join("h2.h5"), &hier, &Provenance::default())
+    })
+    .unwrap();
     run("vx-render", &[&t.arg("h2.h5"), &tr, "-o", &out]).one_line_error(&["nodes", "--level"]);
     assert!(!t.join("out").exists());
     assert!(leftovers(&t.path).is_empty());
@@ -89,16 +177,61 @@ fn plots() {
     let t = TestDir::new("plot");
     let (h, tr) = write_inputs(&t, 4);
     run("vx-plot", &["energies", &tr, "-o", &t.arg("e.png")]).ok();
-    run("vx-plot", &["displacement", &tr, "--nodes", "0,40", "--component", "x", "-o", &t.arg("d.png")]).ok();
-    run("vx-plot", &["displacement", &tr, "--set", "loaded", "--hierarchy", &h, "-o", &t.arg("d2.png")]).ok();
+    run(
+        "vx-plot",
+        &[
+            "displacement",
+            &tr,
+            "--nodes",
+            "0,40",
+            "--component",
+            "x",
+            "-o",
+            &t.arg("d.png"),
+        ],
+    )
+    .ok();
+    run(
+        "vx-plot",
+        &[
+            "displacement",
+            &tr,
+            "--set",
+            "loaded",
+            "--hierarchy",
+            &h,
+            "-o",
+            &t.arg("d2.png"),
+        ],
+    )
+    .ok();
     std::fs::write(t.join("f.txt"), "12.5\n30\n41.2\n").unwrap();
-    run("vx-plot", &["spectrum", &t.arg("f.txt"), "-o", &t.arg("s.png")]).ok();
+    run(
+        "vx-plot",
+        &["spectrum", &t.arg("f.txt"), "-o", &t.arg("s.png")],
+    )
+    .ok();
     std::fs::write(t.join("c.csv"), "h,err\n0.01,0.1\n0.005,0.026\n").unwrap();
-    run("vx-plot", &["convergence", &t.arg("c.csv"), "-o", &t.arg("c.png")]).ok();
+    run(
+        "vx-plot",
+        &["convergence", &t.arg("c.csv"), "-o", &t.arg("c.png")],
+    )
+    .ok();
     for f in ["e.png", "d.png", "d2.png", "s.png", "c.png"] {
         let img = voxsim::io::image_out::read_png(&t.join(f)).unwrap();
         assert_eq!((img.width, img.height), (800, 500), "{f}");
     }
-    run("vx-plot", &["displacement", &tr, "--nodes", "9999", "-o", &t.arg("x.png")]).one_line_error(&["9999", "out of range"]);
+    run(
+        "vx-plot",
+        &[
+            "displacement",
+            &tr,
+            "--nodes",
+            "9999",
+            "-o",
+            &t.arg("x.png"),
+        ],
+    )
+    .one_line_error(&["9999", "out of range"]);
     assert!(!t.join("x.png").exists());
 }

@@ -24,8 +24,16 @@ pub fn encode_png(img: &Image) -> Result<Vec<u8>> {
 }
 
 fn check(img: &Image) -> Result<()> {
-    if img.pixels.len() != img.width as usize * img.height as usize || img.width == 0 || img.height == 0 {
-        bail!("image of {}x{} has {} pixels", img.width, img.height, img.pixels.len());
+    if img.pixels.len() != img.width as usize * img.height as usize
+        || img.width == 0
+        || img.height == 0
+    {
+        bail!(
+            "image of {}x{} has {} pixels",
+            img.width,
+            img.height,
+            img.pixels.len()
+        );
     }
     Ok(())
 }
@@ -34,7 +42,8 @@ fn check(img: &Image) -> Result<()> {
 pub fn write_png(path: &Path, img: &Image) -> Result<()> {
     let bytes = encode_png(img)?;
     let out = AtomicOutput::new(path)?;
-    std::fs::write(out.path(), bytes).with_context(|| format!("{}: cannot write PNG", path.display()))?;
+    std::fs::write(out.path(), bytes)
+        .with_context(|| format!("{}: cannot write PNG", path.display()))?;
     out.commit()
 }
 
@@ -49,7 +58,11 @@ pub fn read_png(path: &Path) -> Result<Image> {
     let rgb = dynimg.to_rgb8();
     let (width, height) = rgb.dimensions();
     let pixels = rgb.pixels().map(|p| p.0).collect();
-    Ok(Image { width, height, pixels })
+    Ok(Image {
+        width,
+        height,
+        pixels,
+    })
 }
 
 /// An animated GIF written frame by frame (looping), atomically: nothing
@@ -69,16 +82,31 @@ impl GifWriter {
             .with_context(|| format!("{}: cannot create GIF", path.display()))?;
         // Speed 10: a fixed NeuQuant sampling factor, deterministic.
         let failed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let tracked = Tracked { inner: std::io::BufWriter::new(file), failed: failed.clone() };
+        let tracked = Tracked {
+            inner: std::io::BufWriter::new(file),
+            failed: failed.clone(),
+        };
         let mut enc = GifEncoder::new_with_speed(tracked, 10);
-        enc.set_repeat(Repeat::Infinite).map_err(|e| anyhow!("{}: GIF encoding failed: {e}", path.display()))?;
-        Ok(GifWriter { enc, failed, guard, delay_ms, frames: 0 })
+        enc.set_repeat(Repeat::Infinite)
+            .map_err(|e| anyhow!("{}: GIF encoding failed: {e}", path.display()))?;
+        Ok(GifWriter {
+            enc,
+            failed,
+            guard,
+            delay_ms,
+            frames: 0,
+        })
     }
 
     pub fn add(&mut self, img: &Image) -> Result<()> {
         check(img)?;
-        let rgba: Vec<u8> = img.pixels.iter().flat_map(|p| [p[0], p[1], p[2], 255]).collect();
-        let buf = image::RgbaImage::from_raw(img.width, img.height, rgba).ok_or_else(|| anyhow!("bad frame buffer"))?;
+        let rgba: Vec<u8> = img
+            .pixels
+            .iter()
+            .flat_map(|p| [p[0], p[1], p[2], 255])
+            .collect();
+        let buf = image::RgbaImage::from_raw(img.width, img.height, rgba)
+            .ok_or_else(|| anyhow!("bad frame buffer"))?;
         let delay = image::Delay::from_numer_denom_ms(self.delay_ms, 1);
         self.enc
             .encode_frame(image::Frame::from_parts(buf, 0, 0, delay))
@@ -88,9 +116,18 @@ impl GifWriter {
     }
 
     pub fn finish(self) -> Result<()> {
-        let GifWriter { enc, failed, guard, frames, .. } = self;
+        let GifWriter {
+            enc,
+            failed,
+            guard,
+            frames,
+            ..
+        } = self;
         if frames == 0 {
-            bail!("{}: an animation needs at least one frame", guard.dest().display());
+            bail!(
+                "{}: an animation needs at least one frame",
+                guard.dest().display()
+            );
         }
         // Dropping the encoder writes the trailer and flushes the file;
         // `Tracked` remembers any write error on the way.
@@ -111,10 +148,14 @@ struct Tracked {
 
 impl std::io::Write for Tracked {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.inner.write(buf).inspect_err(|_| self.failed.store(true, std::sync::atomic::Ordering::SeqCst))
+        self.inner
+            .write(buf)
+            .inspect_err(|_| self.failed.store(true, std::sync::atomic::Ordering::SeqCst))
     }
     fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush().inspect_err(|_| self.failed.store(true, std::sync::atomic::Ordering::SeqCst))
+        self.inner
+            .flush()
+            .inspect_err(|_| self.failed.store(true, std::sync::atomic::Ordering::SeqCst))
     }
 }
 
@@ -146,7 +187,10 @@ pub struct FrameDir {
 impl FrameDir {
     pub fn create(dest: &Path) -> Result<FrameDir> {
         if dest.exists() && !dest.is_dir() {
-            bail!("{}: output exists and is not a directory (choose another -o)", dest.display());
+            bail!(
+                "{}: output exists and is not a directory (choose another -o)",
+                dest.display()
+            );
         }
         let guard = AtomicOutput::new(dest)?;
         std::fs::create_dir(guard.path())
@@ -189,7 +233,18 @@ mod tests {
 
     #[test]
     fn png_round_trip_and_deterministic() {
-        let img = Image { width: 3, height: 2, pixels: vec![[1, 2, 3], [255, 0, 0], [0, 255, 0], [9, 9, 9], [0, 0, 255], [7, 8, 9]] };
+        let img = Image {
+            width: 3,
+            height: 2,
+            pixels: vec![
+                [1, 2, 3],
+                [255, 0, 0],
+                [0, 255, 0],
+                [9, 9, 9],
+                [0, 0, 255],
+                [7, 8, 9],
+            ],
+        };
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.png");
         write_png(&p, &img).unwrap();
@@ -209,7 +264,11 @@ mod tests {
     fn frame_dir_is_atomic() {
         let dir = tempfile::tempdir().unwrap();
         let dest = dir.path().join("frames");
-        let img = Image { width: 1, height: 1, pixels: vec![[0, 0, 0]] };
+        let img = Image {
+            width: 1,
+            height: 1,
+            pixels: vec![[0, 0, 0]],
+        };
         {
             let fd = FrameDir::create(&dest).unwrap();
             fd.write_frame(1, &img).unwrap();

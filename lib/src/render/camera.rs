@@ -64,7 +64,11 @@ pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
 }
 pub(crate) fn norm(a: [f64; 3]) -> f64 {
     dot(a, a).sqrt()
@@ -98,10 +102,17 @@ impl Camera {
     /// Place the camera for `spec`, fitting `bbox` when no distance is given.
     pub fn new(spec: &CameraSpec, bbox: &BBox) -> Result<Camera> {
         if spec.width == 0 || spec.height == 0 || spec.width > 16384 || spec.height > 16384 {
-            bail!("--size: expected WxH with 1..=16384 pixels each, found {}x{}", spec.width, spec.height);
+            bail!(
+                "--size: expected WxH with 1..=16384 pixels each, found {}x{}",
+                spec.width,
+                spec.height
+            );
         }
         if !(spec.fov_deg > 1.0 && spec.fov_deg < 170.0) {
-            bail!("--fov: expected degrees in (1, 170), found {}", spec.fov_deg);
+            bail!(
+                "--fov: expected degrees in (1, 170), found {}",
+                spec.fov_deg
+            );
         }
         if !spec.azimuth_deg.is_finite() || !spec.elevation_deg.is_finite() {
             bail!("--azimuth/--elevation: expected finite degrees");
@@ -125,7 +136,10 @@ impl Camera {
                 1.05 * r / half_v.min(half_h).sin()
             }
         };
-        let (az, el) = (spec.azimuth_deg.to_radians(), spec.elevation_deg.to_radians());
+        let (az, el) = (
+            spec.azimuth_deg.to_radians(),
+            spec.elevation_deg.to_radians(),
+        );
         let dir_to_eye = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
         let eye = add(target, scale(dir_to_eye, distance));
         let forward = scale(dir_to_eye, -1.0);
@@ -133,7 +147,16 @@ impl Camera {
         let right = [-az.sin(), az.cos(), 0.0];
         let up = normalize(cross(right, forward));
         let focal_px = 0.5 * spec.height as f64 / half_v.tan();
-        Ok(Camera { eye, right, up, forward, focal_px, width: spec.width, height: spec.height, distance })
+        Ok(Camera {
+            eye,
+            right,
+            up,
+            forward,
+            focal_px,
+            width: spec.width,
+            height: spec.height,
+            distance,
+        })
     }
 
     /// Screen position (x right, y down, pixels; pixel centres at +0.5) and
@@ -166,7 +189,11 @@ mod tests {
 
     #[test]
     fn target_projects_to_centre_and_ray_round_trips() {
-        let spec = CameraSpec { azimuth_deg: 30.0, elevation_deg: 40.0, ..Default::default() };
+        let spec = CameraSpec {
+            azimuth_deg: 30.0,
+            elevation_deg: 40.0,
+            ..Default::default()
+        };
         let cam = Camera::new(&spec, &unit_box()).unwrap();
         let c = cam.project([0.5; 3]);
         assert!((c[0] - 256.0).abs() < 1e-9 && (c[1] - 256.0).abs() < 1e-9);
@@ -180,12 +207,25 @@ mod tests {
     #[test]
     fn fitted_view_holds_every_corner() {
         for (az, el) in [(0.0, 0.0), (-60.0, 20.0), (90.0, 89.0), (45.0, -30.0)] {
-            let spec = CameraSpec { azimuth_deg: az, elevation_deg: el, width: 300, height: 200, ..Default::default() };
+            let spec = CameraSpec {
+                azimuth_deg: az,
+                elevation_deg: el,
+                width: 300,
+                height: 200,
+                ..Default::default()
+            };
             let cam = Camera::new(&spec, &([0.0, 0.0, 0.0], [1.0, 2.0, 3.0])).unwrap();
             for c in 0..8 {
-                let p = [(c & 1) as f64, ((c >> 1) & 1) as f64 * 2.0, ((c >> 2) & 1) as f64 * 3.0];
+                let p = [
+                    (c & 1) as f64,
+                    ((c >> 1) & 1) as f64 * 2.0,
+                    ((c >> 2) & 1) as f64 * 3.0,
+                ];
                 let s = cam.project(p);
-                assert!(s[0] > 0.0 && s[0] < 300.0 && s[1] > 0.0 && s[1] < 200.0, "{az} {el} {s:?}");
+                assert!(
+                    s[0] > 0.0 && s[0] < 300.0 && s[1] > 0.0 && s[1] < 200.0,
+                    "{az} {el} {s:?}"
+                );
             }
         }
     }
@@ -193,9 +233,30 @@ mod tests {
     #[test]
     fn rejects_bad_specs() {
         let b = unit_box();
-        assert!(Camera::new(&CameraSpec { width: 0, ..Default::default() }, &b).is_err());
-        assert!(Camera::new(&CameraSpec { fov_deg: 180.0, ..Default::default() }, &b).is_err());
-        assert!(Camera::new(&CameraSpec { distance: Some(-1.0), ..Default::default() }, &b).is_err());
+        assert!(Camera::new(
+            &CameraSpec {
+                width: 0,
+                ..Default::default()
+            },
+            &b
+        )
+        .is_err());
+        assert!(Camera::new(
+            &CameraSpec {
+                fov_deg: 180.0,
+                ..Default::default()
+            },
+            &b
+        )
+        .is_err());
+        assert!(Camera::new(
+            &CameraSpec {
+                distance: Some(-1.0),
+                ..Default::default()
+            },
+            &b
+        )
+        .is_err());
         assert!(Camera::new(&CameraSpec::default(), &bbox_empty()).is_err());
     }
 }

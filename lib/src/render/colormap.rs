@@ -52,7 +52,9 @@ impl Default for ColorMap {
 impl ColorMap {
     pub fn new(bias: u32) -> Result<Self> {
         if bias > 254 {
-            bail!("--bias: expected an integer in 0..=254 (index of the minimum value), found {bias}");
+            bail!(
+                "--bias: expected an integer in 0..=254 (index of the minimum value), found {bias}"
+            );
         }
         Ok(ColorMap { bias: bias as u8 })
     }
@@ -61,7 +63,11 @@ impl ColorMap {
     /// bias + ratio * (255 - bias), ratio clamped to [0, 1]. A non-positive
     /// maximum (an unloaded frame) maps everything to `bias`.
     pub fn index(&self, value: f64, max: f64) -> u8 {
-        let ratio = if max > 0.0 && value.is_finite() { (value / max).clamp(0.0, 1.0) } else { 0.0 };
+        let ratio = if max > 0.0 && value.is_finite() {
+            (value / max).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let span = 255.0 - self.bias as f64;
         (self.bias as f64 + (ratio * span).round()) as u8
     }
@@ -84,7 +90,11 @@ impl ColorMap {
 
 /// Largest finite value (0 when there is none).
 pub fn max_finite(values: &[f64]) -> f64 {
-    values.iter().copied().filter(|v| v.is_finite()).fold(0.0, f64::max)
+    values
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(0.0, f64::max)
 }
 
 #[cfg(test)]
@@ -107,7 +117,10 @@ mod tests {
     fn linear_in_between_and_monotone() {
         let m = ColorMap::new(0).unwrap();
         let c = m.color(5.0, 10.0);
-        assert!((c[0] as i32 - 128).abs() <= 1 && (c[1] as i32 - 127).abs() <= 1, "{c:?}");
+        assert!(
+            (c[0] as i32 - 128).abs() <= 1 && (c[1] as i32 - 127).abs() <= 1,
+            "{c:?}"
+        );
         let mut last = 0;
         for i in 0..=100 {
             let c = m.color(i as f64, 100.0);

@@ -151,12 +151,30 @@ pub struct Topology {
 pub const NONE: u32 = u32::MAX;
 
 /// Local VTK corners of each face, ordered counter-clockwise from outside.
-pub const FACE_CORNERS: [[usize; 4]; 6] =
-    [[0, 4, 7, 3], [1, 2, 6, 5], [0, 1, 5, 4], [3, 7, 6, 2], [0, 3, 2, 1], [4, 5, 6, 7]];
+pub const FACE_CORNERS: [[usize; 4]; 6] = [
+    [0, 4, 7, 3],
+    [1, 2, 6, 5],
+    [0, 1, 5, 4],
+    [3, 7, 6, 2],
+    [0, 3, 2, 1],
+    [4, 5, 6, 7],
+];
 
 /// The 12 edges of a VTK hexahedron (local corner pairs).
-pub const HEX_EDGES: [[usize; 2]; 12] =
-    [[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4], [0, 4], [1, 5], [2, 6], [3, 7]];
+pub const HEX_EDGES: [[usize; 2]; 12] = [
+    [0, 1],
+    [1, 2],
+    [2, 3],
+    [3, 0],
+    [4, 5],
+    [5, 6],
+    [6, 7],
+    [7, 4],
+    [0, 4],
+    [1, 5],
+    [2, 6],
+    [3, 7],
+];
 
 impl Topology {
     /// Check the level and derive faces, neighbours and edges.
@@ -176,12 +194,18 @@ impl Topology {
         }
         for (e, el) in level.elements.iter().enumerate() {
             if let Some(&n) = el.iter().find(|&&n| n as usize >= n_nodes) {
-                bail!("level {}: element {e} refers to node {n} but there are {n_nodes} nodes", level.scale);
+                bail!(
+                    "level {}: element {e} refers to node {n} but there are {n_nodes} nodes",
+                    level.scale
+                );
             }
         }
         for &n in level.fixed_nodes.iter().chain(level.loaded_nodes.iter()) {
             if n as usize >= n_nodes {
-                bail!("level {}: node set refers to node {n} but there are {n_nodes} nodes", level.scale);
+                bail!(
+                    "level {}: node set refers to node {n} but there are {n_nodes} nodes",
+                    level.scale
+                );
             }
         }
         // Dense occupancy over the voxels' own bounding box.
@@ -194,10 +218,15 @@ impl Topology {
             }
         }
         let dims: Vec<usize> = (0..3).map(|a| (hi[a] - lo[a] + 1) as usize).collect();
-        let cells = dims[0].checked_mul(dims[1]).and_then(|v| v.checked_mul(dims[2]));
+        let cells = dims[0]
+            .checked_mul(dims[1])
+            .and_then(|v| v.checked_mul(dims[2]));
         let cells = match cells {
             Some(c) if c <= 1 << 31 => c,
-            _ => bail!("level {}: voxel index range too large ({dims:?})", level.scale),
+            _ => bail!(
+                "level {}: voxel index range too large ({dims:?})",
+                level.scale
+            ),
         };
         let idx = |v: [i32; 3]| -> Option<usize> {
             let mut r = 0usize;
@@ -241,7 +270,11 @@ impl Topology {
         let mut edges: Vec<[u32; 2]> = level
             .elements
             .iter()
-            .flat_map(|el| HEX_EDGES.iter().map(move |&[a, b]| [el[a].min(el[b]), el[a].max(el[b])]))
+            .flat_map(|el| {
+                HEX_EDGES
+                    .iter()
+                    .map(move |&[a, b]| [el[a].min(el[b]), el[a].max(el[b])])
+            })
             .collect();
         sorted_edges(&mut edges);
         let mut boundary_edges: Vec<[u32; 2]> = face_nodes
@@ -266,18 +299,33 @@ impl Topology {
                 fill[n as usize] += 1;
             }
         }
-        Ok(Topology { faces, face_nodes, neighbours, edges, boundary_edges, node_elem_offsets: counts, node_elems })
+        Ok(Topology {
+            faces,
+            face_nodes,
+            neighbours,
+            edges,
+            boundary_edges,
+            node_elem_offsets: counts,
+            node_elems,
+        })
     }
 
     /// Average of the adjacent elements' values at each node.
     pub fn node_average(&self, values: &[f64]) -> Vec<f64> {
         (0..self.node_elem_offsets.len() - 1)
             .map(|n| {
-                let (a, b) = (self.node_elem_offsets[n] as usize, self.node_elem_offsets[n + 1] as usize);
+                let (a, b) = (
+                    self.node_elem_offsets[n] as usize,
+                    self.node_elem_offsets[n + 1] as usize,
+                );
                 if a == b {
                     return 0.0;
                 }
-                self.node_elems[a..b].iter().map(|&e| values[e as usize]).sum::<f64>() / (b - a) as f64
+                self.node_elems[a..b]
+                    .iter()
+                    .map(|&e| values[e as usize])
+                    .sum::<f64>()
+                    / (b - a) as f64
             })
             .collect()
     }
@@ -286,14 +334,22 @@ impl Topology {
 /// Deformed node positions.
 pub fn deformed(level: &Level, displacement: Option<&[[f64; 3]]>) -> Vec<[f64; 3]> {
     match displacement {
-        Some(u) => level.nodes.iter().zip(u).map(|(p, d)| camera::add(*p, *d)).collect(),
+        Some(u) => level
+            .nodes
+            .iter()
+            .zip(u)
+            .map(|(p, d)| camera::add(*p, *d))
+            .collect(),
         None => level.nodes.clone(),
     }
 }
 
 /// Bounding box of the body over every frame (for the camera fit and the
 /// ground plane).
-pub fn trajectory_bbox<'a>(level: &Level, displacements: impl IntoIterator<Item = Option<&'a [[f64; 3]]>>) -> BBox {
+pub fn trajectory_bbox<'a>(
+    level: &Level,
+    displacements: impl IntoIterator<Item = Option<&'a [[f64; 3]]>>,
+) -> BBox {
     let mut b = camera::bbox_empty();
     let mut any = false;
     for d in displacements {
@@ -347,14 +403,29 @@ pub struct Renderer<'a> {
 }
 
 impl<'a> Renderer<'a> {
-    pub fn new(level: &'a Level, options: RenderOptions, field: Option<FieldInfo>, bbox: BBox) -> Result<Self> {
+    pub fn new(
+        level: &'a Level,
+        options: RenderOptions,
+        field: Option<FieldInfo>,
+        bbox: BBox,
+    ) -> Result<Self> {
         let topo = Topology::new(level)?;
         let camera = Camera::new(&options.camera, &bbox)?;
         options.volume.validate()?;
         if !(0.0..=1.0).contains(&options.depth_cue) {
-            bail!("--depth-cue: expected a value in [0, 1], found {}", options.depth_cue);
+            bail!(
+                "--depth-cue: expected a value in [0, 1], found {}",
+                options.depth_cue
+            );
         }
-        Ok(Renderer { level, topo, camera, options, field, bbox })
+        Ok(Renderer {
+            level,
+            topo,
+            camera,
+            options,
+            field,
+            bbox,
+        })
     }
 
     /// Render one frame.
@@ -381,7 +452,14 @@ impl<'a> Renderer<'a> {
             if let Some(t) = frame.time {
                 let s = text_scale(h);
                 let c = text_color(self.options.background);
-                canvas.text(&format!("t = {}", format_si(t, "s")), 6 * s as i64, 6 * s as i64, s, false, c);
+                canvas.text(
+                    &format!("t = {}", format_si(t, "s")),
+                    6 * s as i64,
+                    6 * s as i64,
+                    s,
+                    false,
+                    c,
+                );
             }
         }
         Ok(canvas.to_image())
@@ -405,7 +483,10 @@ impl<'a> Renderer<'a> {
             (0.75 * self.level.voxel_size.iter().cloned().fold(0.0, f64::max)) as f32
         };
         let r = self.marker_radius();
-        for (set, color) in [(&self.level.fixed_nodes, [40u8, 90, 255]), (&self.level.loaded_nodes, [255, 220, 0])] {
+        for (set, color) in [
+            (&self.level.fixed_nodes, [40u8, 90, 255]),
+            (&self.level.loaded_nodes, [255, 220, 0]),
+        ] {
             for &n in set.iter() {
                 let p = ScreenVert::from(self.camera.project(pos[n as usize]));
                 canvas.disc(p, r, tol, to_f32(color));
@@ -417,8 +498,16 @@ impl<'a> Renderer<'a> {
         let (w, h) = (canvas.width as i64, canvas.height as i64);
         let s = text_scale(h as usize) as i64;
         let units = self.field.as_ref().map(|f| f.units.as_str()).unwrap_or("");
-        let labels = [format_si(max, units), format_si(0.5 * max, units), format_si(0.0, units)];
-        let label_w = labels.iter().map(|l| font::text_size(l, s as usize).0 as i64).max().unwrap_or(0);
+        let labels = [
+            format_si(max, units),
+            format_si(0.5 * max, units),
+            format_si(0.0, units),
+        ];
+        let label_w = labels
+            .iter()
+            .map(|l| font::text_size(l, s as usize).0 as i64)
+            .max()
+            .unwrap_or(0);
         let bar_w = 5 * s;
         let bar_h = (h / 2).max(16);
         let x0 = w - label_w - bar_w - 10 * s;
@@ -434,11 +523,19 @@ impl<'a> Renderer<'a> {
         for (k, l) in labels.iter().enumerate() {
             let y = y0 + k as i64 * (bar_h - 1) / 2 - gh / 2;
             canvas.text(l, x0 + bar_w + 3 * s, y, s as usize, false, tc);
-            canvas.rect(x0 - 3 * s, y0 + k as i64 * (bar_h - 1) / 2, 2 * s, s.max(1), tc);
+            canvas.rect(
+                x0 - 3 * s,
+                y0 + k as i64 * (bar_h - 1) / 2,
+                2 * s,
+                s.max(1),
+                tc,
+            );
         }
         if let Some(f) = &self.field {
             let (tw, _) = font::text_size(&f.name, s as usize);
-            let tx = (x0 + bar_w / 2 - tw as i64 / 2).min(w - tw as i64 - 2).max(0);
+            let tx = (x0 + bar_w / 2 - tw as i64 / 2)
+                .min(w - tw as i64 - 2)
+                .max(0);
             canvas.text(&f.name, tx, y0 - gh - 4 * s, s as usize, false, tc);
         }
     }
@@ -469,12 +566,24 @@ pub fn format_si(v: f64, units: &str) -> String {
     if !v.is_finite() {
         return format!("{v} {units}").trim().to_string();
     }
-    let prefixes = [(1e9, "G"), (1e6, "M"), (1e3, "k"), (1.0, ""), (1e-3, "m"), (1e-6, "u"), (1e-9, "n")];
+    let prefixes = [
+        (1e9, "G"),
+        (1e6, "M"),
+        (1e3, "k"),
+        (1.0, ""),
+        (1e-3, "m"),
+        (1e-6, "u"),
+        (1e-9, "n"),
+    ];
     let a = v.abs();
     let (f, p) = if a == 0.0 {
         (1.0, "")
     } else {
-        prefixes.iter().copied().find(|(f, _)| a >= *f * 0.9995).unwrap_or((1e-9, "n"))
+        prefixes
+            .iter()
+            .copied()
+            .find(|(f, _)| a >= *f * 0.9995)
+            .unwrap_or((1e-9, "n"))
     };
     let x = v / f;
     let digits = if x.abs() >= 99.95 {
@@ -485,7 +594,11 @@ pub fn format_si(v: f64, units: &str) -> String {
         2
     };
     let s = format!("{x:.digits$}");
-    let s = if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s };
+    let s = if s.contains('.') {
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        s
+    };
     if units.is_empty() && p.is_empty() {
         s
     } else {
@@ -503,7 +616,11 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
     if sel.trim() == "all" {
         return Ok((0..n).collect());
     }
-    let bad = |p: &str| anyhow::anyhow!("--frames: cannot read {p:?}; expected e.g. \"all\", \"3\", \"0-9\", \"0-40:5\"");
+    let bad = |p: &str| {
+        anyhow::anyhow!(
+            "--frames: cannot read {p:?}; expected e.g. \"all\", \"3\", \"0-9\", \"0-40:5\""
+        )
+    };
     let mut out = Vec::new();
     for part in sel.split(',').map(str::trim).filter(|p| !p.is_empty()) {
         let (range, step) = match part.split_once(':') {
@@ -514,7 +631,10 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
             bail!("--frames: step in {part:?} must be at least 1");
         }
         let (a, b) = match range.split_once('-') {
-            Some((a, b)) => (a.trim().parse::<usize>().map_err(|_| bad(part))?, b.trim().parse::<usize>().map_err(|_| bad(part))?),
+            Some((a, b)) => (
+                a.trim().parse::<usize>().map_err(|_| bad(part))?,
+                b.trim().parse::<usize>().map_err(|_| bad(part))?,
+            ),
             None => {
                 let a = range.trim().parse::<usize>().map_err(|_| bad(part))?;
                 (a, a)
@@ -524,7 +644,10 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
             bail!("--frames: range {part:?} runs backwards");
         }
         if b >= n {
-            bail!("--frames: frame index {b} out of range: the trajectory has {n} frames (0..={})", n - 1);
+            bail!(
+                "--frames: frame index {b} out of range: the trajectory has {n} frames (0..={})",
+                n - 1
+            );
         }
         out.extend((a..=b).step_by(step));
     }
@@ -540,7 +663,10 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
 pub fn parse_size(s: &str) -> Result<(u32, u32)> {
     let err = || anyhow::anyhow!("--size: expected WxH in pixels, e.g. 512x512, found {s:?}");
     let (w, h) = s.split_once(['x', 'X']).ok_or_else(err)?;
-    let (w, h) = (w.trim().parse::<u32>().map_err(|_| err())?, h.trim().parse::<u32>().map_err(|_| err())?);
+    let (w, h) = (
+        w.trim().parse::<u32>().map_err(|_| err())?,
+        h.trim().parse::<u32>().map_err(|_| err())?,
+    );
     if w == 0 || h == 0 || w > 16384 || h > 16384 {
         bail!("--size: each side must be 1..=16384 pixels, found {s:?}");
     }
@@ -552,7 +678,10 @@ pub fn parse_color(s: &str) -> Result<[u8; 3]> {
     let err = || anyhow::anyhow!("colour: expected #rrggbb or r,g,b with 0..255, found {s:?}");
     let t = s.trim().trim_start_matches('#');
     if t.contains(',') {
-        let v: Vec<u8> = t.split(',').map(|c| c.trim().parse::<u8>().map_err(|_| err())).collect::<Result<_>>()?;
+        let v: Vec<u8> = t
+            .split(',')
+            .map(|c| c.trim().parse::<u8>().map_err(|_| err()))
+            .collect::<Result<_>>()?;
         return <[u8; 3]>::try_from(v).map_err(|_| err());
     }
     if t.len() != 6 || !t.chars().all(|c| c.is_ascii_hexdigit()) {
@@ -567,7 +696,12 @@ pub fn element_displacement(level: &Level, displacement: &[[f64; 3]]) -> Vec<f64
     level
         .elements
         .iter()
-        .map(|el| el.iter().map(|&n| camera::norm(displacement[n as usize])).sum::<f64>() / 8.0)
+        .map(|el| {
+            el.iter()
+                .map(|&n| camera::norm(displacement[n as usize]))
+                .sum::<f64>()
+                / 8.0
+        })
         .collect()
 }
 
@@ -597,7 +731,8 @@ pub mod testmesh {
             for j in 0..dims[1] {
                 for i in 0..dims[0] {
                     let q = |x: usize, d: usize| (x as f64 + 0.5) / d as f64 * 2.0 - 1.0;
-                    if q(i, dims[0]).powi(2) + q(j, dims[1]).powi(2) + q(k, dims[2]).powi(2) <= 1.0 {
+                    if q(i, dims[0]).powi(2) + q(j, dims[1]).powi(2) + q(k, dims[2]).powi(2) <= 1.0
+                    {
                         voxels.push([i as i32, j as i32, k as i32]);
                     }
                 }
@@ -643,8 +778,12 @@ pub mod testmesh {
             })
             .collect();
         let ztop = node_grid.iter().map(|g| g[2]).max().unwrap_or(0);
-        let fixed_nodes = (0..nodes.len() as u32).filter(|&n| node_grid[n as usize][2] == 0).collect();
-        let loaded_nodes = (0..nodes.len() as u32).filter(|&n| node_grid[n as usize][2] == ztop).collect();
+        let fixed_nodes = (0..nodes.len() as u32)
+            .filter(|&n| node_grid[n as usize][2] == 0)
+            .collect();
+        let loaded_nodes = (0..nodes.len() as u32)
+            .filter(|&n| node_grid[n as usize][2] == ztop)
+            .collect();
         Level {
             scale: 1,
             voxel_size: [h; 3],
@@ -661,8 +800,16 @@ pub mod testmesh {
         }
     }
 
-    const OFFS: [(i32, i32, i32); 8] =
-        [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0), (0, 0, 1), (1, 0, 1), (1, 1, 1), (0, 1, 1)];
+    const OFFS: [(i32, i32, i32); 8] = [
+        (0, 0, 0),
+        (1, 0, 0),
+        (1, 1, 0),
+        (0, 1, 0),
+        (0, 0, 1),
+        (1, 0, 1),
+        (1, 1, 1),
+        (0, 1, 1),
+    ];
 }
 
 #[cfg(test)]

@@ -32,16 +32,28 @@ pub struct ScreenVert {
 
 impl ScreenVert {
     pub fn from(p: [f64; 3]) -> Self {
-        ScreenVert { x: p[0], y: p[1], z: p[2] }
+        ScreenVert {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+        }
     }
 }
 
 pub fn to_f32(c: [u8; 3]) -> [f32; 3] {
-    [c[0] as f32 / 255.0, c[1] as f32 / 255.0, c[2] as f32 / 255.0]
+    [
+        c[0] as f32 / 255.0,
+        c[1] as f32 / 255.0,
+        c[2] as f32 / 255.0,
+    ]
 }
 
 pub fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
 }
 
 impl Canvas {
@@ -66,7 +78,11 @@ impl Canvas {
                 [q(c[0]), q(c[1]), q(c[2])]
             })
             .collect();
-        Image { width: self.width as u32, height: self.height as u32, pixels }
+        Image {
+            width: self.width as u32,
+            height: self.height as u32,
+            pixels,
+        }
     }
 
     /// Blend `c` with coverage `a` into pixel (x, y) if inside.
@@ -81,7 +97,13 @@ impl Canvas {
     /// An antialiased line (Wu) from a to b, drawn where its depth is not
     /// behind the depth buffer by more than `tolerance`; it does not write
     /// depth. `shade(depth)` gives its colour (for depth cueing).
-    pub fn line(&mut self, a: ScreenVert, b: ScreenVert, tolerance: f32, shade: impl Fn(f32) -> [f32; 3]) {
+    pub fn line(
+        &mut self,
+        a: ScreenVert,
+        b: ScreenVert,
+        tolerance: f32,
+        shade: impl Fn(f32) -> [f32; 3],
+    ) {
         if !(a.x.is_finite() && a.y.is_finite() && b.x.is_finite() && b.y.is_finite()) {
             return;
         }
@@ -109,7 +131,11 @@ impl Canvas {
         let xe = x1.round() as i64;
         for x in xs..=xe {
             let xf = x as f64;
-            let t = if dx < 1e-12 { 0.0 } else { ((xf - x0) / dx).clamp(0.0, 1.0) };
+            let t = if dx < 1e-12 {
+                0.0
+            } else {
+                ((xf - x0) / dx).clamp(0.0, 1.0)
+            };
             let y = y0 + grad * (xf - x0);
             let z = (z0 + (z1 - z0) * t) as f32;
             // End pixels get partial coverage along the line.
@@ -144,8 +170,14 @@ impl Canvas {
         if !(p.x.is_finite() && p.y.is_finite()) || p.z <= 0.0 {
             return;
         }
-        let (x0, x1) = ((p.x - r - 1.0).floor() as i64, (p.x + r + 1.0).ceil() as i64);
-        let (y0, y1) = ((p.y - r - 1.0).floor() as i64, (p.y + r + 1.0).ceil() as i64);
+        let (x0, x1) = (
+            (p.x - r - 1.0).floor() as i64,
+            (p.x + r + 1.0).ceil() as i64,
+        );
+        let (y0, y1) = (
+            (p.y - r - 1.0).floor() as i64,
+            (p.y + r + 1.0).ceil() as i64,
+        );
         let (cx, cy) = (p.x.floor() as i64, p.y.floor() as i64);
         if cx < 0 || cy < 0 || cx >= self.width as i64 || cy >= self.height as i64 {
             return;
@@ -198,7 +230,9 @@ pub fn fill_triangle(
     v: [ScreenVert; 3],
     mut frag: impl FnMut(usize, f32, [f32; 3]),
 ) {
-    if v.iter().any(|p| !(p.z > super::camera::NEAR) || !p.x.is_finite() || !p.y.is_finite()) {
+    if v.iter()
+        .any(|p| !(p.z > super::camera::NEAR) || !p.x.is_finite() || !p.y.is_finite())
+    {
         return;
     }
     let area = (v[1].x - v[0].x) * (v[2].y - v[0].y) - (v[1].y - v[0].y) * (v[2].x - v[0].x);
@@ -206,7 +240,11 @@ pub fn fill_triangle(
         return;
     }
     // Orient so that the interior has positive edge functions.
-    let (a, b, c) = if area > 0.0 { (v[0], v[1], v[2]) } else { (v[0], v[2], v[1]) };
+    let (a, b, c) = if area > 0.0 {
+        (v[0], v[1], v[2])
+    } else {
+        (v[0], v[2], v[1])
+    };
     let swapped = area < 0.0;
     let area = area.abs();
     let minx = a.x.min(b.x).min(c.x).floor().max(0.0) as i64;
@@ -290,8 +328,32 @@ mod tests {
     fn axis_aligned_square_exact_and_bary_sums_to_one() {
         let (w, h) = (16, 16);
         let mut n = 0;
-        let sq = [ScreenVert { x: 2.0, y: 2.0, z: 1.0 }, ScreenVert { x: 10.0, y: 2.0, z: 2.0 }, ScreenVert { x: 10.0, y: 10.0, z: 3.0 }];
-        let sq2 = [sq[0], sq[2], ScreenVert { x: 2.0, y: 10.0, z: 2.0 }];
+        let sq = [
+            ScreenVert {
+                x: 2.0,
+                y: 2.0,
+                z: 1.0,
+            },
+            ScreenVert {
+                x: 10.0,
+                y: 2.0,
+                z: 2.0,
+            },
+            ScreenVert {
+                x: 10.0,
+                y: 10.0,
+                z: 3.0,
+            },
+        ];
+        let sq2 = [
+            sq[0],
+            sq[2],
+            ScreenVert {
+                x: 2.0,
+                y: 10.0,
+                z: 2.0,
+            },
+        ];
         for t in [sq, sq2] {
             fill_triangle(w, h, t, |_, d, b| {
                 n += 1;

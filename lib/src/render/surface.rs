@@ -11,7 +11,10 @@ use super::{FrameInput, Renderer};
 /// Towards the light, in camera terms: above, left, in front of the body.
 pub fn light_dir(r: &Renderer) -> [f64; 3] {
     let c = &r.camera;
-    normalize(add(add(scale(c.forward, -0.8), scale(c.up, 0.55)), scale(c.right, -0.35)))
+    normalize(add(
+        add(scale(c.forward, -0.8), scale(c.up, 0.55)),
+        scale(c.right, -0.35),
+    ))
 }
 
 /// Towards the shadow-casting light, world frame (nearly overhead).
@@ -19,7 +22,11 @@ pub const SHADOW_LIGHT: [f64; 3] = [0.3, 0.2, 1.0];
 
 /// Lambert + Blinn-Phong of a two-sided surface.
 pub fn shade(n: [f64; 3], base: [f32; 3], light: [f64; 3], view: [f64; 3]) -> [f32; 3] {
-    let n = if dot(n, view) < 0.0 { scale(n, -1.0) } else { n };
+    let n = if dot(n, view) < 0.0 {
+        scale(n, -1.0)
+    } else {
+        n
+    };
     let diffuse = dot(n, light).max(0.0);
     let h = normalize(add(light, view));
     let spec = dot(n, h).max(0.0).powi(40);
@@ -37,7 +44,10 @@ pub fn quad_normal(p: [[f64; 3]; 4]) -> [f64; 3] {
 /// Colour per element: the field through the colour map, or the base colour.
 pub fn element_colors(r: &Renderer, frame: &FrameInput) -> Vec<[f32; 3]> {
     match frame.values {
-        Some(v) => v.iter().map(|&x| to_f32(r.options.colormap.color(x, frame.max))).collect(),
+        Some(v) => v
+            .iter()
+            .map(|&x| to_f32(r.options.colormap.color(x, frame.max)))
+            .collect(),
         None => vec![to_f32(r.options.base_color); r.level.elements.len()],
     }
 }
@@ -47,8 +57,11 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
     let colors = element_colors(r, frame);
     let light = light_dir(r);
     let view = scale(r.camera.forward, -1.0);
-    let face_normals: Vec<[f64; 3]> =
-        topo.face_nodes.iter().map(|q| quad_normal(q.map(|n| pos[n as usize]))).collect();
+    let face_normals: Vec<[f64; 3]> = topo
+        .face_nodes
+        .iter()
+        .map(|q| quad_normal(q.map(|n| pos[n as usize])))
+        .collect();
     let node_normals = if r.options.smooth_normals {
         let mut nn = vec![[0.0; 3]; pos.len()];
         for (q, fnrm) in topo.face_nodes.iter().zip(&face_normals) {
@@ -60,7 +73,10 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
     } else {
         None
     };
-    let screen: Vec<ScreenVert> = pos.iter().map(|p| ScreenVert::from(r.camera.project(*p))).collect();
+    let screen: Vec<ScreenVert> = pos
+        .iter()
+        .map(|p| ScreenVert::from(r.camera.project(*p)))
+        .collect();
     let (w, h) = (canvas.width, canvas.height);
     for (fi, (&(e, _), q)) in topo.faces.iter().zip(&topo.face_nodes).enumerate() {
         let base = colors[e as usize];
@@ -74,7 +90,10 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
                 let n = match &node_normals {
                     Some(nn) => {
                         let [a, bb, c] = tri.map(|n| nn[n as usize]);
-                        normalize(add(add(scale(a, b[0] as f64), scale(bb, b[1] as f64)), scale(c, b[2] as f64)))
+                        normalize(add(
+                            add(scale(a, b[0] as f64), scale(bb, b[1] as f64)),
+                            scale(c, b[2] as f64),
+                        ))
                     }
                     None => flat,
                 };
@@ -90,10 +109,18 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
 /// the body's shadow (projected along [`SHADOW_LIGHT`]) when asked.
 pub fn draw_ground(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]]) {
     let (lo, hi) = r.bbox;
-    let size = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(hi[2] - lo[2]).max(1e-9);
+    let size = (hi[0] - lo[0])
+        .max(hi[1] - lo[1])
+        .max(hi[2] - lo[2])
+        .max(1e-9);
     let z0 = lo[2] - 1e-3 * size;
     let m = 0.6 * size;
-    let c = [[lo[0] - m, lo[1] - m, z0], [hi[0] + m, lo[1] - m, z0], [hi[0] + m, hi[1] + m, z0], [lo[0] - m, hi[1] + m, z0]];
+    let c = [
+        [lo[0] - m, lo[1] - m, z0],
+        [hi[0] + m, lo[1] - m, z0],
+        [hi[0] + m, hi[1] + m, z0],
+        [lo[0] - m, hi[1] + m, z0],
+    ];
     let tile = size / 4.0;
     let (w, h) = (canvas.width, canvas.height);
     let bg = to_f32(r.options.background);
@@ -106,8 +133,13 @@ pub fn draw_ground(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]]) {
             if d >= canvas.depth[i] {
                 return;
             }
-            let p = add(add(scale(tri[0], b[0] as f64), scale(tri[1], b[1] as f64)), scale(tri[2], b[2] as f64));
-            let checker = (((p[0] - lo[0]) / tile).floor() as i64 + ((p[1] - lo[1]) / tile).floor() as i64) & 1;
+            let p = add(
+                add(scale(tri[0], b[0] as f64), scale(tri[1], b[1] as f64)),
+                scale(tri[2], b[2] as f64),
+            );
+            let checker = (((p[0] - lo[0]) / tile).floor() as i64
+                + ((p[1] - lo[1]) / tile).floor() as i64)
+                & 1;
             let g = if checker == 0 { 0.62 } else { 0.54 };
             let lit = shade([0.0, 0.0, 1.0], [g, g, g * 1.02], light, view);
             // Fade the far ground into the background.

@@ -9,7 +9,11 @@ use crate::render::testmesh::block;
 fn plain(mode: Mode, w: u32, h: u32) -> RenderOptions {
     RenderOptions {
         mode,
-        camera: CameraSpec { width: w, height: h, ..Default::default() },
+        camera: CameraSpec {
+            width: w,
+            height: h,
+            ..Default::default()
+        },
         background: [0, 0, 0],
         markers: false,
         legend: false,
@@ -19,7 +23,12 @@ fn plain(mode: Mode, w: u32, h: u32) -> RenderOptions {
 }
 
 fn rest() -> FrameInput<'static> {
-    FrameInput { displacement: None, values: None, max: 0.0, time: None }
+    FrameInput {
+        displacement: None,
+        values: None,
+        max: 0.0,
+        time: None,
+    }
 }
 
 fn covered(img: &Image) -> usize {
@@ -33,13 +42,21 @@ fn bbox_of(level: &Level) -> BBox {
 /// Area of the convex hull of 2-D points (monotone chain + shoelace).
 fn hull_area(mut pts: Vec<[f64; 2]>) -> (f64, f64) {
     pts.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+    let cross = |o: [f64; 2], a: [f64; 2], b: [f64; 2]| {
+        (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+    };
     let mut hull: Vec<[f64; 2]> = Vec::new();
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 { Box::new(pts.iter()) } else { Box::new(pts.iter().rev()) };
+        let iter: Box<dyn Iterator<Item = &[f64; 2]>> = if pass == 0 {
+            Box::new(pts.iter())
+        } else {
+            Box::new(pts.iter().rev())
+        };
         for &p in iter {
-            while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0 {
+            while hull.len() >= start + 2
+                && cross(hull[hull.len() - 2], hull[hull.len() - 1], p) <= 0.0
+            {
                 hull.pop();
             }
             hull.push(p);
@@ -47,8 +64,20 @@ fn hull_area(mut pts: Vec<[f64; 2]>) -> (f64, f64) {
         hull.pop();
     }
     let n = hull.len();
-    let area = 0.5 * (0..n).map(|i| { let (a, b) = (hull[i], hull[(i + 1) % n]); a[0] * b[1] - b[0] * a[1] }).sum::<f64>().abs();
-    let perim = (0..n).map(|i| { let (a, b) = (hull[i], hull[(i + 1) % n]); ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() }).sum();
+    let area = 0.5
+        * (0..n)
+            .map(|i| {
+                let (a, b) = (hull[i], hull[(i + 1) % n]);
+                a[0] * b[1] - b[0] * a[1]
+            })
+            .sum::<f64>()
+            .abs();
+    let perim = (0..n)
+        .map(|i| {
+            let (a, b) = (hull[i], hull[(i + 1) % n]);
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+        })
+        .sum();
     (area, perim)
 }
 
@@ -65,7 +94,10 @@ fn unit_cube_face_on_covers_the_near_face_square() {
     let side = r.camera.focal_px / 3.5;
     let expected = side * side;
     let got = covered(&img) as f64;
-    assert!((got - expected).abs() <= 2.0 * side + 4.0, "covered {got}, expected {expected}");
+    assert!(
+        (got - expected).abs() <= 2.0 * side + 4.0,
+        "covered {got}, expected {expected}"
+    );
 }
 
 #[test]
@@ -86,10 +118,20 @@ fn unit_cube_oblique_covers_the_projected_hull() {
             }
             let r = Renderer::new(&level, opts, None, bbox_of(&level)).unwrap();
             let img = r.render(&rest()).unwrap();
-            let pts = level.nodes.iter().map(|p| { let s = r.camera.project(*p); [s[0], s[1]] }).collect();
+            let pts = level
+                .nodes
+                .iter()
+                .map(|p| {
+                    let s = r.camera.project(*p);
+                    [s[0], s[1]]
+                })
+                .collect();
             let (area, perim) = hull_area(pts);
             let got = covered(&img) as f64;
-            assert!((got - area).abs() <= rim * perim + 4.0, "{mode:?} az {az} el {el}: covered {got}, hull {area}");
+            assert!(
+                (got - area).abs() <= rim * perim + 4.0,
+                "{mode:?} az {az} el {el}: covered {got}, hull {area}"
+            );
         }
     }
 }
@@ -109,7 +151,11 @@ fn volume_ray_through_a_uniform_block_matches_the_analytic_opacity() {
     let px = img.get(50, 50);
     for k in 0..3 {
         let want = alpha * opts.base_color[k] as f64;
-        assert!((px[k] as f64 - want).abs() <= 1.5, "channel {k}: {} vs {want}", px[k]);
+        assert!(
+            (px[k] as f64 - want).abs() <= 1.5,
+            "channel {k}: {} vs {want}",
+            px[k]
+        );
     }
 }
 
@@ -117,7 +163,11 @@ fn volume_ray_through_a_uniform_block_matches_the_analytic_opacity() {
 fn output_does_not_depend_on_thread_count() {
     let level = block(3, 3, 5, 0.01);
     let n = level.nodes.len();
-    let disp: Vec<[f64; 3]> = level.nodes.iter().map(|p| [0.0, 2.0 * p[2] * p[2], 0.0]).collect();
+    let disp: Vec<[f64; 3]> = level
+        .nodes
+        .iter()
+        .map(|p| [0.0, 2.0 * p[2] * p[2], 0.0])
+        .collect();
     let vals: Vec<f64> = (0..level.elements.len()).map(|e| (e % 7) as f64).collect();
     assert_eq!(disp.len(), n);
     for mode in [Mode::Wireframe, Mode::Surface, Mode::Volume] {
@@ -128,10 +178,31 @@ fn output_does_not_depend_on_thread_count() {
         opts.shadow = true;
         opts.smooth_normals = true;
         let bbox = trajectory_bbox(&level, [None, Some(&disp[..])]);
-        let r = Renderer::new(&level, opts, Some(FieldInfo { name: "s".into(), units: "Pa".into() }), bbox).unwrap();
-        let frames = [rest(), FrameInput { displacement: Some(&disp), values: Some(&vals), max: 6.0, time: Some(0.5) }];
+        let r = Renderer::new(
+            &level,
+            opts,
+            Some(FieldInfo {
+                name: "s".into(),
+                units: "Pa".into(),
+            }),
+            bbox,
+        )
+        .unwrap();
+        let frames = [
+            rest(),
+            FrameInput {
+                displacement: Some(&disp),
+                values: Some(&vals),
+                max: 6.0,
+                time: Some(0.5),
+            },
+        ];
         let run = |t: usize| {
-            rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| r.render_all(&frames).unwrap())
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(t)
+                .build()
+                .unwrap()
+                .install(|| r.render_all(&frames).unwrap())
         };
         let a = run(1);
         assert_eq!(a, run(2), "{mode:?}");
@@ -144,7 +215,11 @@ fn output_does_not_depend_on_thread_count() {
 fn deformed_frame_differs_only_where_the_body_moved() {
     // Upper half sheared along +y; the lower half stays put.
     let level = block(2, 2, 8, 1.0);
-    let disp: Vec<[f64; 3]> = level.nodes.iter().map(|p| [0.0, 0.4 * (p[2] - 4.0).max(0.0), 0.0]).collect();
+    let disp: Vec<[f64; 3]> = level
+        .nodes
+        .iter()
+        .map(|p| [0.0, 0.4 * (p[2] - 4.0).max(0.0), 0.0])
+        .collect();
     for mode in [Mode::Wireframe, Mode::Surface] {
         let mut opts = plain(mode, 120, 160);
         opts.camera.azimuth_deg = 0.0;
@@ -152,15 +227,30 @@ fn deformed_frame_differs_only_where_the_body_moved() {
         let bbox = trajectory_bbox(&level, [None, Some(&disp[..])]);
         let r = Renderer::new(&level, opts, None, bbox).unwrap();
         let a = r.render(&rest()).unwrap();
-        let b = r.render(&FrameInput { displacement: Some(&disp), ..rest() }).unwrap();
+        let b = r
+            .render(&FrameInput {
+                displacement: Some(&disp),
+                ..rest()
+            })
+            .unwrap();
         // Screen row of the height z = 3 (below the moving part, with a margin).
         let y3 = r.camera.project([1.0, 1.0, 3.0])[1] as u32;
         let y6 = r.camera.project([1.0, 1.0, 6.0])[1] as u32;
         let diff_rows = |y0: u32, y1: u32| {
-            (y0..y1).flat_map(|y| (0..a.width).map(move |x| (x, y))).filter(|&(x, y)| a.get(x, y) != b.get(x, y)).count()
+            (y0..y1)
+                .flat_map(|y| (0..a.width).map(move |x| (x, y)))
+                .filter(|&(x, y)| a.get(x, y) != b.get(x, y))
+                .count()
         };
-        assert_eq!(diff_rows(y3, a.height), 0, "{mode:?}: the fixed lower part changed");
-        assert!(diff_rows(0, y6) > 50, "{mode:?}: the moved upper part did not change");
+        assert_eq!(
+            diff_rows(y3, a.height),
+            0,
+            "{mode:?}: the fixed lower part changed"
+        );
+        assert!(
+            diff_rows(0, y6) > 50,
+            "{mode:?}: the moved upper part did not change"
+        );
     }
 }
 
@@ -170,8 +260,23 @@ fn legend_shows_exact_green_and_red() {
     let vals = vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0];
     let mut opts = plain(Mode::Surface, 200, 160);
     opts.legend = true;
-    let r = Renderer::new(&level, opts, Some(FieldInfo { name: "stress".into(), units: "Pa".into() }), bbox_of(&level)).unwrap();
-    let img = r.render(&FrameInput { values: Some(&vals), max: 7.0, ..rest() }).unwrap();
+    let r = Renderer::new(
+        &level,
+        opts,
+        Some(FieldInfo {
+            name: "stress".into(),
+            units: "Pa".into(),
+        }),
+        bbox_of(&level),
+    )
+    .unwrap();
+    let img = r
+        .render(&FrameInput {
+            values: Some(&vals),
+            max: 7.0,
+            ..rest()
+        })
+        .unwrap();
     assert!(img.pixels.contains(&colormap::GREEN));
     assert!(img.pixels.contains(&colormap::RED));
 }
@@ -181,10 +286,25 @@ fn mismatched_frame_is_an_error() {
     let level = block(2, 2, 2, 1.0);
     let r = Renderer::new(&level, plain(Mode::Surface, 32, 32), None, bbox_of(&level)).unwrap();
     let short = vec![[0.0; 3]; 5];
-    let e = r.render(&FrameInput { displacement: Some(&short), ..rest() }).unwrap_err().to_string();
-    assert!(e.contains("5 node displacements") && e.contains("27 nodes"), "{e}");
+    let e = r
+        .render(&FrameInput {
+            displacement: Some(&short),
+            ..rest()
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("5 node displacements") && e.contains("27 nodes"),
+        "{e}"
+    );
     let vals = vec![1.0; 3];
-    let e = r.render(&FrameInput { values: Some(&vals), ..rest() }).unwrap_err().to_string();
+    let e = r
+        .render(&FrameInput {
+            values: Some(&vals),
+            ..rest()
+        })
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("element values"), "{e}");
     let mut bad = plain(Mode::Volume, 32, 32);
     bad.volume.opacity = 2.0;
@@ -210,7 +330,9 @@ fn topology_counts_for_a_block() {
     for (&(e, f), q) in t.faces.iter().zip(&t.face_nodes) {
         let n = surface::quad_normal(q.map(|n| level.nodes[n as usize]));
         let c: [f64; 3] = std::array::from_fn(|a| level.voxels[e as usize][a] as f64 + 0.5);
-        let fc = q.iter().fold([0.0; 3], |acc, &k| camera::add(acc, camera::scale(level.nodes[k as usize], 0.25)));
+        let fc = q.iter().fold([0.0; 3], |acc, &k| {
+            camera::add(acc, camera::scale(level.nodes[k as usize], 0.25))
+        });
         assert!(camera::dot(n, camera::sub(fc, c)) > 0.0, "face {f} of {e}");
     }
 }
@@ -233,8 +355,23 @@ fn golden_scene(mode: Mode) -> Image {
     opts.markers = true;
     opts.legend = true;
     let bbox = trajectory_bbox(&level, [Some(&disp[..])]);
-    let r = Renderer::new(&level, opts, Some(FieldInfo { name: "s".into(), units: "Pa".into() }), bbox).unwrap();
-    r.render(&FrameInput { displacement: Some(&disp), values: Some(&vals), max: 11.0, time: None }).unwrap()
+    let r = Renderer::new(
+        &level,
+        opts,
+        Some(FieldInfo {
+            name: "s".into(),
+            units: "Pa".into(),
+        }),
+        bbox,
+    )
+    .unwrap();
+    r.render(&FrameInput {
+        displacement: Some(&disp),
+        values: Some(&vals),
+        max: 11.0,
+        time: None,
+    })
+    .unwrap()
 }
 
 /// Golden images: every channel within 3 levels, except at most 0.5% of
@@ -242,8 +379,14 @@ fn golden_scene(mode: Mode) -> Image {
 #[test]
 fn golden_images() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/render");
-    let update = std::env::var("VOXSIM_UPDATE_GOLDEN").map(|v| v == "1").unwrap_or(false);
-    for (mode, name) in [(Mode::Wireframe, "wireframe"), (Mode::Surface, "surface"), (Mode::Volume, "volume")] {
+    let update = std::env::var("VOXSIM_UPDATE_GOLDEN")
+        .map(|v| v == "1")
+        .unwrap_or(false);
+    for (mode, name) in [
+        (Mode::Wireframe, "wireframe"),
+        (Mode::Surface, "surface"),
+        (Mode::Volume, "volume"),
+    ] {
         let img = golden_scene(mode);
         let path = dir.join(format!("{name}.png"));
         if update {
@@ -260,16 +403,26 @@ fn golden_images() {
             .zip(&img.pixels)
             .filter(|(a, b)| (0..3).any(|k| (a[k] as i32 - b[k] as i32).abs() > 3))
             .count();
-        assert!(bad as f64 <= 0.005 * img.pixels.len() as f64, "{name}: {bad} pixels differ from {}", path.display());
+        assert!(
+            bad as f64 <= 0.005 * img.pixels.len() as f64,
+            "{name}: {bad} pixels differ from {}",
+            path.display()
+        );
     }
 }
 
 #[test]
 fn frame_selection_parsing() {
     assert_eq!(parse_frames("all", 3).unwrap(), vec![0, 1, 2]);
-    assert_eq!(parse_frames("4,0-2,0-9:4", 10).unwrap(), vec![0, 1, 2, 4, 8]);
+    assert_eq!(
+        parse_frames("4,0-2,0-9:4", 10).unwrap(),
+        vec![0, 1, 2, 4, 8]
+    );
     let e = parse_frames("3-12", 10).unwrap_err().to_string();
-    assert!(e.contains("12 out of range") && e.contains("10 frames"), "{e}");
+    assert!(
+        e.contains("12 out of range") && e.contains("10 frames"),
+        "{e}"
+    );
     assert!(parse_frames("a", 10).is_err());
     assert!(parse_frames("5-2", 10).is_err());
     assert!(parse_frames("1:0", 10).is_err());

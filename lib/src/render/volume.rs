@@ -36,20 +36,33 @@ pub struct VolumeOptions {
 
 impl Default for VolumeOptions {
     fn default() -> Self {
-        VolumeOptions { opacity: 0.25, step: 0.5, termination: 0.98 }
+        VolumeOptions {
+            opacity: 0.25,
+            step: 0.5,
+            termination: 0.98,
+        }
     }
 }
 
 impl VolumeOptions {
     pub fn validate(&self) -> Result<()> {
         if !(self.opacity > 0.0 && self.opacity < 1.0) {
-            bail!("--opacity: expected opacity per voxel in (0, 1), found {}", self.opacity);
+            bail!(
+                "--opacity: expected opacity per voxel in (0, 1), found {}",
+                self.opacity
+            );
         }
         if !(self.step >= 0.05 && self.step <= 2.0) {
-            bail!("--step: expected a sampling step of 0.05..=2 voxel lengths, found {}", self.step);
+            bail!(
+                "--step: expected a sampling step of 0.05..=2 voxel lengths, found {}",
+                self.step
+            );
         }
         if !(self.termination > 0.0 && self.termination <= 1.0) {
-            bail!("volume termination opacity must be in (0, 1], found {}", self.termination);
+            bail!(
+                "volume termination opacity must be in (0, 1], found {}",
+                self.termination
+            );
         }
         Ok(())
     }
@@ -104,7 +117,8 @@ pub fn inverse_trilinear(x: &[[f64; 3]; 8], p: [f64; 3], guess: [f64; 3]) -> Opt
                 }
             }
         }
-        let det = j[0][0] * (j[1][1] * j[2][2] - j[1][2] * j[2][1]) - j[0][1] * (j[1][0] * j[2][2] - j[1][2] * j[2][0])
+        let det = j[0][0] * (j[1][1] * j[2][2] - j[1][2] * j[2][1])
+            - j[0][1] * (j[1][0] * j[2][2] - j[1][2] * j[2][0])
             + j[0][2] * (j[1][0] * j[2][1] - j[1][1] * j[2][0]);
         if det.abs() < 1e-300 {
             return None;
@@ -116,7 +130,8 @@ pub fn inverse_trilinear(x: &[[f64; 3]; 8], p: [f64; 3], guess: [f64; 3]) -> Opt
             for r in 0..3 {
                 m[r][col] = b[r];
             }
-            (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
                 + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
                 / det
         };
@@ -136,13 +151,19 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
     let level = r.level;
     let cam = &r.camera;
     let (w, h) = (canvas.width, canvas.height);
-    let screen: Vec<ScreenVert> = pos.iter().map(|p| ScreenVert::from(cam.project(*p))).collect();
+    let screen: Vec<ScreenVert> = pos
+        .iter()
+        .map(|p| ScreenVert::from(cam.project(*p)))
+        .collect();
 
     // 1. A-buffer of boundary fragments: count, then fill (fixed order).
     let mut tris = Vec::with_capacity(2 * topo.faces.len());
     for (&(e, _), q) in topo.faces.iter().zip(&topo.face_nodes) {
         let n = super::surface::quad_normal(q.map(|n| pos[n as usize]));
-        let centre = scale(q.iter().fold([0.0; 3], |a, &n| add(a, pos[n as usize])), 0.25);
+        let centre = scale(
+            q.iter().fold([0.0; 3], |a, &n| add(a, pos[n as usize])),
+            0.25,
+        );
         let front = dot(n, sub(centre, cam.eye)) < 0.0;
         for tri in [[q[0], q[1], q[2]], [q[0], q[2], q[3]]] {
             tris.push((tri.map(|n| screen[n as usize]), e, front));
@@ -155,18 +176,34 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
     for i in 0..w * h {
         offsets[i + 1] += offsets[i];
     }
-    let mut frags = vec![Frag { depth: 0.0, elem: 0, front: false }; offsets[w * h] as usize];
+    let mut frags = vec![
+        Frag {
+            depth: 0.0,
+            elem: 0,
+            front: false
+        };
+        offsets[w * h] as usize
+    ];
     let mut cursor = offsets.clone();
     for (v, e, front) in &tris {
         fill_triangle(w, h, *v, |i, d, _| {
-            frags[cursor[i] as usize] = Frag { depth: d, elem: *e, front: *front };
+            frags[cursor[i] as usize] = Frag {
+                depth: d,
+                elem: *e,
+                front: *front,
+            };
             cursor[i] += 1;
         });
     }
 
     // Node values (continuous inside cells) and per-element fallbacks.
     let node_values = frame.values.map(|v| topo.node_average(v));
-    let hmin = level.voxel_size.iter().cloned().fold(f64::INFINITY, f64::min).max(1e-12);
+    let hmin = level
+        .voxel_size
+        .iter()
+        .cloned()
+        .fold(f64::INFINITY, f64::min)
+        .max(1e-12);
     let opts = &r.options.volume;
     let ds_world = opts.step * hmin;
     let cm = r.options.colormap;
@@ -176,101 +213,104 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
 
     let rows_color = canvas.color.par_chunks_mut(w);
     let rows_depth = canvas.depth.par_chunks_mut(w);
-    rows_color.zip(rows_depth).enumerate().for_each(|(y, (crow, drow))| {
-        let mut list: Vec<Frag> = Vec::new();
-        for x in 0..w {
-            let i = y * w + x;
-            let (a, b) = (offsets[i] as usize, offsets[i + 1] as usize);
-            if a == b {
-                continue;
-            }
-            list.clear();
-            list.extend_from_slice(&frags[a..b]);
-            list.sort_by(|p, q| p.depth.total_cmp(&q.depth).then(p.elem.cmp(&q.elem)));
-            let dir = cam.ray_dir(x as f64 + 0.5, y as f64 + 0.5);
-            let ds = ds_world / dot(dir, dir).sqrt();
-            let s_limit = drow[x] as f64; // an opaque ground stops the ray
-            let mut acc = [0.0f64; 3];
-            let mut alpha = 0.0f64;
-            let mut s_done = f64::NEG_INFINITY;
-            let mut first_hit = f32::INFINITY;
-            'entries: for fr in list.iter() {
-                if !fr.front || (fr.depth as f64) < s_done {
+    rows_color
+        .zip(rows_depth)
+        .enumerate()
+        .for_each(|(y, (crow, drow))| {
+            let mut list: Vec<Frag> = Vec::new();
+            for x in 0..w {
+                let i = y * w + x;
+                let (a, b) = (offsets[i] as usize, offsets[i + 1] as usize);
+                if a == b {
                     continue;
                 }
-                first_hit = first_hit.min(fr.depth);
-                let mut cell = fr.elem;
-                let mut xi = [0.5; 3];
-                let mut s = fr.depth as f64 + 0.5 * ds;
-                loop {
-                    if s >= s_limit {
-                        break 'entries;
+                list.clear();
+                list.extend_from_slice(&frags[a..b]);
+                list.sort_by(|p, q| p.depth.total_cmp(&q.depth).then(p.elem.cmp(&q.elem)));
+                let dir = cam.ray_dir(x as f64 + 0.5, y as f64 + 0.5);
+                let ds = ds_world / dot(dir, dir).sqrt();
+                let s_limit = drow[x] as f64; // an opaque ground stops the ray
+                let mut acc = [0.0f64; 3];
+                let mut alpha = 0.0f64;
+                let mut s_done = f64::NEG_INFINITY;
+                let mut first_hit = f32::INFINITY;
+                'entries: for fr in list.iter() {
+                    if !fr.front || (fr.depth as f64) < s_done {
+                        continue;
                     }
-                    let p = add(cam.eye, scale(dir, s));
-                    // Find the cell holding p, walking across faces.
-                    let mut inside = false;
-                    for _ in 0..8 {
-                        let el = &elements[cell as usize];
-                        let corners = el.map(|n| pos[n as usize]);
-                        match inverse_trilinear(&corners, p, xi) {
-                            Some(v) => xi = v,
-                            None => break,
+                    first_hit = first_hit.min(fr.depth);
+                    let mut cell = fr.elem;
+                    let mut xi = [0.5; 3];
+                    let mut s = fr.depth as f64 + 0.5 * ds;
+                    loop {
+                        if s >= s_limit {
+                            break 'entries;
                         }
-                        let (mut worst, mut axis, mut side) = (1e-7, 3, 0);
-                        for a in 0..3 {
-                            if -xi[a] > worst {
-                                (worst, axis, side) = (-xi[a], a, 0);
-                            }
-                            if xi[a] - 1.0 > worst {
-                                (worst, axis, side) = (xi[a] - 1.0, a, 1);
-                            }
-                        }
-                        if axis == 3 {
-                            inside = true;
-                            break;
-                        }
-                        let nb = topo.neighbours[cell as usize][2 * axis + side];
-                        if nb == NONE {
-                            break;
-                        }
-                        cell = nb;
-                        xi[axis] += if side == 1 { -1.0 } else { 1.0 };
-                        xi = xi.map(|v| v.clamp(-0.5, 1.5));
-                    }
-                    if !inside {
-                        s_done = s;
-                        break;
-                    }
-                    let (color, density) = match &node_values {
-                        Some(nv) => {
-                            let nsh = shape(xi);
+                        let p = add(cam.eye, scale(dir, s));
+                        // Find the cell holding p, walking across faces.
+                        let mut inside = false;
+                        for _ in 0..8 {
                             let el = &elements[cell as usize];
-                            let v: f64 = (0..8).map(|c| nsh[c] * nv[el[c] as usize]).sum();
-                            let idx = cm.index(v, max);
-                            (to_f32(cm.color_of_index(idx)), idx as f64 / 255.0)
+                            let corners = el.map(|n| pos[n as usize]);
+                            match inverse_trilinear(&corners, p, xi) {
+                                Some(v) => xi = v,
+                                None => break,
+                            }
+                            let (mut worst, mut axis, mut side) = (1e-7, 3, 0);
+                            for a in 0..3 {
+                                if -xi[a] > worst {
+                                    (worst, axis, side) = (-xi[a], a, 0);
+                                }
+                                if xi[a] - 1.0 > worst {
+                                    (worst, axis, side) = (xi[a] - 1.0, a, 1);
+                                }
+                            }
+                            if axis == 3 {
+                                inside = true;
+                                break;
+                            }
+                            let nb = topo.neighbours[cell as usize][2 * axis + side];
+                            if nb == NONE {
+                                break;
+                            }
+                            cell = nb;
+                            xi[axis] += if side == 1 { -1.0 } else { 1.0 };
+                            xi = xi.map(|v| v.clamp(-0.5, 1.5));
                         }
-                        None => (base, 1.0),
-                    };
-                    let a_vox = (opts.opacity * density).min(0.999_999);
-                    let a = 1.0 - (1.0 - a_vox).powf(opts.step);
-                    let t = (1.0 - alpha) * a;
-                    for k in 0..3 {
-                        acc[k] += t * color[k] as f64;
+                        if !inside {
+                            s_done = s;
+                            break;
+                        }
+                        let (color, density) = match &node_values {
+                            Some(nv) => {
+                                let nsh = shape(xi);
+                                let el = &elements[cell as usize];
+                                let v: f64 = (0..8).map(|c| nsh[c] * nv[el[c] as usize]).sum();
+                                let idx = cm.index(v, max);
+                                (to_f32(cm.color_of_index(idx)), idx as f64 / 255.0)
+                            }
+                            None => (base, 1.0),
+                        };
+                        let a_vox = (opts.opacity * density).min(0.999_999);
+                        let a = 1.0 - (1.0 - a_vox).powf(opts.step);
+                        let t = (1.0 - alpha) * a;
+                        for k in 0..3 {
+                            acc[k] += t * color[k] as f64;
+                        }
+                        alpha += t;
+                        if alpha >= opts.termination {
+                            break 'entries;
+                        }
+                        s += ds;
                     }
-                    alpha += t;
-                    if alpha >= opts.termination {
-                        break 'entries;
-                    }
-                    s += ds;
+                }
+                if alpha > 0.0 {
+                    let bg = crow[x];
+                    crow[x] = [0, 1, 2].map(|k| (acc[k] + (1.0 - alpha) * bg[k] as f64) as f32);
+                    drow[x] = drow[x].min(first_hit);
                 }
             }
-            if alpha > 0.0 {
-                let bg = crow[x];
-                crow[x] = [0, 1, 2].map(|k| (acc[k] + (1.0 - alpha) * bg[k] as f64) as f32);
-                drow[x] = drow[x].min(first_hit);
-            }
-        }
-    });
+        });
 }
 
 #[cfg(test)]

@@ -6,10 +6,20 @@ use super::raster::{mix, to_f32, Canvas, ScreenVert};
 use super::{FrameInput, Renderer};
 
 pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameInput) {
-    let edges = if r.options.boundary_edges_only { &r.topo.boundary_edges } else { &r.topo.edges };
-    let screen: Vec<ScreenVert> = pos.iter().map(|p| ScreenVert::from(r.camera.project(*p))).collect();
-    let (zmin, zmax) =
-        screen.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| (a.min(s.z), b.max(s.z)));
+    let edges = if r.options.boundary_edges_only {
+        &r.topo.boundary_edges
+    } else {
+        &r.topo.edges
+    };
+    let screen: Vec<ScreenVert> = pos
+        .iter()
+        .map(|p| ScreenVert::from(r.camera.project(*p)))
+        .collect();
+    let (zmin, zmax) = screen
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| {
+            (a.min(s.z), b.max(s.z))
+        });
     let span = (zmax - zmin).max(1e-12);
     let bg = to_f32(r.options.background);
     let cue = r.options.depth_cue as f32;
@@ -21,7 +31,11 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
             continue;
         }
         let color = match &node_values {
-            Some(nv) => to_f32(r.options.colormap.color(0.5 * (nv[a as usize] + nv[b as usize]), frame.max)),
+            Some(nv) => to_f32(
+                r.options
+                    .colormap
+                    .color(0.5 * (nv[a as usize] + nv[b as usize]), frame.max),
+            ),
             None => default,
         };
         canvas.line(sa, sb, 0.0, |z| {
