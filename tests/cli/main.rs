@@ -8,5 +8,6 @@ mod dynamics;
 mod fem;
 mod foundation;
 mod pyramid;
+mod render;
 mod segment;
 mod springs;

@@ -14,6 +14,7 @@
 
 mod bad_input;
 pub mod hierarchy;
+pub mod image_out;
 pub mod inspect;
 pub mod labels;
 pub mod mesh;
