@@ -19,7 +19,7 @@ BIN := $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
 OUT ?= out
 STAMP := target/.deps-ok
 
-.PHONY: all deps build test demo bench golden lint clean muscle chair
+.PHONY: all deps build tools test demo bench golden lint clean muscle chair
 
 all: build
 
@@ -41,8 +41,17 @@ $(STAMP):
 build: deps
 	$(CARGO) build --profile $(PROFILE) --bins
 
+# Pipeline stages depend on the tools order-only: they must exist, but a
+# rebuilt tool does not by itself re-run finished stages.
+tools: build
+
 test: deps
 	$(CARGO) test --workspace --profile $(PROFILE)
+
+# Regenerate the golden files under fixtures/golden on purpose (after a
+# deliberate change of results); never part of `make test`.
+golden: deps
+	VOXSIM_UPDATE_GOLDEN=1 $(CARGO) test --profile $(PROFILE) --test cli golden
 
 lint: deps
 	$(CARGO) fmt --all -- --check

@@ -1,136 +1,184 @@
-# The muscle pipeline (the paper's anconeus case study, sections 5-6).
-# Stages are file targets; variables select tools, options and data.
+# The muscle pipeline: the paper's anconeus case study (sections 2, 5, 6).
+#
+#   phantom slices -> vx-segment -> vx-pyramid (16..1) -> vx-assemble (per level)
+#   -> static loads 0/500/750/1000 N at level 4 (Fig. 4)
+#   -> direct integration of a sudden force at level 8 (Fig. 5)
+#   -> local modal deformation at levels 8, 4, 2 on top of it (Fig. 6)
+#   -> vx-refine of the level-8 run to level 2 -> vx-compare with a level-2 run
+#   -> frames and GIFs.
+#
+# Every stage is a file target; variables choose tools, options and data:
+#   SLICES=dir/     run on your own slices (with SPACING=x,y,z in metres and
+#                   SEED_VOXEL=i,j,k inside the target object)
+#   SEGMENT=prog    replace vx-segment (likewise PYRAMID, ASSEMBLE, MODES,
+#                   SIMULATE, REFINE, COMPARE, RENDER, PLOT)
+#   METHOD=direct|modal   how the level-8 global run is computed
 MUSCLE_OUT := $(OUT)/muscle
+MT = bash pipelines/timed.sh $(MUSCLE_OUT)/timings.tsv
+MUSCLE_CONFIG := pipelines/muscle.toml
+MUSCLE_MATERIAL := pipelines/muscle-material.toml
 
-muscle: build
-	@mkdir -p $(MUSCLE_OUT)
-	@echo "muscle pipeline: $(MUSCLE_OUT)"
-
-# --- dynamics ---
-# Static load cases (the paper's Fig. 4), a global direct run at a coarse
-# level, local modal runs at three resolutions on top of it, refinement of
-# the coarse run onto the finer levels, and the comparison table.
-# Inputs from earlier stages (names as in their blocks):
-#   $(MUSCLE_OUT)/hierarchy.h5, $(MUSCLE_OUT)/system_<L>.h5,
-#   $(MUSCLE_OUT)/modes_region_<L>.h5 (vx-modes --region).
-DYN_COARSE ?= 8
-DYN_LEVELS ?= 8 4 2
-DYN_FORCE ?= 0,0,1000
-DYN_STATIC_FORCES := 0 500 750 1000
-DYN_SIM_FLAGS ?= --duration 0.21 --dt 1e-3 --frame-every 10
-
-$(MUSCLE_OUT)/static_%N.h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 | build
-	$(BIN)/vx-simulate $< --method static --force 0,0,$* -o $@
-
-$(MUSCLE_OUT)/direct_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 | build
-	$(BIN)/vx-simulate $< --method direct --scheme newmark --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
-
-$(MUSCLE_OUT)/local_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_OUT)/modes_region_%.h5 \
-		$(MUSCLE_OUT)/direct_s$(DYN_COARSE).h5 $(MUSCLE_OUT)/hierarchy.h5 | build
-	$(BIN)/vx-simulate $< --method modal --region --modes $(word 2,$^) \
-	  --base $(word 3,$^) --hierarchy $(word 4,$^) --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
-
-$(MUSCLE_OUT)/refined_s%.h5: $(MUSCLE_OUT)/direct_s$(DYN_COARSE).h5 $(MUSCLE_OUT)/hierarchy.h5 \
-		$(MUSCLE_OUT)/system_%.h5 | build
-	$(BIN)/vx-refine $< --hierarchy $(word 2,$^) --to $* --system $(word 3,$^) -o $@
-
-$(MUSCLE_OUT)/direct_fine_s%.h5: $(MUSCLE_OUT)/system_%.h5 | build
-	$(BIN)/vx-simulate $< --method direct --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
-
-# Refined-from-coarse against simulated-at-level, at the finest of DYN_LEVELS.
-DYN_FINE := $(lastword $(DYN_LEVELS))
-$(MUSCLE_OUT)/compare_s$(DYN_FINE).txt: $(MUSCLE_OUT)/direct_fine_s$(DYN_FINE).h5 \
-		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 | build
-	$(BIN)/vx-compare $< $(word 2,$^) --table --json $(@:.txt=.json) > $@
-
-muscle-dynamics: $(foreach f,$(DYN_STATIC_FORCES),$(MUSCLE_OUT)/static_$(f)N.h5) \
-		$(MUSCLE_OUT)/direct_s$(DYN_COARSE).h5 \
-		$(foreach l,$(DYN_LEVELS),$(MUSCLE_OUT)/local_s$(l).h5) \
-		$(MUSCLE_OUT)/compare_s$(DYN_FINE).txt
-.PHONY: muscle-dynamics
-muscle: muscle-dynamics
-# --- pyramid ---
-# Multiresolution hierarchy of the segmented muscle (paper Table 1). The fixed
-# (bottom) and loaded (top) node sets use vx-pyramid's defaults: the nodes
-# within 0.1 mm of each end of the muscle along its principal axis
-# (its lowest and highest points, as in the paper; counts resemble Table 1).
-MUSCLE_LEVELS ?= 1,2,4,8,16
-MUSCLE_PYRAMID_OPTS ?=
-$(MUSCLE_OUT)/hierarchy.h5: $(MUSCLE_OUT)/labels.h5 $(BIN)/vx-pyramid
-	$(BIN)/vx-pyramid $< -o $@ --levels $(MUSCLE_LEVELS) $(MUSCLE_PYRAMID_OPTS)
-	$(BIN)/vx-info $@
-
-muscle: $(MUSCLE_OUT)/hierarchy.h5
-# --- end pyramid ---
+PHANTOM ?= $(BIN)/vx-phantom
+SEGMENT ?= $(BIN)/vx-segment
+PYRAMID ?= $(BIN)/vx-pyramid
+ASSEMBLE ?= $(BIN)/vx-assemble
+MODES ?= $(BIN)/vx-modes
+SIMULATE ?= $(BIN)/vx-simulate
+REFINE ?= $(BIN)/vx-refine
+COMPARE ?= $(BIN)/vx-compare
+RENDER ?= $(BIN)/vx-render
+PLOT ?= $(BIN)/vx-plot
+INFO := $(BIN)/vx-info
+METHOD ?= direct
 
 # --- segment ---
 # vx-phantom writes the MRI-like slice stack (0.33 x 0.33 x 1 mm, 140x220x71)
 # and its ground truth; phantom.txt (dims, spacing, seed voxel) is the stamp.
 MUSCLE_NOISE ?= 0.03
 MUSCLE_PHANTOM_SEED ?= 1
-MUSCLE_SPACING := 0.00033,0.00033,0.001
-MUSCLE_SLICES := $(MUSCLE_OUT)/slices
-MUSCLE_TRUTH := $(MUSCLE_OUT)/truth.h5
+MUSCLE_PHANTOM_OPTS ?=
+SPACING ?= 0.00033,0.00033,0.001
+MUSCLE_SEGMENT_OPTS ?=
 MUSCLE_LABELS := $(MUSCLE_OUT)/labels.h5
 
-$(MUSCLE_OUT)/phantom.txt: $(BIN)/vx-phantom
+ifeq ($(SLICES),)
+MUSCLE_SLICES := $(MUSCLE_OUT)/slices
+MUSCLE_SEED_ARG = --seed $$(awk '/^seed /{print $$2}' $(MUSCLE_OUT)/phantom.txt)
+MUSCLE_SLICES_STAMP := $(MUSCLE_OUT)/phantom.txt
+$(MUSCLE_OUT)/phantom.txt: | tools
 	@mkdir -p $(MUSCLE_OUT)
-	$(BIN)/vx-phantom muscle -o $(MUSCLE_SLICES) --truth $(MUSCLE_TRUTH) \
-	  --noise $(MUSCLE_NOISE) --seed $(MUSCLE_PHANTOM_SEED) > $@.tmp && mv $@.tmp $@
+	$(MT) $(PHANTOM) muscle -o $(MUSCLE_SLICES) --truth $(MUSCLE_OUT)/truth.h5 \
+	  --noise $(MUSCLE_NOISE) --seed $(MUSCLE_PHANTOM_SEED) $(MUSCLE_PHANTOM_OPTS) > $@.tmp && mv $@.tmp $@
+else
+MUSCLE_SLICES := $(SLICES)
+MUSCLE_SEED_ARG = $(if $(SEED_VOXEL),--seed $(SEED_VOXEL))
+MUSCLE_SLICES_STAMP := $(wildcard $(SLICES)/*)
+endif
 
-$(MUSCLE_LABELS): $(MUSCLE_OUT)/phantom.txt $(BIN)/vx-segment
-	$(BIN)/vx-segment $(MUSCLE_SLICES) -o $@ --spacing $(MUSCLE_SPACING) \
-	  --seed $$(awk '/^seed /{print $$2}' $(MUSCLE_OUT)/phantom.txt)
+$(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) | tools
+	@mkdir -p $(MUSCLE_OUT)
+	$(MT) $(SEGMENT) $(MUSCLE_SLICES) -o $@ --spacing $(SPACING) $(MUSCLE_SEED_ARG) $(MUSCLE_SEGMENT_OPTS)
+
+# --- pyramid ---
+# Multiresolution hierarchy (the paper's Table 1). Fixed (bottom) and loaded
+# (top) node sets: vx-pyramid's defaults, the lowest and highest points of
+# each level along the muscle's principal axis.
+MUSCLE_LEVELS ?= 1,2,4,8,16
+MUSCLE_PYRAMID_OPTS ?=
+MUSCLE_HIERARCHY := $(MUSCLE_OUT)/hierarchy.h5
+$(MUSCLE_HIERARCHY): $(MUSCLE_LABELS) | tools
+	$(MT) $(PYRAMID) $< -o $@ --levels $(MUSCLE_LEVELS) $(MUSCLE_PYRAMID_OPTS)
+	$(INFO) $@ > $(MUSCLE_OUT)/hierarchy.txt
 
 # --- fem ---
-# Assemble K, M per level (default material: relaxed skeletal muscle), then
-# the lowest vibration modes. The static-load demo (vx-simulate --method
-# static) belongs to the dynamics block.
-FEM_LEVELS ?= 1 2 4 8 16
+# K, M per level with the pipeline's material table (pipelines/muscle-material.toml),
+# then the lowest vibration modes, and region modes for local deformation.
 FEM_MODES ?= 20
-FEM_MODES_LEVELS ?= 2 4 8 16
-FEM_ASSEMBLE_OPTS ?=
-FEM_MODES_OPTS ?=
+MUSCLE_ASSEMBLE_OPTS ?= --material $(MUSCLE_MATERIAL) --alpha 8
+$(MUSCLE_OUT)/system_%.h5: $(MUSCLE_HIERARCHY) $(MUSCLE_MATERIAL) | tools
+	$(MT) $(ASSEMBLE) $< --level $* -o $@ $(MUSCLE_ASSEMBLE_OPTS)
 
-$(MUSCLE_OUT)/system_%.h5: $(MUSCLE_OUT)/hierarchy.h5
-	$(BIN)/vx-assemble $< --level $* -o $@ $(FEM_ASSEMBLE_OPTS)
+$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 | tools
+	$(MT) $(MODES) $< --modes $(FEM_MODES) -o $@
 
-$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5
-	$(BIN)/vx-modes $< --modes $(FEM_MODES) -o $@ $(FEM_MODES_OPTS)
+# Local deformation region: a box around the loaded (top) end of the muscle,
+# given in metres (x0,y0,z0,x1,y1,z1); see pipelines/muscle.toml.
+MUSCLE_REGION ?= $(shell awk -F' *= *' '/^region_box/{gsub(/[" ]/,"",$$2); print $$2}' $(MUSCLE_CONFIG))
+$(MUSCLE_OUT)/modes_region_%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) | tools
+	$(MT) $(MODES) $< --modes $(FEM_MODES) --region $(MUSCLE_REGION) -o $@
 
-.PHONY: muscle-fem
-muscle-fem: $(foreach s,$(FEM_LEVELS),$(MUSCLE_OUT)/system_$(s).h5) \
-            $(foreach s,$(FEM_MODES_LEVELS),$(MUSCLE_OUT)/modes_$(s).h5)
+# --- dynamics ---
+# Static load cases (Fig. 4) at level 4; a sudden force at level 8 (Fig. 5);
+# local modal runs at levels 8, 4, 2 on top of the level-8 run (Fig. 6);
+# the level-8 run refined to level 2 and compared with a level-2 run.
+STATIC_LEVEL ?= 4
+STATIC_FORCES ?= 0 500 750 1000
+# Force direction (unit vector); the paper loads the top "in three directions".
+FORCE_DIR ?= 0.577350269,0.577350269,0.577350269
+DYN_COARSE ?= 8
+DYN_FORCE ?= 577.350269,577.350269,577.350269
+DYN_LOCAL_LEVELS ?= 8 4 2
+DYN_FINE ?= 2
+DYN_SIM_FLAGS ?= --scenario $(MUSCLE_CONFIG)
+
+force_vec = $(shell echo "$(FORCE_DIR)" | awk -F, -v f=$(1) '{printf "%.9g,%.9g,%.9g", $$1*f, $$2*f, $$3*f}')
+
+$(MUSCLE_OUT)/static_%N.h5: $(MUSCLE_OUT)/system_$(STATIC_LEVEL).h5 | tools
+	$(MT) $(SIMULATE) $< --method static --force $(call force_vec,$*) -o $@
+
+ifeq ($(METHOD),modal)
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) | tools
+	$(MT) $(SIMULATE) $< --method modal --modes $(word 2,$^) --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+else
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) | tools
+	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+endif
+
+$(MUSCLE_OUT)/local_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_OUT)/modes_region_%.h5 \
+		$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIERARCHY) $(MUSCLE_CONFIG) | tools
+	$(MT) $(SIMULATE) $< --method modal --region --modes $(word 2,$^) \
+	  --base $(word 3,$^) --hierarchy $(word 4,$^) --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+
+$(MUSCLE_OUT)/refined_s%.h5: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIERARCHY) \
+		$(MUSCLE_OUT)/system_%.h5 | tools
+	$(MT) $(REFINE) $< --hierarchy $(word 2,$^) --to $* --system $(word 3,$^) -o $@
+
+$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) | tools
+	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+
+$(MUSCLE_OUT)/compare_s$(DYN_FINE).txt: $(MUSCLE_OUT)/direct_s$(DYN_FINE).h5 \
+		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 | tools
+	$(MT) $(COMPARE) $< $(word 2,$^) --table --json $(@:.txt=.json) > $@
+
 # --- render ---
-# Frames + GIF of the muscle (shaded surface coloured by von Mises stress,
-# global colour range so the animation does not flicker), a volume-rendered
-# view, and the plots. The lead may rename the input variables to match the
-# simulate/refine/modes blocks.
-MUSCLE_HIERARCHY ?= $(MUSCLE_OUT)/hierarchy.h5
-MUSCLE_RENDER_TRAJ ?= $(MUSCLE_OUT)/trajectory.h5
-MUSCLE_RENDER_LEVEL ?= 2
-MUSCLE_MODES ?= $(MUSCLE_OUT)/modes.h5
 MUSCLE_RENDER := $(MUSCLE_OUT)/render
+MUSCLE_SIZE ?= 384x384
+MUSCLE_CAMERA ?= --azimuth 60 --elevation 20
 
-$(MUSCLE_RENDER)/surface.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_RENDER_TRAJ) $(BIN)/vx-render
+$(MUSCLE_RENDER)/static_%N.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/static_%N.h5 | tools
 	@mkdir -p $(MUSCLE_RENDER)
-	$(BIN)/vx-render $(MUSCLE_HIERARCHY) $(MUSCLE_RENDER_TRAJ) --level $(MUSCLE_RENDER_LEVEL) \
-	  --mode surface --smooth --range global --size 512x512 -o $(MUSCLE_RENDER)/surface --animation $@
-$(MUSCLE_RENDER)/volume.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_RENDER_TRAJ) $(BIN)/vx-render
-	@mkdir -p $(MUSCLE_RENDER)
-	$(BIN)/vx-render $(MUSCLE_HIERARCHY) $(MUSCLE_RENDER_TRAJ) --level $(MUSCLE_RENDER_LEVEL) \
-	  --mode volume --range global --size 384x384 -o $(MUSCLE_RENDER)/volume --animation $@
-$(MUSCLE_RENDER)/energies.png: $(MUSCLE_RENDER_TRAJ) $(BIN)/vx-plot
-	@mkdir -p $(MUSCLE_RENDER)
-	$(BIN)/vx-plot energies $(MUSCLE_RENDER_TRAJ) -o $@
-$(MUSCLE_RENDER)/loaded_displacement.png: $(MUSCLE_HIERARCHY) $(MUSCLE_RENDER_TRAJ) $(BIN)/vx-plot
-	@mkdir -p $(MUSCLE_RENDER)
-	$(BIN)/vx-plot displacement $(MUSCLE_RENDER_TRAJ) --set loaded --hierarchy $(MUSCLE_HIERARCHY) --component z -o $@
-$(MUSCLE_RENDER)/spectrum.png: $(MUSCLE_MODES) $(BIN)/vx-plot
-	@mkdir -p $(MUSCLE_RENDER)
-	$(BIN)/vx-plot spectrum $(MUSCLE_MODES) -o $@
+	$(MT) $(RENDER) $< $(word 2,$^) --level $(STATIC_LEVEL) --mode surface --smooth --size $(MUSCLE_SIZE) \
+	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/static_$*N
+	cp $(MUSCLE_RENDER)/static_$*N/frame_00001.png $@
 
-muscle-render: $(MUSCLE_RENDER)/surface.gif $(MUSCLE_RENDER)/volume.gif \
-  $(MUSCLE_RENDER)/energies.png $(MUSCLE_RENDER)/loaded_displacement.png $(MUSCLE_RENDER)/spectrum.png
-.PHONY: muscle-render
-# --- end render ---
+$(MUSCLE_RENDER)/global_s$(DYN_COARSE).gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(RENDER) $< $(word 2,$^) --level $(DYN_COARSE) --mode surface --range global --size $(MUSCLE_SIZE) \
+	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/global_s$(DYN_COARSE) --animation $@
+
+$(MUSCLE_RENDER)/local_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/local_s%.h5 | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode surface --range global --size $(MUSCLE_SIZE) \
+	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/local_s$* --animation $@
+
+$(MUSCLE_RENDER)/refined_volume_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/refined_s%.h5 | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode volume --range global --size 256x256 \
+	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/refined_volume_s$* --animation $@
+
+$(MUSCLE_RENDER)/energies.png: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(PLOT) energies $< -o $@
+
+$(MUSCLE_RENDER)/loaded_displacement.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(PLOT) displacement $(word 2,$^) --set loaded --hierarchy $< -o $@
+
+$(MUSCLE_RENDER)/spectrum.png: $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(PLOT) spectrum $< -o $@
+
+MUSCLE_PRODUCTS := \
+  $(foreach f,$(STATIC_FORCES),$(MUSCLE_RENDER)/static_$(f)N.png) \
+  $(MUSCLE_RENDER)/global_s$(DYN_COARSE).gif \
+  $(foreach l,$(DYN_LOCAL_LEVELS),$(MUSCLE_RENDER)/local_s$(l).gif) \
+  $(MUSCLE_RENDER)/refined_volume_s$(DYN_FINE).gif \
+  $(MUSCLE_RENDER)/energies.png $(MUSCLE_RENDER)/loaded_displacement.png $(MUSCLE_RENDER)/spectrum.png \
+  $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt
+
+# --- summary ---
+$(MUSCLE_OUT)/summary.md: $(MUSCLE_PRODUCTS) pipelines/summary.sh
+	bash pipelines/summary.sh muscle $(MUSCLE_OUT) $(INFO) > $@.tmp && mv $@.tmp $@
+
+muscle: $(MUSCLE_OUT)/summary.md
+	@echo "muscle pipeline done: $(MUSCLE_OUT)/summary.md"

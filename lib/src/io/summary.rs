@@ -13,6 +13,9 @@ pub fn summary(path: &Path, schema: &str) -> Result<Option<String>> {
     Ok(match schema {
         "voxsim/trajectory" => Some(trajectory(path)?),
         "voxsim/springs" => Some(super::springs::summary(path)?),
+        "voxsim/hierarchy" => Some(crate::pyramid::summary_table(&super::hierarchy::read(path)?)),
+        "voxsim/modes" => Some(modes(path)?),
+        "voxsim/system" => Some(system(path)?),
         _ => None,
     })
 }
@@ -39,5 +42,47 @@ fn trajectory(path: &Path) -> Result<String> {
         h.stress_field.dataset(),
         last.energy.kinetic,
         last.energy.strain
+    ))
+}
+
+fn modes(path: &Path) -> Result<String> {
+    let m = super::modes::read(path)?;
+    let mut s = format!(
+        "modes: level {} k {} sigma {:.6e} rad^2/s^2, {} iterations, {} operations{}\n  mode  frequency (Hz)  omega (rad/s)  residual\n",
+        m.level,
+        m.eigenvalues.len(),
+        m.sigma,
+        m.iterations,
+        m.operations,
+        match &m.region_nodes {
+            Some(r) => format!(", region of {} nodes", r.len()),
+            None => String::new(),
+        }
+    );
+    for (i, ((f, w), r)) in m.frequencies_hz().iter().zip(m.omega()).zip(&m.residuals).enumerate() {
+        s.push_str(&format!("  {:>4}  {f:>14.6}  {w:>13.6}  {r:.2e}\n", i + 1));
+    }
+    Ok(s)
+}
+
+fn system(path: &Path) -> Result<String> {
+    let sys = super::system::read(path)?;
+    let mass: f64 = sys.mass.iter().step_by(3).sum();
+    Ok(format!(
+        "system: level {}, {} nodes, {} elements, {} DOF ({} fixed), nnz(K) {}, total mass {mass:.6e} kg, {} loaded nodes\n  materials: {}\n  damping: alpha {:.6e} 1/s, beta {:.6e} s\n",
+        sys.level,
+        sys.nodes.len(),
+        sys.elements.len(),
+        sys.ndof(),
+        sys.fixed_dofs.len(),
+        sys.stiffness.nnz(),
+        sys.loaded_nodes.len(),
+        sys.materials
+            .iter()
+            .map(|m| format!("{} (label {}: E {:.4e} Pa, nu {}, rho {} kg/m^3)", m.name, m.label, m.youngs_modulus, m.poisson_ratio, m.density))
+            .collect::<Vec<_>>()
+            .join("; "),
+        sys.alpha,
+        sys.beta
     ))
 }

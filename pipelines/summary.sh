@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# Write a run's summary.md: the hierarchy table, frequencies, stage timings,
+# comparison table and links to the frames. Usage: summary.sh NAME OUTDIR VX_INFO
+set -euo pipefail
+name="$1"; out="$2"; info="$3"
+echo "# voxsim $name run"
+echo
+echo "Made $(date -u +%Y-%m-%dT%H:%M:%SZ) by \`make $name\`. Every file's own history: \`vx-info FILE\`."
+echo
+if [ -f "$out/hierarchy.h5" ]; then
+  echo "## Hierarchy (the paper's Table 1)"
+  echo
+  echo '```'
+  "$info" "$out/hierarchy.h5" | sed -n '/^summary:/,$p' | tail -n +2
+  echo '```'
+  echo
+fi
+for m in "$out"/modes_*.h5; do
+  [ -f "$m" ] || continue
+  echo "## Modes: $(basename "$m")"
+  echo
+  echo '```'
+  "$info" "$m" | sed -n '/^summary:/,$p' | tail -n +2
+  echo '```'
+  echo
+done
+for s in "$out"/springs.h5; do
+  [ -f "$s" ] || continue
+  echo "## Lattice"
+  echo
+  echo '```'
+  "$info" "$s" | sed -n '/^summary:/,$p' | tail -n +2
+  echo '```'
+  echo
+done
+for c in "$out"/compare_*.txt; do
+  [ -f "$c" ] || continue
+  echo "## Refined coarse vs simulated fine: $(basename "$c")"
+  echo
+  echo '```'
+  cat "$c"
+  echo '```'
+  echo
+done
+if [ -f "$out/timings.tsv" ]; then
+  echo "## Stage timings (wall seconds, this run)"
+  echo
+  echo "| seconds | command |"
+  echo "|---:|---|"
+  awk -F'\t' '{ printf "| %s | `%s` |\n", $1, $2 }' "$out/timings.tsv"
+  echo
+fi
+echo "## Frames"
+echo
+find "$out/render" -maxdepth 1 \( -name '*.gif' -o -name '*.png' \) 2>/dev/null | sort | while read -r f; do
+  rel="${f#"$out"/}"
+  echo "- [$rel]($rel)"
+done
