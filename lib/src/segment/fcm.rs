@@ -84,21 +84,36 @@ pub fn fcm_histogram(h: &Histogram, init: &[f64], max_iter: usize, tol: f64) -> 
 }
 
 /// Box sum over the 3x3x3 neighbourhood (clamped at the borders), in place
-/// via three separable passes.
+/// via three separable passes over the flat C-order buffer (the innermost
+/// loop is contiguous for every axis).
 fn box3_into(a: &mut Array3<f32>) {
+    let (nz, ny, nx) = a.dim();
+    let dims = [nz, ny, nx];
+    let Some(buf) = a.as_slice_mut() else { return };
+    let mut src = buf.to_vec();
     for axis in 0..3 {
-        let n = a.len_of(Axis(axis));
+        let n = dims[axis];
         if n < 2 {
             continue;
         }
-        a.lanes_mut(Axis(axis)).into_iter().for_each(|mut lane| {
-            let src: Vec<f32> = lane.iter().copied().collect();
-            for i in 0..n {
-                let l = src[i.saturating_sub(1)];
-                let r = src[(i + 1).min(n - 1)];
-                lane[i] = l + src[i] + r;
+        let inner: usize = dims[axis + 1..].iter().product();
+        let outer: usize = dims[..axis].iter().product();
+        src.copy_from_slice(buf);
+        for o in 0..outer {
+            for k in 0..n {
+                let (l, r) = (k.saturating_sub(1), (k + 1).min(n - 1));
+                let base = o * n * inner;
+                let (dst, lo, mid, hi) = (
+                    base + k * inner,
+                    base + l * inner,
+                    base + k * inner,
+                    base + r * inner,
+                );
+                for t in 0..inner {
+                    buf[dst + t] = src[lo + t] + src[mid + t] + src[hi + t];
+                }
             }
-        });
+        }
     }
 }
 
@@ -184,15 +199,22 @@ pub fn classify(
 /// Hard labels: the class of maximum membership per voxel.
 pub fn hard_labels(u: &Array4<f32>) -> Array3<u8> {
     let (c, nz, ny, nx) = u.dim();
-    Array3::from_shape_fn((nz, ny, nx), |(z, y, x)| {
-        let mut best = 0;
-        for k in 1..c {
-            if u[[k, z, y, x]] > u[[best, z, y, x]] {
-                best = k;
+    let n = nz * ny * nx;
+    let mut best = vec![0u8; n];
+    let mut top: Vec<f32> = u.index_axis(Axis(0), 0).iter().copied().collect();
+    for k in 1..c {
+        for ((b, t), v) in best
+            .iter_mut()
+            .zip(top.iter_mut())
+            .zip(u.index_axis(Axis(0), k).iter())
+        {
+            if *v > *t {
+                *t = *v;
+                *b = k as u8;
             }
         }
-        best as u8
-    })
+    }
+    Array3::from_shape_vec((nz, ny, nx), best).unwrap_or_else(|_| Array3::zeros((nz, ny, nx)))
 }
 
 #[cfg(test)]

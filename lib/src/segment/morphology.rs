@@ -3,26 +3,41 @@
 
 use std::collections::VecDeque;
 
-use ndarray::{Array3, Axis};
+use ndarray::Array3;
 
+/// Separable erosion/dilation with radius r along each axis of the flat
+/// C-order buffer; outside the volume counts as background for both.
 fn pass(a: &mut Array3<u8>, r: usize, dilate: bool) {
+    let (nz, ny, nx) = a.dim();
+    let dims = [nz, ny, nx];
+    let Some(buf) = a.as_slice_mut() else { return };
+    let mut src = buf.to_vec();
     for axis in 0..3 {
-        let n = a.len_of(Axis(axis));
-        a.lanes_mut(Axis(axis)).into_iter().for_each(|mut lane| {
-            let src: Vec<u8> = lane.iter().copied().collect();
-            for i in 0..n {
-                let lo = i.saturating_sub(r);
-                let hi = (i + r).min(n - 1);
-                let w = &src[lo..=hi];
-                // Outside the volume counts as background for both.
-                let outside = i < r || i + r >= n;
-                lane[i] = if dilate {
-                    u8::from(w.contains(&1))
-                } else {
-                    u8::from(!outside && w.iter().all(|v| *v == 1))
-                };
+        let n = dims[axis];
+        let inner: usize = dims[axis + 1..].iter().product();
+        let outer: usize = dims[..axis].iter().product();
+        src.copy_from_slice(buf);
+        for o in 0..outer {
+            let base = o * n * inner;
+            for k in 0..n {
+                let dst = base + k * inner;
+                if !dilate && (k < r || k + r >= n) {
+                    buf[dst..dst + inner].fill(0);
+                    continue;
+                }
+                let (lo, hi) = (k.saturating_sub(r), (k + r).min(n - 1));
+                let out = &mut buf[dst..dst + inner];
+                out.copy_from_slice(&src[base + lo * inner..base + lo * inner + inner]);
+                for m in lo + 1..=hi {
+                    let row = &src[base + m * inner..base + m * inner + inner];
+                    if dilate {
+                        out.iter_mut().zip(row).for_each(|(o, v)| *o |= *v);
+                    } else {
+                        out.iter_mut().zip(row).for_each(|(o, v)| *o &= *v);
+                    }
+                }
             }
-        });
+        }
     }
 }
 
