@@ -56,6 +56,13 @@ pub fn label26(mask: &Array3<u8>) -> (Array3<u32>, Vec<usize>) {
 /// scan order among equals) when `seed` is None. None when the mask is empty
 /// or the seed is background.
 pub fn keep_component(mask: &Array3<u8>, seed: Option<[usize; 3]>) -> Option<Array3<u8>> {
+    if let Some(p) = seed {
+        // One flood fill from the seed is enough.
+        if *mask.get(p)? == 0 {
+            return None;
+        }
+        return Some(flood26(mask, p));
+    }
     let (ids, sizes) = label26(mask);
     let id = match seed {
         Some(p) => *ids.get(p)?,
@@ -71,6 +78,27 @@ pub fn keep_component(mask: &Array3<u8>, seed: Option<[usize; 3]>) -> Option<Arr
         return None;
     }
     Some(ids.mapv(|v| u8::from(v == id)))
+}
+
+/// The 26-connected component of `mask` holding `seed` (z, y, x).
+fn flood26(mask: &Array3<u8>, seed: [usize; 3]) -> Array3<u8> {
+    let (nz, ny, nx) = mask.dim();
+    let mut out = Array3::<u8>::zeros((nz, ny, nx));
+    let mut stack = vec![seed];
+    out[seed] = 1;
+    while let Some([cz, cy, cx]) = stack.pop() {
+        for z in cz.saturating_sub(1)..=(cz + 1).min(nz - 1) {
+            for y in cy.saturating_sub(1)..=(cy + 1).min(ny - 1) {
+                for x in cx.saturating_sub(1)..=(cx + 1).min(nx - 1) {
+                    if mask[[z, y, x]] != 0 && out[[z, y, x]] == 0 {
+                        out[[z, y, x]] = 1;
+                        stack.push([z, y, x]);
+                    }
+                }
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -301,67 +301,6 @@ mod tests {
     }
 
     #[test]
-    #[ignore]
-    fn debug_phantom() {
-        let p = phantom::muscle(&phantom::MuscleSettings::scaled(2.0));
-        let flat: Vec<f32> = p.truth.intensity.iter().copied().collect();
-        let h = Histogram::of(&flat, 256);
-        let t = auto_thresholds(&h, None, &ValleySettings::default());
-        eprintln!("valleys {t:?}");
-        let init = fcm::initial_centres(&h, &t);
-        let c = fcm::fcm_histogram(&h, &init, 300, 1e-7);
-        eprintln!("init {init:?} fcm {c:?}");
-        let [x, y, z] = p.seed_voxel;
-        eprintln!(
-            "seed {:?} intensity {} truth label {}",
-            p.seed_voxel,
-            p.truth.intensity[[z, y, x]],
-            p.truth.labels[[z, y, x]]
-        );
-        for tissue in 0..phantom::tissue::COUNT as u8 {
-            let v: Vec<f32> = p
-                .truth
-                .labels
-                .iter()
-                .zip(flat.iter())
-                .filter(|(l, _)| **l == tissue)
-                .map(|(_, v)| *v)
-                .collect();
-            let m = v.iter().sum::<f32>() / v.len().max(1) as f32;
-            eprintln!(
-                "tissue {} n {} mean {m:.3}",
-                phantom::tissue::NAMES[tissue as usize],
-                v.len()
-            );
-        }
-        let o = otsu::multi_otsu(&h, t.len() + 1);
-        eprintln!("otsu {o:?}");
-        let seg = segment(
-            &p.truth.intensity,
-            &Settings {
-                selection: Selection::Seed(p.seed_voxel),
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        let mut fp = [0usize; 8];
-        let mut fn_ = [0usize; 8];
-        let mut raw_fn = 0;
-        for ((idx, m), t) in seg.mask.indexed_iter().zip(p.truth.mask.iter()) {
-            if *m == 1 && *t == 0 {
-                fp[p.truth.labels[idx] as usize] += 1;
-            }
-            if *m == 0 && *t == 1 {
-                fn_[seg.labels[idx] as usize] += 1;
-                raw_fn += usize::from(seg.labels[idx] == 2);
-            }
-        }
-        eprintln!("dice {} fp by truth tissue {fp:?} fn by seg class {fn_:?} fn-in-class {raw_fn} centres {:?}", dice(&seg.mask, &p.truth.mask), seg.centres);
-        let bins: Vec<String> = h.counts.iter().map(|c| format!("{}", *c as u64)).collect();
-        eprintln!("hist lo {} hi {} {}", h.lo, h.hi, bins.join(" "));
-    }
-
-    #[test]
     fn bad_selections_are_errors() {
         let p = phantom::muscle(&phantom::MuscleSettings::scaled(4.0));
         let s = Settings {
@@ -452,33 +391,6 @@ mod bench_tests {
         for noise in [0.0, 0.02, 0.03, 0.05, 0.08] {
             let r = super::bench::phantom_row(noise, 1.0, Some(4)).unwrap();
             eprintln!("{r:?}");
-        }
-    }
-}
-
-#[cfg(test)]
-mod debug_tests {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn debug_valleys() {
-        for noise in [0.0, 0.02, 0.03, 0.05, 0.08] {
-            let p = crate::phantom::muscle(&crate::phantom::MuscleSettings {
-                noise,
-                ..Default::default()
-            });
-            let flat: Vec<f32> = p.truth.intensity.iter().copied().collect();
-            let h = Histogram::of(&flat, 256);
-            let bins = histogram::persistent_valleys(&h, &ValleySettings::default());
-            let root: Vec<f64> = h.counts.iter().map(|c| c.sqrt()).collect();
-            let cs = histogram::a_trous(&root, 4);
-            let t: Vec<f64> = bins.iter().map(|&b| h.upper_edge(b)).collect();
-            eprintln!(
-                "noise {noise}: lo {} hi {} valleys {bins:?} {t:?}",
-                h.lo, h.hi
-            );
-            let c4: Vec<String> = cs[3].iter().map(|v| format!("{v:.0}")).collect();
-            eprintln!("  c4 {}", c4.join(" "));
         }
     }
 }

@@ -81,6 +81,38 @@ pub fn close(a: &Array3<u8>, r: usize) -> Array3<u8> {
 /// becomes foreground (6-connected background is the dual of a
 /// 26-connected object).
 pub fn fill_holes(a: &Array3<u8>) -> Array3<u8> {
+    // Only the object's bounding box (plus one voxel) can hold holes.
+    let (dz, dy, dx) = a.dim();
+    let mut lo = [usize::MAX; 3];
+    let mut hi = [0usize; 3];
+    for ((z, y, x), v) in a.indexed_iter() {
+        if *v != 0 {
+            for (k, c) in [z, y, x].into_iter().enumerate() {
+                lo[k] = lo[k].min(c);
+                hi[k] = hi[k].max(c);
+            }
+        }
+    }
+    if lo[0] == usize::MAX {
+        return a.clone();
+    }
+    let lo = lo.map(|l| l.saturating_sub(1));
+    let hi = [
+        (hi[0] + 1).min(dz - 1),
+        (hi[1] + 1).min(dy - 1),
+        (hi[2] + 1).min(dx - 1),
+    ];
+    let sub = a
+        .slice(ndarray::s![lo[0]..=hi[0], lo[1]..=hi[1], lo[2]..=hi[2]])
+        .to_owned();
+    let filled = fill_holes_box(&sub);
+    let mut out = a.clone();
+    out.slice_mut(ndarray::s![lo[0]..=hi[0], lo[1]..=hi[1], lo[2]..=hi[2]])
+        .assign(&filled);
+    out
+}
+
+fn fill_holes_box(a: &Array3<u8>) -> Array3<u8> {
     let (nz, ny, nx) = a.dim();
     let mut outside = Array3::<u8>::zeros((nz, ny, nx));
     let mut queue = VecDeque::new();
