@@ -3,26 +3,41 @@
 
 use std::collections::VecDeque;
 
-use ndarray::{Array3, Axis};
+use ndarray::Array3;
 
+/// Separable erosion/dilation with radius r along each axis of the flat
+/// C-order buffer; outside the volume counts as background for both.
 fn pass(a: &mut Array3<u8>, r: usize, dilate: bool) {
+    let (nz, ny, nx) = a.dim();
+    let dims = [nz, ny, nx];
+    let Some(buf) = a.as_slice_mut() else { return };
+    let mut src = buf.to_vec();
     for axis in 0..3 {
-        let n = a.len_of(Axis(axis));
-        a.lanes_mut(Axis(axis)).into_iter().for_each(|mut lane| {
-            let src: Vec<u8> = lane.iter().copied().collect();
-            for i in 0..n {
-                let lo = i.saturating_sub(r);
-                let hi = (i + r).min(n - 1);
-                let w = &src[lo..=hi];
-                // Outside the volume counts as background for both.
-                let outside = i < r || i + r >= n;
-                lane[i] = if dilate {
-                    u8::from(w.contains(&1))
-                } else {
-                    u8::from(!outside && w.iter().all(|v| *v == 1))
-                };
+        let n = dims[axis];
+        let inner: usize = dims[axis + 1..].iter().product();
+        let outer: usize = dims[..axis].iter().product();
+        src.copy_from_slice(buf);
+        for o in 0..outer {
+            let base = o * n * inner;
+            for k in 0..n {
+                let dst = base + k * inner;
+                if !dilate && (k < r || k + r >= n) {
+                    buf[dst..dst + inner].fill(0);
+                    continue;
+                }
+                let (lo, hi) = (k.saturating_sub(r), (k + r).min(n - 1));
+                let out = &mut buf[dst..dst + inner];
+                out.copy_from_slice(&src[base + lo * inner..base + lo * inner + inner]);
+                for m in lo + 1..=hi {
+                    let row = &src[base + m * inner..base + m * inner + inner];
+                    if dilate {
+                        out.iter_mut().zip(row).for_each(|(o, v)| *o |= *v);
+                    } else {
+                        out.iter_mut().zip(row).for_each(|(o, v)| *o &= *v);
+                    }
+                }
             }
-        });
+        }
     }
 }
 
@@ -66,6 +81,38 @@ pub fn close(a: &Array3<u8>, r: usize) -> Array3<u8> {
 /// becomes foreground (6-connected background is the dual of a
 /// 26-connected object).
 pub fn fill_holes(a: &Array3<u8>) -> Array3<u8> {
+    // Only the object's bounding box (plus one voxel) can hold holes.
+    let (dz, dy, dx) = a.dim();
+    let mut lo = [usize::MAX; 3];
+    let mut hi = [0usize; 3];
+    for ((z, y, x), v) in a.indexed_iter() {
+        if *v != 0 {
+            for (k, c) in [z, y, x].into_iter().enumerate() {
+                lo[k] = lo[k].min(c);
+                hi[k] = hi[k].max(c);
+            }
+        }
+    }
+    if lo[0] == usize::MAX {
+        return a.clone();
+    }
+    let lo = lo.map(|l| l.saturating_sub(1));
+    let hi = [
+        (hi[0] + 1).min(dz - 1),
+        (hi[1] + 1).min(dy - 1),
+        (hi[2] + 1).min(dx - 1),
+    ];
+    let sub = a
+        .slice(ndarray::s![lo[0]..=hi[0], lo[1]..=hi[1], lo[2]..=hi[2]])
+        .to_owned();
+    let filled = fill_holes_box(&sub);
+    let mut out = a.clone();
+    out.slice_mut(ndarray::s![lo[0]..=hi[0], lo[1]..=hi[1], lo[2]..=hi[2]])
+        .assign(&filled);
+    out
+}
+
+fn fill_holes_box(a: &Array3<u8>) -> Array3<u8> {
     let (nz, ny, nx) = a.dim();
     let mut outside = Array3::<u8>::zeros((nz, ny, nx));
     let mut queue = VecDeque::new();
