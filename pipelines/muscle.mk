@@ -15,7 +15,6 @@ MUSCLE_LEVELS ?= 1,2,4,8,16
 MUSCLE_PYRAMID_OPTS ?=
 $(MUSCLE_OUT)/hierarchy.h5: $(MUSCLE_OUT)/labels.h5 $(BIN)/vx-pyramid
 	$(BIN)/vx-pyramid $< -o $@ --levels $(MUSCLE_LEVELS) $(MUSCLE_PYRAMID_OPTS)
-	$(BIN)/vx-info $@
 
 muscle: $(MUSCLE_OUT)/hierarchy.h5
 # --- end pyramid ---

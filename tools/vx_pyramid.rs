@@ -78,13 +78,22 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         fixed,
         loaded,
     };
+    if !args.no_xdmf && args.output.extension().is_some_and(|e| e == "xmf") {
+        anyhow::bail!(
+            "-o {}: the output is the HDF5 file and its .xmf sidecar is written next to it; name the output *.h5",
+            args.output.display()
+        );
+    }
     let prov = ctx.provenance(&[&args.input])?;
+    let t0 = std::time::Instant::now();
     let labels = voxsim::io::labels::read(&args.input)?;
+    let t_read = t0.elapsed();
 
     let spinner = ctx.spinner("pyramid");
     let (hierarchy, report) =
         pyramid::build(&labels, &settings).with_context(|| format!("{}", args.input.display()))?;
     spinner.finish_and_clear();
+    let t_build = t0.elapsed() - t_read;
     if report.scan_dropped > 0 {
         log::warn!(
             "dropped {} scan voxels in {} pieces not face-connected to the largest piece (--keep-all keeps them)",
@@ -104,6 +113,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if !args.no_xdmf {
         voxsim::io::xdmf::write_hierarchy(&args.output, &hierarchy)?;
     }
+    log::info!(
+        "read {:.3} s, build {:.3} s, write {:.3} s",
+        t_read.as_secs_f64(),
+        t_build.as_secs_f64(),
+        (t0.elapsed() - t_read - t_build).as_secs_f64()
+    );
     if !ctx.common.quiet {
         eprint!("{}", pyramid::summary_table(&hierarchy));
     }
