@@ -4,7 +4,8 @@ bench: build
 
 # --- pyramid ---
 # vx-pyramid on the full muscle phantom to 5 levels, 2 threads: median of 5 runs.
-bench-pyramid: $(OUT)/muscle/labels.h5 build
+.PHONY: bench-pyramid
+bench-pyramid: $(MUSCLE_LABELS) build
 	@mkdir -p bench
 	@for i in 1 2 3 4 5; do \
 	  s=$$(date +%s%N); $(BIN)/vx-pyramid -q --threads 2 $< -o bench/pyramid.h5 || exit 1; \
