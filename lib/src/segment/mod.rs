@@ -222,8 +222,10 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
     if raw.iter().all(|v| *v == 0) {
         bail!("the selected object is empty");
     }
-    let mut mask = morphology::open(&raw, s.open_radius);
-    mask = morphology::close(&mask, s.close_radius);
+    // Close first (noise pits inside the object would make the opening's
+    // erosion eat it), then open (cut thin bridges and partial-volume shells).
+    let mut mask = morphology::close(&raw, s.close_radius);
+    mask = morphology::open(&mask, s.open_radius);
     let kept = match seed {
         Some(p) => {
             if mask[p] == 0 {
@@ -328,5 +330,67 @@ mod tests {
         a.slice_mut(ndarray::s![.., .., 0..2]).fill(1);
         b.slice_mut(ndarray::s![.., .., 1..4]).fill(1);
         assert!((dice(&a, &b) - 2.0 / 5.0).abs() < 1e-12);
+    }
+}
+
+/// Benchmark entry points (for `make bench`; not run by the tests).
+pub mod bench {
+    use super::*;
+    use crate::phantom;
+    use std::time::Instant;
+
+    /// One row of the accuracy/speed benchmark on the muscle phantom.
+    #[derive(Debug, Clone, PartialEq)]
+    pub struct Row {
+        pub noise: f64,
+        pub dice_fcm: f64,
+        pub dice_otsu: f64,
+        /// Wall time of the FCM segmentation (seconds), phantom excluded.
+        pub seconds_fcm: f64,
+        pub seconds_otsu: f64,
+    }
+
+    /// Segment the phantom (reduced by `scale` per axis) at `noise` with
+    /// both methods from its seed voxel with `classes` classes (None: from
+    /// the histogram; at noise >= 0.05 the target peak is only a shoulder,
+    /// so give Some(4)); Dice against the ground truth.
+    pub fn phantom_row(noise: f64, scale: f64, classes: Option<usize>) -> Result<Row> {
+        let settings = phantom::MuscleSettings {
+            noise,
+            ..phantom::MuscleSettings::scaled(scale)
+        };
+        let p = phantom::muscle(&settings);
+        let mut out = [(0.0, 0.0); 2];
+        for (i, method) in [Method::Fcm, Method::Otsu].into_iter().enumerate() {
+            let s = Settings {
+                method,
+                classes,
+                selection: Selection::Seed(p.seed_voxel),
+                ..Default::default()
+            };
+            let t = Instant::now();
+            let seg = segment(&p.truth.intensity, &s)?;
+            out[i] = (dice(&seg.mask, &p.truth.mask), t.elapsed().as_secs_f64());
+        }
+        Ok(Row {
+            noise,
+            dice_fcm: out[0].0,
+            dice_otsu: out[1].0,
+            seconds_fcm: out[0].1,
+            seconds_otsu: out[1].1,
+        })
+    }
+}
+
+#[cfg(test)]
+mod bench_tests {
+    /// Full-size check: `cargo test -p voxsim --lib full_phantom -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn full_phantom_dice_and_time() {
+        for noise in [0.0, 0.02, 0.03, 0.05, 0.08] {
+            let r = super::bench::phantom_row(noise, 1.0, Some(4)).unwrap();
+            eprintln!("{r:?}");
+        }
     }
 }
