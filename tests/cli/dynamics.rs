@@ -7,6 +7,11 @@ use voxsim::model::{Energy, Frame, Precision, StressField, Trajectory, Trajector
 
 use crate::util::*;
 
+/// Spawn a tool while no in-process HDF5 file is open (see util::hdf5_in_process).
+fn run_locked(tool: &str, args: &[&str]) -> Run {
+    hdf5_in_process(|| run(tool, args))
+}
+
 fn write_trajectory(path: &Path, scale: f64) {
     let frames = (0..30)
         .map(|i| {
@@ -43,7 +48,7 @@ fn write_trajectory(path: &Path, scale: f64) {
 fn compare_of_a_trajectory_with_itself_is_zero() {
     let d = TestDir::new("compare-self");
     write_trajectory(&d.join("a.h5"), 1e-3);
-    let r = run(
+    let r = run_locked(
         "vx-compare",
         &[&d.arg("a.h5"), &d.arg("a.h5"), "--json", &d.arg("c.json")],
     )
@@ -66,7 +71,7 @@ fn compare_measures_a_scaled_trajectory_and_tabulates() {
     write_trajectory(&d.join("ref.h5"), 1e-3);
     write_trajectory(&d.join("a.h5"), 1.2e-3);
     write_trajectory(&d.join("b.h5"), 1.05e-3);
-    let r = run(
+    let r = run_locked(
         "vx-compare",
         &[&d.arg("ref.h5"), &d.arg("a.h5"), &d.arg("b.h5"), "--table"],
     )
@@ -87,8 +92,9 @@ fn compare_refuses_mismatched_or_bad_inputs() {
     let d = TestDir::new("compare-bad");
     write_trajectory(&d.join("a.h5"), 1e-3);
     std::fs::write(d.join("junk.h5"), b"not hdf5").unwrap();
-    run("vx-compare", &[&d.arg("a.h5"), &d.arg("junk.h5")]).one_line_error(&["junk.h5", "HDF5"]);
-    run(
+    run_locked("vx-compare", &[&d.arg("a.h5"), &d.arg("junk.h5")])
+        .one_line_error(&["junk.h5", "HDF5"]);
+    run_locked(
         "vx-compare",
         &[&d.arg("a.h5"), &d.arg("a.h5"), &d.arg("a.h5")],
     )
@@ -100,15 +106,191 @@ fn compare_refuses_mismatched_or_bad_inputs() {
 fn simulate_reports_bad_scenarios_and_inputs_in_one_line() {
     let d = TestDir::new("simulate-bad");
     write_trajectory(&d.join("t.h5"), 1e-3);
-    run("vx-simulate", &[&d.arg("t.h5"), "-o", &d.arg("o.h5")])
+    run_locked("vx-simulate", &[&d.arg("t.h5"), "-o", &d.arg("o.h5")])
         .one_line_error(&["t.h5", "voxsim/trajectory"]);
-    run("vx-simulate", &[&d.arg("missing.h5"), "-o", &d.arg("o.h5")])
+    run_locked("vx-simulate", &[&d.arg("missing.h5"), "-o", &d.arg("o.h5")])
         .one_line_error(&["missing.h5"]);
-    run(
+    run_locked(
         "vx-simulate",
         &[&d.arg("t.h5"), "-o", &d.arg("o.h5"), "--force", "1,2"],
     )
     .fails_with(2);
+    assert!(!d.join("o.h5").exists());
+    assert!(leftovers(&d.path).is_empty());
+}
+
+/// A small clamped block (3 x 2 x 4 voxels of 1 mm, soft tissue), loaded on top.
+fn write_block(dir: &TestDir, name: &str) -> String {
+    use voxsim::fem::assemble::{assemble, box_level, MaterialTable};
+    let mut level = box_level([3, 2, 4], [1e-3; 3]);
+    level.fixed_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 0)
+        .collect();
+    level.loaded_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 4)
+        .collect();
+    let material = voxsim::model::Material {
+        name: "muscle".into(),
+        label: 1,
+        youngs_modulus: 25e3,
+        poisson_ratio: 0.45,
+        density: 1060.0,
+    };
+    let sys = assemble(&level, &MaterialTable::homogeneous(material), 0.5, 1e-4).unwrap();
+    let path = dir.join(name);
+    hdf5_in_process(|| voxsim::io::system::write(&path, &sys, &Provenance::default()).unwrap());
+    path.display().to_string()
+}
+
+fn read(path: &str) -> Trajectory {
+    hdf5_in_process(|| voxsim::io::trajectory::read(Path::new(path)).unwrap())
+}
+
+#[test]
+fn static_direct_and_modal_runs_of_a_block() {
+    let d = TestDir::new("simulate-block");
+    let sys = write_block(&d, "sys.h5");
+    // Static: linear in the load, one frame, stresses > 0.
+    run_locked(
+        "vx-simulate",
+        &[
+            &sys,
+            "--method",
+            "static",
+            "--force",
+            "0.01,0,0.02",
+            "-o",
+            &d.arg("s1.h5"),
+        ],
+    )
+    .ok();
+    run_locked(
+        "vx-simulate",
+        &[
+            &sys,
+            "--method",
+            "static",
+            "--force",
+            "0.005,0,0.01",
+            "-o",
+            &d.arg("s2.h5"),
+        ],
+    )
+    .ok();
+    let (s1, s2) = (read(&d.arg("s1.h5")), read(&d.arg("s2.h5")));
+    assert_eq!(s1.frames.len(), 1);
+    assert_eq!(s1.header.method, "static");
+    let top = s1.frames[0]
+        .displacement
+        .iter()
+        .map(|u| u[2])
+        .fold(0.0, f64::max);
+    assert!(top > 0.0);
+    for (a, b) in s1.frames[0]
+        .displacement
+        .iter()
+        .flatten()
+        .zip(s2.frames[0].displacement.iter().flatten())
+    {
+        assert!((a - 2.0 * b).abs() <= 1e-9 * top, "{a} vs 2 x {b}");
+    }
+    assert!(s1.frames[0].stress.iter().all(|&s| s > 0.0));
+    // Direct (default Newmark): 22 frames, heavily damped run settles to static.
+    run_locked(
+        "vx-simulate",
+        &[
+            &sys,
+            "--force",
+            "0.01,0,0.02",
+            "--alpha",
+            "400",
+            "--duration",
+            "0.3",
+            "--dt",
+            "1e-3",
+            "--frame-every",
+            "100",
+            "-o",
+            &d.arg("d.h5"),
+        ],
+    )
+    .ok();
+    let dt = read(&d.arg("d.h5"));
+    assert_eq!(dt.frames.len(), 4);
+    assert_eq!(dt.header.scheme, "newmark");
+    let last = &dt.frames[3];
+    let err = last
+        .displacement
+        .iter()
+        .flatten()
+        .zip(s1.frames[0].displacement.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(err < 1e-3 * top, "{err} vs {top}");
+    // Modal with modes from vx-modes.
+    run_locked("vx-modes", &[&sys, "-o", &d.arg("m.h5"), "--modes", "6"]).ok();
+    run_locked(
+        "vx-simulate",
+        &[
+            &sys,
+            "--method",
+            "modal",
+            "--modes",
+            &d.arg("m.h5"),
+            "--static-correction",
+            "--force",
+            "0.01,0,0.02",
+            "-o",
+            &d.arg("mo.h5"),
+        ],
+    )
+    .ok();
+    let mo = read(&d.arg("mo.h5"));
+    assert_eq!(mo.frames.len(), 22);
+    assert!(mo
+        .frames
+        .iter()
+        .all(|f| f.displacement.iter().flatten().all(|x| x.is_finite())));
+    // Self-comparison through the tool.
+    run_locked("vx-compare", &[&d.arg("mo.h5"), &d.arg("mo.h5")]).ok();
+    assert!(d.join("mo.xmf").exists());
+}
+
+#[test]
+fn simulate_refuses_unstable_central_dt_and_unknown_scenario_keys() {
+    let d = TestDir::new("simulate-refuse");
+    let sys = write_block(&d, "sys.h5");
+    let out = d.arg("o.h5");
+    run_locked(
+        "vx-simulate",
+        &[
+            &sys, "--scheme", "central", "--dt", "1e-2", "--force", "0,0,1", "-o", &out,
+        ],
+    )
+    .one_line_error(&["stability limit", "--dt"]);
+    std::fs::write(d.join("s.toml"), "duration = 0.1\ndt_step = 0.001\n").unwrap();
+    run_locked(
+        "vx-simulate",
+        &[&sys, "--scenario", &d.arg("s.toml"), "-o", &out],
+    )
+    .one_line_error(&["dt_step", "s.toml"]);
+    std::fs::write(
+        d.join("r.toml"),
+        "[[load]]\nkind = \"step\"\nforce = [0, 0, 1]\nrise = 0.1\n",
+    )
+    .unwrap();
+    run_locked(
+        "vx-simulate",
+        &[&sys, "--scenario", &d.arg("r.toml"), "-o", &out],
+    )
+    .one_line_error(&["rise", "step"]);
+    run_locked("vx-simulate", &[&sys, "--method", "modal", "-o", &out])
+        .one_line_error(&["--modes"]);
+    run_locked(
+        "vx-simulate",
+        &[&sys, "--method", "static", "--modes", &sys, "-o", &out],
+    )
+    .one_line_error(&["--modes"]);
     assert!(!d.join("o.h5").exists());
     assert!(leftovers(&d.path).is_empty());
 }

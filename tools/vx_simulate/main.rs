@@ -183,6 +183,9 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         (Some(name), "direct") => Scheme::parse(name)?,
         (Some(_), m) => bail!("--scheme applies to --method direct only (found --method {m})"),
     };
+    if method == "modal" && args.modes.is_none() {
+        bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
+    }
     let sc = load_scenario(args)?;
     let sys: FemSystem = fem_glue::read_system(&s.input)?;
     let free =
