@@ -191,13 +191,10 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let free =
         FreeSystem::new(&sys, sc.alpha, sc.beta).with_context(|| s.input.display().to_string())?;
     let loads = LoadSet::new(&free, &sc).with_context(|| {
-        format!(
-            "{}",
-            s.scenario
-                .as_ref()
-                .map(|p| p.display().to_string())
-                .unwrap_or_else(|| "--force".into())
-        )
+        s.scenario
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| "--force".into())
     })?;
     if sc.loads.is_empty() && sc.gravity == [0.0; 3] && sc.initial == Default::default() {
         log::warn!(
