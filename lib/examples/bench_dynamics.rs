@@ -59,6 +59,7 @@ fn main() {
         }
     }
     let per_step = t0.elapsed().as_secs_f64() / steps as f64;
+    paper_run();
     println!(
         "{{\"bench\": \"modal_superposition\", \"ndof\": {n}, \"modes\": {k}, \"threads\": {}, \
          \"frame_seconds_median\": {:.6e}, \"modal_step_seconds\": {:.3e}, \"checksum\": {:.6e}}}",
@@ -66,5 +67,80 @@ fn main() {
         median(times),
         per_step,
         u[n / 2] + q[0]
+    );
+}
+
+/// The paper's dynamic muscle run size (450 nodes, 219 voxels, 22 frames;
+/// 0.76 s on a 195 MHz R10000): a 6 x 6 x 6 voxel block (343 nodes, 216
+/// voxels), bottom fixed, a step load on top, Newmark, 210 steps of 1 ms,
+/// 22 frames with von Mises stresses; in memory (no file output).
+fn paper_run() {
+    use voxsim::dynamics::direct::{simulate, Output, Scheme};
+    use voxsim::dynamics::scenario::{Overrides, Scenario};
+    use voxsim::dynamics::{Factorized, Factorizer, FreeSystem, LoadSet};
+    use voxsim::fem::assemble::{assemble, box_level, MaterialTable};
+    use voxsim::fem::solver::SparseCholesky;
+
+    struct Chol(SparseCholesky);
+    impl Factorized for Chol {
+        fn solve_in_place(&self, b: &mut [f64]) {
+            self.0.solve_in_place(b)
+        }
+    }
+    struct Fac;
+    impl Factorizer for Fac {
+        fn factor(&self, a: &sprs::CsMat<f64>) -> anyhow::Result<Box<dyn Factorized>> {
+            Ok(Box::new(Chol(SparseCholesky::factor(a)?)))
+        }
+    }
+    let t0 = Instant::now();
+    let mut level = box_level([6, 6, 6], [2.64e-3; 3]);
+    level.fixed_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 0)
+        .collect();
+    level.loaded_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 6)
+        .collect();
+    let material = voxsim::model::Material {
+        name: "muscle".into(),
+        label: 1,
+        youngs_modulus: 25e3,
+        poisson_ratio: 0.45,
+        density: 1060.0,
+    };
+    let sys = assemble(&level, &MaterialTable::homogeneous(material), 5.0, 0.0).unwrap();
+    let fs = FreeSystem::new(&sys, None, None).unwrap();
+    let sc = Scenario::default()
+        .with_overrides(&Overrides {
+            force: Some([0.0, 0.0, 1.0]),
+            ..Default::default()
+        })
+        .unwrap();
+    let loads = LoadSet::new(&fs, &sc).unwrap();
+    let stress =
+        |u: &[[f64; 3]]| voxsim::fem::element::von_mises_per_element(&sys, u.as_flattened());
+    let mut frames = Vec::new();
+    let stats = simulate(
+        &fs,
+        &loads,
+        &sc,
+        Scheme::Newmark,
+        &Fac,
+        Output {
+            with_velocity: false,
+            stress: &stress,
+        },
+        &mut frames,
+    )
+    .unwrap();
+    println!(
+        "{{\"bench\": \"paper_direct_run\", \"nodes\": {}, \"voxels\": {}, \"frames\": {}, \"steps\": {}, \"total_seconds\": {:.4e}, \"setup_seconds\": {:.4e}, \"step_seconds_per_step\": {:.4e}, \"paper_seconds_r10000\": 0.76}}",
+        sys.nodes.len(),
+        sys.elements.len(),
+        frames.len(),
+        stats.steps,
+        t0.elapsed().as_secs_f64(),
+        stats.setup_seconds,
+        stats.step_seconds / stats.steps.max(1) as f64
     );
 }
