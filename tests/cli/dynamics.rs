@@ -294,3 +294,134 @@ fn simulate_refuses_unstable_central_dt_and_unknown_scenario_keys() {
     assert!(!d.join("o.h5").exists());
     assert!(leftovers(&d.path).is_empty());
 }
+
+/// Two levels of one 4 mm cube: scale 2 (2^3 voxels of 2 mm) and scale 1
+/// (4^3 voxels of 1 mm) with the fine level's map into the coarse one.
+fn write_two_level_hierarchy(path: &Path) -> voxsim::model::Hierarchy {
+    use voxsim::fem::assemble::box_level;
+    let mut coarse = box_level([2, 2, 2], [2e-3; 3]);
+    coarse.scale = 2;
+    let mut fine = box_level([4, 4, 4], [1e-3; 3]);
+    let (mut element, mut local) = (Vec::new(), Vec::new());
+    for p in &fine.nodes {
+        let cell = |x: f64| ((x / 2e-3).floor() as usize).min(1);
+        let (i, j, k) = (cell(p[0]), cell(p[1]), cell(p[2]));
+        element.push((i + 2 * (j + 2 * k)) as u32);
+        local.push([
+            p[0] / 2e-3 - i as f64,
+            p[1] / 2e-3 - j as f64,
+            p[2] / 2e-3 - k as f64,
+        ]);
+    }
+    let inside = vec![true; element.len()];
+    fine.maps = vec![voxsim::model::LevelMap {
+        coarse_scale: 2,
+        element,
+        local,
+        inside,
+    }];
+    let h = voxsim::model::Hierarchy {
+        spacing: [1e-3; 3],
+        origin: [0.0; 3],
+        dims: [4; 3],
+        levels: vec![fine, coarse],
+    };
+    hdf5_in_process(|| voxsim::io::hierarchy::write(path, &h, &Provenance::default()).unwrap());
+    h
+}
+
+#[test]
+fn refine_is_exact_for_linear_fields_and_identity_on_the_same_level() {
+    let d = TestDir::new("refine");
+    let h = write_two_level_hierarchy(&d.join("h.h5"));
+    let field = |p: &[f64; 3]| {
+        [
+            1e-4 + 0.01 * p[0] - 0.02 * p[2],
+            0.03 * p[1],
+            -2e-4 + 0.005 * p[0] + 0.04 * p[2],
+        ]
+    };
+    let coarse_nodes = &h.levels[1].nodes;
+    let frames = (0..3)
+        .map(|i| Frame {
+            time: i as f64 * 0.01,
+            displacement: coarse_nodes
+                .iter()
+                .map(|p| field(p).map(|x| x * i as f64))
+                .collect(),
+            velocity: None,
+            stress: vec![0.0; 8],
+            energy: Energy::default(),
+        })
+        .collect();
+    let traj = Trajectory {
+        header: TrajectoryHeader {
+            level: 2,
+            method: "direct".into(),
+            scheme: "newmark".into(),
+            n_nodes: coarse_nodes.len(),
+            n_elements: 8,
+            stress_field: StressField::VonMises,
+            precision: Precision::F64,
+            with_velocity: false,
+        },
+        frames,
+    };
+    let input = d.join("coarse.h5");
+    hdf5_in_process(|| {
+        voxsim::io::trajectory::write(&input, &traj, None, &Provenance::default()).unwrap()
+    });
+    run_locked(
+        "vx-refine",
+        &[
+            &d.arg("coarse.h5"),
+            "--hierarchy",
+            &d.arg("h.h5"),
+            "--to",
+            "1",
+            "-o",
+            &d.arg("fine.h5"),
+        ],
+    )
+    .ok();
+    let fine = read(&d.arg("fine.h5"));
+    assert_eq!(fine.header.level, 1);
+    assert_eq!(fine.frames.len(), 3);
+    for (p, u) in h.levels[0].nodes.iter().zip(&fine.frames[2].displacement) {
+        let e = field(p).map(|x| 2.0 * x);
+        for c in 0..3 {
+            assert!((u[c] - e[c]).abs() < 1e-12, "{p:?}: {u:?} vs {e:?}");
+        }
+    }
+    run_locked(
+        "vx-refine",
+        &[
+            &d.arg("coarse.h5"),
+            "--hierarchy",
+            &d.arg("h.h5"),
+            "--to",
+            "2",
+            "-o",
+            &d.arg("same.h5"),
+        ],
+    )
+    .ok();
+    let same = read(&d.arg("same.h5"));
+    for (a, b) in same.frames.iter().zip(&traj.frames) {
+        assert_eq!(a.displacement, b.displacement);
+    }
+    run_locked(
+        "vx-refine",
+        &[
+            &d.arg("coarse.h5"),
+            "--hierarchy",
+            &d.arg("h.h5"),
+            "--to",
+            "4",
+            "-o",
+            &d.arg("x.h5"),
+        ],
+    )
+    .one_line_error(&["--to 4", "levels"]);
+    assert!(!d.join("x.h5").exists());
+}
