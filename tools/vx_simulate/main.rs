@@ -182,18 +182,18 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         (Some(name), "direct") => Scheme::parse(name)?,
         (Some(_), m) => bail!("--scheme applies to --method direct only (found --method {m})"),
     };
+    if method == "modal" && args.modes.is_none() {
+        bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
+    }
     let sc = load_scenario(args)?;
     let sys: FemSystem = fem_glue::read_system(&s.input)?;
     let free =
         FreeSystem::new(&sys, sc.alpha, sc.beta).with_context(|| s.input.display().to_string())?;
     let loads = LoadSet::new(&free, &sc).with_context(|| {
-        format!(
-            "{}",
-            s.scenario
-                .as_ref()
-                .map(|p| p.display().to_string())
-                .unwrap_or_else(|| "--force".into())
-        )
+        s.scenario
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| "--force".into())
     })?;
     if sc.loads.is_empty() && sc.gravity == [0.0; 3] && sc.initial == Default::default() {
         log::warn!(
