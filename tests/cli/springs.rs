@@ -72,3 +72,69 @@ fn simulate_refuses_an_unstable_dt_and_bad_flags() {
         .one_line_error(&["--substeps", "midpoint"]);
     assert_eq!(leftovers(&dir.path), Vec::<String>::new());
 }
+
+#[test]
+fn assemble_chair_chain_and_bad_level() {
+    let dir = TestDir::new("springs-asm");
+    let (obj, labels, hier, springs) = (
+        dir.arg("chair.obj"),
+        dir.arg("labels.h5"),
+        dir.arg("h.h5"),
+        dir.arg("s.h5"),
+    );
+    run("vx-phantom", &["chair", "-o", &obj]).ok();
+    run("vx-voxelize", &[&obj, "-o", &labels, "--resolution", "21"]).ok();
+    run(
+        "vx-pyramid",
+        &[
+            &labels, "-o", &hier, "--levels", "1", "--fixed", "none", "--loaded", "none",
+        ],
+    )
+    .ok();
+    run(
+        "vx-assemble",
+        &[&hier, "-o", &springs, "--level", "1", "--model", "springs"],
+    )
+    .ok();
+    let sys = voxsim::io::springs::read(std::path::Path::new(&springs)).unwrap();
+    let counts = voxsim::springs::lattice::kind_counts(&sys);
+    // Every voxel has its four diagonals; the default chair is near the paper's 888 nodes.
+    assert_eq!(counts[1], 4 * sys.elements.len());
+    assert!(
+        (800..1000).contains(&sys.nodes.len()),
+        "{} nodes",
+        sys.nodes.len()
+    );
+    let mass: f64 = sys.masses.iter().sum();
+    let h = sys.voxel_size[0];
+    assert!((mass - 600.0 * h * h * h * sys.elements.len() as f64).abs() < 1e-9 * mass);
+    run(
+        "vx-assemble",
+        &[
+            &hier,
+            "-o",
+            &dir.arg("x.h5"),
+            "--level",
+            "4",
+            "--model",
+            "springs",
+        ],
+    )
+    .one_line_error(&["--level", "4"]);
+    run(
+        "vx-assemble",
+        &[
+            &hier,
+            "-o",
+            &dir.arg("x.h5"),
+            "--level",
+            "1",
+            "--model",
+            "springs",
+            "--k-shear=-1",
+        ],
+    )
+    .one_line_error(&["--k-shear"]);
+    assert!(!dir.join("x.h5").exists());
+    assert_eq!(leftovers(&dir.path), Vec::<String>::new());
+}

@@ -59,13 +59,17 @@ const DEFAULT_DAMPING: f64 = 1.0;
 fn settings(args: &SpringArgs, voxel_size: [f64; 3]) -> Result<LatticeSettings> {
     let file = match &args.spring_params {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("{}: cannot read --spring-params", p.display()))?;
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("{}: cannot read --spring-params", p.display()))?;
             toml::from_str::<ParamFile>(&text)
                 .map_err(|e| anyhow!("{}: --spring-params: {}", p.display(), e.message()))?
         }
         None => ParamFile::default(),
     };
-    let youngs = args.spring_youngs.or(file.youngs_modulus).unwrap_or(DEFAULT_YOUNGS);
+    let youngs = args
+        .spring_youngs
+        .or(file.youngs_modulus)
+        .unwrap_or(DEFAULT_YOUNGS);
     if !(youngs.is_finite() && youngs > 0.0) {
         bail!("--spring-youngs: expected a positive modulus in Pa, found {youngs}");
     }
@@ -79,20 +83,33 @@ fn settings(args: &SpringArgs, voxel_size: [f64; 3]) -> Result<LatticeSettings> 
     for (i, kind) in SpringKind::ALL.iter().enumerate() {
         if let Some(v) = given[i] {
             if !(v.is_finite() && v >= 0.0) {
-                bail!("--k-{}: expected a stiffness >= 0 N/m, found {v}", kind.name());
+                bail!(
+                    "--k-{}: expected a stiffness >= 0 N/m, found {v}",
+                    kind.name()
+                );
             }
             k[i] = v;
         }
     }
-    let density = args.spring_density.or(file.density).unwrap_or(DEFAULT_DENSITY);
+    let density = args
+        .spring_density
+        .or(file.density)
+        .unwrap_or(DEFAULT_DENSITY);
     if !(density.is_finite() && density > 0.0) {
         bail!("--spring-density: expected a positive density in kg/m^3, found {density}");
     }
-    let damping = args.spring_damping.or(file.damping).unwrap_or(DEFAULT_DAMPING);
+    let damping = args
+        .spring_damping
+        .or(file.damping)
+        .unwrap_or(DEFAULT_DAMPING);
     if !(damping.is_finite() && damping >= 0.0) {
         bail!("--spring-damping: expected a damping rate >= 0 (1/s), found {damping}");
     }
-    Ok(LatticeSettings { density, stiffness: Stiffness::PerKind(k), damping })
+    Ok(LatticeSettings {
+        density,
+        stiffness: Stiffness::PerKind(k),
+        damping,
+    })
 }
 
 /// Build the lattice of the chosen level and write it.
@@ -104,7 +121,11 @@ pub fn run(shared: &AssembleShared, args: &SpringArgs, ctx: &Context) -> Result<
     let prov = ctx.provenance(&inputs)?;
     let hierarchy = voxsim::io::hierarchy::read(&shared.input)?;
     let level = hierarchy.level(shared.level).ok_or_else(|| {
-        let have: Vec<String> = hierarchy.levels.iter().map(|l| l.scale.to_string()).collect();
+        let have: Vec<String> = hierarchy
+            .levels
+            .iter()
+            .map(|l| l.scale.to_string())
+            .collect();
         anyhow!(
             "{}: --level {}: no such level (the file has levels {})",
             shared.input.display(),
@@ -113,7 +134,8 @@ pub fn run(shared: &AssembleShared, args: &SpringArgs, ctx: &Context) -> Result<
         )
     })?;
     let settings = settings(args, level.voxel_size)?;
-    let sys = lattice::build(level, &settings).with_context(|| shared.input.display().to_string())?;
+    let sys =
+        lattice::build(level, &settings).with_context(|| shared.input.display().to_string())?;
     let c = lattice::kind_counts(&sys);
     log::info!(
         "level {}: {} nodes, {} springs ({} structural, {} shear, {} flexion)",
