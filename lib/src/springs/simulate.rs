@@ -178,7 +178,7 @@ pub fn place(sys: &SpringSystem, p: &Placement) -> Result<State> {
     let c = centre_of_mass(&sys.masses, &x);
     if let Some((axis, angle)) = p.tilt {
         let n = dot3(axis, axis).sqrt();
-        if !(n.is_finite() && n > 0.0) || !angle.is_finite() {
+        if !(n.is_finite() && n > 0.0 && angle.is_finite()) {
             bail!(
                 "tilt axis must be a nonzero vector and the angle finite, found {axis:?}, {angle}"
             );
@@ -1303,7 +1303,7 @@ mod tests {
         .unwrap();
         let mut st = place(&sys, &Placement::default()).unwrap();
         for (i, x) in st.x.iter_mut().enumerate() {
-            x[(i % 3) as usize] += 1e-4 * (i % 5) as f64;
+            x[i % 3] += 1e-4 * (i % 5) as f64;
         }
         let (frames, _) = collect(&sys, &no_gravity(Scheme::Euler, 1e-9, 1), st);
         let f = &frames[0];
