@@ -26,7 +26,11 @@ fn main() {
         stiffness: Stiffness::Youngs(2e5),
         damping: 1.0,
     };
-    let chair = build(&chair_level(12, 13, 13, 0.02), &ls).expect("chair lattice");
+    // A voxsim/springs file given as argument replaces the synthetic chair.
+    let chair = match std::env::args().skip(1).find(|a| a.ends_with(".h5")) {
+        Some(p) => voxsim::io::springs::read(std::path::Path::new(&p)).expect("springs file"),
+        None => build(&chair_level(12, 13, 13, 0.02), &ls).expect("chair lattice"),
+    };
     let pl = Placement {
         tilt: Some(([1.0, 1.0, 0.0], 0.35)),
         height: Some(0.3),
