@@ -98,49 +98,55 @@ fn shape(xi: [f64; 3]) -> [f64; 8] {
 }
 
 /// Local coordinates of p in the trilinear cell with corners x (Newton from
-/// `guess`); None when the Jacobian is singular.
-pub fn inverse_trilinear(x: &[[f64; 3]; 8], p: [f64; 3], guess: [f64; 3]) -> Option<[f64; 3]> {
+/// `guess`, stopping once the position residual is below `tol` metres);
+/// None when the Jacobian is singular.
+pub fn inverse_trilinear(
+    x: &[[f64; 3]; 8],
+    p: [f64; 3],
+    guess: [f64; 3],
+    tol: f64,
+) -> Option<[f64; 3]> {
     let mut xi = guess;
+    let tol2 = tol * tol;
     for _ in 0..8 {
+        let n = shape(xi);
         let mut f = [-p[0], -p[1], -p[2]];
+        for c in 0..8 {
+            for r in 0..3 {
+                f[r] += n[c] * x[c][r];
+            }
+        }
+        if f[0] * f[0] + f[1] * f[1] + f[2] * f[2] <= tol2 {
+            return Some(xi);
+        }
         let mut j = [[0.0f64; 3]; 3]; // j[row = x comp][col = d/dxi_a]
         for (c, o) in OFFS.iter().enumerate() {
             let g = |a: usize| if o[a] > 0.5 { xi[a] } else { 1.0 - xi[a] };
             let dg = |a: usize| if o[a] > 0.5 { 1.0 } else { -1.0 };
             let (g0, g1, g2) = (g(0), g(1), g(2));
-            let n = g0 * g1 * g2;
             let d = [dg(0) * g1 * g2, g0 * dg(1) * g2, g0 * g1 * dg(2)];
             for r in 0..3 {
-                f[r] += n * x[c][r];
                 for a in 0..3 {
                     j[r][a] += d[a] * x[c][r];
                 }
             }
         }
-        let det = j[0][0] * (j[1][1] * j[2][2] - j[1][2] * j[2][1])
-            - j[0][1] * (j[1][0] * j[2][2] - j[1][2] * j[2][0])
-            + j[0][2] * (j[1][0] * j[2][1] - j[1][1] * j[2][0]);
+        let det3 = |m: &[[f64; 3]; 3]| {
+            m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+        };
+        let det = det3(&j);
         if det.abs() < 1e-300 {
             return None;
         }
         // Cramer's rule for J dxi = -f.
-        let b = [-f[0], -f[1], -f[2]];
-        let solve_col = |col: usize| {
+        for a in 0..3 {
             let mut m = j;
             for r in 0..3 {
-                m[r][col] = b[r];
+                m[r][a] = -f[r];
             }
-            (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
-                / det
-        };
-        let dxi = [solve_col(0), solve_col(1), solve_col(2)];
-        for a in 0..3 {
-            xi[a] += dxi[a];
-        }
-        if dxi.iter().all(|d| d.abs() < 1e-10) {
-            break;
+            xi[a] += det3(&m) / det;
         }
     }
     Some(xi)
@@ -206,6 +212,19 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
         .max(1e-12);
     let opts = &r.options.volume;
     let ds_world = opts.step * hmin;
+    // Newton stops at a residual of 1e-6 voxel lengths.
+    let tol = 1e-6 * hmin;
+    // Per 8-bit index: colour, and the opacity of one step (density =
+    // index / 255, opacity per voxel length = --opacity x density).
+    let palette: Vec<[f32; 3]> = (0..=255u8)
+        .map(|i| to_f32(r.options.colormap.color_of_index(i)))
+        .collect();
+    let step_alpha: Vec<f64> = (0..=255u32)
+        .map(|i| {
+            let a_vox = (opts.opacity * i as f64 / 255.0).min(0.999_999);
+            1.0 - (1.0 - a_vox).powf(opts.step)
+        })
+        .collect();
     let cm = r.options.colormap;
     let base = to_f32(r.options.base_color);
     let max = frame.max;
@@ -241,6 +260,11 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
                     first_hit = first_hit.min(fr.depth);
                     let mut cell = fr.elem;
                     let mut xi = [0.5; 3];
+                    let mut corners = elements[cell as usize].map(|n| pos[n as usize]);
+                    let mut corners_of = cell;
+                    // Local coordinates change almost linearly along a ray:
+                    // predict the next sample's from the last step.
+                    let mut last_step = [0.0f64; 3];
                     let mut s = fr.depth as f64 + 0.5 * ds;
                     loop {
                         if s >= s_limit {
@@ -249,10 +273,15 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
                         let p = add(cam.eye, scale(dir, s));
                         // Find the cell holding p, walking across faces.
                         let mut inside = false;
+                        let start_cell = cell;
+                        let xi_before = xi;
+                        let mut guess = [0, 1, 2].map(|a| xi[a] + last_step[a]);
                         for _ in 0..8 {
-                            let el = &elements[cell as usize];
-                            let corners = el.map(|n| pos[n as usize]);
-                            match inverse_trilinear(&corners, p, xi) {
+                            if corners_of != cell {
+                                corners = elements[cell as usize].map(|n| pos[n as usize]);
+                                corners_of = cell;
+                            }
+                            match inverse_trilinear(&corners, p, guess, tol) {
                                 Some(v) => xi = v,
                                 None => break,
                             }
@@ -276,23 +305,27 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
                             cell = nb;
                             xi[axis] += if side == 1 { -1.0 } else { 1.0 };
                             xi = xi.map(|v| v.clamp(-0.5, 1.5));
+                            guess = xi;
                         }
+                        last_step = if cell == start_cell {
+                            [0, 1, 2].map(|a| xi[a] - xi_before[a])
+                        } else {
+                            [0.0; 3]
+                        };
                         if !inside {
                             s_done = s;
                             break;
                         }
-                        let (color, density) = match &node_values {
+                        let (color, a) = match &node_values {
                             Some(nv) => {
                                 let nsh = shape(xi);
                                 let el = &elements[cell as usize];
                                 let v: f64 = (0..8).map(|c| nsh[c] * nv[el[c] as usize]).sum();
-                                let idx = cm.index(v, max);
-                                (to_f32(cm.color_of_index(idx)), idx as f64 / 255.0)
+                                let idx = cm.index(v, max) as usize;
+                                (palette[idx], step_alpha[idx])
                             }
-                            None => (base, 1.0),
+                            None => (base, step_alpha[255]),
                         };
-                        let a_vox = (opts.opacity * density).min(0.999_999);
-                        let a = 1.0 - (1.0 - a_vox).powf(opts.step);
                         let t = (1.0 - alpha) * a;
                         for k in 0..3 {
                             acc[k] += t * color[k] as f64;
@@ -327,7 +360,7 @@ mod tests {
         let xi = [0.2, 0.7, 0.9];
         let nsh = shape(xi);
         let p = (0..8).fold([0.0; 3], |a, c| add(a, scale(x[c], nsh[c])));
-        let got = inverse_trilinear(&x, p, [0.5; 3]).unwrap();
+        let got = inverse_trilinear(&x, p, [0.5; 3], 1e-13).unwrap();
         for a in 0..3 {
             assert!((got[a] - xi[a]).abs() < 1e-9, "{got:?}");
         }
