@@ -531,7 +531,7 @@ pub fn parse_table(text: &str, source: &str) -> Result<Table> {
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
     let split = |l: &str| -> Vec<String> {
-        l.split(|c: char| c == ',' || c == '\t' || c == ' ')
+        l.split([',', '\t', ' '])
             .filter(|s| !s.is_empty())
             .map(|s| s.trim().to_string())
             .collect()
@@ -661,7 +661,7 @@ mod tests {
                 |c: [u8; 3], t: [u8; 3]| (0..3).all(|k| (c[k] as i32 - t[k] as i32).abs() < 40);
             assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[0])).count() > 30);
             assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[1])).count() > 30);
-            assert!(img.pixels.iter().any(|c| *c == [0, 0, 0]), "axes and text");
+            assert!(img.pixels.contains(&[0, 0, 0]), "axes and text");
         }
     }
 

@@ -140,7 +140,7 @@ impl Canvas {
             let z = (z0 + (z1 - z0) * t) as f32;
             // End pixels get partial coverage along the line.
             let end_cov = if xs == xe {
-                (x1 - x0).max(0.0).min(1.0)
+                (x1 - x0).clamp(0.0, 1.0)
             } else if x == xs {
                 1.0 - (x0 + 0.5 - xf).clamp(0.0, 1.0)
             } else if x == xe {
@@ -231,7 +231,7 @@ pub fn fill_triangle(
     mut frag: impl FnMut(usize, f32, [f32; 3]),
 ) {
     if v.iter()
-        .any(|p| !(p.z > super::camera::NEAR) || !p.x.is_finite() || !p.y.is_finite())
+        .any(|p| p.z.is_nan() || p.z <= super::camera::NEAR || !p.x.is_finite() || !p.y.is_finite())
     {
         return;
     }
