@@ -100,3 +100,154 @@ fn modes_bad_inputs() {
     run("vx-modes", &[&out, "-o", &dir.arg("x.h5")]).one_line_error(&["schema", "voxsim/system"]);
     assert!(leftovers(&dir.path).is_empty());
 }
+
+/// A two-level hierarchy of a clamped column (levels 1 and 2).
+fn write_hierarchy(dir: &TestDir) -> String {
+    let mut levels = Vec::new();
+    for (scale, n) in [(1u32, [4usize, 4, 8]), (2, [2, 2, 4])] {
+        let h = 1e-3 * scale as f64;
+        let mut level = box_level(n, [h; 3]);
+        level.scale = scale;
+        let top = n[2] as i32;
+        level.fixed_nodes = (0..level.nodes.len() as u32)
+            .filter(|&i| level.node_grid[i as usize][2] == 0)
+            .collect();
+        level.loaded_nodes = (0..level.nodes.len() as u32)
+            .filter(|&i| level.node_grid[i as usize][2] == top)
+            .collect();
+        levels.push(level);
+    }
+    let h = voxsim::model::Hierarchy {
+        spacing: [1e-3; 3],
+        origin: [0.0; 3],
+        dims: [4, 4, 8],
+        levels,
+    };
+    let path = dir.join("hierarchy.h5");
+    voxsim::io::hierarchy::write(&path, &h, &voxsim::io::Provenance::default()).unwrap();
+    path.display().to_string()
+}
+
+#[test]
+fn assemble_with_default_material_and_flags() {
+    let dir = TestDir::new("fem-assemble");
+    let hier = write_hierarchy(&dir);
+    let out = dir.arg("system_2.h5");
+    run("vx-assemble", &[&hier, "--level", "2", "-o", &out]).ok();
+    let sys = voxsim::io::system::read(std::path::Path::new(&out)).unwrap();
+    assert_eq!(sys.level, 2);
+    assert_eq!(sys.materials.len(), 1);
+    assert_eq!(sys.materials[0].youngs_modulus, 25e3);
+    assert_eq!(sys.fixed_dofs.len(), 3 * 9);
+    // Total mass = rho * volume (16 voxels of 2 mm).
+    let total: f64 = sys.mass.iter().step_by(3).sum();
+    assert!((total - 1060.0 * 16.0 * 8e-9).abs() < 1e-12 * total);
+    // Flags change the material; threads do not change the matrix.
+    let out1 = dir.arg("a.h5");
+    let out2 = dir.arg("b.h5");
+    let flags = [
+        "--youngs",
+        "1e5",
+        "--poisson",
+        "0.3",
+        "--density",
+        "1000",
+        "--alpha",
+        "2",
+    ];
+    let mut args1 = vec![hier.as_str(), "--level", "1", "-o", &out1, "--threads", "1"];
+    args1.extend(flags);
+    run("vx-assemble", &args1).ok();
+    let mut args2 = vec![hier.as_str(), "--level", "1", "-o", &out2, "--threads", "2"];
+    args2.extend(flags);
+    run("vx-assemble", &args2).ok();
+    let a = voxsim::io::system::read(std::path::Path::new(&out1)).unwrap();
+    let b = voxsim::io::system::read(std::path::Path::new(&out2)).unwrap();
+    assert_eq!(a.materials[0].youngs_modulus, 1e5);
+    assert_eq!(a.alpha, 2.0);
+    assert!(a.stiffness == b.stiffness && a.mass == b.mass);
+    // And modes of the assembled file.
+    run("vx-modes", &[&out1, "-o", &dir.arg("m.h5"), "--modes", "3"]).ok();
+}
+
+#[test]
+fn assemble_with_material_file() {
+    let dir = TestDir::new("fem-material");
+    let hier = write_hierarchy(&dir);
+    let toml = dir.join("mat.toml");
+    std::fs::write(
+        &toml,
+        "[[material]]\nname = \"soft\"\nlabel = 1\nyoungs_modulus = 5e3\npoisson_ratio = 0.4\ndensity = 1100.0\n",
+    )
+    .unwrap();
+    let out = dir.arg("s.h5");
+    let toml_arg = toml.display().to_string();
+    run(
+        "vx-assemble",
+        &[&hier, "--level", "1", "-o", &out, "--material", &toml_arg],
+    )
+    .ok();
+    let sys = voxsim::io::system::read(std::path::Path::new(&out)).unwrap();
+    assert_eq!(sys.materials[0].name, "soft");
+    assert_eq!(sys.materials[0].density, 1100.0);
+    // A table without the level's label is refused, naming the label.
+    std::fs::write(
+        &toml,
+        "[[material]]\nname = \"bone\"\nlabel = 3\nyoungs_modulus = 1e9\npoisson_ratio = 0.3\ndensity = 1900.0\n",
+    )
+    .unwrap();
+    run(
+        "vx-assemble",
+        &[&hier, "--level", "1", "-o", &out, "--material", &toml_arg],
+    )
+    .one_line_error(&["label 1"]);
+    std::fs::write(&toml, "[[material]]\nname = \"x\"\nlabel = 1\nyoung = 1\n").unwrap();
+    run(
+        "vx-assemble",
+        &[
+            &hier,
+            "--level",
+            "1",
+            "-o",
+            &dir.arg("t.h5"),
+            "--material",
+            &toml_arg,
+        ],
+    )
+    .one_line_error(&["mat.toml"]);
+}
+
+#[test]
+fn assemble_bad_inputs() {
+    let dir = TestDir::new("fem-assemble-bad");
+    let hier = write_hierarchy(&dir);
+    let out = dir.arg("s.h5");
+    run("vx-assemble", &[&hier, "--level", "4", "-o", &out]).one_line_error(&["level 4", "1, 2"]);
+    run(
+        "vx-assemble",
+        &[&hier, "--level", "1", "-o", &out, "--poisson", "0.5"],
+    )
+    .one_line_error(&["Poisson"]);
+    run(
+        "vx-assemble",
+        &[&hier, "--level", "1", "-o", &out, "--youngs=-3"],
+    )
+    .one_line_error(&["Young"]);
+    run(
+        "vx-assemble",
+        &[&hier, "--level", "1", "-o", &out, "--alpha=-1"],
+    )
+    .one_line_error(&["--alpha"]);
+    run(
+        "vx-assemble",
+        &[&hier, "--level", "1", "-o", &out, "--model", "springs"],
+    )
+    .one_line_error(&["springs"]);
+    run(
+        "vx-assemble",
+        &[&dir.arg("missing.h5"), "--level", "1", "-o", &out],
+    )
+    .one_line_error(&["missing.h5"]);
+    assert!(!dir.join("s.h5").exists());
+    assert!(leftovers(&dir.path).is_empty());
+}
