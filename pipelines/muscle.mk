@@ -48,11 +48,17 @@ FEM_MODES_LEVELS ?= 2 4 8 16
 FEM_ASSEMBLE_OPTS ?=
 FEM_MODES_OPTS ?=
 
-$(MUSCLE_OUT)/system_%.h5: $(MUSCLE_OUT)/hierarchy.h5
+$(MUSCLE_OUT)/system_%.h5: $(MUSCLE_OUT)/hierarchy.h5 $(BIN)/vx-assemble
 	$(BIN)/vx-assemble $< --level $* -o $@ $(FEM_ASSEMBLE_OPTS)
 
-$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5
+$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 $(BIN)/vx-modes
 	$(BIN)/vx-modes $< --modes $(FEM_MODES) -o $@ $(FEM_MODES_OPTS)
+
+# Benchmark (make bench): one JSON line per level, coarse to fine (assembly,
+# nnz(K), ordering/symbolic/numeric factorization, nnz(L), one solve, 20
+# modes, peak RSS so far in the process).
+$(MUSCLE_OUT)/bench_fem.jsonl: $(foreach s,16 8 4 2 1,$(MUSCLE_OUT)/system_$(s).h5)
+	$(CARGO) run --$(PROFILE) -q -p voxsim --example fem_bench -- $^ --modes 20 > $@.tmp && mv $@.tmp $@
 
 .PHONY: muscle-fem
 muscle-fem: $(foreach s,$(FEM_LEVELS),$(MUSCLE_OUT)/system_$(s).h5) \
