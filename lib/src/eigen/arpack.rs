@@ -6,7 +6,7 @@
 //! ARPACK keeps state in Fortran SAVE variables and is not reentrant: every
 //! call is serialized by a process-wide lock.
 
-use std::os::raw::{c_char, c_int};
+use std::os::raw::c_int;
 use std::sync::Mutex;
 
 use anyhow::{anyhow, bail, Result};
@@ -125,8 +125,8 @@ where
     let _guard = ARPACK_LOCK
         .lock()
         .map_err(|_| anyhow!("ARPACK lock poisoned"))?;
-    let bmat = b"G\0".as_ptr() as *const c_char;
-    let which = b"LM\0".as_ptr() as *const c_char;
+    let bmat = c"G".as_ptr();
+    let which = c"LM".as_ptr();
     let mut ido: c_int = 0;
     let mut info: c_int = 1; // use `resid` as the starting vector
     let mut resid = starting_vector(n);
@@ -203,7 +203,7 @@ where
     let select = vec![0 as c_int; ncv];
     let mut d = vec![0.0f64; nev];
     let mut z = vec![0.0f64; n * nev];
-    let howmny = b"A\0".as_ptr() as *const c_char;
+    let howmny = c"A".as_ptr();
     let mut info2: c_int = 0;
     // SAFETY: as above; z is n x nev, d has nev entries, select ncv.
     unsafe {

@@ -72,7 +72,7 @@ fn patch_test_affine_field_gives_uniform_hooke_stress() {
     // An irregular (L-shaped, notched) block of non-cubic voxels.
     let base = box_level([4, 3, 3], [1.0e-3, 0.7e-3, 1.3e-3]);
     let level = carve(&base, |[i, j, k]| {
-        !(i >= 2 && k >= 2) && !(i == 0 && j == 2 && k == 0)
+        !(i >= 2 && k >= 2 || i == 0 && j == 2 && k == 0)
     });
     let m = material(3.0e4, 0.3, 1000.0);
     let sys = system(&level, m.clone());
