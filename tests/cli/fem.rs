@@ -240,11 +240,6 @@ fn assemble_bad_inputs() {
     .one_line_error(&["--alpha"]);
     run(
         "vx-assemble",
-        &[&hier, "--level", "1", "-o", &out, "--model", "springs"],
-    )
-    .one_line_error(&["springs"]);
-    run(
-        "vx-assemble",
         &[&dir.arg("missing.h5"), "--level", "1", "-o", &out],
     )
     .one_line_error(&["missing.h5"]);

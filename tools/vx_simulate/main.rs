@@ -74,7 +74,10 @@ struct Args {
     /// Rayleigh damping beta (s), overriding the system and scenario.
     #[arg(long)]
     beta: Option<f64>,
-    #[command(flatten, next_help_heading = "Mass-spring options (voxsim/springs input)")]
+    #[command(
+        flatten,
+        next_help_heading = "Mass-spring options (voxsim/springs input)"
+    )]
     springs: springs::SpringArgs,
     #[command(flatten)]
     common: CommonArgs,

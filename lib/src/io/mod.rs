@@ -338,6 +338,7 @@ impl H5Writer {
             .with_fcpl(|p| p.obj_track_times(false))
             .create(guard.path())
             .map_err(|e| anyhow!("{}: cannot create HDF5 file: {e}", dest.display()))?;
+        set_cloexec(&file);
         write_str_attr(&file, "schema", schema.name)?;
         file.new_attr::<u32>()
             .shape(2)
@@ -509,6 +510,23 @@ fn read_str_list_attr(loc: &Location, name: &str) -> Result<Vec<String>> {
     Ok(v.iter().map(|s| s.as_str().to_string()).collect())
 }
 
+/// Mark the file's descriptor close-on-exec. HDF5 opens files without
+/// O_CLOEXEC, so a program that spawns others while it has a file open (a
+/// test harness, a pipeline driver) would hand them the descriptor and its
+/// file lock, and the children would then fail to open that file.
+fn set_cloexec(file: &hdf5::File) {
+    hdf5::sync::sync(|| unsafe {
+        let mut handle: *mut std::ffi::c_void = std::ptr::null_mut();
+        let ok =
+            hdf5_sys::h5f::H5Fget_vfd_handle(file.id(), hdf5_sys::h5p::H5P_DEFAULT, &mut handle);
+        if ok >= 0 && !handle.is_null() {
+            // The default (sec2) driver's handle is a pointer to its int fd.
+            let fd = *(handle as *const libc::c_int);
+            libc::fcntl(fd, libc::F_SETFD, libc::FD_CLOEXEC);
+        }
+    });
+}
+
 /// True when the file starts with the HDF5 signature (at 0 or a user block).
 pub fn is_hdf5(path: &Path) -> bool {
     use std::io::{Read, Seek, SeekFrom};
@@ -549,6 +567,7 @@ pub fn open_any(path: &Path) -> Result<H5Reader> {
             e
         )
     })?;
+    set_cloexec(&file);
     let schema = read_str_attr(&file, "schema").ok();
     let version = file
         .attr("schema_version")

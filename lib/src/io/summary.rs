@@ -13,7 +13,9 @@ pub fn summary(path: &Path, schema: &str) -> Result<Option<String>> {
     Ok(match schema {
         "voxsim/trajectory" => Some(trajectory(path)?),
         "voxsim/springs" => Some(super::springs::summary(path)?),
-        "voxsim/hierarchy" => Some(crate::pyramid::summary_table(&super::hierarchy::read(path)?)),
+        "voxsim/hierarchy" => Some(crate::pyramid::summary_table(&super::hierarchy::read(
+            path,
+        )?)),
         "voxsim/modes" => Some(modes(path)?),
         "voxsim/system" => Some(system(path)?),
         _ => None,
@@ -59,7 +61,13 @@ fn modes(path: &Path) -> Result<String> {
             None => String::new(),
         }
     );
-    for (i, ((f, w), r)) in m.frequencies_hz().iter().zip(m.omega()).zip(&m.residuals).enumerate() {
+    for (i, ((f, w), r)) in m
+        .frequencies_hz()
+        .iter()
+        .zip(m.omega())
+        .zip(&m.residuals)
+        .enumerate()
+    {
         s.push_str(&format!("  {:>4}  {f:>14.6}  {w:>13.6}  {r:.2e}\n", i + 1));
     }
     Ok(s)
