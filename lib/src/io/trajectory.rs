@@ -46,9 +46,15 @@ pub struct TrajectoryWriter {
     geometry: bool,
 }
 
-fn frames_per_chunk(values_per_frame: usize, bytes: usize) -> usize {
-    // About 4 MiB a chunk.
-    ((4usize << 20) / (values_per_frame.max(1) * bytes)).clamp(1, 1024)
+/// Frames per chunk: per-node and per-element arrays get one frame a chunk,
+/// so appending a frame never rewrites (and re-compresses) earlier frames;
+/// scalar series get 1024 values a chunk.
+fn frames_per_chunk(values_per_frame: usize) -> usize {
+    if values_per_frame > 1 {
+        1
+    } else {
+        1024
+    }
 }
 
 impl TrajectoryWriter {
@@ -75,12 +81,7 @@ impl TrajectoryWriter {
             let mut extents = vec![hdf5::Extent::resizable(0)];
             extents.extend(inner.iter().map(|&d| hdf5::Extent::fixed(d)));
             let per_frame: usize = inner.iter().product();
-            let bytes = if header.precision == Precision::F64 || inner.is_empty() {
-                8
-            } else {
-                4
-            };
-            let mut chunk = vec![frames_per_chunk(per_frame, bytes)];
+            let mut chunk = vec![frames_per_chunk(per_frame)];
             chunk.extend(inner.iter().map(|&d| d.max(1)));
             let b = root
                 .new_dataset_builder()
