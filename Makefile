@@ -9,6 +9,9 @@
 
 SHELL := /bin/bash
 .DELETE_ON_ERROR:
+# Keep every stage output (pattern-rule intermediates too): they are the
+# files users inspect.
+.SECONDARY:
 .SUFFIXES:
 
 CARGO ?= cargo

@@ -61,10 +61,12 @@ $(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) | tools
 
 # --- pyramid ---
 # Multiresolution hierarchy (the paper's Table 1). Fixed (bottom) and loaded
-# (top) node sets: vx-pyramid's defaults, the lowest and highest points of
-# each level along the muscle's principal axis.
+# (top) node sets: the nodes within 4 mm of each end of the muscle along its
+# principal axis. (vx-pyramid's default, the extreme points only, matches
+# Table 1's small counts but can leave a coarse level's fixed nodes on one
+# line, which does not pin the body.)
 MUSCLE_LEVELS ?= 1,2,4,8,16
-MUSCLE_PYRAMID_OPTS ?=
+MUSCLE_PYRAMID_OPTS ?= --fixed bottom:long:4mm --loaded top:long:4mm
 MUSCLE_HIERARCHY := $(MUSCLE_OUT)/hierarchy.h5
 $(MUSCLE_HIERARCHY): $(MUSCLE_LABELS) | tools
 	$(MT) $(PYRAMID) $< -o $@ --levels $(MUSCLE_LEVELS) $(MUSCLE_PYRAMID_OPTS)
@@ -81,9 +83,9 @@ $(MUSCLE_OUT)/system_%.h5: $(MUSCLE_HIERARCHY) $(MUSCLE_MATERIAL) | tools
 $(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 | tools
 	$(MT) $(MODES) $< --modes $(FEM_MODES) -o $@
 
-# Local deformation region: a box around the loaded (top) end of the muscle,
-# given in metres (x0,y0,z0,x1,y1,z1); see pipelines/muscle.toml.
-MUSCLE_REGION ?= $(shell awk -F' *= *' '/^region_box/{gsub(/[" ]/,"",$$2); print $$2}' $(MUSCLE_CONFIG))
+# Local deformation region: a box (metres, x0,y0,z0,x1,y1,z1) holding the
+# loaded (top) end of the phantom muscle, which runs along z from 3 to 68 mm.
+MUSCLE_REGION ?= -1,-1,0.045,1,1,1
 $(MUSCLE_OUT)/modes_region_%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) | tools
 	$(MT) $(MODES) $< --modes $(FEM_MODES) --region $(MUSCLE_REGION) -o $@
 
@@ -93,10 +95,11 @@ $(MUSCLE_OUT)/modes_region_%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) | to
 # the level-8 run refined to level 2 and compared with a level-2 run.
 STATIC_LEVEL ?= 4
 STATIC_FORCES ?= 0 500 750 1000
-# Force direction (unit vector); the paper loads the top "in three directions".
-FORCE_DIR ?= 0.577350269,0.577350269,0.577350269
+# Force direction (unit vector): along the muscle's axis (z), pulling the top
+# end away from the fixed bottom, as a muscle's line of action.
+FORCE_DIR ?= 0,0,1
 DYN_COARSE ?= 8
-DYN_FORCE ?= 577.350269,577.350269,577.350269
+DYN_FORCE ?= 0,0,1000
 DYN_LOCAL_LEVELS ?= 8 4 2
 DYN_FINE ?= 2
 DYN_SIM_FLAGS ?= --scenario $(MUSCLE_CONFIG)

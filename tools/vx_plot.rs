@@ -128,12 +128,7 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
         }
         What::Spectrum { modes } => {
             if voxsim::io::is_hdf5(modes) {
-                // TODO(lead): plot::spectrum(&voxsim::io::modes::read(modes)?, w, h) once
-                // io::modes (branch fem) is merged.
-                bail!(
-                    "{}: reading voxsim/modes files is not wired up yet; pass a text file with one frequency (Hz) per line",
-                    modes.display()
-                )
+                plot::spectrum(&voxsim::io::modes::read(modes)?, w, h)?
             } else {
                 let text = std::fs::read_to_string(modes)
                     .with_context(|| format!("{}: cannot read", modes.display()))?;
