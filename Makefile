@@ -18,7 +18,7 @@ CARGO ?= cargo
 # The dev profile is optimized (see Cargo.toml); tests and pipelines share it,
 # so one build serves both. `make bench` uses release.
 PROFILE ?= dev
-BIN := $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
+BIN ?= $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
 OUT ?= out
 STAMP := target/.deps-ok
 
@@ -46,7 +46,9 @@ build: deps
 
 # Pipeline stages depend on the tools order-only: they must exist, but a
 # rebuilt tool does not by itself re-run finished stages.
-tools: build
+# NO_BUILD=1 (used by the test suite, which has built the tools already)
+# skips cargo.
+tools: $(if $(NO_BUILD),,build)
 
 test: deps
 	$(CARGO) test --workspace --profile $(PROFILE)

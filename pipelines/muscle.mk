@@ -37,13 +37,14 @@ METHOD ?= direct
 MUSCLE_NOISE ?= 0.03
 MUSCLE_PHANTOM_SEED ?= 1
 MUSCLE_PHANTOM_OPTS ?=
-SPACING ?= 0.00033,0.00033,0.001
 MUSCLE_SEGMENT_OPTS ?=
 MUSCLE_LABELS := $(MUSCLE_OUT)/labels.h5
 
 ifeq ($(SLICES),)
 MUSCLE_SLICES := $(MUSCLE_OUT)/slices
 MUSCLE_SEED_ARG = --seed $$(awk '/^seed /{print $$2}' $(MUSCLE_OUT)/phantom.txt)
+# The phantom's own spacing (it changes with --scale).
+SPACING = $$(awk '/^spacing /{print $$2}' $(MUSCLE_OUT)/phantom.txt)
 MUSCLE_SLICES_STAMP := $(MUSCLE_OUT)/phantom.txt
 $(MUSCLE_OUT)/phantom.txt: | tools
 	@mkdir -p $(MUSCLE_OUT)
@@ -51,6 +52,7 @@ $(MUSCLE_OUT)/phantom.txt: | tools
 	  --noise $(MUSCLE_NOISE) --seed $(MUSCLE_PHANTOM_SEED) $(MUSCLE_PHANTOM_OPTS) > $@.tmp && mv $@.tmp $@
 else
 MUSCLE_SLICES := $(SLICES)
+SPACING ?= $(error SLICES is set: give SPACING=x,y,z, the voxel size in metres)
 MUSCLE_SEED_ARG = $(if $(SEED_VOXEL),--seed $(SEED_VOXEL))
 MUSCLE_SLICES_STAMP := $(wildcard $(SLICES)/*)
 endif

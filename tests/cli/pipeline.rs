@@ -1,0 +1,155 @@
+//! The whole small pipeline through the Makefile: both case studies on a
+//! reduced phantom, incremental re-runs, and a stage replaced by a script.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use crate::util::*;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn make(out: &Path, args: &[&str]) -> (i32, String) {
+    let bin_dir = bin("vx-info").parent().unwrap().to_path_buf();
+    let output = Command::new("make")
+        .current_dir(repo())
+        .arg("-j2")
+        .arg(format!("OUT={}", out.display()))
+        .arg(format!("BIN={}", bin_dir.display()))
+        .arg("NO_BUILD=1")
+        .arg("MUSCLE_PHANTOM_OPTS=--scale 2")
+        .args(args)
+        .env("SOURCE_DATE_EPOCH", "1700000000")
+        .output()
+        .expect("make runs");
+    let text = format!(
+        "make {}\n--- stdout ---\n{}\n--- stderr ---\n{}",
+        args.join(" "),
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    (output.status.code().unwrap_or(-1), text)
+}
+
+fn lines(p: &Path) -> usize {
+    std::fs::read_to_string(p)
+        .map(|s| s.lines().count())
+        .unwrap_or(0)
+}
+
+#[test]
+fn demo_pipelines_run_and_rerun_incrementally() {
+    let d = TestDir::new("pipeline");
+    let (code, log) = make(&d.path, &["muscle", "chair"]);
+    assert_eq!(code, 0, "{log}");
+    let muscle = d.join("muscle");
+    let chair = d.join("chair");
+    let summary = std::fs::read_to_string(muscle.join("summary.md")).unwrap();
+    for needle in [
+        "Table 1",
+        "voxel size",
+        "Modes",
+        "frequency",
+        "refined_s2",
+        "render/global_s8.gif",
+    ] {
+        assert!(
+            summary.contains(needle),
+            "muscle summary lacks {needle:?}:\n{summary}"
+        );
+    }
+    for f in [
+        "render/static_1000N.png",
+        "render/global_s8.gif",
+        "render/local_s2.gif",
+        "compare_s2.txt",
+    ] {
+        assert!(muscle.join(f).is_file(), "missing {f}\n{log}");
+    }
+    for f in [
+        "render/wireframe.gif",
+        "render/volume.gif",
+        "trajectory.h5",
+        "summary.md",
+    ] {
+        assert!(chair.join(f).is_file(), "missing chair {f}\n{log}");
+    }
+    // The chair run has the paper's 936 frames.
+    let info = run(
+        "vx-info",
+        &[&chair.join("trajectory.h5").display().to_string()],
+    )
+    .ok();
+    assert!(info.stdout().contains("936 frames"), "{}", info.stdout());
+
+    // Nothing is out of date: a second run re-runs no stage.
+    let before = lines(&muscle.join("timings.tsv")) + lines(&chair.join("timings.tsv"));
+    let (code, log) = make(&d.path, &["muscle", "chair"]);
+    assert_eq!(code, 0, "{log}");
+    let after = lines(&muscle.join("timings.tsv")) + lines(&chair.join("timings.tsv"));
+    assert_eq!(before, after, "a second run re-ran stages:\n{log}");
+
+    // A changed input re-runs only what depends on it: the chair mesh.
+    let muscle_runs = lines(&muscle.join("timings.tsv"));
+    let chair_runs = lines(&chair.join("timings.tsv"));
+    std::thread::sleep(std::time::Duration::from_millis(1100));
+    let obj = chair.join("chair.obj");
+    let text = std::fs::read_to_string(&obj).unwrap();
+    std::fs::write(&obj, text).unwrap();
+    let (code, log) = make(&d.path, &["muscle", "chair"]);
+    assert_eq!(code, 0, "{log}");
+    assert_eq!(
+        lines(&muscle.join("timings.tsv")),
+        muscle_runs,
+        "muscle stages re-ran:\n{log}"
+    );
+    assert!(
+        lines(&chair.join("timings.tsv")) > chair_runs,
+        "chair stages did not re-run:\n{log}"
+    );
+    assert!(
+        log.contains("vx-voxelize") && !log.contains("vx-segment"),
+        "{log}"
+    );
+}
+
+#[test]
+fn a_stage_can_be_replaced_by_a_script_writing_the_documented_layout() {
+    let d = TestDir::new("pipeline-swap");
+    // The "segmenter": ignores the slices and writes the phantom's ground
+    // truth, which is a voxsim/labels file as docs/formats.md documents it.
+    let script = d.join("my-segmenter.sh");
+    let truth = d.join("muscle/truth.h5");
+    std::fs::write(
+        &script,
+        format!(
+            "#!/bin/sh\n# usage: my-segmenter SLICES -o OUT ...\nout=\"\"\nwhile [ $# -gt 0 ]; do [ \"$1\" = -o ] && out=\"$2\"; shift; done\ncp \"{}\" \"$out\"\n",
+            truth.display()
+        ),
+    )
+    .unwrap();
+    let status = Command::new("chmod")
+        .arg("+x")
+        .arg(&script)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let seg = format!("SEGMENT={}", script.display());
+    let target = d.join("muscle/hierarchy.h5").display().to_string();
+    let (code, log) = make(&d.path, &[&seg, &target]);
+    assert_eq!(code, 0, "{log}");
+    assert!(log.contains("my-segmenter.sh"), "{log}");
+    let info = run("vx-info", &[&target]).ok();
+    // The hierarchy was built from the ground truth: its history starts with vx-phantom.
+    assert!(
+        info.stdout().contains("vx-phantom muscle"),
+        "{}",
+        info.stdout()
+    );
+    assert!(
+        info.stdout().contains("voxsim/hierarchy"),
+        "{}",
+        info.stdout()
+    );
+}
