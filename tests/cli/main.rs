@@ -7,6 +7,7 @@ mod util;
 mod dynamics;
 mod fem;
 mod foundation;
+mod golden;
 mod pipeline;
 mod pyramid;
 mod render;
