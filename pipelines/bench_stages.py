@@ -1,0 +1,197 @@
+"""What `make bench` measures (called by bench.py): the stage tools on the
+full-size phantoms, and the library benchmark programs in lib/examples."""
+
+import json
+import os
+import re
+import subprocess
+
+PAPER_TABLE1 = {16: (28, 91, 4, 4), 8: (219, 450, 4, 4), 4: (1840, 2664, 9, 4), 2: (14578, 17723, 11, 9), 1: (116630, 128924, 31, 22)}
+
+
+def tool(ctx, name):
+    return os.path.join(ctx["bin"], name)
+
+
+def w(ctx, name):
+    return os.path.join(ctx["work"], name)
+
+
+def level_table(ctx, info_text):
+    rows = {}
+    for line in info_text.splitlines():
+        m = re.match(r"\s*(\d+) x \d+ x \d+\s+\S+\s+(\d+)\s+(\d+)\s+(\d+)\s+(\d+)", line)
+        if m:
+            s, v, n, f, l = map(int, m.groups())
+            rows[s] = (v, n, f, l)
+    return rows
+
+
+def json_objects(text):
+    """JSON objects printed one per line (also as lines of a JSON array)."""
+    try:
+        whole = json.loads(text)
+        items = whole if isinstance(whole, list) else [whole]
+        for o in items:
+            if isinstance(o, dict):
+                yield o
+        return
+    except json.JSONDecodeError:
+        pass
+    for line in text.splitlines():
+        line = line.strip().lstrip("[").rstrip(",").rstrip("]")
+        if line.startswith("{"):
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError:
+                pass
+
+
+def flatten(o, prefix=""):
+    """Numeric leaves of nested dicts/lists as (dotted key, value)."""
+    if isinstance(o, dict):
+        for k, v in o.items():
+            yield from flatten(v, f"{prefix}{k}.")
+    elif isinstance(o, list):
+        for i, v in enumerate(o):
+            tag = v.get("scheme") or v.get("name") or str(i) if isinstance(v, dict) else str(i)
+            yield from flatten(v, f"{prefix}{tag}.")
+    elif isinstance(o, (int, float)) and not isinstance(o, bool):
+        yield prefix.rstrip("."), o
+
+
+def unit_of(key):
+    for suffix, unit in (("_ms", "ms"), ("_s", "s"), ("_seconds", "s"), ("_mib", "MiB"), ("_mb", "MB"), ("_bytes", "B"), ("_per_s", "1/s"), ("_hz", "Hz")):
+        if key.endswith(suffix):
+            return unit
+    return ""
+
+
+def example_records(ctx, record, name, args, label):
+    exe = os.path.join(ctx["examples"], name)
+    if not os.path.exists(exe):
+        record(f"{label}.missing", 0, "", note=f"{exe} not built")
+        return []
+    p = subprocess.run([exe] + args, capture_output=True, text=True, env=dict(os.environ, RAYON_NUM_THREADS="2"))
+    if p.returncode != 0:
+        record(f"{label}.failed", p.returncode, "", note=p.stderr.strip()[-300:])
+        return []
+    objs = list(json_objects(p.stdout))
+    for i, o in enumerate(objs):
+        tag = o.get("name") or o.get("case") or str(i)
+        if "value" in o and isinstance(o["value"], (int, float)):
+            record(f"{label}.{tag}", o["value"], o.get("unit", ""), o.get("level"), o.get("sizes"))
+            continue
+        for k, v in flatten(o):
+            record(f"{label}.{tag}.{k}", v, unit_of(k), o.get("level"))
+    return objs
+
+
+def run(ctx, record, run_timed, run_records, fit_exponent):
+    runs = ctx["runs"]
+    t = {"levels": {}, "headline": {}}
+    q = ["-q", "--threads", "2"]
+
+    # Muscle: phantom -> segment -> pyramid.
+    p = subprocess.run([tool(ctx, "vx-phantom"), "muscle", "-o", w(ctx, "slices"), "--truth", w(ctx, "truth.h5")], capture_output=True, text=True, check=True)
+    meta = dict(l.split(" ", 1) for l in p.stdout.splitlines() if " " in l)
+    sec, rss, _ = run_timed([tool(ctx, "vx-segment"), w(ctx, "slices"), "-o", w(ctx, "labels.h5"), "--spacing", meta["spacing"].strip(), "--seed", meta["seed"].strip()] + q, runs)
+    record("segment.full_phantom", sec, "s", sizes={"voxels": 140 * 220 * 71})
+    record("segment.full_phantom.peak_rss", rss, "MiB")
+    sec, rss, _ = run_timed([tool(ctx, "vx-pyramid"), w(ctx, "labels.h5"), "-o", w(ctx, "hierarchy.h5"), "--levels", "1,2,4,8,16", "--fixed", "bottom:long:4mm", "--loaded", "top:long:4mm"] + q, runs)
+    record("pyramid.full_phantom_5_levels", sec, "s")
+    record("pyramid.peak_rss", rss, "MiB")
+    info = subprocess.run([tool(ctx, "vx-info"), w(ctx, "hierarchy.h5")], capture_output=True, text=True, check=True).stdout
+    table = level_table(ctx, info)
+    t["table1"] = table
+
+    material = os.path.join(os.path.dirname(os.path.abspath(__file__)), "muscle-material.toml")
+    levels = [16, 8, 4, 2] if ctx["quick"] else [16, 8, 4, 2, 1]
+    for s in levels:
+        row = {}
+        sysf = w(ctx, f"system_{s}.h5")
+        sec, rss, _ = run_timed([tool(ctx, "vx-assemble"), w(ctx, "hierarchy.h5"), "--level", str(s), "-o", sysf, "--material", material] + q, runs)
+        row["assemble_s"], row["assemble_rss"] = sec, rss
+        record("assemble", sec, "s", level=s, sizes={"nodes": table.get(s, (0, 0))[1]})
+        if s >= 2:
+            sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "-o", w(ctx, f"static_{s}.h5")] + q, runs)
+            row["static_s"], row["static_rss"] = sec, rss
+            record("static_solve", sec, "s", level=s)
+            r = 1 if s <= 2 else runs
+            sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "-o", w(ctx, f"modes_{s}.h5")] + q, r)
+            row["modes_s"], row["modes_rss"] = sec, rss
+            record("modes_20", sec, "s", level=s)
+            if s >= 4:
+                sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "direct", "--scheme", "seed", "--force", "0,0,1000", "--duration", "0.21", "--dt", "1e-3", "--frame-every", "10", "-o", w(ctx, f"direct_{s}.h5")] + q, runs)
+                row["direct_s"] = sec
+                record("direct_22_frames", sec, "s", level=s)
+        record("peak_rss_level", max(v for k, v in row.items() if k.endswith("_rss")), "MiB", level=s)
+        t["levels"][s] = row
+        for f in (sysf,):
+            if s == 1 and os.path.exists(f):
+                os.remove(f)
+
+    nodes = [table[s][1] for s in levels if s in table and "assemble_s" in t["levels"][s]]
+    for key in ("assemble_s", "static_s", "modes_s"):
+        xs = [table[s][1] for s in levels if key in t["levels"][s]]
+        ys = [t["levels"][s][key] for s in levels if key in t["levels"][s]]
+        e = fit_exponent(xs, ys)
+        if e is not None:
+            record(f"exponent.{key[:-2]}", e, "", note="time ~ nodes^exponent over the levels")
+            t.setdefault("exponents", {})[key[:-2]] = e
+    _ = nodes
+
+    # The paper's muscle run: 450 nodes (level 8), 22 frames, 0.76 s.
+    if 8 in t["levels"] and "direct_s" in t["levels"][8]:
+        t["headline"]["muscle"] = t["levels"][8]["direct_s"]
+
+    # Chair: phantom -> voxelize -> pyramid -> springs -> 936 frames.
+    subprocess.run([tool(ctx, "vx-phantom"), "chair", "-o", w(ctx, "chair.obj")], check=True, capture_output=True)
+    sec, _, _ = run_timed([tool(ctx, "vx-voxelize"), w(ctx, "chair.obj"), "-o", w(ctx, "chair_labels.h5")] + q, runs)
+    record("voxelize.chair", sec, "s")
+    subprocess.run([tool(ctx, "vx-pyramid"), w(ctx, "chair_labels.h5"), "-o", w(ctx, "chair_h.h5"), "--levels", "1", "--fixed", "none", "--loaded", "none", "-q"], check=True)
+    subprocess.run([tool(ctx, "vx-assemble"), w(ctx, "chair_h.h5"), "--level", "1", "--model", "springs", "-o", w(ctx, "chair_springs.h5"), "--spring-youngs", "1e6", "-q"], check=True)
+    sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), w(ctx, "chair_springs.h5"), "-o", w(ctx, "chair_traj.h5"), "--scheme", "euler"] + q, runs)
+    record("chair.936_frames_with_output", sec, "s", sizes={"frames": 936})
+    t["headline"]["chair"] = sec
+    chair_info = subprocess.run([tool(ctx, "vx-info"), w(ctx, "chair_springs.h5")], capture_output=True, text=True).stdout
+    t["chair_info"] = chair_info[chair_info.find("summary:"):] if "summary:" in chair_info else ""
+
+    # Library benchmark programs.
+    example_records(ctx, record, "render_bench", ["3"], "render")
+    example_records(ctx, record, "bench_dynamics", ["390000", "20", "20"], "dynamics")
+    example_records(ctx, record, "springs_bench", ["--quick"], "springs")
+    return t
+
+
+def report(result, t):
+    m = result["machine"]
+    recs = result["records"]
+    out = ["# voxsim benchmark report", "",
+           f"Machine: {m['cores']} cores, {m['cpu']}, {m['memory']}; {m['system']}. Created {result['created']}.",
+           "Every time is the median of several runs (see `runs` in results.json); stage tools are timed as whole processes (reading and writing files included) with `--threads 2`.", ""]
+    out += ["## The paper's Table 1 on the phantom, with our per-level costs", "",
+            "| voxel size | voxels (paper) | nodes (paper) | fixed (paper) | loaded (paper) | assemble s | static s | 20 modes s | 22 direct frames s | peak RSS MiB |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in sorted(t.get("table1", {}), reverse=True):
+        v, n, f, l = t["table1"][s]
+        pv, pn, pf, pl = PAPER_TABLE1.get(s, ("", "", "", ""))
+        row = t["levels"].get(s, {})
+        fmt = lambda k: f"{row[k]:.3f}" if k in row else "-"
+        rss = max([row[k] for k in row if k.endswith("_rss")], default=None)
+        out.append(f"| {s} | {v} ({pv}) | {n} ({pn}) | {f} ({pf}) | {l} ({pl}) | {fmt('assemble_s')} | {fmt('static_s')} | {fmt('modes_s')} | {fmt('direct_s')} | {rss:.0f} |" if rss else f"| {s} | {v} ({pv}) | {n} ({pn}) | {f} ({pf}) | {l} ({pl}) | - | - | - | - | - |")
+    out += ["", "Fixed/loaded sets here are the 4 mm end slabs the pipeline uses (the paper's counts are of its own selection).", ""]
+    out += ["## The paper's headline runs beside ours", "",
+            "| run | paper (195 MHz R10000) | ours |", "|---|---|---|"]
+    if "chair" in t["headline"]:
+        out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs) | 93 s (with display) | {t['headline']['chair']:.2f} s (simulation and writing the trajectory) |")
+    if "muscle" in t["headline"]:
+        out.append(f"| muscle: 22 frames of direct integration at voxel size 8 (paper: 450 nodes) | 0.76 s | {t['headline']['muscle']:.3f} s (whole vx-simulate process) |")
+    out += ["", "## How cost grows with the number of nodes", ""]
+    for k, e in t.get("exponents", {}).items():
+        out.append(f"- {k}: time ~ nodes^{e:.2f}")
+    out += ["", "## Every figure", "", "| name | level | value | unit | runs |", "|---|---|---|---|---|"]
+    for r in recs:
+        out.append(f"| {r['name']} | {r.get('level', '')} | {r['value']:.6g} | {r['unit']} | {r['runs']} |")
+    out.append("")
+    return "\n".join(out)
