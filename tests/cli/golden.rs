@@ -41,43 +41,208 @@ fn check(d: &TestDir, name: &str, abs: &str, rel: &str) {
         std::fs::copy(&out, &gold).unwrap();
         return;
     }
-    assert!(gold.is_file(), "golden file {} missing: run `make golden`", gold.display());
-    let r = run("vx-diff", &[&out.display().to_string(), &gold.display().to_string(), "--abs", abs, "--rel", rel]);
-    assert_eq!(r.code(), 0, "{name} differs from its golden file:\n{}\n{}", r.stdout(), r.stderr());
+    assert!(
+        gold.is_file(),
+        "golden file {} missing: run `make golden`",
+        gold.display()
+    );
+    let r = run(
+        "vx-diff",
+        &[
+            &out.display().to_string(),
+            &gold.display().to_string(),
+            "--abs",
+            abs,
+            "--rel",
+            rel,
+        ],
+    );
+    assert_eq!(
+        r.code(),
+        0,
+        "{name} differs from its golden file:\n{}\n{}",
+        r.stdout(),
+        r.stderr()
+    );
 }
 
 fn size_of_dir(p: &Path) -> u64 {
-    std::fs::read_dir(p).map(|r| r.filter_map(|e| e.ok()).filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum()).unwrap_or(0)
+    std::fs::read_dir(p)
+        .map(|r| {
+            r.filter_map(|e| e.ok())
+                .filter_map(|e| e.metadata().ok())
+                .map(|m| m.len())
+                .sum()
+        })
+        .unwrap_or(0)
 }
 
 #[test]
 fn golden_muscle_chain() {
     let d = TestDir::new("golden-muscle");
     let t = "--threads=2";
-    let p = run("vx-phantom", &["muscle", "--scale", "4", "-o", &d.arg("slices"), "--truth", &d.arg("truth.h5"), t]).ok();
+    let p = run(
+        "vx-phantom",
+        &[
+            "muscle",
+            "--scale",
+            "4",
+            "-o",
+            &d.arg("slices"),
+            "--truth",
+            &d.arg("truth.h5"),
+            t,
+        ],
+    )
+    .ok();
     check(&d, "truth.h5", "0", "0");
-    let spacing = p.stdout().lines().find_map(|l| l.strip_prefix("spacing ")).unwrap().trim().to_string();
-    let seed = p.stdout().lines().find_map(|l| l.strip_prefix("seed ")).unwrap().trim().to_string();
-    run("vx-segment", &[&d.arg("slices"), "-o", &d.arg("labels.h5"), "--spacing", &spacing, "--seed", &seed, t]).ok();
+    let spacing = p
+        .stdout()
+        .lines()
+        .find_map(|l| l.strip_prefix("spacing "))
+        .unwrap()
+        .trim()
+        .to_string();
+    let seed = p
+        .stdout()
+        .lines()
+        .find_map(|l| l.strip_prefix("seed "))
+        .unwrap()
+        .trim()
+        .to_string();
+    run(
+        "vx-segment",
+        &[
+            &d.arg("slices"),
+            "-o",
+            &d.arg("labels.h5"),
+            "--spacing",
+            &spacing,
+            "--seed",
+            &seed,
+            t,
+        ],
+    )
+    .ok();
     check(&d, "labels.h5", "1e-12", "1e-9");
     let labels = fixture(&d, "labels.h5");
-    run("vx-pyramid", &[&labels, "-o", &d.arg("hierarchy.h5"), "--levels", "1,2,4", "--fixed", "bottom:long:4mm", "--loaded", "top:long:4mm", t]).ok();
+    run(
+        "vx-pyramid",
+        &[
+            &labels,
+            "-o",
+            &d.arg("hierarchy.h5"),
+            "--levels",
+            "1,2,4",
+            "--fixed",
+            "bottom:long:4mm",
+            "--loaded",
+            "top:long:4mm",
+            t,
+        ],
+    )
+    .ok();
     check(&d, "hierarchy.h5", "1e-12", "1e-9");
     let hier = fixture(&d, "hierarchy.h5");
-    run("vx-assemble", &[&hier, "--level", "2", "-o", &d.arg("system.h5"), "--youngs", "1e8", "--alpha", "8", t]).ok();
+    run(
+        "vx-assemble",
+        &[
+            &hier,
+            "--level",
+            "2",
+            "-o",
+            &d.arg("system.h5"),
+            "--youngs",
+            "1e8",
+            "--alpha",
+            "8",
+            t,
+        ],
+    )
+    .ok();
     check(&d, "system.h5", "1e-12", "1e-9");
     let sys = fixture(&d, "system.h5");
-    run("vx-modes", &[&sys, "--modes", "6", "-o", &d.arg("modes.h5"), t]).ok();
+    run(
+        "vx-modes",
+        &[&sys, "--modes", "6", "-o", &d.arg("modes.h5"), t],
+    )
+    .ok();
     check(&d, "modes.h5", "1e-9", "1e-7");
     let modes = fixture(&d, "modes.h5");
-    run("vx-simulate", &[&sys, "--method", "static", "--force", "0,0,100", "-o", &d.arg("static.h5"), t]).ok();
+    run(
+        "vx-simulate",
+        &[
+            &sys,
+            "--method",
+            "static",
+            "--force",
+            "0,0,100",
+            "-o",
+            &d.arg("static.h5"),
+            t,
+        ],
+    )
+    .ok();
     check(&d, "static.h5", "1e-12", "1e-6");
-    run("vx-simulate", &[&sys, "--method", "direct", "--force", "0,0,100", "--duration", "0.02", "--dt", "1e-3", "--frame-every", "4", "-o", &d.arg("direct.h5"), t]).ok();
+    run(
+        "vx-simulate",
+        &[
+            &sys,
+            "--method",
+            "direct",
+            "--force",
+            "0,0,100",
+            "--duration",
+            "0.02",
+            "--dt",
+            "1e-3",
+            "--frame-every",
+            "4",
+            "-o",
+            &d.arg("direct.h5"),
+            t,
+        ],
+    )
+    .ok();
     check(&d, "direct.h5", "1e-12", "1e-6");
-    run("vx-simulate", &[&sys, "--method", "modal", "--modes", &modes, "--force", "0,0,100", "--duration", "0.02", "--dt", "1e-3", "--frame-every", "4", "-o", &d.arg("modal.h5"), t]).ok();
+    run(
+        "vx-simulate",
+        &[
+            &sys,
+            "--method",
+            "modal",
+            "--modes",
+            &modes,
+            "--force",
+            "0,0,100",
+            "--duration",
+            "0.02",
+            "--dt",
+            "1e-3",
+            "--frame-every",
+            "4",
+            "-o",
+            &d.arg("modal.h5"),
+            t,
+        ],
+    )
+    .ok();
     check(&d, "modal.h5", "1e-12", "1e-6");
     let direct = fixture(&d, "direct.h5");
-    run("vx-refine", &[&direct, "--hierarchy", &hier, "--to", "1", "-o", &d.arg("refined.h5"), t]).ok();
+    run(
+        "vx-refine",
+        &[
+            &direct,
+            "--hierarchy",
+            &hier,
+            "--to",
+            "1",
+            "-o",
+            &d.arg("refined.h5"),
+            t,
+        ],
+    )
+    .ok();
     check(&d, "refined.h5", "1e-12", "1e-6");
 }
 
@@ -86,16 +251,72 @@ fn golden_chair_chain() {
     let d = TestDir::new("golden-chair");
     let t = "--threads=2";
     run("vx-phantom", &["chair", "-o", &d.arg("chair.obj"), t]).ok();
-    run("vx-voxelize", &[&d.arg("chair.obj"), "-o", &d.arg("chair_labels.h5"), "--resolution", "12", t]).ok();
+    run(
+        "vx-voxelize",
+        &[
+            &d.arg("chair.obj"),
+            "-o",
+            &d.arg("chair_labels.h5"),
+            "--resolution",
+            "12",
+            t,
+        ],
+    )
+    .ok();
     check(&d, "chair_labels.h5", "0", "0");
     let labels = fixture(&d, "chair_labels.h5");
-    run("vx-pyramid", &[&labels, "-o", &d.arg("chair_hierarchy.h5"), "--levels", "1", "--fixed", "none", "--loaded", "none", t]).ok();
+    run(
+        "vx-pyramid",
+        &[
+            &labels,
+            "-o",
+            &d.arg("chair_hierarchy.h5"),
+            "--levels",
+            "1",
+            "--fixed",
+            "none",
+            "--loaded",
+            "none",
+            t,
+        ],
+    )
+    .ok();
     check(&d, "chair_hierarchy.h5", "1e-12", "1e-9");
     let hier = fixture(&d, "chair_hierarchy.h5");
-    run("vx-assemble", &[&hier, "--level", "1", "--model", "springs", "-o", &d.arg("chair_springs.h5"), "--spring-youngs", "1e6", t]).ok();
+    run(
+        "vx-assemble",
+        &[
+            &hier,
+            "--level",
+            "1",
+            "--model",
+            "springs",
+            "-o",
+            &d.arg("chair_springs.h5"),
+            "--spring-youngs",
+            "1e6",
+            t,
+        ],
+    )
+    .ok();
     check(&d, "chair_springs.h5", "1e-12", "1e-9");
     let springs = fixture(&d, "chair_springs.h5");
-    run("vx-simulate", &[&springs, "-o", &d.arg("chair_trajectory.h5"), "--frames", "20", "--height", "0.2", "--tilt", "x,10", t]).ok();
+    run(
+        "vx-simulate",
+        &[
+            &springs,
+            "-o",
+            &d.arg("chair_trajectory.h5"),
+            "--frames",
+            "20",
+            "--height",
+            "0.2",
+            "--tilt",
+            "x,10",
+            t,
+        ],
+    )
+    .ok();
     check(&d, "chair_trajectory.h5", "1e-9", "1e-6");
 }
 
@@ -106,5 +327,8 @@ fn golden_files_stay_small() {
     }
     let total = size_of_dir(&golden_dir());
     assert!(total > 0, "no golden files: run `make golden`");
-    assert!(total < 4 << 20, "fixtures/golden is {total} bytes; keep it under 4 MiB");
+    assert!(
+        total < 4 << 20,
+        "fixtures/golden is {total} bytes; keep it under 4 MiB"
+    );
 }
