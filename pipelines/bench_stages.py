@@ -61,7 +61,7 @@ def flatten(o, prefix=""):
 
 
 def unit_of(key):
-    for suffix, unit in (("_ms", "ms"), ("_s", "s"), ("_seconds", "s"), ("_mib", "MiB"), ("_mb", "MB"), ("_bytes", "B"), ("_per_s", "1/s"), ("_hz", "Hz")):
+    for suffix, unit in (("_per_s", "1/s"), ("_ms", "ms"), ("_s", "s"), ("seconds", "s"), ("_mib", "MiB"), ("_mb", "MB"), ("_bytes", "B"), ("_hz", "Hz")):
         if key.endswith(suffix):
             return unit
     return ""
