@@ -153,7 +153,15 @@ fn init_threads(threads: Option<usize>) -> anyhow::Result<()> {
 
 /// The command line as typed, shell-quoted where needed.
 pub fn command_line() -> String {
-    std::env::args()
+    // The program by its name, not where it happens to be installed: the
+    // history should read the same on every machine.
+    let mut args: Vec<String> = std::env::args().collect();
+    if let Some(first) = args.first_mut() {
+        if let Some(name) = std::path::Path::new(first.as_str()).file_name() {
+            *first = name.to_string_lossy().to_string();
+        }
+    }
+    args.into_iter()
         .map(|a| shell_quote(&a))
         .collect::<Vec<_>>()
         .join(" ")

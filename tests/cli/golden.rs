@@ -22,14 +22,22 @@ fn updating() -> bool {
     std::env::var_os("VOXSIM_UPDATE_GOLDEN").is_some()
 }
 
-/// The fixture a stage reads: the golden file (or, while updating, the
-/// output just made).
+/// The fixture a stage reads, as a name relative to the test directory: the
+/// golden file copied in (or, while updating, the output just made). Tools
+/// run inside the test directory with relative names, so the provenance in
+/// the golden files names no path of the machine that made them.
 fn fixture(d: &TestDir, name: &str) -> String {
     if updating() {
-        d.arg(name)
+        name.to_string()
     } else {
-        golden_dir().join(name).display().to_string()
+        let local = format!("golden_{name}");
+        std::fs::copy(golden_dir().join(name), d.join(&local)).unwrap();
+        local
     }
+}
+
+fn go(d: &TestDir, tool: &str, args: &[&str]) -> Run {
+    run_in(tool, args, Some(&d.path)).ok()
 }
 
 /// Compare an output with its golden file (or store it when updating).
@@ -81,17 +89,11 @@ fn size_of_dir(p: &Path) -> u64 {
 fn golden_muscle_chain() {
     let d = TestDir::new("golden-muscle");
     let t = "--threads=2";
-    let p = run(
+    let p = go(
+        &d,
         "vx-phantom",
         &[
-            "muscle",
-            "--scale",
-            "4",
-            "-o",
-            &d.arg("slices"),
-            "--truth",
-            &d.arg("truth.h5"),
-            t,
+            "muscle", "--scale", "4", "-o", "slices", "--truth", "truth.h5", t,
         ],
     )
     .ok();
@@ -110,12 +112,13 @@ fn golden_muscle_chain() {
         .unwrap()
         .trim()
         .to_string();
-    run(
+    go(
+        &d,
         "vx-segment",
         &[
-            &d.arg("slices"),
+            "slices",
             "-o",
-            &d.arg("labels.h5"),
+            "labels.h5",
             "--spacing",
             &spacing,
             "--seed",
@@ -126,12 +129,13 @@ fn golden_muscle_chain() {
     .ok();
     check(&d, "labels.h5", "1e-12", "1e-9");
     let labels = fixture(&d, "labels.h5");
-    run(
+    go(
+        &d,
         "vx-pyramid",
         &[
             &labels,
             "-o",
-            &d.arg("hierarchy.h5"),
+            "hierarchy.h5",
             "--levels",
             "1,2,4",
             "--fixed",
@@ -144,14 +148,15 @@ fn golden_muscle_chain() {
     .ok();
     check(&d, "hierarchy.h5", "1e-12", "1e-9");
     let hier = fixture(&d, "hierarchy.h5");
-    run(
+    go(
+        &d,
         "vx-assemble",
         &[
             &hier,
             "--level",
             "2",
             "-o",
-            &d.arg("system.h5"),
+            "system.h5",
             "--youngs",
             "1e8",
             "--alpha",
@@ -162,14 +167,11 @@ fn golden_muscle_chain() {
     .ok();
     check(&d, "system.h5", "1e-12", "1e-9");
     let sys = fixture(&d, "system.h5");
-    run(
-        "vx-modes",
-        &[&sys, "--modes", "6", "-o", &d.arg("modes.h5"), t],
-    )
-    .ok();
+    go(&d, "vx-modes", &[&sys, "--modes", "6", "-o", "modes.h5", t]).ok();
     check(&d, "modes.h5", "1e-9", "1e-7");
     let modes = fixture(&d, "modes.h5");
-    run(
+    go(
+        &d,
         "vx-simulate",
         &[
             &sys,
@@ -178,13 +180,14 @@ fn golden_muscle_chain() {
             "--force",
             "0,0,100",
             "-o",
-            &d.arg("static.h5"),
+            "static.h5",
             t,
         ],
     )
     .ok();
     check(&d, "static.h5", "1e-12", "1e-6");
-    run(
+    go(
+        &d,
         "vx-simulate",
         &[
             &sys,
@@ -199,13 +202,14 @@ fn golden_muscle_chain() {
             "--frame-every",
             "4",
             "-o",
-            &d.arg("direct.h5"),
+            "direct.h5",
             t,
         ],
     )
     .ok();
     check(&d, "direct.h5", "1e-12", "1e-6");
-    run(
+    go(
+        &d,
         "vx-simulate",
         &[
             &sys,
@@ -222,14 +226,15 @@ fn golden_muscle_chain() {
             "--frame-every",
             "4",
             "-o",
-            &d.arg("modal.h5"),
+            "modal.h5",
             t,
         ],
     )
     .ok();
     check(&d, "modal.h5", "1e-12", "1e-6");
     let direct = fixture(&d, "direct.h5");
-    run(
+    go(
+        &d,
         "vx-refine",
         &[
             &direct,
@@ -238,7 +243,7 @@ fn golden_muscle_chain() {
             "--to",
             "1",
             "-o",
-            &d.arg("refined.h5"),
+            "refined.h5",
             t,
         ],
     )
@@ -250,13 +255,14 @@ fn golden_muscle_chain() {
 fn golden_chair_chain() {
     let d = TestDir::new("golden-chair");
     let t = "--threads=2";
-    run("vx-phantom", &["chair", "-o", &d.arg("chair.obj"), t]).ok();
-    run(
+    go(&d, "vx-phantom", &["chair", "-o", "chair.obj", t]).ok();
+    go(
+        &d,
         "vx-voxelize",
         &[
-            &d.arg("chair.obj"),
+            "chair.obj",
             "-o",
-            &d.arg("chair_labels.h5"),
+            "chair_labels.h5",
             "--resolution",
             "12",
             t,
@@ -265,12 +271,13 @@ fn golden_chair_chain() {
     .ok();
     check(&d, "chair_labels.h5", "0", "0");
     let labels = fixture(&d, "chair_labels.h5");
-    run(
+    go(
+        &d,
         "vx-pyramid",
         &[
             &labels,
             "-o",
-            &d.arg("chair_hierarchy.h5"),
+            "chair_hierarchy.h5",
             "--levels",
             "1",
             "--fixed",
@@ -283,7 +290,8 @@ fn golden_chair_chain() {
     .ok();
     check(&d, "chair_hierarchy.h5", "1e-12", "1e-9");
     let hier = fixture(&d, "chair_hierarchy.h5");
-    run(
+    go(
+        &d,
         "vx-assemble",
         &[
             &hier,
@@ -292,7 +300,7 @@ fn golden_chair_chain() {
             "--model",
             "springs",
             "-o",
-            &d.arg("chair_springs.h5"),
+            "chair_springs.h5",
             "--spring-youngs",
             "1e6",
             t,
@@ -301,12 +309,13 @@ fn golden_chair_chain() {
     .ok();
     check(&d, "chair_springs.h5", "1e-12", "1e-9");
     let springs = fixture(&d, "chair_springs.h5");
-    run(
+    go(
+        &d,
         "vx-simulate",
         &[
             &springs,
             "-o",
-            &d.arg("chair_trajectory.h5"),
+            "chair_trajectory.h5",
             "--frames",
             "20",
             "--height",
