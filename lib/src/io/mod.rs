@@ -762,68 +762,47 @@ impl H5Reader {
             .collect())
     }
 
-    pub fn attr_f64(&self, obj: &str, name: &str) -> Result<f64> {
+    /// A numeric attribute as `T` (any numeric width converts), optionally of
+    /// exact length; `what` names the expectation in the error.
+    fn attr_numbers<T: H5Type>(
+        &self,
+        obj: &str,
+        name: &str,
+        len: Option<usize>,
+        what: &str,
+    ) -> Result<Vec<T>> {
         let loc = self.location(obj)?;
-        loc.attr(name)
+        let v = loc
+            .attr(name)
             .and_then(|a| {
                 a.as_reader()
                     .conversion(hdf5::Conversion::Hard)
-                    .read_scalar::<f64>()
+                    .read_raw::<T>()
             })
-            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected a number")))
+            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected {what}")))?;
+        match len {
+            Some(n) if v.len() != n => Err(self.err(format!(
+                "attribute {name} of {obj}: expected {n} values, found {}",
+                v.len()
+            ))),
+            _ => Ok(v),
+        }
+    }
+
+    pub fn attr_f64(&self, obj: &str, name: &str) -> Result<f64> {
+        Ok(self.attr_numbers::<f64>(obj, name, Some(1), "a number")?[0])
     }
 
     pub fn attr_f64s(&self, obj: &str, name: &str, len: Option<usize>) -> Result<Vec<f64>> {
-        let loc = self.location(obj)?;
-        let v = loc
-            .attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_raw::<f64>()
-            })
-            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected numbers")))?;
-        if let Some(n) = len {
-            if v.len() != n {
-                return Err(self.err(format!(
-                    "attribute {name} of {obj}: expected {n} values, found {}",
-                    v.len()
-                )));
-            }
-        }
-        Ok(v)
+        self.attr_numbers(obj, name, len, "numbers")
     }
 
     pub fn attr_u64(&self, obj: &str, name: &str) -> Result<u64> {
-        let loc = self.location(obj)?;
-        loc.attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_scalar::<u64>()
-            })
-            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected an integer")))
+        Ok(self.attr_numbers::<u64>(obj, name, Some(1), "an integer")?[0])
     }
 
     pub fn attr_u64s(&self, obj: &str, name: &str, len: Option<usize>) -> Result<Vec<u64>> {
-        let loc = self.location(obj)?;
-        let v = loc
-            .attr(name)
-            .and_then(|a| {
-                a.as_reader()
-                    .conversion(hdf5::Conversion::Hard)
-                    .read_raw::<u64>()
-            })
-            .map_err(|_| self.err(format!("attribute {name} of {obj}: expected integers")))?;
-        if let Some(n) = len {
-            if v.len() != n {
-                return Err(self.err(format!(
-                    "attribute {name} of {obj}: expected {n} values, found {}",
-                    v.len()
-                )));
-            }
-        }
-        Ok(v)
+        self.attr_numbers(obj, name, len, "integers")
     }
 
     pub fn attr_str(&self, obj: &str, name: &str) -> Result<String> {
