@@ -64,10 +64,26 @@ fn run_case(
     let mut rhs: Vec<f64> = (0..free.n_free())
         .map(|i| ((i % 13) as f64) - 6.0)
         .collect();
-    let t = Instant::now();
-    chol.solve_in_place(&mut rhs);
-    let solve = t.elapsed().as_secs_f64();
+    // Median of 5 single-vector solves.
+    let median = |f: &mut dyn FnMut()| {
+        let mut times: Vec<f64> = (0..5)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .collect();
+        times.sort_by(f64::total_cmp);
+        times[2]
+    };
+    let b0 = rhs.clone();
+    let solve = median(&mut || {
+        rhs.copy_from_slice(&b0);
+        chol.solve_in_place(&mut rhs)
+    });
+
     let nnz_l = chol.nnz_l();
+    let (factor_flops, solve_flops) = chol.flops();
     let supernodal = chol.is_supernodal();
     drop(chol);
     let (modes_json, modes_time) = if k > 0 {
@@ -98,7 +114,7 @@ fn run_case(
     };
     let _ = modes_time;
     println!(
-        r#"{{"case":"{name}","threads":{},"nodes":{},"elements":{},"ndof":{},"free_dof":{},"assembly_s":{assembly:.3},"pattern_s":{:.3},"values_s":{:.3},"nnz_k":{},"ordering_s":{:.3},"symbolic_s":{:.3},"numeric_s":{:.3},"factor_total_s":{factor_total:.3},"nnz_l":{},"supernodal":{},"solve_s":{solve:.4},"amd":{amd_json},"modes":{modes_json},"peak_rss_mib":{:.0}}}"#,
+        r#"{{"case":"{name}","threads":{},"nodes":{},"elements":{},"ndof":{},"free_dof":{},"assembly_s":{assembly:.3},"pattern_s":{:.3},"values_s":{:.3},"nnz_k":{},"ordering_s":{:.3},"symbolic_s":{:.3},"numeric_s":{:.3},"factor_total_s":{factor_total:.3},"nnz_l":{},"factor_gflop":{:.2},"factor_gflops":{:.2},"supernodal":{},"solve_s":{solve:.4},"solve_gflops":{:.2},"amd":{amd_json},"modes":{modes_json},"peak_rss_mib":{:.0}}}"#,
         rayon::current_num_threads(),
         sys.nodes.len(),
         sys.elements.len(),
@@ -111,7 +127,10 @@ fn run_case(
         ft.symbolic,
         ft.numeric,
         nnz_l,
+        factor_flops * 1e-9,
+        factor_flops * 1e-9 / ft.numeric.max(1e-9),
         supernodal,
+        solve_flops * 1e-9 / solve.max(1e-9),
         peak_rss_mib()
     );
     Ok(())

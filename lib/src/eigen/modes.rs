@@ -188,14 +188,19 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         None if has_floating => default_sigma(&kdiag, &free.mass),
         None => 0.0,
     };
-    let mut shifted = free.stiffness.clone();
-    for (i, mut row) in shifted.outer_iterator_mut().enumerate() {
-        if let Some(v) = row.get_mut(i) {
-            *v -= sigma * free.mass[i];
+    // Shift the free stiffness in place (no second copy beside the factor:
+    // at voxel size 1 every copy of K is ~0.4 GB); the residuals add sigma M
+    // back.
+    let mut free = free;
+    if sigma != 0.0 {
+        for (i, mut row) in free.stiffness.outer_iterator_mut().enumerate() {
+            if let Some(v) = row.get_mut(i) {
+                *v -= sigma * free.mass[i];
+            }
         }
     }
     let t1 = Instant::now();
-    let chol = match free.factor(&shifted) {
+    let chol = match free.factor(&free.stiffness) {
         Ok(c) => c,
         Err(e) if e.downcast_ref::<NotPositiveDefinite>().is_some() => {
             if has_floating && sigma >= 0.0 {
@@ -250,10 +255,14 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
             .sqrt();
         let phi: Vec<f64> = v.iter().map(|a| a / mnorm).collect();
         let lambda = pairs.values[i];
+        // K phi = (K - sigma M) phi + sigma M phi.
         let kphi: Vec<f64> = free
             .stiffness
             .outer_iterator()
-            .map(|row| row.iter().map(|(j, a)| a * phi[j]).sum())
+            .enumerate()
+            .map(|(r, row)| {
+                row.iter().map(|(j, a)| a * phi[j]).sum::<f64>() + sigma * mass[r] * phi[r]
+            })
             .collect();
         let mut num = 0.0;
         let mut kn = 0.0;

@@ -17,7 +17,7 @@ use faer::linalg::cholesky::llt::factor::LltRegularization;
 use faer::sparse::linalg::amd;
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
-    SymmetricOrdering,
+    SymbolicCholeskyRaw, SymmetricOrdering,
 };
 use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
@@ -54,7 +54,8 @@ pub enum Ordering {
 #[derive(Debug)]
 pub struct SparseCholesky {
     n: usize,
-    /// Upper triangle of A as CSC (= lower triangle of the CSR input).
+    /// Upper triangle of A as CSC (= lower triangle of the CSR input); the
+    /// values only until factored.
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     upper_values: Vec<f64>,
@@ -81,6 +82,15 @@ impl SparseCholesky {
 
     /// [`SparseCholesky::factor`] with a chosen fill-reducing ordering.
     pub fn factor_with(a: &CsMat<f64>, ordering: &Ordering) -> Result<Self> {
+        let mut this = Self::analyse(a, ordering)?;
+        this.numeric()?;
+        Ok(this)
+    }
+
+    /// Ordering and symbolic analysis only (no numeric factorization): enough
+    /// for [`SparseCholesky::nnz_l`] and [`SparseCholesky::flops`]; call
+    /// [`SparseCholesky::refactor`] before solving.
+    pub fn analyse(a: &CsMat<f64>, ordering: &Ordering) -> Result<Self> {
         let n = check_square(a)?;
         let (col_ptr, row_idx, upper_values) = upper_triangle(a);
         let t0 = Instant::now();
@@ -114,7 +124,7 @@ impl SparseCholesky {
         )
         .map_err(|e| anyhow!("sparse Cholesky symbolic analysis failed: {e:?}"))?;
         let t2 = Instant::now();
-        let mut this = SparseCholesky {
+        Ok(SparseCholesky {
             n,
             l_values: Vec::new(),
             col_ptr,
@@ -126,9 +136,7 @@ impl SparseCholesky {
                 symbolic: (t2 - t1).as_secs_f64(),
                 numeric: 0.0,
             },
-        };
-        this.numeric()?;
-        Ok(this)
+        })
     }
 
     /// Redo only the numeric factorization for a matrix with the same
@@ -192,6 +200,9 @@ impl SparseCholesky {
             }
         }
         self.l_values = l_values;
+        // The values of A are not needed once factored (refactor brings new
+        // ones); the pattern stays to check refactor's input.
+        self.upper_values = Vec::new();
         self.timings.numeric = t.elapsed().as_secs_f64();
         Ok(())
     }
@@ -209,6 +220,11 @@ impl SparseCholesky {
     /// Solve for `k` right-hand sides stored column after column in `rhs`.
     pub fn solve_many_in_place(&self, rhs: &mut [f64], k: usize) {
         assert_eq!(rhs.len(), self.n * k);
+        assert_eq!(
+            self.l_values.len(),
+            self.symbolic.len_val(),
+            "analysed but not factored: call refactor before solving"
+        );
         let par = par();
         let req = self.symbolic.solve_in_place_scratch::<f64>(k, par);
         let mut mem = MemBuffer::new(req);
@@ -231,11 +247,37 @@ impl SparseCholesky {
         self.row_idx.len()
     }
 
+    /// Floating-point operations of one numeric factorization (multiplies and
+    /// adds: the sum over columns of L of count^2), and of one solve with a
+    /// single right-hand side (4 nnz(L)): the yardsticks for how fast the
+    /// factorization and the solves run.
+    pub fn flops(&self) -> (f64, f64) {
+        let mut factor = 0.0f64;
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let begin = s.supernode_begin();
+                let end = s.supernode_end();
+                for (sn, below) in s.nnz_per_super().iter().enumerate() {
+                    let ncols = end[sn] - begin[sn];
+                    for t in 0..ncols {
+                        let c = (ncols - t + below) as f64;
+                        factor += c * c;
+                    }
+                }
+            }
+            SymbolicCholeskyRaw::Simplicial(s) => {
+                let cp = s.col_ptr();
+                for j in 0..s.ncols() {
+                    let c = (cp[j + 1] - cp[j]) as f64;
+                    factor += c * c;
+                }
+            }
+        }
+        (factor, 4.0 * self.nnz_l() as f64)
+    }
+
     pub fn is_supernodal(&self) -> bool {
-        matches!(
-            self.symbolic.raw(),
-            faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(_)
-        )
+        matches!(self.symbolic.raw(), SymbolicCholeskyRaw::Supernodal(_))
     }
 
     pub fn timings(&self) -> FactorTimings {

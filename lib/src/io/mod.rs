@@ -376,7 +376,7 @@ pub fn ensure_group(file: &hdf5::File, path: &str) -> Result<Group> {
 }
 
 /// Write an array dataset with an optional `units` attribute. Large arrays
-/// are chunked and deflated.
+/// are chunked, shuffled and deflated (standard HDF5 filters h5py reads).
 pub fn write_array<'a, T, D>(
     group: &Group,
     name: &str,
@@ -397,7 +397,10 @@ where
         let rows = ((1usize << 20) / row).clamp(1, shape[0].max(1));
         let mut chunk = shape.clone();
         chunk[0] = rows;
-        builder = builder.chunk(chunk).deflate(4);
+        // Shuffle + fast deflate: the byte-transposed arrays (K's repeated
+        // element values, sorted indices) compress as well as at deflate 4
+        // for a fraction of the time, which dominated writing a system.
+        builder = builder.chunk(chunk).shuffle().deflate(1);
     }
     let ds = builder
         .with_data(&standard.view().into_dyn())
