@@ -16,7 +16,7 @@ SHELL := /bin/bash
 
 CARGO ?= cargo
 # The dev profile is optimized (see Cargo.toml); tests and pipelines share it,
-# so one build serves both. `make bench` uses release.
+# so one build serves both (`make bench` too; PROFILE=release for another).
 PROFILE ?= dev
 BIN ?= $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
 OUT ?= out

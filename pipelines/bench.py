@@ -40,36 +40,30 @@ def record(name, value, unit, level=None, sizes=None, runs=1, note=None):
     return r
 
 
+def run_once(cmd):
+    """One run of cmd: (wall s, peak RSS MiB from wait4's rusage, stdout)."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryFile() as err:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, stdout=out, stderr=err)
+        # Reap the child here (not through Popen) to get its own rusage.
+        _, status, usage = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+        if p.returncode != 0:
+            err.seek(0)
+            raise SystemExit(f"bench: command failed ({p.returncode}): {shlex.join(cmd)}\n{err.read().decode(errors='replace')}")
+        out.seek(0)
+        return wall, usage.ru_maxrss / 1024.0, out.read().decode(errors="replace")
+
+
 def run_timed(cmd, runs):
     """Run cmd `runs` times; return (median wall s, max peak RSS MiB, last stdout)."""
     walls, rss, out = [], [], ""
     for _ in range(runs):
-        t0 = time.perf_counter()
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        stdout, stderr = p.communicate()
-        # communicate() reaped the child; use resource via wait4 is not possible
-        # after reaping, so measure rss separately below on the last run.
-        walls.append(time.perf_counter() - t0)
-        if p.returncode != 0:
-            raise SystemExit(f"bench: command failed ({p.returncode}): {shlex.join(cmd)}\n{stderr}")
-        out = stdout
-    rss.append(peak_rss(cmd))
+        wall, peak, out = run_once(cmd)
+        walls.append(wall)
+        rss.append(peak)
     return statistics.median(walls), max(rss), out
-
-
-def peak_rss(cmd):
-    """Peak resident memory of one run of cmd, MiB (from wait4's rusage)."""
-    pid = os.fork()
-    if pid == 0:
-        try:
-            devnull = os.open(os.devnull, os.O_WRONLY)
-            os.dup2(devnull, 1)
-            os.dup2(devnull, 2)
-            os.execv(cmd[0], cmd)
-        finally:
-            os._exit(127)
-    _, status, usage = os.wait4(pid, 0)
-    return usage.ru_maxrss / 1024.0
 
 
 def run_records(cmd, runs):

@@ -87,6 +87,34 @@ def example_records(ctx, record, name, args, label):
     return objs
 
 
+FEM_KEYS = [
+    ("free_dof", ""), ("nnz_k", ""), ("assembly_s", "s"), ("ordering_s", "s"), ("symbolic_s", "s"),
+    ("numeric_s", "s"), ("nnz_l", ""), ("factor_gflop", "GFLOP"), ("factor_gflops", "GFLOP/s"),
+    ("solve_s", "s"), ("solve_gflops", "GFLOP/s"), ("peak_rss_mib", "MiB"),
+]
+MODE_KEYS = [("total_s", "s"), ("factor_numeric_s", "s"), ("arpack_s", "s"), ("solves_s", "s"), ("operations", "")]
+
+
+def fem_breakdown(ctx, record, sysf, s, row):
+    """Where the FEM time goes at one level (lib/examples/fem_bench: in-library
+    assembly, ordering, symbolic and numeric factorization with flop counts,
+    one solve, and 20 modes split into factorization, ARPACK and solves)."""
+    exe = os.path.join(ctx["examples"], "fem_bench")
+    if not os.path.exists(exe):
+        record("fem.missing", 0, "", note=f"{exe} not built")
+        return
+    p = subprocess.run([exe, sysf, "--modes", "20"], capture_output=True, text=True, env=dict(os.environ, RAYON_NUM_THREADS="2"))
+    if p.returncode != 0:
+        record("fem.failed", p.returncode, "", level=s, note=p.stderr.strip()[-300:])
+        return
+    o = json.loads(p.stdout.strip().splitlines()[-1])
+    for k, unit in FEM_KEYS:
+        record(f"fem.{k}", o[k], unit, level=s)
+    for k, unit in MODE_KEYS:
+        record(f"fem.modes.{k}", o["modes"][k], unit, level=s)
+    row["fem"] = o
+
+
 def run(ctx, record, run_timed, run_records, fit_exponent):
     runs = ctx["runs"]
     t = {"levels": {}, "headline": {}}
@@ -113,18 +141,19 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
         sec, rss, _ = run_timed([tool(ctx, "vx-assemble"), w(ctx, "hierarchy.h5"), "--level", str(s), "-o", sysf, "--material", material] + q, runs)
         row["assemble_s"], row["assemble_rss"] = sec, rss
         record("assemble", sec, "s", level=s, sizes={"nodes": table.get(s, (0, 0))[1]})
-        if s >= 2:
-            sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "-o", w(ctx, f"static_{s}.h5")] + q, runs)
-            row["static_s"], row["static_rss"] = sec, rss
-            record("static_solve", sec, "s", level=s)
-            r = 1 if s <= 2 else runs
-            sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "-o", w(ctx, f"modes_{s}.h5")] + q, r)
-            row["modes_s"], row["modes_rss"] = sec, rss
-            record("modes_20", sec, "s", level=s)
-            if s >= 4:
-                sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "direct", "--scheme", "seed", "--force", "0,0,1000", "--duration", "0.21", "--dt", "1e-3", "--frame-every", "10", "-o", w(ctx, f"direct_{s}.h5")] + q, runs)
-                row["direct_s"] = sec
-                record("direct_22_frames", sec, "s", level=s)
+        fem_breakdown(ctx, record, sysf, s, row)
+        # Level 1 takes minutes a run: once.
+        sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "-o", w(ctx, f"static_{s}.h5")] + q, 1 if s == 1 else runs)
+        row["static_s"], row["static_rss"] = sec, rss
+        record("static_solve", sec, "s", level=s)
+        r = 1 if s <= 2 else runs
+        sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "-o", w(ctx, f"modes_{s}.h5")] + q, r)
+        row["modes_s"], row["modes_rss"] = sec, rss
+        record("modes_20", sec, "s", level=s)
+        if s >= 4:
+            sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "direct", "--scheme", "seed", "--force", "0,0,1000", "--duration", "0.21", "--dt", "1e-3", "--frame-every", "10", "-o", w(ctx, f"direct_{s}.h5")] + q, runs)
+            row["direct_s"] = sec
+            record("direct_22_frames", sec, "s", level=s)
         record("peak_rss_level", max(v for k, v in row.items() if k.endswith("_rss")), "MiB", level=s)
         t["levels"][s] = row
         for f in (sysf,):
@@ -187,6 +216,16 @@ def report(result, t):
         out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs) | 93 s (with display) | {t['headline']['chair']:.2f} s (simulation and writing the trajectory) |")
     if "muscle" in t["headline"]:
         out.append(f"| muscle: 22 frames of direct integration at voxel size 8 (paper: 450 nodes) | 0.76 s | {t['headline']['muscle']:.3f} s (whole vx-simulate process) |")
+    out += ["## Where the FEM time goes, per level (in-library, 2 threads)", "",
+            "| voxel size | free DOF | nnz(K) | assembly s | ordering s | symbolic s | numeric s | nnz(L) | factor GFLOP | GFLOP/s | one solve s | 20 modes s | of which solves s | OP x |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in sorted(t.get("levels", {}), reverse=True):
+        o = t["levels"][s].get("fem")
+        if not o:
+            continue
+        md = o["modes"]
+        out.append(f"| {s} | {o['free_dof']} | {o['nnz_k']} | {o['assembly_s']:.3f} | {o['ordering_s']:.3f} | {o['symbolic_s']:.3f} | {o['numeric_s']:.3f} | {o['nnz_l']} | {o['factor_gflop']:.1f} | {o['factor_gflops']:.1f} | {o['solve_s']:.4f} | {md['total_s']:.2f} | {md['solves_s']:.2f} | {md['operations']} |")
+    out += ["", "A single-vector solve reads L twice, so it runs at memory speed; the 20 modes take one factorization plus one solve per ARPACK OP x.", ""]
     out += ["", "## How cost grows with the number of nodes", ""]
     for k, e in t.get("exponents", {}).items():
         out.append(f"- {k}: time ~ nodes^{e:.2f}")
