@@ -136,10 +136,11 @@ def main():
     os.makedirs(a.out, exist_ok=True)
     import bench_stages  # noqa: E402  (the stage list lives beside this file)
 
+    load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="voxsim-bench-") as work:
         ctx = {"bin": a.bin, "examples": a.examples, "work": work, "runs": a.runs, "quick": a.quick}
         tables = bench_stages.run(ctx, record, run_timed, run_records, fit_exponent)
-    result = {"machine": machine(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "records": RECORDS}
+    result = {"machine": dict(machine(), load_start=load_start, load_end=os.getloadavg()[0]), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "records": RECORDS}
     with open(os.path.join(a.out, "results.json"), "w") as f:
         json.dump(result, f, indent=1)
     with open(os.path.join(a.out, "REPORT.md"), "w") as f:

@@ -9,6 +9,65 @@ import subprocess
 PAPER_TABLE1 = {16: (28, 91, 4, 4), 8: (219, 450, 4, 4), 4: (1840, 2664, 9, 4), 2: (14578, 17723, 11, 9), 1: (116630, 128924, 31, 22)}
 
 
+# pipelines/chair.mk's CHAIR_SPRING_FLAGS and CHAIR_SIM_FLAGS.
+CHAIR_SPRING_FLAGS = ["--spring-youngs", "1e6", "--spring-density", "600", "--spring-damping", "2"]
+CHAIR_SIM_FLAGS = ["--scheme", "euler", "--height", "0.3", "--tilt", "1,1,0,20", "--spin", "0,2,0", "--restitution", "0.5", "--friction", "0.5"]
+# vx-simulate -v (springs): "... simulation S s (R spring updates/s), writing W s"
+CHAIR_LOG = re.compile(r"(\d+) steps of .* simulation ([0-9.]+) s \(([0-9.e+]+) spring updates/s\), writing ([0-9.]+) s")
+
+
+def chair_runs(cmd, runs, record):
+    """The chair's 936 frames `runs` times as a whole vx-simulate process:
+    medians of wall time, of the simulation and writing times it logs, and of
+    spring updates per second."""
+    import resource
+    import statistics
+    import time
+    walls, cpus, sims, writes, rates, steps = [], [], [], [], [], 0
+    for _ in range(runs):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        walls.append(time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
+        if p.returncode != 0:
+            raise SystemExit(f"bench: chair run failed ({p.returncode}):\n{p.stderr}")
+        m = CHAIR_LOG.search(p.stderr)
+        if not m:
+            raise SystemExit(f"bench: no timing line in vx-simulate's log:\n{p.stderr}")
+        steps = int(m.group(1))
+        sims.append(float(m.group(2)))
+        rates.append(float(m.group(3)))
+        writes.append(float(m.group(4)))
+    med = statistics.median
+    sizes = {"frames": 936, "steps": steps}
+    samples = {"wall_s": walls, "cpu_s": cpus, "sim_s": sims, "write_s": writes, "rate": rates}
+    out = {k: med(v) for k, v in samples.items()}
+    out.update(steps=steps, runs=runs, best_wall_s=min(walls))
+    for key, name, unit in (("wall_s", "chair.936_frames_whole_process", "s"), ("cpu_s", "chair.936_frames_whole_process_cpu", "s"),
+                            ("sim_s", "chair.936_frames_simulation", "s"), ("write_s", "chair.936_frames_writing", "s"),
+                            ("rate", "chair.spring_updates_per_s", "1/s")):
+        r = record(name, out[key], unit, sizes=sizes, runs=runs)
+        r["min"] = min(samples[key])
+        r["max"] = max(samples[key])
+    return out
+
+
+def lattice_table(objs):
+    """springs_bench's block-lattice records as {threads: [row by size]}."""
+    rows = {}
+    for o in objs:
+        name, sz = o.get("name", ""), o.get("sizes", {})
+        m = re.match(r"lattice\.n(\d+)\.threads(\d+)\.(step_ms|spring_updates_per_s)$", name)
+        if not m:
+            continue
+        threads = int(m.group(2))
+        row = rows.setdefault(threads, {}).setdefault(int(m.group(1)), {"n": int(m.group(1)), "nodes": int(sz.get("nodes", 0)), "springs": int(sz.get("springs", 0))})
+        row[m.group(3)] = o["value"]
+    return {t: [r[n] for n in sorted(r)] for t, r in rows.items()}
+
+
 def tool(ctx, name):
     return os.path.join(ctx["bin"], name)
 
@@ -145,30 +204,43 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
     if 8 in t["levels"] and "direct_s" in t["levels"][8]:
         t["headline"]["muscle"] = t["levels"][8]["direct_s"]
 
-    # Chair: phantom -> voxelize -> pyramid -> springs -> 936 frames.
+    # Chair: the chair pipeline's stages and flags (pipelines/chair.mk):
+    # phantom -> voxelize (resolution 21) -> pyramid -> springs -> 936 frames.
     subprocess.run([tool(ctx, "vx-phantom"), "chair", "-o", w(ctx, "chair.obj")], check=True, capture_output=True)
-    sec, _, _ = run_timed([tool(ctx, "vx-voxelize"), w(ctx, "chair.obj"), "-o", w(ctx, "chair_labels.h5")] + q, runs)
+    sec, _, _ = run_timed([tool(ctx, "vx-voxelize"), w(ctx, "chair.obj"), "-o", w(ctx, "chair_labels.h5"), "--resolution", "21"] + q, runs)
     record("voxelize.chair", sec, "s")
     subprocess.run([tool(ctx, "vx-pyramid"), w(ctx, "chair_labels.h5"), "-o", w(ctx, "chair_h.h5"), "--levels", "1", "--fixed", "none", "--loaded", "none", "-q"], check=True)
-    subprocess.run([tool(ctx, "vx-assemble"), w(ctx, "chair_h.h5"), "--level", "1", "--model", "springs", "-o", w(ctx, "chair_springs.h5"), "--spring-youngs", "1e6", "-q"], check=True)
-    sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), w(ctx, "chair_springs.h5"), "-o", w(ctx, "chair_traj.h5"), "--scheme", "euler"] + q, runs)
-    record("chair.936_frames_with_output", sec, "s", sizes={"frames": 936})
-    t["headline"]["chair"] = sec
+    subprocess.run([tool(ctx, "vx-assemble"), w(ctx, "chair_h.h5"), "--level", "1", "--model", "springs", "-o", w(ctx, "chair_springs.h5")] + CHAIR_SPRING_FLAGS + ["-q"], check=True)
+    chair_cmd = [tool(ctx, "vx-simulate"), w(ctx, "chair_springs.h5"), "-o", w(ctx, "chair_traj.h5")] + CHAIR_SIM_FLAGS + ["--threads", "2", "-v"]
+    t["chair"] = chair_runs(chair_cmd, max(runs, 5), record)
+    t["headline"]["chair"] = t["chair"]["wall_s"]
     chair_info = subprocess.run([tool(ctx, "vx-info"), w(ctx, "chair_springs.h5")], capture_output=True, text=True).stdout
     t["chair_info"] = chair_info[chair_info.find("summary:"):] if "summary:" in chair_info else ""
 
     # Library benchmark programs.
     example_records(ctx, record, "render_bench", ["3"], "render")
     example_records(ctx, record, "bench_dynamics", ["390000", "20", "20"], "dynamics")
-    example_records(ctx, record, "springs_bench", ["--quick"], "springs")
+    objs = example_records(ctx, record, "springs_bench", (["--quick"] if ctx["quick"] else []) + [w(ctx, "chair_springs.h5")], "springs")
+    t["lattice"] = lattice_table(objs)
+    for threads, rows in sorted(t["lattice"].items()):
+        e = fit_exponent([r["springs"] for r in rows], [r["step_ms"] for r in rows])
+        if e is not None:
+            record(f"exponent.springs_step.threads{threads}", e, "", note="Euler step time ~ springs^exponent over the block lattices")
+            t.setdefault("lattice_exponents", {})[threads] = e
     return t
+
+
+def chair_size(t):
+    m = re.search(r"(\d+) nodes.*?(\d+) springs", t.get("chair_info", ""), re.S)
+    return f"{int(m.group(1)):,} nodes, {int(m.group(2)):,} springs" if m else "see vx-info"
 
 
 def report(result, t):
     m = result["machine"]
     recs = result["records"]
     out = ["# voxsim benchmark report", "",
-           f"Machine: {m['cores']} cores, {m['cpu']}, {m['memory']}; {m['system']}. Created {result['created']}.",
+           f"Machine: {m['cores']} cores, {m['cpu']}, {m['memory']}; {m['system']}. Created {result['created']}."
+           + (f" Load average (1 min) {m['load_start']:.2f} at the start, {m['load_end']:.2f} at the end: other work on the machine slows every figure, and two threads most." if "load_start" in m else ""),
            "Every time is the median of several runs (see `runs` in results.json); stage tools are timed as whole processes (reading and writing files included) with `--threads 2`.", ""]
     out += ["## The paper's Table 1 on the phantom, with our per-level costs", "",
             "| voxel size | voxels (paper) | nodes (paper) | fixed (paper) | loaded (paper) | assemble s | static s | 20 modes s | 22 direct frames s | peak RSS MiB |",
@@ -183,13 +255,33 @@ def report(result, t):
     out += ["", "Fixed/loaded sets here are the 4 mm end slabs the pipeline uses (the paper's counts are of its own selection).", ""]
     out += ["## The paper's headline runs beside ours", "",
             "| run | paper (195 MHz R10000) | ours |", "|---|---|---|"]
-    if "chair" in t["headline"]:
-        out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs) | 93 s (with display) | {t['headline']['chair']:.2f} s (simulation and writing the trajectory) |")
+    if "chair" in t.get("headline", {}):
+        c = t["chair"]
+        out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs; ours: {chair_size(t)}) | 93 s (with display) | {c['wall_s']:.3f} s whole vx-simulate process, median of {c['runs']} (fastest {c['best_wall_s']:.3f} s; {c['cpu_s']:.3f} s of CPU): {c['sim_s']:.3f} s simulation, {c['write_s']:.3f} s writing the trajectory; {c['rate']:.3g} spring updates/s; {c['steps']:,} Euler steps |")
     if "muscle" in t["headline"]:
         out.append(f"| muscle: 22 frames of direct integration at voxel size 8 (paper: 450 nodes) | 0.76 s | {t['headline']['muscle']:.3f} s (whole vx-simulate process) |")
     out += ["", "## How cost grows with the number of nodes", ""]
     for k, e in t.get("exponents", {}).items():
         out.append(f"- {k}: time ~ nodes^{e:.2f}")
+    if t.get("lattice"):
+        out += ["", "## Mass-spring lattice: cost of a symplectic Euler step against size", "",
+                "Block lattices of n x n x n voxels (structural, shear and flexion springs; springs counted exactly), "
+                "median time per step (no output) at each thread count; spring updates/s = springs / step time. "
+                "Every thread count gives the same bits.", ""]
+        threads = sorted(t["lattice"])
+        head = "| n | nodes | springs | " + " | ".join(f"{k} thread{'s' if k > 1 else ''}: ms/step | spring updates/s" for k in threads) + " |"
+        out += [head, "|" + "---|" * (3 + 2 * len(threads))]
+        by_n = {}
+        for k in threads:
+            for r in t["lattice"][k]:
+                by_n.setdefault(r["n"], {"nodes": r["nodes"], "springs": r["springs"]})[k] = r
+        for n in sorted(by_n):
+            b = by_n[n]
+            cells = [f"{b[k]['step_ms']:.3f} | {b[k]['spring_updates_per_s']:.3g}" if k in b else "- | -" for k in threads]
+            out.append(f"| {n} | {b['nodes']:,} | {b['springs']:,} | " + " | ".join(cells) + " |")
+        out.append("")
+        for k, e in sorted(t.get("lattice_exponents", {}).items()):
+            out.append(f"- {k} thread{'s' if k > 1 else ''}: step time ~ springs^{e:.2f}")
     out += ["", "## Every figure", "", "| name | level | value | unit | runs |", "|---|---|---|---|---|"]
     for r in recs:
         out.append(f"| {r['name']} | {r.get('level', '')} | {r['value']:.6g} | {r['unit']} | {r['runs']} |")

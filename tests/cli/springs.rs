@@ -70,7 +70,51 @@ fn simulate_refuses_an_unstable_dt_and_bad_flags() {
         .one_line_error(&["--scheme", "euler"]);
     run("vx-simulate", &[&input, "-o", &out, "--substeps", "3"])
         .one_line_error(&["--substeps", "midpoint"]);
+    run("vx-simulate", &[&input, "-o", &out, "--deflate", "0"])
+        .one_line_error(&["--deflate", "1 to 9"]);
     assert_eq!(leftovers(&dir.path), Vec::<String>::new());
+}
+
+#[test]
+fn simulate_deflate_stores_the_same_frames_in_fewer_bytes() {
+    let dir = TestDir::new("springs-deflate");
+    let input = springs_file(&dir);
+    let plain = dir.arg("plain.h5");
+    let packed = dir.arg("packed.h5");
+    let common = [
+        "--frames",
+        "300",
+        "--height",
+        "0.05",
+        "--tilt",
+        "x,20",
+        "--with-velocity",
+    ];
+    run(
+        "vx-simulate",
+        &[&[input.as_str(), "-o", plain.as_str()][..], &common].concat(),
+    )
+    .ok();
+    run(
+        "vx-simulate",
+        &[
+            &[input.as_str(), "-o", packed.as_str(), "--deflate", "6"][..],
+            &common,
+        ]
+        .concat(),
+    )
+    .ok();
+    let a = voxsim::io::trajectory::read(std::path::Path::new(&plain)).unwrap();
+    let b = voxsim::io::trajectory::read(std::path::Path::new(&packed)).unwrap();
+    assert_eq!(a.frames.len(), 300);
+    assert_eq!(a, b);
+    let size = |p: &str| std::fs::metadata(p).unwrap().len();
+    assert!(
+        size(&packed) < size(&plain),
+        "{} vs {}",
+        size(&packed),
+        size(&plain)
+    );
 }
 
 #[test]

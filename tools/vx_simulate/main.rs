@@ -231,7 +231,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         with_velocity: s.with_velocity,
     };
     let factorizer = fem_glue::factorizer(&sys).with_context(|| s.input.display().to_string())?;
-    let mut writer = TrajectoryWriter::create(&s.output, &header, &prov)?;
+    let mut writer = TrajectoryWriter::create_with(&s.output, &header, &prov, s.write_options()?)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
     let mut sink = WriterSink(writer);
     let stress_fn = fem_glue::stress_fn(&sys)?;

@@ -33,4 +33,23 @@ pub struct SimShared {
     /// Also store per-node velocities.
     #[arg(long)]
     pub with_velocity: bool,
+    /// Compress the per-node and per-element frames (shuffle + deflate at
+    /// this level, 1-9); off by default: float frames barely compress and
+    /// deflate costs more time than the simulation of a small lattice.
+    #[arg(long, value_name = "LEVEL")]
+    pub deflate: Option<u8>,
+}
+
+impl SimShared {
+    /// How the trajectory is written.
+    pub fn write_options(&self) -> anyhow::Result<voxsim::io::trajectory::WriteOptions> {
+        if let Some(level) = self.deflate {
+            if !(1..=9).contains(&level) {
+                anyhow::bail!("--deflate {level}: expected a level from 1 to 9");
+            }
+        }
+        Ok(voxsim::io::trajectory::WriteOptions {
+            deflate: self.deflate,
+        })
+    }
 }

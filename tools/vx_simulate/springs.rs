@@ -273,27 +273,35 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         with_velocity: shared.with_velocity,
     };
     let state = simulate::place(&sys, &placement)?;
-    let mut writer = TrajectoryWriter::create(&shared.output, &header, &prov)?;
+    let mut writer =
+        TrajectoryWriter::create_with(&shared.output, &header, &prov, shared.write_options()?)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
     let bar = ctx.progress(frames as u64, "simulating");
     let start = Instant::now();
+    let mut writing = 0.0;
     let summary = simulate::run(&sys, &settings, state, |frame| {
         bar.inc(1);
-        writer.push(&frame)
+        let t = Instant::now();
+        let r = writer.push(&frame);
+        writing += t.elapsed().as_secs_f64();
+        r
     })
     .with_context(|| shared.input.display().to_string())?;
-    let secs = start.elapsed().as_secs_f64();
+    let secs = start.elapsed().as_secs_f64() - writing;
     bar.finish_and_clear();
+    let t = Instant::now();
     writer.finish()?;
+    writing += t.elapsed().as_secs_f64();
     log::info!(
-        "{} frames, {} steps of {:.3e} s ({} scheme, limit {:.3e} s): {:.3} s, {:.3e} spring updates/s",
+        "{} frames, {} steps of {:.3e} s ({} scheme, limit {:.3e} s): simulation {:.3} s ({:.3e} spring updates/s), writing {:.3} s",
         frames,
         summary.steps,
         dt,
         scheme.name(),
         limit,
         secs,
-        summary.spring_updates as f64 / secs.max(1e-12)
+        summary.spring_updates as f64 / secs.max(1e-12),
+        writing
     );
     Ok(())
 }

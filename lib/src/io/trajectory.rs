@@ -1,5 +1,6 @@
 //! Schema `voxsim/trajectory`: frames of a simulation at one level, written
-//! frame by frame into chunked, extendible datasets.
+//! frame by frame into chunked, extendible datasets (several frames a chunk,
+//! each chunk written once).
 //!
 //! Layout (see docs/formats.md):
 //! - root attributes `level`, `method`, `scheme`, `n_nodes`, `n_elements`,
@@ -15,7 +16,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail, Result};
 use hdf5::Dataset;
-use ndarray::{s, Array1, Array2, Array3};
+use ndarray::{s, Array1, Array2, Array3, ArrayView2, ArrayView3};
 
 use super::{
     ensure_group, open, write_rows, write_str_attr, write_u64_attr, Dim, H5Reader, H5Writer,
@@ -31,34 +32,181 @@ const ENERGY_TERMS: [&str; 5] = [
     "damping_loss",
 ];
 
-/// Writes a trajectory one frame at a time (one HDF5 write per dataset per
-/// frame); nothing appears at the destination until [`finish`](Self::finish).
+/// How a [`TrajectoryWriter`] stores the frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct WriteOptions {
+    /// Shuffle + deflate at this level (1-9) for the per-node and
+    /// per-element datasets; none by default (frames of floats barely
+    /// compress, and deflate was most of the cost of writing them).
+    pub deflate: Option<u8>,
+}
+
+/// Writes a trajectory frame by frame: frames are gathered in memory up to
+/// one chunk per dataset (about [`CHUNK_BYTES`]) and each chunk is written
+/// once, whole; nothing appears at the destination until
+/// [`finish`](Self::finish).
 pub struct TrajectoryWriter {
     out: H5Writer,
     header: TrajectoryHeader,
-    time: Dataset,
-    displacement: Dataset,
-    velocity: Option<Dataset>,
-    stress: Dataset,
-    energy: Vec<Dataset>,
+    time: Series,
+    displacement: Series,
+    velocity: Option<Series>,
+    stress: Series,
+    energy: Vec<Series>,
     frames: usize,
     times: Vec<f64>,
     geometry: bool,
 }
 
-/// Frames per chunk: per-node and per-element arrays get one frame a chunk,
-/// so appending a frame never rewrites (and re-compresses) earlier frames;
-/// scalar series get 1024 values a chunk.
-fn frames_per_chunk(values_per_frame: usize) -> usize {
-    if values_per_frame > 1 {
-        1
-    } else {
-        1024
+/// Target size of one chunk of a per-node or per-element dataset, bytes:
+/// well below HDF5's default 1 MiB chunk cache, so a reader going frame by
+/// frame reads (and, when compressed, inflates) each chunk once, and the
+/// unused tail of the last chunk stays small.
+pub const CHUNK_BYTES: usize = 128 << 10;
+
+/// Frames per chunk of a dataset with `values_per_frame` values of
+/// `value_bytes` bytes each: about [`CHUNK_BYTES`] a chunk, between 1 and
+/// 1024 frames (scalar series get 1024).
+fn frames_per_chunk(values_per_frame: usize, value_bytes: usize) -> usize {
+    (CHUNK_BYTES / (values_per_frame.max(1) * value_bytes)).clamp(1, 1024)
+}
+
+/// One extendible dataset (T x inner) and the frames not yet written to it.
+/// The dataset is made at the first write: a run shorter than one chunk
+/// gets a chunk of exactly its length (HDF5 stores chunks whole).
+struct Series {
+    ds: Option<Dataset>,
+    name: String,
+    units: String,
+    inner: Vec<usize>,
+    per_frame: usize,
+    chunk_frames: usize,
+    f32: bool,
+    deflate: Option<u8>,
+    buf: Vec<f64>,
+    written: usize,
+}
+
+impl Series {
+    fn new(name: &str, inner: &[usize], units: &str, f32: bool, deflate: Option<u8>) -> Self {
+        let per_frame = inner.iter().product::<usize>().max(1);
+        let chunk_frames = frames_per_chunk(per_frame, if f32 { 4 } else { 8 });
+        Series {
+            ds: None,
+            name: name.to_string(),
+            units: units.to_string(),
+            inner: inner.to_vec(),
+            per_frame,
+            chunk_frames,
+            f32,
+            deflate: deflate.filter(|_| per_frame > 64),
+            buf: Vec::with_capacity(chunk_frames * per_frame),
+            written: 0,
+        }
+    }
+
+    fn create(&self, file: &hdf5::File, chunk_frames: usize) -> Result<Dataset> {
+        let mut extents = vec![hdf5::Extent::resizable(0)];
+        extents.extend(self.inner.iter().map(|&d| hdf5::Extent::fixed(d)));
+        let mut chunk = vec![chunk_frames.max(1)];
+        chunk.extend(self.inner.iter().map(|&d| d.max(1)));
+        let b = file
+            .new_dataset_builder()
+            .obj_track_times(false)
+            .chunk(chunk);
+        let b = match self.deflate {
+            Some(level) => b.shuffle().deflate(level),
+            None => b,
+        };
+        let ds = if self.f32 {
+            b.empty::<f32>().shape(extents).create(self.name.as_str())
+        } else {
+            b.empty::<f64>().shape(extents).create(self.name.as_str())
+        }
+        .map_err(|e| anyhow!("cannot create dataset {}: {e}", self.name))?;
+        write_str_attr(&ds, "units", &self.units)?;
+        Ok(ds)
+    }
+
+    /// Append one frame's values; writes a chunk when one is complete.
+    fn push(&mut self, file: &hdf5::File, values: impl IntoIterator<Item = f64>) -> Result<()> {
+        self.buf.extend(values);
+        if self.buf.len() >= self.chunk_frames * self.per_frame {
+            self.flush(file)?;
+        }
+        Ok(())
+    }
+
+    /// Write the gathered frames (one whole chunk, or the last, partial one).
+    fn flush(&mut self, file: &hdf5::File) -> Result<()> {
+        let k = self.buf.len() / self.per_frame;
+        if k == 0 {
+            return Ok(());
+        }
+        if self.ds.is_none() {
+            self.ds = Some(self.create(file, k.min(self.chunk_frames))?);
+        }
+        let ds = self.ds.as_ref().expect("dataset made above");
+        let (t0, t1) = (self.written, self.written + k);
+        let mut shape = vec![t1];
+        shape.extend(&self.inner);
+        ds.resize(shape)
+            .and_then(|_| {
+                if self.f32 {
+                    let v: Vec<f32> = self.buf.iter().map(|&x| x as f32).collect();
+                    write_frames(ds, &self.inner, t0, t1, &v)
+                } else {
+                    write_frames(ds, &self.inner, t0, t1, &self.buf)
+                }
+            })
+            .map_err(|e| anyhow!("cannot write {} of frames {t0}..{t1}: {e}", self.name))?;
+        self.written = t1;
+        self.buf.clear();
+        Ok(())
+    }
+}
+
+/// Write frames t0..t1 (values in row-major order) of a (T x inner) dataset.
+fn write_frames<T: hdf5::H5Type>(
+    ds: &Dataset,
+    inner: &[usize],
+    t0: usize,
+    t1: usize,
+    v: &[T],
+) -> hdf5::Result<()> {
+    let k = t1 - t0;
+    let shape_err = |e: ndarray::ShapeError| hdf5::Error::from(e.to_string().as_str());
+    match inner {
+        [] => ds.write_slice(v, s![t0..t1]),
+        [e] => {
+            let a = ArrayView2::from_shape((k, *e), v).map_err(shape_err)?;
+            ds.write_slice(a, s![t0..t1, ..])
+        }
+        [n, c] => {
+            let a = ArrayView3::from_shape((k, *n, *c), v).map_err(shape_err)?;
+            ds.write_slice(a, s![t0..t1, .., ..])
+        }
+        _ => Err("trajectory datasets have at most two inner dimensions".into()),
     }
 }
 
 impl TrajectoryWriter {
+    /// Create with the default [`WriteOptions`] (no compression).
     pub fn create(path: &Path, header: &TrajectoryHeader, prov: &Provenance) -> Result<Self> {
+        Self::create_with(path, header, prov, WriteOptions::default())
+    }
+
+    pub fn create_with(
+        path: &Path,
+        header: &TrajectoryHeader,
+        prov: &Provenance,
+        opts: WriteOptions,
+    ) -> Result<Self> {
+        if let Some(level) = opts.deflate {
+            if !(1..=9).contains(&level) {
+                bail!("deflate level {level}: expected 1 to 9");
+            }
+        }
         let out = H5Writer::create(path, TRAJECTORY, prov)?;
         let f = &out.file;
         write_u64_attr(f, "level", header.level as u64)?;
@@ -76,26 +224,9 @@ impl TrajectoryWriter {
             },
         )?;
         let (n, e) = (header.n_nodes, header.n_elements);
-        let root = f.as_group()?;
-        let make = |name: &str, inner: &[usize], units: &str| -> Result<Dataset> {
-            let mut extents = vec![hdf5::Extent::resizable(0)];
-            extents.extend(inner.iter().map(|&d| hdf5::Extent::fixed(d)));
-            let per_frame: usize = inner.iter().product();
-            let mut chunk = vec![frames_per_chunk(per_frame)];
-            chunk.extend(inner.iter().map(|&d| d.max(1)));
-            let b = root
-                .new_dataset_builder()
-                .obj_track_times(false)
-                .chunk(chunk);
-            let b = if per_frame > 64 { b.deflate(4) } else { b };
-            let ds = if inner.is_empty() || header.precision == Precision::F64 {
-                b.empty::<f64>().shape(extents).create(name)
-            } else {
-                b.empty::<f32>().shape(extents).create(name)
-            }
-            .map_err(|err| anyhow!("{}: cannot create dataset {name}: {err}", path.display()))?;
-            write_str_attr(&ds, "units", units)?;
-            Ok(ds)
+        let make = |name: &str, inner: &[usize], units: &str| -> Result<Series> {
+            let f32 = !inner.is_empty() && header.precision == Precision::F32;
+            Ok(Series::new(name, inner, units, f32, opts.deflate))
         };
         let time = make("time", &[], "s")?;
         let displacement = make("displacement", &[n, 3], "m")?;
@@ -178,45 +309,30 @@ impl TrajectoryWriter {
             }
         }
         let t = self.frames;
-        let err =
-            |what: &str, e: hdf5::Error| anyhow!("{dest}: cannot write {what} of frame {t}: {e}");
-        self.time.resize(t + 1).map_err(|e| err("time", e))?;
-        self.time
-            .write_slice(&[frame.time], s![t..t + 1])
-            .map_err(|e| err("time", e))?;
-        write_vectors(
-            &self.displacement,
-            t,
-            &frame.displacement,
-            self.header.precision,
-        )
-        .map_err(|e| err("displacement", e))?;
-        if let Some(vds) = &self.velocity {
-            let v = frame.velocity.as_ref().ok_or_else(|| {
-                anyhow!("{dest}: frame {t} has no velocity but the header asks for it")
-            })?;
-            if v.len() != n {
-                bail!("{dest}: frame {t} has {} velocities, expected {n}", v.len());
+        let velocity = match &self.velocity {
+            Some(_) => {
+                let v = frame.velocity.as_ref().ok_or_else(|| {
+                    anyhow!("{dest}: frame {t} has no velocity but the header asks for it")
+                })?;
+                if v.len() != n {
+                    bail!("{dest}: frame {t} has {} velocities, expected {n}", v.len());
+                }
+                Some(v)
             }
-            write_vectors(vds, t, v, self.header.precision).map_err(|e| err("velocity", e))?;
+            None => None,
+        };
+        let err = |e: anyhow::Error| anyhow!("{dest}: {e}");
+        let file = &self.out.file;
+        self.time.push(file, [frame.time]).map_err(err)?;
+        self.displacement
+            .push(file, frame.displacement.iter().flatten().copied())
+            .map_err(err)?;
+        if let (Some(vs), Some(v)) = (&mut self.velocity, velocity) {
+            vs.push(file, v.iter().flatten().copied()).map_err(err)?;
         }
         self.stress
-            .resize((t + 1, e))
-            .map_err(|e| err("stress", e))?;
-        match self.header.precision {
-            Precision::F64 => {
-                let a = Array2::from_shape_vec((1, e), frame.stress.clone())?;
-                self.stress.write_slice(&a, s![t..t + 1, ..])
-            }
-            Precision::F32 => {
-                let a = Array2::from_shape_vec(
-                    (1, e),
-                    frame.stress.iter().map(|&v| v as f32).collect(),
-                )?;
-                self.stress.write_slice(&a, s![t..t + 1, ..])
-            }
-        }
-        .map_err(|e| err("stress", e))?;
+            .push(file, frame.stress.iter().copied())
+            .map_err(err)?;
         let en = frame.energy;
         let values = [
             en.kinetic,
@@ -225,10 +341,8 @@ impl TrajectoryWriter {
             en.external_work,
             en.damping_loss,
         ];
-        for (ds, v) in self.energy.iter().zip(values) {
-            ds.resize(t + 1).map_err(|e| err("energy", e))?;
-            ds.write_slice(&[v], s![t..t + 1])
-                .map_err(|e| err("energy", e))?;
+        for (series, v) in self.energy.iter_mut().zip(values) {
+            series.push(file, [v]).map_err(err)?;
         }
         self.times.push(frame.time);
         self.frames += 1;
@@ -239,41 +353,39 @@ impl TrajectoryWriter {
         self.frames
     }
 
-    /// Close the file, move it into place and write the XDMF sidecar (when
-    /// the geometry was stored).
-    pub fn finish(self) -> Result<()> {
+    /// Write the frames still gathered, close the file, move it into place
+    /// and write the XDMF sidecar (when the geometry was stored).
+    pub fn finish(mut self) -> Result<()> {
         if self.frames == 0 {
             bail!("{}: no frames were written", self.out.dest().display());
         }
         let dest = self.out.dest().to_path_buf();
-        let header = self.header.clone();
-        let times = self.times.clone();
-        let geometry = self.geometry;
-        drop(self.time);
-        drop(self.displacement);
-        drop(self.velocity);
-        drop(self.stress);
-        drop(self.energy);
-        self.out.finish()?;
+        let err = |e: anyhow::Error| anyhow!("{}: {e}", dest.display());
+        for series in [&mut self.time, &mut self.displacement, &mut self.stress]
+            .into_iter()
+            .chain(self.velocity.as_mut())
+            .chain(self.energy.iter_mut())
+        {
+            series.flush(&self.out.file).map_err(err)?;
+        }
+        let TrajectoryWriter {
+            out,
+            header,
+            time,
+            displacement,
+            velocity,
+            stress,
+            energy,
+            times,
+            geometry,
+            ..
+        } = self;
+        drop((time, displacement, velocity, stress, energy));
+        out.finish()?;
         if geometry {
             write_xdmf(&dest, &header, &times)?;
         }
         Ok(())
-    }
-}
-
-fn write_vectors(ds: &Dataset, t: usize, v: &[[f64; 3]], precision: Precision) -> hdf5::Result<()> {
-    let n = v.len();
-    ds.resize((t + 1, n, 3))?;
-    match precision {
-        Precision::F64 => {
-            let a = Array3::from_shape_fn((1, n, 3), |(_, i, c)| v[i][c]);
-            ds.write_slice(&a, s![t..t + 1, .., ..])
-        }
-        Precision::F32 => {
-            let a = Array3::from_shape_fn((1, n, 3), |(_, i, c)| v[i][c] as f32);
-            ds.write_slice(&a, s![t..t + 1, .., ..])
-        }
     }
 }
 
@@ -693,6 +805,68 @@ mod tests {
         assert_ne!(back.displacement[3][0], 0.1);
         assert_eq!(read_header(&p).unwrap().stress_field, StressField::Density);
         assert!(!xdmf_path(&p).exists());
+    }
+
+    #[test]
+    fn frames_across_several_chunks_round_trip_and_short_runs_fit_one_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.h5");
+        // f64, 8 nodes: 128 KiB / (24 values x 8 bytes) = 682 frames a chunk,
+        // so 2100 frames are three whole chunks and a partial one (the scalar
+        // series: two of 1024 and a partial one).
+        let per_chunk = frames_per_chunk(24, 8);
+        assert_eq!(per_chunk, 682);
+        let traj = Trajectory {
+            header: header(Precision::F64, true),
+            frames: (0..2100).map(frame).collect(),
+        };
+        for opts in [WriteOptions::default(), WriteOptions { deflate: Some(6) }] {
+            let mut w =
+                TrajectoryWriter::create_with(&p, &traj.header, &Provenance::default(), opts)
+                    .unwrap();
+            for f in &traj.frames {
+                w.push(f).unwrap();
+            }
+            w.finish().unwrap();
+            assert_eq!(read(&p).unwrap(), traj, "{opts:?}");
+            let f = hdf5::File::open(&p).unwrap();
+            assert_eq!(
+                f.dataset("displacement").unwrap().chunk(),
+                Some(vec![per_chunk, 8, 3])
+            );
+            assert_eq!(f.dataset("time").unwrap().chunk(), Some(vec![1024]));
+        }
+        // A run shorter than a chunk gets a chunk of its own length.
+        let short = Trajectory {
+            header: header(Precision::F32, false),
+            frames: (0..5)
+                .map(|t| Frame {
+                    velocity: None,
+                    ..frame(t)
+                })
+                .collect(),
+        };
+        write(&p, &short, None, &Provenance::default()).unwrap();
+        let f = hdf5::File::open(&p).unwrap();
+        assert_eq!(
+            f.dataset("displacement").unwrap().chunk(),
+            Some(vec![5, 8, 3])
+        );
+        assert_eq!(
+            f.dataset("stress_von_mises").unwrap().chunk(),
+            Some(vec![5, 1])
+        );
+        assert_eq!(read(&p).unwrap().frames.len(), 5);
+        let err = TrajectoryWriter::create_with(
+            &p,
+            &short.header,
+            &Provenance::default(),
+            WriteOptions { deflate: Some(0) },
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(err.contains("deflate level 0"), "{err}");
     }
 
     #[test]

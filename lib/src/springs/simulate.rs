@@ -267,19 +267,32 @@ pub fn recommended_dt(sys: &SpringSystem, scheme: Scheme) -> f64 {
 }
 
 /// Springs below this count are handled on one thread (rayon's overhead
-/// would dominate); both paths give identical bits.
+/// would dominate); every path gives identical bits.
 const PARALLEL_SPRINGS: usize = 40_000;
 const CHUNK: usize = 4096;
+
+/// One part of the spring-force partition: a contiguous range of nodes and,
+/// in ascending order, every spring with an end in it (springs across two
+/// parts are evaluated by both).
+struct Part {
+    nodes: std::ops::Range<usize>,
+    springs: Vec<u32>,
+}
 
 /// Precomputed, read-only view of a system for stepping.
 struct Model<'a> {
     sys: &'a SpringSystem,
     pinned: Vec<bool>,
+    /// 1 / m per node (the same bits as dividing each time).
+    inv_mass: Vec<f64>,
     /// Node -> incident springs as CSR; entry = 2 * spring + (0 at a, 1 at b),
     /// ascending spring order.
     inc_offsets: Vec<u32>,
     inc: Vec<u32>,
     parallel: bool,
+    /// Spring forces by parts in parallel, one part per worker thread (none:
+    /// one serial pass).
+    parts: Vec<Part>,
     gravity: V3,
 }
 
@@ -309,23 +322,58 @@ impl<'a> Model<'a> {
                 *p = true;
             }
         }
-        Model {
+        let parallel = sys.pairs.len() >= PARALLEL_SPRINGS;
+        let mut model = Model {
             sys,
             pinned,
+            inv_mass: sys.masses.iter().map(|m| 1.0 / m).collect(),
             inc_offsets: count,
             inc,
-            parallel: sys.pairs.len() >= PARALLEL_SPRINGS,
+            parallel,
+            parts: Vec::new(),
             gravity,
+        };
+        let threads = rayon::current_num_threads();
+        if parallel && threads > 1 {
+            model.parts = model.partition(threads);
         }
+        model
     }
 
-    #[inline]
-    fn spring_force(&self, s: usize, x: &[V3]) -> V3 {
-        let [a, b] = self.sys.pairs[s];
-        let d = sub(x[b as usize], x[a as usize]);
-        let l = dot3(d, d).sqrt();
-        let c = self.sys.stiffness[s] * (l - self.sys.rest_length[s]) / l;
-        [c * d[0], c * d[1], c * d[2]]
+    /// Split the nodes into `p` contiguous ranges with about equal numbers
+    /// of spring ends, each with the springs that touch it.
+    fn partition(&self, p: usize) -> Vec<Part> {
+        let n = self.sys.nodes.len();
+        let ends = self.inc.len();
+        let mut parts = Vec::with_capacity(p);
+        let mut start = 0;
+        for t in 1..=p {
+            let end = if t == p {
+                n
+            } else {
+                let target = ends * t / p;
+                let cut = self.inc_offsets.partition_point(|&o| (o as usize) < target);
+                cut.clamp(start, n)
+            };
+            parts.push(Part {
+                nodes: start..end,
+                springs: Vec::new(),
+            });
+            start = end;
+        }
+        let owner = |node: u32| parts.partition_point(|q| q.nodes.end <= node as usize);
+        let mut lists = vec![Vec::new(); p];
+        for (s, [a, b]) in self.sys.pairs.iter().enumerate() {
+            let (pa, pb) = (owner(*a), owner(*b));
+            lists[pa].push(s as u32);
+            if pb != pa {
+                lists[pb].push(s as u32);
+            }
+        }
+        for (part, list) in parts.iter_mut().zip(lists) {
+            part.springs = list;
+        }
+        parts
     }
 
     /// Sum per-spring vectors `w` (acting +w on a, -w on b) into per-node
@@ -356,51 +404,131 @@ impl<'a> Model<'a> {
             });
     }
 
-    /// Spring force on each node.
-    fn spring_forces_into(&self, x: &[V3], fbuf: &mut Vec<V3>, out: &mut [V3]) {
-        if self.parallel {
-            fbuf.resize(self.sys.pairs.len(), [0.0; 3]);
-            fbuf.par_chunks_mut(CHUNK)
-                .enumerate()
-                .for_each(|(c, chunk)| {
-                    for (k, f) in chunk.iter_mut().enumerate() {
-                        *f = self.spring_force(c * CHUNK + k, x);
-                    }
-                });
-            self.gather_into(fbuf, out);
+    /// Spring force on each node: the sum over its springs in ascending
+    /// spring order, so the serial scatter and the parallel gather give the
+    /// same bits.
+    fn spring_forces_into(&self, x: &[V3], out: &mut [V3]) {
+        let sys = self.sys;
+        if !self.parts.is_empty() {
+            let mut pieces = Vec::with_capacity(self.parts.len());
+            let mut rest = out;
+            for part in &self.parts {
+                let (head, tail) = rest.split_at_mut(part.nodes.len());
+                pieces.push(head);
+                rest = tail;
+            }
+            self.parts
+                .par_iter()
+                .zip(pieces)
+                .for_each(|(part, out)| self.part_forces(part, x, out));
         } else {
             out.fill([0.0; 3]);
-            for s in 0..self.sys.pairs.len() {
-                let f = self.spring_force(s, x);
-                let [a, b] = self.sys.pairs[s];
-                let (a, b) = (a as usize, b as usize);
-                for k in 0..3 {
-                    out[a][k] += f[k];
+            let springs = sys.pairs.iter().zip(&sys.stiffness).zip(&sys.rest_length);
+            for (([a, b], k), l0) in springs {
+                let (a, b) = (*a as usize, *b as usize);
+                let f = force(x[a], x[b], *k, *l0);
+                let oa = &mut out[a];
+                for c in 0..3 {
+                    oa[c] += f[c];
                 }
-                for k in 0..3 {
-                    out[b][k] -= f[k];
+                let ob = &mut out[b];
+                for c in 0..3 {
+                    ob[c] -= f[c];
                 }
             }
         }
     }
 
-    /// Accelerations: springs / m + g - b v; zero at pinned nodes.
-    fn accel_into(&self, x: &[V3], v: &[V3], fbuf: &mut Vec<V3>, acc: &mut [V3]) {
-        self.spring_forces_into(x, fbuf, acc);
+    /// The spring forces on the nodes of one part (`out` is that part of the
+    /// node array): the springs that touch it, in ascending order, each
+    /// adding to its ends inside the part only, so every node sums the same
+    /// terms in the same order as the serial pass.
+    fn part_forces(&self, part: &Part, x: &[V3], out: &mut [V3]) {
+        let sys = self.sys;
+        out.fill([0.0; 3]);
+        let lo = part.nodes.start;
+        for &s in &part.springs {
+            let s = s as usize;
+            let [a, b] = sys.pairs[s];
+            let f = force(
+                x[a as usize],
+                x[b as usize],
+                sys.stiffness[s],
+                sys.rest_length[s],
+            );
+            if let Some(oa) = (a as usize).checked_sub(lo).and_then(|i| out.get_mut(i)) {
+                for c in 0..3 {
+                    oa[c] += f[c];
+                }
+            }
+            if let Some(ob) = (b as usize).checked_sub(lo).and_then(|i| out.get_mut(i)) {
+                for c in 0..3 {
+                    ob[c] -= f[c];
+                }
+            }
+        }
+    }
+
+    /// Accelerations of every node: springs / m + g - b v; zero at pinned
+    /// nodes.
+    fn accel_into(&self, x: &[V3], v: &[V3], acc: &mut [V3]) {
+        self.spring_forces_into(x, acc);
         let (g, b) = (self.gravity, self.sys.damping);
-        for i in 0..acc.len() {
-            if self.pinned[i] {
-                acc[i] = [0.0; 3];
-                continue;
-            }
-            let inv_m = 1.0 / self.sys.masses[i];
-            for k in 0..3 {
-                acc[i][k] = acc[i][k] * inv_m + g[k] - b * v[i][k];
-            }
+        let nodes = acc.iter_mut().zip(v).zip(&self.inv_mass).zip(&self.pinned);
+        for (((a, v), inv_m), pinned) in nodes {
+            *a = if *pinned {
+                [0.0; 3]
+            } else {
+                accel(*a, *v, *inv_m, g, b)
+            };
         }
     }
 
-    fn energy(&self, x: &[V3], v: &[V3]) -> (f64, f64, f64) {
+    /// One symplectic Euler step (eqs. 8-9): velocity first, then position
+    /// with the new velocity. Returns sum m v.v after the step (for the
+    /// damping work).
+    fn euler_step(&self, st: &mut State, dt: f64, acc: &mut [V3]) -> f64 {
+        self.spring_forces_into(&st.x, acc);
+        let (g, b) = (self.gravity, self.sys.damping);
+        let mut pw = 0.0;
+        let nodes =
+            st.x.iter_mut()
+                .zip(&mut st.v)
+                .zip(&*acc)
+                .zip(self.inv_mass.iter().zip(&self.sys.masses))
+                .zip(&self.pinned);
+        for ((((x, v), f), (inv_m, m)), pinned) in nodes {
+            let a = if *pinned {
+                [0.0; 3]
+            } else {
+                accel(*f, *v, *inv_m, g, b)
+            };
+            for c in 0..3 {
+                v[c] += dt * a[c];
+                x[c] += dt * v[c];
+            }
+            pw += m * dot3(*v, *v);
+        }
+        pw
+    }
+
+    /// Spring potential energy 1/2 k (l - L)^2 per spring.
+    fn spring_energies(&self, x: &[V3]) -> Vec<f64> {
+        let sys = self.sys;
+        sys.pairs
+            .iter()
+            .zip(&sys.stiffness)
+            .zip(&sys.rest_length)
+            .map(|(([a, b], k), l0)| {
+                let d = sub(x[*b as usize], x[*a as usize]);
+                let e = dot3(d, d).sqrt() - l0;
+                0.5 * k * e * e
+            })
+            .collect()
+    }
+
+    /// Kinetic and gravitational energy.
+    fn body_energies(&self, x: &[V3], v: &[V3]) -> (f64, f64) {
         let m = &self.sys.masses;
         let mut kinetic = 0.0;
         let mut grav = 0.0;
@@ -408,20 +536,28 @@ impl<'a> Model<'a> {
             kinetic += 0.5 * m[i] * dot3(v[i], v[i]);
             grav -= m[i] * dot3(self.gravity, x[i]);
         }
-        (kinetic, self.spring_energies(x).iter().sum(), grav)
+        (kinetic, grav)
     }
+}
 
-    fn spring_energies(&self, x: &[V3]) -> Vec<f64> {
-        let sys = self.sys;
-        (0..sys.pairs.len())
-            .map(|s| {
-                let [a, b] = sys.pairs[s];
-                let d = sub(x[b as usize], x[a as usize]);
-                let e = dot3(d, d).sqrt() - sys.rest_length[s];
-                0.5 * sys.stiffness[s] * e * e
-            })
-            .collect()
-    }
+/// Acceleration of a free node from its spring force f: f / m + g - b v.
+#[inline(always)]
+fn accel(f: V3, v: V3, inv_m: f64, g: V3, b: f64) -> V3 {
+    [
+        f[0] * inv_m + g[0] - b * v[0],
+        f[1] * inv_m + g[1] - b * v[1],
+        f[2] * inv_m + g[2] - b * v[2],
+    ]
+}
+
+/// Force on a of the spring a-b with stiffness k and rest length l0 (eq. 3):
+/// k (l - L) d / l.
+#[inline(always)]
+fn force(xa: V3, xb: V3, k: f64, l0: f64) -> V3 {
+    let d = sub(xb, xa);
+    let l = dot3(d, d).sqrt();
+    let c = k * (l - l0) / l;
+    [c * d[0], c * d[1], c * d[2]]
 }
 
 /// Apply the ground to every node below z = 0; returns the kinetic plus
@@ -560,8 +696,9 @@ pub fn run(
                 step as f64 * dt
             );
         }
-        let (kinetic, strain, gravitational) = model.energy(&st.x, &st.v);
+        let (kinetic, gravitational) = model.body_energies(&st.x, &st.v);
         let se = model.spring_energies(&st.x);
+        let strain = se.iter().sum();
         let mut stress = vec![0.0; sys.elements.len()];
         for s in 0..se.len() {
             for &(e, w) in &w_ent[w_off[s] as usize..w_off[s + 1] as usize] {
@@ -589,7 +726,6 @@ pub fn run(
     };
 
     on_frame(make_frame(0, &state, 0.0)?)?;
-    let mut fbuf = Vec::new();
     let mut acc = vec![[0.0; 3]; n];
     let mut scratch = Scratch::default();
     let b = sys.damping;
@@ -599,21 +735,13 @@ pub fn run(
             let step = (frame - 1) * settings.frame_every + k + 1;
             match settings.scheme {
                 Scheme::Euler => {
-                    model.accel_into(&state.x, &state.v, &mut fbuf, &mut acc);
-                    let mut pw = 0.0;
-                    for i in 0..n {
-                        for c in 0..3 {
-                            state.v[i][c] += dt * acc[i][c];
-                            state.x[i][c] += dt * state.v[i][c];
-                        }
-                        pw += sys.masses[i] * dot3(state.v[i], state.v[i]);
-                    }
+                    let pw = model.euler_step(&mut state, dt, &mut acc);
                     dissipated += b * pw * dt;
                     summary.spring_updates += springs;
                 }
                 Scheme::Midpoint(sub_n) => {
                     let before: f64 = kinetic_2(&sys.masses, &state.v);
-                    midpoint_step(&model, &mut state, dt, sub_n, &mut fbuf, &mut scratch);
+                    midpoint_step(&model, &mut state, dt, sub_n, &mut scratch);
                     let after = kinetic_2(&sys.masses, &state.v);
                     dissipated += b * 0.5 * (before + after) * dt;
                     summary.spring_updates += springs * (sub_n as u64 + 1);
@@ -681,14 +809,7 @@ impl Scratch {
 /// One step of the modified midpoint method (eqs. 10-13) on (x, v):
 /// z0 = y, z1 = z0 + h f(z0), z_{q+1} = z_{q-1} + 2 h f(z_q),
 /// y(t + dt) = (z_n + z_{n-1} + h f(z_n)) / 2.
-fn midpoint_step(
-    model: &Model,
-    st: &mut State,
-    dt: f64,
-    n_sub: usize,
-    fbuf: &mut Vec<V3>,
-    scratch: &mut Scratch,
-) {
+fn midpoint_step(model: &Model, st: &mut State, dt: f64, n_sub: usize, scratch: &mut Scratch) {
     let n = st.x.len();
     let h = dt / n_sub as f64;
     let mut b = scratch.take(5, n);
@@ -698,7 +819,7 @@ fn midpoint_step(
     // z_{q-1} = (xp, vp), z_q = (xc, vc).
     xp.copy_from_slice(&st.x);
     vp.copy_from_slice(&st.v);
-    model.accel_into(xp, vp, fbuf, acc);
+    model.accel_into(xp, vp, acc);
     for i in 0..n {
         for c in 0..3 {
             xc[i][c] = xp[i][c] + h * vp[i][c];
@@ -706,7 +827,7 @@ fn midpoint_step(
         }
     }
     for _q in 1..n_sub {
-        model.accel_into(xc, vc, fbuf, acc);
+        model.accel_into(xc, vc, acc);
         for i in 0..n {
             for c in 0..3 {
                 let xn = xp[i][c] + 2.0 * h * vc[i][c];
@@ -718,7 +839,7 @@ fn midpoint_step(
             }
         }
     }
-    model.accel_into(xc, vc, fbuf, acc);
+    model.accel_into(xc, vc, acc);
     for i in 0..n {
         for c in 0..3 {
             st.x[i][c] = 0.5 * (xc[i][c] + xp[i][c] + h * vc[i][c]);
@@ -834,7 +955,7 @@ fn implicit_step(
         unreachable!()
     };
     // rhs = h (f + h K v) = h (f - h G(v)), f the total force.
-    model.accel_into(&st.x, &st.v, wbuf, r); // r = a = f / m
+    model.accel_into(&st.x, &st.v, r); // r = a = f / m
     apply_g(model, &jac, &st.v, wbuf, ap);
     let mut diag = vec![[0.0; 3]; n];
     for (s, [a, bb]) in sys.pairs.iter().enumerate() {
@@ -1312,29 +1433,102 @@ mod tests {
         assert!(f.energy.strain > 0.0);
     }
 
-    #[test]
-    fn parallel_and_serial_force_paths_agree_bit_for_bit() {
-        let sys = build(
+    fn big_block() -> SpringSystem {
+        build(
             &block_level([20, 20, 12], 0.01),
             &LatticeSettings {
                 density: 1e3,
                 stiffness: Stiffness::Youngs(1e5),
-                damping: 0.0,
+                damping: 0.5,
             },
         )
-        .unwrap();
+        .unwrap()
+    }
+
+    #[test]
+    fn parallel_and_serial_force_paths_agree_bit_for_bit() {
+        let sys = big_block();
         assert!(sys.pairs.len() >= PARALLEL_SPRINGS);
         let mut x = sys.nodes.clone();
         for (i, p) in x.iter_mut().enumerate() {
             p[i % 3] += 1e-4 * ((i * 31) % 7) as f64;
         }
-        let mut par = Model::new(&sys, [0.0; 3]);
-        let mut a = vec![[0.0; 3]; x.len()];
-        par.spring_forces_into(&x, &mut Vec::new(), &mut a);
-        par.parallel = false;
-        let mut b = vec![[0.0; 3]; x.len()];
-        par.spring_forces_into(&x, &mut Vec::new(), &mut b);
-        assert_eq!(a, b);
+        let mut model = Model::new(&sys, [0.0; 3]);
+        model.parts.clear();
+        let mut serial = vec![[0.0; 3]; x.len()];
+        model.spring_forces_into(&x, &mut serial);
+        assert!(serial.iter().any(|f| f[0] != 0.0));
+        // Node parts of any count, each spring in the parts of its ends.
+        for p in [2, 3, 7] {
+            model.parts = model.partition(p);
+            assert_eq!(model.parts.len(), p);
+            assert_eq!(model.parts[0].nodes.start, 0);
+            assert_eq!(model.parts[p - 1].nodes.end, x.len());
+            for w in model.parts.windows(2) {
+                assert_eq!(w[0].nodes.end, w[1].nodes.start);
+                assert!(!w[0].nodes.is_empty());
+            }
+            let mut parts = vec![[f64::NAN; 3]; x.len()];
+            model.spring_forces_into(&x, &mut parts);
+            assert_eq!(parts, serial, "{p} parts");
+        }
+        // The per-spring vectors gathered per node (the implicit scheme's
+        // matrix product) sum in the same order too.
+        let w: Vec<V3> = sys
+            .pairs
+            .iter()
+            .enumerate()
+            .map(|(s, [a, b])| {
+                force(
+                    x[*a as usize],
+                    x[*b as usize],
+                    sys.stiffness[s],
+                    sys.rest_length[s],
+                )
+            })
+            .collect();
+        let mut gathered = vec![[0.0; 3]; x.len()];
+        model.gather_into(&w, &mut gathered);
+        assert_eq!(gathered, serial);
+    }
+
+    #[test]
+    fn thread_count_does_not_change_a_run() {
+        let sys = big_block();
+        let s = SimSettings {
+            dt: 0.5 * stability_limit(&sys, Scheme::Euler),
+            frame_every: 5,
+            frames: 3,
+            with_velocity: true,
+            ground: Some(Ground {
+                restitution: 0.5,
+                friction: 0.5,
+            }),
+            ..Default::default()
+        };
+        let pl = Placement {
+            tilt: Some(([1.0, 0.0, 0.0], 0.2)),
+            height: Some(1e-4),
+            spin: [0.0, 3.0, 0.0],
+            ..Default::default()
+        };
+        let runs: Vec<Vec<Frame>> = [1, 2, 3]
+            .iter()
+            .map(|&t| {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .unwrap();
+                pool.install(|| {
+                    let parts = Model::new(&sys, s.gravity).parts.len();
+                    assert_eq!(parts, if t > 1 { t } else { 0 });
+                    collect(&sys, &s, place(&sys, &pl).unwrap()).0
+                })
+            })
+            .collect();
+        assert!(runs[0].last().unwrap().energy.strain > 0.0);
+        assert_eq!(runs[0], runs[1]);
+        assert_eq!(runs[0], runs[2]);
     }
 
     #[test]
