@@ -139,7 +139,7 @@ def example_records(ctx, record, name, args, label):
     for i, o in enumerate(objs):
         tag = o.get("name") or o.get("case") or str(i)
         if "value" in o and isinstance(o["value"], (int, float)):
-            record(f"{label}.{tag}", o["value"], o.get("unit", ""), o.get("level"), o.get("sizes"))
+            record(f"{label}.{tag}", o["value"], o.get("unit", ""), o.get("level"), o.get("sizes"), runs=o.get("runs", 1))
             continue
         for k, v in flatten(o):
             record(f"{label}.{tag}.{k}", v, unit_of(k), o.get("level"))

@@ -2,7 +2,7 @@
 //! (`{"name", "value", "unit", "sizes"}`), medians of repeated runs.
 //!
 //! `cargo run -p voxsim --release --example springs_bench -- [--quick]
-//! [CHAIR.h5] [--sizes 8,12,...] [--threads 1,2]`
+//! [CHAIR.h5] [--no-chair] [--sizes 8,12,...] [--threads 1,2]`
 //!
 //! - the chair: 936 frames (4 ms apart) of a voxsim/springs file (as made by
 //!   pipelines/chair.mk; without one, a synthetic chair-like lattice) with
@@ -35,10 +35,11 @@ fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
-fn record(name: &str, value: f64, unit: &str, sizes: &[(&str, f64)]) {
+/// One JSON record: the median `value` of `runs` runs.
+fn record(name: &str, value: f64, unit: &str, runs: usize, sizes: &[(&str, f64)]) {
     let sizes: Vec<String> = sizes.iter().map(|(k, v)| format!("\"{k}\": {v}")).collect();
     println!(
-        "{{\"name\": \"{name}\", \"value\": {value:.6e}, \"unit\": \"{unit}\", \"sizes\": {{{}}}}}",
+        "{{\"name\": \"{name}\", \"value\": {value:.6e}, \"unit\": \"{unit}\", \"runs\": {runs}, \"sizes\": {{{}}}}}",
         sizes.join(", ")
     );
 }
@@ -104,11 +105,18 @@ fn chair(sys: &SpringSystem, reps: usize) {
         let mut sz = sizes.to_vec();
         sz.push(("steps", steps as f64));
         sz.push(("steps_per_frame", frame_every as f64));
-        record(&format!("chair.{name}.seconds"), median(times), "s", &sz);
+        record(
+            &format!("chair.{name}.seconds"),
+            median(times),
+            "s",
+            reps,
+            &sz,
+        );
         record(
             &format!("chair.{name}.spring_updates_per_s"),
             median(rates),
             "1/s",
+            reps,
             &sz,
         );
     }
@@ -161,7 +169,9 @@ fn main() {
         Some(p) => voxsim::io::springs::read(std::path::Path::new(p)).expect("springs file"),
         None => build(&chair_level(12, 13, 13, 0.02), &ls).expect("chair lattice"),
     };
-    chair(&sys, reps);
+    if !args.iter().any(|a| a == "--no-chair") {
+        chair(&sys, reps);
+    }
 
     let sizes = list(&args, "--sizes", &[8, 12, 18, 26, 36, 47]);
     let threads = list(&args, "--threads", &[1, 2]);
@@ -176,7 +186,8 @@ fn main() {
                 .num_threads(t)
                 .build()
                 .expect("thread pool");
-            let per_step: Vec<f64> = (0..reps.min(3))
+            let lattice_reps = reps.min(3);
+            let per_step: Vec<f64> = (0..lattice_reps)
                 .map(|_| pool.install(|| block_step_seconds(&big, steps)))
                 .collect();
             let step = median(per_step);
@@ -191,12 +202,14 @@ fn main() {
                 &format!("lattice.n{n}.threads{t}.step_ms"),
                 1e3 * step,
                 "ms",
+                lattice_reps,
                 &sz,
             );
             record(
                 &format!("lattice.n{n}.threads{t}.spring_updates_per_s"),
                 springs as f64 / step,
                 "1/s",
+                lattice_reps,
                 &sz,
             );
         }
