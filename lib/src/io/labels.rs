@@ -11,7 +11,8 @@ use anyhow::{bail, Result};
 use ndarray::{Array3, Array4};
 
 use super::{
-    open, to_shape, write_array, write_f64s_attr, write_str_attr, Dim, H5Writer, Provenance, LABELS,
+    open, to_shape, write_array_parallel, write_f64s_attr, write_str_attr, Dim, H5Writer,
+    Provenance, LABELS,
 };
 use crate::model::Labels;
 
@@ -83,11 +84,12 @@ pub fn write(path: &Path, labels: &Labels, prov: &Provenance) -> Result<()> {
     validate(labels, &path.display().to_string())?;
     let w = H5Writer::create(path, LABELS, prov)?;
     let root = w.file.as_group()?;
-    write_array(&root, "intensity", labels.intensity.view(), Some("1"))?;
-    write_array(&root, "labels", labels.labels.view(), Some("1"))?;
-    write_array(&root, "mask", labels.mask.view(), Some("1"))?;
+    // Scan-sized arrays: chunks compressed in parallel.
+    write_array_parallel(&root, "intensity", labels.intensity.view(), Some("1"))?;
+    write_array_parallel(&root, "labels", labels.labels.view(), Some("1"))?;
+    write_array_parallel(&root, "mask", labels.mask.view(), Some("1"))?;
     if let Some(m) = &labels.membership {
-        write_array(&root, "membership", m.view(), Some("1"))?;
+        write_array_parallel(&root, "membership", m.view(), Some("1"))?;
     }
     write_f64s_attr(&w.file, "spacing", &labels.spacing)?;
     write_f64s_attr(&w.file, "origin", &labels.origin)?;
@@ -148,6 +150,7 @@ pub fn read(path: &Path) -> Result<Labels> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::io::write_array;
 
     fn sample(with_membership: bool) -> Labels {
         let (nz, ny, nx) = (3, 4, 5);

@@ -409,6 +409,147 @@ where
     Ok(ds)
 }
 
+/// Element types stored byte for byte by [`write_array_parallel`]: their
+/// native-endian bytes are the dataset's (native) file type.
+pub trait PlainElement: H5Type + Copy + Default + Send + Sync {
+    const SIZE: usize;
+    /// The native-endian bytes of `self` into `out` (`SIZE` bytes).
+    fn put(self, out: &mut [u8]);
+}
+
+macro_rules! plain_element {
+    ($($t:ty),*) => {$(
+        impl PlainElement for $t {
+            const SIZE: usize = std::mem::size_of::<$t>();
+            fn put(self, out: &mut [u8]) {
+                out.copy_from_slice(&self.to_ne_bytes());
+            }
+        }
+    )*};
+}
+plain_element!(u8, u16, u32, u64, i8, i16, i32, i64, f32, f64);
+
+/// Chunk shape of about `target` bytes for a C-order array: the chunk
+/// spans whole trailing axes, so every chunk is one contiguous run of the
+/// flat array. Returns (chunk shape, index of the split axis).
+fn contiguous_chunk(shape: &[usize], elem: usize, target: usize) -> (Vec<usize>, usize) {
+    let mut chunk = vec![1usize; shape.len()];
+    for a in 0..shape.len() {
+        let trailing: usize = shape[a + 1..].iter().product::<usize>().max(1) * elem;
+        if shape[a] * trailing <= target || a + 1 == shape.len() || trailing <= target {
+            chunk[a] = (target / trailing).clamp(1, shape[a].max(1));
+            chunk[a + 1..].copy_from_slice(&shape[a + 1..]);
+            return (chunk, a);
+        }
+    }
+    (chunk, 0)
+}
+
+/// Like [`write_array`], for large arrays written by the scan-sized stages:
+/// chunks of about 1 MiB (whole trailing axes), each byte-shuffled (for
+/// elements wider than a byte) and deflated in parallel, then written in
+/// order with HDF5's direct chunk write. The filters are HDF5's standard
+/// shuffle and deflate, so any HDF5 reader decodes the data; the bytes do
+/// not depend on the thread count.
+pub fn write_array_parallel<'a, T, D>(
+    group: &Group,
+    name: &str,
+    data: ArrayView<'a, T, D>,
+    units: Option<&str>,
+) -> Result<Dataset>
+where
+    T: PlainElement + 'a,
+    D: Dimension,
+{
+    use rayon::prelude::*;
+    use std::io::Write as _;
+
+    let shape: Vec<usize> = data.shape().to_vec();
+    let n: usize = shape.iter().product();
+    if n * T::SIZE <= 1 << 16 || shape.is_empty() {
+        return write_array(group, name, data, units);
+    }
+    let standard = data.as_standard_layout();
+    let Some(flat) = standard.as_slice() else {
+        return write_array(group, name, data, units);
+    };
+    let (chunk, axis) = contiguous_chunk(&shape, T::SIZE, 1 << 20);
+    let mut b = group
+        .new_dataset_builder()
+        .obj_track_times(false)
+        .empty::<T>()
+        .shape(shape.clone())
+        .chunk(chunk.clone());
+    if T::SIZE > 1 {
+        b = b.shuffle();
+    }
+    let ds = b
+        .deflate(1)
+        .create(name)
+        .map_err(|e| anyhow!("cannot write dataset {name}: {e}"))?;
+    // Chunk (o, j): outer index o over the axes before `axis`, block j of
+    // `chunk[axis]` rows along it; rows are `row` values long.
+    let row: usize = shape[axis + 1..].iter().product::<usize>().max(1);
+    let len = shape[axis];
+    let blocks = len.div_ceil(chunk[axis]);
+    let outer: usize = shape[..axis].iter().product::<usize>().max(1);
+    let per_chunk = chunk[axis] * row;
+    let compress = |id: usize| -> Result<Vec<u8>> {
+        let (o, j) = (id / blocks, id % blocks);
+        let start = (o * len + j * chunk[axis]) * row;
+        let rows = chunk[axis].min(len - j * chunk[axis]);
+        let values = &flat[start..start + rows * row];
+        // Shuffle: byte k of element i goes to k * per_chunk + i; the
+        // padding of a partial chunk is zeros (the fill value).
+        let mut bytes = vec![0u8; per_chunk * T::SIZE];
+        let mut one = [0u8; 8];
+        for (i, v) in values.iter().enumerate() {
+            v.put(&mut one[..T::SIZE]);
+            for (k, byte) in one[..T::SIZE].iter().enumerate() {
+                bytes[k * per_chunk + i] = *byte;
+            }
+        }
+        let mut z = flate2::write::ZlibEncoder::new(
+            Vec::with_capacity(bytes.len() / 2),
+            flate2::Compression::new(1),
+        );
+        z.write_all(&bytes)?;
+        Ok(z.finish()?)
+    };
+    let total = outer * blocks;
+    // Batches bound the memory held by compressed chunks.
+    for batch in (0..total).collect::<Vec<_>>().chunks(16) {
+        let packed: Vec<Result<Vec<u8>>> = batch.par_iter().map(|&id| compress(id)).collect();
+        for (&id, z) in batch.iter().zip(packed) {
+            let z = z.map_err(|e| anyhow!("cannot write dataset {name}: {e}"))?;
+            let (mut o, j) = (id / blocks, id % blocks);
+            let mut offset = vec![0 as hdf5_sys::h5::hsize_t; shape.len()];
+            offset[axis] = (j * chunk[axis]) as hdf5_sys::h5::hsize_t;
+            for a in (0..axis).rev() {
+                offset[a] = (o % shape[a]) as hdf5_sys::h5::hsize_t;
+                o /= shape[a];
+            }
+            let rc = hdf5::sync::sync(|| unsafe {
+                hdf5_sys::h5d::H5Dwrite_chunk(
+                    ds.id(),
+                    hdf5_sys::h5p::H5P_DEFAULT,
+                    0,
+                    offset.as_ptr(),
+                    z.len(),
+                    z.as_ptr().cast(),
+                )
+            });
+            if rc < 0 {
+                bail!("cannot write dataset {name}: HDF5 refused chunk {id}");
+            }
+        }
+    }
+    if let Some(u) = units {
+        write_str_attr(&ds, "units", u)?;
+    }
+    Ok(ds)
+}
+
 /// Write a 1-D dataset from a slice.
 pub fn write_vec<T: H5Type + Clone>(
     group: &Group,
@@ -854,4 +995,81 @@ where
 {
     let d = a.into_shape_with_order(IxDyn(&shape))?;
     Ok(d.into_dimensionality()?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ndarray::{Array3, Array4};
+
+    #[test]
+    fn parallel_chunked_arrays_read_back_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("chunks.h5");
+        // Shapes whose chunks split the first or the second axis and leave
+        // a partial last chunk.
+        let a = Array3::from_shape_fn((97, 61, 59), |(z, y, x)| {
+            ((z * 7919 + y * 104_729 + x * 31) % 1000) as f32 * 0.37 - 5.0
+        });
+        let m = Array4::from_shape_fn((3, 41, 101, 97), |(c, z, y, x)| {
+            (c as f32 + 1.0) / ((z + y + x) as f32 + 1.5)
+        });
+        let b = Array3::from_shape_fn((129, 70, 131), |(z, y, x)| ((z + y * x) % 3) as u8);
+        let d = Array3::from_shape_fn((9, 41, 43), |(z, y, x)| (z * y) as f64 - x as f64 / 3.0);
+        {
+            let f = hdf5::File::create(&p).unwrap();
+            let g = f.as_group().unwrap();
+            write_array_parallel(&g, "a", a.view(), Some("m")).unwrap();
+            write_array_parallel(&g, "m", m.view(), None).unwrap();
+            write_array_parallel(&g, "b", b.view(), None).unwrap();
+            write_array_parallel(&g, "d", d.view(), None).unwrap();
+            // Small arrays take the ordinary path.
+            write_array_parallel(&g, "s", Array3::<f32>::ones((2, 3, 4)).view(), None).unwrap();
+        }
+        let f = hdf5::File::open(&p).unwrap();
+        assert_eq!(
+            f.dataset("a").unwrap().read::<f32, ndarray::Ix3>().unwrap(),
+            a
+        );
+        assert_eq!(
+            f.dataset("m").unwrap().read::<f32, ndarray::Ix4>().unwrap(),
+            m
+        );
+        assert_eq!(
+            f.dataset("b").unwrap().read::<u8, ndarray::Ix3>().unwrap(),
+            b
+        );
+        assert_eq!(
+            f.dataset("d").unwrap().read::<f64, ndarray::Ix3>().unwrap(),
+            d
+        );
+        assert_eq!(
+            f.dataset("s").unwrap().read::<f32, ndarray::Ix3>().unwrap(),
+            Array3::<f32>::ones((2, 3, 4))
+        );
+        let ds = f.dataset("m").unwrap();
+        assert_eq!(ds.chunk(), Some(vec![1, 26, 101, 97]));
+        assert_eq!(f.dataset("a").unwrap().chunk(), Some(vec![72, 61, 59]));
+        let filters = ds.filters();
+        assert_eq!(filters.len(), 2, "{filters:?}");
+        assert_eq!(f.dataset("b").unwrap().filters().len(), 1);
+        assert!(f.dataset("a").unwrap().attr("units").is_ok());
+    }
+
+    #[test]
+    fn contiguous_chunks_cover_whole_trailing_axes() {
+        assert_eq!(
+            contiguous_chunk(&[71, 220, 140], 4, 1 << 20),
+            (vec![8, 220, 140], 0)
+        );
+        assert_eq!(
+            contiguous_chunk(&[4, 71, 220, 140], 4, 1 << 20),
+            (vec![1, 8, 220, 140], 1)
+        );
+        assert_eq!(contiguous_chunk(&[3, 5], 1, 1 << 20), (vec![3, 5], 0));
+        assert_eq!(
+            contiguous_chunk(&[2, 1 << 20], 4, 1 << 20),
+            (vec![1, 1 << 18], 1)
+        );
+    }
 }

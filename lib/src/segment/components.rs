@@ -1,47 +1,83 @@
 //! 26-connected components of a binary mask.
 
-use std::collections::VecDeque;
-
 use ndarray::Array3;
+
+/// The mask in a buffer with a one-voxel background frame, so that all 26
+/// neighbours of every voxel are in the buffer: (buffer with 1 for
+/// foreground, the 26 neighbour offsets, the strides (z, y)).
+fn padded(mask: &Array3<u8>) -> (Vec<u8>, [isize; 26], [usize; 2]) {
+    let (nz, ny, nx) = mask.dim();
+    let (sy, sz) = (nx + 2, (nx + 2) * (ny + 2));
+    let mut buf = vec![0u8; sz * (nz + 2)];
+    for (z, plane) in mask.outer_iter().enumerate() {
+        for (y, row) in plane.outer_iter().enumerate() {
+            let at = (z + 1) * sz + (y + 1) * sy + 1;
+            for (b, v) in buf[at..at + nx].iter_mut().zip(row.iter()) {
+                *b = u8::from(*v != 0);
+            }
+        }
+    }
+    let mut offsets = [0isize; 26];
+    let mut k = 0;
+    for dz in -1isize..=1 {
+        for dy in -1isize..=1 {
+            for dx in -1isize..=1 {
+                if (dz, dy, dx) != (0, 0, 0) {
+                    offsets[k] = dz * sz as isize + dy * sy as isize + dx;
+                    k += 1;
+                }
+            }
+        }
+    }
+    (buf, offsets, [sz, sy])
+}
+
+/// `f` of the padded-buffer values of the voxels of an (nz, ny, nx) volume.
+fn unpad<T: Copy, U: Copy + Default>(
+    buf: &[T],
+    dims: (usize, usize, usize),
+    [sz, sy]: [usize; 2],
+    f: impl Fn(T) -> U,
+) -> Array3<U> {
+    let (nz, ny, nx) = dims;
+    let mut out = Vec::with_capacity(nz * ny * nx);
+    for z in 0..nz {
+        for y in 0..ny {
+            let at = (z + 1) * sz + (y + 1) * sy + 1;
+            out.extend(buf[at..at + nx].iter().map(|v| f(*v)));
+        }
+    }
+    Array3::from_shape_vec(dims, out).unwrap_or_else(|_| Array3::from_elem(dims, U::default()))
+}
 
 /// Component ids per voxel (0 = background, 1.. in scan order) and the size
 /// of each component (index id - 1).
 pub fn label26(mask: &Array3<u8>) -> (Array3<u32>, Vec<usize>) {
-    let (nz, ny, nx) = mask.dim();
-    let mut ids = Array3::<u32>::zeros((nz, ny, nx));
+    let dims = mask.dim();
+    let (fg, offsets, strides) = padded(mask);
+    let mut ids = vec![0u32; fg.len()];
     let mut sizes = Vec::new();
-    let mut queue = VecDeque::new();
+    let mut stack: Vec<usize> = Vec::new();
+    let (nz, ny, nx) = dims;
+    let [sz, sy] = strides;
     for z in 0..nz {
         for y in 0..ny {
             for x in 0..nx {
-                if mask[[z, y, x]] == 0 || ids[[z, y, x]] != 0 {
+                let i = (z + 1) * sz + (y + 1) * sy + x + 1;
+                if fg[i] == 0 || ids[i] != 0 {
                     continue;
                 }
                 let id = sizes.len() as u32 + 1;
-                ids[[z, y, x]] = id;
-                queue.push_back([z, y, x]);
+                ids[i] = id;
+                stack.push(i);
                 let mut size = 0;
-                while let Some([cz, cy, cx]) = queue.pop_front() {
+                while let Some(c) = stack.pop() {
                     size += 1;
-                    for dz in -1i64..=1 {
-                        for dy in -1i64..=1 {
-                            for dx in -1i64..=1 {
-                                let (zz, yy, xx) = (cz as i64 + dz, cy as i64 + dy, cx as i64 + dx);
-                                if zz < 0
-                                    || yy < 0
-                                    || xx < 0
-                                    || zz >= nz as i64
-                                    || yy >= ny as i64
-                                    || xx >= nx as i64
-                                {
-                                    continue;
-                                }
-                                let p = [zz as usize, yy as usize, xx as usize];
-                                if mask[p] != 0 && ids[p] == 0 {
-                                    ids[p] = id;
-                                    queue.push_back(p);
-                                }
-                            }
+                    for o in offsets {
+                        let j = c.wrapping_add_signed(o);
+                        if fg[j] != 0 && ids[j] == 0 {
+                            ids[j] = id;
+                            stack.push(j);
                         }
                     }
                 }
@@ -49,7 +85,7 @@ pub fn label26(mask: &Array3<u8>) -> (Array3<u32>, Vec<usize>) {
             }
         }
     }
-    (ids, sizes)
+    (unpad(&ids, dims, strides, |v| v), sizes)
 }
 
 /// The component holding voxel `seed` (z, y, x), or the largest (first in
@@ -64,41 +100,33 @@ pub fn keep_component(mask: &Array3<u8>, seed: Option<[usize; 3]>) -> Option<Arr
         return Some(flood26(mask, p));
     }
     let (ids, sizes) = label26(mask);
-    let id = match seed {
-        Some(p) => *ids.get(p)?,
-        None => {
-            let (i, _) = sizes
-                .iter()
-                .enumerate()
-                .max_by_key(|(i, s)| (**s, usize::MAX - *i))?;
-            i as u32 + 1
-        }
-    };
-    if id == 0 {
-        return None;
-    }
+    let (i, _) = sizes
+        .iter()
+        .enumerate()
+        .max_by_key(|(i, s)| (**s, usize::MAX - *i))?;
+    let id = i as u32 + 1;
     Some(ids.mapv(|v| u8::from(v == id)))
 }
 
 /// The 26-connected component of `mask` holding `seed` (z, y, x).
 fn flood26(mask: &Array3<u8>, seed: [usize; 3]) -> Array3<u8> {
-    let (nz, ny, nx) = mask.dim();
-    let mut out = Array3::<u8>::zeros((nz, ny, nx));
-    let mut stack = vec![seed];
-    out[seed] = 1;
-    while let Some([cz, cy, cx]) = stack.pop() {
-        for z in cz.saturating_sub(1)..=(cz + 1).min(nz - 1) {
-            for y in cy.saturating_sub(1)..=(cy + 1).min(ny - 1) {
-                for x in cx.saturating_sub(1)..=(cx + 1).min(nx - 1) {
-                    if mask[[z, y, x]] != 0 && out[[z, y, x]] == 0 {
-                        out[[z, y, x]] = 1;
-                        stack.push([z, y, x]);
-                    }
-                }
+    let dims = mask.dim();
+    // 0 background, 1 foreground not reached, 2 reached.
+    let (mut buf, offsets, strides) = padded(mask);
+    let [sz, sy] = strides;
+    let s = (seed[0] + 1) * sz + (seed[1] + 1) * sy + seed[2] + 1;
+    buf[s] = 2;
+    let mut stack = vec![s];
+    while let Some(c) = stack.pop() {
+        for o in offsets {
+            let j = c.wrapping_add_signed(o);
+            if buf[j] == 1 {
+                buf[j] = 2;
+                stack.push(j);
             }
         }
     }
-    out
+    unpad(&buf, dims, strides, |v| u8::from(v == 2))
 }
 
 #[cfg(test)]

@@ -3,14 +3,27 @@
 //! term (Chuang et al. 2006: memberships reweighted by their sum over the
 //! 3x3x3 neighbourhood) that makes the classification robust to noise.
 
-use ndarray::{Array3, Array4, Axis};
+use std::borrow::Cow;
+
+use ndarray::{Array3, Array4, ArrayBase, Data, Dimension};
 use rayon::prelude::*;
 
 use super::histogram::Histogram;
 
-/// Fuzzifier m = 2: memberships u_k = 1 / sum_j (d_k/d_j)^2.
-fn memberships_into(v: f64, centres: &[f64], out: &mut [f64]) {
-    let d2: Vec<f64> = centres.iter().map(|c| (v - c) * (v - c)).collect();
+/// Voxels per parallel work item. Fixed, so every result (including the
+/// order of floating-point sums) is the same for any thread count.
+const CHUNK: usize = 1 << 14;
+
+/// Largest table of per-intensity memberships (integer-valued volumes).
+const MAX_TABLE: usize = 1 << 17;
+
+/// Fuzzifier m = 2: memberships u_k = 1 / sum_j (d_k/d_j)^2. `d2` is
+/// scratch space of at least `centres.len()` values.
+fn memberships_with(v: f64, centres: &[f64], d2: &mut [f64], out: &mut [f64]) {
+    let d2 = &mut d2[..centres.len()];
+    for (d, c) in d2.iter_mut().zip(centres) {
+        *d = (v - c) * (v - c);
+    }
     if let Some(hit) = d2.iter().position(|d| *d < 1e-30) {
         out.iter_mut()
             .enumerate()
@@ -18,7 +31,7 @@ fn memberships_into(v: f64, centres: &[f64], out: &mut [f64]) {
         return;
     }
     let inv: f64 = d2.iter().map(|d| 1.0 / d).sum();
-    for (o, d) in out.iter_mut().zip(&d2) {
+    for (o, d) in out.iter_mut().zip(d2.iter()) {
         *o = (1.0 / d) / inv;
     }
 }
@@ -52,15 +65,18 @@ pub fn fcm_histogram(h: &Histogram, init: &[f64], max_iter: usize, tol: f64) -> 
     let c = init.len();
     let mut centres = init.to_vec();
     let mut u = vec![0.0; c];
+    let mut d2 = vec![0.0; c];
+    let mut num = vec![0.0; c];
+    let mut den = vec![0.0; c];
     for _ in 0..max_iter {
-        let mut num = vec![0.0; c];
-        let mut den = vec![0.0; c];
+        num.fill(0.0);
+        den.fill(0.0);
         for (b, w) in h.counts.iter().enumerate() {
             if *w == 0.0 {
                 continue;
             }
             let x = h.centre(b);
-            memberships_into(x, &centres, &mut u);
+            memberships_with(x, &centres, &mut d2, &mut u);
             for k in 0..c {
                 let um = u[k] * u[k] * w;
                 num[k] += um * x;
@@ -83,43 +99,164 @@ pub fn fcm_histogram(h: &Histogram, init: &[f64], max_iter: usize, tol: f64) -> 
     centres
 }
 
-/// Box sum over the 3x3x3 neighbourhood (clamped at the borders), in place
-/// via three separable passes over the flat C-order buffer (the innermost
-/// loop is contiguous for every axis).
-fn box3_into(a: &mut Array3<f32>) {
-    let (nz, ny, nx) = a.dim();
-    let dims = [nz, ny, nx];
-    let Some(buf) = a.as_slice_mut() else { return };
-    let mut src = buf.to_vec();
-    for axis in 0..3 {
-        let n = dims[axis];
-        if n < 2 {
-            continue;
+/// The voxels of `a` in C order, borrowed when the array is contiguous.
+pub(super) fn flat<'a, T: Copy, S: Data<Elem = T>, D: Dimension>(
+    a: &'a ArrayBase<S, D>,
+) -> Cow<'a, [T]> {
+    match a.as_slice() {
+        Some(s) => Cow::Borrowed(s),
+        None => Cow::Owned(a.iter().copied().collect()),
+    }
+}
+
+/// Work items over `planes` (consecutive planes of `n` values each): item
+/// j holds chunk j (values j*CHUNK..) of every plane.
+fn plane_chunks<T>(planes: &mut [T], n: usize) -> Vec<Vec<&mut [T]>> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let mut iters: Vec<_> = planes.chunks_mut(n).map(|p| p.chunks_mut(CHUNK)).collect();
+    (0..n.div_ceil(CHUNK))
+        .map(|_| iters.iter_mut().filter_map(|it| it.next()).collect())
+        .collect()
+}
+
+/// Like `plane_chunks`, read-only.
+fn plane_chunks_ref<T>(planes: &[T], n: usize) -> Vec<Vec<&[T]>> {
+    if n == 0 {
+        return Vec::new();
+    }
+    let mut iters: Vec<_> = planes.chunks(n).map(|p| p.chunks(CHUNK)).collect();
+    (0..n.div_ceil(CHUNK))
+        .map(|_| iters.iter_mut().filter_map(|it| it.next()).collect())
+        .collect()
+}
+
+/// (min, number of values) when every voxel holds an integer and the
+/// range is small enough for a table of one membership vector per value.
+fn integer_range(x: &[f32]) -> Option<(f64, usize)> {
+    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+    for &v in x {
+        if v.fract() != 0.0 {
+            return None;
         }
-        let inner: usize = dims[axis + 1..].iter().product();
-        let outer: usize = dims[..axis].iter().product();
-        src.copy_from_slice(buf);
-        for o in 0..outer {
-            for k in 0..n {
-                let (l, r) = (k.saturating_sub(1), (k + 1).min(n - 1));
-                let base = o * n * inner;
-                let (dst, lo, mid, hi) = (
-                    base + k * inner,
-                    base + l * inner,
-                    base + k * inner,
-                    base + r * inner,
-                );
-                for t in 0..inner {
-                    buf[dst + t] = src[lo + t] + src[mid + t] + src[hi + t];
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if !(lo.is_finite() && hi.is_finite()) {
+        return None;
+    }
+    let span = (hi as f64 - lo as f64) as usize + 1;
+    (span <= MAX_TABLE && span <= x.len()).then_some((lo as f64, span))
+}
+
+/// Plain (intensity-only) memberships of every voxel into the class planes
+/// of `u` (`c` planes of `x.len()` values). Memberships depend on the
+/// intensity alone, so integer-valued volumes (8/16-bit scans) use a table
+/// of one membership vector per value, which gives the same numbers as
+/// computing every voxel.
+fn fill_memberships(x: &[f32], centres: &[f64], u: &mut [f32]) {
+    let (c, n) = (centres.len(), x.len());
+    let table = integer_range(x).map(|(lo, span)| {
+        let mut t = vec![0.0f32; span * c];
+        t.par_chunks_mut(CHUNK * c)
+            .enumerate()
+            .for_each(|(j, part)| {
+                let (mut d2, mut m) = (vec![0.0; c], vec![0.0; c]);
+                for (i, row) in part.chunks_mut(c).enumerate() {
+                    let v = lo + (j * CHUNK + i) as f64;
+                    memberships_with(v, centres, &mut d2, &mut m);
+                    for (r, mk) in row.iter_mut().zip(&m) {
+                        *r = *mk as f32;
+                    }
+                }
+            });
+        (lo, t)
+    });
+    plane_chunks(u, n)
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(j, mut planes)| {
+            let xs = &x[j * CHUNK..(j * CHUNK + CHUNK).min(n)];
+            match &table {
+                Some((lo, t)) => {
+                    for (i, v) in xs.iter().enumerate() {
+                        let row = &t[(*v as f64 - lo) as usize * c..][..c];
+                        for (p, r) in planes.iter_mut().zip(row) {
+                            p[i] = *r;
+                        }
+                    }
+                }
+                None => {
+                    let (mut d2, mut m) = (vec![0.0; c], vec![0.0; c]);
+                    for (i, v) in xs.iter().enumerate() {
+                        memberships_with(*v as f64, centres, &mut d2, &mut m);
+                        for (p, mk) in planes.iter_mut().zip(&m) {
+                            p[i] = *mk as f32;
+                        }
+                    }
                 }
             }
-        }
+        });
+}
+
+/// `dst` = box sum of `src` over the 3x3x3 neighbourhood (clamped at the
+/// borders, so a border voxel's own value counts twice along that axis),
+/// by separable passes along z, then y, then x (parallel over z slices).
+pub(super) fn box3(src: &[f32], dst: &mut [f32], dims: [usize; 3]) {
+    let [nz, ny, nx] = dims;
+    let plane = ny * nx;
+    if plane == 0 {
+        return;
     }
+    if nz < 2 {
+        dst.copy_from_slice(src);
+    } else {
+        dst.par_chunks_mut(plane).enumerate().for_each(|(z, out)| {
+            let (l, r) = (z.saturating_sub(1), (z + 1).min(nz - 1));
+            let (a, b, c) = (
+                &src[l * plane..][..plane],
+                &src[z * plane..][..plane],
+                &src[r * plane..][..plane],
+            );
+            for (((o, a), b), c) in out.iter_mut().zip(a).zip(b).zip(c) {
+                *o = *a + *b + *c;
+            }
+        });
+    }
+    dst.par_chunks_mut(plane)
+        .for_each_init(Vec::new, |s: &mut Vec<f32>, out| {
+            if ny >= 2 {
+                s.clear();
+                s.extend_from_slice(out);
+                for y in 0..ny {
+                    let (l, r) = (y.saturating_sub(1), (y + 1).min(ny - 1));
+                    let row = &mut out[y * nx..][..nx];
+                    let (a, b, c) = (&s[l * nx..][..nx], &s[y * nx..][..nx], &s[r * nx..][..nx]);
+                    for (((o, a), b), c) in row.iter_mut().zip(a).zip(b).zip(c) {
+                        *o = *a + *b + *c;
+                    }
+                }
+            }
+            if nx >= 2 {
+                s.clear();
+                s.extend_from_slice(out);
+                for (row, s) in out.chunks_mut(nx).zip(s.chunks(nx)) {
+                    row[0] = s[0] + s[0] + s[1];
+                    for x in 1..nx - 1 {
+                        row[x] = s[x - 1] + s[x] + s[x + 1];
+                    }
+                    row[nx - 1] = s[nx - 2] + s[nx - 1] + s[nx - 1];
+                }
+            }
+        });
 }
 
 /// Per-voxel memberships `[class][z][y][x]` for the given centres; with
 /// `spatial` > 0 iterations, each class membership is multiplied by its
-/// neighbourhood sum and renormalised, and the centres re-estimated.
+/// neighbourhood sum and renormalised, and the centres are re-estimated
+/// from the final memberships (a class whose memberships all vanish keeps
+/// its centre).
 pub fn classify(
     intensity: &Array3<f32>,
     centres: &[f64],
@@ -128,91 +265,95 @@ pub fn classify(
     let (nz, ny, nx) = intensity.dim();
     let c = centres.len();
     let mut centres = centres.to_vec();
+    let x = flat(intensity);
+    let n = x.len();
     let mut u = Array4::<f32>::zeros((c, nz, ny, nx));
-    let flat: Vec<f32> = intensity.iter().copied().collect();
-    let n = flat.len();
-    let fill = |u: &mut Array4<f32>, centres: &[f64]| {
-        // Fixed chunks keep the result independent of the thread count.
-        let chunk = 1 << 14;
-        let parts: Vec<Vec<f32>> = flat
-            .par_chunks(chunk)
-            .map(|xs| {
-                let mut tmp = vec![0.0; c];
-                let mut out = vec![0.0f32; xs.len() * c];
-                for (i, x) in xs.iter().enumerate() {
-                    memberships_into(*x as f64, centres, &mut tmp);
-                    for k in 0..c {
-                        out[k * xs.len() + i] = tmp[k] as f32;
+    let Some(ub) = u.as_slice_mut().filter(|_| c > 0 && n > 0) else {
+        return (u, centres);
+    };
+    fill_memberships(&x, &centres, ub);
+    let mut h = if spatial > 0 {
+        vec![0.0f32; c * n]
+    } else {
+        Vec::new()
+    };
+    for it in 0..spatial {
+        // h_k = neighbourhood sum of u_k; u_k <- u_k h_k / sum_j u_j h_j.
+        for (src, dst) in ub.chunks(n).zip(h.chunks_mut(n)) {
+            box3(src, dst, [nz, ny, nx]);
+        }
+        let last = it + 1 == spatial;
+        let hs = plane_chunks_ref(&h, n);
+        let sums: Vec<Vec<(f64, f64)>> = plane_chunks(ub, n)
+            .into_par_iter()
+            .zip(hs)
+            .enumerate()
+            .map(|(j, (mut us, hs))| {
+                let len = us.first().map_or(0, |p| p.len());
+                for i in 0..len {
+                    let mut norm = 0.0f32;
+                    for (uk, hk) in us.iter_mut().zip(&hs) {
+                        uk[i] *= hk[i];
+                        norm += uk[i];
+                    }
+                    for uk in us.iter_mut() {
+                        uk[i] = if norm > 0.0 { uk[i] / norm } else { 0.0 };
                     }
                 }
-                out
-            })
-            .collect();
-        if let Some(dst) = u.as_slice_mut() {
-            for (p, part) in parts.iter().enumerate() {
-                let len = part.len() / c;
-                for k in 0..c {
-                    let at = k * n + p * chunk;
-                    dst[at..at + len].copy_from_slice(&part[k * len..(k + 1) * len]);
+                if !last {
+                    return Vec::new();
                 }
-            }
-        }
-    };
-    fill(&mut u, &centres);
-    for _ in 0..spatial {
-        // h_k = neighbourhood sum of u_k; u_k <- u_k h_k / sum_j u_j h_j.
-        let hs: Vec<Array3<f32>> = (0..c)
-            .into_par_iter()
-            .map(|k| {
-                let mut h = u.index_axis(Axis(0), k).to_owned();
-                box3_into(&mut h);
-                h
+                // Centres from the spatial memberships (m = 2).
+                let xs = &x[j * CHUNK..][..len];
+                us.iter()
+                    .map(|uk| {
+                        let (mut num, mut den) = (0.0f64, 0.0f64);
+                        for (w, v) in uk.iter().zip(xs) {
+                            let w = (*w as f64) * (*w as f64);
+                            num += w * *v as f64;
+                            den += w;
+                        }
+                        (num, den)
+                    })
+                    .collect()
             })
             .collect();
-        let mut norm = Array3::<f32>::zeros((nz, ny, nx));
-        for k in 0..c {
-            let mut sub = u.index_axis_mut(Axis(0), k);
-            sub.zip_mut_with(&hs[k], |a, b| *a *= *b);
-            norm += &sub;
-        }
-        for k in 0..c {
-            let mut sub = u.index_axis_mut(Axis(0), k);
-            sub.zip_mut_with(&norm, |a, n| *a = if *n > 0.0 { *a / *n } else { 0.0 });
-        }
-        // Centres from the spatial memberships (m = 2), ordered sums.
-        for k in 0..c {
-            let sub = u.index_axis(Axis(0), k);
-            let (mut num, mut den) = (0.0f64, 0.0f64);
-            for (uk, x) in sub.iter().zip(intensity.iter()) {
-                let w = (*uk as f64) * (*uk as f64);
-                num += w * *x as f64;
-                den += w;
-            }
-            if den > 0.0 {
-                centres[k] = num / den;
+        if last {
+            for k in 0..c {
+                // Chunk sums added in chunk order.
+                let (num, den) = sums
+                    .iter()
+                    .fold((0.0, 0.0), |(a, b), s| (a + s[k].0, b + s[k].1));
+                if den > 0.0 {
+                    centres[k] = num / den;
+                }
             }
         }
     }
     (u, centres)
 }
 
-/// Hard labels: the class of maximum membership per voxel.
+/// Hard labels: the class of maximum membership per voxel (the first such
+/// class on ties).
 pub fn hard_labels(u: &Array4<f32>) -> Array3<u8> {
     let (c, nz, ny, nx) = u.dim();
     let n = nz * ny * nx;
     let mut best = vec![0u8; n];
-    let mut top: Vec<f32> = u.index_axis(Axis(0), 0).iter().copied().collect();
-    for k in 1..c {
-        for ((b, t), v) in best
-            .iter_mut()
-            .zip(top.iter_mut())
-            .zip(u.index_axis(Axis(0), k).iter())
-        {
-            if *v > *t {
-                *t = *v;
-                *b = k as u8;
-            }
-        }
+    if c > 0 && n > 0 {
+        let uf = flat(u);
+        best.par_chunks_mut(CHUNK)
+            .zip(plane_chunks_ref(&uf, n))
+            .for_each(|(b, planes)| {
+                for (i, bi) in b.iter_mut().enumerate() {
+                    let mut top = planes[0][i];
+                    for (k, p) in planes.iter().enumerate().skip(1) {
+                        if p[i] > top {
+                            top = p[i];
+                            *bi = k as u8;
+                        }
+                    }
+                }
+            });
     }
     Array3::from_shape_vec((nz, ny, nx), best).unwrap_or_else(|_| Array3::zeros((nz, ny, nx)))
 }
@@ -223,8 +364,8 @@ mod tests {
 
     #[test]
     fn memberships_sum_to_one_and_favour_the_nearest() {
-        let mut u = vec![0.0; 3];
-        memberships_into(0.45, &[0.1, 0.5, 0.9], &mut u);
+        let (mut u, mut d2) = (vec![0.0; 3], vec![0.0; 3]);
+        memberships_with(0.45, &[0.1, 0.5, 0.9], &mut d2, &mut u);
         assert!((u.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         assert!(u[1] > u[0] && u[1] > u[2]);
         // Analytic value for m = 2: 1/d^2 normalised.
@@ -255,6 +396,63 @@ mod tests {
             "{c:?}"
         );
         assert!((c[0] + c[1] - 100.0).abs() < 1e-6, "symmetry {c:?}");
+    }
+
+    /// Per-voxel memberships, computed directly.
+    fn direct(img: &Array3<f32>, centres: &[f64]) -> Vec<f32> {
+        let (c, n) = (centres.len(), img.len());
+        let mut out = vec![0.0f32; c * n];
+        let (mut d2, mut m) = (vec![0.0; c], vec![0.0; c]);
+        for (i, v) in img.iter().enumerate() {
+            memberships_with(*v as f64, centres, &mut d2, &mut m);
+            for k in 0..c {
+                out[k * n + i] = m[k] as f32;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn membership_table_matches_per_voxel_memberships() {
+        // Integer-valued (table) and fractional (per-voxel) volumes, both
+        // longer than one work chunk.
+        let int = Array3::from_shape_fn((5, 70, 90), |(z, y, x)| {
+            ((z * 131 + y * 17 + x * 7) % 300) as f32 + 1000.0
+        });
+        assert!(integer_range(int.as_slice().unwrap()).is_some());
+        let frac = int.mapv(|v| v * 0.001 + 0.0005);
+        assert!(integer_range(frac.as_slice().unwrap()).is_none());
+        for (img, centres) in [
+            (&int, vec![1010.0, 1100.0, 1250.5]),
+            (&frac, vec![1.01, 1.1, 1.2505]),
+        ] {
+            let (u, _) = classify(img, &centres, 0);
+            assert_eq!(u.as_slice().unwrap(), &direct(img, &centres)[..]);
+        }
+    }
+
+    #[test]
+    fn box_sum_matches_brute_force() {
+        let dims = [4usize, 5, 6];
+        let a = Array3::from_shape_fn((4, 5, 6), |(z, y, x)| ((z * 30 + y * 6 + x) % 7) as f32);
+        let mut out = vec![0.0f32; a.len()];
+        box3(a.as_slice().unwrap(), &mut out, dims);
+        let clamp = |i: isize, n: usize| i.clamp(0, n as isize - 1) as usize;
+        for ((z, y, x), _) in a.indexed_iter() {
+            let mut s = 0.0;
+            for dz in -1isize..=1 {
+                for dy in -1isize..=1 {
+                    for dx in -1isize..=1 {
+                        s += a[[
+                            clamp(z as isize + dz, 4),
+                            clamp(y as isize + dy, 5),
+                            clamp(x as isize + dx, 6),
+                        ]];
+                    }
+                }
+            }
+            assert_eq!(out[(z * 5 + y) * 6 + x], s, "at {z},{y},{x}");
+        }
     }
 
     #[test]

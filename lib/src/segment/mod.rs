@@ -137,8 +137,7 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
             bail!("--seed {x},{y},{z}: outside the volume of {nx}x{ny}x{nz} voxels");
         }
     }
-    let flat: Vec<f32> = intensity.iter().copied().collect();
-    let h = Histogram::of(&flat, s.bins);
+    let h = Histogram::of(&fcm::flat(intensity), s.bins);
     let (labels, membership, thresholds, centres) = match &s.method {
         Method::Fcm => {
             let t = auto_thresholds(&h, s.classes, &s.valleys);
