@@ -6,6 +6,9 @@ import os
 import re
 import subprocess
 
+# Noise levels (full-scale units) of the segmentation accuracy table.
+SEGMENT_NOISE = [0.0, 0.02, 0.03, 0.05, 0.08, 0.1]
+
 PAPER_TABLE1 = {16: (28, 91, 4, 4), 8: (219, 450, 4, 4), 4: (1840, 2664, 9, 4), 2: (14578, 17723, 11, 9), 1: (116630, 128924, 31, 22)}
 
 
@@ -98,6 +101,10 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
     sec, rss, _ = run_timed([tool(ctx, "vx-segment"), w(ctx, "slices"), "-o", w(ctx, "labels.h5"), "--spacing", meta["spacing"].strip(), "--seed", meta["seed"].strip()] + q, runs)
     record("segment.full_phantom", sec, "s", sizes={"voxels": 140 * 220 * 71})
     record("segment.full_phantom.peak_rss", rss, "MiB")
+    t["headline"]["segment"] = sec
+    # Accuracy against the ground truth over noise levels, automatic class
+    # count (in-library, phantom generation excluded from the times).
+    t["segment_dice"] = example_records(ctx, record, "segment_bench", [",".join(str(n) for n in SEGMENT_NOISE)], "segment")
     sec, rss, _ = run_timed([tool(ctx, "vx-pyramid"), w(ctx, "labels.h5"), "-o", w(ctx, "hierarchy.h5"), "--levels", "1,2,4,8,16", "--fixed", "bottom:long:4mm", "--loaded", "top:long:4mm"] + q, runs)
     record("pyramid.full_phantom_5_levels", sec, "s")
     record("pyramid.peak_rss", rss, "MiB")
@@ -187,6 +194,15 @@ def report(result, t):
         out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs) | 93 s (with display) | {t['headline']['chair']:.2f} s (simulation and writing the trajectory) |")
     if "muscle" in t["headline"]:
         out.append(f"| muscle: 22 frames of direct integration at voxel size 8 (paper: 450 nodes) | 0.76 s | {t['headline']['muscle']:.3f} s (whole vx-simulate process) |")
+    if "segment" in t["headline"]:
+        out.append(f"| muscle: segment the 140x220x71 phantom (issue target: under 2 s on 2 cores) | - | {t['headline']['segment']:.2f} s (whole vx-segment process) |")
+    rows = [o for o in t.get("segment_dice", []) if "dice_fcm" in o]
+    if rows:
+        out += ["", "## Segmentation accuracy against the phantom's ground truth", "",
+                "Dice of the target mask; automatic class count (from the histogram valleys); seed voxel selection; in-library times (2 threads), phantom generation excluded.", "",
+                "| noise | classes fcm / otsu | Dice fcm | Dice otsu | fcm s | otsu s |", "|---|---|---|---|---|---|"]
+        for o in rows:
+            out.append(f"| {o['noise']} | {o['classes_fcm']} / {o['classes_otsu']} | {o['dice_fcm']:.4f} | {o['dice_otsu']:.4f} | {o['fcm_s']:.3f} | {o['otsu_s']:.3f} |")
     out += ["", "## How cost grows with the number of nodes", ""]
     for k, e in t.get("exponents", {}).items():
         out.append(f"- {k}: time ~ nodes^{e:.2f}")

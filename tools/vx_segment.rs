@@ -36,10 +36,12 @@ slice files themselves (natural order); a NIfTI-1 .nii/.nii.gz file; or a raw vo
 --dtype --endian. Spacing comes from the NIfTI header, else --spacing (metres).\n\n\
 Method fcm (default, the paper's section 5.1): the intensity histogram is filtered by the a trous wavelet \
 transform at several scales; thresholds are the valleys that persist from the coarse scale down to the fine \
-one, and give the class count unless --classes is set. Fuzzy c-means (m = 2) initialised from those \
-thresholds gives each voxel a membership per class, refined by a spatial neighbourhood term (--spatial \
-iterations); labels are the class of maximum membership. Method otsu: multi-level Otsu thresholds with the \
-same class count (baseline). Method threshold: the window [--low, --high] (class 1).\n\n\
+one, and give the class count unless --classes is set (when the histogram of the 3x3x3 local means holds \
+more persistent valleys, as when noise has blurred a small class into a shoulder of a larger one, its \
+valleys are used: averaging divides the noise by about 5 and keeps the class means). Fuzzy c-means \
+(m = 2) initialised from those thresholds gives each voxel a membership per class, refined by a spatial \
+neighbourhood term (--spatial iterations); labels are the class of maximum membership. Method otsu: \
+multi-level Otsu thresholds with the same class count (baseline). Method threshold: the window [--low, --high] (class 1).\n\n\
 The object: the class of --seed x,y,z (voxel indices), or --class K, or the classes whose centre lies in \
 --range LO,HI; opened and closed with a (2r+1)^3 cube, restricted to the 26-connected component holding \
 the seed (else the largest), and its interior holes filled.\n\n\

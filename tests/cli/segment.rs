@@ -32,19 +32,15 @@ fn stdout_value(out: &str, key: &str) -> String {
 
 /// A half-size phantom (70x110x36) with its truth file; returns (spacing, seed).
 fn phantom(t: &TestDir) -> (String, String) {
-    let r = run(
-        "vx-phantom",
-        &[
-            "muscle",
-            "--scale",
-            "2",
-            "-o",
-            &t.arg("slices"),
-            "--truth",
-            &t.arg("truth.h5"),
-        ],
-    )
-    .ok();
+    phantom_with(t, &[])
+}
+
+/// `phantom` with extra vx-phantom options.
+fn phantom_with(t: &TestDir, extra: &[&str]) -> (String, String) {
+    let (slices, truth) = (t.arg("slices"), t.arg("truth.h5"));
+    let mut args = vec!["muscle", "--scale", "2", "-o", &slices, "--truth", &truth];
+    args.extend_from_slice(extra);
+    let r = run("vx-phantom", &args).ok();
     let out = r.stdout();
     (stdout_value(&out, "spacing"), stdout_value(&out, "seed"))
 }
@@ -86,6 +82,36 @@ fn fcm_segmentation_is_accurate_and_beats_otsu() {
     assert!((l.spacing[2] - 2e-3).abs() < 1e-4, "{:?}", l.spacing);
     assert_eq!(l.method, "fcm");
     assert!(!l.thresholds.is_empty());
+}
+
+#[test]
+fn automatic_class_count_separates_the_target_at_high_noise() {
+    // At noise 0.08 the target's histogram peak is only a shoulder: the
+    // class count must still come out as 4 (target not merged with its
+    // neighbour muscle), and the mask must stay accurate.
+    let t = TestDir::new("seg-noisy");
+    let (spacing, seed) = phantom_with(&t, &["--noise", "0.08"]);
+    let truth = read_u8(&t.join("truth.h5"), "mask");
+    let r = run(
+        "vx-segment",
+        &[
+            &t.arg("slices"),
+            "-o",
+            &t.arg("fcm.h5"),
+            "--spacing",
+            &spacing,
+            "--seed",
+            &seed,
+        ],
+    )
+    .ok();
+    assert_eq!(stdout_value(&r.stdout(), "classes"), "4", "{}", r.stdout());
+    let d = dice(&read_u8(&t.join("fcm.h5"), "mask"), &truth);
+    eprintln!("dice fcm {d:.4} at noise 0.08");
+    assert!(d >= 0.9, "fcm dice {d}");
+    let l = voxsim::io::labels::read(&t.join("fcm.h5")).unwrap();
+    assert_eq!(l.thresholds.len(), 3, "{:?}", l.thresholds);
+    assert_eq!(l.membership.as_ref().map(|m| m.shape()[0]), Some(4));
 }
 
 #[test]

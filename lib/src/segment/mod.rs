@@ -1,13 +1,15 @@
 //! Segmentation of a scanned volume into classes and one target object
 //! (paper section 5.1): a multi-scale (a trous wavelet) filtering of the
 //! intensity histogram finds the thresholds automatically as the valleys
-//! that persist across scales; fuzzy c-means clustering, initialised from
-//! those thresholds, gives every voxel a membership per class (with a
-//! spatial neighbourhood term against noise); hard labels are the class of
-//! maximum membership. The object is picked by seed voxel, class or
-//! intensity range, cleaned by opening/closing, restricted to one
-//! 26-connected component and its holes filled. Baselines: multi-Otsu
-//! thresholds, or a manual intensity window.
+//! that persist across scales (for the automatic class count, also those of
+//! the histogram of 3x3x3 local means, whose lower noise resolves a class
+//! that is only a shoulder in the intensity histogram); fuzzy c-means
+//! clustering, initialised from those thresholds, gives every voxel a
+//! membership per class (with a spatial neighbourhood term against noise);
+//! hard labels are the class of maximum membership. The object is picked by
+//! seed voxel, class or intensity range, cleaned by opening/closing,
+//! restricted to one 26-connected component and its holes filled.
+//! Baselines: multi-Otsu thresholds, or a manual intensity window.
 
 pub mod components;
 pub mod fcm;
@@ -114,6 +116,39 @@ pub fn auto_thresholds(h: &Histogram, classes: Option<usize>, vs: &ValleySetting
     t
 }
 
+/// The 3x3x3 local means of `intensity` (border voxels weighted as the
+/// neighbourhood sum of the FCM spatial term: the clamped neighbours).
+pub fn local_means(intensity: &Array3<f32>) -> Array3<f32> {
+    let (nz, ny, nx) = intensity.dim();
+    let x = fcm::flat(intensity);
+    let mut out = vec![0.0f32; x.len()];
+    fcm::box3(&x, &mut out, [nz, ny, nx]);
+    out.iter_mut().for_each(|v| *v /= 27.0);
+    Array3::from_shape_vec((nz, ny, nx), out).unwrap_or_else(|_| intensity.clone())
+}
+
+/// Thresholds when the class count is automatic: the persistent valleys of
+/// the intensity histogram `h`, unless more valleys persist in the
+/// histogram of the 3x3x3 local means (averaging 27 voxels divides
+/// independent noise by about 5 and keeps the class means, so a class that
+/// noise has blurred into a shoulder of a larger peak gets its valley
+/// back); then those valleys. Ties keep the intensity histogram's.
+pub fn auto_count_thresholds(
+    intensity: &Array3<f32>,
+    h: &Histogram,
+    vs: &ValleySettings,
+) -> Vec<f64> {
+    let t = auto_thresholds(h, None, vs);
+    let means = local_means(intensity);
+    let hm = Histogram::of(&fcm::flat(&means), h.counts.len());
+    let tm = auto_thresholds(&hm, None, vs);
+    if tm.len() > t.len() {
+        tm
+    } else {
+        t
+    }
+}
+
 fn labels_from_thresholds(intensity: &Array3<f32>, t: &[f64]) -> Array3<u8> {
     intensity.mapv(|v| t.iter().filter(|th| v as f64 >= **th).count() as u8)
 }
@@ -140,7 +175,10 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
     let h = Histogram::of(&fcm::flat(intensity), s.bins);
     let (labels, membership, thresholds, centres) = match &s.method {
         Method::Fcm => {
-            let t = auto_thresholds(&h, s.classes, &s.valleys);
+            let t = match s.classes {
+                Some(_) => auto_thresholds(&h, s.classes, &s.valleys),
+                None => auto_count_thresholds(intensity, &h, &s.valleys),
+            };
             if t.is_empty() {
                 bail!("no histogram valley found: the volume has a single intensity class (give --classes N or use --method threshold)");
             }
@@ -153,7 +191,7 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
         Method::Otsu => {
             let c = match s.classes {
                 Some(c) => c,
-                None => auto_thresholds(&h, None, &s.valleys).len() + 1,
+                None => auto_count_thresholds(intensity, &h, &s.valleys).len() + 1,
             }
             .max(2);
             let t = otsu::multi_otsu(&h, c);
@@ -300,6 +338,43 @@ mod tests {
     }
 
     #[test]
+    fn automatic_class_count_holds_at_high_noise() {
+        // At noise 0.08 the target muscle's peak is only a shoulder of the
+        // neighbouring muscle's: the intensity histogram alone supports 3
+        // classes (target merged with its neighbour); the local means
+        // restore the fourth.
+        let settings = phantom::MuscleSettings {
+            noise: 0.08,
+            ..phantom::MuscleSettings::scaled(2.0)
+        };
+        let p = phantom::muscle(&settings);
+        let flat: Vec<f32> = p.truth.intensity.iter().copied().collect();
+        let h = Histogram::of(&flat, 256);
+        let vs = ValleySettings::default();
+        assert_eq!(auto_thresholds(&h, None, &vs).len(), 2);
+        let t = auto_count_thresholds(&p.truth.intensity, &h, &vs);
+        assert_eq!(t.len(), 3, "{t:?}");
+        let f = run(&p, Method::Fcm);
+        let o = run(&p, Method::Otsu);
+        assert_eq!(f.centres.len(), 4, "{:?}", f.centres);
+        let (df, d_o) = (dice(&f.mask, &p.truth.mask), dice(&o.mask, &p.truth.mask));
+        eprintln!(
+            "thresholds {:?}; dice fcm {df:.4} otsu {d_o:.4}",
+            f.thresholds
+        );
+        assert!(df >= 0.9, "fcm dice {df}");
+        assert!(df > d_o, "fcm {df} otsu {d_o}");
+        // At low noise the intensity histogram's valleys are kept.
+        let q = phantom::muscle(&phantom::MuscleSettings::scaled(2.0));
+        let flat: Vec<f32> = q.truth.intensity.iter().copied().collect();
+        let hq = Histogram::of(&flat, 256);
+        assert_eq!(
+            auto_count_thresholds(&q.truth.intensity, &hq, &vs),
+            auto_thresholds(&hq, None, &vs)
+        );
+    }
+
+    #[test]
     fn bad_selections_are_errors() {
         let p = phantom::muscle(&phantom::MuscleSettings::scaled(4.0));
         let s = Settings {
@@ -344,6 +419,9 @@ pub mod bench {
         pub noise: f64,
         pub dice_fcm: f64,
         pub dice_otsu: f64,
+        /// Class counts used (automatic unless given).
+        pub classes_fcm: usize,
+        pub classes_otsu: usize,
         /// Wall time of the FCM segmentation (seconds), phantom excluded.
         pub seconds_fcm: f64,
         pub seconds_otsu: f64,
@@ -351,15 +429,14 @@ pub mod bench {
 
     /// Segment the phantom (reduced by `scale` per axis) at `noise` with
     /// both methods from its seed voxel with `classes` classes (None: from
-    /// the histogram; at noise >= 0.05 the target peak is only a shoulder,
-    /// so give Some(4)); Dice against the ground truth.
+    /// the histogram); Dice against the ground truth.
     pub fn phantom_row(noise: f64, scale: f64, classes: Option<usize>) -> Result<Row> {
         let settings = phantom::MuscleSettings {
             noise,
             ..phantom::MuscleSettings::scaled(scale)
         };
         let p = phantom::muscle(&settings);
-        let mut out = [(0.0, 0.0); 2];
+        let mut out = [(0.0, 0.0, 0); 2];
         for (i, method) in [Method::Fcm, Method::Otsu].into_iter().enumerate() {
             let s = Settings {
                 method,
@@ -369,12 +446,18 @@ pub mod bench {
             };
             let t = Instant::now();
             let seg = segment(&p.truth.intensity, &s)?;
-            out[i] = (dice(&seg.mask, &p.truth.mask), t.elapsed().as_secs_f64());
+            out[i] = (
+                dice(&seg.mask, &p.truth.mask),
+                t.elapsed().as_secs_f64(),
+                seg.centres.len(),
+            );
         }
         Ok(Row {
             noise,
             dice_fcm: out[0].0,
             dice_otsu: out[1].0,
+            classes_fcm: out[0].2,
+            classes_otsu: out[1].2,
             seconds_fcm: out[0].1,
             seconds_otsu: out[1].1,
         })
@@ -387,8 +470,8 @@ mod bench_tests {
     #[test]
     #[ignore]
     fn full_phantom_dice_and_time() {
-        for noise in [0.0, 0.02, 0.03, 0.05, 0.08] {
-            let r = super::bench::phantom_row(noise, 1.0, Some(4)).unwrap();
+        for noise in [0.0, 0.02, 0.03, 0.05, 0.08, 0.1] {
+            let r = super::bench::phantom_row(noise, 1.0, None).unwrap();
             eprintln!("{r:?}");
         }
     }
