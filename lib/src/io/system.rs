@@ -3,11 +3,13 @@
 use std::path::Path;
 
 use anyhow::Result;
+use ndarray::ArrayView;
 use sprs::CsMat;
 
 use super::{
-    ensure_group, open, write_f64_attr, write_f64s_attr, write_rows, write_str_list_attr,
-    write_u64_attr, write_u64s_attr, write_vec, H5Reader, H5Writer, Provenance, SYSTEM,
+    ensure_group, open, write_array_parallel, write_f64_attr, write_f64s_attr, write_rows,
+    write_str_list_attr, write_u64_attr, write_u64s_attr, write_vec, H5Reader, H5Writer,
+    Provenance, SYSTEM,
 };
 use crate::model::{FemSystem, Material};
 
@@ -17,9 +19,10 @@ pub fn write_csr(file: &hdf5::File, path: &str, a: &CsMat<f64>, units: &str) -> 
     let g = ensure_group(file, path)?;
     let indptr: Vec<u64> = a.indptr().raw_storage().iter().map(|&v| v as u64).collect();
     let indices: Vec<u64> = a.indices().iter().map(|&v| v as u64).collect();
-    write_vec(&g, "indptr", &indptr, None)?;
-    write_vec(&g, "indices", &indices, None)?;
-    write_vec(&g, "data", a.data(), Some(units))?;
+    // K at voxel size 1 is ~0.45 GB: compress its chunks on all threads.
+    write_array_parallel(&g, "indptr", ArrayView::from(&indptr[..]), None)?;
+    write_array_parallel(&g, "indices", ArrayView::from(&indices[..]), None)?;
+    write_array_parallel(&g, "data", ArrayView::from(a.data()), Some(units))?;
     write_u64s_attr(&g, "shape", &[a.rows() as u64, a.cols() as u64])?;
     Ok(())
 }
