@@ -62,6 +62,20 @@ impl Hierarchy {
     }
 }
 
+/// Corner offsets (di, dj, dk) of a voxel in VTK_HEXAHEDRON order: the node
+/// order of every element (`Level::elements`, `FemSystem::elements`), the
+/// shape functions and the mass-spring lattice all follow it.
+pub const VTK_HEX_CORNERS: [[i32; 3]; 8] = [
+    [0, 0, 0],
+    [1, 0, 0],
+    [1, 1, 0],
+    [0, 1, 0],
+    [0, 0, 1],
+    [1, 0, 1],
+    [1, 1, 1],
+    [0, 1, 1],
+];
+
 /// One level of the hierarchy: a hexahedral mesh of equal cubes.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Level {

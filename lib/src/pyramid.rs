@@ -28,17 +28,7 @@ use rayon::prelude::*;
 
 use crate::model::{Hierarchy, Labels, Level, LevelMap};
 
-/// Corner offsets (di, dj, dk) of a voxel in VTK_HEXAHEDRON order.
-pub const VTK_HEX_CORNERS: [[i32; 3]; 8] = [
-    [0, 0, 0],
-    [1, 0, 0],
-    [1, 1, 0],
-    [0, 1, 0],
-    [0, 0, 1],
-    [1, 0, 1],
-    [1, 1, 1],
-    [0, 1, 1],
-];
+pub use crate::model::VTK_HEX_CORNERS;
 
 /// Default levels: the paper's voxel sizes 1, 2, 4, 8, 16.
 pub const DEFAULT_SCALES: [u32; 5] = [1, 2, 4, 8, 16];

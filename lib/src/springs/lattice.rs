@@ -86,16 +86,7 @@ pub fn kind_counts(sys: &SpringSystem) -> [usize; 3] {
 }
 
 /// VTK_HEXAHEDRON corner offsets (i, j, k).
-pub const CORNERS: [[i32; 3]; 8] = [
-    [0, 0, 0],
-    [1, 0, 0],
-    [1, 1, 0],
-    [0, 1, 0],
-    [0, 0, 1],
-    [1, 0, 1],
-    [1, 1, 1],
-    [0, 1, 1],
-];
+pub use crate::model::VTK_HEX_CORNERS as CORNERS;
 
 /// Dense lookup of nodes and voxels by lattice index over the bounding box.
 struct GridIndex {
