@@ -86,7 +86,7 @@ fn run_case(
     let (factor_flops, solve_flops) = chol.flops();
     let supernodal = chol.is_supernodal();
     drop(chol);
-    let (modes_json, modes_time) = if k > 0 {
+    let modes_json = if k > 0 {
         let t = Instant::now();
         let (m, mt) = compute_modes(
             &sys,
@@ -96,23 +96,19 @@ fn run_case(
             },
         )?;
         let total = t.elapsed().as_secs_f64();
-        (
-            format!(
-                r#"{{"k":{k},"total_s":{total:.3},"factor_numeric_s":{:.3},"arpack_s":{:.3},"solves_s":{:.3},"iterations":{},"operations":{},"max_residual":{:.3e},"f1_hz":{:.6}}}"#,
-                mt.factor.numeric,
-                mt.arpack,
-                mt.solves,
-                m.iterations,
-                m.operations,
-                m.residuals.iter().fold(0.0f64, |a, b| a.max(*b)),
-                m.frequencies_hz()[0]
-            ),
-            total,
+        format!(
+            r#"{{"k":{k},"total_s":{total:.3},"factor_numeric_s":{:.3},"arpack_s":{:.3},"solves_s":{:.3},"iterations":{},"operations":{},"max_residual":{:.3e},"f1_hz":{:.6}}}"#,
+            mt.factor.numeric,
+            mt.arpack,
+            mt.solves,
+            m.iterations,
+            m.operations,
+            m.residuals.iter().fold(0.0f64, |a, b| a.max(*b)),
+            m.frequencies_hz()[0]
         )
     } else {
-        ("null".to_string(), 0.0)
+        "null".to_string()
     };
-    let _ = modes_time;
     println!(
         r#"{{"case":"{name}","threads":{},"nodes":{},"elements":{},"ndof":{},"free_dof":{},"assembly_s":{assembly:.3},"pattern_s":{:.3},"values_s":{:.3},"nnz_k":{},"ordering_s":{:.3},"symbolic_s":{:.3},"numeric_s":{:.3},"factor_total_s":{factor_total:.3},"nnz_l":{},"factor_gflop":{:.2},"factor_gflops":{:.2},"supernodal":{},"solve_s":{solve:.4},"solve_gflops":{:.2},"amd":{amd_json},"modes":{modes_json},"peak_rss_mib":{:.0}}}"#,
         rayon::current_num_threads(),

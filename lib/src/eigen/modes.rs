@@ -157,7 +157,7 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         }
         None => (None, system.fixed_dofs.clone()),
     };
-    let free = reduce_dofs(&system.stiffness, &system.mass, &fixed)?
+    let mut free = reduce_dofs(&system.stiffness, &system.mass, &fixed)?
         .with_mesh_ordering(&system.nodes, system.voxel_size);
     let n = free.n_free();
     if n == 0 {
@@ -191,7 +191,6 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
     // Shift the free stiffness in place (no second copy beside the factor:
     // at voxel size 1 every copy of K is ~0.4 GB); the residuals add sigma M
     // back.
-    let mut free = free;
     if sigma != 0.0 {
         for (i, mut row) in free.stiffness.outer_iterator_mut().enumerate() {
             if let Some(v) = row.get_mut(i) {

@@ -76,14 +76,16 @@ fn best_plane(
     counts: &mut Vec<usize>,
 ) -> Option<(usize, i64)> {
     let n = verts.len();
+    let min_side = ((params.min_side * n as f64).ceil() as usize).max(1);
     let mut best: Option<(f64, usize, i64)> = None;
     let mut fallback: Option<(i64, usize, i64)> = None;
     for axis in 0..3 {
-        if hi[axis] - lo[axis] < 2 {
+        let extent = hi[axis] - lo[axis];
+        if extent < 2 {
             continue;
         }
         counts.clear();
-        counts.resize((hi[axis] - lo[axis] + 1) as usize, 0);
+        counts.resize(extent as usize + 1, 0);
         for &v in verts {
             counts[(grid[v][axis] - lo[axis]) as usize] += 1;
         }
@@ -93,12 +95,10 @@ fn best_plane(
             let p = lo[axis] + offset as i64;
             // The median plane of the longest extent, if nothing balanced
             // enough turns up.
-            let extent = hi[axis] - lo[axis];
             if left < n / 2 && left + sep >= n / 2 && fallback.is_none_or(|f| extent > f.0) {
                 fallback = Some((extent, axis, p));
             }
-            let min_side = (params.min_side * n as f64).ceil() as usize;
-            if left >= min_side.max(1) && right >= min_side.max(1) {
+            if left >= min_side && right >= min_side {
                 let imbalance = (left as f64 - right as f64).abs() / n as f64;
                 let cost = sep as f64 * (1.0 + params.imbalance_weight * imbalance);
                 if best.is_none_or(|b| cost < b.0) {
