@@ -154,6 +154,23 @@ pub fn run_in(tool: &str, args: &[&str], cwd: Option<&Path>) -> Run {
     if let Some(d) = cwd {
         c.current_dir(d);
     }
+    // Other test threads open HDF5 files in this process; HDF5 opens them
+    // without O_CLOEXEC (voxsim marks them just after), so a child forked in
+    // that gap would inherit the descriptor and its file lock, and the file
+    // could not be opened again while the child runs. Close everything but
+    // stdio in the child before exec.
+    // SAFETY: close_range and close are async-signal-safe.
+    unsafe {
+        use std::os::unix::process::CommandExt;
+        c.pre_exec(|| {
+            if libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, 0u32) != 0 {
+                for fd in 3..1024 {
+                    libc::close(fd);
+                }
+            }
+            Ok(())
+        });
+    }
     let out = c
         .output()
         .unwrap_or_else(|e| panic!("cannot run {tool}: {e}"));

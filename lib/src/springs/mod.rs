@@ -7,7 +7,11 @@
 //!   flexion springs;
 //! - [`simulate`] integrates the lattice in time (symplectic Euler, the
 //!   paper's modified midpoint method, and a linearly implicit Euler scheme)
-//!   with gravity, damping and a ground plane with restitution and friction.
+//!   with gravity, damping and a ground plane with restitution and friction;
+//! - [`stability`] bounds the lattice's highest frequency under any
+//!   deformation (Lanczos on the spring graph Laplacian), which sets the
+//!   explicit schemes' time-step limit.
 
 pub mod lattice;
 pub mod simulate;
+pub mod stability;

@@ -16,8 +16,9 @@
 //!   stays positive definite), by matrix-free Jacobi-preconditioned
 //!   conjugate gradients. Stable at frame-sized steps; numerically damped.
 //!
-//! Explicit schemes refuse a dt above the stiffest-spring bound: by
-//! Gershgorin, omega_max^2 <= max_i 2 sum_{s at i} k_s / m_i, and symplectic
+//! Explicit schemes refuse a dt above the lattice's frequency bound:
+//! omega_max^2 <= lambda_max(M^-1 L_k), L_k the spring graph Laplacian, under
+//! any deformation (see [`crate::springs::stability`]), and symplectic
 //! Euler with damping b is stable for omega^2 dt^2 + 2 b dt < 4; the modified
 //! midpoint's leapfrog substeps need h omega_max < 1 (and are only weakly
 //! stable below it: see [`recommended_dt`]).
@@ -38,6 +39,7 @@ use rayon::prelude::*;
 
 use crate::model::{Energy, Frame, SpringSystem};
 use crate::springs::lattice::spring_voxel_weights;
+use crate::springs::stability;
 
 /// Time-integration scheme.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -215,29 +217,19 @@ pub fn place(sys: &SpringSystem, p: &Placement) -> Result<State> {
     Ok(State { x, v })
 }
 
-/// Gershgorin bound on the squared highest angular frequency, with the
-/// node where it is reached.
-pub fn omega_max_squared(sys: &SpringSystem) -> (f64, usize) {
-    let mut sum_k = vec![0.0; sys.nodes.len()];
-    for (s, [a, b]) in sys.pairs.iter().enumerate() {
-        sum_k[*a as usize] += sys.stiffness[s];
-        sum_k[*b as usize] += sys.stiffness[s];
-    }
-    let mut best = (0.0, 0);
-    for (i, k) in sum_k.iter().enumerate() {
-        let w2 = 2.0 * k / sys.masses[i];
-        if w2 > best.0 {
-            best = (w2, i);
-        }
-    }
-    best
+/// Bound on the squared highest angular frequency of the lattice under any
+/// deformation (see [`crate::springs::stability`]).
+pub fn omega_max_squared(sys: &SpringSystem) -> f64 {
+    stability::frequency_bound(sys).omega_max_squared
 }
 
 /// Largest stable time step of an explicit scheme, s (infinite for the
 /// implicit scheme or a system without springs).
 pub fn stability_limit(sys: &SpringSystem, scheme: Scheme) -> f64 {
-    let (w2, _) = omega_max_squared(sys);
-    let b = sys.damping;
+    limit_for(omega_max_squared(sys), sys.damping, scheme)
+}
+
+fn limit_for(w2: f64, b: f64, scheme: Scheme) -> f64 {
     match scheme {
         Scheme::Implicit => f64::INFINITY,
         _ if w2 <= 0.0 => {
@@ -254,7 +246,7 @@ pub fn stability_limit(sys: &SpringSystem, scheme: Scheme) -> f64 {
 }
 
 /// A time step that is comfortably stable: 0.8 of the (already
-/// conservative, Gershgorin) limit for symplectic Euler; h omega_max = 0.2 for the modified midpoint method, whose substeps
+/// conservative: it holds for any deformation) limit for symplectic Euler; h omega_max = 0.2 for the modified midpoint method, whose substeps
 /// are only weakly stable for oscillations (its amplification on y' = i w y
 /// exceeds 1 by about 1e-4 per step at h w = 0.2 and 8e-3 at h w = 0.5, for
 /// any n), so the damping b dt must outweigh that; 2 ms for implicit Euler.
@@ -629,9 +621,9 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
     {
         bail!("every node needs a positive mass");
     }
-    let limit = stability_limit(sys, s.scheme);
+    let w2 = omega_max_squared(sys);
+    let limit = limit_for(w2, sys.damping, s.scheme);
     if s.dt > limit {
-        let (w2, node) = omega_max_squared(sys);
         let what = match s.scheme {
             Scheme::Midpoint(n) => format!(
                 "the midpoint scheme with {n} substeps (substep h = dt/n below 1/omega_max)"
@@ -639,11 +631,10 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
             _ => "the euler scheme (omega_max^2 dt^2 + 2 b dt < 4)".to_string(),
         };
         bail!(
-            "time step dt = {:e} s is above the stability limit {:.4e} s of {} for the stiffest node {} (omega_max = {:.4e} rad/s from its springs); use --dt at most {:.4e}, more --substeps, or --scheme implicit",
+            "time step dt = {:e} s is above the stability limit {:.4e} s of {} (omega_max = {:.4e} rad/s, the bound on the lattice's highest frequency); use --dt at most {:.4e}, more --substeps, or --scheme implicit",
             s.dt,
             limit,
             what,
-            node,
             w2.sqrt(),
             limit
         );
