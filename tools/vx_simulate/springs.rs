@@ -207,7 +207,7 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
                 (Some(dt), _) => ((interval / dt).round() as usize).max(1),
                 (None, Some(e)) => e,
                 (None, None) => {
-                    let target = simulate::recommended_dt(&sys, scheme);
+                    let target = simulate::recommended_dt_for(limit, scheme);
                     (interval / target).ceil().max(1.0) as usize
                 }
             };

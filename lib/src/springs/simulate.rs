@@ -34,6 +34,8 @@
 //! gravitational energy removed by the ground (the implicit scheme's
 //! numerical damping is not counted).
 
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering as AtomicOrdering};
+
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
@@ -251,9 +253,15 @@ fn limit_for(w2: f64, b: f64, scheme: Scheme) -> f64 {
 /// exceeds 1 by about 1e-4 per step at h w = 0.2 and 8e-3 at h w = 0.5, for
 /// any n), so the damping b dt must outweigh that; 2 ms for implicit Euler.
 pub fn recommended_dt(sys: &SpringSystem, scheme: Scheme) -> f64 {
+    recommended_dt_for(stability_limit(sys, scheme), scheme)
+}
+
+/// [`recommended_dt`] from an already computed [`stability_limit`] (the
+/// limit takes a Lanczos run, worth doing once on a large lattice).
+pub fn recommended_dt_for(limit: f64, scheme: Scheme) -> f64 {
     match scheme {
-        Scheme::Euler => 0.8 * stability_limit(sys, scheme),
-        Scheme::Midpoint(_) => 0.2 * stability_limit(sys, scheme),
+        Scheme::Euler => 0.8 * limit,
+        Scheme::Midpoint(_) => 0.2 * limit,
         Scheme::Implicit => 2e-3,
     }
 }
@@ -268,8 +276,20 @@ const CHUNK: usize = 4096;
 /// parts are evaluated by both).
 struct Part {
     nodes: std::ops::Range<usize>,
-    springs: Vec<u32>,
+    springs: Vec<PartSpring>,
 }
+
+/// A spring of a part, with what the force loop needs in one place.
+#[derive(Clone, Copy)]
+struct PartSpring {
+    ends: [u32; 2],
+    /// The ends' indices within the part, or `OUTSIDE`.
+    local: [u32; 2],
+    stiffness: f64,
+    rest: f64,
+}
+
+const OUTSIDE: u32 = u32::MAX;
 
 /// Precomputed, read-only view of a system for stepping.
 struct Model<'a> {
@@ -357,9 +377,18 @@ impl<'a> Model<'a> {
         let mut lists = vec![Vec::new(); p];
         for (s, [a, b]) in self.sys.pairs.iter().enumerate() {
             let (pa, pb) = (owner(*a), owner(*b));
-            lists[pa].push(s as u32);
-            if pb != pa {
-                lists[pb].push(s as u32);
+            for (q, list) in lists.iter_mut().enumerate() {
+                if q != pa && q != pb {
+                    continue;
+                }
+                let lo = parts[q].nodes.start as u32;
+                let local = |node: u32, owner: usize| if owner == q { node - lo } else { OUTSIDE };
+                list.push(PartSpring {
+                    ends: [*a, *b],
+                    local: [local(*a, pa), local(*b, pb)],
+                    stiffness: self.sys.stiffness[s],
+                    rest: self.sys.rest_length[s],
+                });
             }
         }
         for (part, list) in parts.iter_mut().zip(lists) {
@@ -436,24 +465,19 @@ impl<'a> Model<'a> {
     /// adding to its ends inside the part only, so every node sums the same
     /// terms in the same order as the serial pass.
     fn part_forces(&self, part: &Part, x: &[V3], out: &mut [V3]) {
-        let sys = self.sys;
         out.fill([0.0; 3]);
-        let lo = part.nodes.start;
-        for &s in &part.springs {
-            let s = s as usize;
-            let [a, b] = sys.pairs[s];
-            let f = force(
-                x[a as usize],
-                x[b as usize],
-                sys.stiffness[s],
-                sys.rest_length[s],
-            );
-            if let Some(oa) = (a as usize).checked_sub(lo).and_then(|i| out.get_mut(i)) {
+        for ps in &part.springs {
+            let [a, b] = ps.ends;
+            let f = force(x[a as usize], x[b as usize], ps.stiffness, ps.rest);
+            let [la, lb] = ps.local;
+            if la != OUTSIDE {
+                let oa = &mut out[la as usize];
                 for c in 0..3 {
                     oa[c] += f[c];
                 }
             }
-            if let Some(ob) = (b as usize).checked_sub(lo).and_then(|i| out.get_mut(i)) {
+            if lb != OUTSIDE {
+                let ob = &mut out[lb as usize];
                 for c in 0..3 {
                     ob[c] -= f[c];
                 }
@@ -565,29 +589,46 @@ fn ground_contact(
     let mut removed = 0.0;
     let mut depth: f64 = 0.0;
     for i in 0..x.len() {
-        if x[i][2] >= 0.0 {
-            continue;
+        if let Some((r, d)) = ground_node(&mut x[i], &mut v[i], masses[i], gravity, ground, slow) {
+            depth = depth.max(d);
+            removed += r;
         }
-        let m = masses[i];
-        let before = 0.5 * m * dot3(v[i], v[i]) - m * dot3(gravity, x[i]);
-        depth = depth.max(-x[i][2]);
-        x[i][2] = 0.0;
-        let vn = v[i][2];
-        if vn < 0.0 {
-            let e = if -vn < slow { 0.0 } else { ground.restitution };
-            let dvn = -(1.0 + e) * vn;
-            v[i][2] = -e * vn;
-            let vt = (v[i][0] * v[i][0] + v[i][1] * v[i][1]).sqrt();
-            if vt > 0.0 {
-                let scale = (1.0 - ground.friction * dvn / vt).max(0.0);
-                v[i][0] *= scale;
-                v[i][1] *= scale;
-            }
-        }
-        let after = 0.5 * m * dot3(v[i], v[i]) - m * dot3(gravity, x[i]);
-        removed += before - after;
     }
     (removed, depth)
+}
+
+/// The ground on one node: if it is below z = 0, put it on the plane and
+/// apply restitution and friction; returns the kinetic plus gravitational
+/// energy removed and the depth it was at.
+#[inline(always)]
+fn ground_node(
+    x: &mut V3,
+    v: &mut V3,
+    m: f64,
+    gravity: V3,
+    ground: &Ground,
+    slow: f64,
+) -> Option<(f64, f64)> {
+    if x[2] >= 0.0 {
+        return None;
+    }
+    let before = 0.5 * m * dot3(*v, *v) - m * dot3(gravity, *x);
+    let depth = -x[2];
+    x[2] = 0.0;
+    let vn = v[2];
+    if vn < 0.0 {
+        let e = if -vn < slow { 0.0 } else { ground.restitution };
+        let dvn = -(1.0 + e) * vn;
+        v[2] = -e * vn;
+        let vt = (v[0] * v[0] + v[1] * v[1]).sqrt();
+        if vt > 0.0 {
+            let scale = (1.0 - ground.friction * dvn / vt).max(0.0);
+            v[0] *= scale;
+            v[1] *= scale;
+        }
+    }
+    let after = 0.5 * m * dot3(*v, *v) - m * dot3(gravity, *x);
+    Some((before - after, depth))
 }
 
 fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
@@ -717,6 +758,24 @@ pub fn run(
     };
 
     on_frame(make_frame(0, &state, 0.0)?)?;
+    let threads = rayon::current_num_threads();
+    if settings.scheme == Scheme::Euler && threads > 1 && sys.pairs.len() >= THREADED_EULER_SPRINGS
+    {
+        let parts = model.partition(threads);
+        let mut frame_out = |step: usize, st: &State, dissipated: f64| -> Result<()> {
+            on_frame(make_frame(step, st, dissipated)?)
+        };
+        euler_threaded(
+            &model,
+            &parts,
+            settings,
+            &mut state,
+            slow,
+            &mut summary,
+            &mut frame_out,
+        )?;
+        return Ok(summary);
+    }
     let mut acc = vec![[0.0; 3]; n];
     let mut scratch = Scratch::default();
     let b = sys.damping;
@@ -768,6 +827,227 @@ pub fn run(
         on_frame(make_frame(summary.steps, &state, dissipated)?)?;
     }
     Ok(summary)
+}
+
+/// From this many springs, with more than one worker, symplectic Euler runs
+/// on persistent threads (see [`euler_threaded`]); below, one thread is
+/// faster than any hand-off.
+const THREADED_EULER_SPRINGS: usize = 2_000;
+
+/// A barrier for a fixed set of threads that spins briefly, then yields.
+/// `wait` returns false once the barrier is broken (the stepping thread
+/// finished or failed), so no worker waits forever.
+struct SpinBarrier {
+    arrived: AtomicUsize,
+    generation: AtomicUsize,
+    broken: AtomicBool,
+    threads: usize,
+}
+
+impl SpinBarrier {
+    fn new(threads: usize) -> Self {
+        SpinBarrier {
+            arrived: AtomicUsize::new(0),
+            generation: AtomicUsize::new(0),
+            broken: AtomicBool::new(false),
+            threads,
+        }
+    }
+
+    fn wait(&self) -> bool {
+        let generation = self.generation.load(AtomicOrdering::Acquire);
+        if self.arrived.fetch_add(1, AtomicOrdering::AcqRel) + 1 == self.threads {
+            self.arrived.store(0, AtomicOrdering::Relaxed);
+            self.generation
+                .store(generation + 1, AtomicOrdering::Release);
+        } else {
+            let mut spins = 0u32;
+            while self.generation.load(AtomicOrdering::Acquire) == generation {
+                if self.broken.load(AtomicOrdering::Acquire) {
+                    return false;
+                }
+                spins += 1;
+                if spins < 20_000 {
+                    std::hint::spin_loop();
+                } else {
+                    std::thread::yield_now();
+                }
+            }
+        }
+        !self.broken.load(AtomicOrdering::Acquire)
+    }
+
+    fn break_all(&self) {
+        self.broken.store(true, AtomicOrdering::Release);
+    }
+}
+
+/// Breaks the barrier when the stepping thread leaves, however it leaves.
+struct BreakOnDrop<'a>(&'a SpinBarrier);
+
+impl Drop for BreakOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.break_all();
+    }
+}
+
+/// A buffer shared by the stepping threads. Every access follows the phase
+/// protocol of [`euler_threaded`]: within a phase, each element is written
+/// by at most one thread, and nothing written in a phase is read by another
+/// thread before the barrier that ends it.
+struct Shared<T> {
+    ptr: *mut T,
+    len: usize,
+}
+
+unsafe impl<T: Send> Sync for Shared<T> {}
+unsafe impl<T: Send> Send for Shared<T> {}
+
+impl<T> Shared<T> {
+    fn new(v: &mut [T]) -> Self {
+        Shared {
+            ptr: v.as_mut_ptr(),
+            len: v.len(),
+        }
+    }
+    /// SAFETY: no thread writes any element during the borrow.
+    unsafe fn all(&self) -> &[T] {
+        std::slice::from_raw_parts(self.ptr, self.len)
+    }
+    /// SAFETY: no other thread reads or writes `range` during the borrow.
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn range_mut(&self, range: std::ops::Range<usize>) -> &mut [T] {
+        assert!(range.start <= range.end && range.end <= self.len);
+        std::slice::from_raw_parts_mut(self.ptr.add(range.start), range.len())
+    }
+}
+
+/// Symplectic Euler with the nodes split into `parts`, one persistent thread
+/// per part (the calling thread takes part 0 and the output). A step has
+/// three phases: (1) each thread sums the forces on its nodes from every
+/// spring touching them, in spring order, reading all positions; (2) each
+/// thread updates its nodes (velocity, position, pinning, ground) and
+/// stores each node's m v.v and ground energy loss; (3) the calling thread
+/// sums those per-node terms in node order and emits frames while the
+/// others wait. Every node sees the same operations in the same order as
+/// in the serial loop, and the sums run in the same order, so the bits are
+/// the same for any thread count.
+fn euler_threaded(
+    model: &Model,
+    parts: &[Part],
+    settings: &SimSettings,
+    state: &mut State,
+    slow: f64,
+    summary: &mut RunSummary,
+    on_frame: &mut dyn FnMut(usize, &State, f64) -> Result<()>,
+) -> Result<()> {
+    let sys = model.sys;
+    let n = sys.nodes.len();
+    let dt = settings.dt;
+    let total_steps = (settings.frames - 1) * settings.frame_every;
+    let mut acc = vec![[0.0; 3]; n];
+    let mut power = vec![0.0; n];
+    let mut removed = vec![0.0; n];
+    let mut lowest = vec![0.0; n];
+    let x = Shared::new(&mut state.x);
+    let v = Shared::new(&mut state.v);
+    let (acc_s, power_s, removed_s, lowest_s) = (
+        Shared::new(&mut acc),
+        Shared::new(&mut power),
+        Shared::new(&mut removed),
+        Shared::new(&mut lowest),
+    );
+    let barrier = SpinBarrier::new(parts.len());
+    let (g, b) = (model.gravity, sys.damping);
+
+    // Phases 1 and 2 of one step for one part; false when the run ended.
+    let step_part = |part: &Part| -> bool {
+        if !barrier.wait() {
+            return false;
+        }
+        // SAFETY: phase 1 writes only this part's acc and reads positions
+        // that nobody writes until the barrier below.
+        unsafe {
+            model.part_forces(part, x.all(), acc_s.range_mut(part.nodes.clone()));
+        }
+        if !barrier.wait() {
+            return false;
+        }
+        // SAFETY: phase 2 touches only this part's nodes.
+        let (xs, vs, f, pw, rm, low) = unsafe {
+            let r = part.nodes.clone();
+            (
+                x.range_mut(r.clone()),
+                v.range_mut(r.clone()),
+                acc_s.range_mut(r.clone()),
+                power_s.range_mut(r.clone()),
+                removed_s.range_mut(r.clone()),
+                lowest_s.range_mut(r),
+            )
+        };
+        for k in 0..xs.len() {
+            let i = part.nodes.start + k;
+            let a = if model.pinned[i] {
+                [0.0; 3]
+            } else {
+                accel(f[k], vs[k], model.inv_mass[i], g, b)
+            };
+            for c in 0..3 {
+                vs[k][c] += dt * a[c];
+                xs[k][c] += dt * vs[k][c];
+            }
+            pw[k] = sys.masses[i] * dot3(vs[k], vs[k]);
+            if model.pinned[i] {
+                vs[k] = [0.0; 3];
+            }
+            match &settings.ground {
+                Some(ground) => {
+                    rm[k] = ground_node(&mut xs[k], &mut vs[k], sys.masses[i], g, ground, slow)
+                        .map_or(0.0, |(r, _)| r);
+                }
+                None => low[k] = xs[k][2],
+            }
+        }
+        barrier.wait()
+    };
+
+    std::thread::scope(|scope| -> Result<()> {
+        for part in &parts[1..] {
+            let step_part = &step_part;
+            scope.spawn(move || while step_part(part) {});
+        }
+        let _release = BreakOnDrop(&barrier);
+        let springs = sys.pairs.len() as u64;
+        let mut dissipated = 0.0;
+        for step in 1..=total_steps {
+            if !step_part(&parts[0]) {
+                bail!("a stepping thread stopped early");
+            }
+            // Phase 3. SAFETY: the other threads wait at the next step's
+            // first barrier and write nothing until it.
+            let (pw, rm, low) = unsafe { (power_s.all(), removed_s.all(), lowest_s.all()) };
+            dissipated += b * pw.iter().sum::<f64>() * dt;
+            summary.spring_updates += springs;
+            if settings.ground.is_some() {
+                dissipated += rm.iter().fold(0.0, |s, r| s + r);
+            } else {
+                let zmin = low.iter().fold(0.0, |m: f64, z| m.min(*z));
+                summary.max_depth = summary.max_depth.max(-zmin);
+            }
+            summary.steps = step;
+            if step % settings.frame_every == 0 {
+                // SAFETY: as above, nobody writes x or v now.
+                let st = unsafe {
+                    State {
+                        x: x.all().to_vec(),
+                        v: v.all().to_vec(),
+                    }
+                };
+                on_frame(step, &st, dissipated)?;
+            }
+        }
+        Ok(())
+    })
 }
 
 /// sum m v.v
@@ -1481,6 +1761,63 @@ mod tests {
         let mut gathered = vec![[0.0; 3]; x.len()];
         model.gather_into(&w, &mut gathered);
         assert_eq!(gathered, serial);
+    }
+
+    #[test]
+    fn threaded_euler_matches_one_thread_bit_for_bit() {
+        // Between the threaded-Euler and the parallel-force thresholds.
+        let sys = build(
+            &block_level([8, 6, 5], 0.01),
+            &LatticeSettings {
+                density: 1e3,
+                stiffness: Stiffness::Youngs(1e5),
+                damping: 0.5,
+            },
+        )
+        .unwrap();
+        assert!((THREADED_EULER_SPRINGS..PARALLEL_SPRINGS).contains(&sys.pairs.len()));
+        let pl = Placement {
+            tilt: Some(([1.0, 1.0, 0.0], 0.3)),
+            height: Some(2e-3),
+            spin: [0.0, 4.0, 0.0],
+            ..Default::default()
+        };
+        for ground in [
+            Some(Ground {
+                restitution: 0.5,
+                friction: 0.5,
+            }),
+            None,
+        ] {
+            let s = SimSettings {
+                dt: 0.8 * stability_limit(&sys, Scheme::Euler),
+                frame_every: 7,
+                frames: 12,
+                with_velocity: true,
+                ground,
+                ..Default::default()
+            };
+            let runs: Vec<(Vec<Frame>, RunSummary)> = [1, 2, 3]
+                .iter()
+                .map(|&t| {
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(t)
+                        .build()
+                        .unwrap();
+                    pool.install(|| collect(&sys, &s, place(&sys, &pl).unwrap()))
+                })
+                .collect();
+            let last = runs[0].0.last().unwrap();
+            assert!(last.energy.strain > 0.0 && last.energy.damping_loss > 0.0);
+            if ground.is_none() {
+                assert!(
+                    runs[0].1.max_depth > 0.0,
+                    "the block should fall through z = 0"
+                );
+            }
+            assert_eq!(runs[0], runs[1], "2 threads, ground {ground:?}");
+            assert_eq!(runs[0], runs[2], "3 threads, ground {ground:?}");
+        }
     }
 
     #[test]
