@@ -1,10 +1,14 @@
 //! Sparse Cholesky (LL^T) of symmetric positive definite matrices with faer's
 //! supernodal factorization, plus the elimination of fixed DOFs.
 //!
-//! Ordering: approximate minimum degree on the *compressed* graph (rows with
+//! Ordering: the voxel-mesh systems built by [`reduce`] carry the geometric
+//! nested dissection of [`crate::fem::ordering`], which beats minimum
+//! degree on 3-D meshes (METIS's graph dissection, measured with
+//! `examples/ordering_study.rs`, gave 16-20 % more flops on the phantom). Any other matrix
+//! gets approximate minimum degree on the *compressed* graph (rows with
 //! identical patterns, i.e. the 3 DOFs of a node, are one vertex), expanded
-//! back to DOFs. This is the same quality as AMD on the scalar graph at about
-//! a ninth of the graph size. The symbolic analysis is kept, so
+//! back to DOFs: the same quality as AMD on the scalar graph at about a
+//! ninth of the graph size. The symbolic analysis is kept, so
 //! [`SparseCholesky::refactor`] only redoes the numeric factorization when
 //! only values change (e.g. K* = K + M/dt^2 for a new dt).
 
@@ -29,7 +33,7 @@ use crate::model::FemSystem;
 /// Where the factorization time went, seconds.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct FactorTimings {
-    /// Fill-reducing ordering (compressed AMD).
+    /// Fill-reducing ordering (compressed AMD, or the given one).
     pub ordering: f64,
     /// Symbolic analysis (elimination tree, supernodes, pattern of L).
     pub symbolic: f64,
