@@ -1684,15 +1684,7 @@ mod tests {
 
     #[test]
     fn stress_density_integrates_to_the_spring_energy() {
-        let sys = build(
-            &block_level([3, 2, 2], 0.01),
-            &LatticeSettings {
-                density: 1e3,
-                stiffness: Stiffness::Youngs(1e5),
-                damping: 0.0,
-            },
-        )
-        .unwrap();
+        let sys = block([3, 2, 2], 0.0);
         let mut st = place(&sys, &Placement::default()).unwrap();
         for (i, x) in st.x.iter_mut().enumerate() {
             x[i % 3] += 1e-4 * (i % 5) as f64;
@@ -1704,16 +1696,21 @@ mod tests {
         assert!(f.energy.strain > 0.0);
     }
 
-    fn big_block() -> SpringSystem {
+    /// A block of n voxels of 1 cm, 1000 kg/m^3, E = 100 kPa.
+    fn block(n: [i32; 3], damping: f64) -> SpringSystem {
         build(
-            &block_level([20, 20, 12], 0.01),
+            &block_level(n, 0.01),
             &LatticeSettings {
                 density: 1e3,
                 stiffness: Stiffness::Youngs(1e5),
-                damping: 0.5,
+                damping,
             },
         )
         .unwrap()
+    }
+
+    fn big_block() -> SpringSystem {
+        block([20, 20, 12], 0.5)
     }
 
     #[test]
@@ -1766,15 +1763,7 @@ mod tests {
     #[test]
     fn threaded_euler_matches_one_thread_bit_for_bit() {
         // Between the threaded-Euler and the parallel-force thresholds.
-        let sys = build(
-            &block_level([8, 6, 5], 0.01),
-            &LatticeSettings {
-                density: 1e3,
-                stiffness: Stiffness::Youngs(1e5),
-                damping: 0.5,
-            },
-        )
-        .unwrap();
+        let sys = block([8, 6, 5], 0.5);
         assert!((THREADED_EULER_SPRINGS..PARALLEL_SPRINGS).contains(&sys.pairs.len()));
         let pl = Placement {
             tilt: Some(([1.0, 1.0, 0.0], 0.3)),
