@@ -833,6 +833,23 @@ pub fn run(
 /// on persistent threads (see [`euler_threaded`]); below, one thread is
 /// faster than any hand-off.
 const THREADED_EULER_SPRINGS: usize = 2_000;
+/// Steps between checks of how long the stepping thread waited, and the
+/// waiting share which, in two windows running, makes it finish alone.
+const SOLO_CHECK_STEPS: usize = 256;
+const SOLO_WAIT_FRACTION: f64 = 0.5;
+
+#[cfg(test)]
+thread_local! {
+    /// Tests: the step after which the threaded Euler run finishes alone.
+    static FORCED_SOLO_STEP: std::cell::Cell<usize> = const { std::cell::Cell::new(usize::MAX) };
+}
+
+fn forced_solo_step() -> usize {
+    #[cfg(test)]
+    return FORCED_SOLO_STEP.with(|s| s.get());
+    #[cfg(not(test))]
+    usize::MAX
+}
 
 /// A barrier for a fixed set of threads that spins briefly, then yields.
 /// `wait` returns false once the barrier is broken (the stepping thread
@@ -867,7 +884,10 @@ impl SpinBarrier {
                     return false;
                 }
                 spins += 1;
-                if spins < 20_000 {
+                // About 0.1 ms of spinning covers the waits of an unloaded
+                // machine; past it, yield so an oversubscribed one (parallel
+                // test runs, other jobs) runs whoever holds the barrier.
+                if spins < 2_000 {
                     std::hint::spin_loop();
                 } else {
                     std::thread::yield_now();
@@ -960,20 +980,14 @@ fn euler_threaded(
     let barrier = SpinBarrier::new(parts.len());
     let (g, b) = (model.gravity, sys.damping);
 
-    // Phases 1 and 2 of one step for one part; false when the run ended.
-    let step_part = |part: &Part| -> bool {
-        if !barrier.wait() {
-            return false;
-        }
-        // SAFETY: phase 1 writes only this part's acc and reads positions
-        // that nobody writes until the barrier below.
-        unsafe {
-            model.part_forces(part, x.all(), acc_s.range_mut(part.nodes.clone()));
-        }
-        if !barrier.wait() {
-            return false;
-        }
-        // SAFETY: phase 2 touches only this part's nodes.
+    // Phase 1 for one part. SAFETY (callers): positions are not written
+    // during it, and no other thread touches this part's acc.
+    let phase1 = |part: &Part| unsafe {
+        model.part_forces(part, x.all(), acc_s.range_mut(part.nodes.clone()));
+    };
+    // Phase 2 for one part. SAFETY (callers): no other thread touches this
+    // part's nodes during it.
+    let phase2 = |part: &Part| {
         let (xs, vs, f, pw, rm, low) = unsafe {
             let r = part.nodes.clone();
             (
@@ -1008,20 +1022,72 @@ fn euler_threaded(
                 None => low[k] = xs[k][2],
             }
         }
-        barrier.wait()
+    };
+    // Phases 1 and 2 of one step for one part between the barriers; false
+    // when the run ended. Returns the time spent waiting.
+    let step_part = |part: &Part, waited: &mut std::time::Duration| -> bool {
+        let t = std::time::Instant::now();
+        if !barrier.wait() {
+            return false;
+        }
+        let t1 = std::time::Instant::now();
+        phase1(part);
+        let t2 = std::time::Instant::now();
+        if !barrier.wait() {
+            return false;
+        }
+        let t3 = std::time::Instant::now();
+        phase2(part);
+        let t4 = std::time::Instant::now();
+        let ok = barrier.wait();
+        *waited += (t1 - t) + (t3 - t2) + t4.elapsed();
+        ok
     };
 
     std::thread::scope(|scope| -> Result<()> {
         for part in &parts[1..] {
             let step_part = &step_part;
-            scope.spawn(move || while step_part(part) {});
+            scope.spawn(move || {
+                let mut waited = std::time::Duration::ZERO;
+                while step_part(part, &mut waited) {}
+            });
         }
         let _release = BreakOnDrop(&barrier);
         let springs = sys.pairs.len() as u64;
         let mut dissipated = 0.0;
+        let (mut solo, mut was_waiting) = (false, false);
+        let (mut waited, mut window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
         for step in 1..=total_steps {
-            if !step_part(&parts[0]) {
+            if solo {
+                // The same phases, every part on this thread.
+                parts.iter().for_each(phase1);
+                parts.iter().for_each(phase2);
+            } else if !step_part(&parts[0], &mut waited) {
                 bail!("a stepping thread stopped early");
+            }
+            if !solo && step == forced_solo_step() {
+                barrier.break_all();
+                solo = true;
+            }
+            if !solo && step % SOLO_CHECK_STEPS == 0 {
+                // Waiting more than half the time in two windows running
+                // means the other threads are not running alongside (an
+                // oversubscribed machine; alone, this thread waits 1-13 %
+                // of a window, with single windows up to about 55 %):
+                // finish on this thread alone, with the same bits, rather
+                // than hand over every step.
+                let window = window_start.elapsed();
+                let busy_waiting = waited.as_secs_f64() > SOLO_WAIT_FRACTION * window.as_secs_f64();
+                if busy_waiting && was_waiting {
+                    barrier.break_all();
+                    solo = true;
+                    log::info!(
+                        "step {step}: the stepping threads waited {:.0} % of the last {SOLO_CHECK_STEPS} steps; continuing on one thread (same results)",
+                        100.0 * waited.as_secs_f64() / window.as_secs_f64()
+                    );
+                }
+                was_waiting = busy_waiting;
+                (waited, window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
             }
             // Phase 3. SAFETY: the other threads wait at the next step's
             // first barrier and write nothing until it.
@@ -1806,6 +1872,19 @@ mod tests {
             }
             assert_eq!(runs[0], runs[1], "2 threads, ground {ground:?}");
             assert_eq!(runs[0], runs[2], "3 threads, ground {ground:?}");
+            // Finishing alone part-way (as on an oversubscribed machine)
+            // changes nothing either.
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(2)
+                .build()
+                .unwrap();
+            let solo = pool.install(|| {
+                FORCED_SOLO_STEP.with(|s| s.set(30));
+                let r = collect(&sys, &s, place(&sys, &pl).unwrap());
+                FORCED_SOLO_STEP.with(|s| s.set(usize::MAX));
+                r
+            });
+            assert_eq!(runs[0], solo, "solo from step 30, ground {ground:?}");
         }
     }
 
