@@ -1762,6 +1762,15 @@ mod tests {
         assert!(f.energy.strain > 0.0);
     }
 
+    /// Run `f` on a rayon pool of `threads` threads.
+    fn on_threads<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(f)
+    }
+
     /// A block of n voxels of 1 cm, 1000 kg/m^3, E = 100 kPa.
     fn block(n: [i32; 3], damping: f64) -> SpringSystem {
         build(
@@ -1854,13 +1863,7 @@ mod tests {
             };
             let runs: Vec<(Vec<Frame>, RunSummary)> = [1, 2, 3]
                 .iter()
-                .map(|&t| {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(t)
-                        .build()
-                        .unwrap();
-                    pool.install(|| collect(&sys, &s, place(&sys, &pl).unwrap()))
-                })
+                .map(|&t| on_threads(t, || collect(&sys, &s, place(&sys, &pl).unwrap())))
                 .collect();
             let last = runs[0].0.last().unwrap();
             assert!(last.energy.strain > 0.0 && last.energy.damping_loss > 0.0);
@@ -1874,11 +1877,7 @@ mod tests {
             assert_eq!(runs[0], runs[2], "3 threads, ground {ground:?}");
             // Finishing alone part-way (as on an oversubscribed machine)
             // changes nothing either.
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(2)
-                .build()
-                .unwrap();
-            let solo = pool.install(|| {
+            let solo = on_threads(2, || {
                 FORCED_SOLO_STEP.with(|s| s.set(30));
                 let r = collect(&sys, &s, place(&sys, &pl).unwrap());
                 FORCED_SOLO_STEP.with(|s| s.set(usize::MAX));
@@ -1911,11 +1910,7 @@ mod tests {
         let runs: Vec<Vec<Frame>> = [1, 2, 3]
             .iter()
             .map(|&t| {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(t)
-                    .build()
-                    .unwrap();
-                pool.install(|| {
+                on_threads(t, || {
                     let parts = Model::new(&sys, s.gravity).parts.len();
                     assert_eq!(parts, if t > 1 { t } else { 0 });
                     collect(&sys, &s, place(&sys, &pl).unwrap()).0
