@@ -505,27 +505,27 @@ impl<'a> Model<'a> {
     /// damping work).
     fn euler_step(&self, st: &mut State, dt: f64, acc: &mut [V3]) -> f64 {
         self.spring_forces_into(&st.x, acc);
-        let (g, b) = (self.gravity, self.sys.damping);
         let mut pw = 0.0;
-        let nodes =
-            st.x.iter_mut()
-                .zip(&mut st.v)
-                .zip(&*acc)
-                .zip(self.inv_mass.iter().zip(&self.sys.masses))
-                .zip(&self.pinned);
-        for ((((x, v), f), (inv_m, m)), pinned) in nodes {
-            let a = if *pinned {
-                [0.0; 3]
-            } else {
-                accel(*f, *v, *inv_m, g, b)
-            };
-            for c in 0..3 {
-                v[c] += dt * a[c];
-                x[c] += dt * v[c];
-            }
-            pw += m * dot3(*v, *v);
+        for (i, (x, v)) in st.x.iter_mut().zip(&mut st.v).enumerate() {
+            pw += self.euler_node(i, x, v, acc[i], dt);
         }
         pw
+    }
+
+    /// Symplectic Euler on node i from its spring force f: velocity, then
+    /// position with the new velocity; returns m v.v (for the damping work).
+    #[inline(always)]
+    fn euler_node(&self, i: usize, x: &mut V3, v: &mut V3, f: V3, dt: f64) -> f64 {
+        let a = if self.pinned[i] {
+            [0.0; 3]
+        } else {
+            accel(f, *v, self.inv_mass[i], self.gravity, self.sys.damping)
+        };
+        for c in 0..3 {
+            v[c] += dt * a[c];
+            x[c] += dt * v[c];
+        }
+        self.sys.masses[i] * dot3(*v, *v)
     }
 
     /// Spring potential energy 1/2 k (l - L)^2 per spring.
@@ -717,19 +717,16 @@ pub fn run(
     };
     let mut dissipated = 0.0;
 
-    let make_frame = |step: usize, st: &State, dissipated: f64| -> Result<Frame> {
-        let finite =
-            st.x.iter()
-                .chain(&st.v)
-                .all(|p| p.iter().all(|c| c.is_finite()));
+    let make_frame = |step: usize, x: &[V3], v: &[V3], dissipated: f64| -> Result<Frame> {
+        let finite = x.iter().chain(v).all(|p| p.iter().all(|c| c.is_finite()));
         if !finite {
             bail!(
                 "simulation diverged (non-finite position or velocity) at step {step}, t = {:.6} s: reduce --dt or use --scheme implicit",
                 step as f64 * dt
             );
         }
-        let (kinetic, gravitational) = model.body_energies(&st.x, &st.v);
-        let se = model.spring_energies(&st.x);
+        let (kinetic, gravitational) = model.body_energies(x, v);
+        let se = model.spring_energies(x);
         let strain = se.iter().sum();
         let mut stress = vec![0.0; sys.elements.len()];
         for s in 0..se.len() {
@@ -739,13 +736,8 @@ pub fn run(
         }
         Ok(Frame {
             time: step as f64 * dt,
-            displacement: st
-                .x
-                .iter()
-                .zip(&sys.nodes)
-                .map(|(p, r)| sub(*p, *r))
-                .collect(),
-            velocity: settings.with_velocity.then(|| st.v.clone()),
+            displacement: x.iter().zip(&sys.nodes).map(|(p, r)| sub(*p, *r)).collect(),
+            velocity: settings.with_velocity.then(|| v.to_vec()),
             stress,
             energy: Energy {
                 kinetic,
@@ -757,13 +749,13 @@ pub fn run(
         })
     };
 
-    on_frame(make_frame(0, &state, 0.0)?)?;
+    on_frame(make_frame(0, &state.x, &state.v, 0.0)?)?;
     let threads = rayon::current_num_threads();
     if settings.scheme == Scheme::Euler && threads > 1 && sys.pairs.len() >= THREADED_EULER_SPRINGS
     {
         let parts = model.partition(threads);
-        let mut frame_out = |step: usize, st: &State, dissipated: f64| -> Result<()> {
-            on_frame(make_frame(step, st, dissipated)?)
+        let mut frame_out = |step: usize, x: &[V3], v: &[V3], dissipated: f64| -> Result<()> {
+            on_frame(make_frame(step, x, v, dissipated)?)
         };
         euler_threaded(
             &model,
@@ -824,7 +816,7 @@ pub fn run(
             }
             summary.steps = step;
         }
-        on_frame(make_frame(summary.steps, &state, dissipated)?)?;
+        on_frame(make_frame(summary.steps, &state.x, &state.v, dissipated)?)?;
     }
     Ok(summary)
 }
@@ -959,7 +951,7 @@ fn euler_threaded(
     state: &mut State,
     slow: f64,
     summary: &mut RunSummary,
-    on_frame: &mut dyn FnMut(usize, &State, f64) -> Result<()>,
+    on_frame: &mut dyn FnMut(usize, &[V3], &[V3], f64) -> Result<()>,
 ) -> Result<()> {
     let sys = model.sys;
     let n = sys.nodes.len();
@@ -1001,16 +993,7 @@ fn euler_threaded(
         };
         for k in 0..xs.len() {
             let i = part.nodes.start + k;
-            let a = if model.pinned[i] {
-                [0.0; 3]
-            } else {
-                accel(f[k], vs[k], model.inv_mass[i], g, b)
-            };
-            for c in 0..3 {
-                vs[k][c] += dt * a[c];
-                xs[k][c] += dt * vs[k][c];
-            }
-            pw[k] = sys.masses[i] * dot3(vs[k], vs[k]);
+            pw[k] = model.euler_node(i, &mut xs[k], &mut vs[k], f[k], dt);
             if model.pinned[i] {
                 vs[k] = [0.0; 3];
             }
@@ -1024,33 +1007,31 @@ fn euler_threaded(
         }
     };
     // Phases 1 and 2 of one step for one part between the barriers; false
-    // when the run ended. Returns the time spent waiting.
-    let step_part = |part: &Part, waited: &mut std::time::Duration| -> bool {
-        let t = std::time::Instant::now();
-        if !barrier.wait() {
+    // when the run ended. With `waited`, adds the time spent in the barriers.
+    let step_part = |part: &Part, mut waited: Option<&mut std::time::Duration>| -> bool {
+        let mut wait = || {
+            let t = waited.is_some().then(std::time::Instant::now);
+            let ok = barrier.wait();
+            if let (Some(w), Some(t)) = (waited.as_deref_mut(), t) {
+                *w += t.elapsed();
+            }
+            ok
+        };
+        if !wait() {
             return false;
         }
-        let t1 = std::time::Instant::now();
         phase1(part);
-        let t2 = std::time::Instant::now();
-        if !barrier.wait() {
+        if !wait() {
             return false;
         }
-        let t3 = std::time::Instant::now();
         phase2(part);
-        let t4 = std::time::Instant::now();
-        let ok = barrier.wait();
-        *waited += (t1 - t) + (t3 - t2) + t4.elapsed();
-        ok
+        wait()
     };
 
     std::thread::scope(|scope| -> Result<()> {
         for part in &parts[1..] {
             let step_part = &step_part;
-            scope.spawn(move || {
-                let mut waited = std::time::Duration::ZERO;
-                while step_part(part, &mut waited) {}
-            });
+            scope.spawn(move || while step_part(part, None) {});
         }
         let _release = BreakOnDrop(&barrier);
         let springs = sys.pairs.len() as u64;
@@ -1062,7 +1043,7 @@ fn euler_threaded(
                 // The same phases, every part on this thread.
                 parts.iter().for_each(phase1);
                 parts.iter().for_each(phase2);
-            } else if !step_part(&parts[0], &mut waited) {
+            } else if !step_part(&parts[0], Some(&mut waited)) {
                 bail!("a stepping thread stopped early");
             }
             if !solo && step == forced_solo_step() {
@@ -1103,13 +1084,8 @@ fn euler_threaded(
             summary.steps = step;
             if step % settings.frame_every == 0 {
                 // SAFETY: as above, nobody writes x or v now.
-                let st = unsafe {
-                    State {
-                        x: x.all().to_vec(),
-                        v: v.all().to_vec(),
-                    }
-                };
-                on_frame(step, &st, dissipated)?;
+                let (xs, vs) = unsafe { (x.all(), v.all()) };
+                on_frame(step, xs, vs, dissipated)?;
             }
         }
         Ok(())
