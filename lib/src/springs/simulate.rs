@@ -271,34 +271,56 @@ pub fn recommended_dt_for(limit: f64, scheme: Scheme) -> f64 {
 const PARALLEL_SPRINGS: usize = 40_000;
 const CHUNK: usize = 4096;
 
-/// One part of the spring-force partition: a contiguous range of nodes and,
-/// in ascending order, every spring with an end in it (springs across two
-/// parts are evaluated by both).
+/// One part of the spring-force partition: a contiguous range of nodes,
+/// with the springs that reach into it from below (lower end before the
+/// range), in the force order. The part's own springs are those whose lower
+/// end is in the range (see [`Model::upper`]); springs across two parts are
+/// evaluated by both.
 struct Part {
     nodes: std::ops::Range<usize>,
-    springs: Vec<PartSpring>,
+    incoming: Vec<Incoming>,
 }
 
-/// A spring of a part, with what the force loop needs in one place.
+/// A spring whose lower end lies before a part and whose upper end lies in
+/// it.
 #[derive(Clone, Copy)]
-struct PartSpring {
-    ends: [u32; 2],
-    /// The ends' indices within the part, or `OUTSIDE`.
-    local: [u32; 2],
+struct Incoming {
+    lower: u32,
+    /// The upper end's index within the part.
+    upper_local: u32,
     stiffness: f64,
     rest: f64,
 }
 
-const OUTSIDE: u32 = u32::MAX;
+/// A spring as seen from its lower end.
+#[derive(Clone, Copy)]
+struct UpperEnd {
+    node: u32,
+    stiffness: f64,
+    rest: f64,
+}
 
 /// Precomputed, read-only view of a system for stepping.
+///
+/// The force order: every spring is oriented from its lower to its upper
+/// node index and the springs are grouped by lower end, in node order. Each
+/// node's spring force is summed in that order (first the springs coming up
+/// into it, then its own), on every path and for any thread count, so the
+/// bits never depend on how the work is split. The order also lets the
+/// force loop keep a node's own sum in registers, and, since no later
+/// spring reads a node below the current one, lets serial symplectic Euler
+/// update each node as soon as its force is complete.
 struct Model<'a> {
     sys: &'a SpringSystem,
     pinned: Vec<bool>,
     /// 1 / m per node (the same bits as dividing each time).
     inv_mass: Vec<f64>,
-    /// Node -> incident springs as CSR; entry = 2 * spring + (0 at a, 1 at b),
-    /// ascending spring order.
+    /// Springs with lower end a: `upper[first[a]..first[a + 1]]`.
+    first: Vec<u32>,
+    upper: Vec<UpperEnd>,
+    /// Node -> incident springs as CSR, in the force order; entry = 2 *
+    /// spring + (0 at a, 1 at b) in the system's own numbering and
+    /// orientation.
     inc_offsets: Vec<u32>,
     inc: Vec<u32>,
     parallel: bool,
@@ -311,6 +333,38 @@ struct Model<'a> {
 impl<'a> Model<'a> {
     fn new(sys: &'a SpringSystem, gravity: V3) -> Self {
         let n = sys.nodes.len();
+        // Springs grouped by lower end (a counting sort), by upper end
+        // within a group.
+        let mut first = vec![0u32; n + 1];
+        for [a, b] in &sys.pairs {
+            first[*a.min(b) as usize + 1] += 1;
+        }
+        for i in 0..n {
+            first[i + 1] += first[i];
+        }
+        let mut fill = first.clone();
+        let mut order = vec![0u32; sys.pairs.len()];
+        for (s, [a, b]) in sys.pairs.iter().enumerate() {
+            let slot = &mut fill[*a.min(b) as usize];
+            order[*slot as usize] = s as u32;
+            *slot += 1;
+        }
+        let upper_of = |s: u32| {
+            let [a, b] = sys.pairs[s as usize];
+            a.max(b)
+        };
+        for a in 0..n {
+            order[first[a] as usize..first[a + 1] as usize].sort_by_key(|s| upper_of(*s));
+        }
+        let upper = order
+            .iter()
+            .map(|&s| UpperEnd {
+                node: upper_of(s),
+                stiffness: sys.stiffness[s as usize],
+                rest: sys.rest_length[s as usize],
+            })
+            .collect();
+
         let mut count = vec![0u32; n + 1];
         for [a, b] in &sys.pairs {
             count[*a as usize + 1] += 1;
@@ -321,10 +375,11 @@ impl<'a> Model<'a> {
         }
         let mut fill = count.clone();
         let mut inc = vec![0u32; 2 * sys.pairs.len()];
-        for (s, [a, b]) in sys.pairs.iter().enumerate() {
-            for (side, node) in [(0u32, *a), (1, *b)] {
+        for &s in &order {
+            let [a, b] = sys.pairs[s as usize];
+            for (side, node) in [(0u32, a), (1, b)] {
                 let slot = &mut fill[node as usize];
-                inc[*slot as usize] = 2 * s as u32 + side;
+                inc[*slot as usize] = 2 * s + side;
                 *slot += 1;
             }
         }
@@ -339,6 +394,8 @@ impl<'a> Model<'a> {
             sys,
             pinned,
             inv_mass: sys.masses.iter().map(|m| 1.0 / m).collect(),
+            first,
+            upper,
             inc_offsets: count,
             inc,
             parallel,
@@ -353,11 +410,11 @@ impl<'a> Model<'a> {
     }
 
     /// Split the nodes into `p` contiguous ranges with about equal numbers
-    /// of spring ends, each with the springs that touch it.
+    /// of spring ends, each with the springs that reach into it from below.
     fn partition(&self, p: usize) -> Vec<Part> {
         let n = self.sys.nodes.len();
         let ends = self.inc.len();
-        let mut parts = Vec::with_capacity(p);
+        let mut parts: Vec<Part> = Vec::with_capacity(p);
         let mut start = 0;
         for t in 1..=p {
             let end = if t == p {
@@ -369,36 +426,134 @@ impl<'a> Model<'a> {
             };
             parts.push(Part {
                 nodes: start..end,
-                springs: Vec::new(),
+                incoming: Vec::new(),
             });
             start = end;
         }
-        let owner = |node: u32| parts.partition_point(|q| q.nodes.end <= node as usize);
+        let owner = |node: usize| parts.partition_point(|q| q.nodes.end <= node);
         let mut lists = vec![Vec::new(); p];
-        for (s, [a, b]) in self.sys.pairs.iter().enumerate() {
-            let (pa, pb) = (owner(*a), owner(*b));
-            for (q, list) in lists.iter_mut().enumerate() {
-                if q != pa && q != pb {
-                    continue;
+        for a in 0..n {
+            let pa = owner(a);
+            for s in self.own_springs(a) {
+                let pb = owner(s.node as usize);
+                if pb != pa {
+                    lists[pb].push(Incoming {
+                        lower: a as u32,
+                        upper_local: s.node - parts[pb].nodes.start as u32,
+                        stiffness: s.stiffness,
+                        rest: s.rest,
+                    });
                 }
-                let lo = parts[q].nodes.start as u32;
-                let local = |node: u32, owner: usize| if owner == q { node - lo } else { OUTSIDE };
-                list.push(PartSpring {
-                    ends: [*a, *b],
-                    local: [local(*a, pa), local(*b, pb)],
-                    stiffness: self.sys.stiffness[s],
-                    rest: self.sys.rest_length[s],
-                });
             }
         }
         for (part, list) in parts.iter_mut().zip(lists) {
-            part.springs = list;
+            part.incoming = list;
         }
         parts
     }
 
+    /// The springs whose lower end is node a, in the force order.
+    #[inline(always)]
+    fn own_springs(&self, a: usize) -> &[UpperEnd] {
+        &self.upper[self.first[a] as usize..self.first[a + 1] as usize]
+    }
+
+    /// Adds the forces of node a's own springs to `acc` (a's sum so far)
+    /// and returns it; subtracts each at its upper end if that lies in
+    /// `out`, which holds the nodes from `lo`.
+    #[inline(always)]
+    fn add_own_springs(&self, a: usize, x: &[V3], acc: V3, out: &mut [V3], lo: usize) -> V3 {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.add_own_springs_sse2(a, x, acc, out, lo)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self.add_own_springs_scalar(a, x, acc, out, lo)
+        }
+    }
+
+    /// [`Model::add_own_springs`] in plain Rust: the reference for the
+    /// SSE2 version and the code on other architectures.
+    #[inline(always)]
+    #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+    fn add_own_springs_scalar(
+        &self,
+        a: usize,
+        x: &[V3],
+        mut acc: V3,
+        out: &mut [V3],
+        lo: usize,
+    ) -> V3 {
+        let xa = x[a];
+        for s in self.own_springs(a) {
+            let b = s.node as usize;
+            let f = force(xa, x[b], s.stiffness, s.rest);
+            for c in 0..3 {
+                acc[c] += f[c];
+            }
+            // b > a >= lo, so the subtraction cannot wrap.
+            if let Some(ob) = out.get_mut(b - lo) {
+                for c in 0..3 {
+                    ob[c] -= f[c];
+                }
+            }
+        }
+        acc
+    }
+
+    /// [`Model::add_own_springs`] with x and y of each vector in one SSE2
+    /// register (part of every x86-64 CPU): the same IEEE operations in the
+    /// same order as [`force`], hence the same bits as the scalar code,
+    /// with about a third fewer instructions per spring (the loop is bound
+    /// by instruction throughput, not by the divider).
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    fn add_own_springs_sse2(&self, a: usize, x: &[V3], acc: V3, out: &mut [V3], lo: usize) -> V3 {
+        use std::arch::x86_64::*;
+        // SAFETY: SSE2 is in the x86-64 baseline; every pointer comes from
+        // a bounds-checked element ([f64; 3]: xy at 0, z at 2), and the
+        // unaligned loads and stores stay within it.
+        unsafe {
+            let pa = x[a].as_ptr();
+            let (xa, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
+            let (mut acc_xy, mut acc_z) = (_mm_loadu_pd(acc.as_ptr()), _mm_load_sd(&acc[2]));
+            for s in self.own_springs(a) {
+                let b = s.node as usize;
+                let pb = x[b].as_ptr();
+                let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa);
+                let d_z = _mm_sub_sd(_mm_load_sd(pb.add(2)), za);
+                // (dx dx + dy dy) + dz dz, as dot3.
+                let sq = _mm_mul_pd(d_xy, d_xy);
+                let ll = _mm_add_sd(
+                    _mm_add_sd(sq, _mm_unpackhi_pd(sq, sq)),
+                    _mm_mul_sd(d_z, d_z),
+                );
+                let l = _mm_sqrt_sd(ll, ll);
+                // k (l - L) / l, as force.
+                let k_stretch =
+                    _mm_mul_sd(_mm_set_sd(s.stiffness), _mm_sub_sd(l, _mm_set_sd(s.rest)));
+                let c = _mm_div_sd(k_stretch, l);
+                let f_xy = _mm_mul_pd(_mm_unpacklo_pd(c, c), d_xy);
+                let f_z = _mm_mul_sd(c, d_z);
+                acc_xy = _mm_add_pd(acc_xy, f_xy);
+                acc_z = _mm_add_sd(acc_z, f_z);
+                // b > a >= lo, so the subtraction cannot wrap.
+                if let Some(ob) = out.get_mut(b - lo) {
+                    let pb = ob.as_mut_ptr();
+                    _mm_storeu_pd(pb, _mm_sub_pd(_mm_loadu_pd(pb), f_xy));
+                    _mm_store_sd(pb.add(2), _mm_sub_sd(_mm_load_sd(pb.add(2)), f_z));
+                }
+            }
+            let mut sum = [0.0; 3];
+            _mm_storeu_pd(sum.as_mut_ptr(), acc_xy);
+            _mm_store_sd(&mut sum[2], acc_z);
+            sum
+        }
+    }
+
     /// Sum per-spring vectors `w` (acting +w on a, -w on b) into per-node
-    /// `out`, in ascending spring order per node.
+    /// `out`, in the force order.
     fn gather_into(&self, w: &[V3], out: &mut [V3]) {
         out.par_chunks_mut(CHUNK)
             .enumerate()
@@ -425,63 +580,46 @@ impl<'a> Model<'a> {
             });
     }
 
-    /// Spring force on each node: the sum over its springs in ascending
-    /// spring order, so the serial scatter and the parallel gather give the
-    /// same bits.
+    /// Spring force on each node, summed in the force order (see [`Model`]),
+    /// so the serial pass, the parallel parts and the gather give the same
+    /// bits.
     fn spring_forces_into(&self, x: &[V3], out: &mut [V3]) {
-        let sys = self.sys;
-        if !self.parts.is_empty() {
-            let mut pieces = Vec::with_capacity(self.parts.len());
-            let mut rest = out;
-            for part in &self.parts {
-                let (head, tail) = rest.split_at_mut(part.nodes.len());
-                pieces.push(head);
-                rest = tail;
-            }
-            self.parts
-                .par_iter()
-                .zip(pieces)
-                .for_each(|(part, out)| self.part_forces(part, x, out));
-        } else {
+        if self.parts.is_empty() {
             out.fill([0.0; 3]);
-            let springs = sys.pairs.iter().zip(&sys.stiffness).zip(&sys.rest_length);
-            for (([a, b], k), l0) in springs {
-                let (a, b) = (*a as usize, *b as usize);
-                let f = force(x[a], x[b], *k, *l0);
-                let oa = &mut out[a];
-                for c in 0..3 {
-                    oa[c] += f[c];
-                }
-                let ob = &mut out[b];
-                for c in 0..3 {
-                    ob[c] -= f[c];
-                }
+            for a in 0..out.len() {
+                out[a] = self.add_own_springs(a, x, out[a], out, 0);
             }
+            return;
         }
+        let mut pieces = Vec::with_capacity(self.parts.len());
+        let mut rest = out;
+        for part in &self.parts {
+            let (head, tail) = rest.split_at_mut(part.nodes.len());
+            pieces.push(head);
+            rest = tail;
+        }
+        self.parts
+            .par_iter()
+            .zip(pieces)
+            .for_each(|(part, out)| self.part_forces(part, x, out));
     }
 
     /// The spring forces on the nodes of one part (`out` is that part of the
-    /// node array): the springs that touch it, in ascending order, each
-    /// adding to its ends inside the part only, so every node sums the same
-    /// terms in the same order as the serial pass.
+    /// node array): first the springs coming up into it, then each node's
+    /// own, so every node sums the same terms in the same order as the
+    /// serial pass.
     fn part_forces(&self, part: &Part, x: &[V3], out: &mut [V3]) {
         out.fill([0.0; 3]);
-        for ps in &part.springs {
-            let [a, b] = ps.ends;
-            let f = force(x[a as usize], x[b as usize], ps.stiffness, ps.rest);
-            let [la, lb] = ps.local;
-            if la != OUTSIDE {
-                let oa = &mut out[la as usize];
-                for c in 0..3 {
-                    oa[c] += f[c];
-                }
+        let lo = part.nodes.start;
+        for s in &part.incoming {
+            let b = s.upper_local as usize;
+            let f = force(x[s.lower as usize], x[lo + b], s.stiffness, s.rest);
+            for c in 0..3 {
+                out[b][c] -= f[c];
             }
-            if lb != OUTSIDE {
-                let ob = &mut out[lb as usize];
-                for c in 0..3 {
-                    ob[c] -= f[c];
-                }
-            }
+        }
+        for a in part.nodes.clone() {
+            out[a - lo] = self.add_own_springs(a, x, out[a - lo], out, lo);
         }
     }
 
@@ -937,7 +1075,8 @@ impl<T> Shared<T> {
 /// Symplectic Euler with the nodes split into `parts`, one persistent thread
 /// per part (the calling thread takes part 0 and the output). A step has
 /// three phases: (1) each thread sums the forces on its nodes from every
-/// spring touching them, in spring order, reading all positions; (2) each
+/// spring touching them, in the force order (see [`Model`]), reading all
+/// positions; (2) each
 /// thread updates its nodes (velocity, position, pinning, ground) and
 /// stores each node's m v.v and ground energy loss; (3) the calling thread
 /// sums those per-node terms in node order and emits frames while the
@@ -1777,6 +1916,26 @@ mod tests {
         let mut serial = vec![[0.0; 3]; x.len()];
         model.spring_forces_into(&x, &mut serial);
         assert!(serial.iter().any(|f| f[0] != 0.0));
+        // The portable kernel gives the same bits as the SSE2 one.
+        let mut portable = vec![[0.0; 3]; x.len()];
+        for a in 0..x.len() {
+            portable[a] = model.add_own_springs_scalar(a, &x, portable[a], &mut portable, 0);
+        }
+        assert_eq!(portable, serial);
+        // And both agree with the springs summed independently, to rounding.
+        let mut direct = vec![[0.0; 3]; x.len()];
+        for (s, [a, b]) in sys.pairs.iter().enumerate() {
+            let (a, b) = (*a as usize, *b as usize);
+            let f = force(x[a], x[b], sys.stiffness[s], sys.rest_length[s]);
+            for c in 0..3 {
+                direct[a][c] += f[c];
+                direct[b][c] -= f[c];
+            }
+        }
+        let scale = direct.iter().flatten().fold(0.0f64, |m, f| m.max(f.abs()));
+        for (d, s) in direct.iter().flatten().zip(serial.iter().flatten()) {
+            assert!((d - s).abs() <= 1e-12 * scale, "{d} vs {s}");
+        }
         // Node parts of any count, each spring in the parts of its ends.
         for p in [2, 3, 7] {
             model.parts = model.partition(p);
