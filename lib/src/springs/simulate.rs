@@ -422,6 +422,8 @@ impl<'a> Model<'a> {
             } else {
                 let target = ends * t / p;
                 let cut = self.inc_offsets.partition_point(|&o| (o as usize) < target);
+                // Whole blocks of the per-step sums (see SUM_BLOCK).
+                let cut = (cut + SUM_BLOCK / 2) / SUM_BLOCK * SUM_BLOCK;
                 cut.clamp(start, n)
             };
             parts.push(Part {
@@ -644,8 +646,14 @@ impl<'a> Model<'a> {
     fn euler_step(&self, st: &mut State, dt: f64, acc: &mut [V3]) -> f64 {
         self.spring_forces_into(&st.x, acc);
         let mut pw = 0.0;
-        for (i, (x, v)) in st.x.iter_mut().zip(&mut st.v).enumerate() {
-            pw += self.euler_node(i, x, v, acc[i], dt);
+        let blocks = st.x.chunks_mut(SUM_BLOCK).zip(st.v.chunks_mut(SUM_BLOCK));
+        for (blk, (xs, vs)) in blocks.enumerate() {
+            let mut block = 0.0;
+            for (k, (x, v)) in xs.iter_mut().zip(vs).enumerate() {
+                let i = blk * SUM_BLOCK + k;
+                block += self.euler_node(i, x, v, acc[i], dt);
+            }
+            pw += block;
         }
         pw
     }
@@ -726,11 +734,17 @@ fn ground_contact(
 ) -> (f64, f64) {
     let mut removed = 0.0;
     let mut depth: f64 = 0.0;
-    for i in 0..x.len() {
-        if let Some((r, d)) = ground_node(&mut x[i], &mut v[i], masses[i], gravity, ground, slow) {
-            depth = depth.max(d);
-            removed += r;
+    for start in (0..x.len()).step_by(SUM_BLOCK) {
+        let mut block = 0.0;
+        for i in start..(start + SUM_BLOCK).min(x.len()) {
+            if let Some((r, d)) =
+                ground_node(&mut x[i], &mut v[i], masses[i], gravity, ground, slow)
+            {
+                depth = depth.max(d);
+                block += r;
+            }
         }
+        removed += block;
     }
     (removed, depth)
 }
@@ -847,6 +861,23 @@ pub fn run(
     }
     let (w_off, w_ent) = spring_voxel_weights(sys)?;
     let volume = sys.voxel_size.iter().product::<f64>();
+    // The spring-to-voxel weights per voxel (springs ascending), divided by
+    // the voxel volume: stress density = sum of weight x spring energy.
+    let mut voxel_offsets = vec![0usize; sys.elements.len() + 1];
+    for &(e, _) in &w_ent {
+        voxel_offsets[e as usize + 1] += 1;
+    }
+    for e in 0..sys.elements.len() {
+        voxel_offsets[e + 1] += voxel_offsets[e];
+    }
+    let mut fill = voxel_offsets.clone();
+    let mut voxel_springs = vec![(0u32, 0.0); w_ent.len()];
+    for s in 0..sys.pairs.len() {
+        for &(e, w) in &w_ent[w_off[s] as usize..w_off[s + 1] as usize] {
+            voxel_springs[fill[e as usize]] = (s as u32, w / volume);
+            fill[e as usize] += 1;
+        }
+    }
     let dt = settings.dt;
     let slow = 2.0 * dot3(settings.gravity, settings.gravity).sqrt() * dt;
     let mut summary = RunSummary {
@@ -866,12 +897,15 @@ pub fn run(
         let (kinetic, gravitational) = model.body_energies(x, v);
         let se = model.spring_energies(x);
         let strain = se.iter().sum();
-        let mut stress = vec![0.0; sys.elements.len()];
-        for s in 0..se.len() {
-            for &(e, w) in &w_ent[w_off[s] as usize..w_off[s + 1] as usize] {
-                stress[e as usize] += w * se[s] / volume;
-            }
-        }
+        // Per voxel, in spring order, summed in a register.
+        let stress = (0..sys.elements.len())
+            .map(|e| {
+                let terms = &voxel_springs[voxel_offsets[e]..voxel_offsets[e + 1]];
+                terms
+                    .iter()
+                    .fold(0.0, |acc, &(s, w)| acc + w * se[s as usize])
+            })
+            .collect();
         Ok(Frame {
             time: step as f64 * dt,
             displacement: x.iter().zip(&sys.nodes).map(|(p, r)| sub(*p, *r)).collect(),
@@ -958,6 +992,12 @@ pub fn run(
     }
     Ok(summary)
 }
+
+/// The per-step energy sums add blocks of this many nodes (each in node
+/// order, then the blocks in order), and the threads' node ranges start at
+/// block boundaries, so the sums add the same terms in the same order for
+/// any thread count while each thread sums its own blocks.
+const SUM_BLOCK: usize = 32;
 
 /// From this many springs, with more than one worker, symplectic Euler runs
 /// on persistent threads (see [`euler_threaded`]); below, one thread is
@@ -1076,11 +1116,10 @@ impl<T> Shared<T> {
 /// per part (the calling thread takes part 0 and the output). A step has
 /// three phases: (1) each thread sums the forces on its nodes from every
 /// spring touching them, in the force order (see [`Model`]), reading all
-/// positions; (2) each
-/// thread updates its nodes (velocity, position, pinning, ground) and
-/// stores each node's m v.v and ground energy loss; (3) the calling thread
-/// sums those per-node terms in node order and emits frames while the
-/// others wait. Every node sees the same operations in the same order as
+/// positions; (2) each thread updates its nodes (velocity, position,
+/// pinning, ground) and sums m v.v and the ground's energy loss over each of
+/// its blocks of [`SUM_BLOCK`] nodes; (3) the calling thread adds the block
+/// sums in block order and emits frames while the others wait. Every node sees the same operations in the same order as
 /// in the serial loop, and the sums run in the same order, so the bits are
 /// the same for any thread count.
 fn euler_threaded(
@@ -1097,9 +1136,17 @@ fn euler_threaded(
     let dt = settings.dt;
     let total_steps = (settings.frames - 1) * settings.frame_every;
     let mut acc = vec![[0.0; 3]; n];
-    let mut power = vec![0.0; n];
-    let mut removed = vec![0.0; n];
-    let mut lowest = vec![0.0; n];
+    // Per block of SUM_BLOCK nodes.
+    let blocks = n.div_ceil(SUM_BLOCK);
+    let mut power = vec![0.0; blocks];
+    let mut removed = vec![0.0; blocks];
+    let mut lowest = vec![0.0; blocks];
+    for part in parts {
+        assert!(
+            part.nodes.start % SUM_BLOCK == 0
+                && (part.nodes.end % SUM_BLOCK == 0 || part.nodes.end == n)
+        );
+    }
     let x = Shared::new(&mut state.x);
     let v = Shared::new(&mut state.v);
     let (acc_s, power_s, removed_s, lowest_s) = (
@@ -1119,30 +1166,38 @@ fn euler_threaded(
     // Phase 2 for one part. SAFETY (callers): no other thread touches this
     // part's nodes during it.
     let phase2 = |part: &Part| {
+        let r = part.nodes.clone();
+        let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
         let (xs, vs, f, pw, rm, low) = unsafe {
-            let r = part.nodes.clone();
             (
                 x.range_mut(r.clone()),
                 v.range_mut(r.clone()),
                 acc_s.range_mut(r.clone()),
-                power_s.range_mut(r.clone()),
-                removed_s.range_mut(r.clone()),
-                lowest_s.range_mut(r),
+                power_s.range_mut(bl.clone()),
+                removed_s.range_mut(bl.clone()),
+                lowest_s.range_mut(bl.clone()),
             )
         };
-        for k in 0..xs.len() {
-            let i = part.nodes.start + k;
-            pw[k] = model.euler_node(i, &mut xs[k], &mut vs[k], f[k], dt);
-            if model.pinned[i] {
-                vs[k] = [0.0; 3];
-            }
-            match &settings.ground {
-                Some(ground) => {
-                    rm[k] = ground_node(&mut xs[k], &mut vs[k], sys.masses[i], g, ground, slow)
-                        .map_or(0.0, |(r, _)| r);
+        for (j, blk) in bl.enumerate() {
+            let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
+            for i in blk * SUM_BLOCK..((blk + 1) * SUM_BLOCK).min(r.end) {
+                let k = i - r.start;
+                power += model.euler_node(i, &mut xs[k], &mut vs[k], f[k], dt);
+                if model.pinned[i] {
+                    vs[k] = [0.0; 3];
                 }
-                None => low[k] = xs[k][2],
+                match &settings.ground {
+                    Some(ground) => {
+                        if let Some((r, _)) =
+                            ground_node(&mut xs[k], &mut vs[k], sys.masses[i], g, ground, slow)
+                        {
+                            removed += r;
+                        }
+                    }
+                    None => lowest = lowest.min(xs[k][2]),
+                }
             }
+            (pw[j], rm[j], low[j]) = (power, removed, lowest);
         }
     };
     // Phases 1 and 2 of one step for one part between the barriers; false
@@ -1212,7 +1267,7 @@ fn euler_threaded(
             // Phase 3. SAFETY: the other threads wait at the next step's
             // first barrier and write nothing until it.
             let (pw, rm, low) = unsafe { (power_s.all(), removed_s.all(), lowest_s.all()) };
-            dissipated += b * pw.iter().sum::<f64>() * dt;
+            dissipated += b * pw.iter().fold(0.0, |s, p| s + p) * dt;
             summary.spring_updates += springs;
             if settings.ground.is_some() {
                 dissipated += rm.iter().fold(0.0, |s, r| s + r);
