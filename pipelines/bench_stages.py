@@ -182,6 +182,10 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
     t = {"levels": {}, "headline": {}}
     q = ["-q", "--threads", "2"]
 
+    # What the machine can do at best (FMA peak, faer's dense product, read
+    # bandwidth), to read the FEM rates against.
+    t["machine"] = example_records(ctx, record, "machine_bench", [], "machine")
+
     # Muscle: phantom -> segment -> pyramid.
     p = subprocess.run([tool(ctx, "vx-phantom"), "muscle", "-o", w(ctx, "slices"), "--truth", w(ctx, "truth.h5")], capture_output=True, text=True, check=True)
     meta = dict(l.split(" ", 1) for l in p.stdout.splitlines() if " " in l)
@@ -315,6 +319,18 @@ def report(result, t):
         md = o["modes"]
         out.append(f"| {s} | {o['free_dof']} | {o['nnz_k']} | {o['assembly_s']:.3f} | {o['ordering_s']:.3f} | {o['symbolic_s']:.3f} | {o['numeric_s']:.3f} | {o['nnz_l']} | {o['factor_gflop']:.1f} | {o['factor_gflops']:.1f} | {o['solve_s']:.4f} | {md['total_s']:.2f} | {md['solves_s']:.2f} | {md['operations']} |")
     out += ["", "A single-vector solve reads L twice, so it runs at memory speed; the 20 modes take one factorization plus one solve per ARPACK OP x.", ""]
+    if t.get("machine"):
+        out += ["## What this machine can do at best (lib/examples/machine_bench, best of 3)", "",
+                "The FEM rates above against the machine's ceilings: independent fused multiply-adds on the widest vectors, "
+                "faer's dense product C -= A B at the sizes of the top separators' updates, and the read bandwidth of main memory.", "",
+                "| measure | 1 thread | 2 threads |", "|---|---|---|"]
+        by = {}
+        for o in t["machine"]:
+            by.setdefault((o["name"], o.get("unit", "")), {})[o.get("sizes", {}).get("threads")] = o["value"]
+        for (name, unit), v in by.items():
+            cell = lambda k: f"{v[k]:.1f} {unit}" if k in v else "-"
+            out.append(f"| {name} | {cell(1)} | {cell(2)} |")
+        out.append("")
     out += ["", "## How cost grows with the number of nodes", ""]
     for k, e in t.get("exponents", {}).items():
         out.append(f"- {k}: time ~ nodes^{e:.2f}")
