@@ -174,7 +174,9 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
     if frames < 2 {
         bail!("--frames {frames}: expected at least 2");
     }
-    let limit = simulate::stability_limit(&sys, scheme);
+    // One Lanczos run serves the default dt and the run's own check.
+    let omega_max_squared = simulate::omega_max_squared(&sys);
+    let limit = simulate::stability_limit_from(omega_max_squared, sys.damping, scheme);
     let dt_given = shared.dt.or(sc.dt);
     let every_given = shared.frame_every.or(sc.frame_every);
     let duration = shared.duration.or(sc.duration);
@@ -255,6 +257,7 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         gravity,
         ground,
         with_velocity: shared.with_velocity,
+        omega_max_squared: Some(omega_max_squared),
         ..Default::default()
     };
     let precision = if shared.precision == "f64" {

@@ -92,6 +92,10 @@ pub struct SimSettings {
     /// Relative residual of the implicit scheme's solve.
     pub cg_tolerance: f64,
     pub cg_max_iterations: usize,
+    /// [`omega_max_squared`] of the system when the caller already has it
+    /// (it takes a Lanczos run, 0.2 s on a million springs); none: the run
+    /// computes it for its time-step check.
+    pub omega_max_squared: Option<f64>,
 }
 
 impl Default for SimSettings {
@@ -106,6 +110,7 @@ impl Default for SimSettings {
             with_velocity: false,
             cg_tolerance: 1e-6,
             cg_max_iterations: 1000,
+            omega_max_squared: None,
         }
     }
 }
@@ -228,10 +233,12 @@ pub fn omega_max_squared(sys: &SpringSystem) -> f64 {
 /// Largest stable time step of an explicit scheme, s (infinite for the
 /// implicit scheme or a system without springs).
 pub fn stability_limit(sys: &SpringSystem, scheme: Scheme) -> f64 {
-    limit_for(omega_max_squared(sys), sys.damping, scheme)
+    stability_limit_from(omega_max_squared(sys), sys.damping, scheme)
 }
 
-fn limit_for(w2: f64, b: f64, scheme: Scheme) -> f64 {
+/// [`stability_limit`] from an already computed [`omega_max_squared`] `w2`
+/// and the damping `b`.
+pub fn stability_limit_from(w2: f64, b: f64, scheme: Scheme) -> f64 {
     match scheme {
         Scheme::Implicit => f64::INFINITY,
         _ if w2 <= 0.0 => {
@@ -814,8 +821,8 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
     {
         bail!("every node needs a positive mass");
     }
-    let w2 = omega_max_squared(sys);
-    let limit = limit_for(w2, sys.damping, s.scheme);
+    let w2 = s.omega_max_squared.unwrap_or_else(|| omega_max_squared(sys));
+    let limit = stability_limit_from(w2, sys.damping, s.scheme);
     if s.dt > limit {
         let what = match s.scheme {
             Scheme::Midpoint(n) => format!(
