@@ -110,17 +110,34 @@ fn main() {
         let mut c = Mat::<f64>::zeros(m, n);
         let calls = (2e10 / (2.0 * (m * n * k) as f64)).max(1.0) as usize;
         for threads in [1, 2] {
-            let par = if threads == 1 { Par::Seq } else { Par::rayon(threads) };
+            let par = if threads == 1 {
+                Par::Seq
+            } else {
+                Par::rayon(threads)
+            };
             let mut best = f64::MAX;
             for _ in 0..runs {
                 let t = Instant::now();
                 for _ in 0..calls {
-                    faer::linalg::matmul::matmul(c.as_mut(), Accum::Add, a.as_ref(), b.as_ref(), -1.0, par);
+                    faer::linalg::matmul::matmul(
+                        c.as_mut(),
+                        Accum::Add,
+                        a.as_ref(),
+                        b.as_ref(),
+                        -1.0,
+                        par,
+                    );
                 }
                 best = best.min(t.elapsed().as_secs_f64() / calls as f64);
             }
             let gflops = 2.0 * (m * n * k) as f64 / best / 1e9;
-            record(&format!("dense_gemm_{m}x{n}x{k}"), gflops, "GFLOP/s", runs, threads);
+            record(
+                &format!("dense_gemm_{m}x{n}x{k}"),
+                gflops,
+                "GFLOP/s",
+                runs,
+                threads,
+            );
         }
         black_box(&c);
     }
@@ -129,7 +146,9 @@ fn main() {
     // the adds are not the limit).
     let len = 1usize << 27;
     for threads in [1, 2] {
-        let arrays: Vec<Vec<f64>> = (0..threads).map(|t| (0..len).map(|i| (i + t) as f64 * 1e-9).collect()).collect();
+        let arrays: Vec<Vec<f64>> = (0..threads)
+            .map(|t| (0..len).map(|i| (i + t) as f64 * 1e-9).collect())
+            .collect();
         let next = std::sync::atomic::AtomicUsize::new(0);
         let mut best = f64::MAX;
         for _ in 0..runs {

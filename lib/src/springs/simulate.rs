@@ -821,7 +821,9 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
     {
         bail!("every node needs a positive mass");
     }
-    let w2 = s.omega_max_squared.unwrap_or_else(|| omega_max_squared(sys));
+    let w2 = s
+        .omega_max_squared
+        .unwrap_or_else(|| omega_max_squared(sys));
     let limit = stability_limit_from(w2, sys.damping, s.scheme);
     if s.dt > limit {
         let what = match s.scheme {
