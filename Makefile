@@ -66,6 +66,18 @@ clean:
 	$(CARGO) clean
 	rm -rf $(OUT)
 
+# Stage settings. A stage's prerequisites end with
+# $$(call settings,FILE,VARIABLES): FILE holds NAME=value of each variable
+# named (the stage's program and options) and is rewritten only when one
+# changes, so `make chair CHAIR_SIM_FLAGS=...` re-runs the simulation and
+# what depends on it, and nothing else. Second expansion evaluates it only
+# for the targets make considers (no % in it: pattern rules would put the
+# stem there).
+.SECONDEXPANSION:
+settings = $(shell f='$(1)'; t='$(subst ','\'',$(foreach v,$(2),$(v)=$($(v))))'; \
+  mkdir -p "$$(dirname "$$f")"; [ -f "$$f" ] && [ "$$(cat "$$f")" = "$$t" ] || printf '%s\n' "$$t" > "$$f"; \
+  printf '%s' "$$f")
+
 include pipelines/muscle.mk
 include pipelines/chair.mk
 include pipelines/bench.mk

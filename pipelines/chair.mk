@@ -7,6 +7,9 @@
 # Variables: MESH=file.obj|stl uses your own mesh; VOXELIZE=prog etc. replace
 # a stage (as in muscle.mk).
 CHAIR_OUT := $(OUT)/chair
+# Stage settings files are written as they are read (Makefile: settings);
+# this only tells make that they need no recipe.
+$(CHAIR_OUT)/.settings/%: ;
 CT = bash pipelines/timed.sh $(CHAIR_OUT)/timings.tsv
 VOXELIZE ?= $(BIN)/vx-voxelize
 
@@ -17,14 +20,14 @@ CHAIR_RESOLUTION ?= 21
 CHAIR_LABELS := $(CHAIR_OUT)/labels.h5
 ifeq ($(MESH),)
 CHAIR_OBJ := $(CHAIR_OUT)/chair.obj
-$(CHAIR_OBJ): | tools
+$(CHAIR_OBJ): $$(call settings,$(CHAIR_OUT)/.settings/phantom,PHANTOM) | tools
 	@mkdir -p $(CHAIR_OUT)
 	$(CT) $(PHANTOM) chair -o $@
 else
 CHAIR_OBJ := $(MESH)
 endif
 
-$(CHAIR_LABELS): $(CHAIR_OBJ) | tools
+$(CHAIR_LABELS): $(CHAIR_OBJ) $$(call settings,$(CHAIR_OUT)/.settings/voxelize,VOXELIZE CHAIR_RESOLUTION) | tools
 	@mkdir -p $(CHAIR_OUT)
 	$(CT) $(VOXELIZE) $< -o $@ --resolution $(CHAIR_RESOLUTION)
 
@@ -32,7 +35,7 @@ $(CHAIR_LABELS): $(CHAIR_OBJ) | tools
 # The chair falls freely: one level (the spring lattice), no fixed or loaded nodes.
 CHAIR_LEVEL ?= 1
 CHAIR_HIERARCHY := $(CHAIR_OUT)/hierarchy.h5
-$(CHAIR_HIERARCHY): $(CHAIR_LABELS) | tools
+$(CHAIR_HIERARCHY): $(CHAIR_LABELS) $$(call settings,$(CHAIR_OUT)/.settings/pyramid,PYRAMID CHAIR_LEVEL) | tools
 	$(CT) $(PYRAMID) $< -o $@ --levels $(CHAIR_LEVEL) --fixed none --loaded none
 	$(INFO) $@ > $(CHAIR_OUT)/hierarchy.txt
 
@@ -44,10 +47,10 @@ CHAIR_SIM_FLAGS ?= --scheme euler --height 0.3 --tilt 1,1,0,20 --spin 0,2,0 --re
 CHAIR_SPRINGS := $(CHAIR_OUT)/springs.h5
 CHAIR_TRAJ := $(CHAIR_OUT)/trajectory.h5
 
-$(CHAIR_SPRINGS): $(CHAIR_HIERARCHY) | tools
+$(CHAIR_SPRINGS): $(CHAIR_HIERARCHY) $$(call settings,$(CHAIR_OUT)/.settings/assemble,ASSEMBLE CHAIR_SPRING_FLAGS) | tools
 	$(CT) $(ASSEMBLE) $< -o $@ --level $(CHAIR_LEVEL) --model springs $(CHAIR_SPRING_FLAGS)
 
-$(CHAIR_TRAJ): $(CHAIR_SPRINGS) | tools
+$(CHAIR_TRAJ): $(CHAIR_SPRINGS) $$(call settings,$(CHAIR_OUT)/.settings/simulate,SIMULATE CHAIR_SIM_FLAGS) | tools
 	$(CT) $(SIMULATE) $< -o $@ $(CHAIR_SIM_FLAGS)
 
 # --- render ---
@@ -57,17 +60,17 @@ CHAIR_RENDER := $(CHAIR_OUT)/render
 CHAIR_FRAME_STEP ?= 4
 CHAIR_VOLUME_STEP ?= 12
 
-$(CHAIR_RENDER)/wireframe.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) | tools
+$(CHAIR_RENDER)/wireframe.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/wireframe,RENDER CHAIR_FRAME_STEP) | tools
 	@mkdir -p $(CHAIR_RENDER)
 	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode wireframe --ground --range global \
 	  --frames 0-935:$(CHAIR_FRAME_STEP) --size 384x384 -o $(CHAIR_RENDER)/wireframe --animation $@
 
-$(CHAIR_RENDER)/volume.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) | tools
+$(CHAIR_RENDER)/volume.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/volume,RENDER CHAIR_VOLUME_STEP) | tools
 	@mkdir -p $(CHAIR_RENDER)
 	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode volume --ground --range global \
 	  --frames 0-935:$(CHAIR_VOLUME_STEP) --size 256x256 -o $(CHAIR_RENDER)/volume --animation $@
 
-$(CHAIR_RENDER)/energies.png: $(CHAIR_TRAJ) | tools
+$(CHAIR_RENDER)/energies.png: $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/plot,PLOT) | tools
 	@mkdir -p $(CHAIR_RENDER)
 	$(CT) $(PLOT) energies $< -o $@
 

@@ -14,6 +14,9 @@
 #                   SIMULATE, REFINE, COMPARE, RENDER, PLOT)
 #   METHOD=direct|modal   how the level-8 global run is computed
 MUSCLE_OUT := $(OUT)/muscle
+# Stage settings files are written as they are read (Makefile: settings);
+# this only tells make that they need no recipe.
+$(MUSCLE_OUT)/.settings/%: ;
 MT = bash pipelines/timed.sh $(MUSCLE_OUT)/timings.tsv
 MUSCLE_CONFIG := pipelines/muscle.toml
 MUSCLE_MATERIAL := pipelines/muscle-material.toml
@@ -46,7 +49,7 @@ MUSCLE_SEED_ARG = --seed $$(awk '/^seed /{print $$2}' $(MUSCLE_OUT)/phantom.txt)
 # The phantom's own spacing (it changes with --scale).
 SPACING = $$(awk '/^spacing /{print $$2}' $(MUSCLE_OUT)/phantom.txt)
 MUSCLE_SLICES_STAMP := $(MUSCLE_OUT)/phantom.txt
-$(MUSCLE_OUT)/phantom.txt: | tools
+$(MUSCLE_OUT)/phantom.txt: $$(call settings,$(MUSCLE_OUT)/.settings/phantom,PHANTOM MUSCLE_NOISE MUSCLE_PHANTOM_SEED MUSCLE_PHANTOM_OPTS) | tools
 	@mkdir -p $(MUSCLE_OUT)
 	$(MT) $(PHANTOM) muscle -o $(MUSCLE_SLICES) --truth $(MUSCLE_OUT)/truth.h5 \
 	  --noise $(MUSCLE_NOISE) --seed $(MUSCLE_PHANTOM_SEED) $(MUSCLE_PHANTOM_OPTS) > $@.tmp && mv $@.tmp $@
@@ -57,7 +60,7 @@ MUSCLE_SEED_ARG = $(if $(SEED_VOXEL),--seed $(SEED_VOXEL))
 MUSCLE_SLICES_STAMP := $(wildcard $(SLICES)/*)
 endif
 
-$(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) | tools
+$(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) $$(call settings,$(MUSCLE_OUT)/.settings/segment,SEGMENT MUSCLE_SEGMENT_OPTS SLICES SPACING SEED_VOXEL) | tools
 	@mkdir -p $(MUSCLE_OUT)
 	$(MT) $(SEGMENT) $(MUSCLE_SLICES) -o $@ --spacing $(SPACING) $(MUSCLE_SEED_ARG) $(MUSCLE_SEGMENT_OPTS)
 
@@ -70,7 +73,7 @@ $(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) | tools
 MUSCLE_LEVELS ?= 1,2,4,8,16
 MUSCLE_PYRAMID_OPTS ?= --fixed bottom:long:4mm --loaded top:long:4mm
 MUSCLE_HIERARCHY := $(MUSCLE_OUT)/hierarchy.h5
-$(MUSCLE_HIERARCHY): $(MUSCLE_LABELS) | tools
+$(MUSCLE_HIERARCHY): $(MUSCLE_LABELS) $$(call settings,$(MUSCLE_OUT)/.settings/pyramid,PYRAMID MUSCLE_LEVELS MUSCLE_PYRAMID_OPTS) | tools
 	$(MT) $(PYRAMID) $< -o $@ --levels $(MUSCLE_LEVELS) $(MUSCLE_PYRAMID_OPTS)
 	$(INFO) $@ > $(MUSCLE_OUT)/hierarchy.txt
 
@@ -79,16 +82,16 @@ $(MUSCLE_HIERARCHY): $(MUSCLE_LABELS) | tools
 # then the lowest vibration modes, and region modes for local deformation.
 FEM_MODES ?= 20
 MUSCLE_ASSEMBLE_OPTS ?= --material $(MUSCLE_MATERIAL) --alpha 8
-$(MUSCLE_OUT)/system_%.h5: $(MUSCLE_HIERARCHY) $(MUSCLE_MATERIAL) | tools
+$(MUSCLE_OUT)/system_%.h5: $(MUSCLE_HIERARCHY) $(MUSCLE_MATERIAL) $$(call settings,$(MUSCLE_OUT)/.settings/assemble,ASSEMBLE MUSCLE_ASSEMBLE_OPTS) | tools
 	$(MT) $(ASSEMBLE) $< --level $* -o $@ $(MUSCLE_ASSEMBLE_OPTS)
 
-$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 | tools
+$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/modes,MODES FEM_MODES) | tools
 	$(MT) $(MODES) $< --modes $(FEM_MODES) -o $@
 
 # Local deformation region: a box (metres, x0,y0,z0,x1,y1,z1) holding the
 # loaded (top) end of the phantom muscle, which runs along z from 3 to 68 mm.
 MUSCLE_REGION ?= -1,-1,0.045,1,1,1
-$(MUSCLE_OUT)/modes_region_%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) | tools
+$(MUSCLE_OUT)/modes_region_%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/modes_region,MODES FEM_MODES MUSCLE_REGION) | tools
 	$(MT) $(MODES) $< --modes $(FEM_MODES) --region $(MUSCLE_REGION) -o $@
 
 # --- dynamics ---
@@ -108,31 +111,32 @@ DYN_SIM_FLAGS ?= --scenario $(MUSCLE_CONFIG)
 
 force_vec = $(shell echo "$(FORCE_DIR)" | awk -F, -v f=$(1) '{printf "%.9g,%.9g,%.9g", $$1*f, $$2*f, $$3*f}')
 
-$(MUSCLE_OUT)/static_%N.h5: $(MUSCLE_OUT)/system_$(STATIC_LEVEL).h5 | tools
+$(MUSCLE_OUT)/static_%N.h5: $(MUSCLE_OUT)/system_$(STATIC_LEVEL).h5 $$(call settings,$(MUSCLE_OUT)/.settings/static,SIMULATE STATIC_LEVEL FORCE_DIR) | tools
 	$(MT) $(SIMULATE) $< --method static --force $(call force_vec,$*) -o $@
 
 ifeq ($(METHOD),modal)
-$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) | tools
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS) | tools
 	$(MT) $(SIMULATE) $< --method modal --modes $(word 2,$^) --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
 else
-$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) | tools
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS) | tools
 	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
 endif
 
 $(MUSCLE_OUT)/local_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_OUT)/modes_region_%.h5 \
-		$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIERARCHY) $(MUSCLE_CONFIG) | tools
+		$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIERARCHY) $(MUSCLE_CONFIG) \
+		$$(call settings,$(MUSCLE_OUT)/.settings/local,SIMULATE DYN_FORCE DYN_SIM_FLAGS) | tools
 	$(MT) $(SIMULATE) $< --method modal --region --modes $(word 2,$^) \
 	  --base $(word 3,$^) --hierarchy $(word 4,$^) --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
 
 $(MUSCLE_OUT)/refined_s%.h5: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIERARCHY) \
-		$(MUSCLE_OUT)/system_%.h5 | tools
+		$(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/refine,REFINE) | tools
 	$(MT) $(REFINE) $< --hierarchy $(word 2,$^) --to $* --system $(word 3,$^) -o $@
 
-$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) | tools
+$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/direct,SIMULATE DYN_FORCE DYN_SIM_FLAGS) | tools
 	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
 
 $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt: $(MUSCLE_OUT)/direct_s$(DYN_FINE).h5 \
-		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 | tools
+		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/compare,COMPARE) | tools
 	$(MT) $(COMPARE) $< $(word 2,$^) --table --json $(@:.txt=.json) > $@
 
 # --- render ---
@@ -140,36 +144,36 @@ MUSCLE_RENDER := $(MUSCLE_OUT)/render
 MUSCLE_SIZE ?= 384x384
 MUSCLE_CAMERA ?= --azimuth 60 --elevation 20
 
-$(MUSCLE_RENDER)/static_%N.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/static_%N.h5 | tools
+$(MUSCLE_RENDER)/static_%N.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/static_%N.h5 $$(call settings,$(MUSCLE_OUT)/.settings/render,RENDER MUSCLE_SIZE MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(RENDER) $< $(word 2,$^) --level $(STATIC_LEVEL) --mode surface --smooth --size $(MUSCLE_SIZE) \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/static_$*N
 	cp $(MUSCLE_RENDER)/static_$*N/frame_00001.png $@
 
-$(MUSCLE_RENDER)/global_s$(DYN_COARSE).gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 | tools
+$(MUSCLE_RENDER)/global_s$(DYN_COARSE).gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/render,RENDER MUSCLE_SIZE MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(RENDER) $< $(word 2,$^) --level $(DYN_COARSE) --mode surface --range global --size $(MUSCLE_SIZE) \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/global_s$(DYN_COARSE) --animation $@
 
-$(MUSCLE_RENDER)/local_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/local_s%.h5 | tools
+$(MUSCLE_RENDER)/local_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/local_s%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/render,RENDER MUSCLE_SIZE MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode surface --range global --size $(MUSCLE_SIZE) \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/local_s$* --animation $@
 
-$(MUSCLE_RENDER)/refined_volume_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/refined_s%.h5 | tools
+$(MUSCLE_RENDER)/refined_volume_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/refined_s%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/render_volume,RENDER MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode volume --range global --size 256x256 \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/refined_volume_s$* --animation $@
 
-$(MUSCLE_RENDER)/energies.png: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 | tools
+$(MUSCLE_RENDER)/energies.png: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/plot,PLOT) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(PLOT) energies $< -o $@
 
-$(MUSCLE_RENDER)/loaded_displacement.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 | tools
+$(MUSCLE_RENDER)/loaded_displacement.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/plot,PLOT) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(PLOT) displacement $(word 2,$^) --set loaded --hierarchy $< -o $@
 
-$(MUSCLE_RENDER)/spectrum.png: $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 | tools
+$(MUSCLE_RENDER)/spectrum.png: $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/plot,PLOT) | tools
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(PLOT) spectrum $< -o $@
 

@@ -112,6 +112,24 @@ fn demo_pipelines_run_and_rerun_incrementally() {
         log.contains("vx-voxelize") && !log.contains("vx-segment"),
         "{log}"
     );
+
+    // A changed variable re-runs the stages that use it and what depends on
+    // them: the chair's drop, not its lattice, and no muscle stage.
+    let muscle_runs = lines(&muscle.join("timings.tsv"));
+    let flags = "CHAIR_SIM_FLAGS=--scheme euler --height 0.3 --tilt 1,1,0,20 --spin 0,2,0 --restitution 0.4 --friction 0.5";
+    let (code, log) = make(&d.path, &["muscle", "chair", flags]);
+    assert_eq!(code, 0, "{log}");
+    assert!(log.contains("--restitution 0.4"), "{log}");
+    assert!(
+        log.contains("vx-render") && !log.contains("vx-assemble") && !log.contains("vx-voxelize"),
+        "{log}"
+    );
+    assert_eq!(lines(&muscle.join("timings.tsv")), muscle_runs, "{log}");
+    // The same value again: nothing to do.
+    let before = lines(&chair.join("timings.tsv"));
+    let (code, log) = make(&d.path, &["muscle", "chair", flags]);
+    assert_eq!(code, 0, "{log}");
+    assert_eq!(lines(&chair.join("timings.tsv")), before, "{log}");
 }
 
 #[test]
