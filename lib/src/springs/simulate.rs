@@ -1150,10 +1150,12 @@ fn euler_threaded(
     let mut power = vec![0.0; blocks];
     let mut removed = vec![0.0; blocks];
     let mut lowest = vec![0.0; blocks];
+    // Ranges hold whole blocks (the last may end at n); more threads than
+    // blocks leave some ranges empty.
     for part in parts {
+        let r = &part.nodes;
         assert!(
-            part.nodes.start % SUM_BLOCK == 0
-                && (part.nodes.end % SUM_BLOCK == 0 || part.nodes.end == n)
+            r.is_empty() || (r.start % SUM_BLOCK == 0 && (r.end % SUM_BLOCK == 0 || r.end == n))
         );
     }
     let x = Shared::new(&mut state.x);
@@ -1176,6 +1178,9 @@ fn euler_threaded(
     // part's nodes during it.
     let phase2 = |part: &Part| {
         let r = part.nodes.clone();
+        if r.is_empty() {
+            return;
+        }
         let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
         let (xs, vs, f, pw, rm, low) = unsafe {
             (
@@ -2060,7 +2065,9 @@ mod tests {
                 ground,
                 ..Default::default()
             };
-            let runs: Vec<(Vec<Frame>, RunSummary)> = [1, 2, 3]
+            // 64 threads: more parts than blocks of SUM_BLOCK nodes, some
+            // of them empty, one at the end of the last, partial block.
+            let runs: Vec<(Vec<Frame>, RunSummary)> = [1, 2, 3, 64]
                 .iter()
                 .map(|&t| on_threads(t, || collect(&sys, &s, place(&sys, &pl).unwrap())))
                 .collect();
@@ -2074,6 +2081,7 @@ mod tests {
             }
             assert_eq!(runs[0], runs[1], "2 threads, ground {ground:?}");
             assert_eq!(runs[0], runs[2], "3 threads, ground {ground:?}");
+            assert_eq!(runs[0], runs[3], "64 threads, ground {ground:?}");
             // Finishing alone part-way (as on an oversubscribed machine)
             // changes nothing either.
             let solo = on_threads(2, || {
