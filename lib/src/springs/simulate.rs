@@ -314,9 +314,7 @@ struct UpperEnd {
 /// node's spring force is summed in that order (first the springs coming up
 /// into it, then its own), on every path and for any thread count, so the
 /// bits never depend on how the work is split. The order also lets the
-/// force loop keep a node's own sum in registers, and, since no later
-/// spring reads a node below the current one, lets serial symplectic Euler
-/// update each node as soon as its force is complete.
+/// force loop keep a node's own sum in registers.
 struct Model<'a> {
     sys: &'a SpringSystem,
     pinned: Vec<bool>,
@@ -647,22 +645,47 @@ impl<'a> Model<'a> {
         }
     }
 
-    /// One symplectic Euler step (eqs. 8-9): velocity first, then position
-    /// with the new velocity. Returns sum m v.v after the step (for the
-    /// damping work).
-    fn euler_step(&self, st: &mut State, dt: f64, acc: &mut [V3]) -> f64 {
-        self.spring_forces_into(&st.x, acc);
-        let mut pw = 0.0;
-        let blocks = st.x.chunks_mut(SUM_BLOCK).zip(st.v.chunks_mut(SUM_BLOCK));
-        for (blk, (xs, vs)) in blocks.enumerate() {
-            let mut block = 0.0;
-            for (k, (x, v)) in xs.iter_mut().zip(vs).enumerate() {
-                let i = blk * SUM_BLOCK + k;
-                block += self.euler_node(i, x, v, acc[i], dt);
+    /// The node half of a symplectic Euler step (eqs. 8-9) on the nodes
+    /// from `start` (a block boundary; `xs`, `vs`, `f` are their slices):
+    /// velocity, then position with the new velocity, pinning, the ground.
+    /// Writes per block of [`SUM_BLOCK`] nodes the sum of m v.v, the energy
+    /// the ground removed and the lowest z. The serial and the threaded
+    /// Euler both step through here, so they give the same bits.
+    #[allow(clippy::too_many_arguments)]
+    fn update_nodes(
+        &self,
+        start: usize,
+        xs: &mut [V3],
+        vs: &mut [V3],
+        f: &[V3],
+        dt: f64,
+        ground: Option<&Ground>,
+        slow: f64,
+        sums: BlockSumsMut,
+    ) {
+        debug_assert_eq!(start % SUM_BLOCK, 0);
+        let blocks = xs.chunks_mut(SUM_BLOCK).zip(vs.chunks_mut(SUM_BLOCK));
+        for (j, (xb, vb)) in blocks.enumerate() {
+            let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
+            for (k, (x, v)) in xb.iter_mut().zip(vb).enumerate() {
+                let i = start + j * SUM_BLOCK + k;
+                power += self.euler_node(i, x, v, f[i - start], dt);
+                if self.pinned[i] {
+                    *v = [0.0; 3];
+                }
+                match ground {
+                    Some(g) => {
+                        if let Some((r, _)) =
+                            ground_node(x, v, self.sys.masses[i], self.gravity, g, slow)
+                        {
+                            removed += r;
+                        }
+                    }
+                    None => lowest = lowest.min(x[2]),
+                }
             }
-            pw += block;
+            (sums.power[j], sums.removed[j], sums.lowest[j]) = (power, removed, lowest);
         }
-        pw
     }
 
     /// Symplectic Euler on node i from its spring force f: velocity, then
@@ -729,31 +752,38 @@ fn force(xa: V3, xb: V3, k: f64, l0: f64) -> V3 {
     [c * d[0], c * d[1], c * d[2]]
 }
 
-/// Apply the ground to every node below z = 0; returns the kinetic plus
-/// gravitational energy removed and the deepest penetration before the fix.
-fn ground_contact(
-    x: &mut [V3],
-    v: &mut [V3],
-    masses: &[f64],
-    gravity: V3,
-    ground: &Ground,
+/// After a midpoint or implicit step: zero the pinned nodes' velocities,
+/// then apply the ground (adding what it removes to `dissipated`) or track
+/// the deepest point without one.
+fn pin_and_ground(
+    model: &Model,
+    state: &mut State,
+    settings: &SimSettings,
     slow: f64,
-) -> (f64, f64) {
-    let mut removed = 0.0;
-    let mut depth: f64 = 0.0;
-    for start in (0..x.len()).step_by(SUM_BLOCK) {
-        let mut block = 0.0;
-        for i in start..(start + SUM_BLOCK).min(x.len()) {
-            if let Some((r, d)) =
-                ground_node(&mut x[i], &mut v[i], masses[i], gravity, ground, slow)
-            {
-                depth = depth.max(d);
-                block += r;
+    dissipated: &mut f64,
+    summary: &mut RunSummary,
+) {
+    for (i, p) in model.pinned.iter().enumerate() {
+        if *p {
+            state.v[i] = [0.0; 3];
+        }
+    }
+    match &settings.ground {
+        Some(g) => {
+            for i in 0..state.x.len() {
+                let (x, v) = (&mut state.x[i], &mut state.v[i]);
+                if let Some((r, _)) =
+                    ground_node(x, v, model.sys.masses[i], settings.gravity, g, slow)
+                {
+                    *dissipated += r;
+                }
             }
         }
-        removed += block;
+        None => {
+            let zmin = state.x.iter().map(|p| p[2]).fold(0.0, f64::min);
+            summary.max_depth = summary.max_depth.max(-zmin);
+        }
     }
-    (removed, depth)
 }
 
 /// The ground on one node: if it is below z = 0, put it on the plane and
@@ -950,6 +980,7 @@ pub fn run(
         return Ok(summary);
     }
     let mut acc = vec![[0.0; 3]; n];
+    let mut sums = BlockSums::new(n);
     let mut scratch = Scratch::default();
     let b = sys.damping;
     let springs = sys.pairs.len() as u64;
@@ -958,8 +989,34 @@ pub fn run(
             let step = (frame - 1) * settings.frame_every + k + 1;
             match settings.scheme {
                 Scheme::Euler => {
-                    let pw = model.euler_step(&mut state, dt, &mut acc);
-                    dissipated += b * pw * dt;
+                    model.spring_forces_into(&state.x, &mut acc);
+                    let ground = settings.ground.as_ref();
+                    let sums_mut = sums.all_mut();
+                    model.update_nodes(
+                        0,
+                        &mut state.x,
+                        &mut state.v,
+                        &acc,
+                        dt,
+                        ground,
+                        slow,
+                        sums_mut,
+                    );
+                    let BlockSums {
+                        power,
+                        removed,
+                        lowest,
+                    } = &sums;
+                    add_step_sums(
+                        power,
+                        removed,
+                        lowest,
+                        b,
+                        dt,
+                        ground.is_some(),
+                        &mut dissipated,
+                        &mut summary,
+                    );
                     summary.spring_updates += springs;
                 }
                 Scheme::Midpoint(sub_n) => {
@@ -968,32 +1025,29 @@ pub fn run(
                     let after = kinetic_2(&sys.masses, &state.v);
                     dissipated += b * 0.5 * (before + after) * dt;
                     summary.spring_updates += springs * (sub_n as u64 + 1);
+                    pin_and_ground(
+                        &model,
+                        &mut state,
+                        settings,
+                        slow,
+                        &mut dissipated,
+                        &mut summary,
+                    );
                 }
                 Scheme::Implicit => {
                     let its = implicit_step(&model, &mut state, dt, settings, &mut scratch, step)?;
                     summary.cg_iterations += its as u64;
                     dissipated += b * kinetic_2(&sys.masses, &state.v) * dt;
                     summary.spring_updates += springs * (its as u64 + 2);
+                    pin_and_ground(
+                        &model,
+                        &mut state,
+                        settings,
+                        slow,
+                        &mut dissipated,
+                        &mut summary,
+                    );
                 }
-            }
-            for (i, p) in model.pinned.iter().enumerate() {
-                if *p {
-                    state.v[i] = [0.0; 3];
-                }
-            }
-            if let Some(g) = &settings.ground {
-                let (removed, _) = ground_contact(
-                    &mut state.x,
-                    &mut state.v,
-                    &sys.masses,
-                    settings.gravity,
-                    g,
-                    slow,
-                );
-                dissipated += removed;
-            } else {
-                let zmin = state.x.iter().map(|p| p[2]).fold(0.0, f64::min);
-                summary.max_depth = summary.max_depth.max(-zmin);
             }
             summary.steps = step;
         }
@@ -1007,6 +1061,61 @@ pub fn run(
 /// block boundaries, so the sums add the same terms in the same order for
 /// any thread count while each thread sums its own blocks.
 const SUM_BLOCK: usize = 32;
+
+/// One step's per-block sums (see [`Model::update_nodes`]).
+struct BlockSums {
+    power: Vec<f64>,
+    removed: Vec<f64>,
+    lowest: Vec<f64>,
+}
+
+/// A run of blocks of [`BlockSums`] to fill.
+struct BlockSumsMut<'a> {
+    power: &'a mut [f64],
+    removed: &'a mut [f64],
+    lowest: &'a mut [f64],
+}
+
+impl BlockSums {
+    fn new(nodes: usize) -> Self {
+        let blocks = nodes.div_ceil(SUM_BLOCK);
+        BlockSums {
+            power: vec![0.0; blocks],
+            removed: vec![0.0; blocks],
+            lowest: vec![0.0; blocks],
+        }
+    }
+
+    fn all_mut(&mut self) -> BlockSumsMut<'_> {
+        BlockSumsMut {
+            power: &mut self.power,
+            removed: &mut self.removed,
+            lowest: &mut self.lowest,
+        }
+    }
+}
+
+/// Adds one Euler step's block sums, in block order, to the damping work
+/// and ground losses (or the deepest point without a ground).
+#[allow(clippy::too_many_arguments)]
+fn add_step_sums(
+    power: &[f64],
+    removed: &[f64],
+    lowest: &[f64],
+    damping: f64,
+    dt: f64,
+    ground: bool,
+    dissipated: &mut f64,
+    summary: &mut RunSummary,
+) {
+    *dissipated += damping * power.iter().fold(0.0, |s, p| s + p) * dt;
+    if ground {
+        *dissipated += removed.iter().fold(0.0, |s, r| s + r);
+    } else {
+        let zmin = lowest.iter().fold(0.0, |m: f64, z| m.min(*z));
+        summary.max_depth = summary.max_depth.max(-zmin);
+    }
+}
 
 /// From this many springs, with more than one worker, symplectic Euler runs
 /// on persistent threads (see [`euler_threaded`]); below, one thread is
@@ -1145,11 +1254,7 @@ fn euler_threaded(
     let dt = settings.dt;
     let total_steps = (settings.frames - 1) * settings.frame_every;
     let mut acc = vec![[0.0; 3]; n];
-    // Per block of SUM_BLOCK nodes.
-    let blocks = n.div_ceil(SUM_BLOCK);
-    let mut power = vec![0.0; blocks];
-    let mut removed = vec![0.0; blocks];
-    let mut lowest = vec![0.0; blocks];
+    let mut sums = BlockSums::new(n);
     // Ranges hold whole blocks (the last may end at n); more threads than
     // blocks leave some ranges empty.
     for part in parts {
@@ -1162,12 +1267,12 @@ fn euler_threaded(
     let v = Shared::new(&mut state.v);
     let (acc_s, power_s, removed_s, lowest_s) = (
         Shared::new(&mut acc),
-        Shared::new(&mut power),
-        Shared::new(&mut removed),
-        Shared::new(&mut lowest),
+        Shared::new(&mut sums.power),
+        Shared::new(&mut sums.removed),
+        Shared::new(&mut sums.lowest),
     );
     let barrier = SpinBarrier::new(parts.len());
-    let (g, b) = (model.gravity, sys.damping);
+    let b = sys.damping;
 
     // Phase 1 for one part. SAFETY (callers): positions are not written
     // during it, and no other thread touches this part's acc.
@@ -1182,37 +1287,20 @@ fn euler_threaded(
             return;
         }
         let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
-        let (xs, vs, f, pw, rm, low) = unsafe {
+        let (xs, vs, f, sums) = unsafe {
+            let sums = BlockSumsMut {
+                power: power_s.range_mut(bl.clone()),
+                removed: removed_s.range_mut(bl.clone()),
+                lowest: lowest_s.range_mut(bl),
+            };
             (
                 x.range_mut(r.clone()),
                 v.range_mut(r.clone()),
                 acc_s.range_mut(r.clone()),
-                power_s.range_mut(bl.clone()),
-                removed_s.range_mut(bl.clone()),
-                lowest_s.range_mut(bl.clone()),
+                sums,
             )
         };
-        for (j, blk) in bl.enumerate() {
-            let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
-            for i in blk * SUM_BLOCK..((blk + 1) * SUM_BLOCK).min(r.end) {
-                let k = i - r.start;
-                power += model.euler_node(i, &mut xs[k], &mut vs[k], f[k], dt);
-                if model.pinned[i] {
-                    vs[k] = [0.0; 3];
-                }
-                match &settings.ground {
-                    Some(ground) => {
-                        if let Some((r, _)) =
-                            ground_node(&mut xs[k], &mut vs[k], sys.masses[i], g, ground, slow)
-                        {
-                            removed += r;
-                        }
-                    }
-                    None => lowest = lowest.min(xs[k][2]),
-                }
-            }
-            (pw[j], rm[j], low[j]) = (power, removed, lowest);
-        }
+        model.update_nodes(r.start, xs, vs, f, dt, settings.ground.as_ref(), slow, sums);
     };
     // Phases 1 and 2 of one step for one part between the barriers; false
     // when the run ended. With `waited`, adds the time spent in the barriers.
@@ -1281,14 +1369,9 @@ fn euler_threaded(
             // Phase 3. SAFETY: the other threads wait at the next step's
             // first barrier and write nothing until it.
             let (pw, rm, low) = unsafe { (power_s.all(), removed_s.all(), lowest_s.all()) };
-            dissipated += b * pw.iter().fold(0.0, |s, p| s + p) * dt;
+            let ground = settings.ground.is_some();
+            add_step_sums(pw, rm, low, b, dt, ground, &mut dissipated, summary);
             summary.spring_updates += springs;
-            if settings.ground.is_some() {
-                dissipated += rm.iter().fold(0.0, |s, r| s + r);
-            } else {
-                let zmin = low.iter().fold(0.0, |m: f64, z| m.min(*z));
-                summary.max_depth = summary.max_depth.max(-zmin);
-            }
             summary.steps = step;
             if step % settings.frame_every == 0 {
                 // SAFETY: as above, nobody writes x or v now.
