@@ -333,6 +333,12 @@ struct Model<'a> {
     /// one serial pass).
     parts: Vec<Part>,
     gravity: V3,
+    /// Per coordinate (3 per node, for [`Model::update_nodes`]): 1 / m, the
+    /// gravity, and whether the node is free (not pinned).
+    inv_mass3: Vec<f64>,
+    gravity3: Vec<f64>,
+    free3: Vec<bool>,
+    advance: Advance,
 }
 
 impl<'a> Model<'a> {
@@ -395,10 +401,15 @@ impl<'a> Model<'a> {
             }
         }
         let parallel = sys.pairs.len() >= PARALLEL_SPRINGS;
+        let inv_mass: Vec<f64> = sys.masses.iter().map(|m| 1.0 / m).collect();
         let mut model = Model {
             sys,
+            inv_mass3: inv_mass.iter().flat_map(|m| [*m; 3]).collect(),
+            gravity3: (0..n).flat_map(|_| gravity).collect(),
+            free3: pinned.iter().flat_map(|p| [!*p; 3]).collect(),
+            advance: Advance::detect(),
             pinned,
-            inv_mass: sys.masses.iter().map(|m| 1.0 / m).collect(),
+            inv_mass,
             first,
             upper,
             inc_offsets: count,
@@ -664,20 +675,31 @@ impl<'a> Model<'a> {
         sums: BlockSumsMut,
     ) {
         debug_assert_eq!(start % SUM_BLOCK, 0);
+        let (masses, b) = (&self.sys.masses, self.sys.damping);
         let blocks = xs.chunks_mut(SUM_BLOCK).zip(vs.chunks_mut(SUM_BLOCK));
         for (j, (xb, vb)) in blocks.enumerate() {
+            let i0 = start + j * SUM_BLOCK;
+            let e = 3 * (i0 - start)..3 * (i0 - start + xb.len());
+            let c = 3 * i0..3 * (i0 + xb.len());
+            let flat = FlatBlock {
+                x: xb.as_flattened_mut(),
+                v: vb.as_flattened_mut(),
+                f: &f.as_flattened()[e],
+                inv_mass: &self.inv_mass3[c.clone()],
+                gravity: &self.gravity3[c.clone()],
+                free: &self.free3[c],
+            };
+            self.advance.run(flat, dt, b);
             let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
             for (k, (x, v)) in xb.iter_mut().zip(vb).enumerate() {
-                let i = start + j * SUM_BLOCK + k;
-                power += self.euler_node(i, x, v, f[i - start], dt);
+                let i = i0 + k;
+                power += masses[i] * dot3(*v, *v);
                 if self.pinned[i] {
                     *v = [0.0; 3];
                 }
                 match ground {
                     Some(g) => {
-                        if let Some((r, _)) =
-                            ground_node(x, v, self.sys.masses[i], self.gravity, g, slow)
-                        {
+                        if let Some((r, _)) = ground_node(x, v, masses[i], self.gravity, g, slow) {
                             removed += r;
                         }
                     }
@@ -686,22 +708,6 @@ impl<'a> Model<'a> {
             }
             (sums.power[j], sums.removed[j], sums.lowest[j]) = (power, removed, lowest);
         }
-    }
-
-    /// Symplectic Euler on node i from its spring force f: velocity, then
-    /// position with the new velocity; returns m v.v (for the damping work).
-    #[inline(always)]
-    fn euler_node(&self, i: usize, x: &mut V3, v: &mut V3, f: V3, dt: f64) -> f64 {
-        let a = if self.pinned[i] {
-            [0.0; 3]
-        } else {
-            accel(f, *v, self.inv_mass[i], self.gravity, self.sys.damping)
-        };
-        for c in 0..3 {
-            v[c] += dt * a[c];
-            x[c] += dt * v[c];
-        }
-        self.sys.masses[i] * dot3(*v, *v)
     }
 
     /// Spring potential energy 1/2 k (l - L)^2 per spring.
@@ -740,6 +746,89 @@ fn accel(f: V3, v: V3, inv_m: f64, g: V3, b: f64) -> V3 {
         f[1] * inv_m + g[1] - b * v[1],
         f[2] * inv_m + g[2] - b * v[2],
     ]
+}
+
+/// One block of nodes for the symplectic Euler update, flat over the
+/// coordinates (x, y, z of its first node, then of the next, ...), with the
+/// per-coordinate 1 / m, gravity and free flag.
+struct FlatBlock<'a> {
+    x: &'a mut [f64],
+    v: &'a mut [f64],
+    f: &'a [f64],
+    inv_mass: &'a [f64],
+    gravity: &'a [f64],
+    free: &'a [bool],
+}
+
+/// The widest vector instructions the CPU offers for [`FlatBlock`]. Every
+/// path runs the same element-wise IEEE operations in the same order (Rust
+/// never fuses a multiply and an add), so every path gives the same bits.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Advance {
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Advance {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Advance::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Advance::Avx2;
+            }
+        }
+        Advance::Portable
+    }
+
+    /// Velocity, then position with the new velocity, per coordinate:
+    /// v += dt (f / m + g - b v) (no acceleration where pinned), x += dt v.
+    fn run(self, block: FlatBlock, dt: f64, b: f64) {
+        match self {
+            Advance::Portable => advance_flat(block, dt, b),
+            // SAFETY: `detect` picks these only where the CPU has them.
+            #[cfg(target_arch = "x86_64")]
+            Advance::Avx2 => unsafe { advance_flat_avx2(block, dt, b) },
+            #[cfg(target_arch = "x86_64")]
+            Advance::Avx512 => unsafe { advance_flat_avx512(block, dt, b) },
+        }
+    }
+}
+
+#[inline(always)]
+fn advance_flat(block: FlatBlock, dt: f64, b: f64) {
+    let FlatBlock {
+        x,
+        v,
+        f,
+        inv_mass,
+        gravity,
+        free,
+    } = block;
+    let coords = x.iter_mut().zip(v.iter_mut()).zip(f).zip(inv_mass);
+    for ((((x, v), f), inv_m), (g, free)) in coords.zip(gravity.iter().zip(free)) {
+        // The operations of `accel`, per coordinate.
+        let a = if *free { f * inv_m + g - b * *v } else { 0.0 };
+        *v += dt * a;
+        *x += dt * *v;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn advance_flat_avx2(block: FlatBlock, dt: f64, b: f64) {
+    advance_flat(block, dt, b)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn advance_flat_avx512(block: FlatBlock, dt: f64, b: f64) {
+    advance_flat(block, dt, b)
 }
 
 /// Force on a of the spring a-b with stiffness k and rest length l0 (eq. 3):
@@ -1142,6 +1231,7 @@ fn forced_solo_step() -> usize {
 /// A barrier for a fixed set of threads that spins briefly, then yields.
 /// `wait` returns false once the barrier is broken (the stepping thread
 /// finished or failed), so no worker waits forever.
+#[repr(align(128))]
 struct SpinBarrier {
     arrived: AtomicUsize,
     generation: AtomicUsize,
@@ -2123,6 +2213,71 @@ mod tests {
     }
 
     #[test]
+    fn every_node_update_path_gives_the_bits_of_the_per_node_formula() {
+        // 40 nodes (long enough for the vector loops), every fifth pinned,
+        // with values that round.
+        let n = 40;
+        let val = |i: usize, s: f64| ((i * 7919 + 13) % 1000) as f64 / 997.0 * s - 0.3 * s;
+        let f: Vec<f64> = (0..3 * n).map(|i| val(i, 40.0)).collect();
+        let x0: Vec<f64> = (0..3 * n).map(|i| val(i + 5, 1.0)).collect();
+        let v0: Vec<f64> = (0..3 * n)
+            .map(|i| {
+                if (i / 3) % 5 == 0 {
+                    0.0
+                } else {
+                    val(i + 11, 2.0)
+                }
+            })
+            .collect();
+        let inv_m: Vec<f64> = (0..n).map(|i| 1.0 / (0.3 + val(i, 1.0).abs())).collect();
+        let g = [0.0, 0.0, -9.81];
+        // A large step, so that one rounding of the acceleration shows in v.
+        let (dt, b) = (0.75, 2.0);
+        let (mut x_ref, mut v_ref) = (x0.clone(), v0.clone());
+        for i in 0..n {
+            let c = 3 * i..3 * i + 3;
+            let a = if i % 5 == 0 {
+                [0.0; 3]
+            } else {
+                let v: V3 = v_ref[c.clone()].try_into().unwrap();
+                accel(f[c.clone()].try_into().unwrap(), v, inv_m[i], g, b)
+            };
+            for k in 0..3 {
+                v_ref[3 * i + k] += dt * a[k];
+                x_ref[3 * i + k] += dt * v_ref[3 * i + k];
+            }
+        }
+        let inv_mass: Vec<f64> = inv_m.iter().flat_map(|m| [*m; 3]).collect();
+        let gravity: Vec<f64> = (0..n).flat_map(|_| g).collect();
+        let free: Vec<bool> = (0..3 * n).map(|i| (i / 3) % 5 != 0).collect();
+        let mut paths = vec![Advance::Portable];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                paths.push(Advance::Avx2);
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                paths.push(Advance::Avx512);
+            }
+        }
+        for path in paths {
+            let (mut x, mut v) = (x0.clone(), v0.clone());
+            let block = FlatBlock {
+                x: &mut x,
+                v: &mut v,
+                f: &f,
+                inv_mass: &inv_mass,
+                gravity: &gravity,
+                free: &free,
+            };
+            path.run(block, dt, b);
+            assert_eq!(x, x_ref, "{path:?}");
+            assert_eq!(v, v_ref, "{path:?}");
+            assert_eq!(x[15..18], x0[15..18], "a pinned node moved on {path:?}");
+        }
+    }
+
+    #[test]
     fn threaded_euler_matches_one_thread_bit_for_bit() {
         // Between the threaded-Euler and the parallel-force thresholds.
         let sys = block([8, 6, 5], 0.5);
@@ -2225,3 +2380,4 @@ mod tests {
         assert!(err.contains("non-finite"), "{err}");
     }
 }
+
