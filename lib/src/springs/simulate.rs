@@ -43,6 +43,9 @@ use crate::model::{Energy, Frame, SpringSystem};
 use crate::springs::lattice::spring_voxel_weights;
 use crate::springs::stability;
 
+mod frame;
+use frame::{FrameSpec, FrameView, NodeOut};
+
 /// Time-integration scheme.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Scheme {
@@ -323,6 +326,8 @@ struct Model<'a> {
     /// Springs with lower end a: `upper[first[a]..first[a + 1]]`.
     first: Vec<u32>,
     upper: Vec<UpperEnd>,
+    /// The system's index of each spring in the force order.
+    system_index: Vec<u32>,
     /// Node -> incident springs as CSR, in the force order; entry = 2 *
     /// spring + (0 at a, 1 at b) in the system's own numbering and
     /// orientation.
@@ -408,6 +413,7 @@ impl<'a> Model<'a> {
             gravity3: (0..n).flat_map(|_| gravity).collect(),
             free3: pinned.iter().flat_map(|p| [!*p; 3]).collect(),
             advance: Advance::detect(),
+            system_index: order,
             pinned,
             inv_mass,
             first,
@@ -709,33 +715,6 @@ impl<'a> Model<'a> {
             (sums.power[j], sums.removed[j], sums.lowest[j]) = (power, removed, lowest);
         }
     }
-
-    /// Spring potential energy 1/2 k (l - L)^2 per spring.
-    fn spring_energies(&self, x: &[V3]) -> Vec<f64> {
-        let sys = self.sys;
-        sys.pairs
-            .iter()
-            .zip(&sys.stiffness)
-            .zip(&sys.rest_length)
-            .map(|(([a, b], k), l0)| {
-                let d = sub(x[*b as usize], x[*a as usize]);
-                let e = dot3(d, d).sqrt() - l0;
-                0.5 * k * e * e
-            })
-            .collect()
-    }
-
-    /// Kinetic and gravitational energy.
-    fn body_energies(&self, x: &[V3], v: &[V3]) -> (f64, f64) {
-        let m = &self.sys.masses;
-        let mut kinetic = 0.0;
-        let mut grav = 0.0;
-        for i in 0..x.len() {
-            kinetic += 0.5 * m[i] * dot3(v[i], v[i]);
-            grav -= m[i] * dot3(self.gravity, x[i]);
-        }
-        (kinetic, grav)
-    }
 }
 
 /// Acceleration of a free node from its spring force f: f / m + g - b v.
@@ -987,25 +966,8 @@ pub fn run(
             state.v[i] = [0.0; 3];
         }
     }
-    let (w_off, w_ent) = spring_voxel_weights(sys)?;
-    let volume = sys.voxel_size.iter().product::<f64>();
-    // The spring-to-voxel weights per voxel (springs ascending), divided by
-    // the voxel volume: stress density = sum of weight x spring energy.
-    let mut voxel_offsets = vec![0usize; sys.elements.len() + 1];
-    for &(e, _) in &w_ent {
-        voxel_offsets[e as usize + 1] += 1;
-    }
-    for e in 0..sys.elements.len() {
-        voxel_offsets[e + 1] += voxel_offsets[e];
-    }
-    let mut fill = voxel_offsets.clone();
-    let mut voxel_springs = vec![(0u32, 0.0); w_ent.len()];
-    for s in 0..sys.pairs.len() {
-        for &(e, w) in &w_ent[w_off[s] as usize..w_off[s + 1] as usize] {
-            voxel_springs[fill[e as usize]] = (s as u32, w / volume);
-            fill[e as usize] += 1;
-        }
-    }
+    let spec = FrameSpec::new(sys, settings.with_velocity, settings.dt)?;
+    let mut bufs = spec.buffers(sys);
     let dt = settings.dt;
     let slow = 2.0 * dot3(settings.gravity, settings.gravity).sqrt() * dt;
     let mut summary = RunSummary {
@@ -1014,48 +976,15 @@ pub fn run(
     };
     let mut dissipated = 0.0;
 
-    let make_frame = |step: usize, x: &[V3], v: &[V3], dissipated: f64| -> Result<Frame> {
-        let finite = x.iter().chain(v).all(|p| p.iter().all(|c| c.is_finite()));
-        if !finite {
-            bail!(
-                "simulation diverged (non-finite position or velocity) at step {step}, t = {:.6} s: reduce --dt or use --scheme implicit",
-                step as f64 * dt
-            );
-        }
-        let (kinetic, gravitational) = model.body_energies(x, v);
-        let se = model.spring_energies(x);
-        let strain = se.iter().sum();
-        // Per voxel, in spring order, summed in a register.
-        let stress = (0..sys.elements.len())
-            .map(|e| {
-                let terms = &voxel_springs[voxel_offsets[e]..voxel_offsets[e + 1]];
-                terms
-                    .iter()
-                    .fold(0.0, |acc, &(s, w)| acc + w * se[s as usize])
-            })
-            .collect();
-        Ok(Frame {
-            time: step as f64 * dt,
-            displacement: x.iter().zip(&sys.nodes).map(|(p, r)| sub(*p, *r)).collect(),
-            velocity: settings.with_velocity.then(|| v.to_vec()),
-            stress,
-            energy: Energy {
-                kinetic,
-                strain,
-                gravitational,
-                external_work: 0.0,
-                damping_loss: dissipated,
-            },
-        })
-    };
-
-    on_frame(make_frame(0, &state.x, &state.v, 0.0)?)?;
+    on_frame(spec.serial(&model, &mut bufs, 0, &state.x, &state.v, 0.0)?)?;
     let threads = rayon::current_num_threads();
     if settings.scheme == Scheme::Euler && threads > 1 && sys.pairs.len() >= THREADED_EULER_SPRINGS
     {
         let parts = model.partition(threads);
-        let mut frame_out = |step: usize, x: &[V3], v: &[V3], dissipated: f64| -> Result<()> {
-            on_frame(make_frame(step, x, v, dissipated)?)
+        let frames = Frames {
+            spec: &spec,
+            bufs: &mut bufs,
+            on_frame: &mut on_frame,
         };
         euler_threaded(
             &model,
@@ -1064,7 +993,7 @@ pub fn run(
             &mut state,
             slow,
             &mut summary,
-            &mut frame_out,
+            frames,
         )?;
         return Ok(summary);
     }
@@ -1140,7 +1069,8 @@ pub fn run(
             }
             summary.steps = step;
         }
-        on_frame(make_frame(summary.steps, &state.x, &state.v, dissipated)?)?;
+        let (x, v) = (&state.x, &state.v);
+        on_frame(spec.serial(&model, &mut bufs, summary.steps, x, v, dissipated)?)?;
     }
     Ok(summary)
 }
@@ -1312,12 +1242,24 @@ impl<T> Shared<T> {
     unsafe fn all(&self) -> &[T] {
         std::slice::from_raw_parts(self.ptr, self.len)
     }
+    /// SAFETY: no other thread reads or writes element `i` meanwhile.
+    unsafe fn write(&self, i: usize, value: T) {
+        assert!(i < self.len);
+        self.ptr.add(i).write(value)
+    }
     /// SAFETY: no other thread reads or writes `range` during the borrow.
     #[allow(clippy::mut_from_ref)]
     unsafe fn range_mut(&self, range: std::ops::Range<usize>) -> &mut [T] {
         assert!(range.start <= range.end && range.end <= self.len);
         std::slice::from_raw_parts_mut(self.ptr.add(range.start), range.len())
     }
+}
+
+/// How [`euler_threaded`] builds and hands on its frames.
+struct Frames<'a, 'f> {
+    spec: &'a FrameSpec,
+    bufs: &'a mut frame::FrameBuffers,
+    on_frame: &'a mut (dyn FnMut(Frame) -> Result<()> + 'f),
 }
 
 /// Symplectic Euler with the nodes split into `parts`, one persistent thread
@@ -1337,7 +1279,7 @@ fn euler_threaded(
     state: &mut State,
     slow: f64,
     summary: &mut RunSummary,
-    on_frame: &mut dyn FnMut(usize, &[V3], &[V3], f64) -> Result<()>,
+    frames: Frames,
 ) -> Result<()> {
     let sys = model.sys;
     let n = sys.nodes.len();
@@ -1363,6 +1305,22 @@ fn euler_threaded(
     );
     let barrier = SpinBarrier::new(parts.len());
     let b = sys.damping;
+    let Frames {
+        spec,
+        bufs,
+        on_frame,
+    } = frames;
+    let (disp_s, vel_s, energy_s, stress_s) = (
+        Shared::new(&mut bufs.displacement),
+        Shared::new(&mut bufs.velocity),
+        Shared::new(&mut bufs.spring_energy),
+        Shared::new(&mut bufs.stress),
+    );
+    let (kinetic_s, grav_s, finite_s) = (
+        Shared::new(&mut bufs.kinetic),
+        Shared::new(&mut bufs.gravitational),
+        Shared::new(&mut bufs.finite),
+    );
 
     // Phase 1 for one part. SAFETY (callers): positions are not written
     // during it, and no other thread touches this part's acc.
@@ -1392,9 +1350,41 @@ fn euler_threaded(
         };
         model.update_nodes(r.start, xs, vs, f, dt, settings.ground.as_ref(), slow, sums);
     };
-    // Phases 1 and 2 of one step for one part between the barriers; false
-    // when the run ended. With `waited`, adds the time spent in the barriers.
-    let step_part = |part: &Part, mut waited: Option<&mut std::time::Duration>| -> bool {
+    // Frame phase 1 for one part: its nodes' share of the frame and the
+    // energies of the springs whose lower end it holds. SAFETY (callers):
+    // nobody writes x or v, and no other thread touches this part's nodes,
+    // blocks or springs in the buffers.
+    let frame_nodes = |part: &Part| unsafe {
+        let r = part.nodes.clone();
+        if r.is_empty() {
+            return;
+        }
+        let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
+        let out = NodeOut {
+            displacement: disp_s.range_mut(r.clone()),
+            velocity: if spec.with_velocity {
+                vel_s.range_mut(r.clone())
+            } else {
+                &mut []
+            },
+            kinetic: kinetic_s.range_mut(bl.clone()),
+            gravitational: grav_s.range_mut(bl.clone()),
+            finite: finite_s.range_mut(bl),
+        };
+        spec.nodes_part(model, r.start, x.all(), v.all(), out);
+        spec.springs_part(model, r, x.all(), |s, e| energy_s.write(s, e));
+    };
+    // Frame phase 2 for part p: the stress density of its voxels. SAFETY
+    // (callers): the spring energies are complete and nobody writes them.
+    let frame_voxels = |p: usize| unsafe {
+        let r = spec.voxel_range(p, parts.len());
+        spec.stress_part(r.start, energy_s.all(), stress_s.range_mut(r));
+    };
+    // Phases 1 and 2 of one step for part p between the barriers, and on a
+    // frame step the two frame phases; false when the run ended. With
+    // `waited`, adds the time spent in the barriers.
+    let step_part = |p: usize, frame: bool, mut waited: Option<&mut std::time::Duration>| -> bool {
+        let part = &parts[p];
         let mut wait = || {
             let t = waited.is_some().then(std::time::Instant::now);
             let ok = barrier.wait();
@@ -1411,13 +1401,30 @@ fn euler_threaded(
             return false;
         }
         phase2(part);
+        if frame {
+            if !wait() {
+                return false;
+            }
+            frame_nodes(part);
+            if !wait() {
+                return false;
+            }
+            frame_voxels(p);
+        }
         wait()
     };
 
     std::thread::scope(|scope| -> Result<()> {
-        for part in &parts[1..] {
+        let every = settings.frame_every;
+        for p in 1..parts.len() {
             let step_part = &step_part;
-            scope.spawn(move || while step_part(part, None) {});
+            scope.spawn(move || {
+                let mut step = 0;
+                while {
+                    step += 1;
+                    step_part(p, step % every == 0, None)
+                } {}
+            });
         }
         let _release = BreakOnDrop(&barrier);
         let springs = sys.pairs.len() as u64;
@@ -1425,11 +1432,16 @@ fn euler_threaded(
         let (mut solo, mut was_waiting) = (false, false);
         let (mut waited, mut window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
         for step in 1..=total_steps {
+            let frame = step % every == 0;
             if solo {
                 // The same phases, every part on this thread.
                 parts.iter().for_each(phase1);
                 parts.iter().for_each(phase2);
-            } else if !step_part(&parts[0], Some(&mut waited)) {
+                if frame {
+                    parts.iter().for_each(frame_nodes);
+                    (0..parts.len()).for_each(frame_voxels);
+                }
+            } else if !step_part(0, frame, Some(&mut waited)) {
                 bail!("a stepping thread stopped early");
             }
             if !solo && step == forced_solo_step() {
@@ -1463,10 +1475,20 @@ fn euler_threaded(
             add_step_sums(pw, rm, low, b, dt, ground, &mut dissipated, summary);
             summary.spring_updates += springs;
             summary.steps = step;
-            if step % settings.frame_every == 0 {
-                // SAFETY: as above, nobody writes x or v now.
-                let (xs, vs) = unsafe { (x.all(), v.all()) };
-                on_frame(step, xs, vs, dissipated)?;
+            if frame {
+                // SAFETY: as above, nobody writes the frame buffers now.
+                let view = unsafe {
+                    FrameView {
+                        displacement: disp_s.all(),
+                        velocity: vel_s.all(),
+                        spring_energy: energy_s.all(),
+                        stress: stress_s.all(),
+                        kinetic: kinetic_s.all(),
+                        gravitational: grav_s.all(),
+                        finite: finite_s.all(),
+                    }
+                };
+                on_frame(spec.finish(step, view, dissipated)?)?;
             }
         }
         Ok(())
@@ -2380,4 +2402,3 @@ mod tests {
         assert!(err.contains("non-finite"), "{err}");
     }
 }
-
