@@ -1219,6 +1219,15 @@ impl Drop for BreakOnDrop<'_> {
     }
 }
 
+/// Counts a stepping thread out when it leaves, however it leaves.
+struct CountDownOnDrop<'a>(&'a AtomicUsize);
+
+impl Drop for CountDownOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, AtomicOrdering::Release);
+    }
+}
+
 /// A buffer shared by the stepping threads. Every access follows the phase
 /// protocol of [`euler_threaded`]: within a phase, each element is written
 /// by at most one thread, and nothing written in a phase is read by another
@@ -1380,8 +1389,8 @@ fn euler_threaded(
         let r = spec.voxel_range(p, parts.len());
         spec.stress_part(r.start, energy_s.all(), stress_s.range_mut(r));
     };
-    // Phases 1 and 2 of one step for part p between the barriers, and on a
-    // frame step the two frame phases; false when the run ended. With
+    // Phases 1 and 2 of one step for part p, and on a frame step the two
+    // frame phases, each ended by a barrier; false when the run ended. With
     // `waited`, adds the time spent in the barriers.
     let step_part = |p: usize, frame: bool, mut waited: Option<&mut std::time::Duration>| -> bool {
         let part = &parts[p];
@@ -1393,9 +1402,9 @@ fn euler_threaded(
             }
             ok
         };
-        if !wait() {
-            return false;
-        }
+        // No barrier before phase 1: it only reads positions and writes this
+        // part's forces, so it may overlap the first thread's phase 3 (which
+        // reads the sums, positions and frame buffers).
         phase1(part);
         if !wait() {
             return false;
@@ -1414,11 +1423,13 @@ fn euler_threaded(
         wait()
     };
 
+    let running = AtomicUsize::new(parts.len() - 1);
     std::thread::scope(|scope| -> Result<()> {
         let every = settings.frame_every;
         for p in 1..parts.len() {
-            let step_part = &step_part;
+            let (step_part, running) = (&step_part, &running);
             scope.spawn(move || {
+                let _done = CountDownOnDrop(running);
                 let mut step = 0;
                 while {
                     step += 1;
@@ -1427,6 +1438,14 @@ fn euler_threaded(
             });
         }
         let _release = BreakOnDrop(&barrier);
+        // Going solo: the others may be in their next phase 1 (writing their
+        // forces), so wait until they have left before doing it here.
+        let stop_others = || {
+            barrier.break_all();
+            while running.load(AtomicOrdering::Acquire) > 0 {
+                std::thread::yield_now();
+            }
+        };
         let springs = sys.pairs.len() as u64;
         let mut dissipated = 0.0;
         let (mut solo, mut was_waiting) = (false, false);
@@ -1445,7 +1464,7 @@ fn euler_threaded(
                 bail!("a stepping thread stopped early");
             }
             if !solo && step == forced_solo_step() {
-                barrier.break_all();
+                stop_others();
                 solo = true;
             }
             if !solo && step % SOLO_CHECK_STEPS == 0 {
@@ -1458,7 +1477,7 @@ fn euler_threaded(
                 let window = window_start.elapsed();
                 let busy_waiting = waited.as_secs_f64() > SOLO_WAIT_FRACTION * window.as_secs_f64();
                 if busy_waiting && was_waiting {
-                    barrier.break_all();
+                    stop_others();
                     solo = true;
                     log::info!(
                         "step {step}: the stepping threads waited {:.0} % of the last {SOLO_CHECK_STEPS} steps; continuing on one thread (same results)",
@@ -1468,8 +1487,8 @@ fn euler_threaded(
                 was_waiting = busy_waiting;
                 (waited, window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
             }
-            // Phase 3. SAFETY: the other threads wait at the next step's
-            // first barrier and write nothing until it.
+            // Phase 3. SAFETY: until the next step's first barrier the other
+            // threads only read positions and write their own forces.
             let (pw, rm, low) = unsafe { (power_s.all(), removed_s.all(), lowest_s.all()) };
             let ground = settings.ground.is_some();
             add_step_sums(pw, rm, low, b, dt, ground, &mut dissipated, summary);
