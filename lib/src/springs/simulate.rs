@@ -302,6 +302,35 @@ struct Incoming {
     rest: f64,
 }
 
+/// Where the force loop puts each spring's potential energy, by the
+/// spring's index in the system (nowhere, or a frame's buffer).
+trait EnergySink {
+    const ON: bool;
+    fn store(&mut self, spring: u32, energy: f64);
+}
+
+struct NoEnergy;
+
+impl EnergySink for NoEnergy {
+    const ON: bool = false;
+    #[inline(always)]
+    fn store(&mut self, _: u32, _: f64) {}
+}
+
+/// The spring energies of a frame, written by the thread that holds each
+/// spring's lower end.
+struct EnergyInto<'a>(&'a Shared<f64>);
+
+impl EnergySink for EnergyInto<'_> {
+    const ON: bool = true;
+    #[inline(always)]
+    fn store(&mut self, spring: u32, energy: f64) {
+        // SAFETY: each spring has one lower end, so one writer (the phase
+        // protocol of `euler_threaded` keeps readers out meanwhile).
+        unsafe { self.0.write(spring as usize, energy) }
+    }
+}
+
 /// A spring as seen from its lower end.
 #[derive(Clone, Copy)]
 struct UpperEnd {
@@ -487,13 +516,29 @@ impl<'a> Model<'a> {
     /// `out`, which holds the nodes from `lo`.
     #[inline(always)]
     fn add_own_springs(&self, a: usize, x: &[V3], acc: V3, out: &mut [V3], lo: usize) -> V3 {
+        self.add_own_springs_with(a, x, acc, out, lo, &mut NoEnergy)
+    }
+
+    /// [`Model::add_own_springs`], also handing each spring's potential
+    /// energy to `energy` (computed from the same length, with the
+    /// operations of [`frame::FrameSpec::springs_part`], so the same bits).
+    #[inline(always)]
+    fn add_own_springs_with<E: EnergySink>(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
         #[cfg(target_arch = "x86_64")]
         {
-            self.add_own_springs_sse2(a, x, acc, out, lo)
+            self.add_own_springs_sse2(a, x, acc, out, lo, energy)
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            self.add_own_springs_scalar(a, x, acc, out, lo)
+            self.add_own_springs_scalar(a, x, acc, out, lo, energy)
         }
     }
 
@@ -501,17 +546,24 @@ impl<'a> Model<'a> {
     /// SSE2 version and the code on other architectures.
     #[inline(always)]
     #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
-    fn add_own_springs_scalar(
+    fn add_own_springs_scalar<E: EnergySink>(
         &self,
         a: usize,
         x: &[V3],
         mut acc: V3,
         out: &mut [V3],
         lo: usize,
+        energy: &mut E,
     ) -> V3 {
         let xa = x[a];
-        for s in self.own_springs(a) {
+        let first = self.first[a] as usize;
+        for (j, s) in self.own_springs(a).iter().enumerate() {
             let b = s.node as usize;
+            if E::ON {
+                let d = sub(x[b], xa);
+                let e = dot3(d, d).sqrt() - s.rest;
+                energy.store(self.system_index[first + j], 0.5 * s.stiffness * e * e);
+            }
             let f = force(xa, x[b], s.stiffness, s.rest);
             for c in 0..3 {
                 acc[c] += f[c];
@@ -533,7 +585,15 @@ impl<'a> Model<'a> {
     /// by instruction throughput, not by the divider).
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn add_own_springs_sse2(&self, a: usize, x: &[V3], acc: V3, out: &mut [V3], lo: usize) -> V3 {
+    fn add_own_springs_sse2<E: EnergySink>(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
         use std::arch::x86_64::*;
         // SAFETY: SSE2 is in the x86-64 baseline; every pointer comes from
         // a bounds-checked element ([f64; 3]: xy at 0, z at 2), and the
@@ -542,7 +602,8 @@ impl<'a> Model<'a> {
             let pa = x[a].as_ptr();
             let (xa, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
             let (mut acc_xy, mut acc_z) = (_mm_loadu_pd(acc.as_ptr()), _mm_load_sd(&acc[2]));
-            for s in self.own_springs(a) {
+            let first = self.first[a] as usize;
+            for (j, s) in self.own_springs(a).iter().enumerate() {
                 let b = s.node as usize;
                 let pb = x[b].as_ptr();
                 let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa);
@@ -554,9 +615,13 @@ impl<'a> Model<'a> {
                     _mm_mul_sd(d_z, d_z),
                 );
                 let l = _mm_sqrt_sd(ll, ll);
+                let stretch = _mm_sub_sd(l, _mm_set_sd(s.rest));
+                if E::ON {
+                    let e = _mm_cvtsd_f64(stretch);
+                    energy.store(self.system_index[first + j], 0.5 * s.stiffness * e * e);
+                }
                 // k (l - L) / l, as force.
-                let k_stretch =
-                    _mm_mul_sd(_mm_set_sd(s.stiffness), _mm_sub_sd(l, _mm_set_sd(s.rest)));
+                let k_stretch = _mm_mul_sd(_mm_set_sd(s.stiffness), stretch);
                 let c = _mm_div_sd(k_stretch, l);
                 let f_xy = _mm_mul_pd(_mm_unpacklo_pd(c, c), d_xy);
                 let f_z = _mm_mul_sd(c, d_z);
@@ -633,6 +698,18 @@ impl<'a> Model<'a> {
     /// own, so every node sums the same terms in the same order as the
     /// serial pass.
     fn part_forces(&self, part: &Part, x: &[V3], out: &mut [V3]) {
+        self.part_forces_with(part, x, out, &mut NoEnergy)
+    }
+
+    /// [`Model::part_forces`], also handing the potential energy of each of
+    /// the part's own springs (lower end in it) to `energy`.
+    fn part_forces_with<E: EnergySink>(
+        &self,
+        part: &Part,
+        x: &[V3],
+        out: &mut [V3],
+        energy: &mut E,
+    ) {
         out.fill([0.0; 3]);
         let lo = part.nodes.start;
         for s in &part.incoming {
@@ -643,7 +720,7 @@ impl<'a> Model<'a> {
             }
         }
         for a in part.nodes.clone() {
-            out[a - lo] = self.add_own_springs(a, x, out[a - lo], out, lo);
+            out[a - lo] = self.add_own_springs_with(a, x, out[a - lo], out, lo, energy);
         }
     }
 
@@ -981,9 +1058,10 @@ pub fn run(
     if settings.scheme == Scheme::Euler && threads > 1 && sys.pairs.len() >= THREADED_EULER_SPRINGS
     {
         let parts = model.partition(threads);
+        let mut two = [bufs, spec.buffers(sys)];
         let frames = Frames {
             spec: &spec,
-            bufs: &mut bufs,
+            bufs: &mut two,
             on_frame: &mut on_frame,
         };
         euler_threaded(
@@ -1264,11 +1342,67 @@ impl<T> Shared<T> {
     }
 }
 
-/// How [`euler_threaded`] builds and hands on its frames.
+/// How [`euler_threaded`] builds and hands on its frames: two sets of
+/// buffers, so that one frame is handed on while the next is built.
 struct Frames<'a, 'f> {
     spec: &'a FrameSpec,
-    bufs: &'a mut frame::FrameBuffers,
+    bufs: &'a mut [frame::FrameBuffers; 2],
     on_frame: &'a mut (dyn FnMut(Frame) -> Result<()> + 'f),
+}
+
+/// One set of [`frame::FrameBuffers`] shared by the stepping threads.
+struct SharedFrame {
+    displacement: Shared<V3>,
+    velocity: Shared<V3>,
+    spring_energy: Shared<f64>,
+    stress: Shared<f64>,
+    kinetic: Shared<f64>,
+    gravitational: Shared<f64>,
+    finite: Shared<bool>,
+}
+
+impl SharedFrame {
+    fn new(b: &mut frame::FrameBuffers) -> Self {
+        SharedFrame {
+            displacement: Shared::new(&mut b.displacement),
+            velocity: Shared::new(&mut b.velocity),
+            spring_energy: Shared::new(&mut b.spring_energy),
+            stress: Shared::new(&mut b.stress),
+            kinetic: Shared::new(&mut b.kinetic),
+            gravitational: Shared::new(&mut b.gravitational),
+            finite: Shared::new(&mut b.finite),
+        }
+    }
+
+    /// SAFETY: no thread writes these buffers during the borrow.
+    unsafe fn view(&self) -> FrameView<'_> {
+        FrameView {
+            displacement: self.displacement.all(),
+            velocity: self.velocity.all(),
+            spring_energy: self.spring_energy.all(),
+            stress: self.stress.all(),
+            kinetic: self.kinetic.all(),
+            gravitational: self.gravitational.all(),
+            finite: self.finite.all(),
+        }
+    }
+
+    /// SAFETY: no other thread touches the nodes `r` (whole blocks) in these
+    /// buffers during the borrow.
+    unsafe fn node_out(&self, r: std::ops::Range<usize>, with_velocity: bool) -> NodeOut<'_> {
+        let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
+        NodeOut {
+            displacement: self.displacement.range_mut(r.clone()),
+            velocity: if with_velocity {
+                self.velocity.range_mut(r)
+            } else {
+                &mut []
+            },
+            kinetic: self.kinetic.range_mut(bl.clone()),
+            gravitational: self.gravitational.range_mut(bl.clone()),
+            finite: self.finite.range_mut(bl),
+        }
+    }
 }
 
 /// Symplectic Euler with the nodes split into `parts`, one persistent thread
@@ -1278,9 +1412,16 @@ struct Frames<'a, 'f> {
 /// positions; (2) each thread updates its nodes (velocity, position,
 /// pinning, ground) and sums m v.v and the ground's energy loss over each of
 /// its blocks of [`SUM_BLOCK`] nodes; (3) the calling thread adds the block
-/// sums in block order and emits frames while the others wait. Every node sees the same operations in the same order as
-/// in the serial loop, and the sums run in the same order, so the bits are
-/// the same for any thread count.
+/// sums in block order and hands on frames while the others go on with the
+/// next step's phase 1, which only reads positions. A barrier ends phases 1
+/// and 2. Frames are built by every thread in parts: after phase 2 of a
+/// frame step, each thread's nodes; in the next step's phase 1 the force
+/// loop also writes the energies of each thread's springs (from the same
+/// positions, the frame's); after its barrier, each thread's voxels; the
+/// calling thread hands the frame on at the end of that step. Every node
+/// sees the same operations in the same order as in the serial loop, and
+/// the sums run in the same order, so the bits are the same for any thread
+/// count.
 fn euler_threaded(
     model: &Model,
     parts: &[Part],
@@ -1294,6 +1435,9 @@ fn euler_threaded(
     let n = sys.nodes.len();
     let dt = settings.dt;
     let total_steps = (settings.frames - 1) * settings.frame_every;
+    if total_steps == 0 {
+        return Ok(());
+    }
     let mut acc = vec![[0.0; 3]; n];
     let mut sums = BlockSums::new(n);
     // Ranges hold whole blocks (the last may end at n); more threads than
@@ -1319,22 +1463,26 @@ fn euler_threaded(
         bufs,
         on_frame,
     } = frames;
-    let (disp_s, vel_s, energy_s, stress_s) = (
-        Shared::new(&mut bufs.displacement),
-        Shared::new(&mut bufs.velocity),
-        Shared::new(&mut bufs.spring_energy),
-        Shared::new(&mut bufs.stress),
-    );
-    let (kinetic_s, grav_s, finite_s) = (
-        Shared::new(&mut bufs.kinetic),
-        Shared::new(&mut bufs.gravitational),
-        Shared::new(&mut bufs.finite),
-    );
+    let [b0, b1] = bufs;
+    let slots = [SharedFrame::new(b0), SharedFrame::new(b1)];
+    let every = settings.frame_every;
+    // Frame steps alternate between the two buffer sets.
+    let slot = |step: usize| &slots[(step / every) % 2];
+    // The step after a frame step finishes that frame.
+    let finishes_frame = |step: usize| step > 1 && (step - 1).is_multiple_of(every);
 
-    // Phase 1 for one part. SAFETY (callers): positions are not written
-    // during it, and no other thread touches this part's acc.
-    let phase1 = |part: &Part| unsafe {
-        model.part_forces(part, x.all(), acc_s.range_mut(part.nodes.clone()));
+    // Phase 1 of `step` for one part, with the spring energies of the frame
+    // of the step before when it was a frame step. SAFETY (callers):
+    // positions are not written during it, no other thread touches this
+    // part's acc, and nobody reads that frame's energies.
+    let phase1 = |part: &Part, step: usize| unsafe {
+        let acc = acc_s.range_mut(part.nodes.clone());
+        if finishes_frame(step) {
+            let mut energy = EnergyInto(&slot(step - 1).spring_energy);
+            model.part_forces_with(part, x.all(), acc, &mut energy);
+        } else {
+            model.part_forces(part, x.all(), acc);
+        }
     };
     // Phase 2 for one part. SAFETY (callers): no other thread touches this
     // part's nodes during it.
@@ -1359,40 +1507,29 @@ fn euler_threaded(
         };
         model.update_nodes(r.start, xs, vs, f, dt, settings.ground.as_ref(), slow, sums);
     };
-    // Frame phase 1 for one part: its nodes' share of the frame and the
-    // energies of the springs whose lower end it holds. SAFETY (callers):
-    // nobody writes x or v, and no other thread touches this part's nodes,
-    // blocks or springs in the buffers.
-    let frame_nodes = |part: &Part| unsafe {
+    // After phase 2 of frame step `step`: one part's nodes in the frame.
+    // SAFETY (callers): nobody else writes this part's nodes, or touches
+    // them in that frame's buffers.
+    let frame_nodes = |part: &Part, step: usize| unsafe {
         let r = part.nodes.clone();
         if r.is_empty() {
             return;
         }
-        let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
-        let out = NodeOut {
-            displacement: disp_s.range_mut(r.clone()),
-            velocity: if spec.with_velocity {
-                vel_s.range_mut(r.clone())
-            } else {
-                &mut []
-            },
-            kinetic: kinetic_s.range_mut(bl.clone()),
-            gravitational: grav_s.range_mut(bl.clone()),
-            finite: finite_s.range_mut(bl),
-        };
+        let out = slot(step).node_out(r.clone(), spec.with_velocity);
         spec.nodes_part(model, r.start, x.all(), v.all(), out);
-        spec.springs_part(model, r, x.all(), |s, e| energy_s.write(s, e));
     };
-    // Frame phase 2 for part p: the stress density of its voxels. SAFETY
-    // (callers): the spring energies are complete and nobody writes them.
-    let frame_voxels = |p: usize| unsafe {
+    // After phase 1 of the step after frame step `step`: the stress density
+    // of part p's voxels. SAFETY (callers): the frame's spring energies are
+    // complete and nobody writes them; nobody else touches these voxels.
+    let frame_voxels = |p: usize, step: usize| unsafe {
         let r = spec.voxel_range(p, parts.len());
-        spec.stress_part(r.start, energy_s.all(), stress_s.range_mut(r));
+        let buf = slot(step);
+        spec.stress_part(r.start, buf.spring_energy.all(), buf.stress.range_mut(r));
     };
-    // Phases 1 and 2 of one step for part p, and on a frame step the two
-    // frame phases, each ended by a barrier; false when the run ended. With
-    // `waited`, adds the time spent in the barriers.
-    let step_part = |p: usize, frame: bool, mut waited: Option<&mut std::time::Duration>| -> bool {
+    // Phases 1 and 2 of `step` for part p with their frame work, each
+    // ended by a barrier; false when the run ended. With `waited`, adds the
+    // time spent in the barriers.
+    let step_part = |p: usize, step: usize, mut waited: Option<&mut std::time::Duration>| -> bool {
         let part = &parts[p];
         let mut wait = || {
             let t = waited.is_some().then(std::time::Instant::now);
@@ -1403,38 +1540,33 @@ fn euler_threaded(
             ok
         };
         // No barrier before phase 1: it only reads positions and writes this
-        // part's forces, so it may overlap the first thread's phase 3 (which
-        // reads the sums, positions and frame buffers).
-        phase1(part);
+        // part's forces (and spring energies into a frame the first thread
+        // no longer reads), so it may overlap the first thread's phase 3.
+        phase1(part, step);
         if !wait() {
             return false;
         }
+        if finishes_frame(step) {
+            frame_voxels(p, step - 1);
+        }
         phase2(part);
-        if frame {
-            if !wait() {
-                return false;
-            }
-            frame_nodes(part);
-            if !wait() {
-                return false;
-            }
-            frame_voxels(p);
+        if step.is_multiple_of(every) {
+            frame_nodes(part, step);
         }
         wait()
     };
 
     let running = AtomicUsize::new(parts.len() - 1);
     std::thread::scope(|scope| -> Result<()> {
-        let every = settings.frame_every;
         for p in 1..parts.len() {
             let (step_part, running) = (&step_part, &running);
             scope.spawn(move || {
                 let _done = CountDownOnDrop(running);
-                let mut step = 0;
-                while {
-                    step += 1;
-                    step_part(p, step % every == 0, None)
-                } {}
+                for step in 1..=total_steps {
+                    if !step_part(p, step, None) {
+                        break;
+                    }
+                }
             });
         }
         let _release = BreakOnDrop(&barrier);
@@ -1447,20 +1579,21 @@ fn euler_threaded(
             }
         };
         let springs = sys.pairs.len() as u64;
-        let mut dissipated = 0.0;
+        let (mut dissipated, mut frame_dissipated) = (0.0, 0.0);
         let (mut solo, mut was_waiting) = (false, false);
         let (mut waited, mut window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
         for step in 1..=total_steps {
-            let frame = step % every == 0;
             if solo {
                 // The same phases, every part on this thread.
-                parts.iter().for_each(phase1);
-                parts.iter().for_each(phase2);
-                if frame {
-                    parts.iter().for_each(frame_nodes);
-                    (0..parts.len()).for_each(frame_voxels);
+                parts.iter().for_each(|part| phase1(part, step));
+                if finishes_frame(step) {
+                    (0..parts.len()).for_each(|p| frame_voxels(p, step - 1));
                 }
-            } else if !step_part(0, frame, Some(&mut waited)) {
+                parts.iter().for_each(phase2);
+                if step.is_multiple_of(every) {
+                    parts.iter().for_each(|part| frame_nodes(part, step));
+                }
+            } else if !step_part(0, step, Some(&mut waited)) {
                 bail!("a stepping thread stopped early");
             }
             if !solo && step == forced_solo_step() {
@@ -1494,23 +1627,24 @@ fn euler_threaded(
             add_step_sums(pw, rm, low, b, dt, ground, &mut dissipated, summary);
             summary.spring_updates += springs;
             summary.steps = step;
-            if frame {
-                // SAFETY: as above, nobody writes the frame buffers now.
-                let view = unsafe {
-                    FrameView {
-                        displacement: disp_s.all(),
-                        velocity: vel_s.all(),
-                        spring_energy: energy_s.all(),
-                        stress: stress_s.all(),
-                        kinetic: kinetic_s.all(),
-                        gravitational: grav_s.all(),
-                        finite: finite_s.all(),
-                    }
-                };
-                on_frame(spec.finish(step, view, dissipated)?)?;
+            if finishes_frame(step) {
+                // SAFETY: as above; the others write the other buffer set.
+                let view = unsafe { slot(step - 1).view() };
+                on_frame(spec.finish(step - 1, view, frame_dissipated)?)?;
+            }
+            if step.is_multiple_of(every) {
+                frame_dissipated = dissipated;
             }
         }
-        Ok(())
+        // The last step's frame, here: the others have left after the last
+        // barrier. SAFETY: so nobody else touches the buffers.
+        unsafe {
+            let buf = slot(total_steps);
+            let energy = &buf.spring_energy;
+            spec.springs_part(model, 0..n, x.all(), |s, e| energy.write(s, e));
+            spec.stress_part(0, energy.all(), buf.stress.range_mut(0..sys.elements.len()));
+            on_frame(spec.finish(total_steps, buf.view(), frame_dissipated)?)
+        }
     })
 }
 
@@ -2202,7 +2336,8 @@ mod tests {
         // The portable kernel gives the same bits as the SSE2 one.
         let mut portable = vec![[0.0; 3]; x.len()];
         for a in 0..x.len() {
-            portable[a] = model.add_own_springs_scalar(a, &x, portable[a], &mut portable, 0);
+            portable[a] =
+                model.add_own_springs_scalar(a, &x, portable[a], &mut portable, 0, &mut NoEnergy);
         }
         assert_eq!(portable, serial);
         // And both agree with the springs summed independently, to rounding.
@@ -2362,14 +2497,27 @@ mod tests {
             assert_eq!(runs[0], runs[2], "3 threads, ground {ground:?}");
             assert_eq!(runs[0], runs[3], "64 threads, ground {ground:?}");
             // Finishing alone part-way (as on an oversubscribed machine)
-            // changes nothing either.
-            let solo = on_threads(2, || {
-                FORCED_SOLO_STEP.with(|s| s.set(30));
-                let r = collect(&sys, &s, place(&sys, &pl).unwrap());
-                FORCED_SOLO_STEP.with(|s| s.set(usize::MAX));
-                r
-            });
-            assert_eq!(runs[0], solo, "solo from step 30, ground {ground:?}");
+            // changes nothing either: between frames, right after a frame
+            // step (its frame still being built) and one step later.
+            for from in [30, 35, 36] {
+                let solo = on_threads(2, || {
+                    FORCED_SOLO_STEP.with(|s| s.set(from));
+                    let r = collect(&sys, &s, place(&sys, &pl).unwrap());
+                    FORCED_SOLO_STEP.with(|s| s.set(usize::MAX));
+                    r
+                });
+                assert_eq!(runs[0], solo, "solo from step {from}, ground {ground:?}");
+            }
+            // A frame every step: each frame is handed on while the next
+            // one is built.
+            let s1 = SimSettings {
+                frame_every: 1,
+                frames: 20,
+                ..s
+            };
+            let one = on_threads(1, || collect(&sys, &s1, place(&sys, &pl).unwrap()));
+            let two = on_threads(2, || collect(&sys, &s1, place(&sys, &pl).unwrap()));
+            assert_eq!(one, two, "a frame every step, ground {ground:?}");
         }
     }
 
