@@ -1054,10 +1054,15 @@ pub fn run(
     let mut dissipated = 0.0;
 
     on_frame(spec.serial(&model, &mut bufs, 0, &state.x, &state.v, 0.0)?)?;
-    let threads = rayon::current_num_threads();
-    if settings.scheme == Scheme::Euler && threads > 1 && sys.pairs.len() >= THREADED_EULER_SPRINGS
-    {
-        let parts = model.partition(threads);
+    if settings.scheme == Scheme::Euler {
+        // One part per thread, or one part stepped on this thread (the same
+        // phases, frames and sums, so the same bits).
+        let threads = rayon::current_num_threads();
+        let parts = if threads > 1 && sys.pairs.len() >= THREADED_EULER_SPRINGS {
+            model.partition(threads)
+        } else {
+            model.partition(1)
+        };
         let mut two = [bufs, spec.buffers(sys)];
         let frames = Frames {
             spec: &spec,
@@ -1075,8 +1080,6 @@ pub fn run(
         )?;
         return Ok(summary);
     }
-    let mut acc = vec![[0.0; 3]; n];
-    let mut sums = BlockSums::new(n);
     let mut scratch = Scratch::default();
     let b = sys.damping;
     let springs = sys.pairs.len() as u64;
@@ -1084,37 +1087,7 @@ pub fn run(
         for k in 0..settings.frame_every {
             let step = (frame - 1) * settings.frame_every + k + 1;
             match settings.scheme {
-                Scheme::Euler => {
-                    model.spring_forces_into(&state.x, &mut acc);
-                    let ground = settings.ground.as_ref();
-                    let sums_mut = sums.all_mut();
-                    model.update_nodes(
-                        0,
-                        &mut state.x,
-                        &mut state.v,
-                        &acc,
-                        dt,
-                        ground,
-                        slow,
-                        sums_mut,
-                    );
-                    let BlockSums {
-                        power,
-                        removed,
-                        lowest,
-                    } = &sums;
-                    add_step_sums(
-                        power,
-                        removed,
-                        lowest,
-                        b,
-                        dt,
-                        ground.is_some(),
-                        &mut dissipated,
-                        &mut summary,
-                    );
-                    summary.spring_updates += springs;
-                }
+                Scheme::Euler => unreachable!("symplectic Euler steps in euler_threaded"),
                 Scheme::Midpoint(sub_n) => {
                     let before: f64 = kinetic_2(&sys.masses, &state.v);
                     midpoint_step(&model, &mut state, dt, sub_n, &mut scratch);
@@ -1180,14 +1153,6 @@ impl BlockSums {
             power: vec![0.0; blocks],
             removed: vec![0.0; blocks],
             lowest: vec![0.0; blocks],
-        }
-    }
-
-    fn all_mut(&mut self) -> BlockSumsMut<'_> {
-        BlockSumsMut {
-            power: &mut self.power,
-            removed: &mut self.removed,
-            lowest: &mut self.lowest,
         }
     }
 }
