@@ -2351,6 +2351,36 @@ mod tests {
         let mut gathered = vec![[0.0; 3]; x.len()];
         model.gather_into(&w, &mut gathered);
         assert_eq!(gathered, serial);
+        // The spring energies the force loop hands out (both kernels) have
+        // the bits of the frames' separate pass.
+        struct Collect(Vec<f64>);
+        impl EnergySink for Collect {
+            const ON: bool = true;
+            fn store(&mut self, spring: u32, energy: f64) {
+                self.0[spring as usize] = energy;
+            }
+        }
+        let spec = FrameSpec::new(&sys, false, 1e-3).unwrap();
+        let mut separate = vec![f64::NAN; sys.pairs.len()];
+        spec.springs_part(&model, 0..x.len(), &x, |s, e| separate[s] = e);
+        assert!(separate.iter().all(|e| e.is_finite()) && separate.iter().any(|e| *e > 0.0));
+        let (mut sink, mut out) = (
+            Collect(vec![f64::NAN; sys.pairs.len()]),
+            vec![[0.0; 3]; x.len()],
+        );
+        for a in 0..x.len() {
+            out[a] = model.add_own_springs_with(a, &x, out[a], &mut out, 0, &mut sink);
+        }
+        assert_eq!(out, serial);
+        assert_eq!(sink.0, separate, "energies from the force loop");
+        let (mut sink, mut out) = (
+            Collect(vec![f64::NAN; sys.pairs.len()]),
+            vec![[0.0; 3]; x.len()],
+        );
+        for a in 0..x.len() {
+            out[a] = model.add_own_springs_scalar(a, &x, out[a], &mut out, 0, &mut sink);
+        }
+        assert_eq!(sink.0, separate, "energies from the portable loop");
     }
 
     #[test]
