@@ -367,11 +367,12 @@ struct Model<'a> {
     /// one serial pass).
     parts: Vec<Part>,
     gravity: V3,
-    /// Per coordinate (3 per node, for [`Model::update_nodes`]): 1 / m, the
-    /// gravity, and whether the node is free (not pinned).
+    /// Per coordinate (3 per node, for [`Model::update_nodes`]): 1 / m and
+    /// whether the node is free (not pinned); the gravity per coordinate of
+    /// one block of nodes (the same for every block).
     inv_mass3: Vec<f64>,
-    gravity3: Vec<f64>,
     free3: Vec<bool>,
+    gravity_block: Vec<f64>,
     advance: Advance,
 }
 
@@ -439,7 +440,7 @@ impl<'a> Model<'a> {
         let mut model = Model {
             sys,
             inv_mass3: inv_mass.iter().flat_map(|m| [*m; 3]).collect(),
-            gravity3: (0..n).flat_map(|_| gravity).collect(),
+            gravity_block: (0..SUM_BLOCK).flat_map(|_| gravity).collect(),
             free3: pinned.iter().flat_map(|p| [!*p; 3]).collect(),
             advance: Advance::detect(),
             system_index: order,
@@ -743,8 +744,8 @@ impl<'a> Model<'a> {
     /// from `start` (a block boundary; `xs`, `vs`, `f` are their slices):
     /// velocity, then position with the new velocity, pinning, the ground.
     /// Writes per block of [`SUM_BLOCK`] nodes the sum of m v.v, the energy
-    /// the ground removed and the lowest z. The serial and the threaded
-    /// Euler both step through here, so they give the same bits.
+    /// the ground removed and the lowest z. Every thread count steps through
+    /// here, so all give the same bits.
     #[allow(clippy::too_many_arguments)]
     fn update_nodes(
         &self,
@@ -768,8 +769,8 @@ impl<'a> Model<'a> {
                 x: xb.as_flattened_mut(),
                 v: vb.as_flattened_mut(),
                 f: &f.as_flattened()[e],
+                gravity: &self.gravity_block[..c.len()],
                 inv_mass: &self.inv_mass3[c.clone()],
-                gravity: &self.gravity3[c.clone()],
                 free: &self.free3[c],
             };
             self.advance.run(flat, dt, b);
@@ -1094,30 +1095,22 @@ pub fn run(
                     let after = kinetic_2(&sys.masses, &state.v);
                     dissipated += b * 0.5 * (before + after) * dt;
                     summary.spring_updates += springs * (sub_n as u64 + 1);
-                    pin_and_ground(
-                        &model,
-                        &mut state,
-                        settings,
-                        slow,
-                        &mut dissipated,
-                        &mut summary,
-                    );
                 }
                 Scheme::Implicit => {
                     let its = implicit_step(&model, &mut state, dt, settings, &mut scratch, step)?;
                     summary.cg_iterations += its as u64;
                     dissipated += b * kinetic_2(&sys.masses, &state.v) * dt;
                     summary.spring_updates += springs * (its as u64 + 2);
-                    pin_and_ground(
-                        &model,
-                        &mut state,
-                        settings,
-                        slow,
-                        &mut dissipated,
-                        &mut summary,
-                    );
                 }
             }
+            pin_and_ground(
+                &model,
+                &mut state,
+                settings,
+                slow,
+                &mut dissipated,
+                &mut summary,
+            );
             summary.steps = step;
         }
         let (x, v) = (&state.x, &state.v);
@@ -1432,7 +1425,8 @@ fn euler_threaded(
     let slots = [SharedFrame::new(b0), SharedFrame::new(b1)];
     let every = settings.frame_every;
     // Frame steps alternate between the two buffer sets.
-    let slot = |step: usize| &slots[(step / every) % 2];
+    let slot_of = |step: usize| (step / every) % 2;
+    let slot = |step: usize| &slots[slot_of(step)];
     // The step after a frame step finishes that frame.
     let finishes_frame = |step: usize| step > 1 && (step - 1).is_multiple_of(every);
 
@@ -1601,15 +1595,17 @@ fn euler_threaded(
                 frame_dissipated = dissipated;
             }
         }
-        // The last step's frame, here: the others have left after the last
-        // barrier. SAFETY: so nobody else touches the buffers.
-        unsafe {
-            let buf = slot(total_steps);
-            let energy = &buf.spring_energy;
-            spec.springs_part(model, 0..n, x.all(), |s, e| energy.write(s, e));
-            spec.stress_part(0, energy.all(), buf.stress.range_mut(0..sys.elements.len()));
-            on_frame(spec.finish(total_steps, buf.view(), frame_dissipated)?)
-        }
+        // The last step's frame, whole, here: the others have left after
+        // the last barrier, and no next step computes its spring energies.
+        let last = if slot_of(total_steps) == 0 { b0 } else { b1 };
+        on_frame(spec.serial(
+            model,
+            last,
+            total_steps,
+            &state.x,
+            &state.v,
+            frame_dissipated,
+        )?)
     })
 }
 
