@@ -741,16 +741,18 @@ impl<'a> Model<'a> {
     }
 
     /// The node half of a symplectic Euler step (eqs. 8-9) on the nodes
-    /// from `start` (a block boundary; `xs`, `vs`, `f` are their slices):
-    /// velocity, then position with the new velocity, pinning, the ground.
-    /// Writes per block of [`SUM_BLOCK`] nodes the sum of m v.v, the energy
-    /// the ground removed and the lowest z. Every thread count steps through
-    /// here, so all give the same bits.
+    /// from `start` (a block boundary; `x_in`, `x_out`, `vs`, `f` are their
+    /// slices): velocity, then position with the new velocity (from `x_in`
+    /// into `x_out`), pinning, the ground. Writes per block of
+    /// [`SUM_BLOCK`] nodes the sum of m v.v, the energy the ground removed
+    /// and the lowest z. Every thread count steps through here, so all give
+    /// the same bits.
     #[allow(clippy::too_many_arguments)]
     fn update_nodes(
         &self,
         start: usize,
-        xs: &mut [V3],
+        x_in: &[V3],
+        x_out: &mut [V3],
         vs: &mut [V3],
         f: &[V3],
         dt: f64,
@@ -759,14 +761,16 @@ impl<'a> Model<'a> {
         sums: BlockSumsMut,
     ) {
         debug_assert_eq!(start % SUM_BLOCK, 0);
+        debug_assert_eq!(x_in.len(), x_out.len());
         let (masses, b) = (&self.sys.masses, self.sys.damping);
-        let blocks = xs.chunks_mut(SUM_BLOCK).zip(vs.chunks_mut(SUM_BLOCK));
+        let blocks = x_out.chunks_mut(SUM_BLOCK).zip(vs.chunks_mut(SUM_BLOCK));
         for (j, (xb, vb)) in blocks.enumerate() {
             let i0 = start + j * SUM_BLOCK;
             let e = 3 * (i0 - start)..3 * (i0 - start + xb.len());
             let c = 3 * i0..3 * (i0 + xb.len());
             let flat = FlatBlock {
-                x: xb.as_flattened_mut(),
+                x_in: &x_in.as_flattened()[e.clone()],
+                x_out: xb.as_flattened_mut(),
                 v: vb.as_flattened_mut(),
                 f: &f.as_flattened()[e],
                 gravity: &self.gravity_block[..c.len()],
@@ -809,7 +813,8 @@ fn accel(f: V3, v: V3, inv_m: f64, g: V3, b: f64) -> V3 {
 /// coordinates (x, y, z of its first node, then of the next, ...), with the
 /// per-coordinate 1 / m, gravity and free flag.
 struct FlatBlock<'a> {
-    x: &'a mut [f64],
+    x_in: &'a [f64],
+    x_out: &'a mut [f64],
     v: &'a mut [f64],
     f: &'a [f64],
     inv_mass: &'a [f64],
@@ -860,19 +865,21 @@ impl Advance {
 #[inline(always)]
 fn advance_flat(block: FlatBlock, dt: f64, b: f64) {
     let FlatBlock {
-        x,
+        x_in,
+        x_out,
         v,
         f,
         inv_mass,
         gravity,
         free,
     } = block;
-    let coords = x.iter_mut().zip(v.iter_mut()).zip(f).zip(inv_mass);
-    for ((((x, v), f), inv_m), (g, free)) in coords.zip(gravity.iter().zip(free)) {
+    let x = x_out.iter_mut().zip(x_in);
+    let coords = x.zip(v.iter_mut()).zip(f).zip(inv_mass);
+    for (((((x_out, x_in), v), f), inv_m), (g, free)) in coords.zip(gravity.iter().zip(free)) {
         // The operations of `accel`, per coordinate.
         let a = if *free { f * inv_m + g - b * *v } else { 0.0 };
         *v += dt * a;
-        *x += dt * *v;
+        *x_out = x_in + dt * *v;
     }
 }
 
@@ -1064,10 +1071,11 @@ pub fn run(
         } else {
             model.partition(1)
         };
-        let mut two = [bufs, spec.buffers(sys)];
+        let extra = (1..frame_slots(settings.frame_every)).map(|_| spec.buffers(sys));
+        let mut sets: Vec<_> = std::iter::once(bufs).chain(extra).collect();
         let frames = Frames {
             spec: &spec,
-            bufs: &mut two,
+            bufs: &mut sets,
             on_frame: &mut on_frame,
         };
         euler_threaded(
@@ -1265,9 +1273,10 @@ impl Drop for CountDownOnDrop<'_> {
 }
 
 /// A buffer shared by the stepping threads. Every access follows the phase
-/// protocol of [`euler_threaded`]: within a phase, each element is written
-/// by at most one thread, and nothing written in a phase is read by another
-/// thread before the barrier that ends it.
+/// protocol of [`euler_threaded`]: within a step, each element is written
+/// by at most one thread, and nothing written in a step is read by another
+/// thread before the barrier that ends it (but for the frames and sums the
+/// calling thread reads after it, which the others no longer write).
 struct Shared<T> {
     ptr: *mut T,
     len: usize,
@@ -1287,6 +1296,11 @@ impl<T> Shared<T> {
     unsafe fn all(&self) -> &[T] {
         std::slice::from_raw_parts(self.ptr, self.len)
     }
+    /// SAFETY: no thread writes `range` during the borrow.
+    unsafe fn range(&self, range: std::ops::Range<usize>) -> &[T] {
+        assert!(range.start <= range.end && range.end <= self.len);
+        std::slice::from_raw_parts(self.ptr.add(range.start), range.len())
+    }
     /// SAFETY: no other thread reads or writes element `i` meanwhile.
     unsafe fn write(&self, i: usize, value: T) {
         assert!(i < self.len);
@@ -1300,12 +1314,22 @@ impl<T> Shared<T> {
     }
 }
 
-/// How [`euler_threaded`] builds and hands on its frames: two sets of
-/// buffers, so that one frame is handed on while the next is built.
+/// How [`euler_threaded`] builds and hands on its frames: at least
+/// [`frame_slots`] sets of buffers, so that frames are handed on while later
+/// ones are built.
 struct Frames<'a, 'f> {
     spec: &'a FrameSpec,
-    bufs: &'a mut [frame::FrameBuffers; 2],
+    bufs: &'a mut [frame::FrameBuffers],
     on_frame: &'a mut (dyn FnMut(Frame) -> Result<()> + 'f),
+}
+
+/// The frame buffer sets [`euler_threaded`] needs with a frame every
+/// `every` steps: a frame's set is written from its step on and read until
+/// the calling thread hands it on after the barrier two steps later, while
+/// the others may already be in the step after that; so a set is reused no
+/// sooner than four steps on.
+fn frame_slots(every: usize) -> usize {
+    4usize.div_ceil(every.max(1))
 }
 
 /// One set of [`frame::FrameBuffers`] shared by the stepping threads.
@@ -1363,23 +1387,56 @@ impl SharedFrame {
     }
 }
 
+/// One step's [`BlockSums`] shared by the stepping threads.
+struct SharedSums {
+    power: Shared<f64>,
+    removed: Shared<f64>,
+    lowest: Shared<f64>,
+}
+
+impl SharedSums {
+    fn new(s: &mut BlockSums) -> Self {
+        SharedSums {
+            power: Shared::new(&mut s.power),
+            removed: Shared::new(&mut s.removed),
+            lowest: Shared::new(&mut s.lowest),
+        }
+    }
+
+    /// SAFETY: no other thread touches the blocks `bl` during the borrow.
+    unsafe fn blocks_mut(&self, bl: std::ops::Range<usize>) -> BlockSumsMut<'_> {
+        BlockSumsMut {
+            power: self.power.range_mut(bl.clone()),
+            removed: self.removed.range_mut(bl.clone()),
+            lowest: self.lowest.range_mut(bl),
+        }
+    }
+
+    /// SAFETY: no thread writes these sums during the borrow.
+    unsafe fn all(&self) -> [&[f64]; 3] {
+        [self.power.all(), self.removed.all(), self.lowest.all()]
+    }
+}
+
 /// Symplectic Euler with the nodes split into `parts`, one persistent thread
-/// per part (the calling thread takes part 0 and the output). A step has
-/// three phases: (1) each thread sums the forces on its nodes from every
-/// spring touching them, in the force order (see [`Model`]), reading all
-/// positions; (2) each thread updates its nodes (velocity, position,
-/// pinning, ground) and sums m v.v and the ground's energy loss over each of
-/// its blocks of [`SUM_BLOCK`] nodes; (3) the calling thread adds the block
-/// sums in block order and hands on frames while the others go on with the
-/// next step's phase 1, which only reads positions. A barrier ends phases 1
-/// and 2. Frames are built by every thread in parts: after phase 2 of a
-/// frame step, each thread's nodes; in the next step's phase 1 the force
-/// loop also writes the energies of each thread's springs (from the same
-/// positions, the frame's); after its barrier, each thread's voxels; the
-/// calling thread hands the frame on at the end of that step. Every node
-/// sees the same operations in the same order as in the serial loop, and
-/// the sums run in the same order, so the bits are the same for any thread
-/// count.
+/// per part (the calling thread takes part 0 and the output). In a step,
+/// each thread (1) sums the forces on its nodes from every spring touching
+/// them, in the force order (see [`Model`]), at the positions of the step
+/// before, then (2) updates its nodes (velocity, position, pinning, ground),
+/// writing the new positions into the other of two position buffers, and
+/// sums m v.v and the ground's energy loss over each of its blocks of
+/// [`SUM_BLOCK`] nodes into that step's (of two) block sums. One barrier
+/// ends a step: a thread writes only its own nodes, and the positions it
+/// reads, the step before's, are not written again until every thread has
+/// passed the barrier. After it, the calling thread (3) adds the block sums
+/// in block order and hands on frames while the others go on with the next
+/// step. Frames are built by every thread in parts: in a frame step, each
+/// thread's nodes; in the next step's force loop, the energies of each
+/// thread's springs (from the same positions, the frame's); at the start
+/// of the step after, each thread's voxels; the calling thread hands the
+/// frame on after that step's barrier. Every node sees the same operations
+/// in the same order for any thread count, and the sums run in the same
+/// order, so the bits are the same for any thread count.
 fn euler_threaded(
     model: &Model,
     parts: &[Part],
@@ -1392,12 +1449,17 @@ fn euler_threaded(
     let sys = model.sys;
     let n = sys.nodes.len();
     let dt = settings.dt;
-    let total_steps = (settings.frames - 1) * settings.frame_every;
+    let every = settings.frame_every;
+    let total_steps = (settings.frames - 1) * every;
     if total_steps == 0 {
         return Ok(());
     }
-    let mut acc = vec![[0.0; 3]; n];
-    let mut sums = BlockSums::new(n);
+    let Frames {
+        spec,
+        bufs,
+        on_frame,
+    } = frames;
+    assert!(bufs.len() >= frame_slots(every), "too few frame buffers");
     // Ranges hold whole blocks (the last may end at n); more threads than
     // blocks leave some ranges empty.
     for part in parts {
@@ -1406,131 +1468,83 @@ fn euler_threaded(
             r.is_empty() || (r.start % SUM_BLOCK == 0 && (r.end % SUM_BLOCK == 0 || r.end == n))
         );
     }
-    let x = Shared::new(&mut state.x);
+    let mut acc = vec![[0.0; 3]; n];
+    let mut sums = [BlockSums::new(n), BlockSums::new(n)];
+    // The positions after step s are in positions[s % 2].
+    let mut x_odd = state.x.clone();
+    let positions = [Shared::new(&mut state.x), Shared::new(&mut x_odd)];
     let v = Shared::new(&mut state.v);
-    let (acc_s, power_s, removed_s, lowest_s) = (
-        Shared::new(&mut acc),
-        Shared::new(&mut sums.power),
-        Shared::new(&mut sums.removed),
-        Shared::new(&mut sums.lowest),
-    );
+    let acc_s = Shared::new(&mut acc);
+    let [sums_even, sums_odd] = &mut sums;
+    let step_sums = [SharedSums::new(sums_even), SharedSums::new(sums_odd)];
     let barrier = SpinBarrier::new(parts.len());
     let b = sys.damping;
-    let Frames {
-        spec,
-        bufs,
-        on_frame,
-    } = frames;
-    let [b0, b1] = bufs;
-    let slots = [SharedFrame::new(b0), SharedFrame::new(b1)];
-    let every = settings.frame_every;
-    // Frame steps alternate between the two buffer sets.
-    let slot_of = |step: usize| (step / every) % 2;
+    let slots: Vec<SharedFrame> = bufs.iter_mut().map(SharedFrame::new).collect();
+    let n_slots = slots.len();
+    let slot_of = move |step: usize| (step / every) % n_slots;
     let slot = |step: usize| &slots[slot_of(step)];
-    // The step after a frame step finishes that frame.
-    let finishes_frame = |step: usize| step > 1 && (step - 1).is_multiple_of(every);
+    // Whether step - lag is a frame step (after frame 0, made before).
+    let frame_at = |step: usize, lag: usize| step > lag && (step - lag).is_multiple_of(every);
 
-    // Phase 1 of `step` for one part, with the spring energies of the frame
-    // of the step before when it was a frame step. SAFETY (callers):
-    // positions are not written during it, no other thread touches this
-    // part's acc, and nobody reads that frame's energies.
-    let phase1 = |part: &Part, step: usize| unsafe {
-        let acc = acc_s.range_mut(part.nodes.clone());
-        if finishes_frame(step) {
-            let mut energy = EnergyInto(&slot(step - 1).spring_energy);
-            model.part_forces_with(part, x.all(), acc, &mut energy);
-        } else {
-            model.part_forces(part, x.all(), acc);
-        }
-    };
-    // Phase 2 for one part. SAFETY (callers): no other thread touches this
-    // part's nodes during it.
-    let phase2 = |part: &Part| {
+    // Step `step` of part p with its share of the frames being built.
+    // SAFETY (the callers' duty): every thread has finished step - 1 and
+    // none starts step + 1 before this returns.
+    let step_part = |p: usize, step: usize| unsafe {
+        let part = &parts[p];
         let r = part.nodes.clone();
+        let (before, after) = (&positions[(step - 1) % 2], &positions[step % 2]);
+        if frame_at(step, 2) {
+            let (buf, voxels) = (slot(step - 2), spec.voxel_range(p, parts.len()));
+            let stress = buf.stress.range_mut(voxels.clone());
+            spec.stress_part(voxels.start, buf.spring_energy.all(), stress);
+        }
+        let f = acc_s.range_mut(r.clone());
+        if frame_at(step, 1) {
+            let mut energy = EnergyInto(&slot(step - 1).spring_energy);
+            model.part_forces_with(part, before.all(), f, &mut energy);
+        } else {
+            model.part_forces(part, before.all(), f);
+        }
         if r.is_empty() {
             return;
         }
         let bl = r.start / SUM_BLOCK..r.end.div_ceil(SUM_BLOCK);
-        let (xs, vs, f, sums) = unsafe {
-            let sums = BlockSumsMut {
-                power: power_s.range_mut(bl.clone()),
-                removed: removed_s.range_mut(bl.clone()),
-                lowest: lowest_s.range_mut(bl),
-            };
-            (
-                x.range_mut(r.clone()),
-                v.range_mut(r.clone()),
-                acc_s.range_mut(r.clone()),
-                sums,
-            )
-        };
-        model.update_nodes(r.start, xs, vs, f, dt, settings.ground.as_ref(), slow, sums);
-    };
-    // After phase 2 of frame step `step`: one part's nodes in the frame.
-    // SAFETY (callers): nobody else writes this part's nodes, or touches
-    // them in that frame's buffers.
-    let frame_nodes = |part: &Part, step: usize| unsafe {
-        let r = part.nodes.clone();
-        if r.is_empty() {
-            return;
+        let (x_in, x_out, vs) = (
+            before.range(r.clone()),
+            after.range_mut(r.clone()),
+            v.range_mut(r.clone()),
+        );
+        let ground = settings.ground.as_ref();
+        let sums = step_sums[step % 2].blocks_mut(bl);
+        model.update_nodes(r.start, x_in, x_out, vs, f, dt, ground, slow, sums);
+        if frame_at(step, 0) {
+            let out = slot(step).node_out(r.clone(), spec.with_velocity);
+            spec.nodes_part(model, r.start, x_out, vs, out);
         }
-        let out = slot(step).node_out(r.clone(), spec.with_velocity);
-        spec.nodes_part(model, r.start, x.all(), v.all(), out);
-    };
-    // After phase 1 of the step after frame step `step`: the stress density
-    // of part p's voxels. SAFETY (callers): the frame's spring energies are
-    // complete and nobody writes them; nobody else touches these voxels.
-    let frame_voxels = |p: usize, step: usize| unsafe {
-        let r = spec.voxel_range(p, parts.len());
-        let buf = slot(step);
-        spec.stress_part(r.start, buf.spring_energy.all(), buf.stress.range_mut(r));
-    };
-    // Phases 1 and 2 of `step` for part p with their frame work, each
-    // ended by a barrier; false when the run ended. With `waited`, adds the
-    // time spent in the barriers.
-    let step_part = |p: usize, step: usize, mut waited: Option<&mut std::time::Duration>| -> bool {
-        let part = &parts[p];
-        let mut wait = || {
-            let t = waited.is_some().then(std::time::Instant::now);
-            let ok = barrier.wait();
-            if let (Some(w), Some(t)) = (waited.as_deref_mut(), t) {
-                *w += t.elapsed();
-            }
-            ok
-        };
-        // No barrier before phase 1: it only reads positions and writes this
-        // part's forces (and spring energies into a frame the first thread
-        // no longer reads), so it may overlap the first thread's phase 3.
-        phase1(part, step);
-        if !wait() {
-            return false;
-        }
-        if finishes_frame(step) {
-            frame_voxels(p, step - 1);
-        }
-        phase2(part);
-        if step.is_multiple_of(every) {
-            frame_nodes(part, step);
-        }
-        wait()
     };
 
+    // The step each thread last finished (read once it has left).
+    let done: Vec<AtomicUsize> = parts.iter().map(|_| AtomicUsize::new(0)).collect();
     let running = AtomicUsize::new(parts.len() - 1);
+    let mut frame_dissipated = vec![0.0; slots.len()];
     std::thread::scope(|scope| -> Result<()> {
         for p in 1..parts.len() {
-            let (step_part, running) = (&step_part, &running);
+            let (step_part, running, barrier, done) = (&step_part, &running, &barrier, &done);
             scope.spawn(move || {
                 let _done = CountDownOnDrop(running);
                 for step in 1..=total_steps {
-                    if !step_part(p, step, None) {
+                    // The barrier ends every step.
+                    step_part(p, step);
+                    done[p].store(step, AtomicOrdering::Release);
+                    if !barrier.wait() {
                         break;
                     }
                 }
             });
         }
         let _release = BreakOnDrop(&barrier);
-        // Going solo: the others may be in their next phase 1 (writing their
-        // forces), so wait until they have left before doing it here.
+        // Going solo: the others may be in their next step, so wait until
+        // they have left before doing it here.
         let stop_others = || {
             barrier.break_all();
             while running.load(AtomicOrdering::Acquire) > 0 {
@@ -1538,28 +1552,52 @@ fn euler_threaded(
             }
         };
         let springs = sys.pairs.len() as u64;
-        let (mut dissipated, mut frame_dissipated) = (0.0, 0.0);
+        let mut dissipated = 0.0;
         let (mut solo, mut was_waiting) = (false, false);
         let (mut waited, mut window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
         for step in 1..=total_steps {
             if solo {
-                // The same phases, every part on this thread.
-                parts.iter().for_each(|part| phase1(part, step));
-                if finishes_frame(step) {
-                    (0..parts.len()).for_each(|p| frame_voxels(p, step - 1));
+                // Every part on this thread, but those whose thread did
+                // this step before it left.
+                for p in 0..parts.len() {
+                    if p == 0 || done[p].load(AtomicOrdering::Acquire) < step {
+                        // No other thread runs.
+                        step_part(p, step);
+                    }
                 }
-                parts.iter().for_each(phase2);
-                if step.is_multiple_of(every) {
-                    parts.iter().for_each(|part| frame_nodes(part, step));
+            } else {
+                // The barrier ends every step.
+                step_part(0, step);
+                let t = std::time::Instant::now();
+                let ok = barrier.wait();
+                waited += t.elapsed();
+                if !ok {
+                    bail!("a stepping thread stopped early");
                 }
-            } else if !step_part(0, step, Some(&mut waited)) {
-                bail!("a stepping thread stopped early");
             }
-            if !solo && step == forced_solo_step() {
+            // Phase 3. SAFETY: until the next barrier the other threads
+            // write the other step's sums, and frames in other buffer sets
+            // (see frame_slots).
+            let [pw, rm, low] = unsafe { step_sums[step % 2].all() };
+            let ground = settings.ground.is_some();
+            add_step_sums(pw, rm, low, b, dt, ground, &mut dissipated, summary);
+            summary.spring_updates += springs;
+            summary.steps = step;
+            if frame_at(step, 2) {
+                let view = unsafe { slot(step - 2).view() };
+                let d = frame_dissipated[slot_of(step - 2)];
+                on_frame(spec.finish(step - 2, view, d)?)?;
+            }
+            if frame_at(step, 0) {
+                frame_dissipated[slot_of(step)] = dissipated;
+            }
+            if solo {
+                continue;
+            }
+            if step == forced_solo_step() {
                 stop_others();
                 solo = true;
-            }
-            if !solo && step % SOLO_CHECK_STEPS == 0 {
+            } else if step % SOLO_CHECK_STEPS == 0 {
                 // Waiting more than half the time in two windows running
                 // means the other threads are not running alongside (an
                 // oversubscribed machine; alone, this thread waits 1-13 %
@@ -1579,34 +1617,27 @@ fn euler_threaded(
                 was_waiting = busy_waiting;
                 (waited, window_start) = (std::time::Duration::ZERO, std::time::Instant::now());
             }
-            // Phase 3. SAFETY: until the next step's first barrier the other
-            // threads only read positions and write their own forces.
-            let (pw, rm, low) = unsafe { (power_s.all(), removed_s.all(), lowest_s.all()) };
-            let ground = settings.ground.is_some();
-            add_step_sums(pw, rm, low, b, dt, ground, &mut dissipated, summary);
-            summary.spring_updates += springs;
-            summary.steps = step;
-            if finishes_frame(step) {
-                // SAFETY: as above; the others write the other buffer set.
-                let view = unsafe { slot(step - 1).view() };
-                on_frame(spec.finish(step - 1, view, frame_dissipated)?)?;
-            }
-            if step.is_multiple_of(every) {
-                frame_dissipated = dissipated;
-            }
         }
-        // The last step's frame, whole, here: the others have left after
-        // the last barrier, and no next step computes its spring energies.
-        let last = if slot_of(total_steps) == 0 { b0 } else { b1 };
-        on_frame(spec.serial(
-            model,
-            last,
-            total_steps,
-            &state.x,
-            &state.v,
-            frame_dissipated,
-        )?)
-    })
+        Ok(())
+    })?;
+    if total_steps % 2 == 1 {
+        state.x.copy_from_slice(&x_odd);
+    }
+    // The frames of the last two steps, here: the others have left.
+    for s in [total_steps - 1, total_steps] {
+        if !frame_at(s, 0) {
+            continue;
+        }
+        let (buf, d) = (&mut bufs[slot_of(s)], frame_dissipated[slot_of(s)]);
+        let frame = if s < total_steps {
+            // Its spring energies came from the last step's force loop.
+            spec.finish_from_energies(s, buf, d)?
+        } else {
+            spec.serial(model, buf, s, &state.x, &state.v, d)?
+        };
+        on_frame(frame)?;
+    }
+    Ok(())
 }
 
 /// sum m v.v
@@ -2428,9 +2459,10 @@ mod tests {
             }
         }
         for path in paths {
-            let (mut x, mut v) = (x0.clone(), v0.clone());
+            let (mut x, mut v) = (vec![f64::NAN; 3 * n], v0.clone());
             let block = FlatBlock {
-                x: &mut x,
+                x_in: &x0,
+                x_out: &mut x,
                 v: &mut v,
                 f: &f,
                 inv_mass: &inv_mass,
@@ -2488,9 +2520,9 @@ mod tests {
             assert_eq!(runs[0], runs[2], "3 threads, ground {ground:?}");
             assert_eq!(runs[0], runs[3], "64 threads, ground {ground:?}");
             // Finishing alone part-way (as on an oversubscribed machine)
-            // changes nothing either: between frames, right after a frame
-            // step (its frame still being built) and one step later.
-            for from in [30, 35, 36] {
+            // changes nothing either: between frames, at a frame step and
+            // in each of the two steps that finish its frame.
+            for from in [29, 30, 35, 36, 37] {
                 let solo = on_threads(2, || {
                     FORCED_SOLO_STEP.with(|s| s.set(from));
                     let r = collect(&sys, &s, place(&sys, &pl).unwrap());
@@ -2509,6 +2541,28 @@ mod tests {
             let one = on_threads(1, || collect(&sys, &s1, place(&sys, &pl).unwrap()));
             let two = on_threads(2, || collect(&sys, &s1, place(&sys, &pl).unwrap()));
             assert_eq!(one, two, "a frame every step, ground {ground:?}");
+            for from in [5, 17, 18] {
+                let solo = on_threads(2, || {
+                    FORCED_SOLO_STEP.with(|s| s.set(from));
+                    let r = collect(&sys, &s1, place(&sys, &pl).unwrap());
+                    FORCED_SOLO_STEP.with(|s| s.set(usize::MAX));
+                    r
+                });
+                assert_eq!(one.0, solo.0, "a frame every step, solo from {from}");
+            }
+            // A frame does not depend on which others are taken: the last
+            // two of a frame every step (finished after the loop, the one
+            // before the last from the energies of the last force pass)
+            // against the one frame of runs that end there (built whole).
+            for last in [18, 19] {
+                let s_end = SimSettings {
+                    frame_every: last,
+                    frames: 2,
+                    ..s
+                };
+                let end = on_threads(2, || collect(&sys, &s_end, place(&sys, &pl).unwrap()));
+                assert_eq!(end.0[1], one.0[last], "frame {last}, ground {ground:?}");
+            }
         }
     }
 

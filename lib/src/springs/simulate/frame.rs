@@ -77,26 +77,27 @@ impl FrameSpec {
     }
 
     /// Displacement, velocity, per-block energies and finiteness of the
-    /// nodes `start..start + out.displacement.len()` (`start` a block
-    /// boundary); `x` and `v` are the whole state.
+    /// nodes `start..start + x.len()` (`start` a block boundary; `x` and
+    /// `v` are their positions and velocities).
     pub(super) fn nodes_part(&self, model: &Model, start: usize, x: &[V3], v: &[V3], out: NodeOut) {
         debug_assert_eq!(start % SUM_BLOCK, 0);
-        let (m, rest, g) = (&model.sys.masses, &model.sys.nodes, model.gravity);
-        let range = start..start + out.displacement.len();
-        for (i, d) in range.clone().zip(out.displacement.iter_mut()) {
-            *d = sub(x[i], rest[i]);
+        debug_assert!(x.len() == v.len() && x.len() == out.displacement.len());
+        let (m, g) = (&model.sys.masses[start..], model.gravity);
+        let rest = &model.sys.nodes[start..];
+        for ((d, x), rest) in out.displacement.iter_mut().zip(x).zip(rest) {
+            *d = sub(*x, *rest);
         }
         if self.with_velocity {
-            out.velocity.copy_from_slice(&v[range.clone()]);
+            out.velocity.copy_from_slice(v);
         }
-        let blocks = range.step_by(SUM_BLOCK).enumerate();
-        for (j, b0) in blocks {
-            let b1 = (b0 + SUM_BLOCK).min(x.len());
+        let blocks = x.chunks(SUM_BLOCK).zip(v.chunks(SUM_BLOCK));
+        for (j, (xb, vb)) in blocks.enumerate() {
+            let mb = &m[j * SUM_BLOCK..];
             let (mut kinetic, mut grav, mut finite) = (0.0, 0.0, true);
-            for i in b0..b1 {
-                finite &= x[i].iter().chain(&v[i]).all(|c| c.is_finite());
-                kinetic += 0.5 * m[i] * dot3(v[i], v[i]);
-                grav -= m[i] * dot3(g, x[i]);
+            for ((x, v), m) in xb.iter().zip(vb).zip(mb) {
+                finite &= x.iter().chain(v).all(|c| c.is_finite());
+                kinetic += 0.5 * m * dot3(*v, *v);
+                grav -= m * dot3(g, *x);
             }
             (out.kinetic[j], out.gravitational[j], out.finite[j]) = (kinetic, grav, finite);
         }
@@ -161,6 +162,18 @@ impl FrameSpec {
         })
     }
 
+    /// The frame of `step` from buffers complete but for the stress (the
+    /// nodes and spring energies written), on this thread.
+    pub(super) fn finish_from_energies(
+        &self,
+        step: usize,
+        bufs: &mut FrameBuffers,
+        dissipated: f64,
+    ) -> Result<Frame> {
+        self.stress_part(0, &bufs.spring_energy, &mut bufs.stress);
+        self.finish(step, bufs.view(), dissipated)
+    }
+
     /// A whole frame on this thread (the same parts, in order).
     pub(super) fn serial(
         &self,
@@ -181,8 +194,7 @@ impl FrameSpec {
         self.nodes_part(model, 0, x, v, out);
         let energy = &mut bufs.spring_energy;
         self.springs_part(model, 0..x.len(), x, |s, e| energy[s] = e);
-        self.stress_part(0, &bufs.spring_energy, &mut bufs.stress);
-        self.finish(step, bufs.view(), dissipated)
+        self.finish_from_energies(step, bufs, dissipated)
     }
 }
 
