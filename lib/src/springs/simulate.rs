@@ -289,6 +289,11 @@ const CHUNK: usize = 4096;
 struct Part {
     nodes: std::ops::Range<usize>,
     incoming: Vec<Incoming>,
+    /// The nodes outside the range whose positions the part's forces read
+    /// (other threads wrote them in the step before), ascending.
+    halo: Vec<u32>,
+    /// The part's nodes in other parts' halos, ascending.
+    exported: Vec<u32>,
 }
 
 /// A spring whose lower end lies before a part and whose upper end lies in
@@ -481,16 +486,22 @@ impl<'a> Model<'a> {
             parts.push(Part {
                 nodes: start..end,
                 incoming: Vec::new(),
+                halo: Vec::new(),
+                exported: Vec::new(),
             });
             start = end;
         }
-        let owner = |node: usize| parts.partition_point(|q| q.nodes.end <= node);
+        let ends: Vec<usize> = parts.iter().map(|q| q.nodes.end).collect();
+        let owner = |node: usize| ends.partition_point(|&end| end <= node);
         let mut lists = vec![Vec::new(); p];
+        let mut halos = vec![Vec::new(); p];
         for a in 0..n {
             let pa = owner(a);
             for s in self.own_springs(a) {
                 let pb = owner(s.node as usize);
                 if pb != pa {
+                    halos[pa].push(s.node);
+                    halos[pb].push(a as u32);
                     lists[pb].push(Incoming {
                         lower: a as u32,
                         upper_local: s.node - parts[pb].nodes.start as u32,
@@ -500,8 +511,22 @@ impl<'a> Model<'a> {
                 }
             }
         }
-        for (part, list) in parts.iter_mut().zip(lists) {
+        for ((part, list), mut halo) in parts.iter_mut().zip(lists).zip(halos) {
+            halo.sort_unstable();
+            halo.dedup();
             part.incoming = list;
+            part.halo = halo;
+        }
+        let mut exported = vec![Vec::new(); p];
+        for part in &parts {
+            for &i in &part.halo {
+                exported[owner(i as usize)].push(i);
+            }
+        }
+        for (part, mut e) in parts.iter_mut().zip(exported) {
+            e.sort_unstable();
+            e.dedup();
+            part.exported = e;
         }
         parts
     }
@@ -893,6 +918,51 @@ unsafe fn advance_flat_avx2(block: FlatBlock, dt: f64, b: f64) {
 #[target_feature(enable = "avx512f")]
 unsafe fn advance_flat_avx512(block: FlatBlock, dt: f64, b: f64) {
     advance_flat(block, dt, b)
+}
+
+/// Whether the CPU has PREFETCHW (CPUID 8000_0001h, ECX bit 8), to ask for
+/// a cache line with the intent to write it.
+fn cpu_has_prefetchw() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::__cpuid;
+        __cpuid(0x8000_0000).eax >= 0x8000_0001 && __cpuid(0x8000_0001).ecx & (1 << 8) != 0
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Asks for the cache lines of the positions `x[i]` of `nodes` (read, or
+/// with `for_write` to be written; only where the CPU has PREFETCHW), all at
+/// once. Each thread of [`euler_threaded`] reads the positions other threads
+/// wrote in the step before next to their ranges, and writes positions they
+/// read; fetched one by one as the loops reach them, those lines cost the
+/// 2-thread chair about a tenth of its time.
+///
+/// SAFETY: `x` points to at least `max(nodes) + 1` positions (a prefetch
+/// never faults, nor changes memory).
+#[inline(always)]
+unsafe fn prefetch_nodes(x: *const V3, nodes: &[u32], for_write: bool) {
+    #[cfg(target_arch = "x86_64")]
+    for &i in nodes {
+        let p = x.add(i as usize) as *const f64;
+        // A position may straddle two lines: ask for its first and last
+        // coordinates.
+        if for_write {
+            std::arch::asm!(
+                "prefetchw [{0}]",
+                "prefetchw [{0} + 16]",
+                in(reg) p,
+                options(nostack, readonly, preserves_flags)
+            );
+        } else {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            _mm_prefetch(p as *const i8, _MM_HINT_T0);
+            _mm_prefetch(p.add(2) as *const i8, _MM_HINT_T0);
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (x, nodes, for_write);
 }
 
 /// Force on a of the spring a-b with stiffness k and rest length l0 (eq. 3):
@@ -1485,6 +1555,7 @@ fn euler_threaded(
     let slot = |step: usize| &slots[slot_of(step)];
     // Whether step - lag is a frame step (after frame 0, made before).
     let frame_at = |step: usize, lag: usize| step > lag && (step - lag).is_multiple_of(every);
+    let prefetch_for_write = cpu_has_prefetchw();
 
     // Step `step` of part p with its share of the frames being built.
     // SAFETY (the callers' duty): every thread has finished step - 1 and
@@ -1493,6 +1564,13 @@ fn euler_threaded(
         let part = &parts[p];
         let r = part.nodes.clone();
         let (before, after) = (&positions[(step - 1) % 2], &positions[step % 2]);
+        // The positions next to this part the others have just written,
+        // and those of this part they read in the step before from the
+        // buffer written now.
+        prefetch_nodes(before.ptr, &part.halo, false);
+        if prefetch_for_write {
+            prefetch_nodes(after.ptr, &part.exported, true);
+        }
         if frame_at(step, 2) {
             let (buf, voxels) = (slot(step - 2), spec.voxel_range(p, parts.len()));
             let stress = buf.stress.range_mut(voxels.clone());
@@ -2310,6 +2388,33 @@ mod tests {
 
     fn big_block() -> SpringSystem {
         block([20, 20, 12], 0.5)
+    }
+
+    #[test]
+    fn each_part_prefetches_exactly_the_positions_it_shares() {
+        let sys = block([8, 6, 5], 0.0);
+        let model = Model::new(&sys, [0.0; 3]);
+        let parts = model.partition(3);
+        let owner = |i: usize| parts.iter().position(|q| q.nodes.contains(&i)).unwrap();
+        let mut halos = vec![std::collections::BTreeSet::new(); 3];
+        for [a, b] in &sys.pairs {
+            let (a, b) = (*a as usize, *b as usize);
+            if owner(a) != owner(b) {
+                halos[owner(a)].insert(b as u32);
+                halos[owner(b)].insert(a as u32);
+            }
+        }
+        for (p, part) in parts.iter().enumerate() {
+            assert!(!part.halo.is_empty(), "part {p} shares no springs");
+            assert_eq!(part.halo, halos[p].iter().copied().collect::<Vec<_>>());
+            let exported: std::collections::BTreeSet<u32> = halos
+                .iter()
+                .flatten()
+                .copied()
+                .filter(|&i| owner(i as usize) == p)
+                .collect();
+            assert_eq!(part.exported, exported.into_iter().collect::<Vec<_>>());
+        }
     }
 
     #[test]
