@@ -308,10 +308,10 @@ struct Incoming {
 }
 
 /// Where the force loop puts each spring's potential energy, by the
-/// spring's index in the system (nowhere, or a frame's buffer).
+/// spring's index in the force order (nowhere, or a frame's buffer).
 trait EnergySink {
     const ON: bool;
-    fn store(&mut self, spring: u32, energy: f64);
+    fn store(&mut self, spring: usize, energy: f64);
 }
 
 struct NoEnergy;
@@ -319,7 +319,7 @@ struct NoEnergy;
 impl EnergySink for NoEnergy {
     const ON: bool = false;
     #[inline(always)]
-    fn store(&mut self, _: u32, _: f64) {}
+    fn store(&mut self, _: usize, _: f64) {}
 }
 
 /// The spring energies of a frame, written by the thread that holds each
@@ -329,10 +329,10 @@ struct EnergyInto<'a>(&'a Shared<f64>);
 impl EnergySink for EnergyInto<'_> {
     const ON: bool = true;
     #[inline(always)]
-    fn store(&mut self, spring: u32, energy: f64) {
-        // SAFETY: each spring has one lower end, so one writer (the phase
+    fn store(&mut self, spring: usize, energy: f64) {
+        // SAFETY: each spring has one lower end, so one writer (the step
         // protocol of `euler_threaded` keeps readers out meanwhile).
-        unsafe { self.0.write(spring as usize, energy) }
+        unsafe { self.0.write(spring, energy) }
     }
 }
 
@@ -588,7 +588,7 @@ impl<'a> Model<'a> {
             if E::ON {
                 let d = sub(x[b], xa);
                 let e = dot3(d, d).sqrt() - s.rest;
-                energy.store(self.system_index[first + j], 0.5 * s.stiffness * e * e);
+                energy.store(first + j, 0.5 * s.stiffness * e * e);
             }
             let f = force(xa, x[b], s.stiffness, s.rest);
             for c in 0..3 {
@@ -644,7 +644,7 @@ impl<'a> Model<'a> {
                 let stretch = _mm_sub_sd(l, _mm_set_sd(s.rest));
                 if E::ON {
                     let e = _mm_cvtsd_f64(stretch);
-                    energy.store(self.system_index[first + j], 0.5 * s.stiffness * e * e);
+                    energy.store(first + j, 0.5 * s.stiffness * e * e);
                 }
                 // k (l - L) / l, as force.
                 let k_stretch = _mm_mul_sd(_mm_set_sd(s.stiffness), stretch);
@@ -1121,7 +1121,7 @@ pub fn run(
             state.v[i] = [0.0; 3];
         }
     }
-    let spec = FrameSpec::new(sys, settings.with_velocity, settings.dt)?;
+    let spec = FrameSpec::new(&model, settings.with_velocity, settings.dt)?;
     let mut bufs = spec.buffers(sys);
     let dt = settings.dt;
     let slow = 2.0 * dot3(settings.gravity, settings.gravity).sqrt() * dt;
@@ -2488,11 +2488,11 @@ mod tests {
         struct Collect(Vec<f64>);
         impl EnergySink for Collect {
             const ON: bool = true;
-            fn store(&mut self, spring: u32, energy: f64) {
-                self.0[spring as usize] = energy;
+            fn store(&mut self, spring: usize, energy: f64) {
+                self.0[spring] = energy;
             }
         }
-        let spec = FrameSpec::new(&sys, false, 1e-3).unwrap();
+        let spec = FrameSpec::new(&model, false, 1e-3).unwrap();
         let mut separate = vec![f64::NAN; sys.pairs.len()];
         spec.springs_part(&model, 0..x.len(), &x, |s, e| separate[s] = e);
         assert!(separate.iter().all(|e| e.is_finite()) && separate.iter().any(|e| *e > 0.0));

@@ -8,10 +8,14 @@ use super::*;
 
 /// What the frames need beyond the state, fixed for a run.
 pub(super) struct FrameSpec {
-    /// Per voxel, its springs as (system spring index, weight / voxel
-    /// volume), springs ascending: stress density = sum of weight x energy.
+    /// Per voxel, its springs as (index in the force order, weight / voxel
+    /// volume), in the system's spring order: stress density = sum of
+    /// weight x energy.
     voxel_offsets: Vec<usize>,
     voxel_springs: Vec<(u32, f64)>,
+    /// Each spring's index in the force order, in the system's order (the
+    /// order of the strain energy's sum).
+    force_index: Vec<u32>,
     pub(super) with_velocity: bool,
     dt: f64,
 }
@@ -20,7 +24,7 @@ pub(super) struct FrameSpec {
 pub(super) struct FrameBuffers {
     pub(super) displacement: Vec<V3>,
     pub(super) velocity: Vec<V3>,
-    /// Per spring, in the system's order.
+    /// Per spring, in the force order (each thread's springs together).
     pub(super) spring_energy: Vec<f64>,
     pub(super) stress: Vec<f64>,
     /// Per block of nodes: kinetic and gravitational energy, and whether
@@ -31,7 +35,12 @@ pub(super) struct FrameBuffers {
 }
 
 impl FrameSpec {
-    pub(super) fn new(sys: &SpringSystem, with_velocity: bool, dt: f64) -> Result<Self> {
+    pub(super) fn new(model: &Model, with_velocity: bool, dt: f64) -> Result<Self> {
+        let sys = model.sys;
+        let mut force_index = vec![0u32; sys.pairs.len()];
+        for (f, &s) in model.system_index.iter().enumerate() {
+            force_index[s as usize] = f as u32;
+        }
         let (w_off, w_ent) = spring_voxel_weights(sys)?;
         let volume = sys.voxel_size.iter().product::<f64>();
         let mut voxel_offsets = vec![0usize; sys.elements.len() + 1];
@@ -45,13 +54,14 @@ impl FrameSpec {
         let mut voxel_springs = vec![(0u32, 0.0); w_ent.len()];
         for s in 0..sys.pairs.len() {
             for &(e, w) in &w_ent[w_off[s] as usize..w_off[s + 1] as usize] {
-                voxel_springs[fill[e as usize]] = (s as u32, w / volume);
+                voxel_springs[fill[e as usize]] = (force_index[s], w / volume);
                 fill[e as usize] += 1;
             }
         }
         Ok(FrameSpec {
             voxel_offsets,
             voxel_springs,
+            force_index,
             with_velocity,
             dt,
         })
@@ -104,7 +114,7 @@ impl FrameSpec {
     }
 
     /// Potential energy 1/2 k (l - L)^2 of each spring whose lower end is
-    /// one of `nodes`, handed to `store` with its system index.
+    /// one of `nodes`, handed to `store` with its index in the force order.
     pub(super) fn springs_part(
         &self,
         model: &Model,
@@ -119,10 +129,7 @@ impl FrameSpec {
                 // way, which gives the same bits (only d.d enters).
                 let d = sub(x[s.node as usize], x[a]);
                 let e = dot3(d, d).sqrt() - s.rest;
-                store(
-                    model.system_index[first + j] as usize,
-                    0.5 * s.stiffness * e * e,
-                );
+                store(first + j, 0.5 * s.stiffness * e * e);
             }
         }
     }
@@ -139,7 +146,7 @@ impl FrameSpec {
     }
 
     /// The frame of `step` from complete buffers: the block energies summed
-    /// in block order, the spring energies in spring order.
+    /// in block order, the spring energies in the system's spring order.
     pub(super) fn finish(&self, step: usize, bufs: FrameView, dissipated: f64) -> Result<Frame> {
         if bufs.finite.iter().any(|f| !f) {
             bail!(
@@ -154,7 +161,11 @@ impl FrameSpec {
             stress: bufs.stress.to_vec(),
             energy: Energy {
                 kinetic: bufs.kinetic.iter().sum(),
-                strain: bufs.spring_energy.iter().sum(),
+                strain: self
+                    .force_index
+                    .iter()
+                    .map(|&f| bufs.spring_energy[f as usize])
+                    .sum(),
                 gravitational: bufs.gravitational.iter().sum(),
                 external_work: 0.0,
                 damping_loss: dissipated,
