@@ -19,41 +19,55 @@ CHAIR_SIM_FLAGS = ["--scheme", "euler", "--height", "0.3", "--tilt", "1,1,0,20",
 CHAIR_LOG = re.compile(r"(\d+) steps of .* simulation ([0-9.]+) s \(([0-9.e+]+) spring updates/s\), writing ([0-9.]+) s")
 
 
-def chair_runs(cmd, runs, record):
-    """The chair's 936 frames `runs` times as a whole vx-simulate process:
-    medians of wall time, of the simulation and writing times it logs, and of
-    spring updates per second."""
+def chair_samples(cmds, runs, samples):
+    """The chair's 936 frames as whole vx-simulate processes, `runs` rounds
+    of the commands in `cmds` ({label: command}) one after the other, so
+    each label sees the same minutes; appends wall and CPU time, the
+    simulation and writing times vx-simulate logs and its spring updates per
+    second to samples[label]. Returns the number of steps."""
     import resource
-    import statistics
     import time
-    walls, cpus, sims, writes, rates, steps = [], [], [], [], [], 0
+    steps = 0
     for _ in range(runs):
-        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        t0 = time.perf_counter()
-        p = subprocess.run(cmd, capture_output=True, text=True)
-        walls.append(time.perf_counter() - t0)
-        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        cpus.append(r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime)
-        if p.returncode != 0:
-            raise SystemExit(f"bench: chair run failed ({p.returncode}):\n{p.stderr}")
-        m = CHAIR_LOG.search(p.stderr)
-        if not m:
-            raise SystemExit(f"bench: no timing line in vx-simulate's log:\n{p.stderr}")
-        steps = int(m.group(1))
-        sims.append(float(m.group(2)))
-        rates.append(float(m.group(3)))
-        writes.append(float(m.group(4)))
-    med = statistics.median
+        for label, cmd in cmds.items():
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            wall = time.perf_counter() - t0
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if p.returncode != 0:
+                raise SystemExit(f"bench: chair run failed ({p.returncode}):\n{p.stderr}")
+            m = CHAIR_LOG.search(p.stderr)
+            if not m:
+                raise SystemExit(f"bench: no timing line in vx-simulate's log:\n{p.stderr}")
+            steps = int(m.group(1))
+            got = {"wall_s": wall, "cpu_s": r1.ru_utime + r1.ru_stime - r0.ru_utime - r0.ru_stime,
+                   "sim_s": float(m.group(2)), "rate": float(m.group(3)), "write_s": float(m.group(4))}
+            for k, v in got.items():
+                samples.setdefault(label, {}).setdefault(k, []).append(v)
+    return steps
+
+
+def chair_record(samples, steps, record):
+    """Medians (with min and max) of the chair samples: the 2-thread runs
+    under the chair.* names, the 1-thread runs beside them as a measure of
+    the machine's speed in the same minutes."""
+    import statistics
     sizes = {"frames": 936, "steps": steps}
-    samples = {"wall_s": walls, "cpu_s": cpus, "sim_s": sims, "write_s": writes, "rate": rates}
-    out = {k: med(v) for k, v in samples.items()}
-    out.update(steps=steps, runs=runs, best_wall_s=min(walls))
-    for key, name, unit in (("wall_s", "chair.936_frames_whole_process", "s"), ("cpu_s", "chair.936_frames_whole_process_cpu", "s"),
-                            ("sim_s", "chair.936_frames_simulation", "s"), ("write_s", "chair.936_frames_writing", "s"),
-                            ("rate", "chair.spring_updates_per_s", "1/s")):
-        r = record(name, out[key], unit, sizes=sizes, runs=runs)
-        r["min"] = min(samples[key])
-        r["max"] = max(samples[key])
+    names = (("wall_s", "whole_process", "s"), ("cpu_s", "whole_process_cpu", "s"), ("sim_s", "simulation", "s"),
+             ("write_s", "writing", "s"), ("rate", "spring_updates_per_s", "1/s"))
+    out = {}
+    for label, suffix in (("2", ""), ("1", "_1thread")):
+        got = samples[label]
+        runs = len(got["wall_s"])
+        med = {k: statistics.median(v) for k, v in got.items()}
+        med.update(steps=steps, runs=runs, best_wall_s=min(got["wall_s"]), best_sim_s=min(got["sim_s"]), worst_sim_s=max(got["sim_s"]))
+        for key, name, unit in names:
+            full = f"chair.spring_updates_per_s{suffix}" if key == "rate" else f"chair.936_frames_{name}{suffix}"
+            r = record(full, med[key], unit, sizes=sizes, runs=runs)
+            r["min"] = min(got[key])
+            r["max"] = max(got[key])
+        out[label] = med
     return out
 
 
@@ -251,9 +265,13 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
     record("voxelize.chair", sec, "s")
     subprocess.run([tool(ctx, "vx-pyramid"), w(ctx, "chair_labels.h5"), "-o", w(ctx, "chair_h.h5"), "--levels", "1", "--fixed", "none", "--loaded", "none", "-q"], check=True)
     subprocess.run([tool(ctx, "vx-assemble"), w(ctx, "chair_h.h5"), "--level", "1", "--model", "springs", "-o", w(ctx, "chair_springs.h5")] + CHAIR_SPRING_FLAGS + ["-q"], check=True)
-    chair_cmd = [tool(ctx, "vx-simulate"), w(ctx, "chair_springs.h5"), "-o", w(ctx, "chair_traj.h5")] + CHAIR_SIM_FLAGS + ["--threads", "2", "-v"]
-    t["chair"] = chair_runs(chair_cmd, max(runs, 5), record)
-    t["headline"]["chair"] = t["chair"]["wall_s"]
+    chair_cmd = [tool(ctx, "vx-simulate"), w(ctx, "chair_springs.h5"), "-o", w(ctx, "chair_traj.h5")] + CHAIR_SIM_FLAGS + ["-v", "--threads"]
+    chair_cmds = {"2": chair_cmd + ["2"], "1": chair_cmd + ["1"]}
+    # The VM's speed drifts over minutes: half the chair runs here, half
+    # after the library benchmarks, each 2-thread run next to a 1-thread one.
+    chair_batch = max(runs, 5)
+    chair = {}
+    chair_samples(chair_cmds, chair_batch, chair)
     chair_info = subprocess.run([tool(ctx, "vx-info"), w(ctx, "chair_springs.h5")], capture_output=True, text=True).stdout
     t["chair_info"] = chair_info[chair_info.find("summary:"):] if "summary:" in chair_info else ""
 
@@ -262,6 +280,10 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
     example_records(ctx, record, "bench_dynamics", ["390000", "20", "20"], "dynamics")
     objs = example_records(ctx, record, "springs_bench", (["--quick"] if ctx["quick"] else []) + [w(ctx, "chair_springs.h5")], "springs")
     t["lattice"] = lattice_table(objs)
+    steps = chair_samples(chair_cmds, chair_batch, chair)
+    both = chair_record(chair, steps, record)
+    t["chair"], t["chair_1thread"] = both["2"], both["1"]
+    t["headline"]["chair"] = t["chair"]["wall_s"]
     for threads, rows in sorted(t["lattice"].items()):
         e = fit_exponent([r["springs"] for r in rows], [r["step_ms"] for r in rows])
         if e is not None:
@@ -297,7 +319,9 @@ def report(result, t):
             "| run | paper (195 MHz R10000) | ours |", "|---|---|---|"]
     if "chair" in t.get("headline", {}):
         c = t["chair"]
-        out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs; ours: {chair_size(t)}) | 93 s (with display) | {c['wall_s']:.3f} s whole vx-simulate process, median of {c['runs']} (fastest {c['best_wall_s']:.3f} s; {c['cpu_s']:.3f} s of CPU): {c['sim_s']:.3f} s simulation, {c['write_s']:.3f} s writing the trajectory; {c['rate']:.3g} spring updates/s; {c['steps']:,} Euler steps |")
+        c1 = t.get("chair_1thread")
+        one = f"; at 1 thread in the same minutes {c1['sim_s']:.3f} s simulation, {c1['wall_s']:.3f} s whole process" if c1 else ""
+        out.append(f"| chair: 936 frames of the lattice (paper: 888 nodes, 6,326 springs; ours: {chair_size(t)}) | 93 s (with display) | {c['wall_s']:.3f} s whole vx-simulate process, median of {c['runs']} in two batches minutes apart (fastest {c['best_wall_s']:.3f} s; {c['cpu_s']:.3f} s of CPU): {c['sim_s']:.3f} s simulation (runs {c['best_sim_s']:.3f}-{c['worst_sim_s']:.3f} s), {c['write_s']:.3f} s writing the trajectory; {c['rate']:.3g} spring updates/s; {c['steps']:,} Euler steps{one} |")
     if "muscle" in t["headline"]:
         out.append(f"| muscle: 22 frames of direct integration at voxel size 8 (paper: 450 nodes) | 0.76 s | {t['headline']['muscle']:.3f} s (whole vx-simulate process) |")
     if "segment" in t["headline"]:
