@@ -736,6 +736,39 @@ impl<'a> Model<'a> {
         out: &mut [V3],
         energy: &mut E,
     ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.advance != Advance::Portable {
+            // SAFETY: `Advance::detect` picks AVX2 or AVX-512 only where the
+            // CPU has them, and with them AVX.
+            return unsafe { self.part_forces_avx(part, x, out, energy) };
+        }
+        self.part_forces_inline(part, x, out, energy)
+    }
+
+    /// [`Model::part_forces_with`] with the SSE2 kernel's instructions in
+    /// their AVX (three-operand) encoding: the same operations, so the same
+    /// bits, with the register copies of the two-operand forms gone (about
+    /// a tenth fewer instructions per spring).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    unsafe fn part_forces_avx<E: EnergySink>(
+        &self,
+        part: &Part,
+        x: &[V3],
+        out: &mut [V3],
+        energy: &mut E,
+    ) {
+        self.part_forces_inline(part, x, out, energy)
+    }
+
+    #[inline(always)]
+    fn part_forces_inline<E: EnergySink>(
+        &self,
+        part: &Part,
+        x: &[V3],
+        out: &mut [V3],
+        energy: &mut E,
+    ) {
         out.fill([0.0; 3]);
         let lo = part.nodes.start;
         for s in &part.incoming {
