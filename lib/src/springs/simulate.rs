@@ -604,11 +604,12 @@ impl<'a> Model<'a> {
         acc
     }
 
-    /// [`Model::add_own_springs`] with x and y of each vector in one SSE2
-    /// register (part of every x86-64 CPU): the same IEEE operations in the
-    /// same order as [`force`], hence the same bits as the scalar code,
-    /// with about a third fewer instructions per spring (the loop is bound
-    /// by instruction throughput, not by the divider).
+    /// [`Model::add_own_springs`] in SSE2 (part of every x86-64 CPU), two
+    /// springs at a time, one per lane: the same IEEE operations in the
+    /// same order as [`force`], and the forces added to a's sum in spring
+    /// order, hence the same bits as the scalar code, with half the square
+    /// roots and divisions issued and fewer instructions per spring. An odd
+    /// last spring goes alone, with x and y in one register.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     fn add_own_springs_sse2<E: EnergySink>(
@@ -626,15 +627,63 @@ impl<'a> Model<'a> {
         // unaligned loads and stores stay within it.
         unsafe {
             let pa = x[a].as_ptr();
-            let (xa, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
+            let (xa_xy, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
+            let (xa, ya, za2) = (
+                _mm_set1_pd(*pa),
+                _mm_set1_pd(*pa.add(1)),
+                _mm_set1_pd(*pa.add(2)),
+            );
             let (mut acc_xy, mut acc_z) = (_mm_loadu_pd(acc.as_ptr()), _mm_load_sd(&acc[2]));
             let first = self.first[a] as usize;
-            for (j, s) in self.own_springs(a).iter().enumerate() {
+            let springs = self.own_springs(a);
+            // Subtracts f (x, y in one register, z in the low lane of the
+            // other) at b's end when b lies in `out`.
+            let mut scatter = |b: usize, f_xy: __m128d, f_z: __m128d| {
+                // b > a >= lo, so the subtraction cannot wrap.
+                if let Some(ob) = out.get_mut(b - lo) {
+                    let pb = ob.as_mut_ptr();
+                    _mm_storeu_pd(pb, _mm_sub_pd(_mm_loadu_pd(pb), f_xy));
+                    _mm_store_sd(pb.add(2), _mm_sub_sd(_mm_load_sd(pb.add(2)), f_z));
+                }
+            };
+            let mut pairs = springs.chunks_exact(2);
+            for (p, pair) in pairs.by_ref().enumerate() {
+                let (s1, s2) = (&pair[0], &pair[1]);
+                let (b1, b2) = (s1.node as usize, s2.node as usize);
+                let (p1, p2) = (x[b1].as_ptr(), x[b2].as_ptr());
+                let (xy1, xy2) = (_mm_loadu_pd(p1), _mm_loadu_pd(p2));
+                let dx = _mm_sub_pd(_mm_unpacklo_pd(xy1, xy2), xa);
+                let dy = _mm_sub_pd(_mm_unpackhi_pd(xy1, xy2), ya);
+                let dz = _mm_sub_pd(_mm_loadh_pd(_mm_load_sd(p1.add(2)), p2.add(2)), za2);
+                // (dx dx + dy dy) + dz dz, as dot3.
+                let ll = _mm_add_pd(
+                    _mm_add_pd(_mm_mul_pd(dx, dx), _mm_mul_pd(dy, dy)),
+                    _mm_mul_pd(dz, dz),
+                );
+                let l = _mm_sqrt_pd(ll);
+                let stretch = _mm_sub_pd(l, _mm_set_pd(s2.rest, s1.rest));
+                if E::ON {
+                    let mut e = [0.0; 2];
+                    _mm_storeu_pd(e.as_mut_ptr(), stretch);
+                    energy.store(first + 2 * p, 0.5 * s1.stiffness * e[0] * e[0]);
+                    energy.store(first + 2 * p + 1, 0.5 * s2.stiffness * e[1] * e[1]);
+                }
+                // k (l - L) / l, as force.
+                let k = _mm_set_pd(s2.stiffness, s1.stiffness);
+                let c = _mm_div_pd(_mm_mul_pd(k, stretch), l);
+                let (fx, fy, fz) = (_mm_mul_pd(c, dx), _mm_mul_pd(c, dy), _mm_mul_pd(c, dz));
+                let (f1_xy, f2_xy) = (_mm_unpacklo_pd(fx, fy), _mm_unpackhi_pd(fx, fy));
+                let f2_z = _mm_unpackhi_pd(fz, fz);
+                acc_xy = _mm_add_pd(_mm_add_pd(acc_xy, f1_xy), f2_xy);
+                acc_z = _mm_add_sd(_mm_add_sd(acc_z, fz), f2_z);
+                scatter(b1, f1_xy, fz);
+                scatter(b2, f2_xy, f2_z);
+            }
+            if let [s] = pairs.remainder() {
                 let b = s.node as usize;
                 let pb = x[b].as_ptr();
-                let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa);
+                let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa_xy);
                 let d_z = _mm_sub_sd(_mm_load_sd(pb.add(2)), za);
-                // (dx dx + dy dy) + dz dz, as dot3.
                 let sq = _mm_mul_pd(d_xy, d_xy);
                 let ll = _mm_add_sd(
                     _mm_add_sd(sq, _mm_unpackhi_pd(sq, sq)),
@@ -644,21 +693,15 @@ impl<'a> Model<'a> {
                 let stretch = _mm_sub_sd(l, _mm_set_sd(s.rest));
                 if E::ON {
                     let e = _mm_cvtsd_f64(stretch);
-                    energy.store(first + j, 0.5 * s.stiffness * e * e);
+                    energy.store(first + springs.len() - 1, 0.5 * s.stiffness * e * e);
                 }
-                // k (l - L) / l, as force.
                 let k_stretch = _mm_mul_sd(_mm_set_sd(s.stiffness), stretch);
                 let c = _mm_div_sd(k_stretch, l);
                 let f_xy = _mm_mul_pd(_mm_unpacklo_pd(c, c), d_xy);
                 let f_z = _mm_mul_sd(c, d_z);
                 acc_xy = _mm_add_pd(acc_xy, f_xy);
                 acc_z = _mm_add_sd(acc_z, f_z);
-                // b > a >= lo, so the subtraction cannot wrap.
-                if let Some(ob) = out.get_mut(b - lo) {
-                    let pb = ob.as_mut_ptr();
-                    _mm_storeu_pd(pb, _mm_sub_pd(_mm_loadu_pd(pb), f_xy));
-                    _mm_store_sd(pb.add(2), _mm_sub_sd(_mm_load_sd(pb.add(2)), f_z));
-                }
+                scatter(b, f_xy, f_z);
             }
             let mut sum = [0.0; 3];
             _mm_storeu_pd(sum.as_mut_ptr(), acc_xy);
