@@ -880,15 +880,16 @@ impl<'a> Model<'a> {
             };
             self.advance.run(flat, dt, b);
             let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
-            for (k, (x, v)) in xb.iter_mut().zip(vb).enumerate() {
-                let i = i0 + k;
-                power += masses[i] * dot3(*v, *v);
-                if self.pinned[i] {
+            let block = i0..i0 + xb.len();
+            let per_node = (masses[block.clone()].iter()).zip(&self.pinned[block]);
+            for ((x, v), (&m, &pinned)) in xb.iter_mut().zip(vb).zip(per_node) {
+                power += m * dot3(*v, *v);
+                if pinned {
                     *v = [0.0; 3];
                 }
                 match ground {
                     Some(g) => {
-                        if let Some((r, _)) = ground_node(x, v, masses[i], self.gravity, g, slow) {
+                        if let Some((r, _)) = ground_node(x, v, m, self.gravity, g, slow) {
                             removed += r;
                         }
                     }
