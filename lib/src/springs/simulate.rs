@@ -294,6 +294,9 @@ struct Part {
     halo: Vec<u32>,
     /// The part's nodes in other parts' halos, ascending.
     exported: Vec<u32>,
+    /// The springs of the nodes from the range's start to here all end in
+    /// the range.
+    inner_end: usize,
 }
 
 /// A spring whose lower end lies before a part and whose upper end lies in
@@ -384,6 +387,12 @@ struct Model<'a> {
 impl<'a> Model<'a> {
     fn new(sys: &'a SpringSystem, gravity: V3) -> Self {
         let n = sys.nodes.len();
+        // The force loop reads positions unchecked (the readers validate
+        // files; a system built in code must hold to it too).
+        assert!(
+            sys.pairs.iter().flatten().all(|&i| (i as usize) < n),
+            "a spring end is not a node"
+        );
         // Springs grouped by lower end (a counting sort), by upper end
         // within a group.
         let mut first = vec![0u32; n + 1];
@@ -488,6 +497,7 @@ impl<'a> Model<'a> {
                 incoming: Vec::new(),
                 halo: Vec::new(),
                 exported: Vec::new(),
+                inner_end: start,
             });
             start = end;
         }
@@ -527,6 +537,13 @@ impl<'a> Model<'a> {
             e.sort_unstable();
             e.dedup();
             part.exported = e;
+            let r = part.nodes.clone();
+            let leaves = |a: &usize| {
+                self.own_springs(*a)
+                    .iter()
+                    .any(|s| s.node as usize >= r.end)
+            };
+            part.inner_end = r.clone().find(leaves).unwrap_or(r.end);
         }
         parts
     }
@@ -560,7 +577,31 @@ impl<'a> Model<'a> {
     ) -> V3 {
         #[cfg(target_arch = "x86_64")]
         {
-            self.add_own_springs_sse2(a, x, acc, out, lo, energy)
+            self.add_own_springs_sse2::<E, false>(a, x, acc, out, lo, energy)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self.add_own_springs_scalar(a, x, acc, out, lo, energy)
+        }
+    }
+
+    /// [`Model::add_own_springs_with`] without bounds checks.
+    ///
+    /// SAFETY: every upper end b of a's springs lies in `out` (b - lo <
+    /// out.len()) and in `x`.
+    #[inline(always)]
+    unsafe fn add_own_springs_in<E: EnergySink>(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.add_own_springs_sse2::<E, true>(a, x, acc, out, lo, energy)
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
@@ -609,10 +650,12 @@ impl<'a> Model<'a> {
     /// same order as [`force`], and the forces added to a's sum in spring
     /// order, hence the same bits as the scalar code, with half the square
     /// roots and divisions issued and fewer instructions per spring. An odd
-    /// last spring goes alone, with x and y in one register.
+    /// last spring goes alone, with x and y in one register. With `ALL_IN`
+    /// (the caller's promise of [`Model::add_own_springs_in`]) it skips the
+    /// bounds checks.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn add_own_springs_sse2<E: EnergySink>(
+    fn add_own_springs_sse2<E: EnergySink, const ALL_IN: bool>(
         &self,
         a: usize,
         x: &[V3],
@@ -640,7 +683,12 @@ impl<'a> Model<'a> {
             // other) at b's end when b lies in `out`.
             let mut scatter = |b: usize, f_xy: __m128d, f_z: __m128d| {
                 // b > a >= lo, so the subtraction cannot wrap.
-                if let Some(ob) = out.get_mut(b - lo) {
+                let ob = if ALL_IN {
+                    Some(out.get_unchecked_mut(b - lo))
+                } else {
+                    out.get_mut(b - lo)
+                };
+                if let Some(ob) = ob {
                     let pb = ob.as_mut_ptr();
                     _mm_storeu_pd(pb, _mm_sub_pd(_mm_loadu_pd(pb), f_xy));
                     _mm_store_sd(pb.add(2), _mm_sub_sd(_mm_load_sd(pb.add(2)), f_z));
@@ -650,7 +698,11 @@ impl<'a> Model<'a> {
             for (p, pair) in pairs.by_ref().enumerate() {
                 let (s1, s2) = (&pair[0], &pair[1]);
                 let (b1, b2) = (s1.node as usize, s2.node as usize);
-                let (p1, p2) = (x[b1].as_ptr(), x[b2].as_ptr());
+                let (p1, p2) = if ALL_IN {
+                    (x.get_unchecked(b1).as_ptr(), x.get_unchecked(b2).as_ptr())
+                } else {
+                    (x[b1].as_ptr(), x[b2].as_ptr())
+                };
                 let (xy1, xy2) = (_mm_loadu_pd(p1), _mm_loadu_pd(p2));
                 let dx = _mm_sub_pd(_mm_unpacklo_pd(xy1, xy2), xa);
                 let dy = _mm_sub_pd(_mm_unpackhi_pd(xy1, xy2), ya);
@@ -681,7 +733,7 @@ impl<'a> Model<'a> {
             }
             if let [s] = pairs.remainder() {
                 let b = s.node as usize;
-                let pb = x[b].as_ptr();
+                let pb = if ALL_IN { x.get_unchecked(b) } else { &x[b] }.as_ptr();
                 let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa_xy);
                 let d_z = _mm_sub_sd(_mm_load_sd(pb.add(2)), za);
                 let sq = _mm_mul_pd(d_xy, d_xy);
@@ -821,7 +873,13 @@ impl<'a> Model<'a> {
                 out[b][c] -= f[c];
             }
         }
-        for a in part.nodes.clone() {
+        assert!(x.len() == self.sys.nodes.len() && out.len() == part.nodes.len());
+        for a in part.nodes.start..part.inner_end {
+            // SAFETY: the springs of nodes before `inner_end` end in the
+            // part (see `partition`), and every node is in x.
+            out[a - lo] = unsafe { self.add_own_springs_in(a, x, out[a - lo], out, lo, energy) };
+        }
+        for a in part.inner_end..part.nodes.end {
             out[a - lo] = self.add_own_springs_with(a, x, out[a - lo], out, lo, energy);
         }
     }
