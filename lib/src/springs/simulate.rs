@@ -2553,6 +2553,29 @@ mod tests {
     }
 
     #[test]
+    fn a_parts_unchecked_nodes_are_those_before_its_first_spring_out() {
+        let sys = block([8, 6, 5], 0.0);
+        let model = Model::new(&sys, [0.0; 3]);
+        for count in [1, 2, 3] {
+            for part in model.partition(count) {
+                let r = part.nodes.clone();
+                let leaves = |a: usize| {
+                    model
+                        .own_springs(a)
+                        .iter()
+                        .any(|s| s.node as usize >= r.end)
+                };
+                assert!((r.start..part.inner_end).all(|a| !leaves(a)), "{r:?}");
+                assert!(part.inner_end == r.end || leaves(part.inner_end), "{r:?}");
+                assert_eq!(
+                    part.inner_end == r.end,
+                    count == 1 || r.end == sys.nodes.len()
+                );
+            }
+        }
+    }
+
+    #[test]
     fn parallel_and_serial_force_paths_agree_bit_for_bit() {
         let sys = big_block();
         assert!(sys.pairs.len() >= PARALLEL_SPRINGS);
