@@ -938,21 +938,25 @@ impl<'a> Model<'a> {
             };
             self.advance.run(flat, dt, b);
             let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
-            let block = i0..i0 + xb.len();
-            let per_node = (masses[block.clone()].iter()).zip(&self.pinned[block]);
-            for ((x, v), (&m, &pinned)) in xb.iter_mut().zip(vb).zip(per_node) {
+            let m = &masses[i0..i0 + xb.len()];
+            // Pinned nodes need no zeroing: their velocity is zero from the
+            // start, the update adds no acceleration and the ground none
+            // (tested).
+            for (v, m) in vb.iter().zip(m) {
                 power += m * dot3(*v, *v);
-                if pinned {
-                    *v = [0.0; 3];
-                }
-                match ground {
-                    Some(g) => {
+            }
+            match ground {
+                // Only blocks with a node not above the plane (or NaN)
+                // need the per-node projection.
+                Some(g) if xb.iter().any(|x| !(x[2] >= 0.0)) => {
+                    for ((x, v), &m) in xb.iter_mut().zip(vb).zip(m) {
                         if let Some((r, _)) = ground_node(x, v, m, self.gravity, g, slow) {
                             removed += r;
                         }
                     }
-                    None => lowest = lowest.min(x[2]),
                 }
+                Some(_) => {}
+                None => lowest = xb.iter().fold(lowest, |low, x| low.min(x[2])),
             }
             (sums.power[j], sums.removed[j], sums.lowest[j]) = (power, removed, lowest);
         }
@@ -2736,6 +2740,73 @@ mod tests {
             assert_eq!(x, x_ref, "{path:?}");
             assert_eq!(v, v_ref, "{path:?}");
             assert_eq!(x[15..18], x0[15..18], "a pinned node moved on {path:?}");
+        }
+    }
+
+    #[test]
+    fn pinned_nodes_never_move_on_any_path() {
+        // A tilted block dropped onto the ground with one face's nodes
+        // pinned in mid-air: the rest swings and hits the ground, the pinned
+        // nodes keep their place and zero velocity, bit for bit.
+        let mut sys = block([8, 6, 5], 0.5);
+        let pinned: Vec<u32> = (0..sys.nodes.len() as u32)
+            .filter(|&i| sys.node_grid[i as usize][0] == 0)
+            .collect();
+        sys.fixed_nodes = pinned.clone();
+        let pl = Placement {
+            tilt: Some(([0.0, 1.0, 0.0], 0.3)),
+            height: Some(2e-4),
+            ..Default::default()
+        };
+        for (scheme, threads) in [
+            (Scheme::Euler, 1),
+            (Scheme::Euler, 2),
+            (Scheme::Midpoint(4), 1),
+        ] {
+            let limit = stability_limit(&sys, scheme);
+            let s = SimSettings {
+                scheme,
+                dt: 0.5 * limit,
+                frame_every: 10,
+                frames: 30,
+                with_velocity: true,
+                ground: Some(Ground {
+                    restitution: 0.5,
+                    friction: 0.5,
+                }),
+                ..Default::default()
+            };
+            let (frames, summary) =
+                on_threads(threads, || collect(&sys, &s, place(&sys, &pl).unwrap()));
+            assert!(summary.max_depth == 0.0);
+            let (start, last) = (
+                &frames[0].displacement,
+                &frames.last().unwrap().displacement,
+            );
+            let moved = (0..sys.nodes.len()).filter(|i| last[*i] != start[*i]);
+            assert!(
+                moved.count() > sys.nodes.len() / 2,
+                "{scheme:?}: the block should move"
+            );
+            let touches = |f: &Frame| {
+                (0..sys.nodes.len()).any(|i| sys.nodes[i][2] + f.displacement[i][2] < 1e-12)
+            };
+            assert!(
+                frames.iter().any(touches),
+                "{scheme:?}: the block should reach the ground"
+            );
+            for f in &frames {
+                let v = f.velocity.as_ref().unwrap();
+                for &i in &pinned {
+                    let i = i as usize;
+                    assert_eq!(
+                        f.displacement[i], start[i],
+                        "{scheme:?} node {i} at t = {}",
+                        f.time
+                    );
+                    assert_eq!(v[i], [0.0; 3], "{scheme:?} node {i} at t = {}", f.time);
+                }
+            }
         }
     }
 
