@@ -948,7 +948,7 @@ impl<'a> Model<'a> {
             match ground {
                 // Only blocks with a node not above the plane (or NaN)
                 // need the per-node projection.
-                Some(g) if xb.iter().any(|x| !(x[2] >= 0.0)) => {
+                Some(g) if xb.iter().any(|x| x[2] < 0.0 || x[2].is_nan()) => {
                     for ((x, v), &m) in xb.iter_mut().zip(vb).zip(m) {
                         if let Some((r, _)) = ground_node(x, v, m, self.gravity, g, slow) {
                             removed += r;
