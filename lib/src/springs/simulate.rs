@@ -577,7 +577,8 @@ impl<'a> Model<'a> {
     ) -> V3 {
         #[cfg(target_arch = "x86_64")]
         {
-            self.add_own_springs_sse2::<E, false>(a, x, acc, out, lo, energy)
+            // SAFETY: without ALL_IN every access is checked.
+            unsafe { self.add_own_springs_sse2::<E, false>(a, x, acc, out, lo, energy) }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
@@ -651,11 +652,12 @@ impl<'a> Model<'a> {
     /// order, hence the same bits as the scalar code, with half the square
     /// roots and divisions issued and fewer instructions per spring. An odd
     /// last spring goes alone, with x and y in one register. With `ALL_IN`
-    /// (the caller's promise of [`Model::add_own_springs_in`]) it skips the
-    /// bounds checks.
+    /// it skips the bounds checks.
+    ///
+    /// SAFETY: with `ALL_IN`, the promise of [`Model::add_own_springs_in`].
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
-    fn add_own_springs_sse2<E: EnergySink, const ALL_IN: bool>(
+    unsafe fn add_own_springs_sse2<E: EnergySink, const ALL_IN: bool>(
         &self,
         a: usize,
         x: &[V3],
@@ -666,8 +668,9 @@ impl<'a> Model<'a> {
     ) -> V3 {
         use std::arch::x86_64::*;
         // SAFETY: SSE2 is in the x86-64 baseline; every pointer comes from
-        // a bounds-checked element ([f64; 3]: xy at 0, z at 2), and the
-        // unaligned loads and stores stay within it.
+        // an element ([f64; 3]: xy at 0, z at 2) that is bounds-checked or,
+        // with ALL_IN, in bounds by the caller's promise, and the unaligned
+        // loads and stores stay within it.
         unsafe {
             let pa = x[a].as_ptr();
             let (xa_xy, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
