@@ -575,23 +575,16 @@ impl<'a> Model<'a> {
         lo: usize,
         energy: &mut E,
     ) -> V3 {
-        #[cfg(target_arch = "x86_64")]
-        {
-            // SAFETY: without ALL_IN every access is checked.
-            unsafe { self.add_own_springs_sse2::<E, false>(a, x, acc, out, lo, energy) }
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            self.add_own_springs_scalar(a, x, acc, out, lo, energy)
-        }
+        // SAFETY: without ALL_IN every access is checked.
+        unsafe { self.add_own_springs_in::<E, false>(a, x, acc, out, lo, energy) }
     }
 
-    /// [`Model::add_own_springs_with`] without bounds checks.
+    /// [`Model::add_own_springs_with`], without bounds checks with `ALL_IN`.
     ///
-    /// SAFETY: every upper end b of a's springs lies in `out` (b - lo <
-    /// out.len()) and in `x`.
+    /// SAFETY: with `ALL_IN`, every upper end b of a's springs lies in
+    /// `out` (b - lo < out.len()) and in `x`.
     #[inline(always)]
-    unsafe fn add_own_springs_in<E: EnergySink>(
+    unsafe fn add_own_springs_in<E: EnergySink, const ALL_IN: bool>(
         &self,
         a: usize,
         x: &[V3],
@@ -602,7 +595,7 @@ impl<'a> Model<'a> {
     ) -> V3 {
         #[cfg(target_arch = "x86_64")]
         {
-            self.add_own_springs_sse2::<E, true>(a, x, acc, out, lo, energy)
+            self.add_own_springs_sse2::<E, ALL_IN>(a, x, acc, out, lo, energy)
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
@@ -654,7 +647,8 @@ impl<'a> Model<'a> {
     /// last spring goes alone, with x and y in one register. With `ALL_IN`
     /// it skips the bounds checks.
     ///
-    /// SAFETY: with `ALL_IN`, the promise of [`Model::add_own_springs_in`].
+    /// SAFETY: with `ALL_IN`, the promise of [`Model::add_own_springs_in`]
+    /// with it.
     #[cfg(target_arch = "x86_64")]
     #[inline(always)]
     unsafe fn add_own_springs_sse2<E: EnergySink, const ALL_IN: bool>(
@@ -880,7 +874,8 @@ impl<'a> Model<'a> {
         for a in part.nodes.start..part.inner_end {
             // SAFETY: the springs of nodes before `inner_end` end in the
             // part (see `partition`), and every node is in x.
-            out[a - lo] = unsafe { self.add_own_springs_in(a, x, out[a - lo], out, lo, energy) };
+            out[a - lo] =
+                unsafe { self.add_own_springs_in::<E, true>(a, x, out[a - lo], out, lo, energy) };
         }
         for a in part.inner_end..part.nodes.end {
             out[a - lo] = self.add_own_springs_with(a, x, out[a - lo], out, lo, energy);
