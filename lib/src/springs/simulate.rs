@@ -839,8 +839,7 @@ impl<'a> Model<'a> {
 
     /// [`Model::part_forces_with`] with the SSE2 kernel's instructions in
     /// their AVX (three-operand) encoding: the same operations, so the same
-    /// bits, with the register copies of the two-operand forms gone (about
-    /// a tenth fewer instructions per spring).
+    /// bits, with the register copies of the two-operand forms gone.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx")]
     unsafe fn part_forces_avx<E: EnergySink>(
@@ -1069,15 +1068,15 @@ fn cpu_has_prefetchw() -> bool {
     false
 }
 
-/// Asks for the cache lines of the positions `x[i]` of `nodes` (read, or
-/// with `for_write` to be written; only where the CPU has PREFETCHW), all at
-/// once. Each thread of [`euler_threaded`] reads the positions other threads
+/// Asks for the cache lines of the positions `x[i]` of `nodes` (to read,
+/// or with `for_write` to write), all at once. Each thread of [`euler_threaded`] reads the positions other threads
 /// wrote in the step before next to their ranges, and writes positions they
 /// read; fetched one by one as the loops reach them, those lines cost the
 /// 2-thread chair about a tenth of its time.
 ///
 /// SAFETY: `x` points to at least `max(nodes) + 1` positions (a prefetch
-/// never faults, nor changes memory).
+/// never faults, nor changes memory); with `for_write`, the CPU has
+/// PREFETCHW ([`cpu_has_prefetchw`]).
 #[inline(always)]
 unsafe fn prefetch_nodes(x: *const V3, nodes: &[u32], for_write: bool) {
     #[cfg(target_arch = "x86_64")]
