@@ -1,0 +1,379 @@
+//! The voxel lattice of one multigrid level and its coarsening by 2.
+//!
+//! Coarse-domain rule (shared with the hierarchy's consistent levels): a
+//! coarse cell exists where *any* fine cell under it does, so the coarse
+//! domain covers every fine voxel and trilinear interpolation from the
+//! coarse nodes reaches every fine node from inside a coarse cell.
+
+use anyhow::{bail, Result};
+use rayon::prelude::*;
+
+use crate::model::VTK_HEX_CORNERS;
+
+/// Cells and nodes of one level on an integer lattice (index 0 at the
+/// lowest corner of the object; node (i,j,k) of a level with ratio r to the
+/// finest sits at finest-lattice position r*(i,j,k)).
+#[derive(Debug, Clone)]
+pub struct Grid {
+    /// Cell index (i, j, k) per cell.
+    pub cells: Vec<[i32; 3]>,
+    /// Corner nodes per cell, VTK_HEXAHEDRON order.
+    pub cell_nodes: Vec<[u32; 8]>,
+    /// Lattice index (i, j, k) per node.
+    pub nodes: Vec<[i32; 3]>,
+}
+
+/// Sort key of a lattice index: (k, j, i) lexicographic.
+fn key(g: [i32; 3]) -> u64 {
+    ((g[2] as u64) << 42) | ((g[1] as u64) << 21) | g[0] as u64
+}
+
+const MAX_INDEX: i32 = (1 << 21) - 1;
+
+impl Grid {
+    /// The lattice of a voxel mesh: nodes at `positions` on a lattice of
+    /// spacing `h`, elements in VTK_HEXAHEDRON order. Fails when the mesh is
+    /// not made of whole lattice cells.
+    pub fn from_mesh(positions: &[[f64; 3]], h: [f64; 3], elements: &[[u32; 8]]) -> Result<Self> {
+        if positions.is_empty() || elements.is_empty() {
+            bail!("multigrid needs a mesh with nodes and elements");
+        }
+        let mut lo = [f64::INFINITY; 3];
+        for p in positions {
+            for c in 0..3 {
+                lo[c] = lo[c].min(p[c]);
+            }
+        }
+        let mut nodes = Vec::with_capacity(positions.len());
+        for (n, p) in positions.iter().enumerate() {
+            let mut g = [0i32; 3];
+            for c in 0..3 {
+                let t = (p[c] - lo[c]) / h[c];
+                let r = t.round();
+                if !(r.is_finite() && (t - r).abs() < 1e-6 && r <= MAX_INDEX as f64) {
+                    bail!(
+                        "node {n} at {p:?} is not on the voxel lattice of spacing {h:?}: multigrid needs a voxel mesh (use --solver direct)"
+                    );
+                }
+                g[c] = r as i32;
+            }
+            nodes.push(g);
+        }
+        let mut cells = Vec::with_capacity(elements.len());
+        for (e, el) in elements.iter().enumerate() {
+            if el.iter().any(|&n| n as usize >= nodes.len()) {
+                bail!("element {e} refers to a node beyond the {} nodes", nodes.len());
+            }
+            let base = nodes[el[0] as usize];
+            for (a, &n) in el.iter().enumerate() {
+                let g = nodes[n as usize];
+                let want = [
+                    base[0] + VTK_HEX_CORNERS[a][0],
+                    base[1] + VTK_HEX_CORNERS[a][1],
+                    base[2] + VTK_HEX_CORNERS[a][2],
+                ];
+                if g != want {
+                    bail!(
+                        "element {e} is not a lattice cell in VTK_HEXAHEDRON order (corner {a} at lattice {g:?}, expected {want:?}): multigrid needs a voxel mesh (use --solver direct)"
+                    );
+                }
+            }
+            cells.push(base);
+        }
+        Ok(Grid {
+            cells,
+            cell_nodes: elements.to_vec(),
+            nodes,
+        })
+    }
+
+    pub fn n_nodes(&self) -> usize {
+        self.nodes.len()
+    }
+
+    pub fn n_cells(&self) -> usize {
+        self.cells.len()
+    }
+
+    /// The coarse grid (any-child rule), the coarse cell of each of this
+    /// grid's cells, and the trilinear prolongation from coarse to fine
+    /// nodes.
+    pub fn coarsen(&self) -> Result<(Grid, Vec<u32>, Prolongation)> {
+        let half = |g: [i32; 3]| [g[0].div_euclid(2), g[1].div_euclid(2), g[2].div_euclid(2)];
+        let mut ckeys: Vec<u64> = self.cells.iter().map(|&c| key(half(c))).collect();
+        ckeys.par_sort_unstable();
+        ckeys.dedup();
+        let unkey = |k: u64| {
+            [
+                (k & 0x1f_ffff) as i32,
+                ((k >> 21) & 0x1f_ffff) as i32,
+                (k >> 42) as i32,
+            ]
+        };
+        let cells: Vec<[i32; 3]> = ckeys.iter().map(|&k| unkey(k)).collect();
+        let mut nkeys: Vec<u64> = cells
+            .iter()
+            .flat_map(|c| {
+                VTK_HEX_CORNERS
+                    .iter()
+                    .map(move |o| key([c[0] + o[0], c[1] + o[1], c[2] + o[2]]))
+            })
+            .collect();
+        nkeys.par_sort_unstable();
+        nkeys.dedup();
+        let nodes: Vec<[i32; 3]> = nkeys.iter().map(|&k| unkey(k)).collect();
+        let node_of = |g: [i32; 3]| -> Option<u32> {
+            nkeys.binary_search(&key(g)).ok().map(|i| i as u32)
+        };
+        let cell_nodes: Vec<[u32; 8]> = cells
+            .iter()
+            .map(|c| {
+                let mut out = [0u32; 8];
+                for (a, o) in VTK_HEX_CORNERS.iter().enumerate() {
+                    // Every corner of a coarse cell was inserted above.
+                    out[a] = node_of([c[0] + o[0], c[1] + o[1], c[2] + o[2]]).unwrap_or(u32::MAX);
+                }
+                out
+            })
+            .collect();
+        let parent: Vec<u32> = self
+            .cells
+            .par_iter()
+            .map(|&c| ckeys.binary_search(&key(half(c))).map(|i| i as u32).unwrap_or(u32::MAX))
+            .collect();
+        // Trilinear weights per fine node: per axis an even index sits on a
+        // coarse node, an odd one halfway between two.
+        let mut ptr = Vec::with_capacity(self.nodes.len() + 1);
+        ptr.push(0usize);
+        let mut idx = Vec::with_capacity(self.nodes.len() * 3);
+        let mut w = Vec::with_capacity(self.nodes.len() * 3);
+        for (n, &g) in self.nodes.iter().enumerate() {
+            let axis = |v: i32| -> [(i32, f64); 2] {
+                if v.rem_euclid(2) == 0 {
+                    [(v.div_euclid(2), 1.0), (0, 0.0)]
+                } else {
+                    [(v.div_euclid(2), 0.5), (v.div_euclid(2) + 1, 0.5)]
+                }
+            };
+            let (ax, ay, az) = (axis(g[0]), axis(g[1]), axis(g[2]));
+            let mut entries: Vec<(u32, f64)> = Vec::with_capacity(8);
+            for &(k, wz) in &az {
+                for &(j, wy) in &ay {
+                    for &(i, wx) in &ax {
+                        let wt = wx * wy * wz;
+                        if wt == 0.0 {
+                            continue;
+                        }
+                        let Some(m) = node_of([i, j, k]) else {
+                            bail!("fine node {n} at lattice {g:?} has no coarse cell around it (internal error in the coarsening)");
+                        };
+                        entries.push((m, wt));
+                    }
+                }
+            }
+            entries.sort_by_key(|e| e.0);
+            for (m, wt) in entries {
+                idx.push(m);
+                w.push(wt);
+            }
+            ptr.push(idx.len());
+        }
+        let p = Prolongation::new(nodes.len(), ptr, idx, w);
+        Ok((
+            Grid {
+                cells,
+                cell_nodes,
+                nodes,
+            },
+            parent,
+            p,
+        ))
+    }
+}
+
+/// Node-level trilinear prolongation (the same weights for each of the
+/// three components), stored by fine node and, transposed, by coarse node
+/// so both directions are gathers (parallel, and the same bits for any
+/// thread count).
+#[derive(Debug, Clone)]
+pub struct Prolongation {
+    pub n_coarse: usize,
+    ptr: Vec<usize>,
+    idx: Vec<u32>,
+    w: Vec<f64>,
+    t_ptr: Vec<usize>,
+    t_idx: Vec<u32>,
+    t_w: Vec<f64>,
+}
+
+impl Prolongation {
+    fn new(n_coarse: usize, ptr: Vec<usize>, idx: Vec<u32>, w: Vec<f64>) -> Self {
+        let n_fine = ptr.len() - 1;
+        let mut t_ptr = vec![0usize; n_coarse + 1];
+        for &m in &idx {
+            t_ptr[m as usize + 1] += 1;
+        }
+        for i in 0..n_coarse {
+            t_ptr[i + 1] += t_ptr[i];
+        }
+        let mut fill = t_ptr.clone();
+        let mut t_idx = vec![0u32; idx.len()];
+        let mut t_w = vec![0.0; idx.len()];
+        for f in 0..n_fine {
+            for p in ptr[f]..ptr[f + 1] {
+                let m = idx[p] as usize;
+                t_idx[fill[m]] = f as u32;
+                t_w[fill[m]] = w[p];
+                fill[m] += 1;
+            }
+        }
+        Prolongation {
+            n_coarse,
+            ptr,
+            idx,
+            w,
+            t_ptr,
+            t_idx,
+            t_w,
+        }
+    }
+
+    pub fn n_fine(&self) -> usize {
+        self.ptr.len() - 1
+    }
+
+    /// Coarse nodes and weights of fine node `f`.
+    pub fn row(&self, f: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        (self.ptr[f]..self.ptr[f + 1]).map(|p| (self.idx[p] as usize, self.w[p]))
+    }
+
+    /// fine += P coarse (DOF vectors, 3 per node); `fine_free[d]` false
+    /// keeps DOF d at zero.
+    pub fn prolong_add(&self, coarse: &[f64], fine: &mut [f64], fine_free: Option<&[bool]>) {
+        fine.par_chunks_mut(3 * 512)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, v) in chunk.chunks_exact_mut(3).enumerate() {
+                    let f = c * 512 + k;
+                    let mut acc = [0.0; 3];
+                    for (m, wt) in self.row(f) {
+                        for d in 0..3 {
+                            acc[d] += wt * coarse[3 * m + d];
+                        }
+                    }
+                    for d in 0..3 {
+                        if fine_free.is_none_or(|fr| fr[3 * f + d]) {
+                            v[d] += acc[d];
+                        }
+                    }
+                }
+            });
+    }
+
+    /// coarse = P^T fine.
+    pub fn restrict(&self, fine: &[f64], coarse: &mut [f64]) {
+        coarse
+            .par_chunks_mut(3 * 512)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, v) in chunk.chunks_exact_mut(3).enumerate() {
+                    let m = c * 512 + k;
+                    let mut acc = [0.0; 3];
+                    for p in self.t_ptr[m]..self.t_ptr[m + 1] {
+                        let f = self.t_idx[p] as usize;
+                        let wt = self.t_w[p];
+                        for d in 0..3 {
+                            acc[d] += wt * fine[3 * f + d];
+                        }
+                    }
+                    v.copy_from_slice(&acc);
+                }
+            });
+    }
+}
+
+/// Trilinear weight of coarse corner `b` (VTK order) at the fine corner `a`
+/// of the child cell at `offset` (0..r per axis) inside a coarse cell that
+/// is `r` fine cells wide.
+pub fn child_weights(offset: [i32; 3], r: i32) -> [[f64; 8]; 8] {
+    let mut w = [[0.0; 8]; 8];
+    for (a, ca) in VTK_HEX_CORNERS.iter().enumerate() {
+        for (b, cb) in VTK_HEX_CORNERS.iter().enumerate() {
+            let mut wt = 1.0;
+            for ax in 0..3 {
+                let x = (offset[ax] + ca[ax]) as f64 / r as f64;
+                wt *= if cb[ax] == 1 { x } else { 1.0 - x };
+            }
+            w[a][b] = wt;
+        }
+    }
+    w
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fem::assemble::box_level;
+
+    #[test]
+    fn coarse_cells_cover_every_fine_cell_and_interpolate_linear_fields_exactly() {
+        // An L-shaped 5x3x3 block with one cell removed: odd sizes leave
+        // partly filled coarse cells, which must still exist.
+        let level = box_level([5, 3, 3], [1.0; 3]);
+        let keep: Vec<usize> = (0..level.elements.len()).filter(|&e| e != 7).collect();
+        let elements: Vec<[u32; 8]> = keep.iter().map(|&e| level.elements[e]).collect();
+        let grid = Grid::from_mesh(&level.nodes, [1.0; 3], &elements).unwrap();
+        let (coarse, parent, p) = grid.coarsen().unwrap();
+        assert_eq!(coarse.n_cells(), 3 * 2 * 2);
+        for (e, &c) in parent.iter().enumerate() {
+            let cc = coarse.cells[c as usize];
+            let fc = grid.cells[e];
+            assert_eq!(cc, [fc[0] / 2, fc[1] / 2, fc[2] / 2]);
+        }
+        // A linear field sampled on the coarse nodes is reproduced exactly.
+        let field = |g: [i32; 3], s: f64| {
+            let x = [g[0] as f64 * s, g[1] as f64 * s, g[2] as f64 * s];
+            [
+                1.0 + 2.0 * x[0] - x[2],
+                0.5 * x[1] + 3.0 * x[2],
+                -x[0] + x[1] + x[2],
+            ]
+        };
+        let coarse_vals: Vec<f64> = coarse.nodes.iter().flat_map(|&g| field(g, 2.0)).collect();
+        let mut fine = vec![0.0; 3 * grid.n_nodes()];
+        p.prolong_add(&coarse_vals, &mut fine, None);
+        for (n, &g) in grid.nodes.iter().enumerate() {
+            let want = field(g, 1.0);
+            for d in 0..3 {
+                assert!((fine[3 * n + d] - want[d]).abs() < 1e-12, "node {n}");
+            }
+        }
+        // Restriction is the transpose: <P c, f> = <c, P^T f>.
+        let f: Vec<f64> = (0..fine.len()).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        let mut rc = vec![0.0; coarse_vals.len()];
+        p.restrict(&f, &mut rc);
+        let lhs: f64 = fine.iter().zip(&f).map(|(a, b)| a * b).sum();
+        let rhs: f64 = coarse_vals.iter().zip(&rc).map(|(a, b)| a * b).sum();
+        assert!((lhs - rhs).abs() < 1e-9 * lhs.abs());
+    }
+
+    #[test]
+    fn child_weights_are_a_partition_of_unity() {
+        for r in [2, 4] {
+            for o in [[0, 0, 0], [1, 0, 1], [r - 1, r - 1, r - 1]] {
+                let w = child_weights(o, r);
+                for row in w {
+                    assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-15);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_mesh_off_the_lattice_is_refused() {
+        let mut level = box_level([2, 1, 1], [1.0; 3]);
+        level.nodes[0][0] += 0.3;
+        let err = Grid::from_mesh(&level.nodes, [1.0; 3], &level.elements).unwrap_err();
+        assert!(err.to_string().contains("not on the voxel lattice"), "{err}");
+    }
+}

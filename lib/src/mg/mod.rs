@@ -1,0 +1,540 @@
+//! Geometric multigrid over the voxel lattice: the solver for FEM systems
+//! too large for a direct factor.
+//!
+//! - Levels: the system's own voxel lattice coarsened by 2 per level (a
+//!   coarse cell exists where any fine cell under it does, see [`grid`])
+//!   until the coarsest has at most [`MgSettings::coarsest_dofs`] DOFs.
+//! - Prolongation: trilinear interpolation of coarse-node displacements;
+//!   restriction its transpose. Fixed DOFs stay zero on every level.
+//! - Operators: matrix-free on the fine level ([`operator`]: one 24x24
+//!   matrix per material, no CSR of the fine K); Galerkin P^T A P on the
+//!   coarse levels, assembled sparse once per system from cell matrices
+//!   ([`galerkin`]). K and M are kept apart, so `a K + b M` for any shift
+//!   (Newmark's K_eff, the paper's K*) costs no new setup but the
+//!   smoother's eigenvalue estimate and the coarsest factor.
+//! - Smoother: Chebyshev polynomial in D^-1 A (degree 2, on
+//!   [0.1, 1.1] x the Lanczos estimate of its top eigenvalue): symmetric, so
+//!   a V-cycle with the same smoother before and after is a valid CG
+//!   preconditioner; thread-parallel and the same bits for any thread
+//!   count (every reduction sums fixed-size chunks in order).
+//! - Coarsest level: the supernodal sparse Cholesky of `fem::solver`.
+//! - Solve: PCG with one V-cycle as the preconditioner ([`MgSolver::solve`]).
+//!
+//! Every loop runs over whole node ranges of one level's lattice with
+//! read-only neighbours, so a box partition with a halo (a later
+//! distributed run) wraps these kernels rather than rewriting them.
+
+pub mod galerkin;
+pub mod grid;
+pub mod operator;
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use rayon::prelude::*;
+
+use crate::fem::solver::SparseCholesky;
+use crate::model::FemSystem;
+use galerkin::BlockCsr;
+use grid::{Grid, Prolongation};
+pub use operator::ElementOperator;
+
+/// Free DOFs above which `--solver auto` picks multigrid.
+pub const AUTO_THRESHOLD_DOFS: usize = 100_000;
+
+/// How the hierarchy is built and the V-cycle run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MgSettings {
+    /// Stop coarsening once a level has at most this many DOFs.
+    pub coarsest_dofs: usize,
+    /// Chebyshev degree of the pre- and post-smoother.
+    pub degree: usize,
+}
+
+impl Default for MgSettings {
+    fn default() -> Self {
+        MgSettings {
+            coarsest_dofs: 4000,
+            degree: 2,
+        }
+    }
+}
+
+/// The levels of one system: grids, transfers and coarse operators.
+pub struct MgHierarchy {
+    pub fine: Arc<ElementOperator>,
+    /// grids[0] is the system's own lattice.
+    pub grids: Vec<Grid>,
+    /// prolongations[l]: level l+1 to level l.
+    pub prolongations: Vec<Prolongation>,
+    /// coarse[l - 1]: the Galerkin K and M of level l >= 1.
+    pub coarse: Vec<BlockCsr>,
+    /// Active DOFs of each coarse level (reached by some free fine DOF).
+    active: Vec<Vec<bool>>,
+    pub settings: MgSettings,
+    pub setup_seconds: f64,
+}
+
+impl MgHierarchy {
+    /// Build the hierarchy of a voxel-mesh system.
+    pub fn new(sys: &FemSystem, settings: MgSettings) -> Result<Self> {
+        let op = ElementOperator::new(sys)?;
+        Self::from_operator(Arc::new(op), &sys.nodes, sys.voxel_size, settings)
+    }
+
+    pub fn from_operator(
+        fine: Arc<ElementOperator>,
+        positions: &[[f64; 3]],
+        h: [f64; 3],
+        settings: MgSettings,
+    ) -> Result<Self> {
+        let t0 = Instant::now();
+        let floating = fine.floating_dofs();
+        if floating > 0 {
+            if fine.free.iter().all(|&f| f) {
+                bail!(
+                    "the system has no fixed DOFs, so all {floating} DOFs are floating and K u = f is singular: fix some nodes (vx-pyramid --fixed) before a static or constrained solve"
+                );
+            }
+            bail!(
+                "{floating} DOFs belong to pieces not attached to any fixed node, so K u = f is singular: fix a node in every piece, or keep only the largest connected component (vx-pyramid without --keep-all)"
+            );
+        }
+        let mut grids = vec![Grid::from_mesh(positions, h, &fine.elements)?];
+        let mut prolongations = Vec::new();
+        let mut coarse = Vec::new();
+        let mut active = Vec::new();
+        let mut cells: Option<galerkin::CellMatrices> = None;
+        loop {
+            let g = grids.last().expect("at least the fine grid");
+            if 3 * g.n_nodes() <= settings.coarsest_dofs {
+                break;
+            }
+            let (cg, parent, p) = g.coarsen()?;
+            if cg.n_nodes() as f64 > 0.7 * g.n_nodes() as f64 {
+                // The lattice no longer shrinks (a thin sheet or line).
+                break;
+            }
+            let next = match &cells {
+                None => galerkin::first_coarse_cells(&fine, g, &cg, &parent),
+                Some(c) => galerkin::next_coarse_cells(c, g, &cg, &parent),
+            };
+            let csr = galerkin::assemble(&cg, &next);
+            let diag = csr.diagonal(&csr.k);
+            active.push(diag.iter().map(|&d| d != 0.0).collect());
+            coarse.push(csr);
+            cells = Some(next);
+            prolongations.push(p);
+            grids.push(cg);
+        }
+        Ok(MgHierarchy {
+            fine,
+            grids,
+            prolongations,
+            coarse,
+            active,
+            settings,
+            setup_seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    pub fn n_levels(&self) -> usize {
+        self.grids.len()
+    }
+
+    /// DOFs per level, finest first.
+    pub fn level_dofs(&self) -> Vec<usize> {
+        self.grids.iter().map(|g| 3 * g.n_nodes()).collect()
+    }
+
+    /// Free fine DOFs, ascending.
+    pub fn free_dofs(&self) -> Vec<usize> {
+        (0..self.fine.ndof()).filter(|&d| self.fine.free[d]).collect()
+    }
+}
+
+/// One level's operator and smoother data for a given shift.
+struct ShiftedLevel {
+    /// Coarse levels: values of a K + b M on the level's pattern.
+    values: Vec<f64>,
+    dinv: Vec<f64>,
+    lambda_max: f64,
+}
+
+/// Multigrid-preconditioned CG for `a K + b M` on one hierarchy.
+pub struct MgSolver {
+    hier: Arc<MgHierarchy>,
+    a: f64,
+    b: f64,
+    levels: Vec<ShiftedLevel>,
+    coarsest: Option<SparseCholesky>,
+    pub tol: f64,
+    pub max_iter: usize,
+    pub setup_seconds: f64,
+}
+
+/// What one solve did.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct SolveStats {
+    pub iterations: usize,
+    /// Final ||b - A x|| / ||b||.
+    pub relative_residual: f64,
+    pub seconds: f64,
+}
+
+const CHUNK: usize = 4096;
+
+/// Sum of a[i] * b[i] in fixed chunks, added in order: the same bits for
+/// any thread count.
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let parts: Vec<f64> = a
+        .par_chunks(CHUNK)
+        .zip(b.par_chunks(CHUNK))
+        .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>())
+        .collect();
+    parts.iter().sum()
+}
+
+/// y += alpha x.
+fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+    y.par_chunks_mut(CHUNK)
+        .zip(x.par_chunks(CHUNK))
+        .for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(y, x)| *y += alpha * x));
+}
+
+impl MgSolver {
+    /// Prepare the V-cycle for `a K + b M` (a > 0, b >= 0).
+    pub fn new(hier: Arc<MgHierarchy>, a: f64, b: f64, tol: f64, max_iter: usize) -> Result<Self> {
+        if !(a.is_finite() && a > 0.0 && b.is_finite() && b >= 0.0) {
+            bail!("multigrid needs a K + b M with a > 0 and b >= 0, found a = {a}, b = {b}");
+        }
+        let t0 = Instant::now();
+        let mut levels = Vec::with_capacity(hier.n_levels());
+        // Fine level: matrix-free.
+        let fine = &hier.fine;
+        let fine_diag: Vec<f64> = (0..fine.ndof())
+            .map(|d| a * fine.k_diag[d] + b * fine.mass[d])
+            .collect();
+        levels.push(ShiftedLevel {
+            values: Vec::new(),
+            dinv: inverse(&fine_diag),
+            lambda_max: 0.0,
+        });
+        for csr in &hier.coarse {
+            let values = csr.combine(a, b);
+            let diag = csr.diagonal(&values);
+            levels.push(ShiftedLevel {
+                values,
+                dinv: inverse(&diag),
+                lambda_max: 0.0,
+            });
+        }
+        let mut solver = MgSolver {
+            hier: hier.clone(),
+            a,
+            b,
+            levels,
+            coarsest: None,
+            tol,
+            max_iter,
+            setup_seconds: 0.0,
+        };
+        let last = solver.levels.len() - 1;
+        for l in 0..last {
+            solver.levels[l].lambda_max = solver.estimate_lambda_max(l);
+        }
+        let csr = hier
+            .coarse
+            .last()
+            .map(|c| c.to_csmat(&solver.levels[last].values));
+        match csr {
+            Some(m) => {
+                solver.coarsest = Some(SparseCholesky::factor(&m).map_err(|e| {
+                    anyhow::anyhow!("multigrid coarsest level ({} DOFs): {e}", m.rows())
+                })?);
+            }
+            None => {
+                // A single level: smooth only (tiny systems); still valid.
+                solver.levels[0].lambda_max = solver.estimate_lambda_max(0);
+            }
+        }
+        solver.setup_seconds = t0.elapsed().as_secs_f64();
+        Ok(solver)
+    }
+
+    pub fn hierarchy(&self) -> &Arc<MgHierarchy> {
+        &self.hier
+    }
+
+    pub fn shift(&self) -> (f64, f64) {
+        (self.a, self.b)
+    }
+
+    fn ndof(&self, l: usize) -> usize {
+        3 * self.hier.grids[l].n_nodes()
+    }
+
+    /// y = A_l x.
+    fn apply(&self, l: usize, x: &[f64], y: &mut [f64]) {
+        if l == 0 {
+            self.hier.fine.apply(self.a, self.b, x, y);
+        } else {
+            self.hier.coarse[l - 1].mul_into(&self.levels[l].values, x, y);
+        }
+    }
+
+    /// y = A x on the fine level (full DOF vectors, zero at fixed DOFs).
+    pub fn apply_fine(&self, x: &[f64], y: &mut [f64]) {
+        self.apply(0, x, y);
+    }
+
+    /// Top eigenvalue of D^-1 A_l by 12 Lanczos steps in the D inner
+    /// product (the estimate approaches it from below).
+    fn estimate_lambda_max(&self, l: usize) -> f64 {
+        let n = self.ndof(l);
+        let dinv = &self.levels[l].dinv;
+        let steps = 12.min(n);
+        // Deterministic start: a smooth-free pattern on the active DOFs.
+        let mut v: Vec<f64> = (0..n)
+            .map(|i| {
+                if dinv[i] == 0.0 {
+                    0.0
+                } else {
+                    1.0 + ((i * 7919) % 17) as f64 / 17.0
+                }
+            })
+            .collect();
+        let dnorm = |x: &[f64]| -> f64 {
+            let parts: Vec<f64> = x
+                .par_chunks(CHUNK)
+                .zip(dinv.par_chunks(CHUNK))
+                .map(|(x, di)| {
+                    x.iter()
+                        .zip(di)
+                        .map(|(x, d)| if *d == 0.0 { 0.0 } else { x * x / d })
+                        .sum::<f64>()
+                })
+                .collect();
+            parts.iter().sum::<f64>().sqrt()
+        };
+        let s = dnorm(&v);
+        if s == 0.0 {
+            return 1.0;
+        }
+        v.iter_mut().for_each(|x| *x /= s);
+        let mut v_prev = vec![0.0; n];
+        let mut av = vec![0.0; n];
+        let (mut alphas, mut betas) = (Vec::new(), Vec::new());
+        let mut beta_prev = 0.0;
+        for _ in 0..steps {
+            self.apply(l, &v, &mut av);
+            let alpha = dot(&av, &v);
+            // w = D^-1 A v - alpha v - beta v_prev
+            let mut w: Vec<f64> = av
+                .par_iter()
+                .zip(dinv.par_iter())
+                .zip(v.par_iter().zip(v_prev.par_iter()))
+                .map(|((a, d), (x, xp))| a * d - alpha * x - beta_prev * xp)
+                .collect();
+            alphas.push(alpha);
+            let beta = dnorm(&w);
+            if beta <= 1e-14 * alpha.abs() {
+                break;
+            }
+            w.iter_mut().for_each(|x| *x /= beta);
+            betas.push(beta);
+            beta_prev = beta;
+            v_prev = std::mem::replace(&mut v, w);
+        }
+        let m = alphas.len();
+        let t = nalgebra::DMatrix::from_fn(m, m, |i, j| {
+            if i == j {
+                alphas[i]
+            } else if i + 1 == j {
+                betas[i]
+            } else if j + 1 == i {
+                betas[j]
+            } else {
+                0.0
+            }
+        });
+        let eig = nalgebra::SymmetricEigen::new(t);
+        eig.eigenvalues.iter().fold(0.0f64, |m, &e| m.max(e))
+    }
+
+    /// Chebyshev smoothing of A_l x = b. With `zero_start` x is taken as
+    /// zero. With `want_residual` r holds b - A x on return.
+    fn smooth(&self, l: usize, b: &[f64], x: &mut [f64], r: &mut [f64], zero_start: bool, want_residual: bool) {
+        let n = b.len();
+        let lv = &self.levels[l];
+        let upper = 1.1 * lv.lambda_max;
+        let lower = 0.1 * lv.lambda_max;
+        let theta = 0.5 * (upper + lower);
+        let delta = 0.5 * (upper - lower);
+        let sigma = theta / delta;
+        let mut rho = 1.0 / sigma;
+        let mut ad = vec![0.0; n];
+        if zero_start {
+            r.copy_from_slice(b);
+            x.iter_mut().for_each(|v| *v = 0.0);
+        } else {
+            self.apply(l, x, &mut ad);
+            r.par_iter_mut()
+                .zip(b.par_iter().zip(ad.par_iter()))
+                .for_each(|(r, (b, a))| *r = b - a);
+        }
+        let mut d: Vec<f64> = r
+            .par_iter()
+            .zip(lv.dinv.par_iter())
+            .map(|(r, di)| r * di / theta)
+            .collect();
+        let degree = self.hier.settings.degree.max(1);
+        for i in 1..=degree {
+            axpy(1.0, &d, x);
+            if i == degree && !want_residual {
+                break;
+            }
+            self.apply(l, &d, &mut ad);
+            axpy(-1.0, &ad, r);
+            if i == degree {
+                break;
+            }
+            let rho_new = 1.0 / (2.0 * sigma - rho);
+            let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
+            d.par_iter_mut()
+                .zip(r.par_iter().zip(lv.dinv.par_iter()))
+                .for_each(|(d, (r, di))| *d = c1 * *d + c2 * r * di);
+            rho = rho_new;
+        }
+    }
+
+    /// One V-cycle from level l: x = B_l b (x starts at zero).
+    fn vcycle(&self, l: usize, b: &[f64], x: &mut [f64]) {
+        let last = self.levels.len() - 1;
+        if l == last {
+            if let Some(chol) = &self.coarsest {
+                x.copy_from_slice(b);
+                chol.solve_in_place(x);
+                if let Some(act) = self.hier.active.get(l - 1) {
+                    x.iter_mut().zip(act).for_each(|(v, &a)| {
+                        if !a {
+                            *v = 0.0
+                        }
+                    });
+                }
+            } else {
+                let mut r = vec![0.0; b.len()];
+                self.smooth(l, b, x, &mut r, true, false);
+            }
+            return;
+        }
+        let n = b.len();
+        let mut r = vec![0.0; n];
+        self.smooth(l, b, x, &mut r, true, true);
+        let p = &self.hier.prolongations[l];
+        let nc = 3 * p.n_coarse;
+        let mut rc = vec![0.0; nc];
+        p.restrict(&r, &mut rc);
+        let mut xc = vec![0.0; nc];
+        self.vcycle(l + 1, &rc, &mut xc);
+        let mask: &[bool] = if l == 0 {
+            &self.hier.fine.free
+        } else {
+            &self.hier.active[l - 1]
+        };
+        p.prolong_add(&xc, x, Some(mask));
+        self.smooth(l, b, x, &mut r, false, false);
+    }
+
+    /// z = B r, one V-cycle on the fine level (full DOF vectors).
+    pub fn precondition(&self, r: &[f64], z: &mut [f64]) {
+        self.vcycle(0, r, z);
+    }
+
+    /// Solve (a K + b M) x = rhs on the full DOF vectors (zero at fixed
+    /// DOFs) by PCG, x holding the initial guess on entry.
+    pub fn solve(&self, rhs: &[f64], x: &mut [f64]) -> Result<SolveStats> {
+        let t0 = Instant::now();
+        let n = self.ndof(0);
+        assert_eq!(rhs.len(), n);
+        assert_eq!(x.len(), n);
+        let free = &self.hier.fine.free;
+        let rhs: Vec<f64> = rhs
+            .iter()
+            .zip(free)
+            .map(|(v, &f)| if f { *v } else { 0.0 })
+            .collect();
+        x.iter_mut().zip(free).for_each(|(v, &f)| {
+            if !f {
+                *v = 0.0
+            }
+        });
+        if let Some(i) = rhs.iter().chain(x.iter()).position(|v| !v.is_finite()) {
+            bail!("multigrid solve: right-hand side or initial guess is not finite at entry {i}");
+        }
+        let bnorm = dot(&rhs, &rhs).sqrt();
+        if bnorm == 0.0 {
+            x.iter_mut().for_each(|v| *v = 0.0);
+            return Ok(SolveStats {
+                seconds: t0.elapsed().as_secs_f64(),
+                ..Default::default()
+            });
+        }
+        let mut ap = vec![0.0; n];
+        self.apply(0, x, &mut ap);
+        let mut r: Vec<f64> = rhs.iter().zip(&ap).map(|(b, a)| b - a).collect();
+        let mut res = dot(&r, &r).sqrt() / bnorm;
+        let mut z = vec![0.0; n];
+        let mut it = 0;
+        if res > self.tol {
+            self.precondition(&r, &mut z);
+            let mut p = z.clone();
+            let mut rz = dot(&r, &z);
+            while it < self.max_iter {
+                it += 1;
+                self.apply(0, &p, &mut ap);
+                let pap = dot(&p, &ap);
+                if !(pap > 0.0) {
+                    bail!(
+                        "multigrid PCG broke down at iteration {it} (p^T A p = {pap:e}): the system matrix is not positive definite; check the fixed nodes, or use --solver direct"
+                    );
+                }
+                let alpha = rz / pap;
+                axpy(alpha, &p, x);
+                axpy(-alpha, &ap, &mut r);
+                res = dot(&r, &r).sqrt() / bnorm;
+                if res <= self.tol {
+                    break;
+                }
+                self.precondition(&r, &mut z);
+                let rz_new = dot(&r, &z);
+                let beta = rz_new / rz;
+                rz = rz_new;
+                p.par_iter_mut()
+                    .zip(z.par_iter())
+                    .for_each(|(p, z)| *p = z + beta * *p);
+            }
+        }
+        if !(res <= self.tol) {
+            bail!(
+                "multigrid PCG did not reach --tol {:.1e} within --max-iter {} iterations (relative residual {res:.3e}): raise --max-iter, or use --solver direct if the system is small enough to factor ({} free DOFs)",
+                self.tol,
+                self.max_iter,
+                free.iter().filter(|&&f| f).count()
+            );
+        }
+        Ok(SolveStats {
+            iterations: it,
+            relative_residual: res,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    }
+}
+
+fn inverse(d: &[f64]) -> Vec<f64> {
+    d.iter().map(|&v| if v > 0.0 { 1.0 / v } else { 0.0 }).collect()
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,290 @@
+use super::*;
+use crate::fem::assemble::{assemble, box_level, MaterialTable};
+use crate::fem::solver::{reduce, SparseCholesky};
+use crate::model::{FemSystem, Material};
+
+fn material(e: f64) -> Material {
+    Material {
+        name: "m".into(),
+        label: 1,
+        youngs_modulus: e,
+        poisson_ratio: 0.3,
+        density: 1100.0,
+    }
+}
+
+/// A block of `dims` voxels of 1 mm, clamped at z = 0 (or free).
+fn block(dims: [usize; 3], clamped: bool) -> FemSystem {
+    let mut level = box_level(dims, [1e-3; 3]);
+    if clamped {
+        level.fixed_nodes = (0..level.nodes.len() as u32)
+            .filter(|&n| level.node_grid[n as usize][2] == 0)
+            .collect();
+    }
+    assemble(&level, &MaterialTable::homogeneous(material(1e5)), 0.0, 0.0).unwrap()
+}
+
+fn pseudo_random(n: usize, seed: u64) -> Vec<f64> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        })
+        .collect()
+}
+
+fn settings(coarsest: usize) -> MgSettings {
+    MgSettings {
+        coarsest_dofs: coarsest,
+        ..Default::default()
+    }
+}
+
+/// The load of a top face pulled sideways and up.
+fn top_load(sys: &FemSystem) -> Vec<f64> {
+    let ztop = sys.nodes.iter().fold(0.0f64, |m, p| m.max(p[2]));
+    let mut f = vec![0.0; sys.ndof()];
+    for (n, p) in sys.nodes.iter().enumerate() {
+        if (p[2] - ztop).abs() < 1e-9 {
+            f[3 * n] = 0.3;
+            f[3 * n + 2] = 1.0;
+        }
+    }
+    f
+}
+
+#[test]
+fn galerkin_coarse_operator_equals_dense_triple_product() {
+    // An odd-sized block clamped on one face: masked and partial cells.
+    let sys = block([5, 3, 4], true);
+    let hier = MgHierarchy::new(&sys, settings(1)).unwrap();
+    assert!(hier.n_levels() >= 2);
+    let p = &hier.prolongations[0];
+    let (nf, nc) = (sys.ndof(), 3 * p.n_coarse);
+    let fine = &hier.fine;
+    // Dense P with the fixed fine rows zeroed.
+    let mut pd = nalgebra::DMatrix::<f64>::zeros(nf, nc);
+    for f in 0..p.n_fine() {
+        for (m, w) in p.row(f) {
+            for c in 0..3 {
+                if fine.free[3 * f + c] {
+                    pd[(3 * f + c, 3 * m + c)] = w;
+                }
+            }
+        }
+    }
+    let mut kd = nalgebra::DMatrix::<f64>::zeros(nf, nf);
+    for (v, (i, j)) in sys.stiffness.iter() {
+        if fine.free[i] && fine.free[j] {
+            kd[(i, j)] = *v;
+        }
+    }
+    let md = nalgebra::DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(
+        nf,
+        (0..nf).map(|d| if fine.free[d] { sys.mass[d] } else { 0.0 }),
+    ));
+    let kc = pd.transpose() * &kd * &pd;
+    let mc = pd.transpose() * &md * &pd;
+    let csr = &hier.coarse[0];
+    let mut kc_csr = nalgebra::DMatrix::<f64>::zeros(nc, nc);
+    let mut mc_csr = nalgebra::DMatrix::<f64>::zeros(nc, nc);
+    for r in 0..nc {
+        for q in csr.indptr[r]..csr.indptr[r + 1] {
+            kc_csr[(r, csr.indices[q] as usize)] = csr.k[q];
+            mc_csr[(r, csr.indices[q] as usize)] = csr.m[q];
+        }
+    }
+    let kscale = kc.abs().max();
+    assert!((&kc - &kc_csr).abs().max() <= 1e-12 * kscale);
+    assert!((&kc_csr - kc_csr.transpose()).abs().max() <= 1e-12 * kscale);
+    let mscale = mc.abs().max();
+    assert!((&mc - &mc_csr).abs().max() <= 1e-12 * mscale);
+    // Total mass is kept: 1^T Mc 1 per component equals the free fine mass.
+    let ones = nalgebra::DVector::from_element(nc, 1.0);
+    let fine_mass: f64 = (0..nf).filter(|&d| fine.free[d]).map(|d| sys.mass[d]).sum();
+    let coarse_mass = (ones.transpose() * &mc_csr * &ones)[(0, 0)];
+    assert!((coarse_mass - fine_mass).abs() <= 1e-12 * fine_mass);
+}
+
+#[test]
+fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
+    let sys = block([6, 5, 4], false);
+    let hier = MgHierarchy::from_operator(
+        Arc::new(ElementOperator::new(&sys).unwrap()),
+        &sys.nodes,
+        sys.voxel_size,
+        settings(1),
+    );
+    // A free body is refused as a solver, so build through the parts.
+    assert!(hier.is_err());
+    let op = ElementOperator::new(&sys).unwrap();
+    let grid = Grid::from_mesh(&sys.nodes, sys.voxel_size, &op.elements).unwrap();
+    let (g1, parent1, _) = grid.coarsen().unwrap();
+    let c1 = galerkin::first_coarse_cells(&op, &grid, &g1, &parent1);
+    let (g2, parent2, _) = g1.coarsen().unwrap();
+    let c2 = galerkin::next_coarse_cells(&c1, &g1, &g2, &parent2);
+    for (g, cells, h) in [(&g1, &c1, 2e-3), (&g2, &c2, 4e-3)] {
+        let csr = galerkin::assemble(g, cells);
+        let n = csr.n();
+        let scale = csr.k.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for mode in 0..6 {
+            let x: Vec<f64> = (0..n)
+                .map(|d| {
+                    let p = g.nodes[d / 3].map(|v| v as f64 * h);
+                    let c = d % 3;
+                    match mode {
+                        0..=2 => (c == mode) as u8 as f64,
+                        // Rotations about x, y, z.
+                        3 => [0.0, -p[2], p[1]][c],
+                        4 => [p[2], 0.0, -p[0]][c],
+                        _ => [-p[1], p[0], 0.0][c],
+                    }
+                })
+                .collect();
+            let mut y = vec![0.0; n];
+            csr.mul_into(&csr.k, &x, &mut y);
+            let xmax = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(ymax <= 1e-10 * scale * xmax, "mode {mode}: |K x| = {ymax:e}");
+        }
+    }
+}
+
+#[test]
+fn mg_pcg_matches_the_direct_solve() {
+    let sys = block([9, 7, 12], true);
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(300)).unwrap());
+    assert!(hier.n_levels() >= 3, "levels {:?}", hier.level_dofs());
+    let f = top_load(&sys);
+    let solver = MgSolver::new(hier.clone(), 1.0, 0.0, 1e-10, 100).unwrap();
+    let mut x = vec![0.0; sys.ndof()];
+    let stats = solver.solve(&f, &mut x).unwrap();
+    assert!(stats.relative_residual <= 1e-10);
+    let free = reduce(&sys).unwrap();
+    let chol = SparseCholesky::factor(&free.stiffness).unwrap();
+    let mut u = free.restrict(&f);
+    chol.solve_in_place(&mut u);
+    let u = free.expand(&u);
+    let err = x.iter().zip(&u).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    let norm = u.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!(err <= 1e-7 * norm, "relative error {:e}", err / norm);
+    // A shifted operator (Newmark's K + c M) too.
+    let c = 4.0 / (1e-3f64 * 1e-3);
+    let shifted = MgSolver::new(hier, 1.0, c, 1e-10, 100).unwrap();
+    let mut y = vec![0.0; sys.ndof()];
+    shifted.solve(&f, &mut y).unwrap();
+    let mut ay = vec![0.0; sys.ndof()];
+    shifted.apply_fine(&y, &mut ay);
+    let r = ay
+        .iter()
+        .zip(&f)
+        .enumerate()
+        .filter(|(d, _)| hier_free(&sys, *d))
+        .map(|(_, (a, b))| (a - b).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let fnorm = f.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!(r <= 1e-10 * fnorm * 1.0001);
+}
+
+fn hier_free(sys: &FemSystem, d: usize) -> bool {
+    sys.fixed_dofs.binary_search(&(d as u32)).is_err()
+}
+
+fn iterations_to(dims: [usize; 3], tol: f64) -> usize {
+    let sys = block(dims, true);
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(500)).unwrap());
+    let solver = MgSolver::new(hier, 1.0, 0.0, tol, 200).unwrap();
+    let mut x = vec![0.0; sys.ndof()];
+    solver.solve(&top_load(&sys), &mut x).unwrap().iterations
+}
+
+#[test]
+fn pcg_iterations_do_not_grow_with_the_grid() {
+    let its: Vec<usize> = [8, 16, 32]
+        .iter()
+        .map(|&n| iterations_to([n, n, n], 1e-8))
+        .collect();
+    let (lo, hi) = (
+        *its.iter().min().unwrap() as f64,
+        *its.iter().max().unwrap() as f64,
+    );
+    assert!(hi <= 1.3 * lo, "iterations {its:?} vary by more than 30 %");
+}
+
+#[test]
+fn two_grid_cycle_contracts_the_error_by_more_than_3() {
+    let sys = block([12, 12, 12], true);
+    // Two levels: the coarse one (7^3 nodes) solved exactly.
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(3 * 7 * 7 * 7)).unwrap());
+    assert_eq!(hier.n_levels(), 2);
+    let solver = MgSolver::new(hier.clone(), 1.0, 0.0, 1e-12, 1).unwrap();
+    let n = sys.ndof();
+    let free = &hier.fine.free;
+    // Iterate e <- (I - B A) e from a random error; measure in the A norm.
+    let mut e: Vec<f64> = pseudo_random(n, 11)
+        .into_iter()
+        .zip(free)
+        .map(|(v, &f)| if f { v } else { 0.0 })
+        .collect();
+    let anorm = |v: &[f64]| {
+        let mut av = vec![0.0; n];
+        solver.apply_fine(v, &mut av);
+        dot(v, &av).sqrt()
+    };
+    let mut factors = Vec::new();
+    for _ in 0..6 {
+        let before = anorm(&e);
+        let mut ae = vec![0.0; n];
+        solver.apply_fine(&e, &mut ae);
+        let mut z = vec![0.0; n];
+        solver.precondition(&ae, &mut z);
+        e.iter_mut().zip(&z).for_each(|(e, z)| *e -= z);
+        factors.push(anorm(&e) / before);
+    }
+    let rate = *factors.last().unwrap();
+    assert!(rate < 0.3, "two-grid convergence factors {factors:?}");
+}
+
+#[test]
+fn solves_are_bit_for_bit_repeatable_and_thread_count_independent() {
+    let sys = block([10, 6, 9], true);
+    let f = top_load(&sys);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
+            let solver = MgSolver::new(hier, 1.0, 0.0, 1e-9, 100).unwrap();
+            let mut x = vec![0.0; sys.ndof()];
+            solver.solve(&f, &mut x).unwrap();
+            x.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        })
+    };
+    let one = run(1);
+    assert_eq!(one, run(1));
+    assert_eq!(one, run(2));
+    assert_eq!(one, run(3));
+}
+
+#[test]
+fn unreachable_tolerance_fails_with_what_to_change() {
+    let sys = block([6, 6, 6], true);
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(100)).unwrap());
+    let solver = MgSolver::new(hier, 1.0, 0.0, 1e-14, 2).unwrap();
+    let mut x = vec![0.0; sys.ndof()];
+    let err = solver.solve(&top_load(&sys), &mut x).unwrap_err().to_string();
+    assert!(err.contains("--max-iter 2") && err.contains("--solver direct"), "{err}");
+}
+
+#[test]
+fn a_free_body_is_refused_before_iterating() {
+    let sys = block([3, 3, 3], false);
+    let err = MgHierarchy::new(&sys, settings(10)).err().unwrap().to_string();
+    assert!(err.contains("no fixed DOFs"), "{err}");
+}
