@@ -77,22 +77,10 @@ fn main() {
 fn paper_run() {
     use voxsim::dynamics::direct::{simulate, Output, Scheme};
     use voxsim::dynamics::scenario::{Overrides, Scenario};
-    use voxsim::dynamics::{Factorized, Factorizer, FreeSystem, LoadSet};
+    use voxsim::dynamics::solvers::DirectFactorizer;
+    use voxsim::dynamics::{FreeSystem, LoadSet};
     use voxsim::fem::assemble::{assemble, box_level, MaterialTable};
-    use voxsim::fem::solver::SparseCholesky;
 
-    struct Chol(SparseCholesky);
-    impl Factorized for Chol {
-        fn solve_in_place(&self, b: &mut [f64]) {
-            self.0.solve_in_place(b)
-        }
-    }
-    struct Fac;
-    impl Factorizer for Fac {
-        fn factor(&self, a: &sprs::CsMat<f64>) -> anyhow::Result<Box<dyn Factorized>> {
-            Ok(Box::new(Chol(SparseCholesky::factor(a)?)))
-        }
-    }
     let t0 = Instant::now();
     let mut level = box_level([6, 6, 6], [2.64e-3; 3]);
     level.fixed_nodes = (0..level.nodes.len() as u32)
@@ -110,6 +98,7 @@ fn paper_run() {
     };
     let sys = assemble(&level, &MaterialTable::homogeneous(material), 5.0, 0.0).unwrap();
     let fs = FreeSystem::new(&sys, None, None).unwrap();
+    let fac = DirectFactorizer::new(&sys).unwrap();
     let sc = Scenario::default()
         .with_overrides(&Overrides {
             force: Some([0.0, 0.0, 1.0]),
@@ -125,7 +114,7 @@ fn paper_run() {
         &loads,
         &sc,
         Scheme::Newmark,
-        &Fac,
+        &fac,
         Output {
             with_velocity: false,
             stress: &stress,

@@ -165,6 +165,26 @@ impl FemSystem {
     }
 }
 
+/// How the linear solves of a run went (trajectory attributes; the
+/// timings are printed, never written, so outputs stay reproducible).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SolverReport {
+    /// "direct" or "mg".
+    pub method: String,
+    /// Relative residual asked for (mg).
+    pub tol: f64,
+    /// Linear solves done.
+    pub solves: usize,
+    /// PCG iterations over all solves, and the most in one solve (mg).
+    pub iterations: usize,
+    pub max_iterations: usize,
+    /// Largest final relative residual ||b - A x|| / ||b|| of a solve (mg).
+    pub residual: f64,
+    /// Seconds in the solves and in the per-shift setup.
+    pub seconds: f64,
+    pub setup_seconds: f64,
+}
+
 /// Spring kinds of the paper's section 4.1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 #[repr(u8)]

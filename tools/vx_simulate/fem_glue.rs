@@ -7,9 +7,6 @@
 use std::path::Path;
 
 use anyhow::Result;
-use sprs::CsMat;
-use voxsim::dynamics::{Factorized, Factorizer};
-use voxsim::fem::solver::{Ordering, SparseCholesky};
 use voxsim::model::{FemSystem, Hierarchy, Level, Modes};
 
 pub fn read_system(path: &Path) -> Result<FemSystem> {
@@ -22,39 +19,6 @@ pub fn read_modes(path: &Path) -> Result<Modes> {
 
 pub fn read_hierarchy(path: &Path) -> Result<Hierarchy> {
     voxsim::io::hierarchy::read(path)
-}
-
-/// Supernodal sparse Cholesky (faer) with the mesh's nested-dissection
-/// ordering of the free DOFs, reused for every matrix of the run.
-struct FemFactorizer {
-    ordering: Ordering,
-}
-
-struct FemFactor(SparseCholesky);
-
-impl Factorized for FemFactor {
-    fn solve_in_place(&self, b: &mut [f64]) {
-        self.0.solve_in_place(b)
-    }
-}
-
-impl Factorizer for FemFactorizer {
-    fn factor(&self, a: &CsMat<f64>) -> Result<Box<dyn Factorized>> {
-        Ok(Box::new(FemFactor(SparseCholesky::factor_with(
-            a,
-            &self.ordering,
-        )?)))
-    }
-}
-
-/// The factorizer for `sys` (refuses floating pieces with the FEM module's
-/// message naming the count of floating DOFs).
-pub fn factorizer(sys: &FemSystem) -> Result<Box<dyn Factorizer>> {
-    voxsim::fem::solver::check_attached(sys)?;
-    let free = voxsim::fem::solver::reduce(sys)?;
-    Ok(Box::new(FemFactorizer {
-        ordering: free.ordering,
-    }))
 }
 
 /// Per-element von Mises stress of a displacement field.

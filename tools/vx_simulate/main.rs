@@ -11,7 +11,8 @@ use voxsim::app::{self, CommonArgs, Context};
 use voxsim::dynamics::direct::{self, Output, Scheme};
 use voxsim::dynamics::modal::{self, ModalBasis, ModalSettings};
 use voxsim::dynamics::scenario::{Overrides, Scenario};
-use voxsim::dynamics::{FrameSink, FreeSystem, LoadSet};
+use voxsim::dynamics::solvers::{self, IterativeSettings, SolverKind};
+use voxsim::dynamics::{FrameSink, LoadSet};
 use voxsim::io::trajectory::TrajectoryWriter;
 use voxsim::model::{
     Energy, FemSystem, Frame, Precision, StressField, Trajectory, TrajectoryHeader,
@@ -74,6 +75,17 @@ struct Args {
     /// Rayleigh damping beta (s), overriding the system and scenario.
     #[arg(long)]
     beta: Option<f64>,
+    /// Linear solver of the implicit FEM solves: sparse Cholesky (direct),
+    /// multigrid-preconditioned CG on the voxel hierarchy (mg, matrix-free),
+    /// or mg above 100,000 free DOFs and direct below (auto).
+    #[arg(long, value_enum, default_value_t = SolverArg::Auto)]
+    solver: SolverArg,
+    /// mg: relative residual ||b - A x|| / ||b|| each solve must reach.
+    #[arg(long, default_value_t = 1e-8)]
+    tol: f64,
+    /// mg: most PCG iterations per solve.
+    #[arg(long, default_value_t = 500)]
+    max_iter: usize,
     #[command(
         flatten,
         next_help_heading = "Mass-spring options (voxsim/springs input)"
@@ -83,6 +95,23 @@ struct Args {
     common: CommonArgs,
 }
 voxsim::impl_has_common!(Args);
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum SolverArg {
+    Direct,
+    Mg,
+    Auto,
+}
+
+impl SolverArg {
+    fn kind(self) -> SolverKind {
+        match self {
+            SolverArg::Direct => SolverKind::Direct,
+            SolverArg::Mg => SolverKind::Mg,
+            SolverArg::Auto => SolverKind::Auto,
+        }
+    }
+}
 
 fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
@@ -189,9 +218,20 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
     }
     let sc = load_scenario(args)?;
-    let sys: FemSystem = fem_glue::read_system(&s.input)?;
-    let free =
-        FreeSystem::new(&sys, sc.alpha, sc.beta).with_context(|| s.input.display().to_string())?;
+    let mut sys: FemSystem = fem_glue::read_system(&s.input)?;
+    // The explicit scheme solves nothing; its stability bound reads the
+    // assembled K.
+    let kind = if scheme == Scheme::Central && method == "direct" {
+        SolverKind::Direct
+    } else {
+        args.solver.kind()
+    };
+    let iterative = IterativeSettings {
+        tol: args.tol,
+        max_iter: args.max_iter,
+    };
+    let (free, solver) = solvers::prepare(&mut sys, kind, iterative, sc.alpha, sc.beta)
+        .with_context(|| s.input.display().to_string())?;
     let loads = LoadSet::new(&free, &sc).with_context(|| {
         s.scenario
             .as_ref()
@@ -230,7 +270,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         precision,
         with_velocity: s.with_velocity,
     };
-    let factorizer = fem_glue::factorizer(&sys).with_context(|| s.input.display().to_string())?;
+    let factorizer = solver.factorizer();
     let mut writer = TrajectoryWriter::create_with(&s.output, &header, &prov, s.write_options()?)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
     let mut sink = WriterSink(writer);
@@ -243,7 +283,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let stats = match method {
         "static" => {
             let t0 = std::time::Instant::now();
-            let u = voxsim::dynamics::static_solve(&free, &loads, 0.0, factorizer.as_ref())
+            let u = voxsim::dynamics::static_solve(&free, &loads, 0.0, factorizer)
                 .with_context(|| s.input.display().to_string())?;
             let mut scratch = vec![0.0; free.n()];
             let strain = free.strain(&u, &mut scratch);
@@ -272,7 +312,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
                 &loads,
                 &sc,
                 scheme,
-                factorizer.as_ref(),
+                factorizer,
                 out,
                 &mut sink,
             )
@@ -319,7 +359,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
                     &loads,
                     &sc,
                     settings,
-                    factorizer.as_ref(),
+                    factorizer,
                     base_fn
                         .as_ref()
                         .map(|f| f as &(dyn Fn(f64) -> Vec<[f64; 3]> + Sync)),
@@ -331,6 +371,19 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         }
     };
     bar.finish_and_clear();
+    let report = solver.report();
+    if report.method == "mg" {
+        log::info!(
+            "mg: {} solves, {} PCG iterations (at most {} in one), largest relative residual {:.2e}; setup {:.3} s, solves {:.3} s",
+            report.solves,
+            report.iterations,
+            report.max_iterations,
+            report.residual,
+            report.setup_seconds,
+            report.seconds
+        );
+    }
+    sink.0.set_solver(&report)?;
     if let Some(st) = stats {
         log::info!(
             "{} steps, {} frames: setup {:.3} s, steps {:.3} s ({:.3e} s/step), frames {:.3} s ({:.3e} s/frame){}",

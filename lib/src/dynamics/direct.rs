@@ -182,9 +182,7 @@ fn newmark(
     let dt = sc.dt;
     let (a0, a1) = (4.0 / (dt * dt), 2.0 / dt);
     // K_eff = K + a0 M + a1 C = (1 + a1 beta) K + (a0 + a1 alpha) M.
-    let diag: Vec<f64> = sys.m.iter().map(|m| (a0 + a1 * sys.alpha) * m).collect();
-    let keff = sys.k_scaled_plus_diag(1.0 + a1 * sys.beta, &diag);
-    let fac = factorizer.factor(&keff)?;
+    let fac = factorizer.factor(sys, 1.0 + a1 * sys.beta, a0 + a1 * sys.alpha)?;
     let mut scratch = vec![0.0; n];
     let mut f = vec![0.0; n];
     loads.force_into(0.0, &mut f);
@@ -199,6 +197,7 @@ fn newmark(
     let mut f_new = vec![0.0; n];
     let mut rhs = vec![0.0; n];
     let mut cterm = vec![0.0; n];
+    let mut u_new = vec![0.0; n];
     for step in 1..=sc.steps() {
         let t = step as f64 * dt;
         loads.force_into(t, &mut f_new);
@@ -215,9 +214,12 @@ fn newmark(
                 .zip(&scratch)
                 .for_each(|(r, k)| *r += sys.beta * k);
         }
-        fac.solve_in_place(&mut rhs);
-        let u_new = &rhs;
-        work += step_work(&f, &f_new, &u, u_new);
+        // Start an iterative solve from the constant-acceleration predictor.
+        for i in 0..n {
+            u_new[i] = u[i] + dt * v[i] + 0.5 * dt * dt * a[i];
+        }
+        fac.solve(&rhs, &mut u_new)?;
+        work += step_work(&f, &f_new, &u, &u_new);
         for i in 0..n {
             let a_new = a0 * (u_new[i] - u[i]) - (4.0 / dt) * v[i] - a[i];
             let v_new = v[i] + 0.5 * dt * (a[i] + a_new);
@@ -252,9 +254,7 @@ fn seed(
     let dt = sc.dt;
     let (c_m, c_c) = (1.0 / (dt * dt), 1.0 / (2.0 * dt));
     // K* = K + M/dt^2 + C/(2 dt) = (1 + beta/(2dt)) K + (1/dt^2 + alpha/(2dt)) M.
-    let diag: Vec<f64> = sys.m.iter().map(|m| (c_m + c_c * sys.alpha) * m).collect();
-    let kstar = sys.k_scaled_plus_diag(1.0 + c_c * sys.beta, &diag);
-    let fac = factorizer.factor(&kstar)?;
+    let fac = factorizer.factor(sys, 1.0 + c_c * sys.beta, c_m + c_c * sys.alpha)?;
     let mut scratch = vec![0.0; n];
     let mut f = vec![0.0; n];
     loads.force_into(0.0, &mut f);
@@ -273,6 +273,7 @@ fn seed(
     let mut f_new = vec![0.0; n];
     let mut rhs = vec![0.0; n];
     let mut v = vec![0.0; n];
+    let mut x = vec![0.0; n];
     for step in 1..=sc.steps() {
         let t = step as f64 * dt;
         loads.force_into(t, &mut f_new);
@@ -287,7 +288,12 @@ fn seed(
                 .zip(&scratch)
                 .for_each(|(r, k)| *r += sys.beta * c_c * k);
         }
-        fac.solve_in_place(&mut rhs);
+        // Start an iterative solve from the linear extrapolation.
+        for i in 0..n {
+            x[i] = 2.0 * u[i] - u_prev[i];
+        }
+        fac.solve(&rhs, &mut x)?;
+        std::mem::swap(&mut rhs, &mut x);
         work += step_work(&f, &f_new, &u, &rhs);
         for i in 0..n {
             v[i] = (rhs[i] - u[i]) / dt; // the paper's eq. 16
@@ -308,15 +314,15 @@ fn seed(
 
 /// Largest eigenvalue of M^-1 K (rad^2/s^2): the power-iteration Rayleigh
 /// quotient of the symmetric M^-1/2 K M^-1/2, never above Gershgorin's bound.
-pub fn max_eigenvalue(sys: &FreeSystem) -> f64 {
+pub fn max_eigenvalue(sys: &FreeSystem) -> Result<f64> {
     let n = sys.n();
     if n == 0 {
-        return 0.0;
+        return Ok(0.0);
     }
     let inv_sqrt_m: Vec<f64> = sys.m.iter().map(|m| 1.0 / m.sqrt()).collect();
     // Gershgorin upper bound.
     let mut gersh: f64 = 0.0;
-    for (r, row) in sys.k.outer_iterator().enumerate() {
+    for (r, row) in sys.k_csr()?.outer_iterator().enumerate() {
         let s: f64 = row
             .iter()
             .map(|(c, v)| v.abs() * inv_sqrt_m[r] * inv_sqrt_m[c])
@@ -352,17 +358,17 @@ pub fn max_eigenvalue(sys: &FreeSystem) -> f64 {
     }
     // A Rayleigh quotient is a lower bound: add a 2% margin, but never
     // exceed the rigorous upper bound.
-    (1.02 * lambda).min(gersh)
+    Ok((1.02 * lambda).min(gersh))
 }
 
 /// Central-difference stability limit, s.
-pub fn central_stable_dt(sys: &FreeSystem) -> (f64, f64) {
-    let w = max_eigenvalue(sys).max(0.0).sqrt();
+pub fn central_stable_dt(sys: &FreeSystem) -> Result<(f64, f64)> {
+    let w = max_eigenvalue(sys)?.max(0.0).sqrt();
     if w == 0.0 {
-        return (f64::INFINITY, 0.0);
+        return Ok((f64::INFINITY, 0.0));
     }
     let xi = sys.beta * w / 2.0;
-    ((2.0 / w) * ((1.0 + xi * xi).sqrt() - xi), w)
+    Ok(((2.0 / w) * ((1.0 + xi * xi).sqrt() - xi), w))
 }
 
 fn central(
@@ -374,7 +380,7 @@ fn central(
     em: &mut Emitter,
 ) -> Result<RunStats> {
     let setup = Instant::now();
-    let (limit, w) = central_stable_dt(sys);
+    let (limit, w) = central_stable_dt(sys)?;
     let dt = sc.dt;
     if dt > limit {
         bail!(
@@ -624,11 +630,11 @@ mod tests {
     #[test]
     fn central_refuses_unstable_dt_and_matches_newmark_when_stable() {
         let fs = FreeSystem::new(&chain(6, 1.0e4, 0.1, 0.0, 0.0), None, None).unwrap();
-        let (limit, w) = central_stable_dt(&fs);
+        let (limit, w) = central_stable_dt(&fs).unwrap();
         // The chain's exact largest eigenvalue (dense) for comparison.
         let n = fs.n();
         let mut d = nalgebra::DMatrix::<f64>::zeros(n, n);
-        for (v, (i, j)) in fs.k.iter() {
+        for (v, (i, j)) in fs.k_csr().unwrap().iter() {
             d[(i, j)] = v / (fs.m[i] * fs.m[j]).sqrt();
         }
         let wmax = d.symmetric_eigenvalues().max().sqrt();

@@ -12,28 +12,40 @@ pub mod direct;
 pub mod modal;
 pub mod muscle;
 pub mod scenario;
+pub mod solvers;
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 use sprs::CsMat;
 
+use std::sync::Arc;
+
+use crate::mg::ElementOperator;
 use crate::model::{FemSystem, Frame};
 use scenario::{Law, Scenario};
 
 // ---------------------------------------------------------------------------
 // Linear solvers
 
-/// A factorized symmetric positive-definite matrix.
+/// A prepared solver for one matrix `A = k K + m M` of the free DOFs.
 pub trait Factorized: Send + Sync {
-    /// Overwrite `b` with `A^-1 b`.
-    fn solve_in_place(&self, b: &mut [f64]);
+    /// x = A^-1 b. On entry x holds a starting guess: iterative solvers
+    /// start from it, direct ones ignore it.
+    fn solve(&self, b: &[f64], x: &mut [f64]) -> Result<()>;
 }
 
-/// Something that factorizes a sparse SPD matrix (CSR, full symmetric
-/// storage). The FEM module's sparse Cholesky implements it; the dense
-/// [`DenseCholesky`] is for small systems and tests.
+/// Prepares solvers for `k K + m M` on a system's free DOFs (the sparse
+/// Cholesky and the multigrid of [`solvers`]; [`DenseCholesky`] for small
+/// systems and tests).
 pub trait Factorizer {
-    fn factor(&self, a: &CsMat<f64>) -> Result<Box<dyn Factorized>>;
+    fn factor(&self, sys: &FreeSystem, k: f64, m: f64) -> Result<Box<dyn Factorized + '_>>;
+}
+
+/// x = A^-1 b from a zero guess.
+pub fn solve_fresh(fac: &dyn Factorized, b: &[f64]) -> Result<Vec<f64>> {
+    let mut x = vec![0.0; b.len()];
+    fac.solve(b, &mut x)?;
+    Ok(x)
 }
 
 /// Dense Cholesky (nalgebra): small systems only.
@@ -43,15 +55,17 @@ pub struct DenseCholesky;
 struct DenseFactor(nalgebra::Cholesky<f64, nalgebra::Dyn>);
 
 impl Factorized for DenseFactor {
-    fn solve_in_place(&self, b: &mut [f64]) {
+    fn solve(&self, b: &[f64], x: &mut [f64]) -> Result<()> {
         let mut v = nalgebra::DVector::from_column_slice(b);
         self.0.solve_mut(&mut v);
-        b.copy_from_slice(v.as_slice());
+        x.copy_from_slice(v.as_slice());
+        Ok(())
     }
 }
 
 impl Factorizer for DenseCholesky {
-    fn factor(&self, a: &CsMat<f64>) -> Result<Box<dyn Factorized>> {
+    fn factor(&self, sys: &FreeSystem, k: f64, m: f64) -> Result<Box<dyn Factorized + '_>> {
+        let a = sys.k_scaled_plus_mass(k, m)?;
         let n = a.rows();
         if n > 6000 {
             bail!("dense Cholesky refused for {n} unknowns (use the sparse solver)");
@@ -70,6 +84,15 @@ impl Factorizer for DenseCholesky {
 // ---------------------------------------------------------------------------
 // The reduced system
 
+/// The stiffness of a [`FreeSystem`]: assembled (the system file's K on
+/// the free DOFs) or matrix-free (rebuilt element by element, for the
+/// multigrid solver; no CSR of K is held).
+#[derive(Debug, Clone)]
+pub enum Stiffness {
+    Csr(CsMat<f64>),
+    MatrixFree(Arc<ElementOperator>),
+}
+
 /// The FEM system restricted to its free DOFs.
 #[derive(Debug, Clone)]
 pub struct FreeSystem {
@@ -78,8 +101,8 @@ pub struct FreeSystem {
     pub free: Vec<usize>,
     /// Free index of each full DOF (`usize::MAX` where fixed).
     pub free_of_dof: Vec<usize>,
-    /// Stiffness on the free DOFs, CSR.
-    pub k: CsMat<f64>,
+    /// Stiffness on the free DOFs.
+    pub k: Stiffness,
     /// Lumped mass per free DOF, kg.
     pub m: Vec<f64>,
     /// Rayleigh damping C = alpha M + beta K.
@@ -93,19 +116,48 @@ impl FreeSystem {
     /// damping when given.
     pub fn new(sys: &FemSystem, alpha: Option<f64>, beta: Option<f64>) -> Result<Self> {
         let ndof = sys.ndof();
-        if sys.stiffness.rows() != ndof || sys.stiffness.cols() != ndof || sys.mass.len() != ndof {
+        if sys.stiffness.rows() != ndof || sys.stiffness.cols() != ndof {
             bail!(
-                "system: K is {}x{} and M has {} entries, expected {ndof} (3 x {} nodes)",
+                "system: K is {}x{}, expected {ndof}x{ndof} (3 x {} nodes)",
                 sys.stiffness.rows(),
                 sys.stiffness.cols(),
+                sys.nodes.len()
+            );
+        }
+        let mut fs = Self::without_stiffness(sys, alpha, beta)?;
+        fs.k = Stiffness::Csr(sub_matrix(&sys.stiffness, &fs.free, &fs.free_of_dof));
+        Ok(fs)
+    }
+
+    /// The free system with a matrix-free stiffness (`op` built from `sys`).
+    pub fn matrix_free(
+        sys: &FemSystem,
+        op: Arc<ElementOperator>,
+        alpha: Option<f64>,
+        beta: Option<f64>,
+    ) -> Result<Self> {
+        let mut fs = Self::without_stiffness(sys, alpha, beta)?;
+        if op.ndof() != sys.ndof() || fs.free.iter().any(|&d| !op.free[d]) {
+            bail!("system: the matrix-free operator does not match the system's DOFs");
+        }
+        fs.k = Stiffness::MatrixFree(op);
+        Ok(fs)
+    }
+
+    fn without_stiffness(sys: &FemSystem, alpha: Option<f64>, beta: Option<f64>) -> Result<Self> {
+        let ndof = sys.ndof();
+        if sys.mass.len() != ndof {
+            bail!(
+                "system: M has {} entries, expected {ndof} (3 x {} nodes)",
                 sys.mass.len(),
                 sys.nodes.len()
             );
         }
         let mut fixed = vec![false; ndof];
         for &d in &sys.fixed_dofs {
-            if let Some(f) = fixed.get_mut(d as usize) {
-                *f = true;
+            match fixed.get_mut(d as usize) {
+                Some(f) => *f = true,
+                None => bail!("system: fixed DOF {d} out of range ({ndof} DOFs)"),
             }
         }
         let free: Vec<usize> = (0..ndof).filter(|&d| !fixed[d]).collect();
@@ -113,7 +165,6 @@ impl FreeSystem {
         for (i, &d) in free.iter().enumerate() {
             free_of_dof[d] = i;
         }
-        let k = sub_matrix(&sys.stiffness, &free, &free_of_dof);
         let m: Vec<f64> = free.iter().map(|&d| sys.mass[d]).collect();
         if let Some(i) = m.iter().position(|&x| !(x > 0.0 && x.is_finite())) {
             bail!(
@@ -126,12 +177,36 @@ impl FreeSystem {
             n_nodes: sys.nodes.len(),
             free,
             free_of_dof,
-            k,
+            k: Stiffness::Csr(CsMat::zero((0, 0))),
             m,
             alpha: alpha.unwrap_or(sys.alpha),
             beta: beta.unwrap_or(sys.beta),
             loaded_nodes: sys.loaded_nodes.clone(),
         })
+    }
+
+    /// Full DOF vector (zeros at fixed DOFs) of free values.
+    pub fn expand_dofs(&self, u: &[f64]) -> Vec<f64> {
+        let mut full = vec![0.0; 3 * self.n_nodes];
+        for (i, &d) in self.free.iter().enumerate() {
+            full[d] = u[i];
+        }
+        full
+    }
+
+    /// Free values of a full DOF vector.
+    pub fn restrict_dofs(&self, full: &[f64]) -> Vec<f64> {
+        self.free.iter().map(|&d| full[d]).collect()
+    }
+
+    /// The assembled free stiffness (direct solvers need it).
+    pub fn k_csr(&self) -> Result<&CsMat<f64>> {
+        match &self.k {
+            Stiffness::Csr(k) => Ok(k),
+            Stiffness::MatrixFree(_) => bail!(
+                "this run holds K matrix-free (--solver mg): a direct solver or the central scheme's bound needs the assembled K; use --solver direct"
+            ),
+        }
     }
 
     pub fn n(&self) -> usize {
@@ -141,18 +216,28 @@ impl FreeSystem {
     /// y = K x (rows in parallel; each row's sum is sequential, so the
     /// result does not depend on the thread count).
     pub fn k_mul_into(&self, x: &[f64], y: &mut [f64]) {
-        csr_mul_into(&self.k, x, y);
-    }
-
-    /// `a K + diag(d)` with K's sparsity (diagonal entries must exist).
-    pub fn k_scaled_plus_diag(&self, a: f64, d: &[f64]) -> CsMat<f64> {
-        let mut out = self.k.map(|v| a * v);
-        for (i, &di) in d.iter().enumerate() {
-            if let Some(v) = out.get_mut(i, i) {
-                *v += di;
+        match &self.k {
+            Stiffness::Csr(k) => csr_mul_into(k, x, y),
+            Stiffness::MatrixFree(op) => {
+                let full = self.expand_dofs(x);
+                let mut ky = vec![0.0; full.len()];
+                op.apply(1.0, 0.0, &full, &mut ky);
+                for (i, &d) in self.free.iter().enumerate() {
+                    y[i] = ky[d];
+                }
             }
         }
-        out
+    }
+
+    /// `k K + m M` as CSR with K's sparsity (diagonal entries must exist).
+    pub fn k_scaled_plus_mass(&self, k: f64, m: f64) -> Result<CsMat<f64>> {
+        let mut out = self.k_csr()?.map(|v| k * v);
+        for (i, &mi) in self.m.iter().enumerate() {
+            if let Some(v) = out.get_mut(i, i) {
+                *v += m * mi;
+            }
+        }
+        Ok(out)
     }
 
     /// Scatter free values into per-node vectors (fixed DOFs zero).
@@ -385,7 +470,7 @@ pub fn initial_state(
         let ls = LoadSet::new(sys, &pluck)?;
         let mut x = vec![0.0; sys.n()];
         ls.force_into(0.0, &mut x);
-        factorizer.factor(&sys.k)?.solve_in_place(&mut x);
+        let x = solve_fresh(factorizer.factor(sys, 1.0, 0.0)?.as_ref(), &x)?;
         u.iter_mut().zip(&x).for_each(|(a, b)| *a += b);
     }
     Ok((u, v))
@@ -398,10 +483,9 @@ pub fn static_solve(
     t: f64,
     factorizer: &dyn Factorizer,
 ) -> Result<Vec<f64>> {
-    let mut u = vec![0.0; sys.n()];
-    loads.force_into(t, &mut u);
-    factorizer.factor(&sys.k)?.solve_in_place(&mut u);
-    Ok(u)
+    let mut f = vec![0.0; sys.n()];
+    loads.force_into(t, &mut f);
+    solve_fresh(factorizer.factor(sys, 1.0, 0.0)?.as_ref(), &f)
 }
 
 #[cfg(test)]

@@ -338,11 +338,10 @@ pub fn simulate(
     };
     // Mode-acceleration correction per load.
     let corrections: Vec<Vec<f64>> = if settings.static_correction && !loads.shapes.is_empty() {
-        let fac = factorizer.factor(&sys.k)?;
+        let fac = factorizer.factor(sys, 1.0, 0.0)?;
         let mut out = Vec::new();
         for (shape, pl) in loads.shapes.iter().zip(&proj) {
-            let mut r = shape.clone();
-            fac.solve_in_place(&mut r);
+            let mut r = super::solve_fresh(fac.as_ref(), shape)?;
             let coeff: Vec<f64> = pl
                 .iter()
                 .zip(&basis.omega)
@@ -498,7 +497,7 @@ mod tests {
     fn all_modes(fs: &FreeSystem) -> Modes {
         let n = fs.n();
         let mut d = nalgebra::DMatrix::<f64>::zeros(n, n);
-        for (v, (i, j)) in fs.k.iter() {
+        for (v, (i, j)) in fs.k_csr().unwrap().iter() {
             d[(i, j)] = v / (fs.m[i] * fs.m[j]).sqrt();
         }
         let eig = d.symmetric_eigen();

@@ -259,6 +259,23 @@ impl TrajectoryWriter {
         })
     }
 
+    /// Record how the run's linear systems were solved: root attributes
+    /// `solver` and, for mg, `solver_tol`, `solver_solves`,
+    /// `solver_iterations` (all solves), `solver_max_iterations` (one solve)
+    /// and `solver_residual` (largest final relative residual).
+    pub fn set_solver(&mut self, report: &crate::model::SolverReport) -> Result<()> {
+        let f = &self.out.file;
+        write_str_attr(f, "solver", &report.method)?;
+        if report.method == "mg" {
+            super::write_f64_attr(f, "solver_tol", report.tol)?;
+            write_u64_attr(f, "solver_solves", report.solves as u64)?;
+            write_u64_attr(f, "solver_iterations", report.iterations as u64)?;
+            write_u64_attr(f, "solver_max_iterations", report.max_iterations as u64)?;
+            super::write_f64_attr(f, "solver_residual", report.residual)?;
+        }
+        Ok(())
+    }
+
     /// Store the rest geometry (for the XDMF sidecar and self-contained files).
     pub fn set_geometry(&mut self, nodes: &[[f64; 3]], elements: &[[u32; 8]]) -> Result<()> {
         if nodes.len() != self.header.n_nodes || elements.len() != self.header.n_elements {

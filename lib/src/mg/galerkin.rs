@@ -16,7 +16,6 @@ use rayon::prelude::*;
 use super::grid::{child_weights, Grid};
 use super::operator::ElementOperator;
 use crate::fem::element::ElementMatrix;
-use crate::model::VTK_HEX_CORNERS;
 
 /// Per component, the 8x8 coupling of a cell's corner masses.
 pub type CellMass = [[[f64; 8]; 8]; 3];
@@ -45,22 +44,33 @@ fn children(parent: &[u32], n_coarse: usize) -> (Vec<usize>, Vec<u32>) {
     (ptr, list)
 }
 
-/// Octant index (0..8) of a child cell within its parent.
-fn octant(fine: [i32; 3], coarse: [i32; 3]) -> usize {
+/// Octant index (0..8) of a child cell within its parent, for a level that
+/// coarsens by `r` (1 or 2) per axis.
+fn octant(fine: [i32; 3], coarse: [i32; 3], r: [i32; 3]) -> usize {
     let o = [
-        (fine[0] - 2 * coarse[0]) as usize,
-        (fine[1] - 2 * coarse[1]) as usize,
-        (fine[2] - 2 * coarse[2]) as usize,
+        (fine[0] - r[0] * coarse[0]) as usize,
+        (fine[1] - r[1] * coarse[1]) as usize,
+        (fine[2] - r[2] * coarse[2]) as usize,
     ];
     o[0] + 2 * o[1] + 4 * o[2]
 }
 
-fn octant_weights() -> [[[f64; 8]; 8]; 8] {
+/// Weights of each octant's child (unused octants of uncoarsened axes
+/// stay zero and are never looked up).
+fn octant_weights(r: [i32; 3]) -> [[[f64; 8]; 8]; 8] {
     let mut w = [[[0.0; 8]; 8]; 8];
     for (o, wo) in w.iter_mut().enumerate() {
-        *wo = child_weights([(o & 1) as i32, ((o >> 1) & 1) as i32, (o >> 2) as i32], 2);
+        let off = [(o & 1) as i32, ((o >> 1) & 1) as i32, (o >> 2) as i32];
+        if (0..3).all(|a| off[a] < r[a]) {
+            *wo = child_weights(off, r);
+        }
     }
     w
+}
+
+/// Per-axis ratio (1 or 2) from `fine` to `coarse`.
+fn ratio(fine: &Grid, coarse: &Grid) -> [i32; 3] {
+    std::array::from_fn(|a| (coarse.h[a] / fine.h[a]).round() as i32)
 }
 
 /// out += W^T X W for a 24x24 X (W = w (x) I3).
@@ -135,7 +145,8 @@ pub fn first_coarse_cells(
     parent: &[u32],
 ) -> CellMatrices {
     let (ptr, list) = children(parent, coarse.n_cells());
-    let w = octant_weights();
+    let r = ratio(fine, coarse);
+    let w = octant_weights(r);
     // Each node's mass is split evenly among its elements.
     let share: Vec<f64> = (0..op.n_nodes)
         .map(|n| 1.0 / op.node_elements(n).len().max(1) as f64)
@@ -148,7 +159,7 @@ pub fn first_coarse_cells(
             for &e in &list[ptr[c]..ptr[c + 1]] {
                 let e = e as usize;
                 let el = &op.elements[e];
-                let wo = &w[octant(fine.cells[e], coarse.cells[c])];
+                let wo = &w[octant(fine.cells[e], coarse.cells[c], r)];
                 let ke = &op.matrices[op.element_material[e] as usize];
                 let mask: [bool; 24] = std::array::from_fn(|i| op.free[3 * el[i / 3] as usize + i % 3]);
                 if mask.iter().all(|&f| f) {
@@ -190,7 +201,8 @@ pub fn next_coarse_cells(
     parent: &[u32],
 ) -> CellMatrices {
     let (ptr, list) = children(parent, coarse.n_cells());
-    let w = octant_weights();
+    let r = ratio(fine, coarse);
+    let w = octant_weights(r);
     let pieces: Vec<(ElementMatrix, CellMass)> = (0..coarse.n_cells())
         .into_par_iter()
         .map(|c| {
@@ -198,7 +210,7 @@ pub fn next_coarse_cells(
             let mut m = [[[0.0; 8]; 8]; 3];
             for &e in &list[ptr[c]..ptr[c + 1]] {
                 let e = e as usize;
-                let wo = &w[octant(fine.cells[e], coarse.cells[c])];
+                let wo = &w[octant(fine.cells[e], coarse.cells[c], r)];
                 add_wtxw(wo, &cells.k[e], &mut k);
                 add_wtmw(wo, &cells.m[e], &mut m);
             }
@@ -362,16 +374,4 @@ pub fn assemble(grid: &Grid, cells: &CellMatrices) -> BlockCsr {
         k,
         m,
     }
-}
-
-/// Corner order check used by the tests: the corners of a grid's cells
-/// follow VTK_HEXAHEDRON.
-#[cfg(test)]
-pub fn corners_follow_vtk(grid: &Grid) -> bool {
-    grid.cells.iter().zip(&grid.cell_nodes).all(|(c, el)| {
-        el.iter().enumerate().all(|(a, &n)| {
-            let g = grid.nodes[n as usize];
-            (0..3).all(|ax| g[ax] == c[ax] + VTK_HEX_CORNERS[a][ax])
-        })
-    })
 }

@@ -4,6 +4,11 @@
 //! coarse cell exists where *any* fine cell under it does, so the coarse
 //! domain covers every fine voxel and trilinear interpolation from the
 //! coarse nodes reaches every fine node from inside a coarse cell.
+//!
+//! Scans have anisotropic voxels (0.33 x 0.33 x 1 mm for the phantom), and
+//! a point smoother cannot damp the error along the strongly coupled short
+//! edges, so a level coarsens only the axes whose edge is within sqrt(2)
+//! of the shortest (semi-coarsening) until the cells are near cubes.
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
@@ -21,6 +26,8 @@ pub struct Grid {
     pub cell_nodes: Vec<[u32; 8]>,
     /// Lattice index (i, j, k) per node.
     pub nodes: Vec<[i32; 3]>,
+    /// Cell edge lengths (x, y, z), metres.
+    pub h: [f64; 3],
 }
 
 /// Sort key of a lattice index: (k, j, i) lexicographic.
@@ -84,6 +91,7 @@ impl Grid {
             cells,
             cell_nodes: elements.to_vec(),
             nodes,
+            h,
         })
     }
 
@@ -95,11 +103,26 @@ impl Grid {
         self.cells.len()
     }
 
-    /// The coarse grid (any-child rule), the coarse cell of each of this
-    /// grid's cells, and the trilinear prolongation from coarse to fine
-    /// nodes.
+    /// The axes the next level coarsens: those whose edge is within
+    /// sqrt(2) of the shortest.
+    pub fn coarsened_axes(&self) -> [bool; 3] {
+        let hmin = self.h.iter().fold(f64::INFINITY, |m, &v| m.min(v));
+        self.h.map(|v| v <= std::f64::consts::SQRT_2 * hmin * (1.0 + 1e-9))
+    }
+
+    /// The coarse grid (any-child rule, coarsening [`Grid::coarsened_axes`]),
+    /// the coarse cell of each of this grid's cells, and the trilinear
+    /// prolongation from coarse to fine nodes.
     pub fn coarsen(&self) -> Result<(Grid, Vec<u32>, Prolongation)> {
-        let half = |g: [i32; 3]| [g[0].div_euclid(2), g[1].div_euclid(2), g[2].div_euclid(2)];
+        let axes = self.coarsened_axes();
+        let r: [i32; 3] = axes.map(|a| if a { 2 } else { 1 });
+        let half = move |g: [i32; 3]| {
+            [
+                g[0].div_euclid(r[0]),
+                g[1].div_euclid(r[1]),
+                g[2].div_euclid(r[2]),
+            ]
+        };
         let mut ckeys: Vec<u64> = self.cells.iter().map(|&c| key(half(c))).collect();
         ckeys.par_sort_unstable();
         ckeys.dedup();
@@ -148,14 +171,16 @@ impl Grid {
         let mut idx = Vec::with_capacity(self.nodes.len() * 3);
         let mut w = Vec::with_capacity(self.nodes.len() * 3);
         for (n, &g) in self.nodes.iter().enumerate() {
-            let axis = |v: i32| -> [(i32, f64); 2] {
-                if v.rem_euclid(2) == 0 {
+            let axis = |v: i32, r: i32| -> [(i32, f64); 2] {
+                if r == 1 {
+                    [(v, 1.0), (0, 0.0)]
+                } else if v.rem_euclid(2) == 0 {
                     [(v.div_euclid(2), 1.0), (0, 0.0)]
                 } else {
                     [(v.div_euclid(2), 0.5), (v.div_euclid(2) + 1, 0.5)]
                 }
             };
-            let (ax, ay, az) = (axis(g[0]), axis(g[1]), axis(g[2]));
+            let (ax, ay, az) = (axis(g[0], r[0]), axis(g[1], r[1]), axis(g[2], r[2]));
             let mut entries: Vec<(u32, f64)> = Vec::with_capacity(8);
             for &(k, wz) in &az {
                 for &(j, wy) in &ay {
@@ -179,11 +204,17 @@ impl Grid {
             ptr.push(idx.len());
         }
         let p = Prolongation::new(nodes.len(), ptr, idx, w);
+        let h = [
+            self.h[0] * r[0] as f64,
+            self.h[1] * r[1] as f64,
+            self.h[2] * r[2] as f64,
+        ];
         Ok((
             Grid {
                 cells,
                 cell_nodes,
                 nodes,
+                h,
             },
             parent,
             p,
@@ -294,14 +325,14 @@ impl Prolongation {
 
 /// Trilinear weight of coarse corner `b` (VTK order) at the fine corner `a`
 /// of the child cell at `offset` (0..r per axis) inside a coarse cell that
-/// is `r` fine cells wide.
-pub fn child_weights(offset: [i32; 3], r: i32) -> [[f64; 8]; 8] {
+/// is `r[axis]` fine cells wide.
+pub fn child_weights(offset: [i32; 3], r: [i32; 3]) -> [[f64; 8]; 8] {
     let mut w = [[0.0; 8]; 8];
     for (a, ca) in VTK_HEX_CORNERS.iter().enumerate() {
         for (b, cb) in VTK_HEX_CORNERS.iter().enumerate() {
             let mut wt = 1.0;
             for ax in 0..3 {
-                let x = (offset[ax] + ca[ax]) as f64 / r as f64;
+                let x = (offset[ax] + ca[ax]) as f64 / r[ax] as f64;
                 wt *= if cb[ax] == 1 { x } else { 1.0 - x };
             }
             w[a][b] = wt;
@@ -358,10 +389,41 @@ mod tests {
     }
 
     #[test]
+    fn anisotropic_voxels_coarsen_their_short_axes_first() {
+        let level = box_level([8, 8, 3], [0.33e-3, 0.33e-3, 1e-3]);
+        let g0 = Grid::from_mesh(&level.nodes, level.voxel_size, &level.elements).unwrap();
+        assert_eq!(g0.coarsened_axes(), [true, true, false]);
+        let (g1, _, p) = g0.coarsen().unwrap();
+        assert_eq!(g1.n_cells(), 4 * 4 * 3);
+        assert_eq!(g1.coarsened_axes(), [true, true, false]);
+        let (g2, _, _) = g1.coarsen().unwrap();
+        // 1.32 x 1.32 x 1 mm: now every axis.
+        assert_eq!(g2.coarsened_axes(), [true, true, true]);
+        // Semi-coarsened transfers still reproduce linear fields.
+        let coarse: Vec<f64> = g1
+            .nodes
+            .iter()
+            .flat_map(|g| {
+                let x = [g[0] as f64 * g1.h[0], g[1] as f64 * g1.h[1], g[2] as f64 * g1.h[2]];
+                [x[0] + 2.0 * x[2], x[1], 3.0 * x[2] - x[0]]
+            })
+            .collect();
+        let mut fine = vec![0.0; 3 * g0.n_nodes()];
+        p.prolong_add(&coarse, &mut fine, None);
+        for (n, g) in g0.nodes.iter().enumerate() {
+            let x = [g[0] as f64 * g0.h[0], g[1] as f64 * g0.h[1], g[2] as f64 * g0.h[2]];
+            let want = [x[0] + 2.0 * x[2], x[1], 3.0 * x[2] - x[0]];
+            for d in 0..3 {
+                assert!((fine[3 * n + d] - want[d]).abs() < 1e-15);
+            }
+        }
+    }
+
+    #[test]
     fn child_weights_are_a_partition_of_unity() {
         for r in [2, 4] {
             for o in [[0, 0, 0], [1, 0, 1], [r - 1, r - 1, r - 1]] {
-                let w = child_weights(o, r);
+                let w = child_weights(o, [r; 3]);
                 for row in w {
                     assert!((row.iter().sum::<f64>() - 1.0).abs() < 1e-15);
                 }

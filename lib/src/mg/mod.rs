@@ -50,6 +50,9 @@ pub struct MgSettings {
     pub coarsest_dofs: usize,
     /// Chebyshev degree of the pre- and post-smoother.
     pub degree: usize,
+    /// Lower end of the smoothed interval, as a fraction of the top
+    /// eigenvalue estimate of D^-1 A.
+    pub lower: f64,
 }
 
 impl Default for MgSettings {
@@ -57,6 +60,7 @@ impl Default for MgSettings {
         MgSettings {
             coarsest_dofs: 4000,
             degree: 2,
+            lower: 0.1,
         }
     }
 }
@@ -369,7 +373,7 @@ impl MgSolver {
         let n = b.len();
         let lv = &self.levels[l];
         let upper = 1.1 * lv.lambda_max;
-        let lower = 0.1 * lv.lambda_max;
+        let lower = self.hier.settings.lower * lv.lambda_max;
         let theta = 0.5 * (upper + lower);
         let delta = 0.5 * (upper - lower);
         let sigma = theta / delta;

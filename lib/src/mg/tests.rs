@@ -15,7 +15,11 @@ fn material(e: f64) -> Material {
 
 /// A block of `dims` voxels of 1 mm, clamped at z = 0 (or free).
 fn block(dims: [usize; 3], clamped: bool) -> FemSystem {
-    let mut level = box_level(dims, [1e-3; 3]);
+    block_h(dims, [1e-3; 3], clamped)
+}
+
+fn block_h(dims: [usize; 3], h: [f64; 3], clamped: bool) -> FemSystem {
+    let mut level = box_level(dims, h);
     if clamped {
         level.fixed_nodes = (0..level.nodes.len() as u32)
             .filter(|&n| level.node_grid[n as usize][2] == 0)
@@ -58,8 +62,9 @@ fn top_load(sys: &FemSystem) -> Vec<f64> {
 
 #[test]
 fn galerkin_coarse_operator_equals_dense_triple_product() {
-    // An odd-sized block clamped on one face: masked and partial cells.
-    let sys = block([5, 3, 4], true);
+    // An odd-sized block clamped on one face: masked and partial cells;
+    // anisotropic voxels, so the first level coarsens x and y only.
+    let sys = block_h([5, 3, 4], [1e-3, 1e-3, 2.5e-3], true);
     let hier = MgHierarchy::new(&sys, settings(1)).unwrap();
     assert!(hier.n_levels() >= 2);
     let p = &hier.prolongations[0];
@@ -126,14 +131,16 @@ fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
     let c1 = galerkin::first_coarse_cells(&op, &grid, &g1, &parent1);
     let (g2, parent2, _) = g1.coarsen().unwrap();
     let c2 = galerkin::next_coarse_cells(&c1, &g1, &g2, &parent2);
-    for (g, cells, h) in [(&g1, &c1, 2e-3), (&g2, &c2, 4e-3)] {
+    for (g, cells) in [(&g1, &c1), (&g2, &c2)] {
+        let h = g.h;
         let csr = galerkin::assemble(g, cells);
         let n = csr.n();
         let scale = csr.k.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for mode in 0..6 {
             let x: Vec<f64> = (0..n)
                 .map(|d| {
-                    let p = g.nodes[d / 3].map(|v| v as f64 * h);
+                    let gi = g.nodes[d / 3];
+                    let p = [gi[0] as f64 * h[0], gi[1] as f64 * h[1], gi[2] as f64 * h[2]];
                     let c = d % 3;
                     match mode {
                         0..=2 => (c == mode) as u8 as f64,

@@ -1,0 +1,319 @@
+//! The linear solvers behind every implicit FEM solve (static, Newmark,
+//! the paper's scheme, the modal static correction): the supernodal sparse
+//! Cholesky (`direct`) and multigrid-preconditioned CG (`mg`), and the rule
+//! `auto` that picks one by size.
+
+use std::sync::{Arc, Mutex};
+
+use anyhow::{bail, Result};
+
+use super::{Factorized, Factorizer, FreeSystem};
+use crate::fem::solver::{check_attached, Ordering, SparseCholesky};
+use crate::mg::{MgHierarchy, MgSettings, MgSolver, AUTO_THRESHOLD_DOFS};
+use crate::model::{FemSystem, SolverReport};
+
+/// Which solver a run uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SolverKind {
+    Direct,
+    Mg,
+    /// Multigrid above [`AUTO_THRESHOLD_DOFS`] free DOFs, direct below.
+    Auto,
+}
+
+impl SolverKind {
+    /// Direct or Mg for a system of `n_free` free DOFs.
+    pub fn resolve(self, n_free: usize) -> SolverKind {
+        match self {
+            SolverKind::Auto if n_free > AUTO_THRESHOLD_DOFS => SolverKind::Mg,
+            SolverKind::Auto => SolverKind::Direct,
+            k => k,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SolverKind::Direct => "direct",
+            SolverKind::Mg => "mg",
+            SolverKind::Auto => "auto",
+        }
+    }
+}
+
+/// Iteration limits of the multigrid solves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IterativeSettings {
+    /// Relative residual ||b - A x|| / ||b|| to reach.
+    pub tol: f64,
+    pub max_iter: usize,
+}
+
+impl Default for IterativeSettings {
+    fn default() -> Self {
+        IterativeSettings {
+            tol: 1e-8,
+            max_iter: 500,
+        }
+    }
+}
+
+/// Memory the system reports as available, bytes (Linux: MemAvailable).
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// Supernodal sparse Cholesky with the mesh's nested-dissection ordering
+/// of the free DOFs, reused for every matrix of the run.
+pub struct DirectFactorizer {
+    ordering: Ordering,
+    solves: Mutex<usize>,
+}
+
+impl DirectFactorizer {
+    /// Refuses floating pieces (the message names the count of floating DOFs).
+    pub fn new(sys: &FemSystem) -> Result<Self> {
+        check_attached(sys)?;
+        let mut fixed = vec![false; sys.ndof()];
+        for &d in &sys.fixed_dofs {
+            if let Some(f) = fixed.get_mut(d as usize) {
+                *f = true;
+            }
+        }
+        let free: Vec<usize> = (0..sys.ndof()).filter(|&d| !fixed[d]).collect();
+        let (perm, perm_inv) =
+            crate::fem::ordering::free_dof_ordering(&sys.nodes, sys.voxel_size, &free);
+        Ok(DirectFactorizer {
+            ordering: Ordering::Custom { perm, perm_inv },
+            solves: Mutex::new(0),
+        })
+    }
+
+    pub fn report(&self) -> SolverReport {
+        SolverReport {
+            method: "direct".into(),
+            solves: *self.solves.lock().unwrap_or_else(|e| e.into_inner()),
+            ..Default::default()
+        }
+    }
+}
+
+struct DirectFactor<'a> {
+    chol: SparseCholesky,
+    solves: &'a Mutex<usize>,
+}
+
+impl Factorized for DirectFactor<'_> {
+    fn solve(&self, b: &[f64], x: &mut [f64]) -> Result<()> {
+        x.copy_from_slice(b);
+        self.chol.solve_in_place(x);
+        *self.solves.lock().unwrap_or_else(|e| e.into_inner()) += 1;
+        Ok(())
+    }
+}
+
+impl Factorizer for DirectFactorizer {
+    fn factor(&self, sys: &FreeSystem, k: f64, m: f64) -> Result<Box<dyn Factorized + '_>> {
+        let a = sys.k_scaled_plus_mass(k, m)?;
+        let mut chol = SparseCholesky::analyse(&a, &self.ordering)?;
+        // The factor's values plus about as much again for the supernodal
+        // workspace and the matrix being factored.
+        let need = 8 * chol.nnz_l() as u64 + 16 * a.nnz() as u64;
+        if let Some(avail) = available_memory() {
+            if need > avail {
+                bail!(
+                    "the sparse Cholesky factor of these {} free DOFs needs about {:.1} GB ({} values of L), but {:.1} GB of memory are available: use --solver mg",
+                    a.rows(),
+                    need as f64 / 1e9,
+                    chol.nnz_l(),
+                    avail as f64 / 1e9
+                );
+            }
+        }
+        chol.refactor(&a)?;
+        drop(a);
+        Ok(Box::new(DirectFactor {
+            chol,
+            solves: &self.solves,
+        }))
+    }
+}
+
+/// Multigrid-preconditioned CG on the system's voxel hierarchy; one
+/// hierarchy serves every shift of the run.
+pub struct MgFactorizer {
+    hier: Arc<MgHierarchy>,
+    settings: IterativeSettings,
+    log: Mutex<SolverReport>,
+}
+
+impl MgFactorizer {
+    pub fn new(hier: Arc<MgHierarchy>, settings: IterativeSettings) -> Result<Self> {
+        if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
+            bail!("--tol {}: expected a relative residual in (0, 1)", settings.tol);
+        }
+        if settings.max_iter == 0 {
+            bail!("--max-iter must be at least 1");
+        }
+        let log = Mutex::new(SolverReport {
+            method: "mg".into(),
+            tol: settings.tol,
+            setup_seconds: hier.setup_seconds,
+            ..Default::default()
+        });
+        Ok(MgFactorizer {
+            hier,
+            settings,
+            log,
+        })
+    }
+
+    pub fn hierarchy(&self) -> &Arc<MgHierarchy> {
+        &self.hier
+    }
+
+    /// Iterations and residuals of the solves so far.
+    pub fn report(&self) -> SolverReport {
+        self.log.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+}
+
+struct MgFactor<'a> {
+    solver: MgSolver,
+    free: Vec<usize>,
+    log: &'a Mutex<SolverReport>,
+}
+
+impl Factorized for MgFactor<'_> {
+    fn solve(&self, b: &[f64], x: &mut [f64]) -> Result<()> {
+        let n = self.solver.hierarchy().fine.ndof();
+        let mut bf = vec![0.0; n];
+        let mut xf = vec![0.0; n];
+        for (i, &d) in self.free.iter().enumerate() {
+            bf[d] = b[i];
+            xf[d] = x[i];
+        }
+        let stats = self.solver.solve(&bf, &mut xf)?;
+        for (i, &d) in self.free.iter().enumerate() {
+            x[i] = xf[d];
+        }
+        let mut log = self.log.lock().unwrap_or_else(|e| e.into_inner());
+        log.solves += 1;
+        log.iterations += stats.iterations;
+        log.max_iterations = log.max_iterations.max(stats.iterations);
+        log.residual = log.residual.max(stats.relative_residual);
+        log.seconds += stats.seconds;
+        Ok(())
+    }
+}
+
+impl Factorizer for MgFactorizer {
+    fn factor(&self, sys: &FreeSystem, k: f64, m: f64) -> Result<Box<dyn Factorized + '_>> {
+        let free = self.hier.free_dofs();
+        if free != sys.free {
+            bail!("the multigrid hierarchy and the free system number the free DOFs differently");
+        }
+        let solver = MgSolver::new(
+            self.hier.clone(),
+            k,
+            m,
+            self.settings.tol,
+            self.settings.max_iter,
+        )?;
+        self.log.lock().unwrap_or_else(|e| e.into_inner()).setup_seconds += solver.setup_seconds;
+        Ok(Box::new(MgFactor {
+            solver,
+            free,
+            log: &self.log,
+        }))
+    }
+}
+
+/// A system's free problem and the factorizer for it, for `kind`: the
+/// assembled free K with the sparse Cholesky, or a matrix-free K with the
+/// multigrid. With multigrid the file's K is checked against the
+/// matrix-free one on a probe vector (a system assembled by another rule
+/// must use the direct solver) and then dropped.
+pub enum SystemSolver {
+    Direct(DirectFactorizer),
+    Mg(MgFactorizer),
+}
+
+impl SystemSolver {
+    pub fn factorizer(&self) -> &dyn Factorizer {
+        match self {
+            SystemSolver::Direct(d) => d,
+            SystemSolver::Mg(m) => m,
+        }
+    }
+
+    pub fn report(&self) -> SolverReport {
+        match self {
+            SystemSolver::Direct(d) => d.report(),
+            SystemSolver::Mg(m) => m.report(),
+        }
+    }
+}
+
+/// Build the free system and its solver. `sys.stiffness` is released when
+/// the multigrid is chosen.
+pub fn prepare(
+    sys: &mut FemSystem,
+    kind: SolverKind,
+    iterative: IterativeSettings,
+    alpha: Option<f64>,
+    beta: Option<f64>,
+) -> Result<(FreeSystem, SystemSolver)> {
+    let n_free = sys.ndof() - sys.fixed_dofs.len();
+    match kind.resolve(n_free) {
+        SolverKind::Mg => {
+            let hier = Arc::new(MgHierarchy::new(sys, MgSettings::default())?);
+            check_matrix_free_k(sys, &hier)?;
+            sys.stiffness = sprs::CsMat::zero((0, 0));
+            let free = FreeSystem::matrix_free(sys, hier.fine.clone(), alpha, beta)?;
+            Ok((free, SystemSolver::Mg(MgFactorizer::new(hier, iterative)?)))
+        }
+        _ => {
+            let free = FreeSystem::new(sys, alpha, beta)?;
+            Ok((free, SystemSolver::Direct(DirectFactorizer::new(sys)?)))
+        }
+    }
+}
+
+/// The file's K against the matrix-free K on one probe vector.
+fn check_matrix_free_k(sys: &FemSystem, hier: &MgHierarchy) -> Result<()> {
+    let n = sys.ndof();
+    if sys.stiffness.rows() != n {
+        return Ok(());
+    }
+    let op = &hier.fine;
+    let x: Vec<f64> = (0..n)
+        .map(|d| {
+            if op.free[d] {
+                1.0 + ((d * 7919) % 23) as f64 / 23.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let mut y = vec![0.0; n];
+    op.apply(1.0, 0.0, &x, &mut y);
+    let mut z = vec![0.0; n];
+    super::csr_mul_into(&sys.stiffness, &x, &mut z);
+    let (mut err, mut norm) = (0.0f64, 0.0f64);
+    for d in 0..n {
+        if op.free[d] {
+            err = err.max((y[d] - z[d]).abs());
+            norm = norm.max(z[d].abs());
+        }
+    }
+    if err > 1e-9 * norm {
+        bail!(
+            "K differs from the voxel-brick K that multigrid rebuilds from the elements, materials and voxel size (relative difference {:.1e}): the system was assembled by another rule; use --solver direct",
+            err / norm.max(f64::MIN_POSITIVE)
+        );
+    }
+    Ok(())
+}
