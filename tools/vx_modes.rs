@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context as _};
 use clap::Parser;
 use voxsim::app::{self, CommonArgs, Context};
-use voxsim::eigen::modes::{compute_modes, ModeSettings, Region};
+use voxsim::eigen::modes::{compute_modes, compute_modes_mg, MgModeSettings, ModeSettings, Region};
 
 /// Compute the lowest vibration modes of a voxsim/system.
 #[derive(Parser, Debug)]
@@ -20,7 +20,10 @@ bmat = G, mode 3: OP = (K - sigma M)^-1 M with a sparse Cholesky of K - sigma M)
 voxsim/system, and write voxsim/modes: eigenvalues (rad^2/s^2), omega, frequencies_hz, M-normalized vectors \
 (zero at fixed DOFs) and residuals ||K phi - lambda M phi|| / ||K phi||. A body without fixed nodes has 6 \
 zero-frequency rigid-body modes; the default shift is then slightly negative. --region limits the modes to \
-the elements inside a box (or a node set), with the region's boundary nodes held fixed (local deformation)."
+the elements inside a box (or a node set), with the region's boundary nodes held fixed (local deformation).\n\n\
+--solver mg computes the lowest k modes of a held body without factoring the fine K: LOBPCG (Knyazev & \
+Neymeyr 2003) preconditioned by one geometric multigrid V-cycle over the voxel lattice, started from the \
+eigenvectors of a Galerkin coarse level; the file's method attribute says which solver ran."
 )]
 struct Args {
     /// Input voxsim/system file.
@@ -34,12 +37,24 @@ struct Args {
     /// Shift sigma, rad^2/s^2 (default 0 for a constrained body, -1e-6 max(K_ii/M_ii) for a free one).
     #[arg(long, allow_hyphen_values = true)]
     sigma: Option<f64>,
-    /// Relative accuracy of ARPACK's Ritz values (0 = machine precision).
-    #[arg(long, default_value_t = 1e-12)]
-    tol: f64,
-    /// Maximum implicit restarts of ARPACK.
-    #[arg(long, default_value_t = 1000)]
-    max_iter: usize,
+    /// Eigen solver: ARPACK shift-invert on a sparse Cholesky of K (direct),
+    /// LOBPCG preconditioned by a multigrid V-cycle, without a factor of the
+    /// fine K (mg), or mg above 100,000 free DOFs for a held body without
+    /// --region and direct otherwise (auto).
+    #[arg(long, value_enum, default_value_t = SolverArg::Auto)]
+    solver: SolverArg,
+    /// direct: relative accuracy of ARPACK's Ritz values (0 = machine
+    /// precision; default 1e-12). mg: the residual every mode must reach
+    /// (default 1e-9).
+    #[arg(long)]
+    tol: Option<f64>,
+    /// direct: most implicit restarts of ARPACK (default 1000). mg: most
+    /// LOBPCG iterations (default 300).
+    #[arg(long)]
+    max_iter: Option<usize>,
+    /// mg: LOBPCG block size (default modes + max(modes/2, 4)).
+    #[arg(long)]
+    block: Option<usize>,
     /// Lanczos basis size (default max(2k+1, 20)).
     #[arg(long)]
     ncv: Option<usize>,
@@ -51,6 +66,13 @@ struct Args {
     common: CommonArgs,
 }
 voxsim::impl_has_common!(Args);
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum SolverArg {
+    Direct,
+    Mg,
+    Auto,
+}
 
 fn main() {
     app::run("vx-modes", try_main)
@@ -111,11 +133,57 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
     let prov = ctx.provenance(&inputs)?;
     let system = voxsim::io::system::read(&args.input)?;
+    let n_free = system.ndof() - system.fixed_dofs.len();
+    let use_mg = match args.solver {
+        SolverArg::Mg => true,
+        SolverArg::Direct => false,
+        SolverArg::Auto => {
+            region.is_none()
+                && args.sigma.is_none()
+                && !system.fixed_dofs.is_empty()
+                && n_free > voxsim::mg::AUTO_THRESHOLD_DOFS
+        }
+    };
+    if use_mg {
+        for (flag, given) in [
+            ("--region", region.is_some()),
+            ("--sigma", args.sigma.is_some()),
+            ("--ncv", args.ncv.is_some()),
+        ] {
+            if given {
+                bail!("{flag} applies to --solver direct only (ARPACK shift-invert)");
+            }
+        }
+        let settings = MgModeSettings {
+            k: args.modes,
+            tol: args.tol.unwrap_or(1e-9),
+            max_iter: args.max_iter.unwrap_or(300),
+            block: args.block,
+        };
+        let spinner = ctx.spinner("modes (mg)");
+        let (modes, t) = compute_modes_mg(&system, &settings)
+            .map_err(|e| anyhow::anyhow!("{}: {e:#}", args.input.display()))?;
+        spinner.finish_and_clear();
+        log::info!(
+            "{} free DOFs, {} multigrid levels: hierarchy {:.3} s, LOBPCG {:.3} s ({} iterations, {} V-cycles)",
+            t.n_free,
+            t.levels,
+            t.hierarchy,
+            t.lobpcg,
+            modes.iterations,
+            modes.operations
+        );
+        log_modes(&modes);
+        return voxsim::io::modes::write(&args.output, &modes, &prov);
+    }
+    if args.block.is_some() {
+        bail!("--block applies to --solver mg only (LOBPCG)");
+    }
     let settings = ModeSettings {
         k: args.modes,
         sigma: args.sigma,
-        tol: args.tol,
-        max_iter: args.max_iter,
+        tol: args.tol.unwrap_or(1e-12),
+        max_iter: args.max_iter.unwrap_or(1000),
         ncv: args.ncv,
         region,
     };
@@ -136,6 +204,15 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         modes.operations,
         t.solves
     );
+    log_modes(&modes);
+    let worst = modes.residuals.iter().fold(0.0f64, |m, r| m.max(*r));
+    if worst > 1e-8 {
+        log::warn!("largest residual {worst:.2e} exceeds 1e-8: tighten --tol or raise --ncv");
+    }
+    voxsim::io::modes::write(&args.output, &modes, &prov)
+}
+
+fn log_modes(modes: &voxsim::model::Modes) {
     for (i, (f, r)) in modes
         .frequencies_hz()
         .iter()
@@ -144,9 +221,4 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     {
         log::info!("mode {:2}: {:12.6} Hz  residual {:.2e}", i + 1, f, r);
     }
-    let worst = modes.residuals.iter().fold(0.0f64, |m, r| m.max(*r));
-    if worst > 1e-8 {
-        log::warn!("largest residual {worst:.2e} exceeds 1e-8: tighten --tol or raise --ncv");
-    }
-    voxsim::io::modes::write(&args.output, &modes, &prov)
 }

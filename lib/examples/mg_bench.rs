@@ -50,7 +50,9 @@ fn main() -> anyhow::Result<()> {
             .and_then(|v| v.parse().ok())
             .unwrap_or(MgSettings::default().lower),
     };
+    let t = Instant::now();
     let mut sys = voxsim::io::system::read(std::path::Path::new(path))?;
+    let read = t.elapsed().as_secs_f64();
     sys.stiffness = sprs::CsMat::zero((0, 0));
     let t = Instant::now();
     let hier = Arc::new(MgHierarchy::new(&sys, settings)?);
@@ -99,12 +101,13 @@ fn main() -> anyhow::Result<()> {
     // node-element lists, mass and masks.
     let flops_apply = 2.0 * 72.0 * (8 * hier.fine.elements.len()) as f64;
     println!(
-        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
+        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
         path,
         hier.free_dofs().len(),
         hier.level_dofs(),
         settings.degree,
         settings.lower,
+        read,
         setup,
         shift_setup,
         apply,

@@ -251,8 +251,11 @@ pub struct Modes {
     pub region_nodes: Option<Vec<u32>>,
     /// Implicitly restarted Arnoldi iterations taken.
     pub iterations: u32,
-    /// Operator applications (OP x) taken.
+    /// Operator applications (OP x) taken; LOBPCG: V-cycles applied.
     pub operations: u32,
+    /// How they were computed: "arpack-shift-invert" (sparse Cholesky) or
+    /// "lobpcg-mg" (multigrid-preconditioned LOBPCG).
+    pub method: String,
 }
 
 impl Modes {

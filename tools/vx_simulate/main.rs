@@ -218,19 +218,25 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
     }
     let sc = load_scenario(args)?;
-    let mut sys: FemSystem = fem_glue::read_system(&s.input)?;
+    // K is read only for the direct solver; multigrid checks some of its
+    // rows against the matrix-free K.
+    let (mut sys, k_rows) = voxsim::io::system::read_without_stiffness(&s.input, 256)?;
     // The explicit scheme solves nothing; its stability bound reads the
     // assembled K.
     let kind = if scheme == Scheme::Central && method == "direct" {
         SolverKind::Direct
     } else {
         args.solver.kind()
-    };
+    }
+    .resolve(sys.ndof() - sys.fixed_dofs.len());
+    if kind == SolverKind::Direct {
+        sys.stiffness = voxsim::io::system::read_stiffness(&s.input, sys.ndof())?;
+    }
     let iterative = IterativeSettings {
         tol: args.tol,
         max_iter: args.max_iter,
     };
-    let (free, solver) = solvers::prepare(&mut sys, kind, iterative, sc.alpha, sc.beta)
+    let (free, solver) = solvers::prepare(&mut sys, kind, &k_rows, iterative, sc.alpha, sc.beta)
         .with_context(|| s.input.display().to_string())?;
     let loads = LoadSet::new(&free, &sc).with_context(|| {
         s.scenario

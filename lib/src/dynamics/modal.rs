@@ -519,6 +519,7 @@ mod tests {
             region_nodes: None,
             iterations: 0,
             operations: 0,
+            method: "dense".into(),
         }
     }
 

@@ -257,11 +257,15 @@ impl SystemSolver {
     }
 }
 
-/// Build the free system and its solver. `sys.stiffness` is released when
-/// the multigrid is chosen.
+/// Build the free system and its solver. With `SolverKind::Direct` (or
+/// `Auto` resolving to it) `sys.stiffness` must hold K; with multigrid it
+/// may be empty, and `k_rows`, rows of K as stored in the system file, are
+/// checked against the matrix-free K (a system assembled by another rule
+/// must use the direct solver).
 pub fn prepare(
     sys: &mut FemSystem,
     kind: SolverKind,
+    k_rows: &[(usize, Vec<(usize, f64)>)],
     iterative: IterativeSettings,
     alpha: Option<f64>,
     beta: Option<f64>,
@@ -270,25 +274,25 @@ pub fn prepare(
     match kind.resolve(n_free) {
         SolverKind::Mg => {
             let hier = Arc::new(MgHierarchy::new(sys, MgSettings::default())?);
-            check_matrix_free_k(sys, &hier)?;
+            check_matrix_free_k(&hier, k_rows)?;
             sys.stiffness = sprs::CsMat::zero((0, 0));
             let free = FreeSystem::matrix_free(sys, hier.fine.clone(), alpha, beta)?;
             Ok((free, SystemSolver::Mg(MgFactorizer::new(hier, iterative)?)))
         }
         _ => {
+            if sys.stiffness.rows() != sys.ndof() {
+                bail!("the direct solver needs the assembled K (internal: K was not read)");
+            }
             let free = FreeSystem::new(sys, alpha, beta)?;
             Ok((free, SystemSolver::Direct(DirectFactorizer::new(sys)?)))
         }
     }
 }
 
-/// The file's K against the matrix-free K on one probe vector.
-fn check_matrix_free_k(sys: &FemSystem, hier: &MgHierarchy) -> Result<()> {
-    let n = sys.ndof();
-    if sys.stiffness.rows() != n {
-        return Ok(());
-    }
+/// Rows of the file's K against the matrix-free K, on one probe vector.
+fn check_matrix_free_k(hier: &MgHierarchy, k_rows: &[(usize, Vec<(usize, f64)>)]) -> Result<()> {
     let op = &hier.fine;
+    let n = op.ndof();
     let x: Vec<f64> = (0..n)
         .map(|d| {
             if op.free[d] {
@@ -300,14 +304,15 @@ fn check_matrix_free_k(sys: &FemSystem, hier: &MgHierarchy) -> Result<()> {
         .collect();
     let mut y = vec![0.0; n];
     op.apply(1.0, 0.0, &x, &mut y);
-    let mut z = vec![0.0; n];
-    super::csr_mul_into(&sys.stiffness, &x, &mut z);
     let (mut err, mut norm) = (0.0f64, 0.0f64);
-    for d in 0..n {
-        if op.free[d] {
-            err = err.max((y[d] - z[d]).abs());
-            norm = norm.max(z[d].abs());
+    for (row, entries) in k_rows {
+        if *row >= n || !op.free[*row] {
+            continue;
         }
+        let z: f64 = entries.iter().map(|&(j, v)| v * x.get(j).copied().unwrap_or(0.0)).sum();
+        let scale: f64 = entries.iter().map(|&(j, v)| (v * x.get(j).copied().unwrap_or(0.0)).abs()).sum();
+        err = err.max((y[*row] - z).abs());
+        norm = norm.max(scale);
     }
     if err > 1e-9 * norm {
         bail!(

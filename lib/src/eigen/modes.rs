@@ -289,6 +289,7 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         region_nodes,
         iterations: pairs.iterations as u32,
         operations: pairs.operations as u32,
+        method: "arpack-shift-invert".into(),
     };
     let timings = ModeTimings {
         reduce: (t1 - t0).as_secs_f64(),
@@ -311,4 +312,80 @@ fn floating_dofs_with_held(k: &sprs::CsMat<f64>, held: &[bool]) -> Vec<usize> {
         .map(|(i, _)| i as u32)
         .collect();
     floating_dofs(k, &fixed)
+}
+
+/// Settings of a multigrid modal analysis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MgModeSettings {
+    pub k: usize,
+    /// Residual every mode must reach.
+    pub tol: f64,
+    pub max_iter: usize,
+    /// LOBPCG block size (default: k plus half of k, at least 4 extra).
+    pub block: Option<usize>,
+}
+
+/// Where the multigrid modal analysis spent its time, seconds.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct MgModeTimings {
+    pub hierarchy: f64,
+    pub lobpcg: f64,
+    pub n_free: usize,
+    pub levels: usize,
+}
+
+/// The lowest vibration modes by LOBPCG with a multigrid V-cycle as the
+/// preconditioner (no factorization of the fine K). The body must be held
+/// (a free body's rigid modes need the direct solver's negative shift).
+pub fn compute_modes_mg(system: &FemSystem, settings: &MgModeSettings) -> Result<(Modes, MgModeTimings)> {
+    if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
+        bail!("--tol {}: expected a residual in (0, 1) for --solver mg", settings.tol);
+    }
+    if settings.max_iter == 0 {
+        bail!("--max-iter must be at least 1");
+    }
+    let t0 = Instant::now();
+    let hier = std::sync::Arc::new(
+        crate::mg::MgHierarchy::new(system, crate::mg::MgSettings::default()).map_err(|e| {
+            anyhow::anyhow!("{e} (for a free body's rigid-body modes use --solver direct)")
+        })?,
+    );
+    let t1 = Instant::now();
+    let k = settings.k;
+    let block = settings.block.unwrap_or(k + (k / 2).max(4));
+    let pairs = crate::mg::lobpcg::lowest_modes(
+        hier.clone(),
+        crate::mg::lobpcg::LobpcgSettings {
+            k,
+            block,
+            tol: settings.tol,
+            max_iter: settings.max_iter,
+        },
+    )?;
+    let t2 = Instant::now();
+    let ndof = system.ndof();
+    let mut vectors = Array2::<f64>::zeros((k, ndof));
+    for (i, v) in pairs.vectors.iter().enumerate() {
+        vectors.row_mut(i).iter_mut().zip(v).for_each(|(a, b)| *a = *b);
+    }
+    let modes = Modes {
+        level: system.level,
+        eigenvalues: pairs.values,
+        vectors,
+        residuals: pairs.residuals,
+        sigma: 0.0,
+        region_nodes: None,
+        iterations: pairs.iterations as u32,
+        operations: pairs.preconditioner_applications as u32,
+        method: "lobpcg-mg".into(),
+    };
+    Ok((
+        modes,
+        MgModeTimings {
+            hierarchy: (t1 - t0).as_secs_f64(),
+            lobpcg: (t2 - t1).as_secs_f64(),
+            n_free: hier.free_dofs().len(),
+            levels: hier.n_levels(),
+        },
+    ))
 }

@@ -879,6 +879,23 @@ impl H5Reader {
     }
 
     /// Read a 1-D dataset into a Vec, optionally of exact length.
+    /// Elements `start..end` of a 1-D dataset of at least `end` elements.
+    pub fn vec_range<T: H5Type>(&self, name: &str, start: usize, end: usize) -> Result<Vec<T>> {
+        let ds = self.dataset(name)?;
+        let shape = ds.shape();
+        if shape.len() != 1 || shape[0] < end || start > end {
+            return Err(self.err(format!(
+                "dataset {name}: expected a 1-D dataset of at least {end} elements, found shape {shape:?}"
+            )));
+        }
+        let a: ndarray::Array1<T> = ds
+            .as_reader()
+            .conversion(hdf5::Conversion::Hard)
+            .read_slice_1d(ndarray::s![start..end])
+            .map_err(|e| self.err(format!("dataset {name}: cannot read: {e}")))?;
+        Ok(a.into_raw_vec_and_offset().0)
+    }
+
     pub fn vec<T: H5Type + Clone>(&self, name: &str, len: Option<usize>) -> Result<Vec<T>> {
         let dim = len.map(Dim::Is).unwrap_or(Dim::Any);
         Ok(self.array::<T>(name, &[dim])?.into_raw_vec_and_offset().0)

@@ -18,6 +18,7 @@ pub fn write(path: &Path, m: &Modes, prov: &Provenance) -> Result<()> {
     write_f64_attr(f, "sigma", m.sigma)?;
     write_u64_attr(f, "iterations", m.iterations as u64)?;
     write_u64_attr(f, "operations", m.operations as u64)?;
+    super::write_str_attr(f, "method", &m.method)?;
     write_vec(&root, "eigenvalues", &m.eigenvalues, Some("rad^2/s^2"))?;
     write_vec(&root, "omega", &m.omega(), Some("rad/s"))?;
     write_vec(&root, "frequencies_hz", &m.frequencies_hz(), Some("Hz"))?;
@@ -35,6 +36,10 @@ pub fn read(path: &Path) -> Result<Modes> {
     let sigma = r.attr_f64("/", "sigma")?;
     let iterations = r.attr_u64("/", "iterations")? as u32;
     let operations = r.attr_u64("/", "operations")? as u32;
+    // Files from before the multigrid solver have no method: ARPACK's.
+    let method = r
+        .attr_str("/", "method")
+        .unwrap_or_else(|_| "arpack-shift-invert".to_string());
     let eigenvalues: Vec<f64> = r.vec("eigenvalues", None)?;
     let k = eigenvalues.len();
     if eigenvalues.iter().any(|v| !v.is_finite()) {
@@ -65,6 +70,7 @@ pub fn read(path: &Path) -> Result<Modes> {
         None
     };
     Ok(Modes {
+        method,
         level,
         eigenvalues,
         vectors,

@@ -97,6 +97,78 @@ pub fn write(path: &Path, s: &FemSystem, prov: &Provenance) -> Result<()> {
 
 pub fn read(path: &Path) -> Result<FemSystem> {
     let r = open(path, SYSTEM)?;
+    let mut sys = read_parts(&r)?;
+    sys.stiffness = read_stiffness_of(&r, sys.ndof())?;
+    Ok(sys)
+}
+
+/// Some rows of K as stored: `(row, [(column, value)])`, to check a
+/// matrix-free K against the file without reading all of it.
+pub type StiffnessRows = Vec<(usize, Vec<(usize, f64)>)>;
+
+/// The system without K (an empty 0 x 0 `stiffness`), plus three runs of
+/// `rows_per_run` rows of K (start, middle and end of the matrix).
+pub fn read_without_stiffness(path: &Path, rows_per_run: usize) -> Result<(FemSystem, StiffnessRows)> {
+    let r = open(path, SYSTEM)?;
+    let sys = read_parts(&r)?;
+    let ndof = sys.ndof();
+    let shape = r.attr_u64s("K", "shape", Some(2))?;
+    if shape != [ndof as u64, ndof as u64] {
+        return Err(r.err(format!(
+            "group K: expected shape [{ndof}, {ndof}] (3 DOFs per node, {} nodes), found {shape:?}",
+            sys.nodes.len()
+        )));
+    }
+    let indptr: Vec<u64> = r.vec("K/indptr", Some(ndof + 1))?;
+    if indptr.first() != Some(&0) || indptr.windows(2).any(|w| w[0] > w[1]) {
+        return Err(r.err("dataset K/indptr: expected non-decreasing offsets starting at 0"));
+    }
+    let run = rows_per_run.min(ndof);
+    let mut starts = vec![0, ndof / 2 - run.min(ndof / 2), ndof - run];
+    starts.dedup();
+    let mut rows = Vec::new();
+    for s0 in starts {
+        let (a, b) = (indptr[s0] as usize, indptr[s0 + run] as usize);
+        let idx: Vec<u64> = r.vec_range("K/indices", a, b)?;
+        let val: Vec<f64> = r.vec_range("K/data", a, b)?;
+        for row in s0..s0 + run {
+            let (p, q) = (indptr[row] as usize - a, indptr[row + 1] as usize - a);
+            let mut entries = Vec::with_capacity(q - p);
+            for t in p..q {
+                let j = idx[t] as usize;
+                if j >= ndof || !val[t].is_finite() {
+                    return Err(r.err(format!(
+                        "group K: row {row} holds column {j} or a non-finite value (matrix has {ndof} columns)"
+                    )));
+                }
+                entries.push((j, val[t]));
+            }
+            rows.push((row, entries));
+        }
+    }
+    Ok((sys, rows))
+}
+
+/// K of a system file (for a system first read without it).
+pub fn read_stiffness(path: &Path, ndof: usize) -> Result<CsMat<f64>> {
+    let r = open(path, SYSTEM)?;
+    read_stiffness_of(&r, ndof)
+}
+
+fn read_stiffness_of(r: &H5Reader, ndof: usize) -> Result<CsMat<f64>> {
+    let stiffness = read_csr(r, "K")?;
+    if stiffness.rows() != ndof || stiffness.cols() != ndof {
+        return Err(r.err(format!(
+            "group K: expected shape [{ndof}, {ndof}] (3 DOFs per node, {} nodes), found [{}, {}]",
+            ndof / 3,
+            stiffness.rows(),
+            stiffness.cols()
+        )));
+    }
+    Ok(stiffness)
+}
+
+fn read_parts(r: &H5Reader) -> Result<FemSystem> {
     let level = r.attr_u64("/", "level")? as u32;
     let vs = r.attr_f64s("/", "voxel_size", Some(3))?;
     let voxel_size = [vs[0], vs[1], vs[2]];
@@ -105,14 +177,7 @@ pub fn read(path: &Path) -> Result<FemSystem> {
     let nodes: Vec<[f64; 3]> = r.rows("nodes", None)?;
     let n = nodes.len();
     let ndof = 3 * n;
-    let stiffness = read_csr(&r, "K")?;
-    if stiffness.rows() != ndof || stiffness.cols() != ndof {
-        return Err(r.err(format!(
-            "group K: expected shape [{ndof}, {ndof}] (3 DOFs per node, {n} nodes), found [{}, {}]",
-            stiffness.rows(),
-            stiffness.cols()
-        )));
-    }
+    let stiffness = CsMat::zero((0, 0));
     let mass: Vec<f64> = r.vec("M/diagonal", Some(ndof))?;
     if mass.iter().any(|m| !(m.is_finite() && *m >= 0.0)) {
         return Err(r.err("dataset M/diagonal: expected non-negative finite masses"));

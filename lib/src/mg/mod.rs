@@ -26,6 +26,7 @@
 
 pub mod galerkin;
 pub mod grid;
+pub mod lobpcg;
 pub mod operator;
 
 use std::sync::Arc;

@@ -1,11 +1,15 @@
 //! The matrix-free fine-level operator `a K + b M` of a voxel mesh.
 //!
 //! Every voxel is the same box, so K u is the sum over elements of one
-//! 24x24 matrix per material times the element's 24 displacements. Each
-//! node gathers the rows of its own DOFs from its elements, in ascending
-//! element order: no CSR of K, no write conflicts, and the same bits for
-//! any thread count. Vectors are full DOF vectors (`3 * node + component`);
-//! fixed DOFs are held at zero on input and output.
+//! 24x24 matrix per material times the element's 24 displacements. An apply
+//! runs in two passes: each element's 24 forces K_e u_e (a dense mat-vec the
+//! compiler vectorizes), then each node sums its corners' forces in
+//! ascending element order: no CSR of K, no write conflicts, and the same
+//! bits for any thread count. Vectors are full DOF vectors
+//! (`3 * node + component`); fixed DOFs are held at zero on input and
+//! output.
+
+use std::sync::Mutex;
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
@@ -15,9 +19,11 @@ use crate::model::FemSystem;
 
 /// Nodes handled per parallel task.
 const NODE_CHUNK: usize = 256;
+/// Elements handled per parallel task.
+const ELEMENT_CHUNK: usize = 512;
 
 /// K and the lumped M of a voxel mesh without an assembled K.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct ElementOperator {
     pub n_nodes: usize,
     pub elements: Vec<[u32; 8]>,
@@ -33,6 +39,25 @@ pub struct ElementOperator {
     pub free: Vec<bool>,
     /// Diagonal of K per DOF (zero where fixed).
     pub k_diag: Vec<f64>,
+    /// Element force buffers, reused across applies.
+    buffers: Mutex<Vec<Vec<[f64; 24]>>>,
+}
+
+impl Clone for ElementOperator {
+    fn clone(&self) -> Self {
+        ElementOperator {
+            n_nodes: self.n_nodes,
+            elements: self.elements.clone(),
+            element_material: self.element_material.clone(),
+            matrices: self.matrices.clone(),
+            node_ptr: self.node_ptr.clone(),
+            node_elem: self.node_elem.clone(),
+            mass: self.mass.clone(),
+            free: self.free.clone(),
+            k_diag: self.k_diag.clone(),
+            buffers: Mutex::new(Vec::new()),
+        }
+    }
 }
 
 impl ElementOperator {
@@ -107,6 +132,7 @@ impl ElementOperator {
             mass: sys.mass.clone(),
             free,
             k_diag: Vec::new(),
+            buffers: Mutex::new(Vec::new()),
         };
         op.k_diag = op.diagonal_of_k();
         Ok(op)
@@ -149,12 +175,50 @@ impl ElementOperator {
     pub fn apply(&self, a: f64, b: f64, x: &[f64], y: &mut [f64]) {
         assert_eq!(x.len(), self.ndof());
         assert_eq!(y.len(), self.ndof());
+        let mut forces = self
+            .buffers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .pop()
+            .unwrap_or_default();
+        forces.resize(self.elements.len(), [0.0; 24]);
+        forces
+            .par_chunks_mut(ELEMENT_CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, fe) in chunk.iter_mut().enumerate() {
+                    let e = c * ELEMENT_CHUNK + k;
+                    let el = &self.elements[e];
+                    let ke = &self.matrices[self.element_material[e] as usize];
+                    let mut ue = [0.0; 24];
+                    for (q, &nb) in el.iter().enumerate() {
+                        let s = 3 * nb as usize;
+                        ue[3 * q..3 * q + 3].copy_from_slice(&x[s..s + 3]);
+                    }
+                    // K_e is symmetric: its row j is its column j.
+                    let mut acc = [0.0; 24];
+                    for (j, row) in ke.iter().enumerate() {
+                        let uj = ue[j];
+                        for i in 0..24 {
+                            acc[i] += uj * row[i];
+                        }
+                    }
+                    *fe = acc;
+                }
+            });
         y.par_chunks_mut(3 * NODE_CHUNK)
             .enumerate()
             .for_each(|(c, chunk)| {
                 for (k, out) in chunk.chunks_exact_mut(3).enumerate() {
                     let n = c * NODE_CHUNK + k;
-                    let kx = self.k_rows(n, x);
+                    let mut kx = [0.0; 3];
+                    for &(e, q) in self.node_elements(n) {
+                        let fe = &forces[e as usize];
+                        let q = 3 * q as usize;
+                        kx[0] += fe[q];
+                        kx[1] += fe[q + 1];
+                        kx[2] += fe[q + 2];
+                    }
                     for r in 0..3 {
                         let d = 3 * n + r;
                         out[r] = if self.free[d] {
@@ -165,31 +229,10 @@ impl ElementOperator {
                     }
                 }
             });
-    }
-
-    /// The three rows of K x at node `n`.
-    #[inline]
-    fn k_rows(&self, n: usize, x: &[f64]) -> [f64; 3] {
-        let mut acc = [0.0; 3];
-        for &(e, a) in self.node_elements(n) {
-            let el = &self.elements[e as usize];
-            let ke = &self.matrices[self.element_material[e as usize] as usize];
-            let mut ue = [0.0; 24];
-            for (b, &nb) in el.iter().enumerate() {
-                let s = 3 * nb as usize;
-                ue[3 * b..3 * b + 3].copy_from_slice(&x[s..s + 3]);
-            }
-            let a = 3 * a as usize;
-            for r in 0..3 {
-                let row = &ke[a + r];
-                let mut s = 0.0;
-                for j in 0..24 {
-                    s += row[j] * ue[j];
-                }
-                acc[r] += s;
-            }
-        }
-        acc
+        self.buffers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(forces);
     }
 
     /// Y = a K X + b M X for `k` vectors stored one after another.

@@ -295,3 +295,50 @@ fn a_free_body_is_refused_before_iterating() {
     let err = MgHierarchy::new(&sys, settings(10)).err().unwrap().to_string();
     assert!(err.contains("no fixed DOFs"), "{err}");
 }
+
+#[test]
+fn lobpcg_modes_match_arpack_shift_invert() {
+    use crate::eigen::modes::{compute_modes, ModeSettings};
+    // No symmetry, so no degenerate pair straddles the k-th mode.
+    let sys = block_h([7, 5, 11], [1e-3, 1.2e-3, 1e-3], true);
+    let k = 6;
+    let (reference, _) = compute_modes(
+        &sys,
+        &ModeSettings {
+            k,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(400)).unwrap());
+    assert!(hier.n_levels() >= 3);
+    let found = lobpcg::lowest_modes(
+        hier,
+        lobpcg::LobpcgSettings {
+            k,
+            block: 10,
+            tol: 1e-9,
+            max_iter: 200,
+        },
+    )
+    .unwrap();
+    for (a, b) in found.values.iter().zip(&reference.eigenvalues) {
+        assert!((a - b).abs() <= 1e-8 * b, "eigenvalue {a} against {b}");
+    }
+    assert!(found.residuals.iter().all(|&r| r <= 1e-9), "{:?}", found.residuals);
+    // Principal angles: the part of each found vector outside the ARPACK
+    // subspace, in the M norm.
+    let n = sys.ndof();
+    let y: Vec<Vec<f64>> = (0..k).map(|i| reference.vectors.row(i).to_vec()).collect();
+    let mdot = |a: &[f64], b: &[f64]| -> f64 { (0..n).map(|d| a[d] * sys.mass[d] * b[d]).sum() };
+    let mut sin2 = 0.0;
+    for x in &found.vectors {
+        let mut z = x.clone();
+        for yi in &y {
+            let c = mdot(yi, x);
+            z.iter_mut().zip(yi).for_each(|(z, y)| *z -= c * y);
+        }
+        sin2 += mdot(&z, &z);
+    }
+    assert!(sin2.sqrt() < 1e-6, "largest principal angle up to {:e}", sin2.sqrt());
+}
