@@ -81,12 +81,15 @@ $(MUSCLE_HIERARCHY): $(MUSCLE_LABELS) $$(call settings,$(MUSCLE_OUT)/.settings/p
 # K, M per level with the pipeline's material table (pipelines/muscle-material.toml),
 # then the lowest vibration modes, and region modes for local deformation.
 FEM_MODES ?= 20
+# Linear solver of vx-modes and vx-simulate: auto is multigrid above 100,000
+# free DOFs (levels 1 and 2 of a real scan), the sparse Cholesky below.
+MUSCLE_SOLVER ?= auto
 MUSCLE_ASSEMBLE_OPTS ?= --material $(MUSCLE_MATERIAL) --alpha 8
 $(MUSCLE_OUT)/system_%.h5: $(MUSCLE_HIERARCHY) $(MUSCLE_MATERIAL) $$(call settings,$(MUSCLE_OUT)/.settings/assemble,ASSEMBLE MUSCLE_ASSEMBLE_OPTS) | tools
 	$(MT) $(ASSEMBLE) $< --level $* -o $@ $(MUSCLE_ASSEMBLE_OPTS)
 
-$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/modes,MODES FEM_MODES) | tools
-	$(MT) $(MODES) $< --modes $(FEM_MODES) -o $@
+$(MUSCLE_OUT)/modes_%.h5: $(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/modes,MODES FEM_MODES MUSCLE_SOLVER) | tools
+	$(MT) $(MODES) $< --modes $(FEM_MODES) --solver $(MUSCLE_SOLVER) -o $@
 
 # Local deformation region: a box (metres, x0,y0,z0,x1,y1,z1) holding the
 # loaded (top) end of the phantom muscle, which runs along z from 3 to 68 mm.
@@ -111,15 +114,15 @@ DYN_SIM_FLAGS ?= --scenario $(MUSCLE_CONFIG)
 
 force_vec = $(shell echo "$(FORCE_DIR)" | awk -F, -v f=$(1) '{printf "%.9g,%.9g,%.9g", $$1*f, $$2*f, $$3*f}')
 
-$(MUSCLE_OUT)/static_%N.h5: $(MUSCLE_OUT)/system_$(STATIC_LEVEL).h5 $$(call settings,$(MUSCLE_OUT)/.settings/static,SIMULATE STATIC_LEVEL FORCE_DIR) | tools
-	$(MT) $(SIMULATE) $< --method static --force $(call force_vec,$*) -o $@
+$(MUSCLE_OUT)/static_%N.h5: $(MUSCLE_OUT)/system_$(STATIC_LEVEL).h5 $$(call settings,$(MUSCLE_OUT)/.settings/static,SIMULATE STATIC_LEVEL FORCE_DIR MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method static --force $(call force_vec,$*) --solver $(MUSCLE_SOLVER) -o $@
 
 ifeq ($(METHOD),modal)
-$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS) | tools
-	$(MT) $(SIMULATE) $< --method modal --modes $(word 2,$^) --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method modal --modes $(word 2,$^) --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
 else
-$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS) | tools
-	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
 endif
 
 $(MUSCLE_OUT)/local_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_OUT)/modes_region_%.h5 \
@@ -132,8 +135,8 @@ $(MUSCLE_OUT)/refined_s%.h5: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIE
 		$(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/refine,REFINE) | tools
 	$(MT) $(REFINE) $< --hierarchy $(word 2,$^) --to $* --system $(word 3,$^) -o $@
 
-$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/direct,SIMULATE DYN_FORCE DYN_SIM_FLAGS) | tools
-	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) $(DYN_SIM_FLAGS) -o $@
+$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/direct,SIMULATE DYN_FORCE DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
 
 $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt: $(MUSCLE_OUT)/direct_s$(DYN_FINE).h5 \
 		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/compare,COMPARE) | tools

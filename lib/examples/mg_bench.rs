@@ -31,7 +31,9 @@ fn peak_rss_mib() -> f64 {
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let path = args.first().ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D]"))?;
+    let path = args
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D]"))?;
     let opt = |name: &str, default: usize| -> usize {
         args.iter()
             .position(|a| a == name)
@@ -62,7 +64,13 @@ fn main() -> anyhow::Result<()> {
     let shift_setup = t.elapsed().as_secs_f64();
     let n = hier.fine.ndof();
     let x: Vec<f64> = (0..n)
-        .map(|d| if hier.fine.free[d] { ((d * 7919) % 23) as f64 - 11.0 } else { 0.0 })
+        .map(|d| {
+            if hier.fine.free[d] {
+                ((d * 7919) % 23) as f64 - 11.0
+            } else {
+                0.0
+            }
+        })
         .collect();
     let mut y = vec![0.0; n];
     let time = |f: &mut dyn FnMut()| -> f64 {

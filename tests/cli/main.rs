@@ -8,6 +8,7 @@ mod dynamics;
 mod fem;
 mod foundation;
 mod golden;
+mod mg;
 mod pipeline;
 mod pyramid;
 mod render;

@@ -313,16 +313,8 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             None
         }
         "direct" => Some(
-            direct::simulate(
-                &free,
-                &loads,
-                &sc,
-                scheme,
-                factorizer,
-                out,
-                &mut sink,
-            )
-            .with_context(|| s.input.display().to_string())?,
+            direct::simulate(&free, &loads, &sc, scheme, factorizer, out, &mut sink)
+                .with_context(|| s.input.display().to_string())?,
         ),
         _ => {
             let modes_path = args

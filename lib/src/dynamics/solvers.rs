@@ -152,7 +152,10 @@ pub struct MgFactorizer {
 impl MgFactorizer {
     pub fn new(hier: Arc<MgHierarchy>, settings: IterativeSettings) -> Result<Self> {
         if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
-            bail!("--tol {}: expected a relative residual in (0, 1)", settings.tol);
+            bail!(
+                "--tol {}: expected a relative residual in (0, 1)",
+                settings.tol
+            );
         }
         if settings.max_iter == 0 {
             bail!("--max-iter must be at least 1");
@@ -222,7 +225,10 @@ impl Factorizer for MgFactorizer {
             self.settings.tol,
             self.settings.max_iter,
         )?;
-        self.log.lock().unwrap_or_else(|e| e.into_inner()).setup_seconds += solver.setup_seconds;
+        self.log
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .setup_seconds += solver.setup_seconds;
         Ok(Box::new(MgFactor {
             solver,
             free,
@@ -309,8 +315,14 @@ fn check_matrix_free_k(hier: &MgHierarchy, k_rows: &[(usize, Vec<(usize, f64)>)]
         if *row >= n || !op.free[*row] {
             continue;
         }
-        let z: f64 = entries.iter().map(|&(j, v)| v * x.get(j).copied().unwrap_or(0.0)).sum();
-        let scale: f64 = entries.iter().map(|&(j, v)| (v * x.get(j).copied().unwrap_or(0.0)).abs()).sum();
+        let z: f64 = entries
+            .iter()
+            .map(|&(j, v)| v * x.get(j).copied().unwrap_or(0.0))
+            .sum();
+        let scale: f64 = entries
+            .iter()
+            .map(|&(j, v)| (v * x.get(j).copied().unwrap_or(0.0)).abs())
+            .sum();
         err = err.max((y[*row] - z).abs());
         norm = norm.max(scale);
     }

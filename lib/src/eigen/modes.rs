@@ -337,9 +337,15 @@ pub struct MgModeTimings {
 /// The lowest vibration modes by LOBPCG with a multigrid V-cycle as the
 /// preconditioner (no factorization of the fine K). The body must be held
 /// (a free body's rigid modes need the direct solver's negative shift).
-pub fn compute_modes_mg(system: &FemSystem, settings: &MgModeSettings) -> Result<(Modes, MgModeTimings)> {
+pub fn compute_modes_mg(
+    system: &FemSystem,
+    settings: &MgModeSettings,
+) -> Result<(Modes, MgModeTimings)> {
     if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
-        bail!("--tol {}: expected a residual in (0, 1) for --solver mg", settings.tol);
+        bail!(
+            "--tol {}: expected a residual in (0, 1) for --solver mg",
+            settings.tol
+        );
     }
     if settings.max_iter == 0 {
         bail!("--max-iter must be at least 1");
@@ -366,7 +372,11 @@ pub fn compute_modes_mg(system: &FemSystem, settings: &MgModeSettings) -> Result
     let ndof = system.ndof();
     let mut vectors = Array2::<f64>::zeros((k, ndof));
     for (i, v) in pairs.vectors.iter().enumerate() {
-        vectors.row_mut(i).iter_mut().zip(v).for_each(|(a, b)| *a = *b);
+        vectors
+            .row_mut(i)
+            .iter_mut()
+            .zip(v)
+            .for_each(|(a, b)| *a = *b);
     }
     let modes = Modes {
         level: system.level,

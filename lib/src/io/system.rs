@@ -108,7 +108,10 @@ pub type StiffnessRows = Vec<(usize, Vec<(usize, f64)>)>;
 
 /// The system without K (an empty 0 x 0 `stiffness`), plus three runs of
 /// `rows_per_run` rows of K (start, middle and end of the matrix).
-pub fn read_without_stiffness(path: &Path, rows_per_run: usize) -> Result<(FemSystem, StiffnessRows)> {
+pub fn read_without_stiffness(
+    path: &Path,
+    rows_per_run: usize,
+) -> Result<(FemSystem, StiffnessRows)> {
     let r = open(path, SYSTEM)?;
     let sys = read_parts(&r)?;
     let ndof = sys.ndof();

@@ -161,7 +161,8 @@ pub fn first_coarse_cells(
                 let el = &op.elements[e];
                 let wo = &w[octant(fine.cells[e], coarse.cells[c], r)];
                 let ke = &op.matrices[op.element_material[e] as usize];
-                let mask: [bool; 24] = std::array::from_fn(|i| op.free[3 * el[i / 3] as usize + i % 3]);
+                let mask: [bool; 24] =
+                    std::array::from_fn(|i| op.free[3 * el[i / 3] as usize + i % 3]);
                 if mask.iter().all(|&f| f) {
                     add_wtxw(wo, ke, &mut k);
                 } else {
@@ -239,7 +240,12 @@ impl BlockCsr {
     /// Values of a K + b M, with 1 on the diagonal of rows that no free
     /// fine DOF reaches (their rows are otherwise empty).
     pub fn combine(&self, a: f64, b: f64) -> Vec<f64> {
-        let mut v: Vec<f64> = self.k.iter().zip(&self.m).map(|(k, m)| a * k + b * m).collect();
+        let mut v: Vec<f64> = self
+            .k
+            .iter()
+            .zip(&self.m)
+            .map(|(k, m)| a * k + b * m)
+            .collect();
         for r in 0..self.n() {
             let row = self.indptr[r]..self.indptr[r + 1];
             let pos = self.indices[row.clone()]

@@ -69,7 +69,10 @@ impl Grid {
         let mut cells = Vec::with_capacity(elements.len());
         for (e, el) in elements.iter().enumerate() {
             if el.iter().any(|&n| n as usize >= nodes.len()) {
-                bail!("element {e} refers to a node beyond the {} nodes", nodes.len());
+                bail!(
+                    "element {e} refers to a node beyond the {} nodes",
+                    nodes.len()
+                );
             }
             let base = nodes[el[0] as usize];
             for (a, &n) in el.iter().enumerate() {
@@ -107,7 +110,8 @@ impl Grid {
     /// sqrt(2) of the shortest.
     pub fn coarsened_axes(&self) -> [bool; 3] {
         let hmin = self.h.iter().fold(f64::INFINITY, |m, &v| m.min(v));
-        self.h.map(|v| v <= std::f64::consts::SQRT_2 * hmin * (1.0 + 1e-9))
+        self.h
+            .map(|v| v <= std::f64::consts::SQRT_2 * hmin * (1.0 + 1e-9))
     }
 
     /// The coarse grid (any-child rule, coarsening [`Grid::coarsened_axes`]),
@@ -145,9 +149,8 @@ impl Grid {
         nkeys.par_sort_unstable();
         nkeys.dedup();
         let nodes: Vec<[i32; 3]> = nkeys.iter().map(|&k| unkey(k)).collect();
-        let node_of = |g: [i32; 3]| -> Option<u32> {
-            nkeys.binary_search(&key(g)).ok().map(|i| i as u32)
-        };
+        let node_of =
+            |g: [i32; 3]| -> Option<u32> { nkeys.binary_search(&key(g)).ok().map(|i| i as u32) };
         let cell_nodes: Vec<[u32; 8]> = cells
             .iter()
             .map(|c| {
@@ -162,7 +165,12 @@ impl Grid {
         let parent: Vec<u32> = self
             .cells
             .par_iter()
-            .map(|&c| ckeys.binary_search(&key(half(c))).map(|i| i as u32).unwrap_or(u32::MAX))
+            .map(|&c| {
+                ckeys
+                    .binary_search(&key(half(c)))
+                    .map(|i| i as u32)
+                    .unwrap_or(u32::MAX)
+            })
             .collect();
         // Trilinear weights per fine node: per axis an even index sits on a
         // coarse node, an odd one halfway between two.
@@ -380,7 +388,9 @@ mod tests {
             }
         }
         // Restriction is the transpose: <P c, f> = <c, P^T f>.
-        let f: Vec<f64> = (0..fine.len()).map(|i| ((i * 7919) % 13) as f64 - 6.0).collect();
+        let f: Vec<f64> = (0..fine.len())
+            .map(|i| ((i * 7919) % 13) as f64 - 6.0)
+            .collect();
         let mut rc = vec![0.0; coarse_vals.len()];
         p.restrict(&f, &mut rc);
         let lhs: f64 = fine.iter().zip(&f).map(|(a, b)| a * b).sum();
@@ -404,14 +414,22 @@ mod tests {
             .nodes
             .iter()
             .flat_map(|g| {
-                let x = [g[0] as f64 * g1.h[0], g[1] as f64 * g1.h[1], g[2] as f64 * g1.h[2]];
+                let x = [
+                    g[0] as f64 * g1.h[0],
+                    g[1] as f64 * g1.h[1],
+                    g[2] as f64 * g1.h[2],
+                ];
                 [x[0] + 2.0 * x[2], x[1], 3.0 * x[2] - x[0]]
             })
             .collect();
         let mut fine = vec![0.0; 3 * g0.n_nodes()];
         p.prolong_add(&coarse, &mut fine, None);
         for (n, g) in g0.nodes.iter().enumerate() {
-            let x = [g[0] as f64 * g0.h[0], g[1] as f64 * g0.h[1], g[2] as f64 * g0.h[2]];
+            let x = [
+                g[0] as f64 * g0.h[0],
+                g[1] as f64 * g0.h[1],
+                g[2] as f64 * g0.h[2],
+            ];
             let want = [x[0] + 2.0 * x[2], x[1], 3.0 * x[2] - x[0]];
             for d in 0..3 {
                 assert!((fine[3 * n + d] - want[d]).abs() < 1e-15);
@@ -436,6 +454,9 @@ mod tests {
         let mut level = box_level([2, 1, 1], [1.0; 3]);
         level.nodes[0][0] += 0.3;
         let err = Grid::from_mesh(&level.nodes, [1.0; 3], &level.elements).unwrap_err();
-        assert!(err.to_string().contains("not on the voxel lattice"), "{err}");
+        assert!(
+            err.to_string().contains("not on the voxel lattice"),
+            "{err}"
+        );
     }
 }

@@ -63,14 +63,28 @@ fn par() -> Par {
 /// A^T B.
 fn gram(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
     let mut g = Mat::<f64>::zeros(a.ncols(), b.ncols());
-    matmul(g.as_mut(), Accum::Replace, a.transpose(), b.as_ref(), 1.0, par());
+    matmul(
+        g.as_mut(),
+        Accum::Replace,
+        a.transpose(),
+        b.as_ref(),
+        1.0,
+        par(),
+    );
     g
 }
 
 /// A C.
 fn times(a: &Mat<f64>, c: &Mat<f64>) -> Mat<f64> {
     let mut out = Mat::<f64>::zeros(a.nrows(), c.ncols());
-    matmul(out.as_mut(), Accum::Replace, a.as_ref(), c.as_ref(), 1.0, par());
+    matmul(
+        out.as_mut(),
+        Accum::Replace,
+        a.as_ref(),
+        c.as_ref(),
+        1.0,
+        par(),
+    );
     out
 }
 
@@ -104,7 +118,8 @@ fn sym_eig(h: &nalgebra::DMatrix<f64>) -> (Vec<f64>, nalgebra::DMatrix<f64>) {
     let mut order: Vec<usize> = (0..e.eigenvalues.len()).collect();
     order.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
     let vals = order.iter().map(|&i| e.eigenvalues[i]).collect();
-    let vecs = nalgebra::DMatrix::from_fn(h.nrows(), order.len(), |r, c| e.eigenvectors[(r, order[c])]);
+    let vecs =
+        nalgebra::DMatrix::from_fn(h.nrows(), order.len(), |r, c| e.eigenvectors[(r, order[c])]);
     (vals, vecs)
 }
 
@@ -138,7 +153,7 @@ fn svqb(s: &Mat<f64>, mass: &[f64], drop: f64) -> Result<Mat<f64>> {
     let scaled = nalgebra::DMatrix::from_fn(q, q, |i, j| d[i] * g[(i, j)] * d[j]);
     let (vals, vecs) = sym_eig(&scaled);
     let top = vals.iter().fold(0.0f64, |m, &v| m.max(v));
-    if !(top > 0.0) {
+    if top.is_nan() || top <= 0.0 {
         bail!("LOBPCG: the search basis collapsed (zero M-norm)");
     }
     let keep: Vec<usize> = (0..q).filter(|&i| vals[i] > drop * top).collect();
@@ -158,7 +173,9 @@ fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
     let Some(l) = level else {
         let mut s = 0x9e3779b97f4a7c15u64;
         return Ok(Mat::from_fn(n, m, |i, _| {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             if hier.fine.free[i] {
                 ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
             } else {
@@ -241,7 +258,10 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
     kx = times(&kx, &c);
     let mut lambda: Vec<f64> = vals[..x.ncols()].to_vec();
     if x.ncols() < k {
-        bail!("LOBPCG: the start block spans only {} directions, fewer than the {k} modes asked for", x.ncols());
+        bail!(
+            "LOBPCG: the start block spans only {} directions, fewer than the {k} modes asked for",
+            x.ncols()
+        );
     }
     drop(kx);
     let mut p: Option<Mat<f64>> = None;
@@ -270,10 +290,11 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             residuals.push(num / den);
         }
         let active: Vec<usize> = (0..x.ncols()).filter(|&j| residuals[j] > tol).collect();
-        if std::env::var("LOBPCG_DEBUG").is_ok() {
-            let worst = residuals[..k].iter().fold(0.0f64, |a, &v| a.max(v));
-            eprintln!("it {iterations}: active {} worst {worst:.2e} first {:.2e} k-th {:.2e}", active.len(), residuals[0], residuals[k-1]);
-        }
+        log::debug!(
+            "LOBPCG iteration {iterations}: {} active vectors, largest residual of the wanted {:.2e}",
+            active.len(),
+            residuals[..k].iter().fold(0.0f64, |a, &v| a.max(v))
+        );
         if active.iter().all(|&j| j >= k) {
             break;
         }

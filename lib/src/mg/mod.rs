@@ -155,7 +155,9 @@ impl MgHierarchy {
 
     /// Free fine DOFs, ascending.
     pub fn free_dofs(&self) -> Vec<usize> {
-        (0..self.fine.ndof()).filter(|&d| self.fine.free[d]).collect()
+        (0..self.fine.ndof())
+            .filter(|&d| self.fine.free[d])
+            .collect()
     }
 }
 
@@ -370,7 +372,15 @@ impl MgSolver {
 
     /// Chebyshev smoothing of A_l x = b. With `zero_start` x is taken as
     /// zero. With `want_residual` r holds b - A x on return.
-    fn smooth(&self, l: usize, b: &[f64], x: &mut [f64], r: &mut [f64], zero_start: bool, want_residual: bool) {
+    fn smooth(
+        &self,
+        l: usize,
+        b: &[f64],
+        x: &mut [f64],
+        r: &mut [f64],
+        zero_start: bool,
+        want_residual: bool,
+    ) {
         let n = b.len();
         let lv = &self.levels[l];
         let upper = 1.1 * lv.lambda_max;
@@ -500,7 +510,7 @@ impl MgSolver {
                 it += 1;
                 self.apply(0, &p, &mut ap);
                 let pap = dot(&p, &ap);
-                if !(pap > 0.0) {
+                if pap.is_nan() || pap <= 0.0 {
                     bail!(
                         "multigrid PCG broke down at iteration {it} (p^T A p = {pap:e}): the system matrix is not positive definite; check the fixed nodes, or use --solver direct"
                     );
@@ -521,7 +531,7 @@ impl MgSolver {
                     .for_each(|(p, z)| *p = z + beta * *p);
             }
         }
-        if !(res <= self.tol) {
+        if res.is_nan() || res > self.tol {
             bail!(
                 "multigrid PCG did not reach --tol {:.1e} within --max-iter {} iterations (relative residual {res:.3e}): raise --max-iter, or use --solver direct if the system is small enough to factor ({} free DOFs)",
                 self.tol,
@@ -538,7 +548,9 @@ impl MgSolver {
 }
 
 fn inverse(d: &[f64]) -> Vec<f64> {
-    d.iter().map(|&v| if v > 0.0 { 1.0 / v } else { 0.0 }).collect()
+    d.iter()
+        .map(|&v| if v > 0.0 { 1.0 / v } else { 0.0 })
+        .collect()
 }
 
 #[cfg(test)]

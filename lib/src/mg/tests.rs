@@ -140,7 +140,11 @@ fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
             let x: Vec<f64> = (0..n)
                 .map(|d| {
                     let gi = g.nodes[d / 3];
-                    let p = [gi[0] as f64 * h[0], gi[1] as f64 * h[1], gi[2] as f64 * h[2]];
+                    let p = [
+                        gi[0] as f64 * h[0],
+                        gi[1] as f64 * h[1],
+                        gi[2] as f64 * h[2],
+                    ];
                     let c = d % 3;
                     match mode {
                         0..=2 => (c == mode) as u8 as f64,
@@ -155,7 +159,10 @@ fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
             csr.mul_into(&csr.k, &x, &mut y);
             let xmax = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            assert!(ymax <= 1e-10 * scale * xmax, "mode {mode}: |K x| = {ymax:e}");
+            assert!(
+                ymax <= 1e-10 * scale * xmax,
+                "mode {mode}: |K x| = {ymax:e}"
+            );
         }
     }
 }
@@ -175,7 +182,12 @@ fn mg_pcg_matches_the_direct_solve() {
     let mut u = free.restrict(&f);
     chol.solve_in_place(&mut u);
     let u = free.expand(&u);
-    let err = x.iter().zip(&u).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    let err = x
+        .iter()
+        .zip(&u)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let norm = u.iter().map(|v| v * v).sum::<f64>().sqrt();
     assert!(err <= 1e-7 * norm, "relative error {:e}", err / norm);
     // A shifted operator (Newmark's K + c M) too.
@@ -285,14 +297,23 @@ fn unreachable_tolerance_fails_with_what_to_change() {
     let hier = Arc::new(MgHierarchy::new(&sys, settings(100)).unwrap());
     let solver = MgSolver::new(hier, 1.0, 0.0, 1e-14, 2).unwrap();
     let mut x = vec![0.0; sys.ndof()];
-    let err = solver.solve(&top_load(&sys), &mut x).unwrap_err().to_string();
-    assert!(err.contains("--max-iter 2") && err.contains("--solver direct"), "{err}");
+    let err = solver
+        .solve(&top_load(&sys), &mut x)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("--max-iter 2") && err.contains("--solver direct"),
+        "{err}"
+    );
 }
 
 #[test]
 fn a_free_body_is_refused_before_iterating() {
     let sys = block([3, 3, 3], false);
-    let err = MgHierarchy::new(&sys, settings(10)).err().unwrap().to_string();
+    let err = MgHierarchy::new(&sys, settings(10))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("no fixed DOFs"), "{err}");
 }
 
@@ -325,7 +346,11 @@ fn lobpcg_modes_match_arpack_shift_invert() {
     for (a, b) in found.values.iter().zip(&reference.eigenvalues) {
         assert!((a - b).abs() <= 1e-8 * b, "eigenvalue {a} against {b}");
     }
-    assert!(found.residuals.iter().all(|&r| r <= 1e-9), "{:?}", found.residuals);
+    assert!(
+        found.residuals.iter().all(|&r| r <= 1e-9),
+        "{:?}",
+        found.residuals
+    );
     // Principal angles: the part of each found vector outside the ARPACK
     // subspace, in the M norm.
     let n = sys.ndof();
@@ -340,5 +365,9 @@ fn lobpcg_modes_match_arpack_shift_invert() {
         }
         sin2 += mdot(&z, &z);
     }
-    assert!(sin2.sqrt() < 1e-6, "largest principal angle up to {:e}", sin2.sqrt());
+    assert!(
+        sin2.sqrt() < 1e-6,
+        "largest principal angle up to {:e}",
+        sin2.sqrt()
+    );
 }
