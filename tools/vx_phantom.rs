@@ -54,7 +54,8 @@ enum What {
         /// Random seed (noise and bias field).
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Voxel count reduction per axis (2 = 70x110x36); the object keeps its physical size.
+        /// Voxel count reduction per axis (2 = 70x110x36; 0.5 = 280x440x142,
+        /// the large test case); the object keeps its physical size.
         #[arg(long, default_value_t = 1.0)]
         scale: f64,
     },
@@ -87,8 +88,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             if !(bias.is_finite() && (0.0..1.0).contains(&bias)) {
                 bail!("--bias: expected 0 <= bias < 1, found {bias}");
             }
-            if !(scale.is_finite() && (1.0..=16.0).contains(&scale)) {
-                bail!("--scale: expected 1..16, found {scale}");
+            if !(scale.is_finite() && (0.25..=16.0).contains(&scale)) {
+                bail!("--scale: expected 0.25..16, found {scale}");
             }
             let settings = phantom::MuscleSettings {
                 noise,
