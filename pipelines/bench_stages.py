@@ -227,13 +227,31 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
         record("assemble", sec, "s", level=s, sizes={"nodes": table.get(s, (0, 0))[1]})
         fem_breakdown(ctx, record, sysf, s, row)
         # Level 1 takes minutes a run: once.
-        sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "-o", w(ctx, f"static_{s}.h5")] + q, 1 if s == 1 else runs)
+        sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "--solver", "direct", "-o", w(ctx, f"static_{s}.h5")] + q, 1 if s == 1 else runs)
         row["static_s"], row["static_rss"] = sec, rss
         record("static_solve", sec, "s", level=s)
         r = 1 if s <= 2 else runs
-        sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "-o", w(ctx, f"modes_{s}.h5")] + q, r)
+        sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "--solver", "direct", "-o", w(ctx, f"modes_{s}.h5")] + q, r)
         row["modes_s"], row["modes_rss"] = sec, rss
         record("modes_20", sec, "s", level=s)
+        # The multigrid solver on the same systems, in the same run.
+        if s <= 4:
+            sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "--solver", "mg", "-o", w(ctx, f"static_mg_{s}.h5")] + q, runs)
+            row["static_mg_s"], row["static_mg_rss"] = sec, rss
+            record("static_solve_mg", sec, "s", level=s)
+            record("static_solve_mg.peak_rss", rss, "MiB", level=s)
+            record("ratio.static_direct_over_mg", row["static_s"] / sec, "", level=s)
+            sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "--solver", "mg", "-o", w(ctx, f"modes_mg_{s}.h5")] + q, r)
+            row["modes_mg_s"], row["modes_mg_rss"] = sec, rss
+            record("modes_20_mg", sec, "s", level=s)
+            record("modes_20_mg.peak_rss", rss, "MiB", level=s)
+            record("ratio.modes_direct_over_mg", row["modes_s"] / sec, "", level=s)
+            newmark = ["--method", "direct", "--scheme", "newmark", "--force", "0,0,1000", "--duration", "0.21", "--dt", "1e-3", "--frame-every", "10"]
+            for solver in ("direct", "mg"):
+                sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf] + newmark + ["--solver", solver, "-o", w(ctx, f"newmark_{solver}_{s}.h5")] + q, 1 if s <= 2 else runs)
+                row[f"newmark_{solver}_s"] = sec
+                record(f"newmark_22_frames_{solver}", sec, "s", level=s)
+            record("ratio.newmark_direct_over_mg", row["newmark_direct_s"] / row["newmark_mg_s"], "", level=s)
         if s >= 4:
             sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "direct", "--scheme", "seed", "--force", "0,0,1000", "--duration", "0.21", "--dt", "1e-3", "--frame-every", "10", "-o", w(ctx, f"direct_{s}.h5")] + q, runs)
             row["direct_s"] = sec
@@ -333,6 +351,18 @@ def report(result, t):
                 "| noise | classes fcm / otsu | Dice fcm | Dice otsu | fcm s | otsu s |", "|---|---|---|---|---|---|"]
         for o in rows:
             out.append(f"| {o['noise']} | {o['classes_fcm']} / {o['classes_otsu']} | {o['dice_fcm']:.4f} | {o['dice_otsu']:.4f} | {o['fcm_s']:.3f} | {o['otsu_s']:.3f} |")
+    mg_rows = [s for s in sorted(t.get("levels", {}), reverse=True) if "static_mg_s" in t["levels"][s]]
+    if mg_rows:
+        out += ["", "## Multigrid (--solver mg) against the sparse Cholesky (--solver direct), same systems, same run", "",
+                "Whole vx-simulate / vx-modes processes, 2 threads; ratio = direct time / mg time. Static: 1000 N on the loaded nodes, PCG to 1e-8. "
+                "Modes: 20, LOBPCG residuals 1e-9 against ARPACK at 1e-12. Newmark: 210 steps of 1 ms, 22 frames, each step's solve warm-started.", "",
+                "| voxel size | static direct s | static mg s | ratio | mg peak RSS MiB | 20 modes direct s | 20 modes mg s | ratio | Newmark direct s | Newmark mg s | ratio |",
+                "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for s in mg_rows:
+            row = t["levels"][s]
+            f = lambda k: f"{row[k]:.2f}" if k in row else "-"
+            ratio = lambda a, b: f"{row[a] / row[b]:.1f}x" if a in row and b in row else "-"
+            out.append(f"| {s} | {f('static_s')} | {f('static_mg_s')} | {ratio('static_s', 'static_mg_s')} | {row.get('static_mg_rss', 0):.0f} | {f('modes_s')} | {f('modes_mg_s')} | {ratio('modes_s', 'modes_mg_s')} | {f('newmark_direct_s')} | {f('newmark_mg_s')} | {ratio('newmark_direct_s', 'newmark_mg_s')} |")
     out += ["", "## Where the FEM time goes, per level (in-library, 2 threads)", "",
             "| voxel size | free DOF | nnz(K) | assembly s | ordering s | symbolic s | numeric s | nnz(L) | factor GFLOP | GFLOP/s | one solve s | 20 modes s | of which solves s | OP x |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

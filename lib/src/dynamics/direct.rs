@@ -214,10 +214,10 @@ fn newmark(
                 .zip(&scratch)
                 .for_each(|(r, k)| *r += sys.beta * k);
         }
-        // Start an iterative solve from the constant-acceleration predictor.
-        for i in 0..n {
-            u_new[i] = u[i] + dt * v[i] + 0.5 * dt * dt * a[i];
-        }
+        // Start an iterative solve from the last displacement (measured:
+        // fewer PCG iterations than the constant-velocity or -acceleration
+        // predictors, which overshoot the stiff modes).
+        u_new.copy_from_slice(&u);
         fac.solve(&rhs, &mut u_new)?;
         work += step_work(&f, &f_new, &u, &u_new);
         for i in 0..n {
@@ -288,10 +288,9 @@ fn seed(
                 .zip(&scratch)
                 .for_each(|(r, k)| *r += sys.beta * c_c * k);
         }
-        // Start an iterative solve from the linear extrapolation.
-        for i in 0..n {
-            x[i] = 2.0 * u[i] - u_prev[i];
-        }
+        // Start an iterative solve from the last displacement (measured:
+        // fewer PCG iterations than the linear extrapolation 2 u - u_prev).
+        x.copy_from_slice(&u);
         fac.solve(&rhs, &mut x)?;
         std::mem::swap(&mut rhs, &mut x);
         work += step_work(&f, &f_new, &u, &rhs);
