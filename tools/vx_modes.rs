@@ -52,7 +52,7 @@ struct Args {
     /// LOBPCG iterations (default 300).
     #[arg(long)]
     max_iter: Option<usize>,
-    /// mg: LOBPCG block size (default modes + max(modes/2, 4)).
+    /// mg: LOBPCG block size (default modes + max(modes/10, 2)).
     #[arg(long)]
     block: Option<usize>,
     /// Lanczos basis size (default max(2k+1, 20)).
@@ -132,7 +132,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         inputs.push(f.as_path());
     }
     let prov = ctx.provenance(&inputs)?;
-    let system = voxsim::io::system::read(&args.input)?;
+    // K is read only for ARPACK's factor; multigrid checks some of its rows.
+    let (mut system, k_rows) = voxsim::io::system::read_without_stiffness(&args.input, 256)?;
     let n_free = system.ndof() - system.fixed_dofs.len();
     let use_mg = match args.solver {
         SolverArg::Mg => true,
@@ -161,7 +162,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             block: args.block,
         };
         let spinner = ctx.spinner("modes (mg)");
-        let (modes, t) = compute_modes_mg(&system, &settings)
+        let (modes, t) = compute_modes_mg(&system, &k_rows, &settings)
             .map_err(|e| anyhow::anyhow!("{}: {e:#}", args.input.display()))?;
         spinner.finish_and_clear();
         log::info!(
@@ -179,6 +180,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if args.block.is_some() {
         bail!("--block applies to --solver mg only (LOBPCG)");
     }
+    system.stiffness = voxsim::io::system::read_stiffness(&args.input, system.ndof())?;
     let settings = ModeSettings {
         k: args.modes,
         sigma: args.sigma,

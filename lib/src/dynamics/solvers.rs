@@ -296,7 +296,7 @@ pub fn prepare(
 }
 
 /// Rows of the file's K against the matrix-free K, on one probe vector.
-fn check_matrix_free_k(hier: &MgHierarchy, k_rows: &[(usize, Vec<(usize, f64)>)]) -> Result<()> {
+pub fn check_matrix_free_k(hier: &MgHierarchy, k_rows: &[(usize, Vec<(usize, f64)>)]) -> Result<()> {
     let op = &hier.fine;
     let n = op.ndof();
     let x: Vec<f64> = (0..n)

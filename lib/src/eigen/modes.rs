@@ -321,7 +321,7 @@ pub struct MgModeSettings {
     /// Residual every mode must reach.
     pub tol: f64,
     pub max_iter: usize,
-    /// LOBPCG block size (default: k plus half of k, at least 4 extra).
+    /// LOBPCG block size (default: k plus a tenth of k, at least 2 extra).
     pub block: Option<usize>,
 }
 
@@ -335,10 +335,13 @@ pub struct MgModeTimings {
 }
 
 /// The lowest vibration modes by LOBPCG with a multigrid V-cycle as the
-/// preconditioner (no factorization of the fine K). The body must be held
-/// (a free body's rigid modes need the direct solver's negative shift).
+/// preconditioner (no factorization of the fine K; `system.stiffness` may
+/// be empty, and `k_rows`, rows of the stored K, are checked against the
+/// matrix-free one). The body must be held (a free body's rigid modes need
+/// the direct solver's negative shift).
 pub fn compute_modes_mg(
     system: &FemSystem,
+    k_rows: &[(usize, Vec<(usize, f64)>)],
     settings: &MgModeSettings,
 ) -> Result<(Modes, MgModeTimings)> {
     if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
@@ -356,9 +359,13 @@ pub fn compute_modes_mg(
             anyhow::anyhow!("{e} (for a free body's rigid-body modes use --solver direct)")
         })?,
     );
+    crate::dynamics::solvers::check_matrix_free_k(&hier, k_rows)?;
     let t1 = Instant::now();
     let k = settings.k;
-    let block = settings.block.unwrap_or(k + (k / 2).max(4));
+    // Convergence is set by the preconditioner more than by the gap after
+    // the k-th eigenvalue (20 modes at voxel size 2: 28 iterations with 22
+    // vectors, 27 with 30, 26 with 40), so the block is small.
+    let block = settings.block.unwrap_or(k + (k / 10).max(2));
     let pairs = crate::mg::lobpcg::lowest_modes(
         hier.clone(),
         crate::mg::lobpcg::LobpcgSettings {

@@ -331,18 +331,35 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         let q = svqb(&b, &mass, 1e-14)?;
         let b = times(&b, &q);
         let kb = apply_k(&b);
-        let s = hcat(&[&x, &b]);
-        let ks = hcat(&[&kx, &kb]);
-        drop((kx, kb, mx));
-        let (vals, vecs) = sym_eig(&to_na(&gram(&s, &ks)));
-        drop(ks);
-        let mm = x.ncols().min(vecs.ncols());
-        let c = from_na(&vecs.columns(0, mm).into_owned());
-        let x_new = times(&s, &c);
-        drop(s);
+        // Rayleigh-Ritz on [X, B] by blocks (no copy of the n x 3m basis).
+        drop(mx);
+        let (nx, nb) = (x.ncols(), b.ncols());
+        let hxx = to_na(&gram(&x, &kx));
+        let hxb = to_na(&gram(&x, &kb));
+        let hbb = to_na(&gram(&b, &kb));
+        drop((kx, kb));
+        let h = nalgebra::DMatrix::from_fn(nx + nb, nx + nb, |i, j| match (i < nx, j < nx) {
+            (true, true) => hxx[(i, j)],
+            (true, false) => hxb[(i, j - nx)],
+            (false, true) => hxb[(j, i - nx)],
+            (false, false) => hbb[(i - nx, j - nx)],
+        });
+        let (vals, vecs) = sym_eig(&h);
+        let mm = nx.min(vecs.ncols());
+        let cx = Mat::from_fn(nx, mm, |i, j| vecs[(i, j)]);
+        let cb_all = Mat::from_fn(nb, mm, |i, j| vecs[(nx + i, j)]);
         // P: the new vectors' component in [W, P], on the active columns.
-        let nx = x.ncols();
-        let cb = Mat::from_fn(b.ncols(), active.len(), |i, col| c[(nx + i, active[col])]);
+        let cb = Mat::from_fn(nb, active.len(), |i, col| cb_all[(i, active[col])]);
+        let pb = times(&b, &cb_all);
+        let mut x_new = times(&x, &cx);
+        for j in 0..mm {
+            x_new
+                .col_as_slice_mut(j)
+                .par_iter_mut()
+                .zip(pb.col_as_slice(j).par_iter())
+                .for_each(|(a, b)| *a += b);
+        }
+        drop(pb);
         p = Some(times(&b, &cb));
         x = x_new;
         lambda = vals[..mm].to_vec();
