@@ -57,14 +57,6 @@ impl Default for IterativeSettings {
     }
 }
 
-/// Memory the system reports as available, bytes (Linux: MemAvailable).
-pub fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
 /// Supernodal sparse Cholesky with the mesh's nested-dissection ordering
 /// of the free DOFs, reused for every matrix of the run.
 pub struct DirectFactorizer {
@@ -117,22 +109,7 @@ impl Factorized for DirectFactor<'_> {
 impl Factorizer for DirectFactorizer {
     fn factor(&self, sys: &FreeSystem, k: f64, m: f64) -> Result<Box<dyn Factorized + '_>> {
         let a = sys.k_scaled_plus_mass(k, m)?;
-        let mut chol = SparseCholesky::analyse(&a, &self.ordering)?;
-        // The factor's values plus about as much again for the supernodal
-        // workspace and the matrix being factored.
-        let need = 8 * chol.nnz_l() as u64 + 16 * a.nnz() as u64;
-        if let Some(avail) = available_memory() {
-            if need > avail {
-                bail!(
-                    "the sparse Cholesky factor of these {} free DOFs needs about {:.1} GB ({} values of L), but {:.1} GB of memory are available: use --solver mg",
-                    a.rows(),
-                    need as f64 / 1e9,
-                    chol.nnz_l(),
-                    avail as f64 / 1e9
-                );
-            }
-        }
-        chol.refactor(&a)?;
+        let chol = SparseCholesky::factor_within_memory(&a, &self.ordering)?;
         drop(a);
         Ok(Box::new(DirectFactor {
             chol,
@@ -296,7 +273,10 @@ pub fn prepare(
 }
 
 /// Rows of the file's K against the matrix-free K, on one probe vector.
-pub fn check_matrix_free_k(hier: &MgHierarchy, k_rows: &[(usize, Vec<(usize, f64)>)]) -> Result<()> {
+pub fn check_matrix_free_k(
+    hier: &MgHierarchy,
+    k_rows: &[(usize, Vec<(usize, f64)>)],
+) -> Result<()> {
     let op = &hier.fine;
     let n = op.ndof();
     let x: Vec<f64> = (0..n)

@@ -97,6 +97,28 @@ impl SparseCholesky {
         Ok(this)
     }
 
+    /// [`SparseCholesky::factor_with`] after checking that the factor's
+    /// values plus about as much again for the supernodal workspace and the
+    /// matrix fit in the memory the system reports as available; otherwise
+    /// an error naming the estimate, the memory and `--solver mg`.
+    pub fn factor_within_memory(a: &CsMat<f64>, ordering: &Ordering) -> Result<Self> {
+        let mut chol = Self::analyse(a, ordering)?;
+        let need = 8 * chol.nnz_l() as u64 + 16 * a.nnz() as u64;
+        if let Some(avail) = available_memory() {
+            if need > avail {
+                bail!(
+                    "the sparse Cholesky factor of these {} free DOFs needs about {:.1} GB ({} values of L), but {:.1} GB of memory are available: use --solver mg",
+                    a.rows(),
+                    need as f64 / 1e9,
+                    chol.nnz_l(),
+                    avail as f64 / 1e9
+                );
+            }
+        }
+        chol.refactor(a)?;
+        Ok(chol)
+    }
+
     /// Ordering and symbolic analysis only (no numeric factorization): enough
     /// for [`SparseCholesky::nnz_l`] and [`SparseCholesky::flops`]; call
     /// [`SparseCholesky::refactor`] before solving.
@@ -295,6 +317,14 @@ impl SparseCholesky {
     }
 }
 
+/// Memory the system reports as available, bytes (Linux: MemAvailable).
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// The factorization met a non-positive pivot: the matrix is singular or
 /// indefinite. `dof` is the row of the original matrix where it showed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -429,9 +459,10 @@ impl FreeSystem {
     }
 
     /// Factor a matrix of the free DOFs (the free stiffness, or e.g.
-    /// K - sigma M restricted) with this system's ordering.
+    /// K - sigma M restricted) with this system's ordering, refusing
+    /// before the numeric factorization when it would not fit in memory.
     pub fn factor(&self, a: &CsMat<f64>) -> Result<SparseCholesky> {
-        SparseCholesky::factor_with(a, &self.ordering)
+        SparseCholesky::factor_within_memory(a, &self.ordering)
     }
 
     /// Use nested dissection of the mesh (nodes on a lattice of spacing `h`)
