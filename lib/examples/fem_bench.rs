@@ -15,7 +15,8 @@ use std::time::Instant;
 
 use voxsim::eigen::modes::{compute_modes, ModeSettings};
 use voxsim::fem::assemble::{assemble_timed, box_level, MaterialTable};
-use voxsim::fem::solver::{reduce, SparseCholesky};
+use voxsim::fem::free::FreeSystem;
+use voxsim::fem::solver::SparseCholesky;
 use voxsim::model::{Level, Material};
 
 fn peak_rss_mib() -> f64 {
@@ -42,11 +43,12 @@ fn run_case(
     let t = Instant::now();
     let (sys, at) = assemble_timed(level, table, 0.0, 0.0)?;
     let assembly = t.elapsed().as_secs_f64();
-    let free = reduce(&sys)?;
+    let free = FreeSystem::new(&sys, None, None)?;
+    let stiffness = free.k_csr()?;
     let mut amd_json = "null".to_string();
     if compare_amd {
         let t = Instant::now();
-        let c = SparseCholesky::factor(&free.stiffness)?;
+        let c = SparseCholesky::factor(stiffness)?;
         let ft = c.timings();
         amd_json = format!(
             r#"{{"ordering_s":{:.3},"symbolic_s":{:.3},"numeric_s":{:.3},"total_s":{:.3},"nnz_l":{}}}"#,
@@ -58,12 +60,10 @@ fn run_case(
         );
     }
     let t = Instant::now();
-    let chol = free.factor(&free.stiffness)?;
+    let chol = free.factor(stiffness)?;
     let factor_total = t.elapsed().as_secs_f64();
     let ft = chol.timings();
-    let mut rhs: Vec<f64> = (0..free.n_free())
-        .map(|i| ((i % 13) as f64) - 6.0)
-        .collect();
+    let mut rhs: Vec<f64> = (0..free.n()).map(|i| ((i % 13) as f64) - 6.0).collect();
     // Median of 5 single-vector solves.
     let median = |f: &mut dyn FnMut()| {
         let mut times: Vec<f64> = (0..5)
@@ -115,7 +115,7 @@ fn run_case(
         sys.nodes.len(),
         sys.elements.len(),
         sys.ndof(),
-        free.n_free(),
+        free.n(),
         at.pattern,
         at.values,
         sys.stiffness.nnz(),

@@ -24,8 +24,9 @@
 use std::time::Instant;
 
 use anyhow::bail;
+use voxsim::fem::free::FreeSystem;
 use voxsim::fem::ordering::{free_dof_ordering_with, NdParams};
-use voxsim::fem::solver::{reduce, Ordering, SparseCholesky};
+use voxsim::fem::solver::{Ordering, SparseCholesky};
 
 #[cfg(feature = "metis")]
 mod metis {
@@ -229,7 +230,8 @@ fn main() -> anyhow::Result<()> {
         bail!("usage: ordering_study system.h5 [nd[:LEAF,MIN_SIDE,WEIGHT] | metis[:KEY=VALUE,...]]...");
     };
     let sys = voxsim::io::system::read(std::path::Path::new(path))?;
-    let free = reduce(&sys)?;
+    let free = FreeSystem::new(&sys, None, None)?;
+    let stiffness = free.k_csr()?;
     let mut specs: Vec<String> = args[1..].to_vec();
     if specs.is_empty() {
         specs.push("nd".into());
@@ -255,11 +257,11 @@ fn main() -> anyhow::Result<()> {
     }
     println!(
         "{} free DOFs, nnz(K free) {:.2} M",
-        free.n_free(),
-        free.stiffness.nnz() as f64 * 1e-6
+        free.n(),
+        stiffness.nnz() as f64 * 1e-6
     );
     #[cfg(feature = "metis")]
-    let graph = metis::NodeGraph::new(&free.stiffness, &free.free_dofs)?;
+    let graph = metis::NodeGraph::new(stiffness, &free.free)?;
     let mut best: Option<(f64, String)> = None;
     let mut previous: Option<(String, Vec<usize>)> = None;
     for spec in &specs {
@@ -279,7 +281,7 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             };
-            free_dof_ordering_with(&sys.nodes, sys.voxel_size, &free.free_dofs, &p)
+            free_dof_ordering_with(&sys.nodes, sys.voxel_size, &free.free, &p)
         } else if let Some(_options) = spec.strip_prefix("metis") {
             #[cfg(feature = "metis")]
             {
@@ -306,7 +308,7 @@ fn main() -> anyhow::Result<()> {
         }
         previous = Some((spec.clone(), perm.clone()));
         let t = Instant::now();
-        let c = SparseCholesky::analyse(&free.stiffness, &Ordering::Custom { perm, perm_inv })?;
+        let c = SparseCholesky::analyse(stiffness, &Ordering::Custom { perm, perm_inv })?;
         let sym_s = t.elapsed().as_secs_f64();
         let (f, _) = c.flops();
         println!(

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{bail, Result};
 
 use super::{Factorized, Factorizer, FreeSystem};
-use crate::fem::solver::{check_attached, Ordering, SparseCholesky};
+use crate::fem::solver::{check_attached, SparseCholesky};
 use crate::mg::{MgHierarchy, MgSettings, MgSolver, AUTO_THRESHOLD_DOFS};
 use crate::model::{FemSystem, SolverReport};
 
@@ -60,7 +60,6 @@ impl Default for IterativeSettings {
 /// Supernodal sparse Cholesky with the mesh's nested-dissection ordering
 /// of the free DOFs, reused for every matrix of the run.
 pub struct DirectFactorizer {
-    ordering: Ordering,
     solves: Mutex<usize>,
 }
 
@@ -68,17 +67,7 @@ impl DirectFactorizer {
     /// Refuses floating pieces (the message names the count of floating DOFs).
     pub fn new(sys: &FemSystem) -> Result<Self> {
         check_attached(sys)?;
-        let mut fixed = vec![false; sys.ndof()];
-        for &d in &sys.fixed_dofs {
-            if let Some(f) = fixed.get_mut(d as usize) {
-                *f = true;
-            }
-        }
-        let free: Vec<usize> = (0..sys.ndof()).filter(|&d| !fixed[d]).collect();
-        let (perm, perm_inv) =
-            crate::fem::ordering::free_dof_ordering(&sys.nodes, sys.voxel_size, &free);
         Ok(DirectFactorizer {
-            ordering: Ordering::Custom { perm, perm_inv },
             solves: Mutex::new(0),
         })
     }
@@ -109,7 +98,7 @@ impl Factorized for DirectFactor<'_> {
 impl Factorizer for DirectFactorizer {
     fn factor(&self, sys: &FreeSystem, k: f64, m: f64) -> Result<Box<dyn Factorized + '_>> {
         let a = sys.k_scaled_plus_mass(k, m)?;
-        let chol = SparseCholesky::factor_within_memory(&a, &self.ordering)?;
+        let chol = sys.factor(&a)?;
         drop(a);
         Ok(Box::new(DirectFactor {
             chol,

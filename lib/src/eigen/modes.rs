@@ -12,7 +12,8 @@ use anyhow::{bail, Result};
 use ndarray::Array2;
 
 use super::arpack::{shift_invert, ShiftInvertParams};
-use crate::fem::solver::{floating_dofs, reduce_dofs, FactorTimings, NotPositiveDefinite};
+use crate::fem::free::FreeSystem;
+use crate::fem::solver::{floating_dofs, FactorTimings, NotPositiveDefinite};
 use crate::model::{FemSystem, Modes};
 
 /// Where the modes live.
@@ -157,9 +158,9 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         }
         None => (None, system.fixed_dofs.clone()),
     };
-    let mut free = reduce_dofs(&system.stiffness, &system.mass, &fixed)?
-        .with_mesh_ordering(&system.nodes, system.voxel_size);
-    let n = free.n_free();
+    let mut free = FreeSystem::with_fixed(system, &fixed, None, None)?;
+    let mut kf = free.take_k_csr()?;
+    let n = free.n();
     if n == 0 {
         bail!("every DOF is fixed: no modes to compute (check the fixed nodes or the --region)");
     }
@@ -167,17 +168,17 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
     // fixed DOF (outside a region everything is fixed, so only the animated
     // part counts).
     let held: Vec<bool> = free
-        .free_dofs
+        .free
         .iter()
         .map(|&d| {
             system
                 .stiffness
                 .outer_view(d)
-                .is_some_and(|row| row.iter().any(|(j, _)| free.full_to_free[j] == usize::MAX))
+                .is_some_and(|row| row.iter().any(|(j, _)| free.free_of_dof[j] == usize::MAX))
         })
         .collect();
-    let has_floating = !floating_dofs_with_held(&free.stiffness, &held).is_empty();
-    let kdiag = diagonal(&free.stiffness);
+    let has_floating = !floating_dofs_with_held(&kf, &held).is_empty();
+    let kdiag = diagonal(&kf);
     let sigma = match settings.sigma {
         Some(s) => {
             if !s.is_finite() {
@@ -185,27 +186,27 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
             }
             s
         }
-        None if has_floating => default_sigma(&kdiag, &free.mass),
+        None if has_floating => default_sigma(&kdiag, &free.m),
         None => 0.0,
     };
     // Shift the free stiffness in place (no second copy beside the factor:
     // at voxel size 1 every copy of K is ~0.4 GB); the residuals add sigma M
     // back.
     if sigma != 0.0 {
-        for (i, mut row) in free.stiffness.outer_iterator_mut().enumerate() {
+        for (i, mut row) in kf.outer_iterator_mut().enumerate() {
             if let Some(v) = row.get_mut(i) {
-                *v -= sigma * free.mass[i];
+                *v -= sigma * free.m[i];
             }
         }
     }
     let t1 = Instant::now();
-    let chol = match free.factor(&free.stiffness) {
+    let chol = match free.factor(&kf) {
         Ok(c) => c,
         Err(e) if e.downcast_ref::<NotPositiveDefinite>().is_some() => {
             if has_floating && sigma >= 0.0 {
                 bail!(
                     "K - sigma M is singular with --sigma {sigma}: the body (or a piece of it) is free to move, so it has zero-frequency rigid-body modes; give a small negative shift, e.g. --sigma {:.3e}",
-                    default_sigma(&kdiag, &free.mass)
+                    default_sigma(&kdiag, &free.m)
                 );
             }
             bail!(
@@ -223,7 +224,7 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         tol: settings.tol,
         max_iter: settings.max_iter,
     };
-    let mass = &free.mass;
+    let mass = &free.m;
     let pairs = shift_invert(
         n,
         params,
@@ -255,8 +256,7 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         let phi: Vec<f64> = v.iter().map(|a| a / mnorm).collect();
         let lambda = pairs.values[i];
         // K phi = (K - sigma M) phi + sigma M phi.
-        let kphi: Vec<f64> = free
-            .stiffness
+        let kphi: Vec<f64> = kf
             .outer_iterator()
             .enumerate()
             .map(|(r, row)| {
@@ -275,7 +275,7 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         let denom = kn.sqrt().max(lambda_ref * mn.sqrt()).max(f64::MIN_POSITIVE);
         residuals.push(num.sqrt() / denom);
         let mut row = vectors.row_mut(i);
-        for (j, &d) in free.free_dofs.iter().enumerate() {
+        for (j, &d) in free.free.iter().enumerate() {
             row[d] = phi[j];
         }
     }

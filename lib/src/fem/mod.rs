@@ -4,6 +4,7 @@
 
 pub mod assemble;
 pub mod element;
+pub mod free;
 pub mod ordering;
 pub mod solver;
 pub mod statics;

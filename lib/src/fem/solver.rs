@@ -435,127 +435,6 @@ fn compressed_amd(a: &CsMat<f64>) -> Result<(Vec<usize>, Vec<usize>)> {
     Ok((perm, perm_inv))
 }
 
-/// The system restricted to its free DOFs (fixed DOFs eliminated; they are
-/// held at zero displacement).
-#[derive(Debug, Clone)]
-pub struct FreeSystem {
-    pub ndof_full: usize,
-    /// Full DOF of each free DOF, ascending.
-    pub free_dofs: Vec<usize>,
-    /// Free index of each full DOF, `usize::MAX` for fixed DOFs.
-    pub full_to_free: Vec<usize>,
-    /// K restricted to the free DOFs, CSR.
-    pub stiffness: CsMat<f64>,
-    /// Lumped mass of the free DOFs.
-    pub mass: Vec<f64>,
-    /// Fill-reducing ordering of the free rows (nested dissection of the
-    /// mesh when built by [`reduce`]; AMD otherwise).
-    pub ordering: Ordering,
-}
-
-impl FreeSystem {
-    pub fn n_free(&self) -> usize {
-        self.free_dofs.len()
-    }
-
-    /// Factor a matrix of the free DOFs (the free stiffness, or e.g.
-    /// K - sigma M restricted) with this system's ordering, refusing
-    /// before the numeric factorization when it would not fit in memory.
-    pub fn factor(&self, a: &CsMat<f64>) -> Result<SparseCholesky> {
-        SparseCholesky::factor_within_memory(a, &self.ordering)
-    }
-
-    /// Use nested dissection of the mesh (nodes on a lattice of spacing `h`)
-    /// as the ordering.
-    pub fn with_mesh_ordering(mut self, nodes: &[[f64; 3]], h: [f64; 3]) -> Self {
-        let (perm, perm_inv) = crate::fem::ordering::free_dof_ordering(nodes, h, &self.free_dofs);
-        self.ordering = Ordering::Custom { perm, perm_inv };
-        self
-    }
-
-    /// Free part of a full DOF vector.
-    pub fn restrict(&self, full: &[f64]) -> Vec<f64> {
-        self.free_dofs.iter().map(|&d| full[d]).collect()
-    }
-
-    /// Full DOF vector from free values (zeros at fixed DOFs).
-    pub fn expand(&self, free: &[f64]) -> Vec<f64> {
-        let mut full = vec![0.0; self.ndof_full];
-        self.expand_into(free, &mut full);
-        full
-    }
-
-    pub fn expand_into(&self, free: &[f64], full: &mut [f64]) {
-        full.iter_mut().for_each(|v| *v = 0.0);
-        for (i, &d) in self.free_dofs.iter().enumerate() {
-            full[d] = free[i];
-        }
-    }
-
-    /// Restrict any full-size matrix with K's numbering (e.g. K - sigma M or
-    /// K + M/dt^2) to the free DOFs.
-    pub fn restrict_matrix(&self, a: &CsMat<f64>) -> CsMat<f64> {
-        restrict_matrix(a, &self.free_dofs, &self.full_to_free)
-    }
-}
-
-/// Remove the fixed DOFs of `system` (does not check for floating pieces: see
-/// [`check_attached`]).
-pub fn reduce(system: &FemSystem) -> Result<FreeSystem> {
-    Ok(
-        reduce_dofs(&system.stiffness, &system.mass, &system.fixed_dofs)?
-            .with_mesh_ordering(&system.nodes, system.voxel_size),
-    )
-}
-
-/// [`reduce`] for a matrix, mass and any fixed DOF list.
-pub fn reduce_dofs(k: &CsMat<f64>, mass: &[f64], fixed: &[u32]) -> Result<FreeSystem> {
-    let ndof = k.rows();
-    let mut is_fixed = vec![false; ndof];
-    for &d in fixed {
-        let d = d as usize;
-        if d >= ndof {
-            bail!("fixed DOF {d} out of range ({ndof} DOFs)");
-        }
-        is_fixed[d] = true;
-    }
-    let free_dofs: Vec<usize> = (0..ndof).filter(|&d| !is_fixed[d]).collect();
-    let mut full_to_free = vec![usize::MAX; ndof];
-    for (i, &d) in free_dofs.iter().enumerate() {
-        full_to_free[d] = i;
-    }
-    let stiffness = restrict_matrix(k, &free_dofs, &full_to_free);
-    let mass = free_dofs.iter().map(|&d| mass[d]).collect();
-    Ok(FreeSystem {
-        ndof_full: ndof,
-        free_dofs,
-        full_to_free,
-        stiffness,
-        mass,
-        ordering: Ordering::Amd,
-    })
-}
-
-fn restrict_matrix(a: &CsMat<f64>, free_dofs: &[usize], full_to_free: &[usize]) -> CsMat<f64> {
-    let mut indptr = Vec::with_capacity(free_dofs.len() + 1);
-    indptr.push(0);
-    let mut indices = Vec::with_capacity(a.nnz());
-    let mut data = Vec::with_capacity(a.nnz());
-    for &d in free_dofs {
-        if let Some(row) = a.outer_view(d) {
-            for (j, &v) in row.iter() {
-                let jf = full_to_free[j];
-                if jf != usize::MAX {
-                    indices.push(jf);
-                    data.push(v);
-                }
-            }
-        }
-        indptr.push(indices.len());
-    }
-    CsMat::new((free_dofs.len(), free_dofs.len()), indptr, indices, data)
-}
-
 /// DOFs that belong to a connected piece of the stiffness graph with no fixed
 /// DOF (ascending). Empty when every piece is held.
 pub fn floating_dofs(k: &CsMat<f64>, fixed: &[u32]) -> Vec<usize> {
@@ -617,10 +496,10 @@ pub fn check_attached(system: &FemSystem) -> Result<()> {
 
 /// Turn a factorization failure of the free stiffness into a message naming
 /// the node where it showed.
-pub fn explain_singular(err: anyhow::Error, free: &FreeSystem) -> anyhow::Error {
+pub fn explain_singular(err: anyhow::Error, free: &crate::fem::free::FreeSystem) -> anyhow::Error {
     match err.downcast_ref::<NotPositiveDefinite>() {
         Some(npd) => {
-            let dof = free.free_dofs.get(npd.dof).copied().unwrap_or(npd.dof);
+            let dof = free.free.get(npd.dof).copied().unwrap_or(npd.dof);
             anyhow!(
                 "stiffness matrix is singular (non-positive pivot at DOF {dof}, node {}): some piece can move without strain, e.g. parts joined only at an edge or corner, or a piece held at too few nodes; check the fixed nodes and the mesh connectivity",
                 dof / 3
@@ -634,6 +513,7 @@ pub fn explain_singular(err: anyhow::Error, free: &FreeSystem) -> anyhow::Error 
 mod tests {
     use super::*;
     use crate::fem::assemble::{assemble, box_level, MaterialTable};
+    use crate::fem::free::FreeSystem;
     use crate::model::Material;
 
     fn material() -> Material {
@@ -663,15 +543,16 @@ mod tests {
     #[test]
     fn solves_the_free_system_to_rounding() {
         let sys = clamped_block();
-        let free = reduce(&sys).unwrap();
-        let chol = SparseCholesky::factor(&free.stiffness).unwrap();
+        let free = FreeSystem::new(&sys, None, None).unwrap();
+        let k = free.k_csr().unwrap();
+        let chol = SparseCholesky::factor(k).unwrap();
         assert!(chol.nnz_l() >= chol.nnz_a_upper());
-        let b: Vec<f64> = (0..free.n_free())
+        let b: Vec<f64> = (0..free.n())
             .map(|i| ((i * 37 % 11) as f64) - 5.0)
             .collect();
         let mut x = b.clone();
         chol.solve_in_place(&mut x);
-        let r = spmv(&free.stiffness, &x);
+        let r = spmv(k, &x);
         let err = r
             .iter()
             .zip(&b)
@@ -681,7 +562,7 @@ mod tests {
         let norm = b.iter().map(|v| v * v).sum::<f64>().sqrt();
         assert!(err < 1e-10 * norm, "relative residual {}", err / norm);
         // Refactor with scaled values gives the scaled solution.
-        let mut scaled = free.stiffness.clone();
+        let mut scaled = k.clone();
         scaled.data_mut().iter_mut().for_each(|v| *v *= 2.0);
         let mut chol2 = chol;
         chol2.refactor(&scaled).unwrap();
@@ -727,26 +608,26 @@ mod tests {
     #[test]
     fn reduce_and_expand_round_trip() {
         let sys = clamped_block();
-        let free = reduce(&sys).unwrap();
-        assert_eq!(free.n_free() + sys.fixed_dofs.len(), sys.ndof());
-        let x: Vec<f64> = (0..free.n_free()).map(|i| i as f64).collect();
-        let full = free.expand(&x);
+        let free = FreeSystem::new(&sys, None, None).unwrap();
+        assert_eq!(free.n() + sys.fixed_dofs.len(), sys.ndof());
+        let x: Vec<f64> = (0..free.n()).map(|i| i as f64).collect();
+        let full = free.expand_dofs(&x);
         assert!(sys.fixed_dofs.iter().all(|&d| full[d as usize] == 0.0));
-        assert_eq!(free.restrict(&full), x);
+        assert_eq!(free.restrict_dofs(&full), x);
     }
 
     #[test]
     fn factorization_is_identical_for_any_thread_count() {
         let sys = clamped_block();
-        let free = reduce(&sys).unwrap();
-        let b: Vec<f64> = (0..free.n_free()).map(|i| (i % 7) as f64).collect();
+        let free = FreeSystem::new(&sys, None, None).unwrap();
+        let b: Vec<f64> = (0..free.n()).map(|i| (i % 7) as f64).collect();
         let solve = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
             pool.install(|| {
-                let c = SparseCholesky::factor(&free.stiffness).unwrap();
+                let c = SparseCholesky::factor(free.k_csr().unwrap()).unwrap();
                 let mut x = b.clone();
                 c.solve_in_place(&mut x);
                 x.iter().map(|v| v.to_bits()).collect::<Vec<_>>()

@@ -7,7 +7,8 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 
 use super::element::von_mises_per_element;
-use super::solver::{check_attached, explain_singular, reduce, FactorTimings};
+use super::free::FreeSystem;
+use super::solver::{check_attached, explain_singular, FactorTimings};
 use crate::model::FemSystem;
 
 /// An applied load.
@@ -114,15 +115,15 @@ pub fn solve_load_vector(system: &FemSystem, f: &[f64]) -> Result<StaticSolution
     }
     check_attached(system)?;
     let t0 = Instant::now();
-    let free = reduce(system)?;
+    let free = FreeSystem::new(system, None, None)?;
     let t1 = Instant::now();
     let chol = free
-        .factor(&free.stiffness)
+        .factor(free.k_csr()?)
         .map_err(|e| explain_singular(e, &free))?;
     let t2 = Instant::now();
-    let mut u_free = free.restrict(f);
+    let mut u_free = free.restrict_dofs(f);
     chol.solve_in_place(&mut u_free);
-    let displacement = free.expand(&u_free);
+    let displacement = free.expand_dofs(&u_free);
     let t3 = Instant::now();
     // Residual force K u - f is the reaction at the fixed DOFs.
     let ku: Vec<f64> = system

@@ -4,7 +4,8 @@
 
 use super::assemble::{assemble, box_level, MaterialTable};
 use super::element::{elasticity_matrix, gather, CentreStress, CORNERS};
-use super::solver::{reduce_dofs, SparseCholesky};
+use super::free::FreeSystem;
+use super::solver::SparseCholesky;
 use super::statics::{solve, solve_load_vector, Load};
 use crate::eigen::modes::{compute_modes, ModeSettings, Region};
 use crate::model::{FemSystem, Level, Material};
@@ -103,21 +104,21 @@ fn patch_test_affine_field_gives_uniform_hooke_stress() {
         .iter()
         .flat_map(|&n| [3 * n, 3 * n + 1, 3 * n + 2])
         .collect();
-    let free = reduce_dofs(&sys.stiffness, &sys.mass, &fixed).unwrap();
+    let free = FreeSystem::with_fixed(&sys, &fixed, None, None).unwrap();
     // K_ff u_f = -K_fb u_b
-    let mut rhs = vec![0.0; free.n_free()];
-    for (i, &d) in free.free_dofs.iter().enumerate() {
+    let mut rhs = vec![0.0; free.n()];
+    for (i, &d) in free.free.iter().enumerate() {
         let row = sys.stiffness.outer_view(d).unwrap();
         rhs[i] = -row
             .iter()
-            .filter(|(j, _)| free.full_to_free[*j] == usize::MAX)
+            .filter(|(j, _)| free.free_of_dof[*j] == usize::MAX)
             .map(|(j, v)| v * exact[j])
             .sum::<f64>();
     }
-    let chol = SparseCholesky::factor(&free.stiffness).unwrap();
+    let chol = SparseCholesky::factor(free.k_csr().unwrap()).unwrap();
     chol.solve_in_place(&mut rhs);
     let mut u = exact.clone();
-    for (i, &d) in free.free_dofs.iter().enumerate() {
+    for (i, &d) in free.free.iter().enumerate() {
         u[d] = rhs[i];
     }
     let umax = exact.iter().fold(0.0f64, |m, v| m.max(v.abs()));
@@ -315,10 +316,10 @@ fn constrained_block_modes_are_accurate_and_shift_invariant() {
         assert!((a.eigenvalues[i] - b.eigenvalues[i]).abs() < 1e-9 * a.eigenvalues[i]);
     }
     // Independent check: dense generalized eigenvalues of the free problem.
-    let free = reduce_dofs(&sys.stiffness, &sys.mass, &sys.fixed_dofs).unwrap();
-    let n = free.n_free();
+    let free = FreeSystem::new(&sys, None, None).unwrap();
+    let n = free.n();
     let dense = nalgebra::DMatrix::from_fn(n, n, |i, j| {
-        free.stiffness.get(i, j).copied().unwrap_or(0.0) / (free.mass[i] * free.mass[j]).sqrt()
+        free.k_csr().unwrap().get(i, j).copied().unwrap_or(0.0) / (free.m[i] * free.m[j]).sqrt()
     });
     let mut ev: Vec<f64> = dense
         .symmetric_eigen()

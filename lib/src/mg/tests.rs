@@ -1,6 +1,7 @@
 use super::*;
 use crate::fem::assemble::{assemble, box_level, MaterialTable};
-use crate::fem::solver::{reduce, SparseCholesky};
+use crate::fem::free::FreeSystem;
+use crate::fem::solver::SparseCholesky;
 use crate::model::{FemSystem, Material};
 
 fn material(e: f64) -> Material {
@@ -177,11 +178,11 @@ fn mg_pcg_matches_the_direct_solve() {
     let mut x = vec![0.0; sys.ndof()];
     let stats = solver.solve(&f, &mut x).unwrap();
     assert!(stats.relative_residual <= 1e-10);
-    let free = reduce(&sys).unwrap();
-    let chol = SparseCholesky::factor(&free.stiffness).unwrap();
-    let mut u = free.restrict(&f);
+    let free = FreeSystem::new(&sys, None, None).unwrap();
+    let chol = SparseCholesky::factor(free.k_csr().unwrap()).unwrap();
+    let mut u = free.restrict_dofs(&f);
     chol.solve_in_place(&mut u);
-    let u = free.expand(&u);
+    let u = free.expand_dofs(&u);
     let err = x
         .iter()
         .zip(&u)
