@@ -5,10 +5,26 @@ BENCH_RUNS ?= 3
 BENCH_OPTS ?=
 EXAMPLES := $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))/examples
 
-bench: build
+# Peers of the FEM solvers (pipelines/bench_peers.py: CHOLMOD + eigsh,
+# pyamg + cg/lobpcg) in the bench's own venv, never needed by the tests.
+# scikit-sparse 0.4.16 is the last release that builds against Debian 12's
+# SuiteSparse 5; CHOLMOD runs on OpenBLAS (reference BLAS is 10x slower).
+BENCH_VENV ?= target/bench-venv
+BENCH_DEB_PACKAGES := libsuitesparse-dev libopenblas-dev python3-venv
+$(BENCH_VENV)/.ok:
+	@missing=""; for p in $(BENCH_DEB_PACKAGES); do \
+	  dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+	  SUDO=""; [ "$$(id -u)" = 0 ] || SUDO=sudo; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq $$missing; fi
+	python3 -m venv $(BENCH_VENV)
+	$(BENCH_VENV)/bin/pip install -q numpy scipy pyamg h5py "scikit-sparse==0.4.16"
+	@touch $@
+
+bench: build $(BENCH_VENV)/.ok
 	$(CARGO) build --profile $(PROFILE) -p voxsim --examples
 	@mkdir -p bench
-	python3 pipelines/bench.py --bin $(BIN) --examples $(EXAMPLES) --out bench --runs $(BENCH_RUNS) $(BENCH_OPTS)
+	python3 pipelines/bench.py --bin $(BIN) --examples $(EXAMPLES) --out bench --runs $(BENCH_RUNS) --peers-python $(BENCH_VENV)/bin/python $(BENCH_OPTS)
 
 # --- pyramid ---
 # vx-pyramid on the full muscle phantom to 5 levels, 2 threads: median of 5 runs.

@@ -191,6 +191,30 @@ def fem_breakdown(ctx, record, sysf, s, row):
     row["fem"] = o
 
 
+def peers(ctx, record, sysf, s, row):
+    """CHOLMOD + eigsh and pyamg on the same system file (bench_peers.py in
+    the bench venv), OpenBLAS on its own kernel choice, 2 threads."""
+    py = ctx.get("peers_python")
+    if not py:
+        return
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE")}
+    env.update(OMP_NUM_THREADS="2", OPENBLAS_NUM_THREADS="2")
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "bench_peers.py")
+    # pyamg's lobpcg takes minutes at the finer levels and does not reach
+    # 1e-6 (issue 17's measurement: 352 s at voxel size 2): only at 4.
+    extra = [] if s >= 4 else ["--skip-lobpcg"]
+    p = subprocess.run([py, "-W", "ignore", script, sysf, "--level", str(s)] + extra, capture_output=True, text=True, env=env)
+    if p.returncode != 0:
+        record("peer.failed", p.returncode, "", level=s, note=p.stderr.strip()[-300:])
+        return
+    for o in json_objects(p.stdout):
+        record(o["name"], o["value"], o.get("unit", ""), o.get("level"), note=o.get("note"))
+        row[o["name"]] = o["value"]
+    for peer, mine in (("peer.cholmod.static", "static_mg_s"), ("peer.cholmod_eigsh.modes", "modes_mg_s"), ("peer.pyamg_cg.static", "static_mg_s"), ("peer.pyamg_lobpcg.modes", "modes_mg_s")):
+        if peer in row and mine in row:
+            record(f"ratio.{peer[5:]}_over_mg", row[peer] / row[mine], "", level=s)
+
+
 def run(ctx, record, run_timed, run_records, fit_exponent):
     runs = ctx["runs"]
     t = {"levels": {}, "headline": {}}
@@ -252,6 +276,7 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
                 row[f"newmark_{solver}_s"] = sec
                 record(f"newmark_22_frames_{solver}", sec, "s", level=s)
             record("ratio.newmark_direct_over_mg", row["newmark_direct_s"] / row["newmark_mg_s"], "", level=s)
+            peers(ctx, record, sysf, s, row)
         if s >= 4:
             sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "direct", "--scheme", "seed", "--force", "0,0,1000", "--duration", "0.21", "--dt", "1e-3", "--frame-every", "10", "-o", w(ctx, f"direct_{s}.h5")] + q, runs)
             row["direct_s"] = sec
@@ -363,6 +388,16 @@ def report(result, t):
             f = lambda k: f"{row[k]:.2f}" if k in row else "-"
             ratio = lambda a, b: f"{row[a] / row[b]:.1f}x" if a in row and b in row else "-"
             out.append(f"| {s} | {f('static_s')} | {f('static_mg_s')} | {ratio('static_s', 'static_mg_s')} | {row.get('static_mg_rss', 0):.0f} | {f('modes_s')} | {f('modes_mg_s')} | {ratio('modes_s', 'modes_mg_s')} | {f('newmark_direct_s')} | {f('newmark_mg_s')} | {ratio('newmark_direct_s', 'newmark_mg_s')} |")
+        if any("peer.cholmod.static" in t["levels"][s] for s in mg_rows):
+            out += ["", "Peers on the same K and M (pipelines/bench_peers.py, in-process compute only, so they are favoured against our whole processes; 2 threads, OpenBLAS): ratio = peer time / mg time.", "",
+                    "| voxel size | CHOLMOD factor+solve s | ratio | CHOLMOD + eigsh 20 modes s | ratio | pyamg SA + cg s | CG its | ratio | pyamg + lobpcg s | ratio |",
+                    "|---|---|---|---|---|---|---|---|---|---|"]
+            for s in mg_rows:
+                row = t["levels"][s]
+                f = lambda k: f"{row[k]:.2f}" if k in row else "-"
+                ratio = lambda a, b: f"{row[a] / row[b]:.1f}x" if a in row and b in row else "-"
+                its = f"{row['peer.pyamg_cg.iterations']:.0f}" if "peer.pyamg_cg.iterations" in row else "-"
+                out.append(f"| {s} | {f('peer.cholmod.static')} | {ratio('peer.cholmod.static', 'static_mg_s')} | {f('peer.cholmod_eigsh.modes')} | {ratio('peer.cholmod_eigsh.modes', 'modes_mg_s')} | {f('peer.pyamg_cg.static')} | {its} | {ratio('peer.pyamg_cg.static', 'static_mg_s')} | {f('peer.pyamg_lobpcg.modes')} | {ratio('peer.pyamg_lobpcg.modes', 'modes_mg_s')} |")
     out += ["", "## Where the FEM time goes, per level (in-library, 2 threads)", "",
             "| voxel size | free DOF | nnz(K) | assembly s | ordering s | symbolic s | numeric s | nnz(L) | factor GFLOP | GFLOP/s | one solve s | 20 modes s | of which solves s | OP x |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
