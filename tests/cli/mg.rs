@@ -108,6 +108,30 @@ fn root_attr_f64(path: &str, name: &str) -> f64 {
     })
 }
 
+/// vx-simulate's static 1000 N case at --tol 1e-10, f64 frames.
+fn static_run(sys: &str, solver: &str, out: &str) {
+    run(
+        "vx-simulate",
+        &[
+            sys,
+            "--method",
+            "static",
+            "--force",
+            "0,0,1000",
+            "--solver",
+            solver,
+            "--tol",
+            "1e-10",
+            "--precision",
+            "f64",
+            "-o",
+            out,
+            "--threads=2",
+        ],
+    )
+    .ok();
+}
+
 #[test]
 fn mg_matches_direct_on_the_phantom_static_newmark_and_modes() {
     let d = TestDir::new("mg-phantom");
@@ -118,26 +142,7 @@ fn mg_matches_direct_on_the_phantom_static_newmark_and_modes() {
         let mut paths = Vec::new();
         for solver in ["mg", "direct"] {
             let out = format!("{sys}.static_{solver}.h5");
-            run(
-                "vx-simulate",
-                &[
-                    sys,
-                    "--method",
-                    "static",
-                    "--force",
-                    "0,0,1000",
-                    "--solver",
-                    solver,
-                    "--tol",
-                    "1e-10",
-                    "--precision",
-                    "f64",
-                    "-o",
-                    &out,
-                    t,
-                ],
-            )
-            .ok();
+            static_run(sys, solver, &out);
             paths.push(out);
         }
         let err = relative_difference(&trajectory(&paths[0]), &trajectory(&paths[1]));
@@ -146,26 +151,7 @@ fn mg_matches_direct_on_the_phantom_static_newmark_and_modes() {
         assert!(root_attr_f64(&paths[0], "solver_residual") <= 1e-10);
         // The same bytes again for the same thread count.
         let again = format!("{sys}.static_mg_again.h5");
-        run(
-            "vx-simulate",
-            &[
-                sys,
-                "--method",
-                "static",
-                "--force",
-                "0,0,1000",
-                "--solver",
-                "mg",
-                "--tol",
-                "1e-10",
-                "--precision",
-                "f64",
-                "-o",
-                &again,
-                t,
-            ],
-        )
-        .ok();
+        static_run(sys, "mg", &again);
         run("vx-diff", &[&paths[0], &again, "--abs", "0"]).ok();
     }
     // Newmark at level 8 (the pipeline's dynamic level): every step's solve

@@ -77,15 +77,7 @@ pub fn dseupd_message(info: i32) -> String {
 /// Deterministic starting vector (a fixed pseudo-random sequence, so no
 /// wanted mode is orthogonal to it by symmetry).
 pub fn starting_vector(n: usize) -> Vec<f64> {
-    let mut state: u64 = 0x9E37_79B9_7F4A_7C15;
-    (0..n)
-        .map(|_| {
-            state = state
-                .wrapping_mul(6_364_136_223_846_793_005)
-                .wrapping_add(1_442_695_040_888_963_407);
-            ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-        })
-        .collect()
+    crate::mg::pseudo_random(n, 0x9E37_79B9_7F4A_7C15)
 }
 
 /// Solve A x = lambda B x for the `nev` eigenvalues nearest `sigma`.

@@ -74,7 +74,8 @@ pub struct SparseCholesky {
     timings: FactorTimings,
 }
 
-fn par() -> Par {
+/// faer's parallelism for the current rayon pool (sequential on one thread).
+pub(crate) fn par() -> Par {
     let n = rayon::current_num_threads();
     if n <= 1 {
         Par::Seq

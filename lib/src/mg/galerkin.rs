@@ -137,20 +137,17 @@ fn add_wtmw(w: &[[f64; 8]; 8], m: &CellMass, out: &mut CellMass) {
     }
 }
 
-/// Cell matrices of the first coarse grid, from the fine elements.
-pub fn first_coarse_cells(
-    op: &ElementOperator,
+/// Cell matrices of `coarse`: each cell sums W^T X W over its children,
+/// whose own K and M pieces `child(e, k, m)` adds into the zeroed buffers.
+fn coarse_cells(
     fine: &Grid,
     coarse: &Grid,
     parent: &[u32],
+    child: impl Fn(usize, &mut ElementMatrix, &mut CellMass) + Sync,
 ) -> CellMatrices {
     let (ptr, list) = children(parent, coarse.n_cells());
     let r = ratio(fine, coarse);
     let w = octant_weights(r);
-    // Each node's mass is split evenly among its elements.
-    let share: Vec<f64> = (0..op.n_nodes)
-        .map(|n| 1.0 / op.node_elements(n).len().max(1) as f64)
-        .collect();
     let pieces: Vec<(ElementMatrix, CellMass)> = (0..coarse.n_cells())
         .into_par_iter()
         .map(|c| {
@@ -158,40 +155,51 @@ pub fn first_coarse_cells(
             let mut m = [[[0.0; 8]; 8]; 3];
             for &e in &list[ptr[c]..ptr[c + 1]] {
                 let e = e as usize;
-                let el = &op.elements[e];
+                let mut kc = [[0.0; 24]; 24];
+                let mut mc = [[[0.0; 8]; 8]; 3];
+                child(e, &mut kc, &mut mc);
                 let wo = &w[octant(fine.cells[e], coarse.cells[c], r)];
-                let ke = &op.matrices[op.element_material[e] as usize];
-                let mask: [bool; 24] =
-                    std::array::from_fn(|i| op.free[3 * el[i / 3] as usize + i % 3]);
-                if mask.iter().all(|&f| f) {
-                    add_wtxw(wo, ke, &mut k);
-                } else {
-                    let mut masked = **ke;
-                    for i in 0..24 {
-                        for j in 0..24 {
-                            if !(mask[i] && mask[j]) {
-                                masked[i][j] = 0.0;
-                            }
-                        }
-                    }
-                    add_wtxw(wo, &masked, &mut k);
-                }
-                let mut me = [[[0.0; 8]; 8]; 3];
-                for (a, &n) in el.iter().enumerate() {
-                    for comp in 0..3 {
-                        let d = 3 * n as usize + comp;
-                        if op.free[d] {
-                            me[comp][a][a] = op.mass[d] * share[n as usize];
-                        }
-                    }
-                }
-                add_wtmw(wo, &me, &mut m);
+                add_wtxw(wo, &kc, &mut k);
+                add_wtmw(wo, &mc, &mut m);
             }
             (k, m)
         })
         .collect();
     let (k, m) = pieces.into_iter().unzip();
     CellMatrices { k, m }
+}
+
+/// Cell matrices of the first coarse grid, from the fine elements (their
+/// fixed DOFs masked; each node's mass split evenly among its elements).
+pub fn first_coarse_cells(
+    op: &ElementOperator,
+    fine: &Grid,
+    coarse: &Grid,
+    parent: &[u32],
+) -> CellMatrices {
+    let share: Vec<f64> = (0..op.n_nodes)
+        .map(|n| 1.0 / op.node_elements(n).len().max(1) as f64)
+        .collect();
+    coarse_cells(fine, coarse, parent, |e, k, m| {
+        let el = &op.elements[e];
+        let ke = &op.matrices[op.element_material[e] as usize];
+        let free: [bool; 24] = std::array::from_fn(|i| op.free[3 * el[i / 3] as usize + i % 3]);
+        for i in 0..24 {
+            for j in 0..24 {
+                if free[i] && free[j] {
+                    k[i][j] = ke[i][j];
+                }
+            }
+        }
+        for (a, &n) in el.iter().enumerate() {
+            for comp in 0..3 {
+                let d = 3 * n as usize + comp;
+                if op.free[d] {
+                    m[comp][a][a] = op.mass[d] * share[n as usize];
+                }
+            }
+        }
+    })
 }
 
 /// Cell matrices of the next coarser grid from those of `fine`.
@@ -201,25 +209,10 @@ pub fn next_coarse_cells(
     coarse: &Grid,
     parent: &[u32],
 ) -> CellMatrices {
-    let (ptr, list) = children(parent, coarse.n_cells());
-    let r = ratio(fine, coarse);
-    let w = octant_weights(r);
-    let pieces: Vec<(ElementMatrix, CellMass)> = (0..coarse.n_cells())
-        .into_par_iter()
-        .map(|c| {
-            let mut k = [[0.0; 24]; 24];
-            let mut m = [[[0.0; 8]; 8]; 3];
-            for &e in &list[ptr[c]..ptr[c + 1]] {
-                let e = e as usize;
-                let wo = &w[octant(fine.cells[e], coarse.cells[c], r)];
-                add_wtxw(wo, &cells.k[e], &mut k);
-                add_wtmw(wo, &cells.m[e], &mut m);
-            }
-            (k, m)
-        })
-        .collect();
-    let (k, m) = pieces.into_iter().unzip();
-    CellMatrices { k, m }
+    coarse_cells(fine, coarse, parent, |e, k, m| {
+        *k = cells.k[e];
+        *m = cells.m[e];
+    })
 }
 
 /// A symmetric CSR matrix with 3x3 node blocks (rows 3n..3n+3 share the

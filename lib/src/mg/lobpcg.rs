@@ -20,12 +20,12 @@ use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, Par};
+use faer::{Accum, Mat};
 use rayon::prelude::*;
 
 use super::{MgHierarchy, MgSolver};
 use crate::eigen::arpack::{shift_invert, ShiftInvertParams};
-use crate::fem::solver::SparseCholesky;
+use crate::fem::solver::{par, SparseCholesky};
 
 /// Settings of a LOBPCG run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,15 +49,6 @@ pub struct Eigenpairs {
     pub iterations: usize,
     /// V-cycles applied.
     pub preconditioner_applications: usize,
-}
-
-fn par() -> Par {
-    let n = rayon::current_num_threads();
-    if n <= 1 {
-        Par::Seq
-    } else {
-        Par::rayon(n)
-    }
 }
 
 /// A^T B.
@@ -171,13 +162,10 @@ fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
     let level = (1..hier.n_levels())
         .find(|&l| 3 * hier.grids[l].n_nodes() <= 60_000 && 3 * hier.grids[l].n_nodes() > 4 * m);
     let Some(l) = level else {
-        let mut s = 0x9e3779b97f4a7c15u64;
-        return Ok(Mat::from_fn(n, m, |i, _| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
+        let r = super::pseudo_random(n * m, 1);
+        return Ok(Mat::from_fn(n, m, |i, j| {
             if hier.fine.free[i] {
-                ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+                r[j * n + i]
             } else {
                 0.0
             }

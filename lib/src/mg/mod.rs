@@ -192,6 +192,20 @@ pub struct SolveStats {
 
 const CHUNK: usize = 4096;
 
+/// Deterministic pseudo-random numbers in [-0.5, 0.5) from a 64-bit linear
+/// congruential generator: start vectors and test data.
+pub(crate) fn pseudo_random(n: usize, seed: u64) -> Vec<f64> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
+        })
+        .collect()
+}
+
 /// Sum of a[i] * b[i] in fixed chunks, added in order: the same bits for
 /// any thread count.
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {

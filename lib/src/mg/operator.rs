@@ -296,18 +296,6 @@ mod tests {
         }
     }
 
-    fn random(n: usize, seed: u64) -> Vec<f64> {
-        let mut s = seed;
-        (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-            })
-            .collect()
-    }
-
     fn check_against_csr(two_materials: bool) {
         let mut level = box_level([5, 4, 3], [2e-3, 2e-3, 3e-3]);
         level.fixed_nodes = (0..level.nodes.len() as u32)
@@ -326,7 +314,7 @@ mod tests {
         };
         let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
         let op = ElementOperator::new(&sys).unwrap();
-        let mut x = random(sys.ndof(), 3);
+        let mut x = crate::mg::pseudo_random(sys.ndof(), 3);
         for &d in &sys.fixed_dofs {
             x[d as usize] = 0.0;
         }

@@ -29,18 +29,6 @@ fn block_h(dims: [usize; 3], h: [f64; 3], clamped: bool) -> FemSystem {
     assemble(&level, &MaterialTable::homogeneous(material(1e5)), 0.0, 0.0).unwrap()
 }
 
-fn pseudo_random(n: usize, seed: u64) -> Vec<f64> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s = s
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((s >> 11) as f64 / (1u64 << 53) as f64) - 0.5
-        })
-        .collect()
-}
-
 fn settings(coarsest: usize) -> MgSettings {
     MgSettings {
         coarsest_dofs: coarsest,
