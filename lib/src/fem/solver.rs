@@ -103,9 +103,18 @@ impl SparseCholesky {
     /// matrix fit in the memory the system reports as available; otherwise
     /// an error naming the estimate, the memory and `--solver mg`.
     pub fn factor_within_memory(a: &CsMat<f64>, ordering: &Ordering) -> Result<Self> {
+        Self::factor_within(a, ordering, available_memory())
+    }
+
+    /// [`SparseCholesky::factor_within_memory`] against `available` bytes.
+    pub fn factor_within(
+        a: &CsMat<f64>,
+        ordering: &Ordering,
+        available: Option<u64>,
+    ) -> Result<Self> {
         let mut chol = Self::analyse(a, ordering)?;
         let need = 8 * chol.nnz_l() as u64 + 16 * a.nnz() as u64;
-        if let Some(avail) = available_memory() {
+        if let Some(avail) = available {
             if need > avail {
                 bail!(
                     "the sparse Cholesky factor of these {} free DOFs needs about {:.1} GB ({} values of L), but {:.1} GB of memory are available: use --solver mg",
@@ -572,6 +581,22 @@ mod tests {
         for (a, b) in x.iter().zip(&y) {
             assert!((a - 2.0 * b).abs() <= 1e-10 * a.abs().max(1e-30));
         }
+    }
+
+    #[test]
+    fn a_factor_larger_than_the_memory_is_refused_before_it_is_computed() {
+        let sys = clamped_block();
+        let free = FreeSystem::new(&sys, None, None).unwrap();
+        let k = free.k_csr().unwrap();
+        let chol = SparseCholesky::factor_within(k, &free.ordering, Some(u64::MAX)).unwrap();
+        let need = 8 * chol.nnz_l() as u64 + 16 * k.nnz() as u64;
+        let err = SparseCholesky::factor_within(k, &free.ordering, Some(need - 1))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("needs about") && err.contains("available") && err.contains("--solver mg"),
+            "{err}"
+        );
     }
 
     #[test]
