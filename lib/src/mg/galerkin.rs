@@ -296,23 +296,7 @@ impl BlockCsr {
 pub fn assemble(grid: &Grid, cells: &CellMatrices) -> BlockCsr {
     let n_nodes = grid.n_nodes();
     // Cells of each node (ascending) with the node's corner in them.
-    let mut ptr = vec![0usize; n_nodes + 1];
-    for el in &grid.cell_nodes {
-        for &n in el {
-            ptr[n as usize + 1] += 1;
-        }
-    }
-    for i in 0..n_nodes {
-        ptr[i + 1] += ptr[i];
-    }
-    let mut fill = ptr.clone();
-    let mut node_cells = vec![(0u32, 0u8); ptr[n_nodes]];
-    for (e, el) in grid.cell_nodes.iter().enumerate() {
-        for (a, &n) in el.iter().enumerate() {
-            node_cells[fill[n as usize]] = (e as u32, a as u8);
-            fill[n as usize] += 1;
-        }
-    }
+    let (ptr, node_cells) = super::grid::node_corners(n_nodes, &grid.cell_nodes);
     // Neighbours of each node: the corners of its cells, sorted.
     let rows: Vec<(Vec<u32>, Vec<f64>, Vec<f64>)> = (0..n_nodes)
         .into_par_iter()

@@ -95,26 +95,15 @@ impl ElementOperator {
             .iter()
             .map(|m| brick_stiffness(sys.voxel_size, m.youngs_modulus, m.poisson_ratio))
             .collect();
-        let mut node_ptr = vec![0usize; n_nodes + 1];
-        for el in &sys.elements {
-            for &n in el {
-                if n as usize >= n_nodes {
-                    bail!("an element refers to node {n}, but there are {n_nodes} nodes");
-                }
-                node_ptr[n as usize + 1] += 1;
-            }
+        if let Some(n) = sys
+            .elements
+            .iter()
+            .flatten()
+            .find(|&&n| n as usize >= n_nodes)
+        {
+            bail!("an element refers to node {n}, but there are {n_nodes} nodes");
         }
-        for i in 0..n_nodes {
-            node_ptr[i + 1] += node_ptr[i];
-        }
-        let mut fill = node_ptr.clone();
-        let mut node_elem = vec![(0u32, 0u8); node_ptr[n_nodes]];
-        for (e, el) in sys.elements.iter().enumerate() {
-            for (a, &n) in el.iter().enumerate() {
-                node_elem[fill[n as usize]] = (e as u32, a as u8);
-                fill[n as usize] += 1;
-            }
-        }
+        let (node_ptr, node_elem) = super::grid::node_corners(n_nodes, &sys.elements);
         let mut free = vec![true; ndof];
         for &d in &sys.fixed_dofs {
             match free.get_mut(d as usize) {
