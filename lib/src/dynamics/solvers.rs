@@ -30,14 +30,6 @@ impl SolverKind {
             k => k,
         }
     }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            SolverKind::Direct => "direct",
-            SolverKind::Mg => "mg",
-            SolverKind::Auto => "auto",
-        }
-    }
 }
 
 /// Iteration limits of the multigrid solves.
