@@ -40,7 +40,11 @@ loads from rest, exact piecewise-linear recurrence otherwise; --static-correctio
 truncated modes' static part; region modes animate only their region on top of --base).\n\n\
 Loads: --force FX,FY,FZ is a step of that total force (N) on the loaded nodes from t = 0; a \
 --scenario TOML file gives ramps, sinusoids, tables, Stern's muscle force, gravity, damping and \
-initial conditions (docs/formats.md). Flags override the file."
+initial conditions (docs/formats.md). Flags override the file.\n\n\
+Linear solves (static, Newmark, seed, the modal static correction): --solver direct factors with a \
+sparse Cholesky (refused when the factor would not fit in memory); --solver mg runs conjugate \
+gradients preconditioned by a geometric multigrid V-cycle over the voxel lattice, matrix-free, to \
+--tol (relative residual); auto picks mg above 100,000 free DOFs (docs/dynamics.md)."
 )]
 struct Args {
     #[command(flatten)]
