@@ -76,13 +76,37 @@ impl MaterialTable {
     }
 }
 
+/// The (element, corner) pairs of each node, ascending element, as CSR over
+/// the nodes (a counting sort). Every node index must be below `n_nodes`.
+pub fn node_corners(n_nodes: usize, elements: &[[u32; 8]]) -> (Vec<usize>, Vec<(u32, u8)>) {
+    let mut ptr = vec![0usize; n_nodes + 1];
+    for el in elements {
+        for &n in el {
+            ptr[n as usize + 1] += 1;
+        }
+    }
+    for i in 0..n_nodes {
+        ptr[i + 1] += ptr[i];
+    }
+    let mut fill = ptr.clone();
+    let mut corners = vec![(0u32, 0u8); ptr[n_nodes]];
+    for (e, el) in elements.iter().enumerate() {
+        for (a, &n) in el.iter().enumerate() {
+            corners[fill[n as usize]] = (e as u32, a as u8);
+            fill[n as usize] += 1;
+        }
+    }
+    (ptr, corners)
+}
+
 /// Node-level adjacency and the DOF-level CSR pattern of K.
 #[derive(Debug, Clone)]
 pub struct Pattern {
     pub n_nodes: usize,
-    /// Elements touching each node, ascending (CSR over nodes).
+    /// (element, local corner) of each node, ascending element (CSR over
+    /// nodes, from [`node_corners`]).
     pub node_elem_ptr: Vec<usize>,
-    pub node_elems: Vec<u32>,
+    pub node_elems: Vec<(u32, u8)>,
     /// Neighbour nodes of each node (sharing an element, itself included),
     /// ascending (CSR over nodes).
     pub node_nbr_ptr: Vec<usize>,
@@ -106,31 +130,14 @@ impl Pattern {
                 el
             );
         }
-        // Node -> elements, by counting sort (ascending element order).
-        let mut node_elem_ptr = vec![0usize; n_nodes + 1];
-        for el in elements {
-            for &n in el {
-                node_elem_ptr[n as usize + 1] += 1;
-            }
-        }
-        for i in 0..n_nodes {
-            node_elem_ptr[i + 1] += node_elem_ptr[i];
-        }
-        let mut fill = node_elem_ptr.clone();
-        let mut node_elems = vec![0u32; node_elem_ptr[n_nodes]];
-        for (e, el) in elements.iter().enumerate() {
-            for &n in el {
-                node_elems[fill[n as usize]] = e as u32;
-                fill[n as usize] += 1;
-            }
-        }
+        let (node_elem_ptr, node_elems) = node_corners(n_nodes, elements);
         // Node neighbours: union of the element nodes, sorted, deduplicated.
         let nbr_lists: Vec<Vec<u32>> = (0..n_nodes)
             .into_par_iter()
             .map(|n| {
                 let mut v: Vec<u32> = node_elems[node_elem_ptr[n]..node_elem_ptr[n + 1]]
                     .iter()
-                    .flat_map(|&e| elements[e as usize])
+                    .flat_map(|&(e, _)| elements[e as usize])
                     .collect();
                 if v.is_empty() {
                     // An isolated node still gets its diagonal block.
@@ -204,10 +211,10 @@ impl Pattern {
             rows.iter_mut().for_each(|v| *v = 0.0);
             let nbrs = &self.node_nbrs[self.node_nbr_ptr[n]..self.node_nbr_ptr[n + 1]];
             let len = 3 * nbrs.len();
-            for &e in &self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]] {
+            for &(e, a) in &self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]] {
                 let el = &elements[e as usize];
                 let ke = &matrices[element_material[e as usize] as usize];
-                let a = el.iter().position(|&x| x as usize == n).unwrap_or(0);
+                let a = a as usize;
                 for (b, &nb) in el.iter().enumerate() {
                     // nb is a neighbour of n by construction.
                     let k = nbrs.binary_search(&nb).unwrap_or(0);
@@ -231,7 +238,7 @@ impl Pattern {
             .map(|n| {
                 self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]]
                     .iter()
-                    .map(|&e| element_mass[e as usize] / 8.0)
+                    .map(|&(e, _)| element_mass[e as usize] / 8.0)
                     .sum()
             })
             .collect();

@@ -296,7 +296,7 @@ impl BlockCsr {
 pub fn assemble(grid: &Grid, cells: &CellMatrices) -> BlockCsr {
     let n_nodes = grid.n_nodes();
     // Cells of each node (ascending) with the node's corner in them.
-    let (ptr, node_cells) = super::grid::node_corners(n_nodes, &grid.cell_nodes);
+    let (ptr, node_cells) = crate::fem::assemble::node_corners(n_nodes, &grid.cell_nodes);
     // Neighbours of each node: the corners of its cells, sorted.
     let rows: Vec<(Vec<u32>, Vec<f64>, Vec<f64>)> = (0..n_nodes)
         .into_par_iter()

@@ -230,29 +230,6 @@ impl Grid {
     }
 }
 
-/// The (cell, corner) pairs of each node, ascending cell, as CSR over the
-/// nodes. Every node index must be below `n_nodes` (checked by callers).
-pub fn node_corners(n_nodes: usize, cells: &[[u32; 8]]) -> (Vec<usize>, Vec<(u32, u8)>) {
-    let mut ptr = vec![0usize; n_nodes + 1];
-    for el in cells {
-        for &n in el {
-            ptr[n as usize + 1] += 1;
-        }
-    }
-    for i in 0..n_nodes {
-        ptr[i + 1] += ptr[i];
-    }
-    let mut fill = ptr.clone();
-    let mut corners = vec![(0u32, 0u8); ptr[n_nodes]];
-    for (e, el) in cells.iter().enumerate() {
-        for (a, &n) in el.iter().enumerate() {
-            corners[fill[n as usize]] = (e as u32, a as u8);
-            fill[n as usize] += 1;
-        }
-    }
-    (ptr, corners)
-}
-
 /// Node-level trilinear prolongation (the same weights for each of the
 /// three components), stored by fine node and, transposed, by coarse node
 /// so both directions are gathers (parallel, and the same bits for any

@@ -103,7 +103,7 @@ impl ElementOperator {
         {
             bail!("an element refers to node {n}, but there are {n_nodes} nodes");
         }
-        let (node_ptr, node_elem) = super::grid::node_corners(n_nodes, &sys.elements);
+        let (node_ptr, node_elem) = crate::fem::assemble::node_corners(n_nodes, &sys.elements);
         let mut free = vec![true; ndof];
         for &d in &sys.fixed_dofs {
             match free.get_mut(d as usize) {
