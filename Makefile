@@ -5,6 +5,7 @@
 #   make demo    run the muscle and chair pipelines on built-in phantom data
 #   make bench   benchmarks -> bench/results.json and bench/REPORT.md
 #   make golden  regenerate golden files in fixtures/ (on purpose only)
+#   make fuzz    the long mutation suite -> docs/reliability.md
 #   make lint    rustfmt check and clippy with warnings as errors
 
 SHELL := /bin/bash
@@ -22,7 +23,7 @@ BIN ?= $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
 OUT ?= out
 STAMP := target/.deps-ok
 
-.PHONY: all deps build tools test demo bench golden lint clean muscle chair
+.PHONY: all deps build tools test demo bench golden fuzz lint clean muscle chair
 
 all: build
 
@@ -57,6 +58,14 @@ test: deps
 # deliberate change of results); never part of `make test`.
 golden: deps
 	VOXSIM_UPDATE_GOLDEN=1 $(CARGO) test --profile $(PROFILE) --test cli golden
+
+# The mutation suite at full size (make test runs 200 variants a schema):
+# every schema's golden files corrupted FUZZ_VARIANTS ways, through every
+# tool that reads them; rewrites the table in docs/reliability.md.
+FUZZ_VARIANTS ?= 2000
+fuzz: deps
+	VOXSIM_FUZZ_VARIANTS=$(FUZZ_VARIANTS) VOXSIM_FUZZ_REPORT=$(CURDIR)/docs/reliability.md \
+	  $(CARGO) test --profile $(PROFILE) --test cli hardening::mutation_suite -- --nocapture
 
 lint: deps
 	$(CARGO) fmt --all -- --check

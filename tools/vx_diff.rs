@@ -31,6 +31,9 @@ struct Args {
     /// Relative tolerance.
     #[arg(long = "rel", default_value_t = 0.0)]
     rel: f64,
+    /// Count NaN against NaN as equal (NaN against a number always differs).
+    #[arg(long)]
+    nan_equal: bool,
     /// Print nothing; only the exit status tells.
     #[arg(short, long)]
     quiet: bool,
@@ -45,7 +48,15 @@ fn main() {
         eprintln!("vx-diff: error: --abs and --rel must be non-negative numbers");
         std::process::exit(2);
     }
-    match inspect::diff(&args.a, &args.b, args.abs, args.rel) {
+    match inspect::diff(
+        &args.a,
+        &args.b,
+        inspect::Tolerance {
+            abs: args.abs,
+            rel: args.rel,
+            nan_equal: args.nan_equal,
+        },
+    ) {
         Err(e) => {
             eprintln!(
                 "vx-diff: error: {}",

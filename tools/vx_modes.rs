@@ -4,7 +4,7 @@
 //! shift-invert mode (Lehoucq, Sorensen & Yang 1998, ARPACK Users' Guide).
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _};
+use anyhow::Context as _;
 use clap::Parser;
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::eigen::modes::{compute_modes, compute_modes_mg, MgModeSettings, ModeSettings, Region};
@@ -35,7 +35,7 @@ struct Args {
     #[arg(long = "modes", short = 'k', default_value_t = 20)]
     modes: usize,
     /// Shift sigma, rad^2/s^2 (default 0 for a constrained body, -1e-6 max(K_ii/M_ii) for a free one).
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = voxsim::app::finite)]
     sigma: Option<f64>,
     /// Eigen solver: ARPACK shift-invert on a sparse Cholesky of K (direct),
     /// LOBPCG preconditioned by a multigrid V-cycle, without a factor of the
@@ -46,7 +46,7 @@ struct Args {
     /// direct: relative accuracy of ARPACK's Ritz values (0 = machine
     /// precision; default 1e-12). mg: the residual every mode must reach
     /// (default 1e-9).
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::positive)]
     tol: Option<f64>,
     /// direct: most implicit restarts of ARPACK (default 1000). mg: most
     /// LOBPCG iterations (default 300).
@@ -89,7 +89,7 @@ fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
             .filter(|t| !t.is_empty())
         {
             let n: u32 = tok.parse().map_err(|_| {
-                anyhow::anyhow!(
+                voxsim::usage_err!(
                     "--region: {}: expected node indices, found {tok:?}",
                     path.display()
                 )
@@ -97,7 +97,7 @@ fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
             nodes.push(n);
         }
         if nodes.is_empty() {
-            bail!("--region: {}: no node indices", path.display());
+            voxsim::usage_bail!("--region: {}: no node indices", path.display());
         }
         return Ok((Region::Nodes(nodes), Some(path)));
     }
@@ -105,20 +105,22 @@ fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
         .split(',')
         .map(|t| t.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("--region: expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {text:?}"))?;
+        .map_err(|_| voxsim::usage_err!("--region: expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {text:?}"))?;
     if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
-        bail!("--region: expected 6 finite numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX, found {text:?}");
+        voxsim::usage_bail!(
+            "--region: expected 6 finite numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX, found {text:?}"
+        );
     }
     let (min, max) = ([v[0], v[1], v[2]], [v[3], v[4], v[5]]);
     if (0..3).any(|c| min[c] > max[c]) {
-        bail!("--region: box minimum {min:?} exceeds maximum {max:?} on some axis");
+        voxsim::usage_bail!("--region: box minimum {min:?} exceeds maximum {max:?} on some axis");
     }
     Ok((Region::Box { min, max }, None))
 }
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if args.modes == 0 {
-        bail!("--modes must be at least 1");
+        voxsim::usage_bail!("--modes must be at least 1");
     }
     let (region, region_file) = match &args.region {
         Some(t) => {
@@ -152,7 +154,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             ("--ncv", args.ncv.is_some()),
         ] {
             if given {
-                bail!("{flag} applies to --solver direct only (ARPACK shift-invert)");
+                voxsim::usage_bail!("{flag} applies to --solver direct only (ARPACK shift-invert)");
             }
         }
         let settings = MgModeSettings {
@@ -178,7 +180,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         return voxsim::io::modes::write(&args.output, &modes, &prov);
     }
     if args.block.is_some() {
-        bail!("--block applies to --solver mg only (LOBPCG)");
+        voxsim::usage_bail!("--block applies to --solver mg only (LOBPCG)");
     }
     system.stiffness = voxsim::io::system::read_stiffness(&args.input, system.ndof())?;
     let settings = ModeSettings {

@@ -3,7 +3,7 @@
 //! chair mesh of section 4.
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _};
+use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::phantom;
@@ -46,17 +46,17 @@ enum What {
         #[arg(long)]
         truth: Option<PathBuf>,
         /// Rician noise sigma, in full-scale units (tissue intensities 0.02..0.88).
-        #[arg(long, default_value_t = 0.03)]
+        #[arg(long, default_value_t = 0.03, value_parser = voxsim::app::non_negative)]
         noise: f64,
         /// Peak-to-peak amplitude of the multiplicative bias field.
-        #[arg(long, default_value_t = 0.15)]
+        #[arg(long, default_value_t = 0.15, value_parser = voxsim::app::finite)]
         bias: f64,
         /// Random seed (noise and bias field).
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Voxel count reduction per axis (2 = 70x110x36; 0.5 = 280x440x142,
         /// the large test case); the object keeps its physical size.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = voxsim::app::positive)]
         scale: f64,
     },
     /// Chair triangle mesh (OBJ).
@@ -83,13 +83,13 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             scale,
         } => {
             if !(noise.is_finite() && noise >= 0.0) {
-                bail!("--noise: expected a non-negative number, found {noise}");
+                voxsim::usage_bail!("--noise: expected a non-negative number, found {noise}");
             }
             if !(bias.is_finite() && (0.0..1.0).contains(&bias)) {
-                bail!("--bias: expected 0 <= bias < 1, found {bias}");
+                voxsim::usage_bail!("--bias: expected 0 <= bias < 1, found {bias}");
             }
             if !(scale.is_finite() && (0.25..=16.0).contains(&scale)) {
-                bail!("--scale: expected 0.25..16, found {scale}");
+                voxsim::usage_bail!("--scale: expected 0.25..16, found {scale}");
             }
             let settings = phantom::MuscleSettings {
                 noise,

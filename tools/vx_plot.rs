@@ -4,7 +4,7 @@
 //! time, natural frequencies), drawn with voxsim's own rasterizer and font.
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _};
+use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::plot;
@@ -77,7 +77,7 @@ fn main() {
 
 fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
     let Some(output) = args.output.clone() else {
-        bail!("--output: give the PNG file to write (-o plot.png)")
+        voxsim::usage_bail!("--output: give the PNG file to write (-o plot.png)")
     };
     let (w, h) = voxsim::render::parse_size(&args.size)?;
     let p = match &args.what {
@@ -96,13 +96,13 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                 "y" => 1,
                 "z" => 2,
                 "mag" | "magnitude" => 3,
-                c => bail!("--component: expected x, y, z or mag, found {c:?}"),
+                c => voxsim::usage_bail!("--component: expected x, y, z or mag, found {c:?}"),
             };
             let traj = voxsim::io::trajectory::read(trajectory)?;
             let nodes = match (set.as_deref(), nodes.is_empty()) {
                 (Some(s), true) => {
                     let Some(hp) = hierarchy else {
-                        bail!("--set {s}: needs --hierarchy HIERARCHY")
+                        voxsim::usage_bail!("--set {s}: needs --hierarchy HIERARCHY")
                     };
                     let hier = voxsim::io::hierarchy::read(hp)?;
                     let level = hier.level(traj.header.level).ok_or_else(|| {
@@ -115,12 +115,12 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                     match s {
                         "fixed" => level.fixed_nodes.clone(),
                         "loaded" => level.loaded_nodes.clone(),
-                        _ => bail!("--set: expected fixed or loaded, found {s:?}"),
+                        _ => voxsim::usage_bail!("--set: expected fixed or loaded, found {s:?}"),
                     }
                 }
                 (None, false) => nodes.clone(),
-                (Some(_), false) => bail!("--nodes and --set: give one of them"),
-                (None, true) => bail!(
+                (Some(_), false) => voxsim::usage_bail!("--nodes and --set: give one of them"),
+                (None, true) => voxsim::usage_bail!(
                     "--nodes: give node indices (e.g. --nodes 0,17) or --set loaded --hierarchy H"
                 ),
             };

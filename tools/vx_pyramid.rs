@@ -45,7 +45,7 @@ struct Args {
     )]
     levels: Vec<u32>,
     /// Minimum occupied fraction of a coarse voxel's scan voxels, in (0, 1].
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = voxsim::app::fraction)]
     fill: f64,
     /// Keep every piece instead of the largest face-connected one.
     #[arg(long)]
@@ -69,8 +69,19 @@ fn main() {
 }
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
-    let fixed: Selector = args.fixed.parse().context("--fixed")?;
-    let loaded: Selector = args.loaded.parse().context("--loaded")?;
+    let fixed: Selector = args
+        .fixed
+        .parse()
+        .map_err(|e| app::usage(format!("--fixed {}: {e:#}", args.fixed)))?;
+    let loaded: Selector = args
+        .loaded
+        .parse()
+        .map_err(|e| app::usage(format!("--loaded {}: {e:#}", args.loaded)))?;
+    let mut sorted = args.levels.clone();
+    sorted.sort_unstable();
+    if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        voxsim::usage_bail!("--levels: level {} is given twice", w[0]);
+    }
     let settings = PyramidSettings {
         scales: args.levels.clone(),
         fill: args.fill,
@@ -110,7 +121,10 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         }
     }
     voxsim::io::hierarchy::write(&args.output, &hierarchy, &prov)?;
-    if !args.no_xdmf {
+    if args.no_xdmf {
+        // A sidecar of an earlier run would describe another file.
+        voxsim::io::xdmf::remove_hierarchy_sidecar(&args.output)?;
+    } else {
         voxsim::io::xdmf::write_hierarchy(&args.output, &hierarchy)?;
     }
     log::info!(

@@ -58,8 +58,14 @@ fn main() {
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let reader = TrajectoryReader::open(&args.input)?;
     let hier = fem_glue::read_hierarchy(&args.hierarchy)?;
-    let refiner = Refiner::new(&hier, reader.header.level, args.to)
-        .with_context(|| format!("{} with {}", args.input.display(), args.hierarchy.display()))?;
+    let refiner = Refiner::new(&hier, reader.header.level, args.to).with_context(|| {
+        format!(
+            "--to {} ({} with {})",
+            args.to,
+            args.input.display(),
+            args.hierarchy.display()
+        )
+    })?;
     if refiner.n_coarse_nodes != reader.header.n_nodes {
         anyhow::bail!(
             "{}: {} nodes, but level {} of {} has {}: wrong hierarchy?",
@@ -72,7 +78,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
     let level = hier
         .level(args.to)
-        .ok_or_else(|| anyhow::anyhow!("--to {}: no such level", args.to))?;
+        .ok_or_else(|| voxsim::usage_err!("--to {}: no such level", args.to))?;
     let stress = fem_glue::level_stress_fn(level, args.system.as_deref())?;
     let mut inputs: Vec<&std::path::Path> = vec![&args.input, &args.hierarchy];
     if let Some(s) = &args.system {

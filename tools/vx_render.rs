@@ -60,16 +60,16 @@ struct Args {
     #[arg(long, default_value = "frame")]
     range: String,
     /// Camera azimuth, degrees (in the x-y plane from +x towards +y).
-    #[arg(long, default_value_t = -60.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = -60.0, allow_negative_numbers = true, value_parser = voxsim::app::finite)]
     azimuth: f64,
     /// Camera elevation above the x-y plane, degrees.
-    #[arg(long, default_value_t = 20.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 20.0, allow_negative_numbers = true, value_parser = voxsim::app::finite)]
     elevation: f64,
     /// Eye distance from the target, metres (default: fit the whole trajectory).
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::positive)]
     distance: Option<f64>,
     /// Vertical field of view, degrees.
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, default_value_t = 30.0, value_parser = voxsim::app::positive)]
     fov: f64,
     /// Look-at point x,y,z in metres (default: centre of the trajectory's box).
     #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true)]
@@ -87,13 +87,13 @@ struct Args {
     #[arg(long)]
     boundary_edges: bool,
     /// Wireframe: fade of far lines towards the background, 0..1.
-    #[arg(long, default_value_t = 0.6)]
+    #[arg(long, default_value_t = 0.6, value_parser = voxsim::app::fraction)]
     depth_cue: f64,
     /// Volume: opacity per voxel length at full density, (0, 1).
-    #[arg(long, default_value_t = 0.25)]
+    #[arg(long, default_value_t = 0.25, value_parser = voxsim::app::fraction)]
     opacity: f64,
     /// Volume: sampling step in voxel lengths.
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = 0.5, value_parser = voxsim::app::positive)]
     step: f64,
     /// No fixed (blue) / loaded (yellow) node markers.
     #[arg(long)]
@@ -117,7 +117,7 @@ struct Args {
     #[arg(long, value_name = "GIF")]
     animation: Option<PathBuf>,
     /// Animation frames per second.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = voxsim::app::positive)]
     fps: f64,
     #[command(flatten)]
     common: CommonArgs,
@@ -138,28 +138,33 @@ enum Field {
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     // Validate options before reading anything.
-    let mode: Mode = args.mode.parse()?;
-    let (width, height) = render::parse_size(&args.size)?;
-    let colormap = ColorMap::new(args.bias)?;
-    let range: Range = args.range.parse()?;
-    let background = render::parse_color(&args.background).context("--background")?;
-    let base_color = render::parse_color(&args.color).context("--color")?;
+    // (each one a usage error: exit 2).
+    let mode: Mode = args.mode.parse().map_err(app::usage)?;
+    let (width, height) = render::parse_size(&args.size).map_err(app::usage)?;
+    let colormap = ColorMap::new(args.bias).map_err(|e| app::usage(format!("--bias: {e:#}")))?;
+    let range: Range = args.range.parse().map_err(app::usage)?;
+    let background = render::parse_color(&args.background)
+        .map_err(|e| app::usage(format!("--background: {e:#}")))?;
+    let base_color =
+        render::parse_color(&args.color).map_err(|e| app::usage(format!("--color: {e:#}")))?;
     let target = match &args.target {
         Some(t) => {
             let v: Vec<f64> = t
                 .split(',')
                 .map(|c| c.trim().parse::<f64>())
                 .collect::<Result<_, _>>()
-                .map_err(|_| anyhow::anyhow!("--target: expected X,Y,Z in metres, found {t:?}"))?;
+                .map_err(|_| {
+                    voxsim::usage_err!("--target: expected X,Y,Z in metres, found {t:?}")
+                })?;
             Some(
                 <[f64; 3]>::try_from(v)
-                    .map_err(|_| anyhow::anyhow!("--target: expected 3 values, found {t:?}"))?,
+                    .map_err(|_| voxsim::usage_err!("--target: expected 3 values, found {t:?}"))?,
             )
         }
         None => None,
     };
     if !(args.fps > 0.0 && args.fps <= 100.0) {
-        bail!("--fps: expected 0 < fps <= 100, found {}", args.fps);
+        voxsim::usage_bail!("--fps: expected 0 < fps <= 100, found {}", args.fps);
     }
     let field = match args.field.as_deref() {
         None if args.trajectory.is_some() => Field::Stress,
@@ -168,10 +173,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Some("displacement") => Field::Displacement,
         Some("intensity") => Field::Intensity,
         Some("none") => Field::None,
-        Some(f) => bail!("--field: expected stress, displacement, intensity or none, found {f:?}"),
+        Some(f) => voxsim::usage_bail!(
+            "--field: expected stress, displacement, intensity or none, found {f:?}"
+        ),
     };
     if args.trajectory.is_none() && matches!(field, Field::Stress | Field::Displacement) {
-        bail!(
+        voxsim::usage_bail!(
             "--field {}: needs a TRAJECTORY argument (or use --field intensity/none)",
             args.field.as_deref().unwrap_or("")
         );
@@ -218,7 +225,9 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         render::parse_frames(&args.frames, n_frames)?
     } else {
         if args.frames != "all" && args.frames != "0" {
-            bail!("--frames: without a TRAJECTORY there is only the rest shape (frame 0)");
+            voxsim::usage_bail!(
+                "--frames: without a TRAJECTORY there is only the rest shape (frame 0)"
+            );
         }
         vec![0]
     };

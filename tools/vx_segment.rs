@@ -74,10 +74,10 @@ struct Args {
     #[arg(long, value_enum, default_value_t = MethodArg::Fcm)]
     method: MethodArg,
     /// Lower bound of the manual window (--method threshold).
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::finite)]
     low: Option<f64>,
     /// Upper bound of the manual window (--method threshold).
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::finite)]
     high: Option<f64>,
     /// Number of classes (default: from the histogram valleys).
     #[arg(long)]
@@ -100,9 +100,10 @@ struct Args {
     /// Do not fill interior holes.
     #[arg(long)]
     no_fill: bool,
-    /// Spatial FCM iterations (0 = intensity only).
-    #[arg(long, default_value_t = 2)]
-    spatial: usize,
+    /// Spatial FCM iterations (0 = intensity only; at most 100, each one a
+    /// pass over the volume).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=100))]
+    spatial: u16,
     /// Histogram bins.
     #[arg(long, default_value_t = 256)]
     bins: usize,
@@ -125,7 +126,7 @@ fn parse_list<T: std::str::FromStr>(opt: &str, s: &str, n: usize) -> anyhow::Res
         .collect::<Result<_, _>>()
         .map_err(|_| anyhow!("{opt}: expected {n} comma-separated numbers, found \"{s}\""))?;
     if v.len() != n {
-        bail!("{opt}: expected {n} comma-separated numbers, found \"{s}\"");
+        voxsim::usage_bail!("{opt}: expected {n} comma-separated numbers, found \"{s}\"");
     }
     Ok(v)
 }
@@ -141,10 +142,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Some(s) => {
             let v: Vec<f64> = parse_list("--spacing", s, 3)?;
             if v.iter().any(|x| !x.is_finite() || *x <= 0.0) {
-                bail!("--spacing: expected 3 positive lengths in metres, found \"{s}\"");
+                voxsim::usage_bail!(
+                    "--spacing: expected 3 positive lengths in metres, found \"{s}\""
+                );
             }
             if v.iter().any(|x| *x > 0.1) {
-                bail!("--spacing: {s} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)");
+                voxsim::usage_bail!("--spacing: {s} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)");
             }
             Some([v[0], v[1], v[2]])
         }
@@ -155,7 +158,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         MethodArg::Otsu => Method::Otsu,
         MethodArg::Threshold => match (args.low, args.high) {
             (Some(low), Some(high)) => Method::Threshold { low, high },
-            _ => bail!("--method threshold needs --low A and --high B"),
+            _ => voxsim::usage_bail!("--method threshold needs --low A and --high B"),
         },
     };
     let selection = if let Some(s) = &args.seed {
@@ -166,7 +169,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     } else if let Some(r) = &args.range {
         let v: Vec<f64> = parse_list("--range", r, 2)?;
         if v[0].is_nan() || v[1].is_nan() || v[0] > v[1] {
-            bail!("--range: expected LO <= HI, found \"{r}\"");
+            voxsim::usage_bail!("--range: expected LO <= HI, found \"{r}\"");
         }
         Selection::Range(v[0], v[1])
     } else if matches!(method, Method::Threshold { .. }) {
@@ -175,13 +178,13 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         bail!("choose the target object with --seed X,Y,Z, --class K or --range LO,HI");
     };
     if args.bins < 16 || args.bins > 65536 {
-        bail!("--bins: expected 16..65536, found {}", args.bins);
+        voxsim::usage_bail!("--bins: expected 16..65536, found {}", args.bins);
     }
 
     // Read.
     let (vol, input_files): (volume::Volume, Vec<PathBuf>) = if args.raw {
         if args.inputs.len() != 1 {
-            bail!(
+            voxsim::usage_bail!(
                 "--raw takes exactly one input file, found {}",
                 args.inputs.len()
             );
@@ -189,9 +192,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         let dims = args
             .dims
             .as_deref()
-            .ok_or_else(|| anyhow!("--raw needs --dims X,Y,Z"))?;
+            .ok_or_else(|| voxsim::usage_err!("--raw needs --dims X,Y,Z"))?;
         let d: Vec<usize> = parse_list("--dims", dims, 3)?;
-        let dtype: volume::Dtype = args.dtype.parse().map_err(|e| anyhow!("--dtype: {e}"))?;
+        let dtype: volume::Dtype = args
+            .dtype
+            .parse()
+            .map_err(|e| voxsim::usage_err!("--dtype: {e}"))?;
         let v = volume::read_raw(
             &args.inputs[0],
             [d[0], d[1], d[2]],
@@ -227,7 +233,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         classes: args.classes,
         selection,
         bins: args.bins,
-        spatial: args.spatial,
+        spatial: args.spatial as usize,
         open_radius: args.open_radius,
         close_radius: args.close_radius,
         fill_holes: !args.no_fill,

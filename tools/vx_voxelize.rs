@@ -4,7 +4,6 @@
 //! triangles, cf. Nooruddin & Turk 2003).
 use std::path::PathBuf;
 
-use anyhow::bail;
 use clap::Parser;
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::voxelize::{self, Grid};
@@ -33,10 +32,10 @@ struct Args {
     #[arg(long, conflicts_with = "voxel_size")]
     resolution: Option<usize>,
     /// Voxel edge length in metres.
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::positive)]
     voxel_size: Option<f64>,
     /// Factor from file units to metres (e.g. 0.001 for millimetres).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = voxsim::app::positive)]
     unit: f64,
     #[command(flatten)]
     common: CommonArgs,
@@ -49,7 +48,7 @@ fn main() {
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if !(args.unit.is_finite() && args.unit > 0.0) {
-        bail!("--unit: expected a positive factor, found {}", args.unit);
+        voxsim::usage_bail!("--unit: expected a positive factor, found {}", args.unit);
     }
     let grid = match (args.resolution, args.voxel_size) {
         (_, Some(h)) => Grid::VoxelSize(h),

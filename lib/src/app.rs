@@ -13,6 +13,87 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::io::Provenance;
 
+/// A bad option value found after clap parsed the arguments (a NaN time
+/// step, a negative size, two options that exclude each other). It exits
+/// with status 2, as clap's own argument errors do, so every malformed value
+/// is a usage error whichever way it was written.
+#[derive(Debug)]
+pub struct UsageError(pub String);
+
+impl std::fmt::Display for UsageError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for UsageError {}
+
+/// A [`UsageError`] as an `anyhow::Error`.
+pub fn usage(message: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::Error::new(UsageError(message.to_string()))
+}
+
+/// `anyhow!` for a usage error (exit status 2).
+#[macro_export]
+macro_rules! usage_err {
+    ($($t:tt)*) => { $crate::app::usage(format!($($t)*)) };
+}
+
+/// `bail!` with a usage error (exit status 2).
+#[macro_export]
+macro_rules! usage_bail {
+    ($($t:tt)*) => { return Err($crate::app::usage(format!($($t)*))) };
+}
+
+/// clap value parsers for numbers: a malformed number is rejected while the
+/// arguments are parsed (exit 2), written `--dt nan` or `--dt=nan` alike.
+fn number(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("expected a number, found {s:?}"))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("expected a finite number, found {s:?}"))
+    }
+}
+
+/// Any finite number.
+pub fn finite(s: &str) -> Result<f64, String> {
+    number(s)
+}
+
+/// A finite number > 0.
+pub fn positive(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("expected a positive number, found {s:?}"))
+    }
+}
+
+/// A finite number >= 0.
+pub fn non_negative(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if v >= 0.0 {
+        Ok(v)
+    } else {
+        Err(format!("expected a number >= 0, found {s:?}"))
+    }
+}
+
+/// A number in [0, 1].
+pub fn fraction(s: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(format!("expected a number from 0 to 1, found {s:?}"))
+    }
+}
+
 /// Options every tool takes (flattened into each tool's arguments).
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct CommonArgs {
@@ -86,12 +167,25 @@ where
     A: Parser + HasCommon,
     F: FnOnce(A, &Context) -> anyhow::Result<()>,
 {
-    let args = A::parse();
+    // A closed stdout (`vx-info f.h5 | head -1`) ends the tool quietly, as
+    // it does any Unix filter, instead of a panic in println!.
+    // SAFETY: restoring the default action of SIGPIPE has no preconditions.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+    // Ctrl-C, SIGTERM and SIGHUP remove the temporary outputs of the run;
+    // 130 is the shell's status for a run ended by SIGINT.
+    let _ = ctrlc::set_handler(|| crate::io::remove_pending_outputs_and_exit(130));
+    // Negative numbers are values, not options: `--dt -1` must reach the
+    // value check (and fail there as a usage error), not read as `-1`.
+    let command = A::command()
+        .allow_negative_numbers(true)
+        .mut_subcommands(|c| c.allow_negative_numbers(true));
+    let args = A::from_arg_matches(&command.get_matches()).unwrap_or_else(|e| e.exit());
     let common = args.common().clone();
     init_logging(tool, &common);
     if let Err(e) = init_threads(common.threads) {
-        eprintln!("{tool}: error: {e:#}");
-        std::process::exit(1);
+        fail(tool, &e);
     }
     let ctx = Context {
         tool,
@@ -100,11 +194,19 @@ where
     };
     match try_main(args, &ctx) {
         Ok(()) => std::process::exit(0),
-        Err(e) => {
-            eprintln!("{tool}: error: {}", one_line(&format!("{e:#}")));
-            std::process::exit(1);
-        }
+        Err(e) => fail(tool, &e),
     }
+}
+
+/// One line on stderr; exit 2 for a usage error, 1 for any other.
+fn fail(tool: &str, e: &anyhow::Error) -> ! {
+    eprintln!("{tool}: error: {}", one_line(&format!("{e:#}")));
+    let code = if e.downcast_ref::<UsageError>().is_some() {
+        2
+    } else {
+        1
+    };
+    std::process::exit(code)
 }
 
 fn one_line(s: &str) -> String {
@@ -139,7 +241,7 @@ fn init_logging(tool: &str, common: &CommonArgs) {
 
 fn init_threads(threads: Option<usize>) -> anyhow::Result<()> {
     let n = match threads {
-        Some(0) => anyhow::bail!("--threads must be at least 1"),
+        Some(0) => return Err(usage("--threads 0: expected at least 1 worker thread")),
         Some(n) => n,
         None => std::thread::available_parallelism()
             .map(|n| n.get())

@@ -9,6 +9,7 @@ pub mod dynamics;
 pub mod eigen;
 pub mod fem;
 pub mod io;
+pub mod memory;
 pub mod mg;
 pub mod model;
 pub mod phantom;

@@ -53,7 +53,7 @@ impl Refiner {
         })?;
         let fine = h.level(to).ok_or_else(|| {
             anyhow!(
-                "--to {to}: not a level of the hierarchy (levels {})",
+                "target level {to}: not a level of the hierarchy (levels {})",
                 scales.join(", ")
             )
         })?;
@@ -68,7 +68,7 @@ impl Refiner {
             });
         }
         if to > from {
-            bail!("--to {to}: must be a finer level (smaller voxel scale) than the trajectory's level {from}");
+            bail!("target level {to}: must be a finer level (smaller voxel scale) than the trajectory's level {from}");
         }
         let map: &LevelMap = fine
             .maps

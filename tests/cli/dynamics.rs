@@ -284,13 +284,12 @@ fn simulate_refuses_unstable_central_dt_and_unknown_scenario_keys() {
         &[&sys, "--scenario", &d.arg("r.toml"), "-o", &out],
     )
     .one_line_error(&["rise", "step"]);
-    run_locked("vx-simulate", &[&sys, "--method", "modal", "-o", &out])
-        .one_line_error(&["--modes"]);
+    run_locked("vx-simulate", &[&sys, "--method", "modal", "-o", &out]).usage_error(&["--modes"]);
     run_locked(
         "vx-simulate",
         &[&sys, "--method", "static", "--modes", &sys, "-o", &out],
     )
-    .one_line_error(&["--modes"]);
+    .usage_error(&["--modes"]);
     assert!(!d.join("o.h5").exists());
     assert!(leftovers(&d.path).is_empty());
 }

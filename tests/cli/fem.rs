@@ -91,9 +91,9 @@ fn modes_bad_inputs() {
     let sys = write_block(&dir, "sys.h5", true);
     let out = dir.arg("m.h5");
     run("vx-modes", &[&dir.arg("nope.h5"), "-o", &out]).one_line_error(&["nope.h5"]);
-    run("vx-modes", &[&sys, "-o", &out, "--modes", "0"]).one_line_error(&["--modes"]);
+    run("vx-modes", &[&sys, "-o", &out, "--modes", "0"]).usage_error(&["--modes"]);
     run("vx-modes", &[&sys, "-o", &out, "--modes", "1000"]).one_line_error(&["free DOFs"]);
-    run("vx-modes", &[&sys, "-o", &out, "--region", "1,2,3"]).one_line_error(&["--region"]);
+    run("vx-modes", &[&sys, "-o", &out, "--region", "1,2,3"]).usage_error(&["--region"]);
     run("vx-modes", &[&sys, "-o", &out, "--region", "5,5,5,6,6,6"]).one_line_error(&["region"]);
     // A modes file is not a system.
     run("vx-modes", &[&sys, "-o", &out, "--modes", "2"]).ok();
@@ -227,17 +227,17 @@ fn assemble_bad_inputs() {
         "vx-assemble",
         &[&hier, "--level", "1", "-o", &out, "--poisson", "0.5"],
     )
-    .one_line_error(&["Poisson"]);
+    .usage_error(&["Poisson"]);
     run(
         "vx-assemble",
         &[&hier, "--level", "1", "-o", &out, "--youngs=-3"],
     )
-    .one_line_error(&["Young"]);
+    .usage_error(&["--youngs"]);
     run(
         "vx-assemble",
         &[&hier, "--level", "1", "-o", &out, "--alpha=-1"],
     )
-    .one_line_error(&["--alpha"]);
+    .usage_error(&["--alpha"]);
     run(
         "vx-assemble",
         &[&dir.arg("missing.h5"), "--level", "1", "-o", &out],

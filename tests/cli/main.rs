@@ -8,6 +8,7 @@ mod dynamics;
 mod fem;
 mod foundation;
 mod golden;
+mod hardening;
 mod mg;
 mod pipeline;
 mod pyramid;

@@ -310,7 +310,7 @@ fn bad_input_one_line_errors() {
         "vx-pyramid",
         &[&t.arg("small.h5"), "-o", &t.arg("o.h5"), "--fixed", "q<1"],
     )
-    .one_line_error(&["--fixed", "q<1"]);
+    .usage_error(&["--fixed", "q<1"]);
     run(
         "vx-pyramid",
         &[
@@ -323,7 +323,7 @@ fn bad_input_one_line_errors() {
             "1.5",
         ],
     )
-    .one_line_error(&["--fill"]);
+    .usage_error(&["--fill"]);
     std::fs::write(t.join("junk.h5"), b"not hdf5").unwrap();
     run("vx-pyramid", &[&t.arg("junk.h5"), "-o", &t.arg("o.h5")])
         .one_line_error(&["junk.h5", "HDF5"]);

@@ -301,7 +301,7 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
             "1",
         ],
     )
-    .one_line_error(&["dtype", "u12"]);
+    .usage_error(&["dtype", "u12"]);
     run(
         "vx-segment",
         &[

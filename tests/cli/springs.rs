@@ -65,13 +65,13 @@ fn simulate_refuses_an_unstable_dt_and_bad_flags() {
         ],
     )
     .one_line_error(&["stability limit", "--dt"]);
-    run("vx-simulate", &[&input, "-o", &out, "--tilt", "w,10"]).one_line_error(&["--tilt"]);
+    run("vx-simulate", &[&input, "-o", &out, "--tilt", "w,10"]).usage_error(&["--tilt"]);
     run("vx-simulate", &[&input, "-o", &out, "--scheme", "newmark"])
-        .one_line_error(&["--scheme", "euler"]);
+        .usage_error(&["--scheme", "euler"]);
     run("vx-simulate", &[&input, "-o", &out, "--substeps", "3"])
-        .one_line_error(&["--substeps", "midpoint"]);
+        .usage_error(&["--substeps", "midpoint"]);
     run("vx-simulate", &[&input, "-o", &out, "--deflate", "0"])
-        .one_line_error(&["--deflate", "1 to 9"]);
+        .usage_error(&["--deflate", "1 to 9"]);
     assert_eq!(leftovers(&dir.path), Vec::<String>::new());
 }
 
@@ -178,7 +178,7 @@ fn assemble_chair_chain_and_bad_level() {
             "--k-shear=-1",
         ],
     )
-    .one_line_error(&["--k-shear"]);
+    .usage_error(&["--k-shear"]);
     assert!(!dir.join("x.h5").exists());
     assert_eq!(leftovers(&dir.path), Vec::<String>::new());
 }

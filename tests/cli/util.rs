@@ -128,6 +128,34 @@ impl Run {
     }
 }
 
+impl Run {
+    /// Assert a usage error (exit 2): a malformed command line. The message
+    /// is one line (clap adds a second pointing to --help) with every needle.
+    pub fn usage_error(self, needles: &[&str]) -> Self {
+        let self_ = self.fails_with(2);
+        let err = self_.stderr();
+        let lines = err.lines().filter(|l| !l.trim().is_empty()).count();
+        assert!(
+            lines <= 2,
+            "expected a short usage error\n{}",
+            self_.explain()
+        );
+        for n in needles {
+            assert!(
+                err.contains(n),
+                "error should mention {n:?}\n{}",
+                self_.explain()
+            );
+        }
+        assert!(
+            !err.contains("panicked"),
+            "tool panicked\n{}",
+            self_.explain()
+        );
+        self_
+    }
+}
+
 /// HDF5 opens files without O_CLOEXEC: a tool spawned while this test
 /// process has an HDF5 file open inherits the descriptor and keeps the file
 /// locked. Spawning and in-process HDF5 writes therefore take turns.

@@ -57,19 +57,19 @@ voxsim::impl_has_common!(Args);
 #[derive(clap::Args, Debug, Clone)]
 struct FemArgs {
     /// Young's modulus, Pa (homogeneous material; default 25e3, relaxed muscle).
-    #[arg(long, value_name = "PA")]
+    #[arg(long, value_name = "PA", value_parser = voxsim::app::positive)]
     youngs: Option<f64>,
     /// Poisson's ratio (default 0.45).
-    #[arg(long, value_name = "NU")]
+    #[arg(long, value_name = "NU", value_parser = voxsim::app::finite)]
     poisson: Option<f64>,
     /// Density, kg/m^3 (default 1060).
-    #[arg(long, value_name = "KG_M3")]
+    #[arg(long, value_name = "KG_M3", value_parser = voxsim::app::positive)]
     density: Option<f64>,
     /// Rayleigh mass-proportional damping alpha, 1/s (C = alpha M + beta K).
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
     alpha: f64,
     /// Rayleigh stiffness-proportional damping beta, s.
-    #[arg(long, default_value_t = 0.0)]
+    #[arg(long, default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
     beta: f64,
     /// TOML table of materials by class label (see --help); excludes
     /// --youngs/--poisson/--density.
@@ -161,7 +161,7 @@ fn material_table(args: &FemArgs) -> anyhow::Result<MaterialTable> {
     let table = MaterialTable::homogeneous(m);
     table
         .validate()
-        .map_err(|e| anyhow::anyhow!("--youngs/--poisson/--density: {e}"))?;
+        .map_err(|e| voxsim::usage_err!("--youngs/--poisson/--density: {e}"))?;
     Ok(table)
 }
 
@@ -180,7 +180,7 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let s = &args.shared;
     for (name, v) in [("--alpha", args.fem.alpha), ("--beta", args.fem.beta)] {
         if !(v.is_finite() && v >= 0.0) {
-            bail!("{name} must be a non-negative number, found {v}");
+            voxsim::usage_bail!("{name} must be a non-negative number, found {v}");
         }
     }
     let table = material_table(&args.fem)?;

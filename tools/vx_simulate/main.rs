@@ -5,7 +5,7 @@
 //! mass-spring lattices (springs module).
 use std::path::PathBuf;
 
-use anyhow::{anyhow, bail, Context as _};
+use anyhow::{bail, Context as _};
 use clap::Parser;
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::dynamics::direct::{self, Output, Scheme};
@@ -74,10 +74,10 @@ struct Args {
     #[arg(long, value_name = "HIERARCHY")]
     hierarchy: Option<PathBuf>,
     /// Rayleigh damping alpha (1/s), overriding the system and scenario.
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::non_negative)]
     alpha: Option<f64>,
     /// Rayleigh damping beta (s), overriding the system and scenario.
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::non_negative)]
     beta: Option<f64>,
     /// Linear solver of the implicit FEM solves: sparse Cholesky (direct),
     /// multigrid-preconditioned CG on the voxel hierarchy (mg, matrix-free),
@@ -85,7 +85,7 @@ struct Args {
     #[arg(long, value_enum, default_value_t = SolverArg::Auto)]
     solver: SolverArg,
     /// mg: relative residual ||b - A x|| / ||b|| each solve must reach.
-    #[arg(long, default_value_t = 1e-8)]
+    #[arg(long, default_value_t = 1e-8, value_parser = voxsim::app::positive)]
     tol: f64,
     /// mg: most PCG iterations per solve.
     #[arg(long, default_value_t = 500)]
@@ -185,7 +185,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
     for (name, v) in [("--alpha", args.alpha), ("--beta", args.beta)] {
         if let Some(v) = v {
             if !(v.is_finite() && v >= 0.0) {
-                bail!("{name} {v}: expected a non-negative number");
+                voxsim::usage_bail!("{name} {v}: expected a non-negative number");
             }
         }
     }
@@ -209,17 +209,21 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             ("--base", args.base.is_some()),
         ] {
             if given {
-                bail!("{flag} applies to --method modal only (found --method {method})");
+                voxsim::usage_bail!(
+                    "{flag} applies to --method modal only (found --method {method})"
+                );
             }
         }
     }
     let scheme = match (&s.scheme, method) {
         (None, _) => Scheme::Newmark,
         (Some(name), "direct") => Scheme::parse(name)?,
-        (Some(_), m) => bail!("--scheme applies to --method direct only (found --method {m})"),
+        (Some(_), m) => {
+            voxsim::usage_bail!("--scheme applies to --method direct only (found --method {m})")
+        }
     };
     if method == "modal" && args.modes.is_none() {
-        bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
+        voxsim::usage_bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
     }
     let sc = load_scenario(args)?;
     // K is read only for the direct solver; multigrid checks some of its
@@ -236,31 +240,6 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     if kind == SolverKind::Direct {
         sys.stiffness = voxsim::io::system::read_stiffness(&s.input, sys.ndof())?;
     }
-    let iterative = IterativeSettings {
-        tol: args.tol,
-        max_iter: args.max_iter,
-    };
-    let (free, solver) = solvers::prepare(&mut sys, kind, &k_rows, iterative, sc.alpha, sc.beta)
-        .with_context(|| s.input.display().to_string())?;
-    let loads = LoadSet::new(&free, &sc).with_context(|| {
-        s.scenario
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_else(|| "--force".into())
-    })?;
-    if sc.loads.is_empty() && sc.gravity == [0.0; 3] && sc.initial == Default::default() {
-        log::warn!(
-            "no loads, gravity or initial motion: the body stays at rest (give --force FX,FY,FZ)"
-        );
-    }
-    let mut inputs: Vec<&std::path::Path> = vec![&s.input];
-    for p in [&s.scenario, &args.modes, &args.base, &args.hierarchy]
-        .into_iter()
-        .flatten()
-    {
-        inputs.push(p);
-    }
-    let prov = ctx.provenance(&inputs)?;
     let precision = if s.precision == "f64" {
         Precision::F64
     } else {
@@ -280,6 +259,39 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         precision,
         with_velocity: s.with_velocity,
     };
+    let frames = if method == "static" {
+        1
+    } else {
+        sc.steps() / sc.frame_every.max(1) + 1
+    };
+    voxsim::io::trajectory::check_space(&s.output, &header, frames)?;
+    let iterative = IterativeSettings {
+        tol: args.tol,
+        max_iter: args.max_iter,
+    };
+    let (free, solver) = solvers::prepare(&mut sys, kind, &k_rows, iterative, sc.alpha, sc.beta)
+        .with_context(|| s.input.display().to_string())?;
+    let loads = LoadSet::new(&free, &sc).with_context(|| {
+        let source = s
+            .scenario
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_else(|| "--force".into());
+        format!("{} (loads from {source})", s.input.display())
+    })?;
+    if sc.loads.is_empty() && sc.gravity == [0.0; 3] && sc.initial == Default::default() {
+        log::warn!(
+            "no loads, gravity or initial motion: the body stays at rest (give --force FX,FY,FZ)"
+        );
+    }
+    let mut inputs: Vec<&std::path::Path> = vec![&s.input];
+    for p in [&s.scenario, &args.modes, &args.base, &args.hierarchy]
+        .into_iter()
+        .flatten()
+    {
+        inputs.push(p);
+    }
+    let prov = ctx.provenance(&inputs)?;
     let factorizer = solver.factorizer();
     let mut writer = TrajectoryWriter::create_with(&s.output, &header, &prov, s.write_options()?)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
@@ -321,13 +333,12 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
                 .with_context(|| s.input.display().to_string())?,
         ),
         _ => {
-            let modes_path = args
-                .modes
-                .as_ref()
-                .ok_or_else(|| anyhow!("--method modal needs --modes MODES.h5 (from vx-modes)"))?;
+            let modes_path = args.modes.as_ref().ok_or_else(|| {
+                voxsim::usage_err!("--method modal needs --modes MODES.h5 (from vx-modes)")
+            })?;
             let modes = fem_glue::read_modes(modes_path)?;
             if args.region && modes.region_nodes.is_none() {
-                bail!(
+                voxsim::usage_bail!(
                     "--region: {} holds modes of the whole mesh; compute region modes with vx-modes --region",
                     modes_path.display()
                 );
@@ -422,7 +433,7 @@ fn load_base(
         return Ok(t);
     }
     let h = hierarchy.ok_or_else(|| {
-        anyhow!(
+        voxsim::usage_err!(
             "--base {} is level {} but the system is level {}: give --hierarchy to map it",
             path.display(),
             t.header.level,

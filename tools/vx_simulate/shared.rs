@@ -19,10 +19,10 @@ pub struct SimShared {
     #[arg(long)]
     pub scheme: Option<String>,
     /// Time step, s.
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::positive)]
     pub dt: Option<f64>,
     /// Simulated duration, s.
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::non_negative)]
     pub duration: Option<f64>,
     /// Write every n-th step as a frame.
     #[arg(long, value_name = "N")]
@@ -45,7 +45,7 @@ impl SimShared {
     pub fn write_options(&self) -> anyhow::Result<voxsim::io::trajectory::WriteOptions> {
         if let Some(level) = self.deflate {
             if !(1..=9).contains(&level) {
-                anyhow::bail!("--deflate {level}: expected a level from 1 to 9");
+                voxsim::usage_bail!("--deflate {level}: expected a level from 1 to 9");
             }
         }
         Ok(voxsim::io::trajectory::WriteOptions {

@@ -25,7 +25,7 @@ pub struct SpringArgs {
     pub frames: Option<usize>,
     /// Springs: initial height of the lowest node above the ground, m
     /// (default 0.5).
-    #[arg(long, value_name = "M")]
+    #[arg(long, value_name = "M", value_parser = voxsim::app::non_negative)]
     pub height: Option<f64>,
     /// Springs: initial tilt about the centre of mass: AXIS,DEGREES with AXIS
     /// x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25).
@@ -41,13 +41,13 @@ pub struct SpringArgs {
     #[arg(long, value_name = "GX,GY,GZ", allow_hyphen_values = true)]
     pub gravity: Option<String>,
     /// Springs: velocity damping b per unit mass, 1/s (overrides the file).
-    #[arg(long, value_name = "PER_S")]
+    #[arg(long, value_name = "PER_S", value_parser = voxsim::app::non_negative)]
     pub damping: Option<f64>,
     /// Springs: ground coefficient of restitution in [0, 1] (default 0.5).
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::fraction)]
     pub restitution: Option<f64>,
     /// Springs: ground Coulomb friction coefficient (default 0.5).
-    #[arg(long)]
+    #[arg(long, value_parser = voxsim::app::non_negative)]
     pub friction: Option<f64>,
     /// Springs: the ground plane z = 0 (default on).
     #[arg(long, value_parser = ["on", "off"])]
@@ -88,14 +88,14 @@ fn parse_vec3(flag: &str, s: &str) -> Result<[f64; 3]> {
         .map_err(|_| anyhow!("{flag} {s}: expected three comma-separated numbers X,Y,Z"))?;
     match v[..] {
         [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
-        _ => bail!("{flag} {s}: expected three comma-separated finite numbers X,Y,Z"),
+        _ => voxsim::usage_bail!("{flag} {s}: expected three comma-separated finite numbers X,Y,Z"),
     }
 }
 
 fn parse_tilt(s: &str) -> Result<([f64; 3], f64)> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     let bad = || {
-        anyhow!("--tilt {s}: expected AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25)")
+        voxsim::usage_err!("--tilt {s}: expected AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25)")
     };
     let (axis, deg) = match parts[..] {
         [a, d] => {
@@ -142,7 +142,7 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
     let mut sys = voxsim::io::springs::read(&shared.input)?;
     if let Some(b) = args.damping.or(sc.damping) {
         if !(b.is_finite() && b >= 0.0) {
-            bail!("--damping {b}: expected a damping rate >= 0 (1/s)");
+            voxsim::usage_bail!("--damping {b}: expected a damping rate >= 0 (1/s)");
         }
         sys.damping = b;
     }
@@ -158,21 +158,25 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         "midpoint" => {
             let n = substeps.unwrap_or(4);
             if n == 0 {
-                bail!("--substeps 0: expected at least 1");
+                voxsim::usage_bail!("--substeps 0: expected at least 1");
             }
             Scheme::Midpoint(n)
         }
         "implicit" => Scheme::Implicit,
-        other => bail!("--scheme {other}: a springs system takes euler, midpoint or implicit"),
+        other => voxsim::usage_bail!(
+            "--scheme {other}: a springs system takes euler, midpoint or implicit"
+        ),
     };
     if substeps.is_some() && !matches!(scheme, Scheme::Midpoint(_)) {
-        bail!("--substeps applies to --scheme midpoint only (found --scheme {scheme_name})");
+        voxsim::usage_bail!(
+            "--substeps applies to --scheme midpoint only (found --scheme {scheme_name})"
+        );
     }
 
     // Time: frames at a fixed interval; dt divides the interval.
     let frames = args.frames.or(sc.frames).unwrap_or(DEFAULT_FRAMES);
     if frames < 2 {
-        bail!("--frames {frames}: expected at least 2");
+        voxsim::usage_bail!("--frames {frames}: expected at least 2");
     }
     // One Lanczos run serves the default dt and the run's own check.
     let omega_max_squared = simulate::omega_max_squared(&sys);
@@ -182,16 +186,16 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
     let duration = shared.duration.or(sc.duration);
     if let Some(d) = duration {
         if !(d.is_finite() && d > 0.0) {
-            bail!("--duration {d}: expected a positive number of seconds");
+            voxsim::usage_bail!("--duration {d}: expected a positive number of seconds");
         }
     }
     if let Some(dt) = dt_given {
         if !(dt.is_finite() && dt > 0.0) {
-            bail!("--dt {dt}: expected a positive number of seconds");
+            voxsim::usage_bail!("--dt {dt}: expected a positive number of seconds");
         }
     }
     if every_given == Some(0) {
-        bail!("--frame-every 0: expected at least 1");
+        voxsim::usage_bail!("--frame-every 0: expected at least 1");
     }
     let (dt, frame_every, frames) = match (dt_given, every_given) {
         (Some(dt), Some(every)) => {
@@ -275,6 +279,7 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         precision,
         with_velocity: shared.with_velocity,
     };
+    voxsim::io::trajectory::check_space(&shared.output, &header, frames)?;
     let state = simulate::place(&sys, &placement)?;
     let mut writer =
         TrajectoryWriter::create_with(&shared.output, &header, &prov, shared.write_options()?)?;

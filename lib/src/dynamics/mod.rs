@@ -126,7 +126,7 @@ impl LoadSet {
             let nodes: &[u32] = load.nodes.as_deref().unwrap_or(&sys.loaded_nodes);
             if nodes.is_empty() {
                 bail!(
-                    "load {}: the system has no loaded nodes (give nodes = [...] in the scenario)",
+                    "load {}: dataset loaded_nodes of the system is empty; select loaded nodes with vx-pyramid --loaded, or give nodes = [...] in a scenario",
                     li + 1
                 );
             }

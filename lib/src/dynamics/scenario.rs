@@ -102,7 +102,9 @@ fn table_eval(times: &[f64], values: &[f64], t: f64) -> (f64, f64) {
     if n == 0 {
         return (0.0, 0.0);
     }
-    if t <= times[0] {
+    // The rate is one-sided everywhere: at a breakpoint, the first one
+    // included, it is the slope of the segment that starts there.
+    if t < times[0] {
         return (values[0], 0.0);
     }
     if t >= times[n - 1] {
@@ -200,7 +202,9 @@ impl Scenario {
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
         let raw: RawScenario =
             toml::from_str(text).map_err(|e| anyhow!("{origin}: {}", one_line(&e.to_string())))?;
-        raw.into_scenario().with_context(|| origin.to_string())
+        raw.into_scenario()
+            .and_then(|s| s.validate().map(|()| s))
+            .with_context(|| origin.to_string())
     }
 
     /// Apply command-line values, then validate.
@@ -635,6 +639,20 @@ fn kind_name(k: LoadKind) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn table_rates_are_one_sided_at_every_breakpoint() {
+        let (t, v) = ([0.0, 0.05, 0.1], [1.5, 1.0, 1.0]);
+        // At the first entry as at the later ones: the slope of the segment
+        // that starts there.
+        let (value, rate) = table_eval(&t, &v, 0.0);
+        assert!(value == 1.5 && (rate + 10.0).abs() < 1e-12, "{rate}");
+        assert_eq!(table_eval(&t, &v, 0.05), (1.0, 0.0));
+        assert_eq!(table_eval(&t, &v, -1.0), (1.5, 0.0));
+        assert_eq!(table_eval(&t, &v, 0.1), (1.0, 0.0));
+        let (value, rate) = table_eval(&t, &v, 0.025);
+        assert!((value - 1.25).abs() < 1e-15 && (rate + 10.0).abs() < 1e-12);
+    }
 
     #[test]
     fn empty_file_gives_defaults() {

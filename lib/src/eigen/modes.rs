@@ -26,6 +26,10 @@ pub enum Region {
     Nodes(Vec<u32>),
 }
 
+/// Fraction of ||K|| ||phi|| below which a residual is measured against
+/// ||K|| ||phi|| (see docs/dynamics.md, "Modes").
+const RIGID_SCALE: f64 = 1e-8;
+
 /// Settings of a modal analysis.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ModeSettings {
@@ -245,6 +249,13 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
     let ndof = system.ndof();
     let mut vectors = Array2::<f64>::zeros((k, ndof));
     let lambda_ref = pairs.values.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    // ||K||_inf (bounded through the shifted K - sigma M held here): the
+    // scale of a residual whose own terms vanish, as for a rigid-body mode.
+    let k_norm = kf
+        .outer_iterator()
+        .enumerate()
+        .map(|(r, row)| row.iter().map(|(_, a)| a.abs()).sum::<f64>() + sigma.abs() * mass[r])
+        .fold(0.0f64, f64::max);
     let mut residuals = Vec::with_capacity(k);
     for (i, v) in pairs.vectors.iter().enumerate() {
         let mnorm = v
@@ -266,13 +277,22 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         let mut num = 0.0;
         let mut kn = 0.0;
         let mut mn = 0.0;
+        let mut pn = 0.0;
         for j in 0..n {
             let mp = mass[j] * phi[j];
             num += (kphi[j] - lambda * mp).powi(2);
             kn += kphi[j] * kphi[j];
             mn += mp * mp;
+            pn += phi[j] * phi[j];
         }
-        let denom = kn.sqrt().max(lambda_ref * mn.sqrt()).max(f64::MIN_POSITIVE);
+        // Relative to ||K phi|| or lambda_max ||M phi||; for a mode with
+        // |lambda| far below K's scale (rigid-body modes of a free body, where
+        // both are round-off) relative to 1e-8 ||K|| ||phi|| instead.
+        let denom = kn
+            .sqrt()
+            .max(lambda_ref * mn.sqrt())
+            .max(RIGID_SCALE * k_norm * pn.sqrt())
+            .max(f64::MIN_POSITIVE);
         residuals.push(num.sqrt() / denom);
         let mut row = vectors.row_mut(i);
         for (j, &d) in free.free.iter().enumerate() {

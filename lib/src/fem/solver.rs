@@ -103,7 +103,7 @@ impl SparseCholesky {
     /// matrix fit in the memory the system reports as available; otherwise
     /// an error naming the estimate, the memory and `--solver mg`.
     pub fn factor_within_memory(a: &CsMat<f64>, ordering: &Ordering) -> Result<Self> {
-        Self::factor_within(a, ordering, available_memory())
+        Self::factor_within(a, ordering, crate::memory::available())
     }
 
     /// [`SparseCholesky::factor_within_memory`] against `available` bytes.
@@ -325,14 +325,6 @@ impl SparseCholesky {
     pub fn timings(&self) -> FactorTimings {
         self.timings
     }
-}
-
-/// Memory the system reports as available, bytes (Linux: MemAvailable).
-pub fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
 }
 
 /// The factorization met a non-positive pivot: the matrix is singular or

@@ -78,6 +78,12 @@ fn walk(
     Ok(())
 }
 
+/// A stored string for display; invalid UTF-8 shows as U+FFFD (the hdf5
+/// crate's `as_str` would assume it valid).
+fn lossy(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
 /// Text of an attribute value (numbers and strings; arrays as lists).
 fn attr_text(loc: &Location, name: &str) -> String {
     let Ok(a) = loc.attr(name) else {
@@ -92,10 +98,10 @@ fn attr_text(loc: &Location, name: &str) -> String {
             let one = |s: String| format!("{s:?}");
             if a.ndim() == 0 {
                 a.read_scalar::<hdf5::types::VarLenUnicode>()
-                    .map(|s| one(s.as_str().to_string()))
+                    .map(|s| one(lossy(s.as_bytes())))
                     .or_else(|_| {
                         a.read_scalar::<hdf5::types::VarLenAscii>()
-                            .map(|s| one(s.as_str().to_string()))
+                            .map(|s| one(lossy(s.as_bytes())))
                     })
                     .unwrap_or_else(|_| "?".into())
             } else {
@@ -103,7 +109,7 @@ fn attr_text(loc: &Location, name: &str) -> String {
                     .map(|v| {
                         format!(
                             "{:?}",
-                            v.iter().map(|s| s.as_str().to_string()).collect::<Vec<_>>()
+                            v.iter().map(|s| lossy(s.as_bytes())).collect::<Vec<_>>()
                         )
                     })
                     .unwrap_or_else(|_| "?".into())
@@ -151,6 +157,11 @@ fn read_numbers(file: &hdf5::File, name: &str) -> Result<Option<Vec<f64>>> {
     if !is_numeric(&td) {
         return Ok(None);
     }
+    let bytes = ds
+        .shape()
+        .iter()
+        .try_fold(8u64, |acc, &n| acc.checked_mul(n as u64));
+    crate::memory::check_fits(bytes, &format!("dataset {name} of shape {:?}", ds.shape()))?;
     Ok(Some(
         ds.as_reader()
             .conversion(hdf5::Conversion::Hard)
@@ -174,7 +185,7 @@ pub fn describe(path: &Path) -> Result<FileReport> {
         let Some(loc) = object_location(&r.file, &obj) else {
             continue;
         };
-        let mut an = loc.attr_names().unwrap_or_default();
+        let mut an = super::attribute_names(path, &loc, &obj)?;
         an.sort();
         for a in an {
             if (obj == "/" && PROVENANCE_ATTRS.contains(&a.as_str())) || a == "units" {
@@ -196,7 +207,7 @@ pub fn describe(path: &Path) -> Result<FileReport> {
         let units = ds.attr("units").ok().and_then(|a| {
             a.read_scalar::<hdf5::types::VarLenUnicode>()
                 .ok()
-                .map(|s| s.as_str().to_string())
+                .map(|s| lossy(s.as_bytes()))
         });
         let (mut min, mut max, mut mean) = (None, None, None);
         if let Some(v) = read_numbers(&r.file, name)
@@ -315,7 +326,7 @@ pub struct DiffReport {
 /// Compare two files of the same schema dataset by dataset (and the
 /// non-provenance attributes): values are equal when
 /// `|a - b| <= abs + rel * |b|`.
-pub fn diff(a: &Path, b: &Path, abs: f64, rel: f64) -> Result<DiffReport> {
+pub fn diff(a: &Path, b: &Path, tol: Tolerance) -> Result<DiffReport> {
     let ra = open_any(a)?;
     let rb = open_any(b)?;
     if ra.schema != rb.schema {
@@ -368,7 +379,7 @@ pub fn diff(a: &Path, b: &Path, abs: f64, rel: f64) -> Result<DiffReport> {
         let vb =
             read_numbers(&rb.file, name).map_err(|e| rb.err(format!("dataset {name}: {e}")))?;
         if let (Some(va), Some(vb)) = (va, vb) {
-            if let Some(d) = compare_values(name, &va, &vb, abs, rel) {
+            if let Some(d) = compare_values(name, &va, &vb, tol) {
                 diffs.push(d);
             }
         }
@@ -385,8 +396,8 @@ pub fn diff(a: &Path, b: &Path, abs: f64, rel: f64) -> Result<DiffReport> {
         ) else {
             continue;
         };
-        let mut names = la.attr_names().unwrap_or_default();
-        for n in lb.attr_names().unwrap_or_default() {
+        let mut names = super::attribute_names(a, &la, &obj)?;
+        for n in super::attribute_names(b, &lb, &obj)? {
             if !names.contains(&n) {
                 names.push(n);
             }
@@ -403,7 +414,7 @@ pub fn diff(a: &Path, b: &Path, abs: f64, rel: f64) -> Result<DiffReport> {
             let key = format!("{obj}:{an}");
             match (attr_numbers(&la, &an), attr_numbers(&lb, &an)) {
                 (Some(x), Some(y)) if x.len() == y.len() => {
-                    if let Some(d) = compare_values(&key, &x, &y, abs, rel) {
+                    if let Some(d) = compare_values(&key, &x, &y, tol) {
                         diffs.push(d);
                     }
                 }
@@ -428,18 +439,30 @@ pub fn diff(a: &Path, b: &Path, abs: f64, rel: f64) -> Result<DiffReport> {
     })
 }
 
-fn compare_values(name: &str, a: &[f64], b: &[f64], abs: f64, rel: f64) -> Option<Difference> {
+/// How close two values must be to count as equal: |a - b| <= abs + rel |b|.
+/// A NaN or an infinity equals only the same value in the other file, and
+/// NaN equals NaN only with `nan_equal`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Tolerance {
+    pub abs: f64,
+    pub rel: f64,
+    pub nan_equal: bool,
+}
+
+fn compare_values(name: &str, a: &[f64], b: &[f64], tol: Tolerance) -> Option<Difference> {
     let mut max_abs = 0.0f64;
     let mut max_rel = 0.0f64;
     let mut first = None;
     for (i, (&x, &y)) in a.iter().zip(b).enumerate() {
-        let both_nan = x.is_nan() && y.is_nan();
-        let d = if both_nan || x == y {
-            0.0
+        let same = x == y || (tol.nan_equal && x.is_nan() && y.is_nan());
+        let (d, differs) = if same {
+            (0.0, false)
+        } else if !x.is_finite() || !y.is_finite() {
+            (f64::INFINITY, true)
         } else {
-            (x - y).abs()
+            let d = (x - y).abs();
+            (d, d > tol.abs + tol.rel * y.abs())
         };
-        let d = if d.is_nan() { f64::INFINITY } else { d };
         let r = if d == 0.0 {
             0.0
         } else {
@@ -447,7 +470,7 @@ fn compare_values(name: &str, a: &[f64], b: &[f64], abs: f64, rel: f64) -> Optio
         };
         max_abs = max_abs.max(d);
         max_rel = max_rel.max(r);
-        if first.is_none() && d > abs + rel * y.abs() {
+        if first.is_none() && differs {
             first = Some(i);
         }
     }

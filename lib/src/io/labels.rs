@@ -103,6 +103,24 @@ pub fn write(path: &Path, labels: &Labels, prov: &Provenance) -> Result<()> {
 /// Read and validate a labels file.
 pub fn read(path: &Path) -> Result<Labels> {
     let r = open(path, LABELS)?;
+    // The three volumes must agree; name the one that does not (the other
+    // two agreeing), not whichever happens to be read second.
+    let shapes: Vec<Vec<usize>> = ["mask", "intensity", "labels"]
+        .iter()
+        .map(|n| r.dataset(n).map(|d| d.shape()))
+        .collect::<Result<_>>()?;
+    if shapes[0] != shapes[1] || shapes[0] != shapes[2] {
+        let (odd, found, other) = if shapes[1] == shapes[2] {
+            ("mask", &shapes[0], &shapes[1])
+        } else if shapes[0] == shapes[2] {
+            ("intensity", &shapes[1], &shapes[0])
+        } else {
+            ("labels", &shapes[2], &shapes[0])
+        };
+        return Err(r.err(format!(
+            "dataset {odd}: expected shape {other:?} (that of the other volumes), found {found:?}"
+        )));
+    }
     let any3 = [Dim::Any, Dim::Any, Dim::Any];
     let mask = r.array::<u8>("mask", &any3)?;
     let shape = [mask.shape()[0], mask.shape()[1], mask.shape()[2]];

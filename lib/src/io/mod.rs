@@ -114,7 +114,8 @@ impl Provenance {
         let mut records = Vec::new();
         for input in inputs {
             records.push((input.display().to_string(), sha256_file(input)?));
-            if is_hdf5(input) {
+            if let Some(superblock) = superblock_offset(input) {
+                check_global_heaps(input, superblock)?;
                 if let Ok(file) = hdf5::File::open(input) {
                     for line in read_str_list_attr(&file, "history").unwrap_or_default() {
                         if !history.contains(&line) {
@@ -225,17 +226,82 @@ pub fn now_iso8601() -> String {
     )
 }
 
+/// Free bytes on the file system that holds `dir` (None when unknown).
+pub fn free_disk_space(dir: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: statvfs writes only the struct it is given; `c` is a valid
+    // NUL-terminated path.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    let rc = unsafe { libc::statvfs(c.as_ptr(), &mut st) };
+    (rc == 0).then(|| st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+/// Refuse an output estimated at `bytes` (uncompressed) that the disk
+/// holding `dest` cannot take, before any work is spent on it.
+pub fn check_output_space(dest: &Path, bytes: Option<u64>, what: &str) -> Result<()> {
+    let dir = match dest.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let fmt = crate::memory::format_bytes;
+    match (bytes, free_disk_space(&dir)) {
+        (None, _) => bail!("{}: {what} would exceed 2^64 bytes", dest.display()),
+        (Some(b), Some(free)) if b > free => bail!(
+            "{}: {what} needs about {} but only {} is free on that disk",
+            dest.display(),
+            fmt(b),
+            fmt(free)
+        ),
+        _ => Ok(()),
+    }
+}
+
 // ---------------------------------------------------------------------------
 // Atomic outputs
 
 static PENDING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
 
-/// Remove every temporary output not yet committed (Ctrl-C handler).
-pub fn remove_pending_outputs() {
-    if let Ok(list) = PENDING.lock() {
+/// Remove every temporary output not yet committed and end the process
+/// with `code` (the SIGINT/SIGTERM/SIGHUP handler). The registry stays locked
+/// until exit, so no new temporary can be registered after the sweep.
+pub fn remove_pending_outputs_and_exit(code: i32) -> ! {
+    let guard = PENDING.lock();
+    if let Ok(list) = &guard {
         for p in list.iter() {
             let _ = std::fs::remove_file(p);
             let _ = std::fs::remove_dir_all(p);
+        }
+    }
+    std::process::exit(code)
+}
+
+/// Remove `.NAME.tmp-PID` leftovers next to `dest` whose process is gone (a
+/// run killed by SIGKILL or a power cut cannot clean up after itself).
+fn remove_stale_temporaries(dir: &Path, name: &str) {
+    let prefix = format!(".{name}.tmp-");
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.filter_map(|e| e.ok()) {
+        let file = e.file_name().to_string_lossy().to_string();
+        let Some(pid) = file
+            .strip_prefix(&prefix)
+            .and_then(|p| p.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        // SAFETY: kill with signal 0 only checks whether the process exists.
+        let gone = pid > 0
+            && unsafe { libc::kill(pid, 0) } != 0
+            && std::io::Error::last_os_error().raw_os_error() == Some(libc::ESRCH);
+        if gone {
+            log::info!(
+                "removing stale temporary {} of process {pid}",
+                e.path().display()
+            );
+            let _ = std::fs::remove_file(e.path());
+            let _ = std::fs::remove_dir_all(e.path());
         }
     }
 }
@@ -268,6 +334,7 @@ impl AtomicOutput {
                 dir.display()
             );
         }
+        remove_stale_temporaries(&dir, &name);
         let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
         let _ = std::fs::remove_file(&tmp);
         let _ = std::fs::remove_dir_all(&tmp);
@@ -375,6 +442,39 @@ pub fn ensure_group(file: &hdf5::File, path: &str) -> Result<Group> {
     Ok(group)
 }
 
+/// Index and value of the first NaN or infinity among `values` (floats
+/// only; other element types are always finite). The type test is on the
+/// concrete `T`, so it compiles away.
+fn first_non_finite<'v, T: 'static>(
+    values: impl IntoIterator<Item = &'v T>,
+) -> Option<(usize, f64)> {
+    use std::any::Any;
+    values.into_iter().enumerate().find_map(|(i, v)| {
+        let v = v as &dyn Any;
+        let x = if let Some(x) = v.downcast_ref::<f64>() {
+            *x
+        } else if let Some(x) = v.downcast_ref::<f32>() {
+            *x as f64
+        } else {
+            return None;
+        };
+        (!x.is_finite()).then_some((i, x))
+    })
+}
+
+/// Refuse to store a NaN or an infinity: an output must hold numbers.
+fn check_finite_output<'v, T: 'static>(
+    name: &str,
+    values: impl IntoIterator<Item = &'v T>,
+) -> Result<()> {
+    match first_non_finite(values) {
+        Some((i, x)) => {
+            bail!("dataset {name}: element {i} is {x}; refusing to write a non-finite result")
+        }
+        None => Ok(()),
+    }
+}
+
 /// Write an array dataset with an optional `units` attribute. Large arrays
 /// are chunked, shuffled and deflated (standard HDF5 filters h5py reads).
 pub fn write_array<'a, T, D>(
@@ -384,9 +484,10 @@ pub fn write_array<'a, T, D>(
     units: Option<&str>,
 ) -> Result<Dataset>
 where
-    T: H5Type + Clone + 'a,
+    T: H5Type + Clone + 'static,
     D: Dimension,
 {
+    check_finite_output(name, data.iter())?;
     let shape: Vec<usize> = data.shape().to_vec();
     let n: usize = shape.iter().product();
     let standard = data.as_standard_layout();
@@ -461,11 +562,12 @@ pub fn write_array_parallel<'a, T, D>(
     units: Option<&str>,
 ) -> Result<Dataset>
 where
-    T: PlainElement + 'a,
+    T: PlainElement + 'static,
     D: Dimension,
 {
     use rayon::prelude::*;
     use std::io::Write as _;
+    check_finite_output(name, data.iter())?;
 
     let shape: Vec<usize> = data.shape().to_vec();
     let n: usize = shape.iter().product();
@@ -554,7 +656,7 @@ where
 }
 
 /// Write a 1-D dataset from a slice.
-pub fn write_vec<T: H5Type + Clone>(
+pub fn write_vec<T: H5Type + Clone + 'static>(
     group: &Group,
     name: &str,
     data: &[T],
@@ -564,7 +666,7 @@ pub fn write_vec<T: H5Type + Clone>(
 }
 
 /// Write rows of fixed width (e.g. points as N x 3).
-pub fn write_rows<T: H5Type + Copy, const W: usize>(
+pub fn write_rows<T: H5Type + Copy + 'static, const W: usize>(
     group: &Group,
     name: &str,
     rows: &[[T; W]],
@@ -633,25 +735,37 @@ pub fn write_u64_attr(loc: &Location, name: &str, value: u64) -> Result<()> {
 // ---------------------------------------------------------------------------
 // Reading
 
-fn read_str_attr(loc: &Location, name: &str) -> Result<String> {
-    let a = loc.attr(name)?;
-    if let Ok(s) = a.read_scalar::<VarLenUnicode>() {
-        return Ok(s.as_str().to_string());
-    }
-    let s = a.read_scalar::<hdf5::types::VarLenAscii>()?;
-    Ok(s.as_str().to_string())
+/// A string read from a file as UTF-8, refused when it is not: the hdf5
+/// crate's `as_str` assumes valid UTF-8 without checking, and a `&str` over
+/// invalid bytes is undefined behaviour (it crashed the error formatting).
+fn checked_text(bytes: &[u8], name: &str) -> Result<String> {
+    String::from_utf8(bytes.to_vec()).map_err(|e| {
+        anyhow!(
+            "attribute {name}: not valid UTF-8 (byte {} of the string)",
+            e.utf8_error().valid_up_to()
+        )
+    })
 }
 
-fn read_str_list_attr(loc: &Location, name: &str) -> Result<Vec<String>> {
+pub(crate) fn read_str_attr(loc: &Location, name: &str) -> Result<String> {
+    let a = loc.attr(name)?;
+    if let Ok(s) = a.read_scalar::<VarLenUnicode>() {
+        return checked_text(s.as_bytes(), name);
+    }
+    let s = a.read_scalar::<hdf5::types::VarLenAscii>()?;
+    checked_text(s.as_bytes(), name)
+}
+
+pub(crate) fn read_str_list_attr(loc: &Location, name: &str) -> Result<Vec<String>> {
     let a = loc.attr(name)?;
     if a.ndim() == 0 {
         return Ok(vec![read_str_attr(loc, name)?]);
     }
     if let Ok(v) = a.read_raw::<VarLenUnicode>() {
-        return Ok(v.iter().map(|s| s.as_str().to_string()).collect());
+        return v.iter().map(|s| checked_text(s.as_bytes(), name)).collect();
     }
     let v = a.read_raw::<hdf5::types::VarLenAscii>()?;
-    Ok(v.iter().map(|s| s.as_str().to_string()).collect())
+    v.iter().map(|s| checked_text(s.as_bytes(), name)).collect()
 }
 
 /// Mark the file's descriptor close-on-exec. HDF5 opens files without
@@ -671,26 +785,248 @@ fn set_cloexec(file: &hdf5::File) {
     });
 }
 
-/// True when the file starts with the HDF5 signature (at 0 or a user block).
-pub fn is_hdf5(path: &Path) -> bool {
+const HDF5_SIGNATURE: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
+
+/// Offset of the HDF5 superblock (0 or a user block's size), if any.
+fn superblock_offset(path: &Path) -> Option<u64> {
     use std::io::{Read, Seek, SeekFrom};
-    const SIG: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
-    let Ok(mut f) = std::fs::File::open(path) else {
-        return false;
-    };
+    let mut f = std::fs::File::open(path).ok()?;
     let len = f.metadata().map(|m| m.len()).unwrap_or(0);
     let mut off = 0u64;
     while off + 8 <= len {
         let mut buf = [0u8; 8];
-        if f.seek(SeekFrom::Start(off)).is_err() || f.read_exact(&mut buf).is_err() {
-            return false;
-        }
-        if buf == SIG {
-            return true;
+        f.seek(SeekFrom::Start(off)).ok()?;
+        f.read_exact(&mut buf).ok()?;
+        if buf == HDF5_SIGNATURE {
+            return Some(off);
         }
         off = if off == 0 { 512 } else { off * 2 };
     }
-    false
+    None
+}
+
+/// True when the file starts with the HDF5 signature (at 0 or a user block).
+pub fn is_hdf5(path: &Path) -> bool {
+    superblock_offset(path).is_some()
+}
+
+/// Refuse a file whose global heap would send HDF5 into an endless loop.
+///
+/// Variable-length strings (every attribute string voxsim writes) live in
+/// global heap collections ("GCOL"). HDF5 1.10 walks a collection's objects
+/// by their stored sizes; an object with heap index 0 and size 0 (e.g. a
+/// zeroed run of bytes) never advances the walk, and reading any string of
+/// that collection spins forever (h5py too). An object that runs past its
+/// collection's end is refused as well: the walk's pointer arithmetic would
+/// wrap. This check walks every collection the same way first; it reads the
+/// file once, as the provenance hash does.
+fn check_global_heaps(path: &Path, superblock: u64) -> Result<()> {
+    use std::io::Read;
+    use std::os::unix::fs::FileExt;
+    let unreadable = |e: std::io::Error| anyhow!("{}: cannot read: {e}", path.display());
+    let mut file = std::fs::File::open(path).map_err(unreadable)?;
+    let file_len = file.metadata().map_err(unreadable)?.len();
+    let read_at = |file: &std::fs::File, at: u64, buf: &mut [u8]| file.read_exact_at(buf, at);
+    // The walk assumes 8-byte lengths (superblock versions 0-1 store the size
+    // at byte 14, versions 2-3 at byte 10); other layouts are left to HDF5.
+    let mut sb = [0u8; 16];
+    if read_at(&file, superblock, &mut sb).is_err() {
+        return Ok(());
+    }
+    let length_size = match sb[8] {
+        0 | 1 => sb[14],
+        2 | 3 => sb[10],
+        _ => 0,
+    };
+    if length_size != 8 {
+        return Ok(());
+    }
+    // Where collections start: one streaming pass for the signature.
+    let mut starts = vec![];
+    {
+        let mut block = vec![0u8; 1 << 22];
+        let mut carry = 0usize;
+        let mut base = 0u64;
+        loop {
+            let n = file.read(&mut block[carry..]).map_err(unreadable)?;
+            if n == 0 {
+                break;
+            }
+            let filled = carry + n;
+            for i in memchr::memmem::find_iter(&block[..filled], b"GCOL") {
+                starts.push(base + i as u64);
+            }
+            // Keep the last 3 bytes: a signature may straddle two reads.
+            carry = filled.min(3);
+            block.copy_within(filled - carry..filled, 0);
+            base += (filled - carry) as u64;
+        }
+        starts.dedup();
+    }
+    let damaged = |at: u64, what: &str| {
+        anyhow!(
+            "{}: damaged HDF5 file: global heap collection at byte {at}: {what}",
+            path.display()
+        )
+    };
+    const HEADER: usize = 16;
+    let u64_at = |b: &[u8], p: usize| u64::from_le_bytes(b[p..p + 8].try_into().unwrap());
+    let mut heap = vec![];
+    for start in starts {
+        // Signature, version 1, 3 reserved bytes, collection size.
+        let mut head = [0u8; HEADER];
+        if read_at(&file, start, &mut head).is_err() || head[4] != 1 {
+            continue;
+        }
+        let size = u64_at(&head, 8);
+        // Collections are at least 4 KiB; a size past the end of the file is
+        // damage HDF5 reports itself.
+        if size < 4096 || size > file_len - start {
+            continue;
+        }
+        heap.resize(size as usize, 0);
+        if read_at(&file, start, &mut heap).is_err() {
+            continue;
+        }
+        let end = heap.len();
+        let mut p = HEADER;
+        while p + HEADER <= end {
+            let index = u16::from_le_bytes([heap[p], heap[p + 1]]);
+            let object = u64_at(&heap, p + 8);
+            // HDF5's step: a free-space object (index 0) by its stored size,
+            // any other by header plus data rounded up to 8 bytes.
+            let step = if index == 0 {
+                object
+            } else {
+                (HEADER as u64).saturating_add(object.div_ceil(8).saturating_mul(8))
+            };
+            if step == 0 {
+                return Err(damaged(start, "an empty free-space object"));
+            }
+            if step > (end - p) as u64 {
+                return Err(damaged(
+                    start,
+                    &format!("object {index} of {object} bytes runs past its end"),
+                ));
+            }
+            p += step as usize;
+        }
+    }
+    Ok(())
+}
+
+/// Names of an object's attributes, after checking the attribute messages
+/// of its object header: HDF5 1.10 crashes (SIGSEGV) while listing the
+/// attributes of an object whose attribute message holds a damaged datatype
+/// or dataspace, where reading an attribute by name fails cleanly. Version-1
+/// object headers (what HDF5 writes by default, and every voxsim file) are
+/// walked here, continuation blocks included; others are left to HDF5.
+pub(crate) fn attribute_names(path: &Path, loc: &Location, obj: &str) -> Result<Vec<String>> {
+    let mut info = std::mem::MaybeUninit::<hdf5_sys::h5o::H5O_info1_t>::uninit();
+    // SAFETY: H5Oget_info2 fills the struct it is given for a valid id.
+    let rc = hdf5::sync::sync(|| unsafe {
+        hdf5_sys::h5o::H5Oget_info2(loc.id(), info.as_mut_ptr(), hdf5_sys::h5o::H5O_INFO_BASIC)
+    });
+    if rc < 0 {
+        bail!("{}: {obj}: cannot read its object header", path.display());
+    }
+    // SAFETY: H5Oget_info2 succeeded, so the struct is initialized.
+    let addr = unsafe { info.assume_init() }.addr;
+    check_v1_attribute_messages(path, addr).map_err(|what| {
+        anyhow!(
+            "{}: damaged HDF5 file: object header of {obj}: {what}",
+            path.display()
+        )
+    })?;
+    loc.attr_names()
+        .map_err(|e| anyhow!("{}: {obj}: cannot list attributes: {e}", path.display()))
+}
+
+fn check_v1_attribute_messages(path: &Path, addr: u64) -> std::result::Result<(), String> {
+    use std::os::unix::fs::FileExt;
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let read = |at: u64, len: usize| -> std::result::Result<Vec<u8>, String> {
+        let mut b = vec![0u8; len];
+        file.read_exact_at(&mut b, at)
+            .map_err(|_| format!("{len} bytes at {at} lie past the end of the file"))?;
+        Ok(b)
+    };
+    let u16_at = |b: &[u8], p: usize| u16::from_le_bytes([b[p], b[p + 1]]) as usize;
+    let prefix = read(addr, 16)?;
+    if prefix[0] != 1 {
+        return Ok(());
+    }
+    let size = u32::from_le_bytes(prefix[8..12].try_into().unwrap()) as usize;
+    let mut blocks = vec![(addr + 16, size)];
+    let mut done = 0;
+    while let Some((start, len)) = blocks.pop() {
+        done += 1;
+        if done > 1000 || len > 1 << 30 {
+            return Err("implausible chain of continuation blocks".into());
+        }
+        let b = read(start, len)?;
+        let mut p = 0;
+        while p + 8 <= len {
+            let (kind, size) = (u16_at(&b, p), u16_at(&b, p + 2));
+            let data = p + 8;
+            if data + size > len {
+                return Err(format!(
+                    "message at byte {} runs past its block",
+                    start as usize + p
+                ));
+            }
+            let d = &b[data..data + size];
+            match kind {
+                0x10 if size >= 16 => {
+                    let at = u64::from_le_bytes(d[0..8].try_into().unwrap());
+                    let n = u64::from_le_bytes(d[8..16].try_into().unwrap());
+                    blocks.push((at, n as usize));
+                }
+                0x0c => check_attribute_message(d).map_err(|what| {
+                    format!(
+                        "attribute message at byte {}: {what}",
+                        start as usize + data
+                    )
+                })?,
+                _ => {}
+            }
+            p = data + size;
+        }
+    }
+    Ok(())
+}
+
+/// The layout checks HDF5 itself omits before it decodes an attribute.
+fn check_attribute_message(d: &[u8]) -> std::result::Result<(), String> {
+    if d.len() < 8 {
+        return Err("shorter than its header".into());
+    }
+    let field = |p: usize| u16::from_le_bytes([d[p], d[p + 1]]) as usize;
+    let (name, dtype, space) = (field(2), field(4), field(6));
+    let pad = |n: usize, v: u8| if v == 1 { n.div_ceil(8) * 8 } else { n };
+    let version = d[0];
+    let start = match version {
+        1 | 2 => 8,
+        3 => 9,
+        v => return Err(format!("unknown version {v}")),
+    };
+    let dt_at = start + pad(name, version);
+    let ds_at = dt_at + pad(dtype, version);
+    if name == 0 || dtype == 0 || space == 0 || ds_at + pad(space, version) > d.len() {
+        return Err("its name, datatype and dataspace do not fit".into());
+    }
+    if d[start + name - 1] != 0 {
+        return Err("its name is not NUL-terminated".into());
+    }
+    let (dt_version, dt_class) = (d[dt_at] >> 4, d[dt_at] & 0x0f);
+    if !(1..=5).contains(&dt_version) || dt_class > 10 {
+        return Err(format!("datatype version {dt_version} class {dt_class}"));
+    }
+    let (ds_version, rank) = (d[ds_at], d[ds_at + 1]);
+    if !(1..=2).contains(&ds_version) || rank > 32 {
+        return Err(format!("dataspace version {ds_version} rank {rank}"));
+    }
+    Ok(())
 }
 
 /// Open any voxsim file read-only, without checking which schema it is.
@@ -698,12 +1034,13 @@ pub fn open_any(path: &Path) -> Result<H5Reader> {
     if !path.exists() {
         bail!("{}: no such file", path.display());
     }
-    if !is_hdf5(path) {
+    let Some(superblock) = superblock_offset(path) else {
         bail!(
             "{}: not an HDF5 file (expected a voxsim HDF5 file)",
             path.display()
         );
-    }
+    };
+    check_global_heaps(path, superblock)?;
     let file = hdf5::File::open(path).map_err(|e| {
         anyhow!(
             "{}: cannot open as HDF5 (truncated or damaged file?): {}",
@@ -712,7 +1049,14 @@ pub fn open_any(path: &Path) -> Result<H5Reader> {
         )
     })?;
     set_cloexec(&file);
-    let schema = read_str_attr(&file, "schema").ok();
+    let schema = if file.attr("schema").is_ok() {
+        Some(
+            read_str_attr(&file, "schema")
+                .map_err(|e| anyhow!("{}: root attribute schema: {e:#}", path.display()))?,
+        )
+    } else {
+        None
+    };
     let version = file
         .attr("schema_version")
         .ok()
@@ -847,7 +1191,7 @@ impl H5Reader {
     /// Read a dataset as `T`, checking its shape against `dims` and that its
     /// dtype is of the same class as `T` (float widths and integer widths
     /// convert; int and float do not mix).
-    pub fn array<T: H5Type>(&self, name: &str, dims: &[Dim]) -> Result<ArrayD<T>> {
+    pub fn array<T: H5Type + 'static>(&self, name: &str, dims: &[Dim]) -> Result<ArrayD<T>> {
         let ds = self.dataset(name)?;
         let shape = ds.shape();
         let want = T::type_descriptor();
@@ -872,15 +1216,49 @@ impl H5Reader {
                 dtype_name(&found)
             )));
         }
-        ds.as_reader()
+        self.check_fits(name, &shape, want.size())?;
+        let a = ds
+            .as_reader()
             .conversion(hdf5::Conversion::Hard)
             .read_dyn::<T>()
-            .map_err(|e| self.err(format!("dataset {name}: cannot read: {e}")))
+            .map_err(|e| self.err(format!("dataset {name}: cannot read: {e}")))?;
+        self.check_finite(name, &a)?;
+        Ok(a)
+    }
+
+    /// Refuse to read a dataset whose declared shape does not fit in memory
+    /// (a damaged or hostile file may declare 10^12 elements).
+    pub(crate) fn check_fits(&self, name: &str, shape: &[usize], element: usize) -> Result<()> {
+        let bytes = shape
+            .iter()
+            .try_fold(element as u64, |acc, &s| acc.checked_mul(s as u64));
+        crate::memory::check_fits(bytes, &format!("dataset {name} of shape {shape:?}"))
+            .map_err(|e| self.err(e))
+    }
+
+    /// Every float read must be finite: NaN or Inf in an input would flow
+    /// through the numerics into NaN outputs.
+    pub(crate) fn check_finite<T: 'static, D: Dimension>(
+        &self,
+        name: &str,
+        a: &ndarray::Array<T, D>,
+    ) -> Result<()> {
+        match first_non_finite(a.iter()) {
+            Some((i, v)) => Err(self.err(format!(
+                "dataset {name}: element {i} is {v}; expected finite numbers"
+            ))),
+            None => Ok(()),
+        }
     }
 
     /// Read a 1-D dataset into a Vec, optionally of exact length.
     /// Elements `start..end` of a 1-D dataset of at least `end` elements.
-    pub fn vec_range<T: H5Type>(&self, name: &str, start: usize, end: usize) -> Result<Vec<T>> {
+    pub fn vec_range<T: H5Type + 'static>(
+        &self,
+        name: &str,
+        start: usize,
+        end: usize,
+    ) -> Result<Vec<T>> {
         let ds = self.dataset(name)?;
         let shape = ds.shape();
         if shape.len() != 1 || shape[0] < end || start > end {
@@ -888,21 +1266,27 @@ impl H5Reader {
                 "dataset {name}: expected a 1-D dataset of at least {end} elements, found shape {shape:?}"
             )));
         }
+        self.check_fits(name, &[end - start], T::type_descriptor().size())?;
         let a: ndarray::Array1<T> = ds
             .as_reader()
             .conversion(hdf5::Conversion::Hard)
             .read_slice_1d(ndarray::s![start..end])
             .map_err(|e| self.err(format!("dataset {name}: cannot read: {e}")))?;
+        self.check_finite(name, &a)?;
         Ok(a.into_raw_vec_and_offset().0)
     }
 
-    pub fn vec<T: H5Type + Clone>(&self, name: &str, len: Option<usize>) -> Result<Vec<T>> {
+    pub fn vec<T: H5Type + Clone + 'static>(
+        &self,
+        name: &str,
+        len: Option<usize>,
+    ) -> Result<Vec<T>> {
         let dim = len.map(Dim::Is).unwrap_or(Dim::Any);
         Ok(self.array::<T>(name, &[dim])?.into_raw_vec_and_offset().0)
     }
 
     /// Read an N x W dataset into rows.
-    pub fn rows<T: H5Type + Copy + Default, const W: usize>(
+    pub fn rows<T: H5Type + Copy + Default + 'static, const W: usize>(
         &self,
         name: &str,
         len: Option<usize>,
@@ -925,7 +1309,7 @@ impl H5Reader {
 
     /// A numeric attribute as `T` (any numeric width converts), optionally of
     /// exact length; `what` names the expectation in the error.
-    fn attr_numbers<T: H5Type>(
+    fn attr_numbers<T: H5Type + 'static>(
         &self,
         obj: &str,
         name: &str,
@@ -941,13 +1325,21 @@ impl H5Reader {
                     .read_raw::<T>()
             })
             .map_err(|_| self.err(format!("attribute {name} of {obj}: expected {what}")))?;
-        match len {
-            Some(n) if v.len() != n => Err(self.err(format!(
-                "attribute {name} of {obj}: expected {n} values, found {}",
-                v.len()
-            ))),
-            _ => Ok(v),
+        if let Some(n) = len {
+            if v.len() != n {
+                return Err(self.err(format!(
+                    "attribute {name} of {obj}: expected {n} values, found {}",
+                    v.len()
+                )));
+            }
         }
+        let floats = (&v as &dyn std::any::Any).downcast_ref::<Vec<f64>>();
+        if let Some(x) = floats.and_then(|f| f.iter().find(|x| !x.is_finite())) {
+            return Err(self.err(format!(
+                "attribute {name} of {obj}: expected finite {what}, found {x}"
+            )));
+        }
+        Ok(v)
     }
 
     pub fn attr_f64(&self, obj: &str, name: &str) -> Result<f64> {

@@ -18,8 +18,32 @@ pub fn summary(path: &Path, schema: &str) -> Result<Option<String>> {
         )?)),
         "voxsim/modes" => Some(modes(path)?),
         "voxsim/system" => Some(system(path)?),
+        "voxsim/labels" => Some(labels(path)?),
+        other if other.starts_with("voxsim/") => anyhow::bail!(
+            "{}: root attribute schema: \"{other}\" is not a voxsim schema (expected one of {})",
+            path.display(),
+            super::ALL_SCHEMAS
+                .iter()
+                .map(|s| s.name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
         _ => None,
     })
+}
+
+fn labels(path: &Path) -> Result<String> {
+    let l = super::labels::read(path)?;
+    let (nz, ny, nx) = l.mask.dim();
+    let object = l.mask.iter().filter(|&&m| m != 0).count();
+    let classes = l.labels.iter().copied().max().map_or(0, |m| m as usize + 1);
+    Ok(format!(
+        "labels: {nx} x {ny} x {nz} voxels of {:.6e} x {:.6e} x {:.6e} m, {object} in the object, {classes} classes, method {}\n",
+        l.spacing[0],
+        l.spacing[1],
+        l.spacing[2],
+        if l.method.is_empty() { "?" } else { &l.method }
+    ))
 }
 
 fn trajectory(path: &Path) -> Result<String> {

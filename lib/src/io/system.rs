@@ -168,7 +168,84 @@ fn read_stiffness_of(r: &H5Reader, ndof: usize) -> Result<CsMat<f64>> {
             stiffness.cols()
         )));
     }
+    check_symmetric(r, &stiffness)?;
     Ok(stiffness)
+}
+
+/// The element matrices assume axis-aligned bricks of `voxel_size`: every
+/// element's corners must sit at corner 0 plus the corner offsets times the
+/// voxel size (to 1e-6 of a voxel), so a damaged coordinate is named here
+/// rather than turned into a wrong K.
+fn check_bricks(
+    r: &H5Reader,
+    nodes: &[[f64; 3]],
+    elements: &[[u32; 8]],
+    voxel_size: [f64; 3],
+) -> Result<()> {
+    if let Some(a) = (0..3).find(|&a| voxel_size[a] <= 0.0) {
+        return Err(r.err(format!(
+            "root attribute voxel_size: expected positive lengths, found {voxel_size:?} (axis {a})"
+        )));
+    }
+    let mut used = vec![false; nodes.len()];
+    for el in elements {
+        for &i in el {
+            used[i as usize] = true;
+        }
+    }
+    if let Some(i) = used.iter().position(|&u| !u) {
+        return Err(r.err(format!(
+            "dataset nodes: node {i} belongs to no element (its rows of K would be empty)"
+        )));
+    }
+    for (e, el) in elements.iter().enumerate() {
+        let p0 = nodes[el[0] as usize];
+        for (k, off) in crate::fem::element::CORNERS.iter().enumerate() {
+            let p = nodes[el[k] as usize];
+            for a in 0..3 {
+                let want = p0[a] + off[a] as f64 * voxel_size[a];
+                if (p[a] - want).abs() > 1e-6 * voxel_size[a] {
+                    return Err(r.err(format!(
+                        "dataset nodes: node {} (corner {k} of element {e}) is at {:?}, not on a brick of voxel_size {voxel_size:?}",
+                        el[k], p
+                    )));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A randomized symmetry test: x'Ky = y'Kx for pseudo-random x and y holds
+/// for every symmetric K and fails for almost every other (one SpMV each).
+fn check_symmetric(r: &H5Reader, k: &CsMat<f64>) -> Result<()> {
+    let n = k.rows();
+    let vector = |seed: u64| -> Vec<f64> {
+        let mut state = seed;
+        (0..n)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+            })
+            .collect()
+    };
+    let (x, y) = (vector(1), vector(2));
+    let (mut xky, mut ykx, mut scale) = (0.0, 0.0, 0.0);
+    for (i, row) in k.outer_iterator().enumerate() {
+        for (j, &v) in row.iter() {
+            xky += x[i] * v * y[j];
+            ykx += y[i] * v * x[j];
+            scale += (x[i] * v * y[j]).abs();
+        }
+    }
+    if (xky - ykx).abs() > 1e-10 * scale {
+        return Err(r.err(format!(
+            "group K: the stiffness matrix is not symmetric (x'Ky = {xky:.6e}, y'Kx = {ykx:.6e} for random x, y); a linear-elastic K must be"
+        )));
+    }
+    Ok(())
 }
 
 fn read_parts(r: &H5Reader) -> Result<FemSystem> {
@@ -195,6 +272,7 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
             "dataset elements: element {e} refers to node {el:?}, but there are {n} nodes"
         )));
     }
+    check_bricks(r, &nodes, &elements, voxel_size)?;
     let element_material: Vec<u16> = r.vec("element_material", Some(elements.len()))?;
     let names = r.attr_strs("materials", "names")?;
     let nm = names.len();
@@ -211,6 +289,31 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
             density: density[i],
         })
         .collect();
+    for m in &materials {
+        // (Every value read is finite: the reader checks.)
+        let bad = if m.youngs_modulus <= 0.0 {
+            Some(("youngs_modulus", m.youngs_modulus, "a positive modulus, Pa"))
+        } else if !(m.poisson_ratio > -1.0 && m.poisson_ratio < 0.5) {
+            Some(("poisson_ratio", m.poisson_ratio, "a ratio in (-1, 0.5)"))
+        } else if m.density <= 0.0 {
+            Some(("density", m.density, "a positive density, kg/m^3"))
+        } else {
+            None
+        };
+        if let Some((what, v, expected)) = bad {
+            return Err(r.err(format!(
+                "dataset materials/{what}: material {:?} has {v}; expected {expected}",
+                m.name
+            )));
+        }
+    }
+    for (name, v) in [("alpha", alpha), ("beta", beta)] {
+        if v < 0.0 {
+            return Err(r.err(format!(
+                "root attribute {name}: expected a non-negative Rayleigh coefficient, found {v}"
+            )));
+        }
+    }
     if let Some(bad) = element_material.iter().find(|&&m| m as usize >= nm) {
         return Err(r.err(format!(
             "dataset element_material: material {bad} out of range ({nm} materials)"

@@ -338,6 +338,7 @@ impl TrajectoryWriter {
             }
             None => None,
         };
+        check_frame_finite(&dest, t, frame, self.header.precision)?;
         let err = |e: anyhow::Error| anyhow!("{dest}: {e}");
         let file = &self.out.file;
         self.time.push(file, [frame.time]).map_err(err)?;
@@ -404,6 +405,73 @@ impl TrajectoryWriter {
         }
         Ok(())
     }
+}
+
+/// Refuse a trajectory of `frames` frames the output's disk cannot hold
+/// (estimated uncompressed: displacement, velocity, stress, energies, time).
+pub fn check_space(dest: &Path, header: &TrajectoryHeader, frames: usize) -> Result<()> {
+    let per_value = match header.precision {
+        Precision::F32 => 4u64,
+        Precision::F64 => 8,
+    };
+    let vectors = 3 * header.n_nodes as u64 * if header.with_velocity { 2 } else { 1 };
+    let per_frame = (vectors + header.n_elements as u64) * per_value + 8 * 6;
+    super::check_output_space(
+        dest,
+        per_frame.checked_mul(frames as u64),
+        &format!("a trajectory of {frames} frames"),
+    )
+}
+
+/// A frame must hold numbers: NaN or Inf means the run diverged, and writing
+/// it would pass the failure on to every later stage.
+fn check_frame_finite(dest: &str, t: usize, frame: &Frame, precision: Precision) -> Result<()> {
+    let at = frame.time;
+    // Stored as f32, a finite f64 beyond f32's range becomes an infinity.
+    let limit = match precision {
+        Precision::F32 => f32::MAX as f64,
+        Precision::F64 => f64::MAX,
+    };
+    let stored_finite = |v: &f64| v.abs() <= limit;
+    if !at.is_finite() {
+        bail!("{dest}: frame {t} has time {at}; refusing to write a non-finite result");
+    }
+    let diverged = |what: &str, i: usize, v: f64| {
+        anyhow!(
+            "{dest}: frame {t} (t = {at:.6e} s) has {what} {v} at node {i}: the simulation diverged; use a smaller --dt or check the input's stiffness, mass and loads"
+        )
+    };
+    for (i, u) in frame.displacement.iter().enumerate() {
+        if let Some(v) = u.iter().find(|v| !stored_finite(v)) {
+            return Err(diverged("displacement", i, *v));
+        }
+    }
+    for (i, u) in frame.velocity.iter().flatten().enumerate() {
+        if let Some(v) = u.iter().find(|v| !stored_finite(v)) {
+            return Err(diverged("velocity", i, *v));
+        }
+    }
+    if let Some((e, v)) = frame
+        .stress
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !stored_finite(v))
+    {
+        bail!("{dest}: frame {t} (t = {at:.6e} s) has stress {v} in element {e}: the simulation diverged; use a smaller --dt or check the input");
+    }
+    let en = frame.energy;
+    for (name, v) in [
+        ("kinetic", en.kinetic),
+        ("strain", en.strain),
+        ("gravitational", en.gravitational),
+        ("external_work", en.external_work),
+        ("damping_loss", en.damping_loss),
+    ] {
+        if !v.is_finite() {
+            bail!("{dest}: frame {t} (t = {at:.6e} s) has {name} energy {v}: the simulation diverged; use a smaller --dt or check the input");
+        }
+    }
+    Ok(())
 }
 
 /// Path of the XDMF sidecar of an HDF5 file: `x.h5` -> `x.xmf`.
@@ -597,6 +665,7 @@ impl TrajectoryReader {
                     self.r
                         .err(format!("dataset {name}: cannot read frame {i}: {e}"))
                 })?;
+            self.r.check_finite(name, &a)?;
             Ok(a.outer_iter()
                 .next()
                 .map(|f| f.outer_iter().map(|r| [r[0], r[1], r[2]]).collect())
@@ -618,6 +687,7 @@ impl TrajectoryReader {
                 self.r
                     .err(format!("dataset {sname}: cannot read frame {i}: {e}"))
             })?;
+        self.r.check_finite(sname, &stress)?;
         let mut en = [0.0; 5];
         for (k, term) in ENERGY_TERMS.iter().enumerate() {
             let name = format!("energy/{term}");
@@ -626,6 +696,7 @@ impl TrajectoryReader {
                 self.r
                     .err(format!("dataset {name}: cannot read frame {i}: {e}"))
             })?;
+            self.r.check_finite(&name, &v)?;
             en[k] = v[0];
         }
         Ok(Frame {

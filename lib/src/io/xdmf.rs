@@ -127,3 +127,15 @@ pub fn write_hierarchy(h5: &Path, h: &Hierarchy) -> Result<PathBuf> {
     out.commit()?;
     Ok(dest)
 }
+
+/// Remove the sidecar of `h5` left by an earlier run (when this run writes
+/// none, an old one would describe another file).
+pub fn remove_hierarchy_sidecar(h5: &Path) -> Result<()> {
+    let p = sidecar_path(h5);
+    match std::fs::remove_file(&p) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            anyhow::bail!("{}: cannot remove stale sidecar: {e}", p.display())
+        }
+        _ => Ok(()),
+    }
+}

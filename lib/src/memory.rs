@@ -1,0 +1,76 @@
+//! How much memory a run may still take, so that a step whose size comes
+//! from its input (a declared dataset shape, a factor's fill) is refused
+//! with a message instead of aborting on a failed allocation.
+
+/// Bytes this process can still allocate: the kernel's MemAvailable, capped
+/// by the address-space limit (`ulimit -v`) when one is set. None when
+/// neither is known.
+pub fn available() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|text| {
+            let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+            let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+            Some(kb * 1024)
+        });
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit only writes the struct it is given.
+    let rc = unsafe { libc::getrlimit(libc::RLIMIT_AS, &mut lim) };
+    let address_space = (rc == 0 && lim.rlim_cur != libc::RLIM_INFINITY).then_some(lim.rlim_cur);
+    match (meminfo, address_space) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    }
+}
+
+/// Human-readable size (binary units).
+pub fn format_bytes(bytes: u64) -> String {
+    const UNITS: [&str; 7] = ["B", "KiB", "MiB", "GiB", "TiB", "PiB", "EiB"];
+    let mut v = bytes as f64;
+    let mut u = 0;
+    while v >= 1024.0 && u + 1 < UNITS.len() {
+        v /= 1024.0;
+        u += 1;
+    }
+    if u == 0 {
+        format!("{bytes} B")
+    } else {
+        format!("{v:.1} {}", UNITS[u])
+    }
+}
+
+/// Refuse an allocation of `bytes` (None: the size overflows) larger than
+/// the memory available; the error names `what`.
+pub fn check_fits(bytes: Option<u64>, what: &str) -> anyhow::Result<()> {
+    let avail = available();
+    match (bytes, avail) {
+        (None, _) => anyhow::bail!("{what}: its size overflows 64 bits"),
+        (Some(b), Some(a)) if b > a => anyhow::bail!(
+            "{what}: needs {} but only {} of memory is available",
+            format_bytes(b),
+            format_bytes(a)
+        ),
+        _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_read_plainly_and_huge_ones_are_refused() {
+        assert_eq!(format_bytes(512), "512 B");
+        assert_eq!(format_bytes(3 << 30), "3.0 GiB");
+        assert!(available().is_some());
+        let e = check_fits(Some(1 << 60), "dataset /x")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("dataset /x: needs 1.0 EiB"), "{e}");
+        assert!(check_fits(None, "y").is_err());
+        assert!(check_fits(Some(1024), "z").is_ok());
+    }
+}
