@@ -1208,3 +1208,167 @@ fn malformed_option_values_are_usage_errors_in_every_tool() {
         assert!(leftovers(&d.path).is_empty());
     }
 }
+
+// ---------------------------------------------------------------------------
+// The reported cases, one each
+
+/// A copy of a golden file with `edit` applied to its bytes.
+fn edited(d: &TestDir, golden: &str, name: &str, edit: impl FnOnce(&mut Vec<u8>)) -> String {
+    let mut b = std::fs::read(golden_dir().join(golden)).unwrap();
+    edit(&mut b);
+    std::fs::write(d.join(name), b).unwrap();
+    name.to_string()
+}
+
+fn schema_at(b: &[u8], schema: &[u8]) -> usize {
+    b.windows(schema.len()).position(|w| w == schema).unwrap()
+}
+
+/// Run in `d` under the suite's limits; returns (exit code, stderr).
+fn limited(d: &TestDir, tool: &str, args: &[&str]) -> (Option<i32>, String) {
+    let logs = d.join(&format!("logs-{tool}-{}", args.len()));
+    std::fs::create_dir_all(&logs).unwrap();
+    let args: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+    let (code, hang, err) = limited_run(tool, &args, &d.path, &logs);
+    assert!(!hang, "{tool} {args:?} hit the time limit");
+    (code, err)
+}
+
+#[test]
+fn reported_corruptions_give_one_line_errors() {
+    let d = TestDir::new("reported");
+    for name in ["modes.h5", "system.h5", "labels.h5"] {
+        std::fs::copy(golden_dir().join(name), d.join(name)).unwrap();
+    }
+    let bad_utf8 = edited(&d, "modes.h5", "utf8.h5", |b| {
+        let at = schema_at(b, b"voxsim/modes");
+        b[at + 11] = 0xff;
+    });
+    let zeroed = edited(&d, "modes.h5", "zeroed.h5", |b| {
+        let at = schema_at(b, b"voxsim/modes") + 12;
+        b[at..at + 64].fill(0);
+    });
+    for (file, needle) in [(&bad_utf8, "UTF-8"), (&zeroed, "global heap")] {
+        let runs: [(&str, Vec<&str>, i32); 4] = [
+            ("vx-info", vec![file], 1),
+            ("vx-diff", vec![file, "modes.h5"], 2),
+            ("vx-plot", vec!["-o", "s.png", "spectrum", file], 1),
+            (
+                "vx-simulate",
+                vec![
+                    "system.h5",
+                    "--method",
+                    "modal",
+                    "--modes",
+                    file,
+                    "--force",
+                    "0,0,1",
+                    "-o",
+                    "o.h5",
+                ],
+                1,
+            ),
+        ];
+        for (tool, args, code) in runs {
+            let (c, err) = limited(&d, tool, &args);
+            assert_eq!(c, Some(code), "{tool} {args:?}: {err}");
+            assert_eq!(err.lines().count(), 1, "{tool} {args:?}: {err}");
+            assert!(err.contains(needle) && err.contains(file.as_str()), "{err}");
+        }
+    }
+    // A volume declared 10000^3 and never written.
+    let huge = "huge.h5";
+    std::fs::copy(golden_dir().join("labels.h5"), d.join(huge)).unwrap();
+    hdf5_in_process(|| {
+        let f = hdf5::File::open_rw(d.join(huge)).unwrap();
+        for name in ["mask", "labels", "intensity"] {
+            f.unlink(name).unwrap();
+            f.new_dataset::<u8>()
+                .shape([10_000, 10_000, 10_000])
+                .chunk([16, 16, 16])
+                .create(name)
+                .unwrap();
+        }
+    });
+    for (tool, args) in [
+        ("vx-pyramid", vec![huge, "-o", "h.h5", "--levels", "1"]),
+        ("vx-info", vec![huge]),
+    ] {
+        let (c, err) = limited(&d, tool, &args);
+        assert_eq!(c, Some(1), "{tool}: {err}");
+        assert!(
+            err.contains("[10000, 10000, 10000]") && err.contains("memory"),
+            "{err}"
+        );
+    }
+    assert!(leftovers(&d.path).is_empty());
+}
+
+#[test]
+fn diff_finds_nan_and_inf_in_either_file() {
+    let d = TestDir::new("diff-nan");
+    std::fs::copy(golden_dir().join("modes.h5"), d.join("a.h5")).unwrap();
+    for (name, value) in [("nan.h5", f64::NAN), ("inf.h5", f64::INFINITY)] {
+        std::fs::copy(golden_dir().join("modes.h5"), d.join(name)).unwrap();
+        hdf5_in_process(|| {
+            let f = hdf5::File::open_rw(d.join(name)).unwrap();
+            let ds = f.dataset("eigenvalues").unwrap();
+            let v = vec![value; ds.size()];
+            ds.write(&v).unwrap();
+        });
+        for (x, y) in [("a.h5", name), (name, "a.h5")] {
+            let r = run_in("vx-diff", &[x, y, "--rel", "0.01"], Some(&d.path));
+            assert_eq!(r.code(), 1, "{x} vs {y}: {}", r.stdout());
+            assert!(r.stdout().contains("/eigenvalues"), "{}", r.stdout());
+        }
+    }
+    // NaN against NaN: different unless asked otherwise; Inf equals Inf.
+    std::fs::copy(d.join("nan.h5"), d.join("nan2.h5")).unwrap();
+    assert_eq!(
+        run_in("vx-diff", &["nan.h5", "nan2.h5"], Some(&d.path)).code(),
+        1
+    );
+    run_in(
+        "vx-diff",
+        &["nan.h5", "nan2.h5", "--nan-equal"],
+        Some(&d.path),
+    )
+    .ok();
+    run_in("vx-diff", &["inf.h5", "inf.h5"], Some(&d.path)).ok();
+}
+
+#[test]
+fn free_body_rigid_modes_have_small_residuals() {
+    let d = TestDir::new("free-body");
+    std::fs::copy(golden_dir().join("labels.h5"), d.join("labels.h5")).unwrap();
+    let go = |tool: &str, args: &[&str]| run_in(tool, args, Some(&d.path)).ok();
+    go(
+        "vx-pyramid",
+        &[
+            "labels.h5",
+            "-o",
+            "h.h5",
+            "--levels",
+            "4",
+            "--fixed",
+            "none",
+            "--no-xdmf",
+        ],
+    );
+    go("vx-assemble", &["h.h5", "--level", "4", "-o", "s.h5"]);
+    let r = go("vx-modes", &["s.h5", "--modes", "8", "-o", "m.h5"]);
+    assert!(!r.stderr().contains("residual"), "{}", r.stderr());
+    let (values, residuals) = hdf5_in_process(|| {
+        let f = hdf5::File::open(d.join("m.h5")).unwrap();
+        let v: Vec<f64> = f.dataset("eigenvalues").unwrap().read_raw().unwrap();
+        let r: Vec<f64> = f.dataset("residuals").unwrap().read_raw().unwrap();
+        (v, r)
+    });
+    // Six rigid-body modes (|lambda| at round-off against the first
+    // deformation mode), then deformation modes; all converged.
+    assert!(
+        values[..6].iter().all(|v| v.abs() < 1e-6 * values[6]),
+        "{values:?}"
+    );
+    assert!(residuals.iter().all(|&r| r < 1e-8), "{residuals:?}");
+}

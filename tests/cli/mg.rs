@@ -296,7 +296,7 @@ fn mg_failures_are_one_line_errors() {
             &out,
         ],
     )
-    .one_line_error(&["--region", "--solver direct"]);
+    .usage_error(&["--region", "--solver direct"]);
     // A free body: no multigrid (K is singular), with the direct path's words.
     let free = d.arg("free.h5");
     hdf5_in_process(|| {

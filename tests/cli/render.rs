@@ -150,9 +150,9 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
     run("vx-render", &[&h, &tr, "--frames", "5", "-o", &out])
         .one_line_error(&["--frames", "5", "2 frames"]);
     run("vx-render", &[&h, &tr, "--level", "1", "-o", &out]).one_line_error(&["no level 1"]);
-    run("vx-render", &[&h, &tr, "--mode", "ray", "-o", &out]).one_line_error(&["--mode"]);
-    run("vx-render", &[&h, &tr, "--bias", "300", "-o", &out]).one_line_error(&["--bias"]);
-    run("vx-render", &[&h, &tr, "--size", "0x3", "-o", &out]).one_line_error(&["--size"]);
+    run("vx-render", &[&h, &tr, "--mode", "ray", "-o", &out]).usage_error(&["--mode"]);
+    run("vx-render", &[&h, &tr, "--bias", "300", "-o", &out]).usage_error(&["--bias"]);
+    run("vx-render", &[&h, &tr, "--size", "0x3", "-o", &out]).usage_error(&["--size"]);
     run("vx-render", &[&h, &t.arg("missing.h5"), "-o", &out]).one_line_error(&["missing.h5"]);
     // A trajectory of another mesh (more nodes) at the same level number.
     let mut other = block(3, 2, 4, 0.01);

@@ -161,7 +161,7 @@ fn read_numbers(file: &hdf5::File, name: &str) -> Result<Option<Vec<f64>>> {
         .shape()
         .iter()
         .try_fold(8u64, |acc, &n| acc.checked_mul(n as u64));
-    crate::memory::check_fits(bytes, &format!("dataset {name} of shape {:?}", ds.shape()))?;
+    crate::memory::check_fits(bytes, &format!("shape {:?}", ds.shape()))?;
     Ok(Some(
         ds.as_reader()
             .conversion(hdf5::Conversion::Hard)

@@ -1052,7 +1052,7 @@ pub fn open_any(path: &Path) -> Result<H5Reader> {
     let schema = if file.attr("schema").is_ok() {
         Some(
             read_str_attr(&file, "schema")
-                .map_err(|e| anyhow!("{}: root attribute schema: {e:#}", path.display()))?,
+                .map_err(|e| anyhow!("{}: root {e:#}", path.display()))?,
         )
     } else {
         None
