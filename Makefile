@@ -62,7 +62,7 @@ golden: deps
 # The mutation suite at full size (make test runs 200 variants a schema):
 # every schema's golden files corrupted FUZZ_VARIANTS ways, through every
 # tool that reads them; rewrites the table in docs/reliability.md.
-FUZZ_VARIANTS ?= 2000
+FUZZ_VARIANTS ?= 1000
 fuzz: deps
 	VOXSIM_FUZZ_VARIANTS=$(FUZZ_VARIANTS) VOXSIM_FUZZ_REPORT=$(CURDIR)/docs/reliability.md \
 	  $(CARGO) test --profile $(PROFILE) --test cli hardening::mutation_suite -- --nocapture

@@ -1372,3 +1372,41 @@ fn free_body_rigid_modes_have_small_residuals() {
     );
     assert!(residuals.iter().all(|&r| r < 1e-8), "{residuals:?}");
 }
+
+#[test]
+fn no_xdmf_removes_the_sidecar_of_an_earlier_run() {
+    let d = TestDir::new("no-xdmf");
+    std::fs::copy(golden_dir().join("labels.h5"), d.join("labels.h5")).unwrap();
+    let pyramid = |extra: &[&str]| {
+        let mut args = vec!["labels.h5", "-o", "h.h5", "--levels", "4", "-q"];
+        args.extend(extra);
+        run_in("vx-pyramid", &args, Some(&d.path)).ok();
+    };
+    pyramid(&[]);
+    assert!(d.join("h.xmf").is_file());
+    pyramid(&["--no-xdmf"]);
+    assert!(d.join("h.h5").is_file() && !d.join("h.xmf").exists());
+}
+
+#[test]
+fn a_closed_stdout_ends_a_tool_quietly() {
+    let mut fds = [0i32; 2];
+    // SAFETY: pipe fills the two descriptors it is given.
+    assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+    // SAFETY: both descriptors are ours; the read end is closed before the
+    // tool starts, so its first write to stdout meets a broken pipe.
+    let write_end = unsafe {
+        libc::close(fds[0]);
+        <std::fs::File as std::os::fd::FromRawFd>::from_raw_fd(fds[1])
+    };
+    let out = Command::new(bin("vx-info"))
+        .arg(golden_dir().join("modes.h5"))
+        .stdout(Stdio::from(write_end))
+        .stderr(Stdio::piped())
+        .output()
+        .unwrap();
+    use std::os::unix::process::ExitStatusExt;
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.is_empty(), "vx-info printed on a broken pipe: {err}");
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{:?}", out.status);
+}

@@ -103,41 +103,22 @@ impl Run {
     }
     /// Assert a failure whose stderr is one line containing every needle.
     pub fn one_line_error(self, needles: &[&str]) -> Self {
-        let self_ = self.fails_with(1);
-        let err = self_.stderr();
-        let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
-        assert_eq!(
-            lines.len(),
-            1,
-            "expected a one-line error\n{}",
-            self_.explain()
-        );
-        for n in needles {
-            assert!(
-                err.contains(n),
-                "error should mention {n:?}\n{}",
-                self_.explain()
-            );
-        }
-        assert!(
-            !err.contains("panicked"),
-            "tool panicked\n{}",
-            self_.explain()
-        );
-        self_
+        self.short_error(1, 1, needles)
     }
-}
 
-impl Run {
     /// Assert a usage error (exit 2): a malformed command line. The message
     /// is one line (clap adds a second pointing to --help) with every needle.
     pub fn usage_error(self, needles: &[&str]) -> Self {
-        let self_ = self.fails_with(2);
+        self.short_error(2, 2, needles)
+    }
+
+    fn short_error(self, code: i32, max_lines: usize, needles: &[&str]) -> Self {
+        let self_ = self.fails_with(code);
         let err = self_.stderr();
         let lines = err.lines().filter(|l| !l.trim().is_empty()).count();
         assert!(
-            lines <= 2,
-            "expected a short usage error\n{}",
+            (1..=max_lines).contains(&lines),
+            "expected an error of at most {max_lines} line(s)\n{}",
             self_.explain()
         );
         for n in needles {

@@ -1007,7 +1007,9 @@ fn check_attribute_message(d: &[u8]) -> std::result::Result<(), String> {
     let version = d[0];
     let start = match version {
         1 | 2 => 8,
-        3 => 9,
+        // Version 3 adds the name's character set: 0 ASCII, 1 UTF-8.
+        3 if d[8] <= 1 => 9,
+        3 => return Err(format!("character set {} of its name", d[8])),
         v => return Err(format!("unknown version {v}")),
     };
     let dt_at = start + pad(name, version);

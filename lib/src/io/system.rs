@@ -220,18 +220,10 @@ fn check_bricks(
 /// for every symmetric K and fails for almost every other (one SpMV each).
 fn check_symmetric(r: &H5Reader, k: &CsMat<f64>) -> Result<()> {
     let n = k.rows();
-    let vector = |seed: u64| -> Vec<f64> {
-        let mut state = seed;
-        (0..n)
-            .map(|_| {
-                state = state
-                    .wrapping_mul(6_364_136_223_846_793_005)
-                    .wrapping_add(1_442_695_040_888_963_407);
-                (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-            })
-            .collect()
-    };
-    let (x, y) = (vector(1), vector(2));
+    let (x, y) = (
+        crate::mg::pseudo_random(n, 1),
+        crate::mg::pseudo_random(n, 2),
+    );
     let (mut xky, mut ykx, mut scale) = (0.0, 0.0, 0.0);
     for (i, row) in k.outer_iterator().enumerate() {
         for (j, &v) in row.iter() {
