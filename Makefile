@@ -82,10 +82,18 @@ clean:
 # what depends on it, and nothing else. Second expansion evaluates it only
 # for the targets make considers (no % in it: pattern rules would put the
 # stem there).
+# A dry run (make -n) writes nothing: a changed or missing settings file is
+# then stood in for by the always-out-of-date .settings-changed, so the run
+# shows the stage that would re-run and the next real run still sees the
+# change.
 .SECONDEXPANSION:
+DRY_RUN := $(findstring n,$(firstword -$(MAKEFLAGS)))
 settings = $(shell f='$(1)'; t='$(subst ','\'',$(foreach v,$(2),$(v)=$($(v))))'; \
-  mkdir -p "$$(dirname "$$f")"; [ -f "$$f" ] && [ "$$(cat "$$f")" = "$$t" ] || printf '%s\n' "$$t" > "$$f"; \
-  printf '%s' "$$f")
+  if [ -f "$$f" ] && [ "$$(cat "$$f")" = "$$t" ]; then printf '%s' "$$f"; \
+  elif [ -n "$(DRY_RUN)" ]; then printf '%s' .settings-changed; \
+  else mkdir -p "$$(dirname "$$f")"; printf '%s\n' "$$t" > "$$f"; printf '%s' "$$f"; fi)
+.PHONY: .settings-changed
+.settings-changed: ;
 
 include pipelines/muscle.mk
 include pipelines/chair.mk

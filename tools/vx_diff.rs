@@ -18,7 +18,10 @@ use voxsim::io::inspect;
 their non-provenance attributes). Values a, b are equal when |a - b| <= ABS + REL * |b|. \
 Provenance (creator, command_line, created, inputs, history) is ignored.\n\nExit status: 0 \
 when equal within tolerance, 1 when they differ (the first differing datasets are printed \
-with max abs/rel difference and the flat index of the first failing value), 2 on error."
+with max abs difference, max rel (the smallest --rel that would pass with the --abs given: \
+max (|a - b| - abs) / |b|) and the flat index of the first failing value), 2 on error. \
+A value is equal when |a - b| <= abs + rel |b|, b from the second file.\n\nExample: \
+vx-diff out/static.h5 fixtures/golden/static.h5 --abs 1e-12 --rel 1e-6"
 )]
 struct Args {
     /// First file (e.g. the new output).
@@ -26,10 +29,10 @@ struct Args {
     /// Second file (e.g. the golden file).
     b: PathBuf,
     /// Absolute tolerance.
-    #[arg(long = "abs", default_value_t = 0.0)]
+    #[arg(long = "abs", default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
     abs: f64,
-    /// Relative tolerance.
-    #[arg(long = "rel", default_value_t = 0.0)]
+    /// Relative tolerance (relative to the second file's value).
+    #[arg(long = "rel", default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
     rel: f64,
     /// Count NaN against NaN as equal (NaN against a number always differs).
     #[arg(long)]
@@ -44,10 +47,6 @@ struct Args {
 
 fn main() {
     let args = Args::parse();
-    if !(args.abs >= 0.0 && args.rel >= 0.0) {
-        eprintln!("vx-diff: error: --abs and --rel must be non-negative numbers");
-        std::process::exit(2);
-    }
     match inspect::diff(
         &args.a,
         &args.b,

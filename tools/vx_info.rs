@@ -18,7 +18,10 @@ history (every command that led to the file), the inputs with their SHA-256, eve
 dataset with shape, dtype, units and min/max/mean, and a schema-specific summary \
 (the paper's Table 1 for a hierarchy, frequencies for modes, frame count for a \
 trajectory, spring counts for a lattice).\n\nInputs: any voxsim file(s). Output: text \
-on stdout, or JSON with --json."
+on stdout, or JSON with --json (the summary as numbers: per schema an object with \
+counts, sizes in SI units, frequencies, residuals, materials).\n\nExamples:\n  vx-info \
+out/muscle/hierarchy.h5\n  vx-info --json out/muscle/modes_4.h5 | python3 -c 'import json,sys; \
+print(json.load(sys.stdin)[\"summary\"][\"frequencies_hz\"])'"
 )]
 struct Args {
     /// Files to describe.
@@ -52,7 +55,7 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
             .map(|(r, s)| {
                 let mut v = serde_json::to_value(r).unwrap_or_default();
                 if let (Some(obj), Some(s)) = (v.as_object_mut(), s) {
-                    obj.insert("summary".into(), serde_json::Value::String(s.clone()));
+                    obj.insert("summary".into(), s.data.clone());
                 }
                 v
             })
@@ -71,7 +74,7 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
             print!("{}", r.to_text());
             if let Some(s) = s {
                 println!("summary:");
-                print!("{s}");
+                print!("{}", s.text);
             }
         }
     }

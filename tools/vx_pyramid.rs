@@ -133,8 +133,10 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         t_build.as_secs_f64(),
         (t0.elapsed() - t_read - t_build).as_secs_f64()
     );
+    // The result (the paper's Table 1) goes to stdout, as other tools'
+    // results do; logs and progress stay on stderr.
     if !ctx.common.quiet {
-        eprint!("{}", pyramid::summary_table(&hierarchy));
+        print!("{}", pyramid::summary_table(&hierarchy));
     }
     Ok(())
 }

@@ -117,6 +117,17 @@ fn demo_pipelines_run_and_rerun_incrementally() {
     // them: the chair's drop, not its lattice, and no muscle stage.
     let muscle_runs = lines(&muscle.join("timings.tsv"));
     let flags = "CHAIR_SIM_FLAGS=--scheme euler --height 0.3 --tilt 1,1,0,20 --spin 0,2,0 --restitution 0.4 --friction 0.5";
+    // A dry run first: it shows the drop that would re-run and changes
+    // nothing, so the real run below still re-runs it.
+    let settings = std::fs::read_to_string(chair.join(".settings/simulate")).unwrap();
+    let (code, log) = make(&d.path, &["-n", "chair", flags]);
+    assert_eq!(code, 0, "{log}");
+    assert!(log.contains("--restitution 0.4"), "{log}");
+    assert_eq!(
+        std::fs::read_to_string(chair.join(".settings/simulate")).unwrap(),
+        settings,
+        "make -n rewrote a settings file\n{log}"
+    );
     let (code, log) = make(&d.path, &["muscle", "chair", flags]);
     assert_eq!(code, 0, "{log}");
     assert!(log.contains("--restitution 0.4"), "{log}");

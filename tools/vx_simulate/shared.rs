@@ -18,13 +18,17 @@ pub struct SimShared {
     /// midpoint, implicit).
     #[arg(long)]
     pub scheme: Option<String>,
-    /// Time step, s.
+    /// Time step, s [default: FEM 1e-3 (or the scenario's); springs: the
+    /// scheme's recommended stable step, shortened to divide the 4 ms frame
+    /// interval].
     #[arg(long, value_parser = voxsim::app::positive)]
     pub dt: Option<f64>,
-    /// Simulated duration, s.
+    /// Simulated duration, s [default: FEM 0.21 (or the scenario's);
+    /// springs: (frames - 1) x 4 ms].
     #[arg(long, value_parser = voxsim::app::non_negative)]
     pub duration: Option<f64>,
-    /// Write every n-th step as a frame.
+    /// Write every n-th step as a frame [default: FEM 10 (or the
+    /// scenario's); springs: the steps of one 4 ms frame interval].
     #[arg(long, value_name = "N")]
     pub frame_every: Option<usize>,
     /// Stored precision of frames.

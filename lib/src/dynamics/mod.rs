@@ -147,6 +147,27 @@ impl LoadSet {
                     }
                 }
             }
+            // A load on fixed DOFs does nothing: refuse it when nothing of
+            // it acts, say so when part of it is lost.
+            let held = nodes
+                .iter()
+                .filter(|&&n| (0..3).all(|c| sys.free_of_dof[3 * n as usize + c] == usize::MAX))
+                .count();
+            if shape.iter().all(|&v| v == 0.0) && load.direction.iter().any(|&d| d != 0.0) {
+                bail!(
+                    "load {}: all {} of its nodes are fixed along its direction, so it would do nothing; load nodes that are free (vx-pyramid --loaded, or nodes = [...] in the scenario)",
+                    li + 1,
+                    nodes.len()
+                );
+            }
+            if held > 0 {
+                log::warn!(
+                    "load {}: {held} of its {} nodes are fixed; their share of the force ({:.1} %) does not act",
+                    li + 1,
+                    nodes.len(),
+                    100.0 * held as f64 / nodes.len() as f64
+                );
+            }
             shapes.push(shape);
             laws.push(load.law.clone());
         }

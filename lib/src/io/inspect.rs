@@ -117,9 +117,21 @@ fn attr_text(loc: &Location, name: &str) -> String {
         }
         Ok(td) if is_numeric(&td) => {
             let r = a.as_reader().conversion(hdf5::Conversion::Hard);
+            let integer = matches!(td, TypeDescriptor::Integer(_) | TypeDescriptor::Unsigned(_));
+            // Integers print as integers (a u64 [140, 220, 71], not floats).
+            let text = |x: f64| {
+                if integer {
+                    format!("{}", x as i128)
+                } else {
+                    format!("{x}")
+                }
+            };
             match r.read_raw::<f64>() {
-                Ok(v) if a.ndim() == 0 && v.len() == 1 => format!("{}", v[0]),
-                Ok(v) => format!("{v:?}"),
+                Ok(v) if a.ndim() == 0 && v.len() == 1 => text(v[0]),
+                Ok(v) => format!(
+                    "[{}]",
+                    v.iter().map(|&x| text(x)).collect::<Vec<_>>().join(", ")
+                ),
                 Err(_) => "?".into(),
             }
         }
@@ -263,8 +275,19 @@ impl FileReport {
         ));
         if !self.inputs.is_empty() {
             s.push_str("inputs:\n");
-            for (p, h) in &self.inputs {
-                s.push_str(&format!("  {p}  sha256:{h}\n"));
+            // A stack of slices is one input of many files: show its ends.
+            const SHOWN: usize = 3;
+            let n = self.inputs.len();
+            for (i, (p, h)) in self.inputs.iter().enumerate() {
+                if n > 2 * SHOWN && i == SHOWN {
+                    s.push_str(&format!(
+                        "  ... {} more (vx-info --json lists all)\n",
+                        n - 2 * SHOWN
+                    ));
+                }
+                if n <= 2 * SHOWN || i < SHOWN || i >= n - SHOWN {
+                    s.push_str(&format!("  {p}  sha256:{h}\n"));
+                }
             }
         }
         if !self.history.is_empty() {
@@ -439,7 +462,9 @@ pub fn diff(a: &Path, b: &Path, tol: Tolerance) -> Result<DiffReport> {
     })
 }
 
-/// How close two values must be to count as equal: |a - b| <= abs + rel |b|.
+/// How close two values must be to count as equal: |a - b| <= abs + rel |b|
+/// (b: the second file). A difference reports `max_rel`, the smallest `rel`
+/// that would pass every value with this `abs`.
 /// A NaN or an infinity equals only the same value in the other file, and
 /// NaN equals NaN only with `nan_equal`.
 #[derive(Debug, Clone, Copy, Default)]
@@ -463,10 +488,12 @@ fn compare_values(name: &str, a: &[f64], b: &[f64], tol: Tolerance) -> Option<Di
             let d = (x - y).abs();
             (d, d > tol.abs + tol.rel * y.abs())
         };
-        let r = if d == 0.0 {
+        // The figure the test uses: the smallest --rel that passes this
+        // value with this --abs, (d - abs) / |b| (infinite where b = 0).
+        let r = if d <= tol.abs {
             0.0
         } else {
-            d / y.abs().max(x.abs())
+            (d - tol.abs) / y.abs()
         };
         max_abs = max_abs.max(d);
         max_rel = max_rel.max(r);

@@ -151,7 +151,7 @@ pub fn read(path: &Path) -> Result<SpringSystem> {
 }
 
 /// vx-info summary: node, voxel and per-kind spring counts, mass, stiffness.
-pub fn summary(path: &Path) -> Result<String> {
+pub fn summary(path: &Path) -> Result<(String, serde_json::Value)> {
     let sys = read(path)?;
     let mut count = [0usize; 3];
     let mut k = [f64::NAN; 3];
@@ -160,7 +160,7 @@ pub fn summary(path: &Path) -> Result<String> {
         k[*kind as usize] = sys.stiffness[s];
     }
     let mass: f64 = sys.masses.iter().sum();
-    Ok(format!(
+    let text = format!(
         "springs: level {}, voxel size {:?} m\n  {} nodes, {} voxels, {} springs ({} structural, {} shear, {} flexion)\n  total mass {:.6e} kg, stiffness (structural, shear, flexion) {:.4e} {:.4e} {:.4e} N/m, damping {} 1/s\n  {} fixed, {} loaded nodes\n",
         sys.level,
         sys.voxel_size,
@@ -177,7 +177,26 @@ pub fn summary(path: &Path) -> Result<String> {
         sys.damping,
         sys.fixed_nodes.len(),
         sys.loaded_nodes.len()
-    ))
+    );
+    // A kind without springs has no stiffness: null, not NaN.
+    let stiffness = |i: usize| (count[i] > 0).then_some(k[i]);
+    let data = serde_json::json!({
+        "level": sys.level,
+        "voxel_size_m": sys.voxel_size,
+        "nodes": sys.nodes.len(),
+        "voxels": sys.elements.len(),
+        "springs": {"structural": count[0], "shear": count[1], "flexion": count[2]},
+        "stiffness_n_per_m": {
+            "structural": stiffness(0),
+            "shear": stiffness(1),
+            "flexion": stiffness(2),
+        },
+        "total_mass_kg": mass,
+        "damping_per_s": sys.damping,
+        "fixed_nodes": sys.fixed_nodes.len(),
+        "loaded_nodes": sys.loaded_nodes.len(),
+    });
+    Ok((text, data))
 }
 
 #[cfg(test)]
@@ -206,7 +225,9 @@ mod tests {
         assert!(!e.contains('\n'));
         sys.pairs[5][1] = good;
         write(&p, &sys, &Provenance::default()).unwrap();
-        assert!(summary(&p).unwrap().contains("springs"));
+        let (text, data) = summary(&p).unwrap();
+        assert!(text.contains("springs"));
+        assert_eq!(data["nodes"], serde_json::json!(sys.nodes.len()));
         crate::io::bad_input::check_reader(&p, SPRINGS, "springs/rest_length", read);
     }
 }
