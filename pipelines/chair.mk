@@ -62,12 +62,12 @@ CHAIR_VOLUME_STEP ?= 12
 
 $(CHAIR_RENDER)/wireframe.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/wireframe,RENDER CHAIR_FRAME_STEP) | tools
 	@mkdir -p $(CHAIR_RENDER)
-	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode wireframe --ground --range global \
+	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode wireframe --ground \
 	  --frames 0-935:$(CHAIR_FRAME_STEP) --size 384x384 -o $(CHAIR_RENDER)/wireframe --animation $@
 
 $(CHAIR_RENDER)/volume.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/volume,RENDER CHAIR_VOLUME_STEP) | tools
 	@mkdir -p $(CHAIR_RENDER)
-	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode volume --ground --range global \
+	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode volume --ground \
 	  --frames 0-935:$(CHAIR_VOLUME_STEP) --size 256x256 -o $(CHAIR_RENDER)/volume --animation $@
 
 $(CHAIR_RENDER)/energies.png: $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/plot,PLOT) | tools

@@ -155,17 +155,17 @@ $(MUSCLE_RENDER)/static_%N.png: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/static_%N.h5 $
 
 $(MUSCLE_RENDER)/global_s$(DYN_COARSE).gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/render,RENDER MUSCLE_SIZE MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
-	$(MT) $(RENDER) $< $(word 2,$^) --level $(DYN_COARSE) --mode surface --range global --size $(MUSCLE_SIZE) \
+	$(MT) $(RENDER) $< $(word 2,$^) --level $(DYN_COARSE) --mode surface --size $(MUSCLE_SIZE) \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/global_s$(DYN_COARSE) --animation $@
 
 $(MUSCLE_RENDER)/local_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/local_s%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/render,RENDER MUSCLE_SIZE MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
-	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode surface --range global --size $(MUSCLE_SIZE) \
+	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode surface --size $(MUSCLE_SIZE) \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/local_s$* --animation $@
 
 $(MUSCLE_RENDER)/refined_volume_s%.gif: $(MUSCLE_HIERARCHY) $(MUSCLE_OUT)/refined_s%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/render_volume,RENDER MUSCLE_CAMERA) | tools
 	@mkdir -p $(MUSCLE_RENDER)
-	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode volume --range global --size 256x256 \
+	$(MT) $(RENDER) $< $(word 2,$^) --level $* --mode volume --size 256x256 \
 	  $(MUSCLE_CAMERA) -o $(MUSCLE_RENDER)/refined_volume_s$* --animation $@
 
 $(MUSCLE_RENDER)/energies.png: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/plot,PLOT) | tools

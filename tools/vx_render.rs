@@ -55,9 +55,12 @@ struct Args {
     /// Colour-map index of zero (0..=254): values map to [bias, 255].
     #[arg(long, default_value_t = 64)]
     bias: u32,
-    /// Colour-map maximum: frame (per frame, as the paper), global (over the
-    /// selected frames, no flicker) or a fixed value in field units.
-    #[arg(long, default_value = "frame")]
+    /// Colour-map range: robust (top at the 98th percentile of the field
+    /// over the rendered frames; higher values show the top colour and the
+    /// bar reads ">="), frame (each frame's maximum, as the paper), global
+    /// (the maximum over the rendered frames), MAX or MIN,MAX in field units.
+    /// Stress and displacement start at 0, intensity at its minimum.
+    #[arg(long, default_value = "robust")]
     range: String,
     /// Camera azimuth, degrees (in the x-y plane from +x towards +y).
     #[arg(long, default_value_t = -60.0, allow_negative_numbers = true, value_parser = voxsim::app::finite)]
@@ -269,6 +272,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
                         values: None,
                         max: 0.0,
                         time: None,
+                        ..Default::default()
                     },
                 )?;
                 Some(render::element_displacement(level, &f.displacement))
@@ -283,6 +287,9 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let bar = ctx.progress(selection.len() as u64, "scanning");
     let mut bbox = render::camera::bbox_empty();
     let mut global_max = 0.0f64;
+    let mut global_min = f64::INFINITY;
+    // The values of every rendered frame, for the robust range's percentile.
+    let mut pooled: Vec<f64> = Vec::new();
     for &i in &selection {
         let f = load(i)?;
         if let Some(fr) = &f {
@@ -293,6 +300,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
                     values: None,
                     max: 0.0,
                     time: None,
+                    ..Default::default()
                 },
             )
             .with_context(|| format!("frame {i}"))?;
@@ -302,10 +310,38 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         render::camera::bbox_add(&mut bbox, b.1);
         if let Some(v) = values_of(&f)? {
             global_max = global_max.max(render::colormap::max_finite(&v));
+            global_min = global_min.min(render::colormap::min_finite(&v));
+            if range == Range::Robust {
+                pooled.extend(v.iter().copied().filter(|x| x.is_finite()));
+            }
         }
         bar.inc(1);
     }
     bar.finish_and_clear();
+    // Stress and displacement maps start at 0; an intensity map at the
+    // field's minimum (scan values do not start at 0).
+    let starts_at_min = matches!(field, Field::Intensity);
+    let low = |frame_min: f64| if starts_at_min { frame_min } else { 0.0 };
+    let robust_max =
+        render::colormap::percentile(pooled.into_iter(), render::colormap::ROBUST_PERCENTILE)
+            .unwrap_or(0.0);
+    let global_min = if global_min.is_finite() {
+        global_min
+    } else {
+        0.0
+    };
+    // (min, max) of the map for a frame's values.
+    let ends = |v: &[f64]| -> (f64, f64) {
+        match range {
+            Range::Frame => (
+                low(render::colormap::min_finite(v)),
+                render::colormap::max_finite(v),
+            ),
+            Range::Global => (low(global_min), global_max),
+            Range::Robust => (low(global_min), robust_max.max(low(global_min))),
+            Range::Fixed { min, max } => (min, max),
+        }
+    };
 
     let options = RenderOptions {
         mode,
@@ -329,6 +365,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         shadow: args.shadow,
         legend: !args.no_legend,
         time_label: !args.no_time && args.trajectory.is_some(),
+        static_solution: header.as_ref().is_some_and(|h| h.method == "static"),
         volume: render::volume::VolumeOptions {
             opacity: args.opacity,
             step: args.step,
@@ -365,18 +402,19 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         let inputs: Vec<FrameInput> = frames
             .iter()
             .zip(&values)
-            .map(|(f, v)| FrameInput {
-                displacement: f.as_ref().map(|f| &f.displacement[..]),
-                values: v.as_deref(),
-                max: match range {
-                    Range::Frame => v
-                        .as_deref()
-                        .map(render::colormap::max_finite)
-                        .unwrap_or(0.0),
-                    Range::Global => global_max,
-                    Range::Fixed(m) => m,
-                },
-                time: f.as_ref().map(|f| f.time),
+            .map(|(f, v)| {
+                let (min, max) = v.as_deref().map(ends).unwrap_or((0.0, 0.0));
+                let clipped = v
+                    .as_deref()
+                    .is_some_and(|v| v.iter().any(|&x| x > max * (1.0 + 1e-12)));
+                FrameInput {
+                    displacement: f.as_ref().map(|f| &f.displacement[..]),
+                    values: v.as_deref(),
+                    max,
+                    min,
+                    clipped,
+                    time: f.as_ref().map(|f| f.time),
+                }
             })
             .collect();
         let images = renderer

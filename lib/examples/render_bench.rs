@@ -52,6 +52,7 @@ fn main() {
             values: Some(&stress),
             max,
             time: Some(0.0),
+            ..Default::default()
         };
         let mut times: Vec<f64> = (0..reps)
             .map(|_| {

@@ -39,6 +39,7 @@ fn main() -> anyhow::Result<()> {
         values: Some(&stress),
         max,
         time: Some(0.012),
+        ..Default::default()
     };
     for (mode, name, smooth) in [
         (Mode::Wireframe, "wireframe", false),

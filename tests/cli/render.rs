@@ -1,7 +1,7 @@
 //! vx-render and vx-plot end to end: frames and GIF written atomically,
 //! deterministic across thread counts, clear errors for mismatched inputs.
 
-use crate::util::{hdf5_in_process, leftovers, Run, TestDir};
+use crate::util::{hdf5_in_process, leftovers, run_in, Run, TestDir};
 
 /// Spawn a tool while no in-process HDF5 write is running (a child would
 /// inherit the open descriptor and keep the file locked).
@@ -234,4 +234,63 @@ fn plots() {
     )
     .one_line_error(&["9999", "out of range"]);
     assert!(!t.join("x.png").exists());
+}
+
+/// Colour-map bins (tenths of red / (red + green)) among the pixels that
+/// differ from the background (the top-left pixel).
+fn colour_bins(png: &std::path::Path) -> (usize, usize) {
+    let img = image::open(png).unwrap().to_rgb8();
+    let bg = *img.get_pixel(0, 0);
+    let mut bins = [false; 10];
+    let mut body = 0;
+    for p in img.pixels() {
+        if *p == bg {
+            continue;
+        }
+        body += 1;
+        let (r, g) = (p[0] as f64, p[1] as f64);
+        if r + g > 0.0 {
+            bins[((10.0 * r / (r + g)) as usize).min(9)] = true;
+        }
+    }
+    (bins.iter().filter(|&&b| b).count(), body)
+}
+
+#[test]
+fn the_default_range_spreads_colour_over_the_body() {
+    let t = TestDir::new("render-range");
+    let gold = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/golden");
+    let (h, s) = (gold.join("hierarchy.h5"), gold.join("static.h5"));
+    let render = |range: &str, out: &str| {
+        let mut args = vec![
+            h.to_str().unwrap(),
+            s.to_str().unwrap(),
+            "--level",
+            "2",
+            "--mode",
+            "surface",
+            "--size",
+            "256x256",
+            "--no-legend",
+            "--no-markers",
+            "-o",
+            out,
+            "-q",
+        ];
+        if !range.is_empty() {
+            args.extend(["--range", range]);
+        }
+        hdf5_in_process(|| run_in("vx-render", &args, Some(&t.path))).ok();
+        colour_bins(&t.join(&format!("{out}/frame_00001.png")))
+    };
+    let (robust, body) = render("", "robust");
+    let (frame, _) = render("frame", "frame");
+    assert!(body > 1000, "the body covers {body} pixels");
+    // The static solution's hot spot at the load no longer squeezes the
+    // body into a few colours: at least 5 bins, more than the per-frame
+    // maximum gives.
+    assert!(
+        robust >= 5 && robust > frame,
+        "robust {robust} bins, frame {frame}"
+    );
 }

@@ -10,30 +10,75 @@ pub const GREEN: [u8; 3] = [0, 255, 0];
 /// Pure red, the colour of index 255 (the maximum).
 pub const RED: [u8; 3] = [255, 0, 0];
 
-/// How the maximum of the map is chosen.
+/// How the ends of the map are chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Range {
+    /// The top at the 98th percentile of the field over the body in all
+    /// rendered frames (the default): a loaded hot spot no longer squeezes
+    /// the rest of the body into one colour; higher values show the top
+    /// colour and the bar reads ">=".
+    Robust,
     /// The maximum of each frame (the paper's choice; animations may flicker).
     Frame,
     /// The maximum over all rendered frames.
     Global,
-    /// A fixed maximum in field units.
-    Fixed(f64),
+    /// Fixed ends in field units.
+    Fixed { min: f64, max: f64 },
 }
+
+/// The percentile [`Range::Robust`] puts at the top of the map.
+pub const ROBUST_PERCENTILE: f64 = 98.0;
 
 impl std::str::FromStr for Range {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Self> {
+        let number = |t: &str| t.trim().parse::<f64>().ok().filter(|v| v.is_finite());
         match s {
+            "robust" => Ok(Range::Robust),
             "frame" => Ok(Range::Frame),
             "global" => Ok(Range::Global),
-            other => match other.parse::<f64>() {
-                Ok(v) if v.is_finite() && v > 0.0 => Ok(Range::Fixed(v)),
-                _ => bail!(
-                    "--range: expected 'frame', 'global' or a positive maximum value, found {other:?}"
-                ),
+            other => match other.split_once(',') {
+                None => match number(other) {
+                    Some(max) if max > 0.0 => Ok(Range::Fixed { min: 0.0, max }),
+                    _ => bail!(
+                        "--range: expected robust, frame, global, MAX or MIN,MAX, found {other:?}"
+                    ),
+                },
+                Some((a, b)) => match (number(a), number(b)) {
+                    (Some(min), Some(max)) if min < max => Ok(Range::Fixed { min, max }),
+                    _ => bail!(
+                        "--range: expected MIN,MAX with MIN < MAX (field units), found {other:?}"
+                    ),
+                },
             },
         }
+    }
+}
+
+/// The value at percentile `p` (0..=100) of the finite values, None when
+/// there are none (nearest rank).
+pub fn percentile(values: impl Iterator<Item = f64>, p: f64) -> Option<f64> {
+    let mut v: Vec<f64> = values.filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    let last = v.len() - 1;
+    let k = (((p / 100.0) * last as f64).round() as usize).min(last);
+    let (_, x, _) = v.select_nth_unstable_by(k, |a, b| a.total_cmp(b));
+    Some(*x)
+}
+
+/// Smallest finite value (0 when there is none).
+pub fn min_finite(values: &[f64]) -> f64 {
+    let m = values
+        .iter()
+        .copied()
+        .filter(|v| v.is_finite())
+        .fold(f64::INFINITY, f64::min);
+    if m.is_finite() {
+        m
+    } else {
+        0.0
     }
 }
 
@@ -135,7 +180,25 @@ mod tests {
         assert!(ColorMap::new(255).is_err());
         assert!("fram".parse::<Range>().is_err());
         assert!("-1".parse::<Range>().is_err());
-        assert_eq!("2.5".parse::<Range>().unwrap(), Range::Fixed(2.5));
+        assert_eq!(
+            "2.5".parse::<Range>().unwrap(),
+            Range::Fixed { min: 0.0, max: 2.5 }
+        );
+        assert_eq!(
+            "-1,3".parse::<Range>().unwrap(),
+            Range::Fixed {
+                min: -1.0,
+                max: 3.0
+            }
+        );
+        assert!("3,1".parse::<Range>().is_err());
+        assert_eq!("robust".parse::<Range>().unwrap(), Range::Robust);
+        assert_eq!(
+            percentile([5.0, 1.0, 3.0, f64::NAN, 2.0, 4.0].into_iter(), 50.0),
+            Some(3.0)
+        );
+        assert_eq!(percentile([7.0].into_iter(), 98.0), Some(7.0));
+        assert_eq!(percentile(std::iter::empty(), 98.0), None);
         let m = ColorMap::default();
         assert_eq!(m.color(f64::NAN, 1.0), GREEN);
         assert_eq!(m.color(3.0, 0.0), GREEN);

@@ -83,6 +83,8 @@ pub struct RenderOptions {
     pub legend: bool,
     /// Time label in the corner.
     pub time_label: bool,
+    /// The frames are static solutions: labelled so, not with a time.
+    pub static_solution: bool,
     pub volume: volume::VolumeOptions,
 }
 
@@ -102,6 +104,7 @@ impl Default for RenderOptions {
             shadow: false,
             legend: true,
             time_label: true,
+            static_solution: false,
             volume: volume::VolumeOptions::default(),
         }
     }
@@ -117,7 +120,7 @@ pub struct FieldInfo {
 }
 
 /// What one frame shows.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct FrameInput<'a> {
     /// Displacement per node (None: the rest shape).
     pub displacement: Option<&'a [[f64; 3]]>,
@@ -125,6 +128,11 @@ pub struct FrameInput<'a> {
     pub values: Option<&'a [f64]>,
     /// Maximum of the colour map for this frame (see [`Range`]).
     pub max: f64,
+    /// Minimum of the colour map (0 for stress and displacement, the
+    /// field's minimum for intensity).
+    pub min: f64,
+    /// Some value lies above `max` (the legend then reads "≥ max").
+    pub clipped: bool,
     /// Frame time, s (for the label).
     pub time: Option<f64>,
 }
@@ -446,20 +454,18 @@ impl<'a> Renderer<'a> {
             self.draw_markers(&mut canvas, &pos);
         }
         if self.options.legend && frame.values.is_some() {
-            self.draw_legend(&mut canvas, frame.max);
+            self.draw_legend(&mut canvas, frame);
         }
         if self.options.time_label {
             if let Some(t) = frame.time {
                 let s = text_scale(h);
                 let c = text_color(self.options.background);
-                canvas.text(
-                    &format!("t = {}", format_si(t, "s")),
-                    6 * s as i64,
-                    6 * s as i64,
-                    s,
-                    false,
-                    c,
-                );
+                let label = if self.options.static_solution {
+                    "static solution".to_string()
+                } else {
+                    format!("t = {}", format_si(t, "s"))
+                };
+                canvas.text(&label, 6 * s as i64, 6 * s as i64, s, false, c);
             }
         }
         Ok(canvas.to_image())
@@ -494,14 +500,21 @@ impl<'a> Renderer<'a> {
         }
     }
 
-    fn draw_legend(&self, canvas: &mut Canvas, max: f64) {
+    fn draw_legend(&self, canvas: &mut Canvas, frame: &FrameInput) {
         let (w, h) = (canvas.width as i64, canvas.height as i64);
         let s = text_scale(h as usize) as i64;
         let units = self.field.as_ref().map(|f| f.units.as_str()).unwrap_or("");
+        let (min, max) = (frame.min, frame.max);
+        // Values above the top of the map are drawn in its top colour: say so.
+        let top = if frame.clipped {
+            format!(">= {}", format_si(max, units))
+        } else {
+            format_si(max, units)
+        };
         let labels = [
-            format_si(max, units),
-            format_si(0.5 * max, units),
-            format_si(0.0, units),
+            top,
+            format_si(0.5 * (min + max), units),
+            format_si(min, units),
         ];
         let label_w = labels
             .iter()

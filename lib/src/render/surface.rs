@@ -46,7 +46,13 @@ pub fn element_colors(r: &Renderer, frame: &FrameInput) -> Vec<[f32; 3]> {
     match frame.values {
         Some(v) => v
             .iter()
-            .map(|&x| to_f32(r.options.colormap.color(x, frame.max)))
+            .map(|&x| {
+                to_f32(
+                    r.options
+                        .colormap
+                        .color(x - frame.min, frame.max - frame.min),
+                )
+            })
             .collect(),
         None => vec![to_f32(r.options.base_color); r.level.elements.len()],
     }

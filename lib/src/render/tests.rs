@@ -28,6 +28,7 @@ fn rest() -> FrameInput<'static> {
         values: None,
         max: 0.0,
         time: None,
+        ..Default::default()
     }
 }
 
@@ -195,6 +196,7 @@ fn output_does_not_depend_on_thread_count() {
                 values: Some(&vals),
                 max: 6.0,
                 time: Some(0.5),
+                ..Default::default()
             },
         ];
         let run = |t: usize| {
@@ -370,6 +372,7 @@ fn golden_scene(mode: Mode) -> Image {
         values: Some(&vals),
         max: 11.0,
         time: None,
+        ..Default::default()
     })
     .unwrap()
 }

@@ -227,7 +227,7 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
         .collect();
     let cm = r.options.colormap;
     let base = to_f32(r.options.base_color);
-    let max = frame.max;
+    let (min, max) = (frame.min, frame.max - frame.min);
     let elements = &level.elements;
 
     let rows_color = canvas.color.par_chunks_mut(w);
@@ -321,7 +321,7 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
                                 let nsh = shape(xi);
                                 let el = &elements[cell as usize];
                                 let v: f64 = (0..8).map(|c| nsh[c] * nv[el[c] as usize]).sum();
-                                let idx = cm.index(v, max) as usize;
+                                let idx = cm.index(v - min, max) as usize;
                                 (palette[idx], step_alpha[idx])
                             }
                             None => (base, step_alpha[255]),

@@ -31,11 +31,10 @@ pub fn draw(canvas: &mut Canvas, r: &Renderer, pos: &[[f64; 3]], frame: &FrameIn
             continue;
         }
         let color = match &node_values {
-            Some(nv) => to_f32(
-                r.options
-                    .colormap
-                    .color(0.5 * (nv[a as usize] + nv[b as usize]), frame.max),
-            ),
+            Some(nv) => to_f32(r.options.colormap.color(
+                0.5 * (nv[a as usize] + nv[b as usize]) - frame.min,
+                frame.max - frame.min,
+            )),
             None => default,
         };
         canvas.line(sa, sb, 0.0, |z| {
