@@ -13,6 +13,7 @@ use voxsim::compare::{compare, format_table, TableRow};
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-compare",
+    after_help = "Examples:\n  vx-compare out/muscle/direct_2.h5 out/muscle/refined_2.h5 --table\n  vx-compare ref.h5 a.h5 b.h5 --json errors.json",
     version,
     about,
     long_about = "Compare one or more candidate voxsim/trajectory files against a reference at the \

@@ -13,6 +13,7 @@ use voxsim::eigen::modes::{compute_modes, compute_modes_mg, MgModeSettings, Mode
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-modes",
+    after_help = "Examples:\n  vx-modes system_4.h5 --modes 20 -o modes_4.h5\n  vx-modes system_1.h5 --modes 20 --solver mg -o modes_1.h5",
     version,
     about,
     long_about = "Compute the k eigenpairs of K phi = lambda M phi nearest the shift sigma (ARPACK dsaupd/dseupd, \

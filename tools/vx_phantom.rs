@@ -12,6 +12,7 @@ use voxsim::phantom;
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-phantom",
+    after_help = "Examples:\n  vx-phantom muscle -o slices --truth truth.h5\n  vx-phantom chair -o chair.obj",
     version,
     about,
     long_about = "Generate deterministic built-in data.\n\n\

@@ -13,6 +13,7 @@ use voxsim::plot;
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-plot",
+    after_help = "Examples:\n  vx-plot -o energies.png energies trajectory.h5\n  vx-plot -o spectrum.png spectrum modes_4.h5\n  vx-plot -o tip.png displacement direct_4.h5 --set loaded --hierarchy hierarchy.h5",
     version,
     about,
     long_about = "Draw a PNG plot with axes, labels and units. Subcommands: energies TRAJECTORY \

@@ -18,6 +18,7 @@ mod fem_glue;
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-refine",
+    after_help = "Examples:\n  vx-refine direct_4.h5 --hierarchy hierarchy.h5 --to 2 -o refined_2.h5",
     version,
     about,
     long_about = "Map a voxsim/trajectory simulated at a coarse level onto a finer level of the \

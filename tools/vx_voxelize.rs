@@ -12,6 +12,7 @@ use voxsim::voxelize::{self, Grid};
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-voxelize",
+    after_help = "Examples:\n  vx-voxelize chair.obj -o labels.h5 --resolution 21",
     version,
     about,
     long_about = "Voxelize a triangle mesh (OBJ, or STL ASCII/binary; coordinates in metres times --unit) into \

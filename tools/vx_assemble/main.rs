@@ -27,6 +27,7 @@ const MUSCLE_RHO: f64 = 1060.0;
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-assemble",
+    after_help = "Examples:\n  vx-assemble hierarchy.h5 --level 4 -o system_4.h5 --material pipelines/muscle-material.toml\n  vx-assemble hierarchy.h5 --level 1 --model springs --spring-youngs 1e6 -o springs.h5",
     version,
     about,
     long_about = "Assemble one level of a voxsim/hierarchy into a voxsim/system (FEM: stiffness K of 8-node \

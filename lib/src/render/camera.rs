@@ -44,6 +44,9 @@ pub struct Camera {
     pub focal_px: f64,
     pub width: u32,
     pub height: u32,
+    /// Screen column of the view axis: the middle of the image left of a
+    /// reserved right margin (the colour bar's).
+    pub centre_x: f64,
     /// Distance from the eye to the target.
     pub distance: f64,
 }
@@ -101,6 +104,13 @@ pub fn bbox_empty() -> BBox {
 impl Camera {
     /// Place the camera for `spec`, fitting `bbox` when no distance is given.
     pub fn new(spec: &CameraSpec, bbox: &BBox) -> Result<Camera> {
+        Camera::with_margin(spec, bbox, 0)
+    }
+
+    /// As [`Camera::new`], with the scene fitted into the image left of a
+    /// right margin of `margin` pixels (at most half the width), which the
+    /// scene then never enters when the box is fitted.
+    pub fn with_margin(spec: &CameraSpec, bbox: &BBox, margin: u32) -> Result<Camera> {
         if spec.width == 0 || spec.height == 0 || spec.width > 16384 || spec.height > 16384 {
             bail!(
                 "--size: expected WxH with 1..=16384 pixels each, found {}x{}",
@@ -124,7 +134,11 @@ impl Camera {
         let target = spec.target.unwrap_or(centre);
         let radius = (0.5 * norm(sub(bbox.1, bbox.0))).max(1e-9);
         let half_v = 0.5 * spec.fov_deg.to_radians();
-        let aspect = spec.width as f64 / spec.height as f64;
+        let view_width = spec
+            .width
+            .saturating_sub(margin)
+            .max(spec.width.div_ceil(2));
+        let aspect = view_width as f64 / spec.height as f64;
         let half_h = (half_v.tan() * aspect).atan();
         let distance = match spec.distance {
             Some(d) if d.is_finite() && d > 0.0 => d,
@@ -155,6 +169,7 @@ impl Camera {
             focal_px,
             width: spec.width,
             height: spec.height,
+            centre_x: 0.5 * view_width as f64,
             distance,
         })
     }
@@ -165,7 +180,7 @@ impl Camera {
         let d = sub(p, self.eye);
         let z = dot(d, self.forward);
         let zz = if z.abs() < NEAR { NEAR } else { z };
-        let x = 0.5 * self.width as f64 + self.focal_px * dot(d, self.right) / zz;
+        let x = self.centre_x + self.focal_px * dot(d, self.right) / zz;
         let y = 0.5 * self.height as f64 - self.focal_px * dot(d, self.up) / zz;
         [x, y, z]
     }
@@ -173,7 +188,7 @@ impl Camera {
     /// Direction of the ray through screen point (x, y), scaled so its
     /// component along the view axis is 1 (the ray parameter is view depth).
     pub fn ray_dir(&self, x: f64, y: f64) -> [f64; 3] {
-        let a = (x - 0.5 * self.width as f64) / self.focal_px;
+        let a = (x - self.centre_x) / self.focal_px;
         let b = -(y - 0.5 * self.height as f64) / self.focal_px;
         add(self.forward, add(scale(self.right, a), scale(self.up, b)))
     }

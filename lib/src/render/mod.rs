@@ -418,7 +418,11 @@ impl<'a> Renderer<'a> {
         bbox: BBox,
     ) -> Result<Self> {
         let topo = Topology::new(level)?;
-        let camera = Camera::new(&options.camera, &bbox)?;
+        let margin = match (&field, options.legend) {
+            (Some(f), true) => legend_width(options.camera.height as usize, f) as u32,
+            _ => 0,
+        };
+        let camera = Camera::with_margin(&options.camera, &bbox, margin)?;
         options.volume.validate()?;
         if !(0.0..=1.0).contains(&options.depth_cue) {
             bail!(
@@ -536,8 +540,9 @@ impl<'a> Renderer<'a> {
         for (k, l) in labels.iter().enumerate() {
             let y = y0 + k as i64 * (bar_h - 1) / 2 - gh / 2;
             canvas.text(l, x0 + bar_w + 3 * s, y, s as usize, false, tc);
+            // Ticks left of the bar, a gap of 2 s from it.
             canvas.rect(
-                x0 - 3 * s,
+                x0 - 4 * s,
                 y0 + k as i64 * (bar_h - 1) / 2,
                 2 * s,
                 s.max(1),
@@ -545,13 +550,27 @@ impl<'a> Renderer<'a> {
             );
         }
         if let Some(f) = &self.field {
+            // Centred over the bar, inside the margin and off the edge.
             let (tw, _) = font::text_size(&f.name, s as usize);
+            let margin_left = w - legend_width(h as usize, f) as i64;
             let tx = (x0 + bar_w / 2 - tw as i64 / 2)
-                .min(w - tw as i64 - 2)
-                .max(0);
-            canvas.text(&f.name, tx, y0 - gh - 4 * s, s as usize, false, tc);
+                .min(w - tw as i64 - 2 * s)
+                .max(margin_left);
+            // Above the top label (centred on the bar's top), not on it.
+            canvas.text(&f.name, tx, y0 - gh / 2 - gh - 3 * s, s as usize, false, tc);
         }
     }
+}
+
+/// Width of the colour bar's margin: the bar, its ticks and the widest
+/// label any value can give (a sign, four digits, a prefix and the units,
+/// after ">= "), or the field's name above it, whichever is wider.
+fn legend_width(height: usize, field: &FieldInfo) -> usize {
+    let s = text_scale(height);
+    let widest = format!(">= -888.8 m{}", field.units);
+    let labels = font::text_size(&widest, s).0 + 5 * s + 13 * s;
+    let title = font::text_size(&field.name, s).0 + 4 * s;
+    labels.max(title)
 }
 
 /// Threads of the global pool (frames are rendered this many at a time).

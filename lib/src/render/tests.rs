@@ -284,6 +284,52 @@ fn legend_shows_exact_green_and_red() {
 }
 
 #[test]
+fn the_colour_bar_never_overlaps_the_object() {
+    // A long, thin body fills the fitted view; the bar has its own margin.
+    let level = block(8, 2, 2, 1.0);
+    let vals: Vec<f64> = (0..level.elements.len()).map(|e| e as f64).collect();
+    for (mode, size) in [
+        (Mode::Surface, 256),
+        (Mode::Surface, 512),
+        (Mode::Volume, 256),
+        (Mode::Wireframe, 512),
+    ] {
+        let mut opts = plain(mode, size, size);
+        opts.legend = true;
+        opts.camera.azimuth_deg = -90.0;
+        opts.camera.elevation_deg = 0.0;
+        let field = FieldInfo {
+            name: "von Mises stress".into(),
+            units: "Pa".into(),
+        };
+        let mut r = Renderer::new(&level, opts, Some(field), bbox_of(&level)).unwrap();
+        let frame = FrameInput {
+            values: Some(&vals),
+            max: 10.0,
+            clipped: true,
+            ..rest()
+        };
+        let with_bar = r.render(&frame).unwrap();
+        // Same camera, no bar: what is left is the object.
+        r.options.legend = false;
+        let object = r.render(&frame).unwrap();
+        let mut bar_pixels = 0;
+        for (i, (a, b)) in with_bar.pixels.iter().zip(&object.pixels).enumerate() {
+            if a != b {
+                bar_pixels += 1;
+                assert_eq!(
+                    *b,
+                    [0, 0, 0],
+                    "{mode:?} {size}px: the bar covers the object at pixel {i}"
+                );
+            }
+        }
+        assert!(bar_pixels > 100, "{mode:?} {size}px: no bar drawn");
+        assert!(object.pixels.iter().filter(|p| **p != [0, 0, 0]).count() > 1000);
+    }
+}
+
+#[test]
 fn mismatched_frame_is_an_error() {
     let level = block(2, 2, 2, 1.0);
     let r = Renderer::new(&level, plain(Mode::Surface, 32, 32), None, bbox_of(&level)).unwrap();
