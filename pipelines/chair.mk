@@ -59,15 +59,21 @@ $(CHAIR_TRAJ): $(CHAIR_SPRINGS) $$(call settings,$(CHAIR_OUT)/.settings/simulate
 CHAIR_RENDER := $(CHAIR_OUT)/render
 CHAIR_FRAME_STEP ?= 4
 CHAIR_VOLUME_STEP ?= 12
+# The chair's transfer function: a thin, weakly stressed lattice at the
+# default opacity (0.25 a voxel, scaled by the stress index from --bias 64)
+# is a faint smudge; every voxel half dense and nearly opaque shows the
+# chair, stress still colouring it (tests/cli/render.rs checks 80 % of its
+# silhouette).
+CHAIR_VOLUME_OPTS ?= --opacity 0.9 --bias 128
 
 $(CHAIR_RENDER)/wireframe.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/wireframe,RENDER CHAIR_FRAME_STEP) | tools
 	@mkdir -p $(CHAIR_RENDER)
 	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode wireframe --ground \
 	  --frames 0-935:$(CHAIR_FRAME_STEP) --size 384x384 -o $(CHAIR_RENDER)/wireframe --animation $@
 
-$(CHAIR_RENDER)/volume.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/volume,RENDER CHAIR_VOLUME_STEP) | tools
+$(CHAIR_RENDER)/volume.gif: $(CHAIR_HIERARCHY) $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/volume,RENDER CHAIR_VOLUME_STEP CHAIR_VOLUME_OPTS) | tools
 	@mkdir -p $(CHAIR_RENDER)
-	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode volume --ground \
+	$(CT) $(RENDER) $< $(word 2,$^) --level $(CHAIR_LEVEL) --mode volume --ground $(CHAIR_VOLUME_OPTS) \
 	  --frames 0-935:$(CHAIR_VOLUME_STEP) --size 256x256 -o $(CHAIR_RENDER)/volume --animation $@
 
 $(CHAIR_RENDER)/energies.png: $(CHAIR_TRAJ) $$(call settings,$(CHAIR_OUT)/.settings/plot,PLOT) | tools

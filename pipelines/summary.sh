@@ -43,11 +43,17 @@ for c in "$out"/compare_*.txt; do
   echo
 done
 if [ -f "$out/timings.tsv" ]; then
-  echo "## Stage timings (wall seconds, this run)"
+  # timings.tsv grows with every run; the latest run of each stage (a
+  # stage: its -o output) made the outputs this summary describes.
+  echo "## Stage timings (wall seconds, the latest run of each stage)"
   echo
   echo "| seconds | command |"
   echo "|---:|---|"
-  awk -F'\t' '{ printf "| %s | `%s` |\n", $1, $2 }' "$out/timings.tsv"
+  tac "$out/timings.tsv" |
+    awk -F'\t' '{ key = $2; n = split($2, w, " ");
+                  for (i = 1; i < n; i++) if (w[i] == "-o") key = w[i + 1];
+                  if (!seen[key]++) print }' | tac |
+    awk -F'\t' '{ printf "| %s | `%s` |\n", $1, $2 }'
   echo
 fi
 echo "## Frames"

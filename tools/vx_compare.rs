@@ -18,7 +18,9 @@ use voxsim::compare::{compare, format_table, TableRow};
     about,
     long_about = "Compare one or more candidate voxsim/trajectory files against a reference at the \
 same level (same node count; map coarse results with vx-refine first). Prints, per frame, the \
-relative L2 error ||a-b||/||b|| and the largest nodal displacement error, then the dominant \
+L2 error ||a(t)-b(t)|| relative to the reference's peak norm max_t ||b(t)|| (so a frame where \
+the reference is at rest reads on the same scale, not as infinity) and the largest nodal \
+displacement error, then the dominant \
 frequency and peak time of the reference's largest-moving DOF in each trajectory. With --table, \
 one summary row per candidate (a convergence table over levels). Reference frames are \
 interpolated linearly in time where the frame times differ."

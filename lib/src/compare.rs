@@ -12,7 +12,9 @@ use crate::model::Trajectory;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameError {
     pub time: f64,
-    /// ||a - b|| / ||b|| over all nodes (0 when both are zero).
+    /// ||a - b|| over all nodes, relative to the reference's largest frame
+    /// norm max_t ||b(t)|| (a frame where the reference is at rest, such as
+    /// the first, is then measured on the same scale as the others).
     pub rel_l2: f64,
     /// max over nodes of |a - b| (Euclidean per node), m.
     pub max_error: f64,
@@ -56,6 +58,7 @@ pub fn compare(a: &Trajectory, b: &Trajectory) -> Result<Comparison> {
     }
     let mut frames = Vec::with_capacity(a.frames.len());
     let mut b_at = Vec::with_capacity(a.frames.len());
+    let mut peak = 0.0f64;
     for (i, fa) in a.frames.iter().enumerate() {
         let ub = match b.frames.get(i) {
             Some(fb) if (fb.time - fa.time).abs() <= 1e-9 * fa.time.abs().max(1e-9) => {
@@ -71,19 +74,23 @@ pub fn compare(a: &Trajectory, b: &Trajectory) -> Result<Comparison> {
             ref2 += y[0] * y[0] + y[1] * y[1] + y[2] * y[2];
             maxe = maxe.max(d2.sqrt());
         }
-        let rel_l2 = if diff2 == 0.0 {
-            0.0
-        } else if ref2 == 0.0 {
-            f64::INFINITY
-        } else {
-            (diff2 / ref2).sqrt()
-        };
+        // rel_l2 holds ||a - b|| until the reference's peak is known.
         frames.push(FrameError {
             time: fa.time,
-            rel_l2,
+            rel_l2: diff2.sqrt(),
             max_error: maxe,
         });
+        peak = peak.max(ref2.sqrt());
         b_at.push(ub);
+    }
+    for f in &mut frames {
+        f.rel_l2 = if f.rel_l2 == 0.0 {
+            0.0
+        } else if peak == 0.0 {
+            f64::INFINITY
+        } else {
+            f.rel_l2 / peak
+        };
     }
     // Probe: the reference's largest displacement component.
     let mut probe = (0, 0);
@@ -251,8 +258,18 @@ mod tests {
         let a = sine_trajectory(7.0, 1.1e-3);
         let b = sine_trajectory(7.0, 1e-3);
         let c = compare(&a, &b).unwrap();
+        // Against the reference's peak norm: 0.1 |b(t)| / max |b|.
+        let norm = |f: &Frame| f.displacement[1][0].hypot(f.displacement[1][1]);
+        let peak = b.frames.iter().map(norm).fold(0.0, f64::max);
         let mid = c.frames[10];
-        assert!((mid.rel_l2 - 0.1).abs() < 1e-9, "{mid:?}");
+        let want = 0.1 * norm(&b.frames[10]) / peak;
+        assert!((mid.rel_l2 - want).abs() < 1e-12, "{mid:?} vs {want}");
+        // The reference at rest in its first frame: the candidate's offset
+        // there is measured on the same scale, not as infinity.
+        let mut moved = b.clone();
+        moved.frames[0].displacement[1][0] = 1e-4;
+        let first = compare(&moved, &b).unwrap().frames[0].rel_l2;
+        assert!((first - 1e-4 / peak).abs() < 1e-12, "{first}");
         let d = compare(&sine_trajectory(11.0, 1e-3), &b).unwrap();
         assert!((d.frequency.0 - 11.0).abs() < 0.2 && (d.frequency.1 - 7.0).abs() < 0.2);
         let mut wrong = b.clone();

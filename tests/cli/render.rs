@@ -294,3 +294,69 @@ fn the_default_range_spreads_colour_over_the_body() {
         "robust {robust} bins, frame {frame}"
     );
 }
+
+/// Pixels that differ visibly from the top-left (background) pixel: by at
+/// least 60 in the sum of the channel differences (of 765).
+fn covered_mask(png: &std::path::Path) -> Vec<bool> {
+    let img = image::open(png).unwrap().to_rgb8();
+    let bg = *img.get_pixel(0, 0);
+    img.pixels()
+        .map(|p| {
+            (0..3)
+                .map(|c| (p[c] as i32 - bg[c] as i32).abs())
+                .sum::<i32>()
+                >= 60
+        })
+        .collect()
+}
+
+#[test]
+fn the_chair_volume_render_shows_the_chair() {
+    let t = TestDir::new("render-chair-volume");
+    let gold = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/golden");
+    let (h, tr) = (
+        gold.join("chair_hierarchy.h5"),
+        gold.join("chair_trajectory.h5"),
+    );
+    let render = |extra: &[&str], out: &str| {
+        let mut args = vec![
+            h.to_str().unwrap(),
+            tr.to_str().unwrap(),
+            "--frames",
+            "10",
+            "--size",
+            "256x256",
+            "--no-legend",
+            "--no-markers",
+            "--no-time",
+            "-o",
+            out,
+            "-q",
+        ];
+        args.extend(extra);
+        hdf5_in_process(|| run_in("vx-render", &args, Some(&t.path))).ok();
+        covered_mask(&t.join(&format!("{out}/frame_00001.png")))
+    };
+    let silhouette = render(&["--mode", "surface"], "surface");
+    let inside = silhouette.iter().filter(|&&s| s).count();
+    assert!(inside > 500, "silhouette of {inside} pixels");
+    let coverage = |mask: &[bool]| {
+        mask.iter()
+            .zip(&silhouette)
+            .filter(|(m, s)| **m && **s)
+            .count() as f64
+            / inside as f64
+    };
+    // The chair pipeline's transfer function (pipelines/chair.mk).
+    let chair = render(
+        &["--mode", "volume", "--opacity", "0.9", "--bias", "128"],
+        "chair",
+    );
+    let default = render(&["--mode", "volume"], "default");
+    eprintln!(
+        "coverage: chair {:.3}, default {:.3}",
+        coverage(&chair),
+        coverage(&default)
+    );
+    assert!(coverage(&chair) >= 0.8, "{:.3}", coverage(&chair));
+}
