@@ -122,10 +122,21 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                 (None, false) => nodes.clone(),
                 (Some(_), false) => voxsim::usage_bail!("--nodes and --set: give one of them"),
                 (None, true) => voxsim::usage_bail!(
-                    "--nodes: give node indices (e.g. --nodes 0,17) or --set loaded --hierarchy H"
+                    "--nodes: give node indices (e.g. --nodes 40,41) or --set loaded --hierarchy H"
                 ),
             };
-            plot::displacement(&traj, &nodes, comp, w, h)?
+            let mut p = plot::displacement(&traj, &nodes, comp, w, h)?;
+            // Say which set the curve stands for, and that a large set is
+            // its mean (the library names it "mean of N nodes").
+            if let Some(s) = set.as_deref() {
+                p.title = format!("{}, {} {s} nodes", p.title, nodes.len());
+                if let [one] = p.series.as_mut_slice() {
+                    if one.name.starts_with("mean of") {
+                        one.name = format!("mean of the {} {s} nodes", nodes.len());
+                    }
+                }
+            }
+            p
         }
         What::Spectrum { modes } => {
             if voxsim::io::is_hdf5(modes) {

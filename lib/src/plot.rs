@@ -158,9 +158,26 @@ impl Axis {
 
     fn ticks(&self, target: usize) -> Vec<(f64, String)> {
         if self.log {
+            // Whole decades; over fewer than three, also 2 and 5 times them,
+            // so a short log axis has more than two labels.
+            let decades = (self.hi - self.lo).round() as i64;
+            let mantissas: &[f64] = if decades < 3 {
+                &[1.0, 2.0, 5.0]
+            } else {
+                &[1.0]
+            };
             (self.lo as i64..=self.hi as i64)
-                .map(|e| (e as f64, format!("1e{e}")))
-                .map(|(p, l)| (10f64.powf(p), l))
+                .flat_map(|e| mantissas.iter().map(move |&m| (m, e)))
+                .map(|(m, e)| (m * 10f64.powi(e as i32), m, e))
+                .filter(|&(v, _, _)| v.log10() <= self.hi + 1e-12)
+                .map(|(v, m, e)| {
+                    let label = if m == 1.0 {
+                        format!("1e{e}")
+                    } else {
+                        format!("{m}e{e}")
+                    };
+                    (v, label)
+                })
                 .collect()
         } else {
             nice_ticks(self.lo, self.hi, target)
@@ -220,20 +237,20 @@ pub fn render(plot: &Plot) -> Result<Image> {
     };
     let sv = |x: f64, y: f64| ScreenVert { x, y, z: 1.0 };
     let xticks = xa.ticks(7);
+    // Right end of the last x label drawn: labels that would overlap it, or
+    // reach left into the y labels' column, are skipped.
+    let mut last_end = left - 6 * si - ylab_w / 2;
     for (v, label) in &xticks {
         if let Some(fx) = xa.frac(*v) {
             let x = left as f64 + fx * (right - left) as f64;
             c.rect(x as i64, top, 1, bottom - top, grid);
             c.rect(x as i64, bottom, 1, 4 * si, black);
             let (tw, _) = font::text_size(label, s);
-            c.text(
-                label,
-                x as i64 - tw as i64 / 2,
-                bottom + 6 * si,
-                s,
-                false,
-                black,
-            );
+            let x0 = x as i64 - tw as i64 / 2;
+            if x0 > last_end + 4 * si && x0 + tw as i64 <= w as i64 {
+                c.text(label, x0, bottom + 6 * si, s, false, black);
+                last_end = x0 + tw as i64;
+            }
         }
     }
     for (v, label) in &yticks {
@@ -332,15 +349,32 @@ pub fn render(plot: &Plot) -> Result<Image> {
             .max()
             .unwrap_or(0) as i64
             + 20 * si;
-        let lx = right - lw - 6 * si;
-        let mut ly = top + 6 * si;
-        c.rect(
-            lx - 4 * si,
-            ly - 3 * si,
-            lw + 6 * si,
-            plot.series.len() as i64 * (gh + 4 * si) + 4 * si,
-            [1.0; 3],
-        );
+        let lh = plot.series.len() as i64 * (gh + 4 * si) + 4 * si;
+        // The corner whose box covers the fewest data points (top right on a
+        // tie), so the legend hides as little of the curves as it can.
+        let corners = [
+            (right - lw - 6 * si, top + 6 * si),
+            (left + 10 * si, top + 6 * si),
+            (right - lw - 6 * si, bottom - lh - 2 * si),
+            (left + 10 * si, bottom - lh - 2 * si),
+        ];
+        let covered = |(lx, ly): (i64, i64)| {
+            let (x0, y0, x1, y1) = (lx - 4 * si, ly - 3 * si, lx + lw + 2 * si, ly - 3 * si + lh);
+            plot.series
+                .iter()
+                .flat_map(|sr| sr.points.iter())
+                .filter_map(|p| to_px(*p))
+                .filter(|&(x, y)| {
+                    x >= x0 as f64 && x <= x1 as f64 && y >= y0 as f64 && y <= y1 as f64
+                })
+                .count()
+        };
+        let (lx, mut ly) = corners
+            .iter()
+            .copied()
+            .min_by_key(|&c| covered(c))
+            .unwrap_or(corners[0]);
+        c.rect(lx - 4 * si, ly - 3 * si, lw + 6 * si, lh, [1.0; 3]);
         for sr in &plot.series {
             c.rect(lx, ly + gh / 2 - si, 12 * si, 2 * si, to_f32(sr.color));
             c.text(&sr.name, lx + 16 * si, ly, s, false, black);
@@ -380,7 +414,10 @@ pub fn energies(traj: &Trajectory, width: u32, height: u32) -> Result<Plot> {
     if f.iter().any(|fr| fr.energy.gravitational != 0.0) {
         series.push(mk("gravitational", 4, &|e| e.gravitational));
     }
-    series.push(mk("K+U+D-W", 5, &|e| {
+    // The balance's name says what it sums (G only where gravity acts).
+    let gravity = f.iter().any(|fr| fr.energy.gravitational != 0.0);
+    let total = if gravity { "K+U+G+D-W" } else { "K+U+D-W" };
+    series.push(mk(total, 5, &|e| {
         e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work
     }));
     Ok(Plot {
@@ -663,6 +700,44 @@ mod tests {
             assert!(img.pixels.iter().filter(|c| near(**c, PALETTE[1])).count() > 30);
             assert!(img.pixels.contains(&[0, 0, 0]), "axes and text");
         }
+    }
+
+    #[test]
+    fn the_legend_takes_the_emptiest_corner() {
+        // Both series lie in the right half, at the top and at the bottom:
+        // the legend goes to the top left, the first empty corner.
+        let mut p = sample_plot(Style::Line, false);
+        p.series[0].points = (0..20).map(|i| [0.6 + 0.02 * i as f64, 10.0]).collect();
+        p.series[1].points = (0..20).map(|i| [0.6 + 0.02 * i as f64, 0.0]).collect();
+        p.series[1].points.push([0.0, 5.0]);
+        let img = render(&p).unwrap();
+        let (w, h) = (img.width as usize, img.height as usize);
+        // Series a's colour in the left half can only be its legend swatch.
+        let rows: Vec<usize> = (0..h)
+            .filter(|&y| (0..w / 2).any(|x| img.pixels[y * w + x] == PALETTE[0]))
+            .collect();
+        assert!(!rows.is_empty(), "no legend swatch in the left half");
+        assert!(rows.iter().all(|&y| y < h / 3), "{rows:?}");
+    }
+
+    #[test]
+    fn short_log_axes_get_two_and_five_ticks() {
+        let a = Axis {
+            lo: -3.0,
+            hi: -1.0,
+            log: true,
+        };
+        let labels: Vec<String> = a.ticks(6).into_iter().map(|t| t.1).collect();
+        assert_eq!(
+            labels,
+            ["1e-3", "2e-3", "5e-3", "1e-2", "2e-2", "5e-2", "1e-1"]
+        );
+        let wide = Axis {
+            lo: -6.0,
+            hi: 0.0,
+            log: true,
+        };
+        assert_eq!(wide.ticks(6).len(), 7);
     }
 
     #[test]
