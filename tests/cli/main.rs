@@ -4,6 +4,7 @@
 #[allow(dead_code)]
 mod util;
 
+mod docs;
 mod dynamics;
 mod fem;
 mod foundation;
