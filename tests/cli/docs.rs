@@ -21,7 +21,7 @@ fn sh_blocks(markdown: &str) -> Vec<String> {
     let mut current: Option<String> = None;
     for line in markdown.lines() {
         match (&mut current, line.trim_start()) {
-            (None, l) if l == "```sh" => current = Some(String::new()),
+            (None, "```sh") => current = Some(String::new()),
             (Some(_), l) if l.starts_with("```") => blocks.push(current.take().unwrap()),
             (Some(b), _) => {
                 b.push_str(line);
