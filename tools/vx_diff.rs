@@ -20,8 +20,8 @@ Provenance (creator, command_line, created, inputs, history) is ignored.\n\nExit
 when equal within tolerance, 1 when they differ (the first differing datasets are printed \
 with max abs difference, max rel (the smallest --rel that would pass with the --abs given: \
 max (|a - b| - abs) / |b|) and the flat index of the first failing value), 2 on error. \
-A value is equal when |a - b| <= abs + rel |b|, b from the second file.\n\nExample: \
-vx-diff out/static.h5 fixtures/golden/static.h5 --abs 1e-12 --rel 1e-6"
+A value is equal when |a - b| <= abs + rel |b|, b from the second file.",
+    after_help = "Examples:\n  vx-diff out/static.h5 fixtures/golden/static.h5 --abs 1e-12 --rel 1e-6\n  vx-diff a.h5 b.h5 --nan-equal -q"
 )]
 struct Args {
     /// First file (e.g. the new output).

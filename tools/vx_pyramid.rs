@@ -13,7 +13,7 @@ use voxsim::pyramid::{self, PyramidSettings, Selector};
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-pyramid",
-    after_help = "Examples:\n  vx-pyramid labels.h5 -o hierarchy.h5\n  vx-pyramid labels.h5 -o hierarchy.h5 --levels 1,2,4 --fixed bottom:long:4mm --loaded top:long:4mm",
+    after_help = "Examples:\n  vx-pyramid labels.h5 -o hierarchy.h5\n  vx-pyramid labels.h5 -o h.h5 --levels 1,2,4 --fixed bottom:long:4mm --loaded top:long:4mm",
     version,
     about,
     long_about = "Build the multiresolution voxel hierarchy of a labelled object.\n\n\

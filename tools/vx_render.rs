@@ -18,7 +18,7 @@ use voxsim::render::{
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-render",
-    after_help = "Examples:\n  vx-render hierarchy.h5 static_1000N.h5 --level 4 --mode surface --smooth -o frames_static\n  vx-render hierarchy.h5 direct_4.h5 --level 4 --mode volume --animation direct.gif -o frames_direct",
+    after_help = "Examples:\n  vx-render hierarchy.h5 static_1000N.h5 --level 4 --mode surface --smooth -o frames_static\n  vx-render hierarchy.h5 direct_4.h5 --level 4 --mode volume --animation d.gif -o frames",
     version,
     about,
     long_about = "Render a hierarchy level, at rest or deformed by a trajectory of that level, to \

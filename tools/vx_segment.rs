@@ -28,7 +28,7 @@ enum Endian {
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-segment",
-    after_help = "Examples:\n  vx-segment slices -o labels.h5 --spacing 0.00033,0.00033,0.001 --seed 64,121,35\n  vx-segment scan.raw --raw --dims 256,256,128 --dtype u16 --spacing 0.001,0.001,0.001 --class 2 -o labels.h5",
+    after_help = "Examples:\n  vx-segment slices -o labels.h5 --spacing 0.00033,0.00033,0.001 --seed 64,121,35\n  vx-segment scan.raw --raw --dims 256,256,128 --dtype u16 --spacing 1e-3,1e-3,1e-3 -o labels.h5",
     version,
     about,
     long_about = "Segment a scanned volume into a voxsim/labels file.\n\n\

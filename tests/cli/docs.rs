@@ -147,3 +147,55 @@ fn sh_blocks_elsewhere_are_only_whole_project_commands() {
         }
     }
 }
+
+#[test]
+fn help_examples_use_real_options() {
+    // Each tool's --help examples, run where their input files do not
+    // exist: a missing file is exit 1, while an unknown option or a bad
+    // value would be a usage error (exit 2).
+    let d = TestDir::new("help-examples");
+    let tools = [
+        "vx-assemble",
+        "vx-compare",
+        "vx-diff",
+        "vx-info",
+        "vx-modes",
+        "vx-plot",
+        "vx-pyramid",
+        "vx-refine",
+        "vx-render",
+        "vx-segment",
+        "vx-simulate",
+        "vx-voxelize",
+    ];
+    let mut checked = 0;
+    for tool in tools {
+        let help = run_in(tool, &["--help"], Some(&d.path)).ok().stdout();
+        let examples: Vec<&str> = help
+            .lines()
+            .skip_while(|l| !l.trim_start().starts_with("Example"))
+            .map(str::trim)
+            .filter(|l| l.starts_with(tool))
+            .collect();
+        assert!(!examples.is_empty(), "{tool} --help has no example");
+        for ex in examples {
+            // Shell words without quotes (the examples use none but the
+            // python one-liner of vx-info, which is skipped at the pipe).
+            let line = ex.split(" | ").next().unwrap();
+            let words: Vec<&str> = line.split_whitespace().skip(1).collect();
+            let r = run_in(tool, &words, Some(&d.path));
+            // vx-diff reports trouble (a missing file) with 2, as diff(1);
+            // clap's own usage errors start with "error:", not the tool.
+            let own_trouble =
+                tool == "vx-diff" && r.code() == 2 && r.stderr().starts_with("vx-diff: error:");
+            assert!(
+                r.code() == 1 || r.code() == 0 || own_trouble,
+                "{ex}: exit {}\n{}",
+                r.code(),
+                r.stderr()
+            );
+            checked += 1;
+        }
+    }
+    assert!(checked >= 15, "{checked} examples");
+}

@@ -28,7 +28,7 @@ use shared::SimShared;
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-simulate",
-    after_help = "Examples:\n  vx-simulate system_4.h5 --method static --force 0,0,1000 -o static_1000N.h5\n  vx-simulate system_4.h5 --method direct --force 0,0,1000 --duration 0.21 -o direct_4.h5\n  vx-simulate system_4.h5 --method modal --modes modes_4.h5 --scenario pipelines/muscle.toml -o modal_4.h5\n  vx-simulate springs.h5 --height 0.3 --tilt 1,1,0,20 -o drop.h5",
+    after_help = "Examples:\n  vx-simulate system_4.h5 --method static --force 0,0,1000 -o static_1000N.h5\n  vx-simulate system_4.h5 --method direct --force 0,0,1000 --duration 0.21 -o direct_4.h5\n  vx-simulate system_4.h5 --method modal --modes modes_4.h5 --scenario muscle.toml -o m.h5\n  vx-simulate springs.h5 --height 0.3 --tilt 1,1,0,20 -o drop.h5",
     version,
     about,
     long_about = "Simulate the response of an assembled model and write a voxsim/trajectory \
