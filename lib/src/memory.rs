@@ -57,6 +57,15 @@ pub fn check_fits(bytes: Option<u64>, what: &str) -> anyhow::Result<()> {
     }
 }
 
+/// Refuse an array of `shape` with `element` bytes per value that does not
+/// fit in memory; the error names `what` and the shape.
+pub fn check_array_fits(shape: &[usize], element: usize, what: &str) -> anyhow::Result<()> {
+    let bytes = shape
+        .iter()
+        .try_fold(element as u64, |acc, &s| acc.checked_mul(s as u64));
+    check_fits(bytes, &format!("{what} of shape {shape:?}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

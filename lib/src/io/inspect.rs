@@ -169,11 +169,7 @@ fn read_numbers(file: &hdf5::File, name: &str) -> Result<Option<Vec<f64>>> {
     if !is_numeric(&td) {
         return Ok(None);
     }
-    let bytes = ds
-        .shape()
-        .iter()
-        .try_fold(8u64, |acc, &n| acc.checked_mul(n as u64));
-    crate::memory::check_fits(bytes, &format!("shape {:?}", ds.shape()))?;
+    crate::memory::check_array_fits(&ds.shape(), 8, "the dataset")?;
     Ok(Some(
         ds.as_reader()
             .conversion(hdf5::Conversion::Hard)

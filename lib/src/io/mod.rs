@@ -1231,10 +1231,7 @@ impl H5Reader {
     /// Refuse to read a dataset whose declared shape does not fit in memory
     /// (a damaged or hostile file may declare 10^12 elements).
     pub(crate) fn check_fits(&self, name: &str, shape: &[usize], element: usize) -> Result<()> {
-        let bytes = shape
-            .iter()
-            .try_fold(element as u64, |acc, &s| acc.checked_mul(s as u64));
-        crate::memory::check_fits(bytes, &format!("dataset {name} of shape {shape:?}"))
+        crate::memory::check_array_fits(shape, element, &format!("dataset {name}"))
             .map_err(|e| self.err(e))
     }
 
