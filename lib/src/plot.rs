@@ -188,6 +188,86 @@ impl Axis {
     }
 }
 
+/// Where a plot's frame sits for a y axis: its tick labels set the left
+/// margin.
+#[derive(Clone)]
+struct Layout {
+    yticks: Vec<(f64, String)>,
+    ylab_w: i64,
+    left: i64,
+    right: i64,
+    top: i64,
+    bottom: i64,
+}
+
+impl Layout {
+    fn new(ya: &Axis, w: usize, h: usize, s: usize) -> Result<Layout> {
+        let si = s as i64;
+        let yticks = ya.ticks(6);
+        let ylab_w = yticks
+            .iter()
+            .map(|(_, l)| font::text_size(l, s).0)
+            .max()
+            .unwrap_or(0) as i64;
+        let gh = (font::GLYPH_H * s) as i64;
+        let left = ylab_w + gh + 14 * si;
+        let right = w as i64 - 12 * si;
+        let top = gh + 14 * si;
+        let bottom = h as i64 - 2 * gh - 16 * si;
+        if right - left < 40 || bottom - top < 40 {
+            bail!("--size: {}x{} is too small for this plot's labels", w, h);
+        }
+        Ok(Layout {
+            yticks,
+            ylab_w,
+            left,
+            right,
+            top,
+            bottom,
+        })
+    }
+
+    fn to_px(&self, xa: &Axis, ya: &Axis, p: [f64; 2]) -> Option<(f64, f64)> {
+        let fx = xa.frac(p[0])?;
+        let fy = ya.frac(p[1])?;
+        Some((
+            self.left as f64 + fx * (self.right - self.left) as f64,
+            self.bottom as f64 - fy * (self.bottom - self.top) as f64,
+        ))
+    }
+
+    /// The legend's top-left text position in each corner, top right first.
+    fn legend_corners(&self, lw: i64, lh: i64, si: i64) -> [(i64, i64); 4] {
+        [
+            (self.right - lw - 6 * si, self.top + 6 * si),
+            (self.left + 10 * si, self.top + 6 * si),
+            (self.right - lw - 6 * si, self.bottom - lh - 2 * si),
+            (self.left + 10 * si, self.bottom - lh - 2 * si),
+        ]
+    }
+}
+
+/// How many data points a legend box at `(lx, ly)` would hide.
+#[allow(clippy::too_many_arguments)]
+fn legend_covers(
+    plot: &Plot,
+    l: &Layout,
+    xa: &Axis,
+    ya: &Axis,
+    (lx, ly): (i64, i64),
+    lw: i64,
+    lh: i64,
+    si: i64,
+) -> usize {
+    let (x0, y0, x1, y1) = (lx - 4 * si, ly - 3 * si, lx + lw + 2 * si, ly - 3 * si + lh);
+    plot.series
+        .iter()
+        .flat_map(|sr| sr.points.iter())
+        .filter_map(|p| l.to_px(xa, ya, *p))
+        .filter(|&(x, y)| x >= x0 as f64 && x <= x1 as f64 && y >= y0 as f64 && y <= y1 as f64)
+        .count()
+}
+
 /// Draw a plot.
 pub fn render(plot: &Plot) -> Result<Image> {
     if plot.width < 160 || plot.height < 120 || plot.width > 8192 || plot.height > 8192 {
@@ -206,35 +286,52 @@ pub fn render(plot: &Plot) -> Result<Image> {
     if plot.series.iter().any(|s| s.style == Style::Stems) && !plot.log_y {
         ya_values.push(0.0);
     }
-    let ya = Axis::fit(ya_values.into_iter(), plot.log_y)?;
+    let mut ya = Axis::fit(ya_values.into_iter(), plot.log_y)?;
     let (w, h) = (plot.width as usize, plot.height as usize);
     let s = ((h.min(w)) / 300).max(1);
     let si = s as i64;
     let mut c = Canvas::new(w, h, [255, 255, 255]);
     let black = [0.0f32; 3];
     let grid = [0.88f32; 3];
-    let yticks = ya.ticks(6);
-    let ylab_w = yticks
-        .iter()
-        .map(|(_, l)| font::text_size(l, s).0)
-        .max()
-        .unwrap_or(0) as i64;
     let gh = (font::GLYPH_H * s) as i64;
-    let left = ylab_w + gh + 14 * si;
-    let right = w as i64 - 12 * si;
-    let top = gh + 14 * si;
-    let bottom = h as i64 - 2 * gh - 16 * si;
-    if right - left < 40 || bottom - top < 40 {
-        bail!("--size: {}x{} is too small for this plot's labels", w, h);
+    let mut layout = Layout::new(&ya, w, h, s)?;
+    // The legend (more than one series) goes to the corner whose box
+    // covers the fewest data points (top right on a tie). Where every
+    // corner covers some, a linear y axis gets headroom for it above the
+    // data.
+    let legend = (plot.series.len() > 1).then(|| {
+        let lw = plot
+            .series
+            .iter()
+            .map(|sr| font::text_size(&sr.name, s).0)
+            .max()
+            .unwrap_or(0) as i64
+            + 20 * si;
+        (lw, plot.series.len() as i64 * (gh + 4 * si) + 4 * si)
+    });
+    if let Some((lw, lh)) = legend {
+        let fewest = |l: &Layout, ya: &Axis| {
+            let corners = l.legend_corners(lw, lh, si);
+            corners
+                .iter()
+                .map(|&c| legend_covers(plot, l, &xa, ya, c, lw, lh, si))
+                .min()
+        };
+        let reserve = (lh + 9 * si) as f64 / (layout.bottom - layout.top) as f64;
+        if !ya.log && fewest(&layout, &ya) > Some(0) && reserve < 0.5 {
+            ya.hi = ya.lo + (ya.hi - ya.lo) / (1.0 - reserve);
+            layout = Layout::new(&ya, w, h, s)?;
+        }
     }
-    let to_px = |p: [f64; 2]| -> Option<(f64, f64)> {
-        let fx = xa.frac(p[0])?;
-        let fy = ya.frac(p[1])?;
-        Some((
-            left as f64 + fx * (right - left) as f64,
-            bottom as f64 - fy * (bottom - top) as f64,
-        ))
-    };
+    let Layout {
+        yticks,
+        ylab_w,
+        left,
+        right,
+        top,
+        bottom,
+    } = layout.clone();
+    let to_px = |p: [f64; 2]| layout.to_px(&xa, &ya, p);
     let sv = |x: f64, y: f64| ScreenVert { x, y, z: 1.0 };
     let xticks = xa.ticks(7);
     // Right end of the last x label drawn: labels that would overlap it, or
@@ -340,40 +437,12 @@ pub fn render(plot: &Plot) -> Result<Image> {
         false,
         black,
     );
-    // Legend (top right, inside the frame) when there is more than one series.
-    if plot.series.len() > 1 {
-        let lw = plot
-            .series
-            .iter()
-            .map(|sr| font::text_size(&sr.name, s).0)
-            .max()
-            .unwrap_or(0) as i64
-            + 20 * si;
-        let lh = plot.series.len() as i64 * (gh + 4 * si) + 4 * si;
-        // The corner whose box covers the fewest data points (top right on a
-        // tie), so the legend hides as little of the curves as it can.
-        let corners = [
-            (right - lw - 6 * si, top + 6 * si),
-            (left + 10 * si, top + 6 * si),
-            (right - lw - 6 * si, bottom - lh - 2 * si),
-            (left + 10 * si, bottom - lh - 2 * si),
-        ];
-        let covered = |(lx, ly): (i64, i64)| {
-            let (x0, y0, x1, y1) = (lx - 4 * si, ly - 3 * si, lx + lw + 2 * si, ly - 3 * si + lh);
-            plot.series
-                .iter()
-                .flat_map(|sr| sr.points.iter())
-                .filter_map(|p| to_px(*p))
-                .filter(|&(x, y)| {
-                    x >= x0 as f64 && x <= x1 as f64 && y >= y0 as f64 && y <= y1 as f64
-                })
-                .count()
-        };
-        let (lx, mut ly) = corners
-            .iter()
-            .copied()
-            .min_by_key(|&c| covered(c))
-            .unwrap_or(corners[0]);
+    if let Some((lw, lh)) = legend {
+        let (lx, mut ly) = layout
+            .legend_corners(lw, lh, si)
+            .into_iter()
+            .min_by_key(|&c| legend_covers(plot, &layout, &xa, &ya, c, lw, lh, si))
+            .expect("four corners");
         c.rect(lx - 4 * si, ly - 3 * si, lw + 6 * si, lh, [1.0; 3]);
         for sr in &plot.series {
             c.rect(lx, ly + gh / 2 - si, 12 * si, 2 * si, to_f32(sr.color));
@@ -718,6 +787,29 @@ mod tests {
             .collect();
         assert!(!rows.is_empty(), "no legend swatch in the left half");
         assert!(rows.iter().all(|&y| y < h / 3), "{rows:?}");
+    }
+
+    #[test]
+    fn a_legend_with_no_empty_corner_sits_above_the_data() {
+        // Flat curves along the top and the bottom fill every corner: the
+        // y axis gets headroom and the top curve stays whole under the
+        // legend (the chair's energy total ran under it).
+        let mut p = sample_plot(Style::Line, false);
+        p.series[0].points = (0..=50).map(|i| [0.02 * i as f64, 10.0]).collect();
+        p.series[1].points = (0..=50).map(|i| [0.02 * i as f64, 0.0]).collect();
+        let img = render(&p).unwrap();
+        let (w, h) = (img.width as usize, img.height as usize);
+        let near = |c: [u8; 3], t: [u8; 3]| (0..3).all(|k| (c[k] as i32 - t[k] as i32).abs() < 90);
+        // Both curves span the same x range below the legend's rows.
+        let legend_rows = h / 3;
+        let columns = |colour: [u8; 3]| -> Vec<usize> {
+            (0..w)
+                .filter(|&x| (legend_rows / 4..h).any(|y| near(img.pixels[y * w + x], colour)))
+                .collect()
+        };
+        let (a, b) = (columns(PALETTE[0]), columns(PALETTE[1]));
+        assert!(b.len() > w / 2, "{b:?}");
+        assert_eq!(a, b);
     }
 
     #[test]

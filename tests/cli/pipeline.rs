@@ -82,6 +82,26 @@ fn demo_pipelines_run_and_rerun_incrementally() {
     )
     .ok();
     assert!(info.stdout().contains("936 frames"), "{}", info.stdout());
+    // Its energy ledger closes: kinetic + spring + gravitational + the
+    // damping and contact losses stay within 1 % of the initial total over
+    // the fall, the bounces, the friction and the rest (issue 23).
+    let traj =
+        hdf5_in_process(|| voxsim::io::trajectory::read(&chair.join("trajectory.h5")).unwrap());
+    let total = |e: &voxsim::model::Energy| {
+        e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work
+    };
+    let e0 = total(&traj.frames[0].energy);
+    let worst = traj
+        .frames
+        .iter()
+        .map(|f| (total(&f.energy) - e0).abs() / e0)
+        .fold(0.0, f64::max);
+    let lost = traj.frames.last().unwrap().energy.damping_loss;
+    assert!(worst < 0.01, "chair ledger off by {:.2} %", 100.0 * worst);
+    assert!(
+        lost > 0.5 * e0,
+        "the chair dissipated only {lost} J of {e0} J"
+    );
 
     // Nothing is out of date: a second run re-runs no stage.
     let before = lines(&muscle.join("timings.tsv")) + lines(&chair.join("timings.tsv"));

@@ -23,16 +23,22 @@
 //! midpoint's leapfrog substeps need h omega_max < 1 (and are only weakly
 //! stable below it: see [`recommended_dt`]).
 //!
-//! Ground: the plane z = 0 by projection after every step (a node below is
-//! put back on the plane, so none ever ends a step below it), with a normal
-//! restitution coefficient e (0 for slow, resting contacts) and a Coulomb
-//! friction impulse (the tangential velocity change is at most mu times the
-//! normal one).
+//! Ground: the plane z = 0 as a contact impulse inside the step. A node
+//! whose step would end below the plane gets the normal velocity change
+//! that ends it on the plane, or, when it arrived faster than a resting
+//! contact (2 g dt), at e times its approach speed times dt above it (e the
+//! restitution coefficient); a Coulomb friction impulse changes its
+//! tangential velocity by at most mu times the normal change. The position
+//! follows the changed velocity, so no node ever ends a step below the
+//! plane and a node resting on it does not move.
 //!
 //! Energies per frame: kinetic, spring potential sum 1/2 k (l - L)^2,
-//! gravitational -sum m g.x, and dissipated = damping work + kinetic and
-//! gravitational energy removed by the ground (the implicit scheme's
-//! numerical damping is not counted).
+//! gravitational -sum m g.x, and dissipated = the work of the damping
+//! forces and of the contact impulses, each force of step n against the
+//! step's mean velocity (v_before + v_after) / 2 (the work that makes the
+//! leapfrog energy balance exact; see `ground_node`). K + U + G +
+//! dissipated then stays constant up to the scheme's bounded O(dt)
+//! oscillation (the implicit scheme's numerical damping is not counted).
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering as AtomicOrdering};
 
@@ -157,6 +163,10 @@ type V3 = [f64; 3];
 #[inline]
 fn sub(a: V3, b: V3) -> V3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+#[inline]
+fn add3(a: V3, b: V3) -> V3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
 }
 #[inline]
 fn dot3(a: V3, b: V3) -> f64 {
@@ -759,6 +769,19 @@ impl<'a> Model<'a> {
         }
     }
 
+    /// The springs at node i: 2 * spring + (0 at its a end, 1 at b).
+    fn incident(&self, i: usize) -> &[u32] {
+        &self.inc[self.inc_offsets[i] as usize..self.inc_offsets[i + 1] as usize]
+    }
+
+    /// Potential energy 1/2 k (l - L)^2 of spring s (system numbering).
+    fn spring_energy(&self, s: usize, x: &[V3]) -> f64 {
+        let [a, b] = self.sys.pairs[s];
+        let d = sub(x[b as usize], x[a as usize]);
+        let e = dot3(d, d).sqrt() - self.sys.rest_length[s];
+        0.5 * self.sys.stiffness[s] * e * e
+    }
+
     /// Sum per-spring vectors `w` (acting +w on a, -w on b) into per-node
     /// `out`, in the force order.
     fn gather_into(&self, w: &[V3], out: &mut [V3]) {
@@ -768,9 +791,7 @@ impl<'a> Model<'a> {
                 for (k, o) in chunk.iter_mut().enumerate() {
                     let i = c * CHUNK + k;
                     let mut acc = [0.0; 3];
-                    for e in
-                        &self.inc[self.inc_offsets[i] as usize..self.inc_offsets[i + 1] as usize]
-                    {
+                    for e in self.incident(i) {
                         let wv = w[(*e >> 1) as usize];
                         if e & 1 == 0 {
                             for a in 0..3 {
@@ -922,6 +943,10 @@ impl<'a> Model<'a> {
         let blocks = x_out.chunks_mut(SUM_BLOCK).zip(vs.chunks_mut(SUM_BLOCK));
         for (j, (xb, vb)) in blocks.enumerate() {
             let i0 = start + j * SUM_BLOCK;
+            // The velocities before the step, for the work of the step's
+            // damping and contact forces.
+            let mut v_old = [[0.0; 3]; SUM_BLOCK];
+            v_old[..vb.len()].copy_from_slice(vb);
             let e = 3 * (i0 - start)..3 * (i0 - start + xb.len());
             let c = 3 * i0..3 * (i0 + xb.len());
             let flat = FlatBlock {
@@ -939,21 +964,23 @@ impl<'a> Model<'a> {
             // Pinned nodes need no zeroing: their velocity is zero from the
             // start, the update adds no acceleration and the ground none
             // (tested).
-            for (v, m) in vb.iter().zip(m) {
-                power += m * dot3(*v, *v);
-            }
             match ground {
-                // Only blocks with a node not above the plane (or NaN)
-                // need the per-node projection.
+                // Only blocks with a node below the plane (or NaN) need the
+                // per-node contact.
                 Some(g) if xb.iter().any(|x| x[2] < 0.0 || x[2].is_nan()) => {
-                    for ((x, v), &m) in xb.iter_mut().zip(vb).zip(m) {
-                        if let Some((r, _)) = ground_node(x, v, m, self.gravity, g, slow) {
+                    for (((x, v), vo), &m) in xb.iter_mut().zip(vb.iter_mut()).zip(&v_old).zip(m) {
+                        if let Some(r) = ground_node(x, v, *vo, m, dt, g, slow) {
                             removed += r;
                         }
                     }
                 }
                 Some(_) => {}
                 None => lowest = xb.iter().fold(lowest, |low, x| low.min(x[2])),
+            }
+            // The damping force -b m v_old against the step's mean
+            // velocity: m v_old . (v_old + v) (times b dt / 2 when summed).
+            for ((v, vo), m) in vb.iter().zip(&v_old).zip(m) {
+                power += m * dot3(*vo, add3(*vo, *v));
             }
             (sums.power[j], sums.removed[j], sums.lowest[j]) = (power, removed, lowest);
         }
@@ -1111,12 +1138,15 @@ fn force(xa: V3, xb: V3, k: f64, l0: f64) -> V3 {
     [c * d[0], c * d[1], c * d[2]]
 }
 
-/// After a midpoint or implicit step: zero the pinned nodes' velocities,
-/// then apply the ground (adding what it removes to `dissipated`) or track
-/// the deepest point without one.
+/// After a midpoint or implicit step from velocities `v_before`: zero the
+/// pinned nodes' velocities, then apply the ground (adding the energy it
+/// removes to `dissipated`) or track the deepest point without one. The
+/// implicit step, like symplectic Euler, moves x by dt times the new v, so
+/// the contact books its leapfrog work (see [`ground_node`]).
 fn pin_and_ground(
     model: &Model,
     state: &mut State,
+    v_before: &[V3],
     settings: &SimSettings,
     slow: f64,
     dissipated: &mut f64,
@@ -1128,12 +1158,46 @@ fn pin_and_ground(
         }
     }
     match &settings.ground {
+        Some(g) if matches!(settings.scheme, Scheme::Midpoint(_)) => {
+            // The midpoint step ends with x and v at the same instant, so
+            // the contact's work is the whole energy change it makes:
+            // kinetic, gravitational and the touched springs'.
+            let touching: Vec<usize> = (0..state.x.len())
+                .filter(|&i| state.x[i][2] < 0.0)
+                .collect();
+            if touching.is_empty() {
+                return;
+            }
+            let mut springs: Vec<usize> = touching
+                .iter()
+                .flat_map(|&i| model.incident(i).iter().map(|e| (e / 2) as usize))
+                .collect();
+            springs.sort_unstable();
+            springs.dedup();
+            let energy = |state: &State| {
+                let nodes = touching.iter().map(|&i| {
+                    let (x, v, m) = (state.x[i], state.v[i], model.sys.masses[i]);
+                    0.5 * m * dot3(v, v) - m * dot3(settings.gravity, x)
+                });
+                nodes.sum::<f64>()
+                    + springs
+                        .iter()
+                        .map(|&s| model.spring_energy(s, &state.x))
+                        .sum::<f64>()
+            };
+            let before = energy(state);
+            for &i in &touching {
+                let (x, v) = (&mut state.x[i], &mut state.v[i]);
+                let m = model.sys.masses[i];
+                ground_node(x, v, v_before[i], m, settings.dt, g, slow);
+            }
+            *dissipated += before - energy(state);
+        }
         Some(g) => {
             for i in 0..state.x.len() {
                 let (x, v) = (&mut state.x[i], &mut state.v[i]);
-                if let Some((r, _)) =
-                    ground_node(x, v, model.sys.masses[i], settings.gravity, g, slow)
-                {
+                let m = model.sys.masses[i];
+                if let Some(r) = ground_node(x, v, v_before[i], m, settings.dt, g, slow) {
                     *dissipated += r;
                 }
             }
@@ -1145,38 +1209,51 @@ fn pin_and_ground(
     }
 }
 
-/// The ground on one node: if it is below z = 0, put it on the plane and
-/// apply restitution and friction; returns the kinetic plus gravitational
-/// energy removed and the depth it was at.
+/// The ground on one node whose step (from velocity `v_old`) ended at `x`
+/// with velocity `v`: if `x` is below z = 0, the contact impulse of the
+/// module doc, applied to `v` and, times dt, to `x` (the position follows
+/// the velocity, as in the step). Returns the energy the impulse removed:
+/// minus its work J . (v_old + v') / 2, J = m (v' - v). This pairing makes
+/// the books exact for the leapfrog energy 1/2 m v_old.v' + U(x): a node
+/// resting on the plane (v_old = v' = 0) loses nothing, and an impact at
+/// approach speed w loses 1/2 m (1 - e^2) w^2.
 #[inline(always)]
 fn ground_node(
     x: &mut V3,
     v: &mut V3,
+    v_old: V3,
     m: f64,
-    gravity: V3,
+    dt: f64,
     ground: &Ground,
     slow: f64,
-) -> Option<(f64, f64)> {
+) -> Option<f64> {
     if x[2] >= 0.0 {
         return None;
     }
-    let before = 0.5 * m * dot3(*v, *v) - m * dot3(gravity, *x);
-    let depth = -x[2];
-    x[2] = 0.0;
-    let vn = v[2];
-    if vn < 0.0 {
-        let e = if -vn < slow { 0.0 } else { ground.restitution };
-        let dvn = -(1.0 + e) * vn;
-        v[2] = -e * vn;
-        let vt = (v[0] * v[0] + v[1] * v[1]).sqrt();
-        if vt > 0.0 {
-            let scale = (1.0 - ground.friction * dvn / vt).max(0.0);
-            v[0] *= scale;
-            v[1] *= scale;
+    let v_step = *v;
+    let approach = (-v_old[2]).max(0.0);
+    let e = if approach < slow {
+        0.0
+    } else {
+        ground.restitution
+    };
+    // The normal velocity change that ends the step at height e w dt
+    // (on the plane for a resting contact).
+    let z = e * approach * dt;
+    let dvn = (z - x[2]) / dt;
+    x[2] = z;
+    v[2] += dvn;
+    let vt = (v[0] * v[0] + v[1] * v[1]).sqrt();
+    if vt > 0.0 {
+        let scale = (1.0 - ground.friction * dvn / vt).max(0.0);
+        for c in 0..2 {
+            let dv = (scale - 1.0) * v[c];
+            v[c] += dv;
+            x[c] += dt * dv;
         }
     }
-    let after = 0.5 * m * dot3(*v, *v) - m * dot3(gravity, *x);
-    Some((before - after, depth))
+    let impulse = sub(*v, v_step);
+    Some(-0.5 * m * dot3(impulse, add3(v_old, *v)))
 }
 
 fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
@@ -1298,9 +1375,11 @@ pub fn run(
     let mut scratch = Scratch::default();
     let b = sys.damping;
     let springs = sys.pairs.len() as u64;
+    let mut v_before = state.v.clone();
     for frame in 1..settings.frames {
         for k in 0..settings.frame_every {
             let step = (frame - 1) * settings.frame_every + k + 1;
+            v_before.copy_from_slice(&state.v);
             match settings.scheme {
                 Scheme::Euler => unreachable!("symplectic Euler steps in euler_threaded"),
                 Scheme::Midpoint(sub_n) => {
@@ -1320,6 +1399,7 @@ pub fn run(
             pin_and_ground(
                 &model,
                 &mut state,
+                &v_before,
                 settings,
                 slow,
                 &mut dissipated,
@@ -1377,7 +1457,7 @@ fn add_step_sums(
     dissipated: &mut f64,
     summary: &mut RunSummary,
 ) {
-    *dissipated += damping * power.iter().fold(0.0, |s, p| s + p) * dt;
+    *dissipated += 0.5 * damping * power.iter().fold(0.0, |s, p| s + p) * dt;
     if ground {
         *dissipated += removed.iter().fold(0.0, |s, r| s + r);
     } else {
@@ -2484,6 +2564,96 @@ mod tests {
             eprintln!("{scheme:?}: {} frames, rise {rise:.4} m, final KE {left:.3e} J of {released:.3e} J", com_z.len());
             assert!(min_z < 1e-6);
         }
+    }
+
+    /// K + U + G + dissipated - W per frame, relative to the first.
+    fn ledger_drift(frames: &[Frame]) -> f64 {
+        let total =
+            |e: &Energy| e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work;
+        let e0 = total(&frames[0].energy);
+        frames
+            .iter()
+            .map(|f| (total(&f.energy) - e0).abs() / e0.abs())
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn dropped_chairs_energy_ledger_closes_with_contact_and_friction() {
+        // The falling chair of the pipeline (tilted, spinning, bouncing with
+        // restitution 0.5 and friction 0.5, then resting): damping and
+        // contact books account for all the energy it loses.
+        let sys = chair(2e5, 2.0);
+        let pl = Placement {
+            tilt: Some(([1.0, 1.0, 0.0], 20f64.to_radians())),
+            height: Some(0.3),
+            spin: [0.0, 2.0, 0.0],
+            ..Default::default()
+        };
+        for (scheme, bound) in [(Scheme::Euler, 0.01), (Scheme::Midpoint(4), 1e-3)] {
+            let dt = recommended_dt(&sys, scheme);
+            let frame_every = (0.004 / dt).ceil() as usize;
+            let s = SimSettings {
+                scheme,
+                dt,
+                frame_every,
+                frames: (3.0 / (dt * frame_every as f64)) as usize,
+                ground: Some(Ground {
+                    restitution: 0.5,
+                    friction: 0.5,
+                }),
+                ..Default::default()
+            };
+            let (frames, _) = collect(&sys, &s, place(&sys, &pl).unwrap());
+            let drift = ledger_drift(&frames);
+            let (first, last) = (&frames[0].energy, &frames.last().unwrap().energy);
+            eprintln!(
+                "{scheme:?}: ledger drift {drift:.2e}, lost {:.3} J",
+                last.damping_loss
+            );
+            assert!(drift < bound, "{scheme:?}: ledger off by {drift:.3e}");
+            // The books are not trivially closed: most of the fall's energy
+            // went into them.
+            let released = first.gravitational - last.gravitational + first.kinetic;
+            assert!(last.damping_loss > 0.9 * released, "{scheme:?}: {last:?}");
+        }
+    }
+
+    #[test]
+    fn a_block_resting_on_the_ground_loses_nothing_more() {
+        // Put down gently, it settles; at rest the contact does no work, so
+        // the losses stop growing (the old projection booked 1/2 m a^2 dt^2
+        // per contact node and step, forever).
+        let sys = block([3, 3, 2], 5.0);
+        let pl = Placement {
+            height: Some(0.0),
+            ..Default::default()
+        };
+        let dt = recommended_dt(&sys, Scheme::Euler);
+        let s = SimSettings {
+            scheme: Scheme::Euler,
+            dt,
+            frame_every: (0.01 / dt).ceil() as usize,
+            frames: 400,
+            ground: Some(Ground {
+                restitution: 0.5,
+                friction: 0.5,
+            }),
+            ..Default::default()
+        };
+        let (frames, _) = collect(&sys, &s, place(&sys, &pl).unwrap());
+        let n = frames.len();
+        let (mid, last) = (&frames[n / 2].energy, &frames[n - 1].energy);
+        assert!(
+            last.kinetic < 1e-9 * last.strain.max(1e-30) + 1e-12,
+            "{last:?}"
+        );
+        let growth = last.damping_loss - mid.damping_loss;
+        let scale = frames[0].energy.gravitational;
+        assert!(
+            growth.abs() < 1e-6 * scale,
+            "losses grew {growth} J at rest: {mid:?} -> {last:?}"
+        );
+        assert!(ledger_drift(&frames) < 1e-3);
     }
 
     #[test]
