@@ -66,10 +66,13 @@ $(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) $$(call settings,$(MUSCLE_OUT)/.setting
 
 # --- pyramid ---
 # Multiresolution hierarchy (the paper's Table 1). Fixed (bottom) and loaded
-# (top) node sets: the nodes within 4 mm of each end of the muscle along its
-# principal axis. (vx-pyramid's default, the extreme points only, matches
-# Table 1's small counts but can leave a coarse level's fixed nodes on one
-# line, which does not pin the body.)
+# (top) regions: the scan's boundary faces within 4 mm of each end of the
+# muscle along its principal axis, resolved once and inherited by every
+# level (vx-pyramid's default --region faces), so every level poses the same
+# problem: the load a uniform traction over the top faces (same resultant
+# and moment), every level covering the whole muscle with the scan's mass.
+# Add "--fill 0.5 --region nodes" for the paper's thresholded levels with
+# per-level node sets.
 MUSCLE_LEVELS ?= 1,2,4,8,16
 MUSCLE_PYRAMID_OPTS ?= --fixed bottom:long:4mm --loaded top:long:4mm
 MUSCLE_HIERARCHY := $(MUSCLE_OUT)/hierarchy.h5

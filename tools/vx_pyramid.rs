@@ -13,7 +13,7 @@ use voxsim::pyramid::{self, PyramidSettings, Selector};
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-pyramid",
-    after_help = "Examples:\n  vx-pyramid labels.h5 -o hierarchy.h5\n  vx-pyramid labels.h5 -o h.h5 --levels 1,2,4 --fixed bottom:long:4mm --loaded top:long:4mm",
+    after_help = "Examples:\n  vx-pyramid labels.h5 -o hierarchy.h5\n  vx-pyramid labels.h5 -o h.h5 --levels 1,2,4 --fixed bottom:long:4mm --loaded top:long:4mm\n  vx-pyramid labels.h5 -o h.h5 --fill 0.5 --region nodes",
     version,
     about,
     long_about = "Build the multiresolution voxel hierarchy of a labelled object.\n\n\
@@ -22,13 +22,25 @@ file with one group /levels/<s> per level (s = voxel size in scan voxels) holdin
 hexahedral elements (VTK_HEXAHEDRON corner order), shared nodes, mean intensity, majority label, \
 the fixed and loaded node sets and maps of every node into each coarser level; plus an XDMF \
 sidecar (same name, .xmf) that opens every level in ParaView or VisIt.\n\n\
-Method: a coarse voxel is occupied when at least --fill of the scan voxels it covers are (a \
-mip-map of the mask, paper section 3). Only the largest face-connected piece is kept at each \
-level (edge- or corner-connected pieces make the stiffness matrix singular); --keep-all keeps all.\n\n\
-Node-set selectors (lengths in metres or with a mm suffix): none; half-spaces such as z<0.004 or \
-x>=12mm; box:X0,Y0,Z0,X1,Y1,Z1; bottom:AXIS:D and top:AXIS:D, the nodes within D of the level's \
-lowest/highest node along AXIS (x, y, z, or long = the principal axis of the object); A&B for both. \
-A selector that selects no node on some level is an error naming the level.\n\n\
+Method: by default a coarse voxel exists wherever any scan voxel under it is part of the \
+object, so every level covers the whole object; each voxel stores the fraction of it the object \
+fills (dataset fraction), by which vx-assemble scales density and Young's modulus, so every level \
+has the scan's mass. --fill F keeps instead only voxels at least F full (the paper's mip-map with a \
+threshold, section 3; levels then differ in volume and mass). Only the largest face-connected \
+piece of the scan is kept (edge- or corner-connected pieces make the stiffness matrix singular); \
+--keep-all keeps all.\n\n\
+Supports and loads (--region faces, the default): --fixed and --loaded select boundary faces of \
+the scan object, by their centres, once; every level inherits them. A load is a uniform traction \
+over its faces: each node carries the integral of its shape function over them (dataset \
+load_weights, m^2), so every level has the same resultant and moment. A node is fixed when the \
+support area its shape function integrates is at least a quarter of one face of the level's \
+voxels (on the scan level: every corner of a support face); where that leaves fewer than three \
+non-collinear nodes the next largest are added, and a level where no three exist is an error. \
+--region nodes applies the selectors to each level's nodes instead (the load then spread evenly).\n\n\
+Selectors (lengths in metres or with a mm suffix): none; half-spaces such as z<0.004 or \
+x>=12mm; box:X0,Y0,Z0,X1,Y1,Z1; bottom:AXIS:D and top:AXIS:D, the faces (or nodes) within D of \
+the lowest/highest one along AXIS (x, y, z, or long = the principal axis of the object); A&B for \
+both. A selector that selects nothing is an error.\n\n\
 Reference: the paper's Table 1 (vx-info prints it for the output)."
 )]
 struct Args {
@@ -45,9 +57,14 @@ struct Args {
         value_name = "S,S,..."
     )]
     levels: Vec<u32>,
-    /// Minimum occupied fraction of a coarse voxel's scan voxels, in (0, 1].
-    #[arg(long, default_value_t = 0.5, value_parser = voxsim::app::fraction)]
-    fill: f64,
+    /// Keep only coarse voxels at least this fraction full, in (0, 1]
+    /// (default: every voxel covering the object; needs --region nodes).
+    #[arg(long, value_parser = voxsim::app::fraction)]
+    fill: Option<f64>,
+    /// How --fixed and --loaded select: boundary faces of the scan
+    /// inherited by every level, or each level's nodes.
+    #[arg(long, value_enum, default_value_t = RegionArg::Faces)]
+    region: RegionArg,
     /// Keep every piece instead of the largest face-connected one.
     #[arg(long)]
     keep_all: bool,
@@ -64,6 +81,12 @@ struct Args {
     common: CommonArgs,
 }
 voxsim::impl_has_common!(Args);
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum RegionArg {
+    Faces,
+    Nodes,
+}
 
 fn main() {
     app::run("vx-pyramid", try_main)
@@ -85,7 +108,14 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
     let settings = PyramidSettings {
         scales: args.levels.clone(),
-        fill: args.fill,
+        coarsen: match args.fill {
+            Some(f) => pyramid::Coarsen::Fill(f),
+            None => pyramid::Coarsen::Cover,
+        },
+        region: match args.region {
+            RegionArg::Faces => pyramid::Region::Faces,
+            RegionArg::Nodes => pyramid::Region::Nodes,
+        },
         keep_all: args.keep_all,
         fixed,
         loaded,

@@ -104,6 +104,13 @@ pub struct Level {
     pub fixed_nodes: Vec<u32>,
     /// Node indices that carry the applied load.
     pub loaded_nodes: Vec<u32>,
+    /// Per loaded node, its share of the loaded surface, m^2: the integral
+    /// of its shape function over the loaded scan faces (a traction t
+    /// gives it the force t w). Empty: the load is spread evenly.
+    pub load_weights: Vec<f64>,
+    /// Per voxel, the fraction of its volume the scan object occupies
+    /// (empty: every voxel full).
+    pub fraction: Vec<f64>,
     /// Maps of this level's nodes into each coarser level.
     pub maps: Vec<LevelMap>,
 }
@@ -157,6 +164,21 @@ pub struct FemSystem {
     /// Sorted DOF indices held at zero displacement.
     pub fixed_dofs: Vec<u32>,
     pub loaded_nodes: Vec<u32>,
+    /// Per loaded node, its share of the loaded surface, m^2 (see
+    /// [`Level::load_weights`]; empty: the load is spread evenly).
+    pub load_weights: Vec<f64>,
+}
+
+/// The fraction of a total force each of `n` loaded nodes carries: by its
+/// surface share where `weights` are given (a uniform traction), evenly
+/// otherwise.
+pub fn load_shares(n: usize, weights: &[f64]) -> Vec<f64> {
+    if weights.len() == n && n > 0 {
+        let total: f64 = weights.iter().sum();
+        weights.iter().map(|w| w / total).collect()
+    } else {
+        vec![1.0 / n.max(1) as f64; n]
+    }
 }
 
 impl FemSystem {

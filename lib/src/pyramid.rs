@@ -302,13 +302,40 @@ impl Selector {
 // ---------------------------------------------------------------------------
 // Settings and report
 
+/// Which coarse voxels exist.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Coarsen {
+    /// Every coarse voxel that covers an object voxel (the multigrid rule):
+    /// each level covers the whole object, and its voxels carry their
+    /// occupied volume fraction, by which vx-assemble scales density and
+    /// modulus, so every level has the scan's mass.
+    Cover,
+    /// Voxels at least this fraction (in (0, 1]) full (the paper's
+    /// mip-mapping with a threshold; volume and mass differ per level).
+    Fill(f64),
+}
+
+/// How the fixed and loaded selectors become node sets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Region {
+    /// A selector picks boundary faces of the scan object (by their
+    /// centres), once; every level inherits them: loads as a uniform
+    /// traction (per node, the integral of its shape function over the
+    /// loaded faces), supports by the rule of [`support_nodes`].
+    Faces,
+    /// A selector picks each level's nodes directly (the node-set form).
+    Nodes,
+}
+
 /// What vx-pyramid builds.
 #[derive(Debug, Clone)]
 pub struct PyramidSettings {
     /// Voxel sizes in scan voxels.
     pub scales: Vec<u32>,
-    /// Minimum occupied fraction of a coarse voxel, in (0, 1].
-    pub fill: f64,
+    /// Which coarse voxels exist.
+    pub coarsen: Coarsen,
+    /// How `fixed` and `loaded` select.
+    pub region: Region,
     /// Keep every piece instead of the largest face-connected component.
     pub keep_all: bool,
     pub fixed: Selector,
@@ -319,7 +346,8 @@ impl Default for PyramidSettings {
     fn default() -> Self {
         PyramidSettings {
             scales: DEFAULT_SCALES.to_vec(),
-            fill: 0.5,
+            coarsen: Coarsen::Cover,
+            region: Region::Faces,
             keep_all: false,
             fixed: DEFAULT_FIXED.parse().expect("default selector parses"),
             loaded: DEFAULT_LOADED.parse().expect("default selector parses"),
@@ -445,8 +473,13 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
             labels.mask.dim()
         );
     }
-    if !(settings.fill > 0.0 && settings.fill <= 1.0) {
-        bail!("--fill must be in (0, 1], found {}", settings.fill);
+    if let Coarsen::Fill(fill) = settings.coarsen {
+        if !(fill > 0.0 && fill <= 1.0) {
+            bail!("--fill must be in (0, 1], found {fill}");
+        }
+        if settings.region == Region::Faces {
+            bail!("--fill keeps only well-filled coarse voxels, so the scan's faces need not lie in any: use --region nodes with --fill, or drop --fill");
+        }
     }
     // Scan occupancy, linear x-fastest, same as the [z][y][x] arrays.
     let mask = labels.mask.as_standard_layout();
@@ -490,22 +523,57 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
     report.long_axis = long_axis;
 
     let tol = 1e-6 * labels.spacing.iter().copied().fold(f64::INFINITY, f64::min);
+    let faces = match settings.region {
+        Region::Faces => {
+            let all = boundary_faces(scan, &occ, labels.spacing, labels.origin);
+            let pick = |name: &str, sel: &Selector| -> Result<Vec<Face>> {
+                let centres: Vec<[f64; 3]> = all.iter().map(|f| f.centre).collect();
+                let chosen: Vec<Face> = sel
+                    .select(&centres, long_axis, tol)
+                    .into_iter()
+                    .map(|i| all[i as usize])
+                    .collect();
+                if chosen.is_empty() && !matches!(sel, Selector::None) {
+                    let (lo, hi) = bounds(&centres);
+                    bail!(
+                        "the {name} selector \"{sel}\" selects no boundary face of the scan object (face centres span x {:.6}..{:.6}, y {:.6}..{:.6}, z {:.6}..{:.6} m); widen the selector",
+                        lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]
+                    );
+                }
+                Ok(chosen)
+            };
+            Some((
+                pick("fixed", &settings.fixed)?,
+                pick("loaded", &settings.loaded)?,
+            ))
+        }
+        Region::Nodes => None,
+    };
     let mut levels = Vec::with_capacity(scales.len());
     for &s in &scales {
         let (level, dropped, pieces) =
             build_level(labels, scan, &occ, &intensity, &classes, s, settings)?;
         let mut level = level;
-        for (name, sel, out) in [
-            ("fixed", &settings.fixed, &mut level.fixed_nodes),
-            ("loaded", &settings.loaded, &mut level.loaded_nodes),
-        ] {
-            *out = sel.select(&level.nodes, long_axis, tol);
-            if out.is_empty() && !matches!(sel, Selector::None) {
-                let (lo, hi) = bounds(&level.nodes);
-                bail!(
-                    "level {s}: the {name} selector \"{sel}\" selects no node (level {s} spans x {:.6}..{:.6}, y {:.6}..{:.6}, z {:.6}..{:.6} m); widen the selector or drop level {s}",
-                    lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]
-                );
+        match &faces {
+            Some((fixed, loaded)) => {
+                let w = face_weights(&level, loaded);
+                (level.loaded_nodes, level.load_weights) = w.into_iter().unzip();
+                level.fixed_nodes = support_nodes(&level, fixed)?;
+            }
+            None => {
+                for (name, sel, out) in [
+                    ("fixed", &settings.fixed, &mut level.fixed_nodes),
+                    ("loaded", &settings.loaded, &mut level.loaded_nodes),
+                ] {
+                    *out = sel.select(&level.nodes, long_axis, tol);
+                    if out.is_empty() && !matches!(sel, Selector::None) {
+                        let (lo, hi) = bounds(&level.nodes);
+                        bail!(
+                            "level {s}: the {name} selector \"{sel}\" selects no node (level {s} spans x {:.6}..{:.6}, y {:.6}..{:.6}, z {:.6}..{:.6} m); widen the selector or drop level {s}",
+                            lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]
+                        );
+                    }
+                }
             }
         }
         report.level_dropped.push((s, dropped, pieces));
@@ -621,15 +689,18 @@ fn build_level(
             }
         }
     }
-    let need = settings.fill * (su * su * su) as f64;
+    let need = match settings.coarsen {
+        Coarsen::Cover => 0.0,
+        Coarsen::Fill(fill) => fill * (su * su * su) as f64,
+    };
     let mut cocc: Vec<bool> = count
         .iter()
         .map(|&c| c > 0 && c as f64 >= need - 1e-9)
         .collect();
     if !cocc.iter().any(|&o| o) {
         bail!(
-            "level {s}: no voxel of size {s} is at least {} full (--fill); lower --fill or drop level {s} from --levels",
-            settings.fill
+            "level {s}: no voxel of size {s} is at least {need:.0} of {} scan voxels full (--fill); lower --fill or drop level {s} from --levels",
+            su * su * su
         );
     }
     let (dropped, pieces) = if settings.keep_all {
@@ -641,6 +712,7 @@ fn build_level(
     // Voxels in (k, j, i) order with their mean intensity and majority label
     // over the object voxels they cover.
     let mut voxels = Vec::new();
+    let mut fraction = Vec::new();
     let mut mean = Vec::new();
     let mut material = Vec::new();
     let mut hist: Vec<(u8, u32)> = Vec::new();
@@ -650,6 +722,7 @@ fn build_level(
         }
         let [ci, cj, ck] = grid.ijk(n);
         voxels.push([ci as i32, cj as i32, ck as i32]);
+        fraction.push(count[n] as f64 / (su * su * su) as f64);
         let mut sum = 0.0f64;
         let mut cnt = 0u32;
         hist.clear();
@@ -749,11 +822,205 @@ fn build_level(
             material,
             fixed_nodes: Vec::new(),
             loaded_nodes: Vec::new(),
+            load_weights: Vec::new(),
+            fraction: if settings.coarsen == Coarsen::Cover {
+                fraction
+            } else {
+                Vec::new()
+            },
             maps: Vec::new(),
         },
         dropped,
         pieces,
     ))
+}
+
+// ---------------------------------------------------------------------------
+// Supports and loads as regions of the scan's surface
+
+/// A boundary face of the scan object: a face of an object voxel whose
+/// neighbour across it is empty (or outside the volume).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Face {
+    /// The object voxel it bounds (scan lattice index).
+    pub voxel: [usize; 3],
+    pub centre: [f64; 3],
+    /// The centre in scan lattice units (exact).
+    pub lattice: [f64; 3],
+    /// m^2.
+    pub area: f64,
+}
+
+/// Every boundary face of `occ`, in voxel order, then -x, +x, -y, +y, -z, +z.
+fn boundary_faces(scan: Grid, occ: &[bool], spacing: [f64; 3], origin: [f64; 3]) -> Vec<Face> {
+    let mut faces = Vec::new();
+    for (n, _) in occ.iter().enumerate().filter(|(_, &o)| o) {
+        let ijk = scan.ijk(n);
+        for a in 0..3 {
+            for side in [0usize, 1] {
+                let open = if side == 0 {
+                    ijk[a] == 0 || {
+                        let mut q = ijk;
+                        q[a] -= 1;
+                        !occ[scan.idx(q[0], q[1], q[2])]
+                    }
+                } else {
+                    ijk[a] + 1 == scan.dims[a] || {
+                        let mut q = ijk;
+                        q[a] += 1;
+                        !occ[scan.idx(q[0], q[1], q[2])]
+                    }
+                };
+                if !open {
+                    continue;
+                }
+                let lattice = [0, 1, 2].map(|b| {
+                    let offset = if b == a { side as f64 } else { 0.5 };
+                    ijk[b] as f64 + offset
+                });
+                let centre = [0, 1, 2].map(|b| origin[b] + lattice[b] * spacing[b]);
+                let area = (0..3).filter(|&b| b != a).map(|b| spacing[b]).product();
+                faces.push(Face {
+                    voxel: ijk,
+                    centre,
+                    lattice,
+                    area,
+                });
+            }
+        }
+    }
+    faces
+}
+
+/// Per node of `level`, the integral of its trilinear shape function over
+/// `faces` (m^2), by the face-centre rule, exact for the bilinear shape
+/// functions on a face (a scan face lies in one coarse voxel: the one
+/// holding its scan voxel, which exists under [`Coarsen::Cover`]).
+fn node_face_integrals(level: &Level, faces: &[Face], per_face: impl Fn(&Face) -> f64) -> Vec<f64> {
+    let grid = Grid {
+        dims: level.grid_dims,
+    };
+    let mut elem_at = vec![u32::MAX; grid.len()];
+    for (e, v) in level.voxels.iter().enumerate() {
+        elem_at[grid.idx(v[0] as usize, v[1] as usize, v[2] as usize)] = e as u32;
+    }
+    let s = level.scale as usize;
+    let mut w = vec![0.0; level.nodes.len()];
+    for f in faces {
+        let cv = f.voxel.map(|i| i / s);
+        let e = elem_at[grid.idx(cv[0], cv[1], cv[2])];
+        assert!(e != u32::MAX, "a scan face outside the cover of level {s}");
+        // Local coordinates from the lattice (not from node positions), so
+        // a face on a coarse voxel's side gives its far nodes exactly 0.
+        let local = [0, 1, 2].map(|a| f.lattice[a] / s as f64 - cv[a] as f64);
+        let nw = trilinear_weights(local);
+        for (c, &node) in level.elements[e as usize].iter().enumerate() {
+            w[node as usize] += nw[c] * per_face(f);
+        }
+    }
+    w
+}
+
+/// The loaded nodes of `level` with their surface shares (m^2): the
+/// nodes whose shape function is non-zero on a loaded face, in node order.
+/// The shares sum to the loaded area, and their first moment is the
+/// faces' (sum w_i x_i = sum A_f c_f, trilinear interpolation being exact
+/// for linear functions), so a uniform traction has the same resultant and
+/// moment on every level.
+fn face_weights(level: &Level, faces: &[Face]) -> Vec<(u32, f64)> {
+    if faces.is_empty() {
+        return Vec::new();
+    }
+    let w = node_face_integrals(level, faces, |f| f.area);
+    let scale = w.iter().copied().fold(0.0, f64::max);
+    w.iter()
+        .enumerate()
+        .filter(|(_, &x)| x > 1e-12 * scale)
+        .map(|(i, &x)| (i as u32, x))
+        .collect()
+}
+
+/// The fixed nodes of `level` for the support `faces`. Rule: a node is
+/// fixed when the support its shape function integrates is at least a
+/// quarter of one face of this level's voxels (each scan face measured
+/// against a level voxel face of its own orientation), or of the largest
+/// node's integral where that is less (a support smaller than a coarse
+/// face). On the scan level that is every corner of a support face; on a
+/// coarse level, every node of a fully supported coarse face, and for
+/// small supports (thin prongs) the nodes nearest to each piece. Where that leaves fewer than three non-collinear nodes, the
+/// nodes with the next largest integrals are added until it does not; a
+/// level where even every node touching the support is collinear is an
+/// error.
+pub fn support_nodes(level: &Level, faces: &[Face]) -> Result<Vec<u32>> {
+    if faces.is_empty() {
+        return Ok(Vec::new());
+    }
+    // Each scan face counts as its share of the level's voxel face of the
+    // same orientation, 1 / s^2, so anisotropic voxels need no areas.
+    let s = level.scale as f64;
+    let w = node_face_integrals(level, faces, |_| 1.0 / (s * s));
+    let largest = w.iter().copied().fold(0.0, f64::max);
+    let quarter = 0.25 * largest.min(1.0);
+    let mut fixed: Vec<u32> = (0..w.len())
+        .filter(|&i| w[i] >= quarter * (1.0 - 1e-9))
+        .map(|i| i as u32)
+        .collect();
+    if !non_collinear(level, &fixed) {
+        let mut rest: Vec<u32> = (0..w.len() as u32)
+            .filter(|&i| w[i as usize] > 0.0 && w[i as usize] < quarter * (1.0 - 1e-9))
+            .collect();
+        rest.sort_by(|&a, &b| w[b as usize].total_cmp(&w[a as usize]).then(a.cmp(&b)));
+        for n in rest {
+            fixed.push(n);
+            if non_collinear(level, &fixed) {
+                break;
+            }
+        }
+        fixed.sort_unstable();
+        if !non_collinear(level, &fixed) {
+            bail!(
+                "level {}: the support touches only {} collinear node(s), so the level would be free to rotate; widen --fixed or drop level {}",
+                level.scale,
+                fixed.len(),
+                level.scale
+            );
+        }
+    }
+    Ok(fixed)
+}
+
+/// Whether `nodes` of `level` include three that are not on one line.
+fn non_collinear(level: &Level, nodes: &[u32]) -> bool {
+    let Some(&first) = nodes.first() else {
+        return false;
+    };
+    let p0 = level.nodes[first as usize];
+    let d = |n: u32| {
+        let p = level.nodes[n as usize];
+        [p[0] - p0[0], p[1] - p0[1], p[2] - p0[2]]
+    };
+    let norm2 = |v: [f64; 3]| v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    let Some(far) = nodes
+        .iter()
+        .copied()
+        .max_by(|&a, &b| norm2(d(a)).total_cmp(&norm2(d(b))))
+    else {
+        return false;
+    };
+    let u = d(far);
+    let len2 = norm2(u);
+    if len2 == 0.0 {
+        return false;
+    }
+    nodes.iter().any(|&n| {
+        let v = d(n);
+        let c = [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ];
+        norm2(c) > 1e-12 * len2 * len2
+    })
 }
 
 // ---------------------------------------------------------------------------
@@ -784,9 +1051,9 @@ pub fn interpolate(level: &Level, e: u32, l: [f64; 3]) -> [f64; 3] {
 /// Map every node of `fine` into `coarse` (a coarser level of the same
 /// hierarchy): the containing coarse element (the lowest-numbered one when
 /// the node lies on shared faces) and trilinear local coordinates; a node
-/// outside the coarse occupancy gets the nearest coarse element (ties: the
-/// lowest-numbered) with local coordinates clamped to [0,1] and
-/// `inside = false`.
+/// outside the coarse occupancy (only under [`Coarsen::Fill`]) gets the
+/// nearest coarse element (ties: the lowest-numbered) with its local
+/// coordinates outside [0,1], and `inside = false`.
 pub fn map_level(fine: &Level, coarse: &Level) -> LevelMap {
     let (sf, sc) = (fine.scale as i64, coarse.scale as i64);
     let gdims = coarse.grid_dims;
@@ -888,7 +1155,9 @@ pub fn map_level(fine: &Level, coarse: &Level) -> LevelMap {
         // The coarse level is never empty, so the search always finds one.
         let (_, e, c) = found.unwrap_or((0.0, 0, [0; 3]));
         element.push(e);
-        local.push([0, 1, 2].map(|a| ((p[a] - c[a] * sc) as f64 / sc as f64).clamp(0.0, 1.0)));
+        // Unclamped: the element's trilinear field extrapolated, exact for
+        // a linear field (a clamped map was not).
+        local.push([0, 1, 2].map(|a| (p[a] - c[a] * sc) as f64 / sc as f64));
         inside.push(false);
     }
     LevelMap {
@@ -973,10 +1242,187 @@ mod tests {
     fn settings(scales: &[u32]) -> PyramidSettings {
         PyramidSettings {
             scales: scales.to_vec(),
-            fill: 0.5,
+            coarsen: Coarsen::Fill(0.5),
+            region: Region::Nodes,
             keep_all: false,
             fixed: "bottom:z:0".parse().unwrap(),
             loaded: "top:z:0".parse().unwrap(),
+        }
+    }
+
+    /// The consistent rules (cover, faces) on `mask` at `scales`.
+    fn consistent(
+        mask: Array3<u8>,
+        scales: &[u32],
+        fixed: &str,
+        loaded: &str,
+    ) -> Result<Hierarchy> {
+        let s = PyramidSettings {
+            scales: scales.to_vec(),
+            fixed: fixed.parse().unwrap(),
+            loaded: loaded.parse().unwrap(),
+            ..Default::default()
+        };
+        build(&labels_from(mask), &s).map(|(h, _)| h)
+    }
+
+    #[test]
+    fn every_level_carries_the_same_load_resultant_moment_and_volume() {
+        // A ball (curved surface, partly filled coarse voxels) with
+        // anisotropic voxels; the load on its upper cap.
+        let mask = ball(24, 9.7);
+        let scan_volume = mask.iter().filter(|&&m| m != 0).count() as f64 * H * 2.0 * H * 1.5 * H;
+        let h = consistent(mask, &[1, 2, 4, 8], "bottom:z:2mm", "top:z:3mm").unwrap();
+        let moments = |l: &Level| {
+            let area: f64 = l.load_weights.iter().sum();
+            let first = [0, 1, 2].map(|a| {
+                l.loaded_nodes
+                    .iter()
+                    .zip(&l.load_weights)
+                    .map(|(&n, w)| w * l.nodes[n as usize][a])
+                    .sum::<f64>()
+            });
+            (area, first)
+        };
+        let (area1, first1) = moments(&h.levels[0]);
+        assert!(area1 > 0.0);
+        for l in &h.levels {
+            assert_eq!(l.loaded_nodes.len(), l.load_weights.len());
+            // Resultant of a uniform traction: the loaded area.
+            let (area, first) = moments(l);
+            assert!(
+                (area - area1).abs() <= 1e-12 * area1,
+                "level {}: {area} vs {area1}",
+                l.scale
+            );
+            // Moment about any point: the first moment of the area.
+            for a in 0..3 {
+                let scale = area1 * 0.1;
+                assert!(
+                    (first[a] - first1[a]).abs() <= 1e-12 * scale,
+                    "level {} axis {a}",
+                    l.scale
+                );
+            }
+            // Volume (so mass, at a fixed density) equal on every level.
+            let v = l.voxel_size.iter().product::<f64>();
+            let volume: f64 = l.fraction.iter().map(|f| f * v).sum();
+            assert_eq!(l.fraction.len(), l.voxels.len());
+            assert!(
+                (volume - scan_volume).abs() <= 1e-12 * scan_volume,
+                "level {}",
+                l.scale
+            );
+            // A support on every level, not on one line.
+            assert!(non_collinear(l, &l.fixed_nodes), "level {}", l.scale);
+            // Every fine node lies in a coarse voxel.
+            for m in &l.maps {
+                assert!(
+                    m.inside.iter().all(|&i| i),
+                    "level {} in {}",
+                    l.scale,
+                    m.coarse_scale
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_thin_branching_shape_is_supported_on_every_level() {
+        // A block with two prongs 2 voxels thick rising from it, held at the
+        // prongs' tips and pulled at the block's bottom. From level 4 a
+        // thresholded level has no prongs (25 % of a voxel each), so today's
+        // rule (--fill 0.5, node selectors) finds no support there; the
+        // consistent levels keep the prongs and inherit the tips.
+        let (nx, ny, nz) = (16, 16, 32);
+        let mask = Array3::from_shape_fn((nz, ny, nx), |(k, j, i)| {
+            let block = k < 8;
+            let prong = (3..5).contains(&j) && ((2..4).contains(&i) || (12..14).contains(&i));
+            (block || prong) as u8
+        });
+        let tips = format!("z>={}", 0.003 + 30.0 * 1.5 * H);
+        let old = PyramidSettings {
+            coarsen: Coarsen::Fill(0.5),
+            region: Region::Nodes,
+            ..settings(&[1, 2, 4, 8])
+        };
+        let old = PyramidSettings {
+            fixed: tips.parse().unwrap(),
+            loaded: "bottom:z:0".parse().unwrap(),
+            ..old
+        };
+        let err = build(&labels_from(mask.clone()), &old)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("level 4") && err.contains("fixed selector"),
+            "{err}"
+        );
+
+        let h = consistent(mask, &[1, 2, 4, 8], &tips, "bottom:z:0").unwrap();
+        for l in &h.levels {
+            assert!(
+                non_collinear(l, &l.fixed_nodes),
+                "level {}: {:?}",
+                l.scale,
+                l.fixed_nodes
+            );
+            // Both prongs are held: fixed nodes on each side of the middle.
+            let xs: Vec<f64> = l
+                .fixed_nodes
+                .iter()
+                .map(|&n| l.nodes[n as usize][0])
+                .collect();
+            let mid = 0.01 + 8.0 * H;
+            assert!(
+                xs.iter().any(|&x| x < mid) && xs.iter().any(|&x| x > mid),
+                "level {}",
+                l.scale
+            );
+            // The level stays one face-connected piece with a non-singular
+            // supported stiffness: a static solve succeeds.
+            let table = crate::fem::assemble::MaterialTable::homogeneous(crate::model::Material {
+                name: "m".into(),
+                label: 2,
+                youngs_modulus: 1e5,
+                poisson_ratio: 0.3,
+                density: 1e3,
+            });
+            let sys = crate::fem::assemble::assemble(l, &table, 0.0, 0.0).unwrap();
+            let load = crate::fem::statics::Load::Total([0.0, 0.0, -1.0]);
+            let u = crate::fem::statics::solve(&sys, &load);
+            assert!(u.is_ok(), "level {}: {:?}", l.scale, u.err());
+        }
+    }
+
+    #[test]
+    fn refining_a_linear_field_is_exact_at_every_fine_node() {
+        // Thresholded levels leave fine nodes outside the coarse voxels;
+        // the map extrapolates their element's field (clamping did not).
+        let (h, _) = build(&labels_from(ball(24, 9.7)), &settings(&[1, 4])).unwrap();
+        let field = |p: [f64; 3]| {
+            [
+                0.3 * p[0] - 0.2 * p[1] + 0.1 * p[2] + 1e-3,
+                -0.1 * p[0] + 0.4 * p[2],
+                0.25 * p[1] - 2e-3,
+            ]
+        };
+        let coarse: Vec<[f64; 3]> = h.levels[1].nodes.iter().map(|&p| field(p)).collect();
+        let fine = crate::refine::Refiner::new(&h, 4, 1)
+            .unwrap()
+            .map(&coarse)
+            .unwrap();
+        let map = &h.levels[0].maps[0];
+        assert!(map.inside.iter().filter(|&&i| !i).count() > 10);
+        for (n, (u, p)) in fine.iter().zip(&h.levels[0].nodes).enumerate() {
+            let want = field(*p);
+            for a in 0..3 {
+                assert!(
+                    (u[a] - want[a]).abs() <= 1e-12 * 1e-2,
+                    "node {n} (inside {}): {u:?} vs {want:?}",
+                    map.inside[n]
+                );
+            }
         }
     }
 
@@ -1094,7 +1540,8 @@ mod tests {
                 for (n, p) in fine.nodes.iter().enumerate() {
                     let e = map.element[n] as usize;
                     let l = map.local[n];
-                    assert!(l.iter().all(|x| (0.0..=1.0).contains(x)));
+                    let in_unit = l.iter().all(|x| (0.0..=1.0).contains(x));
+                    assert_eq!(in_unit, map.inside[n], "node {n}: {l:?}");
                     // Independent inside test: some coarse closed box holds p.
                     let best = (0..coarse.voxels.len())
                         .map(|c| closed_box_dist2(coarse, c, *p))
@@ -1105,18 +1552,17 @@ mod tests {
                         "fine {} node {n} in level {}",
                         fine.scale, coarse.scale
                     );
+                    // Inside or out, the element's trilinear map gives
+                    // the node back (outside: extrapolated, unclamped).
                     let q = interpolate(coarse, e as u32, l);
-                    if inside {
-                        for a in 0..3 {
-                            assert!((q[a] - p[a]).abs() <= tol, "node {n}: {q:?} vs {p:?}");
-                        }
-                    } else {
+                    for a in 0..3 {
+                        assert!((q[a] - p[a]).abs() <= tol, "node {n}: {q:?} vs {p:?}");
+                    }
+                    if !inside {
                         outside_seen += 1;
-                        // Nearest element, and the clamped point is its closest point.
+                        // The nearest element.
                         let d2 = closed_box_dist2(coarse, e, *p);
                         assert!((d2 - best).abs() <= 1e-9 * best.max(1e-30) + tol * tol);
-                        let dq: f64 = (0..3).map(|a| (q[a] - p[a]).powi(2)).sum();
-                        assert!((dq - d2).abs() <= 1e-9 * d2 + tol * tol);
                     }
                 }
             }
@@ -1250,7 +1696,7 @@ mod tests {
         assert_eq!(c.intensity, vec![125.0]);
         assert_eq!(c.material, vec![5], "ties go to the lower label");
         assert!(c.fixed_nodes.is_empty());
-        s.fill = 0.6;
+        s.coarsen = Coarsen::Fill(0.6);
         let err = build(&l, &s).unwrap_err().to_string();
         assert!(err.contains("level 2") && err.contains("--fill"), "{err}");
     }

@@ -3,9 +3,10 @@
 //!
 //! Each fine node takes the trilinear interpolation of the coarse element
 //! that contains it, through the hierarchy's [`LevelMap`] (nodes outside the
-//! coarse occupancy use the nearest element with clamped local coordinates,
-//! as the map stores them). Linear fields are reproduced exactly; mapping a
-//! level onto itself is the identity.
+//! coarse occupancy, which only thresholded levels have, extrapolate the
+//! nearest element's trilinear field, as the map stores them). Linear
+//! fields are reproduced exactly at every fine node; mapping a level onto
+//! itself is the identity.
 
 use anyhow::{anyhow, bail, Result};
 use rayon::prelude::*;
@@ -90,12 +91,7 @@ impl Refiner {
                     coarse.elements.len()
                 )
             })?;
-            let clamped = [
-                l[0].clamp(0.0, 1.0),
-                l[1].clamp(0.0, 1.0),
-                l[2].clamp(0.0, 1.0),
-            ];
-            stencil.push((nodes, trilinear_weights(clamped)));
+            stencil.push((nodes, trilinear_weights(l)));
         }
         Ok(Refiner {
             from,

@@ -55,6 +55,8 @@ fn box_levels_counts_and_sets() {
             "z<=-0.016",
             "--loaded",
             "top:long:0",
+            "--region",
+            "nodes",
         ],
     )
     .ok();
@@ -86,6 +88,44 @@ fn box_levels_counts_and_sets() {
     }
     assert!(t.join("h.xmf").exists());
     assert!(leftovers(&t.path).is_empty());
+
+    // The same selectors as faces (the default): the load's surface shares
+    // sum to the top face's area, 8 mm x 4 mm, on every level, and the
+    // support holds the bottom cap's nodes everywhere.
+    run(
+        "vx-pyramid",
+        &[
+            "-q",
+            &t.arg("box.h5"),
+            "-o",
+            &t.arg("f.h5"),
+            "--levels",
+            "8,1,2,4",
+            "--fixed",
+            "z<=-0.016",
+            "--loaded",
+            "top:long:0",
+        ],
+    )
+    .ok();
+    let h = hdf5_in_process(|| io::hierarchy::read(&t.join("f.h5"))).unwrap();
+    for l in &h.levels {
+        let s = l.scale as usize;
+        let area: f64 = l.load_weights.iter().sum();
+        assert!((area - 32e-6).abs() <= 1e-12 * 32e-6, "level {s}: {area}");
+        assert_eq!(
+            l.loaded_nodes.len(),
+            (16 / s + 1) * (8 / s + 1),
+            "level {s}"
+        );
+        let cap = l
+            .fixed_nodes
+            .iter()
+            .filter(|&&n| l.nodes[n as usize][2] == -0.02)
+            .count();
+        assert_eq!(cap, (16 / s + 1) * (8 / s + 1), "level {s}");
+        assert!(l.fraction.iter().all(|&f| f == 1.0));
+    }
     // Provenance: the command is in the history and the input is hashed.
     let prov = hdf5_in_process(|| {
         io::open(&t.join("h.h5"), io::HIERARCHY)
@@ -305,7 +345,27 @@ fn bad_input_one_line_errors() {
             "z<-1",
         ],
     )
+    .one_line_error(&["fixed", "z<-1", "selects no boundary face"]);
+    run(
+        "vx-pyramid",
+        &[
+            &t.arg("small.h5"),
+            "-o",
+            &t.arg("o.h5"),
+            "--levels",
+            "1,2",
+            "--fixed",
+            "z<-1",
+            "--region",
+            "nodes",
+        ],
+    )
     .one_line_error(&["level 1", "fixed", "z<-1", "selects no node"]);
+    run(
+        "vx-pyramid",
+        &[&t.arg("small.h5"), "-o", &t.arg("o.h5"), "--fill", "0.5"],
+    )
+    .one_line_error(&["--fill", "--region nodes"]);
     run(
         "vx-pyramid",
         &[&t.arg("small.h5"), "-o", &t.arg("o.h5"), "--fixed", "q<1"],

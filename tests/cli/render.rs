@@ -286,11 +286,13 @@ fn the_default_range_spreads_colour_over_the_body() {
     let (robust, body) = render("", "robust");
     let (frame, _) = render("frame", "frame");
     assert!(body > 1000, "the body covers {body} pixels");
-    // The static solution's hot spot at the load no longer squeezes the
-    // body into a few colours: at least 5 bins, more than the per-frame
-    // maximum gives.
+    // A hot spot no longer squeezes the body into a few colours: at least
+    // 5 bins, and no fewer than the per-frame maximum gives. (Since the
+    // load is a traction over the loaded faces there is no point-load hot
+    // spot, and both reach all 10 bins; with even node loads the frame
+    // range gave fewer.)
     assert!(
-        robust >= 5 && robust > frame,
+        robust >= 5 && robust >= frame,
         "robust {robust} bins, frame {frame}"
     );
 }

@@ -34,7 +34,14 @@ const MUSCLE_RHO: f64 = 1060.0;
 trilinear bricks, 2x2x2 Gauss, isotropic linear elasticity; lumped mass rho V/8 per node per element; \
 Rayleigh damping C = alpha M + beta K stored as alpha, beta) or, with --model springs, a voxsim/springs \
 lattice. The default material is relaxed skeletal muscle (E = 25 kPa, nu = 0.45, rho = 1060 kg/m^3; \
-Levinson et al. 1995, Mendez & Keys 1960). A --material TOML file gives a table of materials by class label:\n\n\
+Levinson et al. 1995, Mendez & Keys 1960). A coarse voxel the object fills only in part (the \
+hierarchy's fraction dataset, vx-pyramid's default levels) gets its material's density and Young's \
+modulus times that fraction, as a derived material \"NAME (volume fraction F)\", so every level has \
+the scan's mass. --coarse-material galerkin instead condenses each coarse element's stiffness and \
+mass from the scan voxels under it (the Galerkin projection of the scan level's K onto the coarse \
+trilinear space, Nesme et al. 2009; needs level 1 in the hierarchy; solved by --solver direct \
+only); --coarse-material full uses the full material. The mass-spring lattice always uses full \
+voxels. A --material TOML file gives a table of materials by class label:\n\n\
   default = \"muscle\"          # optional: material for labels without an entry\n\
   [[material]]\n\
   name = \"muscle\"\n\
@@ -76,6 +83,19 @@ struct FemArgs {
     /// --youngs/--poisson/--density.
     #[arg(long, value_name = "TOML", conflicts_with_all = ["youngs", "poisson", "density"])]
     material: Option<PathBuf>,
+    /// Coarse voxels: density and Young's modulus times the occupied
+    /// fraction (fraction), stiffness and mass condensed from the scan
+    /// voxels under each (galerkin; needs level 1 in the hierarchy), or the
+    /// full material (full).
+    #[arg(long, value_enum, default_value_t = CoarseMaterial::Fraction)]
+    coarse_material: CoarseMaterial,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+enum CoarseMaterial {
+    Galerkin,
+    Fraction,
+    Full,
 }
 
 #[derive(Deserialize)]
@@ -204,9 +224,31 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             have.join(", ")
         );
     };
+    let full;
+    let level = if args.fem.coarse_material == CoarseMaterial::Full && !level.fraction.is_empty() {
+        full = voxsim::model::Level {
+            fraction: Vec::new(),
+            ..level.clone()
+        };
+        &full
+    } else {
+        level
+    };
     let t = std::time::Instant::now();
-    let (system, timings) = assemble_timed(level, &table, args.fem.alpha, args.fem.beta)
-        .map_err(|e| anyhow::anyhow!("{}: level {}: {e}", s.input.display(), s.level))?;
+    let composite = args.fem.coarse_material == CoarseMaterial::Galerkin && level.scale > 1;
+    let (system, timings) = if composite {
+        let Some(scan) = hierarchy.level(1) else {
+            bail!(
+                "{}: --coarse-material galerkin condenses level {} from the scan voxels, but the hierarchy has no level 1; add 1 to vx-pyramid --levels, or use --coarse-material fraction",
+                s.input.display(),
+                s.level
+            );
+        };
+        voxsim::fem::assemble::assemble_composite(level, scan, &table, args.fem.alpha, args.fem.beta)
+    } else {
+        assemble_timed(level, &table, args.fem.alpha, args.fem.beta)
+    }
+    .map_err(|e| anyhow::anyhow!("{}: level {}: {e}", s.input.display(), s.level))?;
     log::info!(
         "level {}: {} nodes, {} elements, {} DOFs, nnz(K) = {}; pattern {:.3} s, values {:.3} s, total {:.3} s",
         s.level,

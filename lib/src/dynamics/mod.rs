@@ -131,8 +131,13 @@ impl LoadSet {
                 );
             }
             let mut shape = vec![0.0; sys.n()];
-            let share = 1.0 / nodes.len() as f64;
-            for &node in nodes {
+            // The system's own loaded surface carries a uniform traction;
+            // a scenario's node list, equal shares.
+            let shares = match load.nodes {
+                None => crate::model::load_shares(nodes.len(), &sys.load_weights),
+                Some(_) => crate::model::load_shares(nodes.len(), &[]),
+            };
+            for (&node, &share) in nodes.iter().zip(&shares) {
                 if node as usize >= sys.n_nodes {
                     bail!(
                         "load {}: node {node} does not exist (the system has {} nodes)",
@@ -149,10 +154,15 @@ impl LoadSet {
             }
             // A load on fixed DOFs does nothing: refuse it when nothing of
             // it acts, say so when part of it is lost.
-            let held = nodes
+            let is_held =
+                |n: u32| (0..3).all(|c| sys.free_of_dof[3 * n as usize + c] == usize::MAX);
+            let held = nodes.iter().filter(|&&n| is_held(n)).count();
+            let held_share: f64 = nodes
                 .iter()
-                .filter(|&&n| (0..3).all(|c| sys.free_of_dof[3 * n as usize + c] == usize::MAX))
-                .count();
+                .zip(&shares)
+                .filter(|(&n, _)| is_held(n))
+                .map(|(_, s)| s)
+                .sum();
             if shape.iter().all(|&v| v == 0.0) && load.direction.iter().any(|&d| d != 0.0) {
                 bail!(
                     "load {}: all {} of its nodes are fixed along its direction, so it would do nothing; load nodes that are free (vx-pyramid --loaded, or nodes = [...] in the scenario)",
@@ -165,7 +175,7 @@ impl LoadSet {
                     "load {}: {held} of its {} nodes are fixed; their share of the force ({:.1} %) does not act",
                     li + 1,
                     nodes.len(),
-                    100.0 * held as f64 / nodes.len() as f64
+                    100.0 * held_share
                 );
             }
             shapes.push(shape);
@@ -327,6 +337,7 @@ pub(crate) mod testing {
             fixed_nodes: vec![0],
             fixed_dofs: vec![0, 1, 2],
             loaded_nodes: vec![n as u32 - 1],
+            load_weights: Vec::new(),
         }
     }
 }

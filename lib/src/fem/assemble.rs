@@ -205,6 +205,20 @@ impl Pattern {
         matrices: &[Box<ElementMatrix>],
         values: &mut [f64],
     ) {
+        self.fill_stiffness_with(
+            elements,
+            |e| &*matrices[element_material[e] as usize],
+            values,
+        )
+    }
+
+    /// Fill the CSR values of K from the matrix `matrix(e)` of each element.
+    pub fn fill_stiffness_with<'m>(
+        &self,
+        elements: &[[u32; 8]],
+        matrix: impl Fn(usize) -> &'m ElementMatrix + Sync,
+        values: &mut [f64],
+    ) {
         assert_eq!(values.len(), self.nnz());
         let node_rows = split_by_node(&self.indptr, values);
         node_rows.into_par_iter().for_each(|(n, rows)| {
@@ -213,7 +227,7 @@ impl Pattern {
             let len = 3 * nbrs.len();
             for &(e, a) in &self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]] {
                 let el = &elements[e as usize];
-                let ke = &matrices[element_material[e as usize] as usize];
+                let ke = matrix(e as usize);
                 let a = a as usize;
                 for (b, &nb) in el.iter().enumerate() {
                     // nb is a neighbour of n by construction.
@@ -296,7 +310,6 @@ pub fn assemble_timed(
     let n_nodes = level.nodes.len();
     // Element materials; only materials in use are kept, in table order.
     let n_el = level.elements.len();
-    let mut used = vec![false; table.materials.len()];
     let mut raw = Vec::with_capacity(n_el);
     for e in 0..n_el {
         let label = level.material.get(e).copied().unwrap_or(0);
@@ -306,18 +319,56 @@ pub fn assemble_timed(
                 level.scale
             );
         };
-        used[i] = true;
         raw.push(i);
     }
-    let mut remap = vec![u16::MAX; table.materials.len()];
-    let mut materials = Vec::new();
-    for (i, m) in table.materials.iter().enumerate() {
-        if used[i] {
-            remap[i] = materials.len() as u16;
-            materials.push(m.clone());
-        }
+    // A partly occupied coarse voxel (the level's `fraction`) keeps the
+    // scan's mass and stiffness by the volume-fraction rule: its density
+    // and Young's modulus times the fraction, one derived material per
+    // (table entry, fraction) in use, in table order, then by fraction
+    // descending.
+    if !level.fraction.is_empty() && level.fraction.len() != n_el {
+        bail!(
+            "level {}: {} volume fractions for {n_el} elements",
+            level.scale,
+            level.fraction.len()
+        );
     }
-    let element_material: Vec<u16> = raw.iter().map(|&i| remap[i]).collect();
+    // Positive floats order as their bits: MAX - bits sorts descending.
+    let key = |e: usize| {
+        let f = level.fraction.get(e).copied().unwrap_or(1.0);
+        (raw[e], u64::MAX - f.to_bits())
+    };
+    let mut keys: Vec<(usize, u64)> = (0..n_el).map(key).collect();
+    keys.sort_unstable();
+    keys.dedup();
+    if keys.len() > u16::MAX as usize {
+        bail!(
+            "level {}: {} (material, volume fraction) pairs do not fit u16 material indices",
+            level.scale,
+            keys.len()
+        );
+    }
+    let materials: Vec<Material> = keys
+        .iter()
+        .map(|&(i, _)| &table.materials[i])
+        .zip(&keys)
+        .map(|(m, &(_, bits))| {
+            let f = f64::from_bits(u64::MAX - bits);
+            if f == 1.0 {
+                m.clone()
+            } else {
+                Material {
+                    name: format!("{} (volume fraction {f})", m.name),
+                    youngs_modulus: m.youngs_modulus * f,
+                    density: m.density * f,
+                    ..m.clone()
+                }
+            }
+        })
+        .collect();
+    let element_material: Vec<u16> = (0..n_el)
+        .map(|e| keys.binary_search(&key(e)).expect("every key is listed") as u16)
+        .collect();
 
     let t0 = std::time::Instant::now();
     let pattern = Pattern::new(n_nodes, &level.elements)?;
@@ -375,6 +426,7 @@ pub fn assemble_timed(
         fixed_nodes,
         fixed_dofs,
         loaded_nodes: level.loaded_nodes.clone(),
+        load_weights: level.load_weights.clone(),
     };
     Ok((
         system,
@@ -383,6 +435,43 @@ pub fn assemble_timed(
             values: (t2 - t1).as_secs_f64(),
         },
     ))
+}
+
+/// [`assemble`] with composite coarse elements ([`super::composite`]): the
+/// stiffness and mass of each element of `level` condensed from the scan
+/// voxels of `scan` (the hierarchy's scale-1 level) under it. Materials are
+/// the table's, by label (stresses use the full material).
+pub fn assemble_composite(
+    level: &Level,
+    scan: &Level,
+    table: &MaterialTable,
+    alpha: f64,
+    beta: f64,
+) -> Result<(FemSystem, AssemblyTimings)> {
+    let plain = Level {
+        fraction: Vec::new(),
+        ..level.clone()
+    };
+    let (mut system, mut timings) = assemble_timed(&plain, table, alpha, beta)?;
+    let t0 = std::time::Instant::now();
+    let (matrices, corner_mass) = super::composite::composite_elements(level, scan, table)?;
+    let pattern = Pattern::new(level.nodes.len(), &level.elements)?;
+    let mut values = vec![0.0; pattern.nnz()];
+    pattern.fill_stiffness_with(&level.elements, |e| &matrices[e], &mut values);
+    let mut node_mass = vec![0.0; level.nodes.len()];
+    for (el, m) in level.elements.iter().zip(&corner_mass) {
+        for (c, &n) in el.iter().enumerate() {
+            node_mass[n as usize] += m[c];
+        }
+    }
+    let ndof = pattern.ndof();
+    let Pattern {
+        indptr, indices, ..
+    } = pattern;
+    system.stiffness = CsMat::new((ndof, ndof), indptr, indices, values);
+    system.mass = node_mass.iter().flat_map(|&m| [m, m, m]).collect();
+    timings.values += t0.elapsed().as_secs_f64();
+    Ok((system, timings))
 }
 
 /// A box-shaped level of `nx x ny x nz` voxels of edge lengths `h`, nodes
@@ -427,6 +516,8 @@ pub fn box_level(dims: [usize; 3], h: [f64; 3]) -> Level {
         material: vec![1; n_el],
         fixed_nodes: Vec::new(),
         loaded_nodes: Vec::new(),
+        load_weights: Vec::new(),
+        fraction: Vec::new(),
         maps: Vec::new(),
     }
 }
@@ -451,6 +542,30 @@ mod tests {
             y[i] = row.iter().map(|(j, v)| v * x[j]).sum();
         }
         y
+    }
+
+    #[test]
+    fn partly_filled_voxels_scale_density_and_modulus_by_their_fraction() {
+        let mut level = box_level([2, 1, 1], [1e-3; 3]);
+        level.fraction = vec![0.25, 1.0];
+        let table = MaterialTable::homogeneous(steel());
+        let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
+        assert_eq!(sys.materials.len(), 2);
+        assert_eq!(sys.element_material, [1, 0]);
+        let m = &sys.materials[1];
+        assert_eq!(m.youngs_modulus, 0.25 * steel().youngs_modulus);
+        assert_eq!(m.density, 0.25 * steel().density);
+        assert!(m.name.contains("volume fraction 0.25"), "{}", m.name);
+        let mass: f64 = sys.mass.iter().sum::<f64>() / 3.0;
+        let want = 1.25 * steel().density * 1e-9;
+        assert!((mass - want).abs() <= 1e-12 * want);
+        // The element stiffness is a quarter of the full one.
+        let full = assemble(&box_level([2, 1, 1], [1e-3; 3]), &table, 0.0, 0.0).unwrap();
+        let (a, b) = (
+            sys.stiffness.get(0, 0).unwrap(),
+            full.stiffness.get(0, 0).unwrap(),
+        );
+        assert!((a - 0.25 * b).abs() <= 1e-12 * b);
     }
 
     #[test]

@@ -41,6 +41,8 @@ pub struct FreeSystem {
     pub alpha: f64,
     pub beta: f64,
     pub loaded_nodes: Vec<u32>,
+    /// Per loaded node, its share of the loaded surface (m^2; empty: even).
+    pub load_weights: Vec<f64>,
     /// Fill-reducing ordering of the free rows for the sparse Cholesky:
     /// nested dissection of the mesh for an assembled system.
     pub ordering: Ordering,
@@ -136,6 +138,7 @@ impl FreeSystem {
             alpha: alpha.unwrap_or(sys.alpha),
             beta: beta.unwrap_or(sys.beta),
             loaded_nodes: sys.loaded_nodes.clone(),
+            load_weights: sys.load_weights.clone(),
             ordering: Ordering::Amd,
         })
     }

@@ -3,6 +3,7 @@
 //! static solve.
 
 pub mod assemble;
+pub mod composite;
 pub mod element;
 pub mod free;
 pub mod ordering;

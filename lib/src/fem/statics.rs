@@ -34,8 +34,8 @@ pub fn load_vector(system: &FemSystem, load: &Load) -> Result<Vec<f64>> {
                     "the system has no loaded nodes to spread the force over: select them in vx-pyramid (--loaded) or give per-node loads"
                 );
             }
-            let share = 1.0 / system.loaded_nodes.len() as f64;
-            for &node in &system.loaded_nodes {
+            let shares = crate::model::load_shares(system.loaded_nodes.len(), &system.load_weights);
+            for (&node, &share) in system.loaded_nodes.iter().zip(&shares) {
                 let node = node as usize;
                 if node >= n {
                     bail!("loaded node {node} out of range ({n} nodes)");

@@ -7,7 +7,9 @@
 //! - `/levels/<s>/` per level (s = voxel size in scan voxels) with datasets
 //!   `voxels` (E x 3 i32), `elements` (E x 8 u32), `nodes` (N x 3 f64, m),
 //!   `node_grid` (N x 3 i32), `intensity` (E f32), `material` (E u8),
-//!   `fixed_nodes`, `loaded_nodes` (u32), the derived per-node flags
+//!   `fixed_nodes`, `loaded_nodes` (u32), `load_weights` (f64 per loaded
+//!   node, m^2; absent or empty: the load is spread evenly), `fraction` (E
+//!   f64, the occupied volume fraction per voxel; absent: 1), the derived per-node flags
 //!   `fixed_mask`, `loaded_mask` (N u8, for viewers; not read back) and attributes `scale` (u64),
 //!   `voxel_size` (f64[3], m), `grid_dims` (u64[3]);
 //! - `/levels/<s>/maps/<c>/` per coarser level c: `element` (N u32),
@@ -51,6 +53,8 @@ fn write_into(w: &H5Writer, h: &Hierarchy) -> Result<()> {
         write_vec(&g, "material", &level.material, None)?;
         write_vec(&g, "fixed_nodes", &level.fixed_nodes, None)?;
         write_vec(&g, "loaded_nodes", &level.loaded_nodes, None)?;
+        write_vec(&g, "load_weights", &level.load_weights, Some("m^2"))?;
+        write_vec(&g, "fraction", &level.fraction, Some("1"))?;
         // Derived 0/1 flags per node, for viewers (the XDMF sidecar).
         write_vec(
             &g,
@@ -213,6 +217,25 @@ fn read_level(r: &H5Reader, scale: u32) -> Result<Level> {
     let material: Vec<u8> = r.vec(&format!("{base}/material"), Some(ne))?;
     let fixed_nodes = node_set(r, &base, "fixed_nodes", nn)?;
     let loaded_nodes = node_set(r, &base, "loaded_nodes", nn)?;
+    let load_weights = load_weights(r, &base, loaded_nodes.len())?;
+    let fraction_path = format!("{base}/fraction");
+    let fraction: Vec<f64> = if r.has(&fraction_path) {
+        r.vec(&fraction_path, None)?
+    } else {
+        Vec::new()
+    };
+    if !fraction.is_empty() && fraction.len() != ne {
+        return Err(r.err(format!(
+            "dataset {fraction_path}: {} entries, expected {ne} (one per element) or none",
+            fraction.len()
+        )));
+    }
+    if let Some(i) = fraction.iter().position(|f| !(*f > 0.0 && *f <= 1.0)) {
+        return Err(r.err(format!(
+            "dataset {fraction_path}: entry {i} is {}, expected a volume fraction in (0, 1]",
+            fraction[i]
+        )));
+    }
 
     let mut maps = Vec::new();
     let maps_path = format!("{base}/maps");
@@ -237,20 +260,22 @@ fn read_level(r: &H5Reader, scale: u32) -> Result<Level> {
             let mp = format!("{maps_path}/{c}");
             let element: Vec<u32> = r.vec(&format!("{mp}/element"), Some(nn))?;
             let local: Vec<[f64; 3]> = r.rows(&format!("{mp}/local"), Some(nn))?;
-            if let Some(i) = local.iter().position(|l| {
-                l.iter()
-                    .any(|x| !(x.is_finite() && (-1e-9..=1.0 + 1e-9).contains(x)))
-            }) {
-                return Err(r.err(format!(
-                    "dataset {mp}/local: row {i} is {:?}, expected local coordinates in [0, 1]",
-                    local[i]
-                )));
-            }
             let inside_raw: Vec<u8> = r.vec(&format!("{mp}/inside"), Some(nn))?;
             if let Some(i) = inside_raw.iter().position(|&b| b > 1) {
                 return Err(r.err(format!(
                     "dataset {mp}/inside: entry {i} is {}, expected 0 or 1",
                     inside_raw[i]
+                )));
+            }
+            // Inside nodes lie in their element; outside ones extrapolate
+            // the nearest element's trilinear field.
+            if let Some(i) = local.iter().zip(&inside_raw).position(|(l, &ins)| {
+                l.iter()
+                    .any(|x| !(x.is_finite() && (ins == 0 || (-1e-9..=1.0 + 1e-9).contains(x))))
+            }) {
+                return Err(r.err(format!(
+                    "dataset {mp}/local: row {i} is {:?}, expected local coordinates in [0, 1] for a node inside its element (inside = 1)",
+                    local[i]
                 )));
             }
             let inside = inside_raw.iter().map(|&b| b == 1).collect();
@@ -275,8 +300,45 @@ fn read_level(r: &H5Reader, scale: u32) -> Result<Level> {
         material,
         fixed_nodes,
         loaded_nodes,
+        load_weights,
+        fraction,
         maps,
     })
+}
+
+/// The optional per-loaded-node surface shares (m^2) at `base`: none or one
+/// per loaded node, finite and >= 0, with a positive sum.
+pub(crate) fn load_weights(r: &H5Reader, base: &str, loaded: usize) -> Result<Vec<f64>> {
+    let path = if base.is_empty() {
+        "load_weights".to_string()
+    } else {
+        format!("{base}/load_weights")
+    };
+    if !r.has(&path) {
+        return Ok(Vec::new());
+    }
+    let w: Vec<f64> = r.vec(&path, None)?;
+    if w.is_empty() {
+        return Ok(w);
+    }
+    if w.len() != loaded {
+        return Err(r.err(format!(
+            "dataset {path}: {} entries, expected {loaded} (one per loaded node) or none",
+            w.len()
+        )));
+    }
+    if let Some(i) = w.iter().position(|x| x.is_nan() || *x < 0.0) {
+        return Err(r.err(format!(
+            "dataset {path}: entry {i} is {}, expected a surface share >= 0 m^2",
+            w[i]
+        )));
+    }
+    if w.iter().sum::<f64>() <= 0.0 {
+        return Err(r.err(format!(
+            "dataset {path}: the shares sum to 0, expected a positive area"
+        )));
+    }
+    Ok(w)
 }
 
 fn node_set(r: &H5Reader, base: &str, name: &str, nn: usize) -> Result<Vec<u32>> {
@@ -347,6 +409,8 @@ mod tests {
             material: vec![3, 3],
             fixed_nodes: vec![0, 3, 6, 9],
             loaded_nodes: vec![],
+            load_weights: Vec::new(),
+            fraction: Vec::new(),
             maps: vec![LevelMap {
                 coarse_scale: 2,
                 element: vec![0; 12],
@@ -374,6 +438,8 @@ mod tests {
             material: vec![3],
             fixed_nodes: vec![0],
             loaded_nodes: vec![7],
+            load_weights: Vec::new(),
+            fraction: Vec::new(),
             maps: vec![],
         };
         Hierarchy {

@@ -78,6 +78,7 @@ pub fn write(path: &Path, s: &FemSystem, prov: &Provenance) -> Result<()> {
     write_vec(&root, "fixed_dofs", &s.fixed_dofs, None)?;
     write_vec(&root, "fixed_nodes", &s.fixed_nodes, None)?;
     write_vec(&root, "loaded_nodes", &s.loaded_nodes, None)?;
+    write_vec(&root, "load_weights", &s.load_weights, Some("m^2"))?;
     let mat = ensure_group(f, "materials")?;
     let names: Vec<String> = s.materials.iter().map(|m| m.name.clone()).collect();
     write_str_list_attr(&mat, "names", &names)?;
@@ -331,6 +332,7 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
     };
     let fixed_nodes = check_nodes("fixed_nodes")?;
     let loaded_nodes = check_nodes("loaded_nodes")?;
+    let load_weights = super::hierarchy::load_weights(r, "", loaded_nodes.len())?;
     Ok(FemSystem {
         level,
         voxel_size,
@@ -345,5 +347,6 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
         fixed_nodes,
         fixed_dofs,
         loaded_nodes,
+        load_weights,
     })
 }

@@ -74,7 +74,7 @@ fn ratio(fine: &Grid, coarse: &Grid) -> [i32; 3] {
 }
 
 /// out += W^T X W for a 24x24 X (W = w (x) I3).
-fn add_wtxw(w: &[[f64; 8]; 8], x: &ElementMatrix, out: &mut ElementMatrix) {
+pub(crate) fn add_wtxw(w: &[[f64; 8]; 8], x: &ElementMatrix, out: &mut ElementMatrix) {
     // T = X W: T[i][3b+c] = sum_a X[i][3a+c] w[a][b].
     let mut t = [[0.0f64; 24]; 24];
     for i in 0..24 {

@@ -25,7 +25,7 @@ use rayon::prelude::*;
 
 use super::{MgHierarchy, MgSolver};
 use crate::eigen::arpack::{shift_invert, ShiftInvertParams};
-use crate::fem::solver::{par, SparseCholesky};
+use crate::fem::solver::par;
 
 /// Settings of a LOBPCG run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -173,7 +173,7 @@ fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
     };
     let csr = &hier.coarse[l - 1];
     let kvals = csr.combine(1.0, 0.0);
-    let chol = SparseCholesky::factor(&csr.to_csmat(&kvals))
+    let chol = super::factor_coarse(&csr.to_csmat(&kvals))
         .map_err(|e| anyhow::anyhow!("LOBPCG start on coarse level {l}: {e}"))?;
     let nc = csr.n();
     let params = ShiftInvertParams {

@@ -224,6 +224,30 @@ fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
         .for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(y, x)| *y += alpha * x));
 }
 
+/// Relative diagonal shift of a semi-definite coarse matrix.
+const COARSE_SHIFT: f64 = 1e-9;
+
+/// The sparse Cholesky factor of a coarse Galerkin matrix. Masking the
+/// fixed fine DOFs can leave coarse DOFs that reach the same few free fine
+/// DOFs (a free node among fixed ones): the coarse matrix is then only
+/// semi-definite, with a null space that vanishes on the free fine DOFs,
+/// and the coarse systems the cycle solves are consistent. Such a matrix is
+/// factored with its diagonal times 1 + 1e-9, which makes it definite
+/// without changing what the correction does on the free fine DOFs.
+pub(crate) fn factor_coarse(m: &sprs::CsMat<f64>) -> Result<SparseCholesky> {
+    SparseCholesky::factor(m).or_else(|_| {
+        let mut shifted = m.clone();
+        for (i, mut row) in shifted.outer_iterator_mut().enumerate() {
+            for (j, v) in row.iter_mut() {
+                if i == j {
+                    *v *= 1.0 + COARSE_SHIFT;
+                }
+            }
+        }
+        SparseCholesky::factor(&shifted)
+    })
+}
+
 impl MgSolver {
     /// Prepare the V-cycle for `a K + b M` (a > 0, b >= 0).
     pub fn new(hier: Arc<MgHierarchy>, a: f64, b: f64, tol: f64, max_iter: usize) -> Result<Self> {
@@ -271,7 +295,7 @@ impl MgSolver {
             .map(|c| c.to_csmat(&solver.levels[last].values));
         match csr {
             Some(m) => {
-                solver.coarsest = Some(SparseCholesky::factor(&m).map_err(|e| {
+                solver.coarsest = Some(factor_coarse(&m).map_err(|e| {
                     anyhow::anyhow!("multigrid coarsest level ({} DOFs): {e}", m.rows())
                 })?);
             }

@@ -360,3 +360,42 @@ fn lobpcg_modes_match_arpack_shift_invert() {
         sin2.sqrt()
     );
 }
+
+#[test]
+fn a_semidefinite_coarse_matrix_is_factored_and_consistent_systems_solved() {
+    // Two coarse DOFs that reach only the same fine DOF: equal columns.
+    // P = [1, 1, 0; 0, 0, 1] (fine x coarse), A = diag(0.1, 3) on the fine.
+    let p = [[1.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let a = [0.1, 3.0];
+    let mut tri = sprs::TriMat::new((3, 3));
+    for i in 0..3 {
+        for j in 0..3 {
+            let v: f64 = (0..2).map(|f| p[f][i] * a[f] * p[f][j]).sum();
+            if v != 0.0 {
+                tri.add_triplet(i, j, v);
+            }
+        }
+    }
+    let m: sprs::CsMat<f64> = tri.to_csr();
+    // Rounding leaves the second pivot 0.1 - 0.1^2 / 0.1 slightly negative.
+    assert!(
+        SparseCholesky::factor(&m).is_err(),
+        "plain Cholesky refuses"
+    );
+    let chol = super::factor_coarse(&m).unwrap();
+    // A consistent right-hand side P^T r: the correction P x on the fine
+    // DOFs solves A (P x) = r there.
+    let r = [0.4, 6.0];
+    let mut x: Vec<f64> = (0..3)
+        .map(|i| (0..2).map(|f| p[f][i] * r[f]).sum())
+        .collect();
+    chol.solve_in_place(&mut x);
+    for f in 0..2 {
+        let px: f64 = (0..3).map(|i| p[f][i] * x[i]).sum();
+        assert!(
+            (a[f] * px - r[f]).abs() < 1e-6 * r[f],
+            "fine DOF {f}: {}",
+            a[f] * px
+        );
+    }
+}

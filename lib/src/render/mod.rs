@@ -828,6 +828,8 @@ pub mod testmesh {
             node_grid,
             fixed_nodes,
             loaded_nodes,
+            load_weights: Vec::new(),
+            fraction: Vec::new(),
             maps: Vec::new(),
         }
     }
