@@ -145,6 +145,19 @@ $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt: $(MUSCLE_OUT)/direct_s$(DYN_FINE).h5 \
 		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/compare,COMPARE) | tools
 	$(MT) $(COMPARE) $< $(word 2,$^) --table --json $(@:.txt=.json) > $@
 
+# Convergence over the levels (issue: one physical problem on every level):
+# the static 1000 N case on every level, each mapped to the reference level
+# and compared with it; the table also lists each level's strain energy and
+# loaded-surface mean displacement.
+CONV_LEVELS ?= 16 8 4 2
+CONV_REF ?= 1
+$(MUSCLE_OUT)/conv_s%.h5: $(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/static,SIMULATE STATIC_LEVEL FORCE_DIR MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method static --force $(call force_vec,1000) --solver $(MUSCLE_SOLVER) -o $@
+
+$(MUSCLE_OUT)/compare_static.txt: $(MUSCLE_OUT)/conv_s$(CONV_REF).h5 $(foreach l,$(CONV_LEVELS),$(MUSCLE_OUT)/conv_s$(l).h5) \
+		$(MUSCLE_HIERARCHY) $$(call settings,$(MUSCLE_OUT)/.settings/convergence,COMPARE CONV_LEVELS CONV_REF) | tools
+	$(MT) $(COMPARE) $< $(foreach l,$(CONV_LEVELS) $(CONV_REF),$(MUSCLE_OUT)/conv_s$(l).h5) --hierarchy $(MUSCLE_HIERARCHY) --table --json $(@:.txt=.json) > $@
+
 # --- render ---
 MUSCLE_RENDER := $(MUSCLE_OUT)/render
 MUSCLE_SIZE ?= 384x384
@@ -189,7 +202,7 @@ MUSCLE_PRODUCTS := \
   $(foreach l,$(DYN_LOCAL_LEVELS),$(MUSCLE_RENDER)/local_s$(l).gif) \
   $(MUSCLE_RENDER)/refined_volume_s$(DYN_FINE).gif \
   $(MUSCLE_RENDER)/energies.png $(MUSCLE_RENDER)/loaded_displacement.png $(MUSCLE_RENDER)/spectrum.png \
-  $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt
+  $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt $(MUSCLE_OUT)/compare_static.txt
 
 # --- summary ---
 $(MUSCLE_OUT)/summary.md: $(MUSCLE_PRODUCTS) pipelines/summary.sh

@@ -13,7 +13,7 @@ use voxsim::compare::{compare, format_table, TableRow};
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-compare",
-    after_help = "Examples:\n  vx-compare out/muscle/direct_2.h5 out/muscle/refined_2.h5 --table\n  vx-compare ref.h5 a.h5 b.h5 --json errors.json",
+    after_help = "Examples:\n  vx-compare out/muscle/direct_2.h5 out/muscle/refined_2.h5 --table\n  vx-compare ref.h5 a.h5 b.h5 --json errors.json\n  vx-compare static_s1.h5 static_s16.h5 static_s8.h5 --hierarchy hierarchy.h5 --table",
     version,
     about,
     long_about = "Compare one or more candidate voxsim/trajectory files against a reference at the \
@@ -22,8 +22,11 @@ L2 error ||a(t)-b(t)|| relative to the reference's peak norm max_t ||b(t)|| (so 
 the reference is at rest reads on the same scale, not as infinity) and the largest nodal \
 displacement error, then the dominant \
 frequency and peak time of the reference's largest-moving DOF in each trajectory. With --table, \
-one summary row per candidate (a convergence table over levels). Reference frames are \
-interpolated linearly in time where the frame times differ."
+one summary row per candidate (a convergence table over levels), with each candidate's own \
+final strain energy and, where its level has load weights (vx-pyramid --region faces), the loaded \
+surface's mean displacement |sum w u| / sum w. With --hierarchy, candidates at coarser levels are \
+mapped to the reference's level first, as vx-refine does. Reference frames are interpolated \
+linearly in time where the frame times differ."
 )]
 struct Args {
     /// Reference voxsim/trajectory (e.g. simulated at the fine level).
@@ -34,6 +37,10 @@ struct Args {
     /// Print one summary row per candidate instead of per-frame errors.
     #[arg(long)]
     table: bool,
+    /// The voxsim/hierarchy of the levels: candidates at coarser levels are
+    /// refined to the reference's level; adds the loaded-surface mean.
+    #[arg(long, value_name = "H")]
+    hierarchy: Option<PathBuf>,
     /// Also write the results as JSON to this file.
     #[arg(long, value_name = "FILE")]
     json: Option<PathBuf>,
@@ -48,9 +55,37 @@ fn main() {
 
 fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
     let reference = voxsim::io::trajectory::read(&args.reference)?;
+    let hierarchy = match &args.hierarchy {
+        Some(h) => Some(voxsim::io::hierarchy::read(h)?),
+        None => None,
+    };
     let mut rows = Vec::new();
     for path in &args.candidates {
-        let cand = voxsim::io::trajectory::read(path)?;
+        let mut cand = voxsim::io::trajectory::read(path)?;
+        let level = cand.header.level;
+        let last = cand.frames.last();
+        let strain = last.map_or(0.0, |f| f.energy.strain);
+        let own_level = hierarchy.as_ref().and_then(|h| h.level(level));
+        let loaded_mean = match (own_level, last) {
+            (Some(l), Some(f)) if l.nodes.len() == f.displacement.len() => {
+                voxsim::compare::loaded_mean(l, &f.displacement)
+            }
+            _ => None,
+        };
+        if let (Some(h), true) = (&hierarchy, level != reference.header.level) {
+            let to = reference.header.level;
+            let refiner = voxsim::refine::Refiner::new(h, level, to).with_context(|| {
+                format!(
+                    "{}: level {level} to the reference's level {to}",
+                    path.display()
+                )
+            })?;
+            for f in &mut cand.frames {
+                f.displacement = refiner.map(&f.displacement)?;
+                f.velocity = None;
+            }
+            cand.header.n_nodes = refiner.n_fine_nodes;
+        }
         let comparison = compare(&cand, &reference)
             .with_context(|| format!("{} against {}", path.display(), args.reference.display()))?;
         let label = path
@@ -59,8 +94,10 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
             .unwrap_or_default();
         rows.push(TableRow {
             label,
-            level: cand.header.level,
+            level,
             comparison,
+            strain,
+            loaded_mean,
         });
     }
     if rows.len() > 1 && !args.table {
@@ -100,6 +137,8 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                 serde_json::json!({
                     "candidate": r.label,
                     "level": r.level,
+                    "strain_j": r.strain,
+                    "loaded_mean_m": r.loaded_mean,
                     "max_rel_l2": finite(c.max_rel_l2()),
                     "max_error_m": c.max_error(),
                     "frequency_hz": c.frequency.0,

@@ -25,6 +25,8 @@ mod fem_glue;
 same voxsim/hierarchy: every fine node takes the trilinear interpolation of the coarse element \
 containing it (the nearest element, with clamped local coordinates, outside the coarse \
 occupancy). Linear fields are reproduced exactly; --to the trajectory's own level copies it. \
+With -v it logs the area and centroid of the loaded surface on both levels (equal when \
+vx-pyramid resolved the load as faces), and it warns when the levels carry different loads. \
 Per-element von Mises stresses are recomputed on the fine level (material from --system, the \
 fine level's voxsim/system, else the default muscle material). Output: a trajectory at the fine \
 level with its XDMF sidecar, ready for the renderer."
@@ -80,6 +82,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let level = hier
         .level(args.to)
         .ok_or_else(|| voxsim::usage_err!("--to {}: no such level", args.to))?;
+    report_loads(&hier, reader.header.level, args.to);
     let stress = fem_glue::level_stress_fn(level, args.system.as_deref())?;
     let mut inputs: Vec<&std::path::Path> = vec![&args.input, &args.hierarchy];
     if let Some(s) = &args.system {
@@ -118,4 +121,27 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
     bar.finish_and_clear();
     writer.finish()
+}
+
+/// Logs the resultant of a uniform traction on the loaded surface of both
+/// levels (equal when vx-pyramid resolved the load as faces), and warns
+/// when the two levels carry different loads.
+fn report_loads(hier: &voxsim::model::Hierarchy, from: u32, to: u32) {
+    let resultant = |s: u32| hier.level(s).and_then(voxsim::pyramid::load_resultant);
+    match (resultant(from), resultant(to)) {
+        (Some((a0, c0)), Some((a1, c1))) => {
+            let shift = (0..3).map(|i| (c0[i] - c1[i]).powi(2)).sum::<f64>().sqrt();
+            let rel = (a0 - a1).abs() / a1;
+            log::info!(
+                "loaded surface: level {from} {a0:.6e} m^2 at ({:.6}, {:.6}, {:.6}) m, level {to} {a1:.6e} m^2 at ({:.6}, {:.6}, {:.6}) m (area differs by {rel:.1e}, centroid by {shift:.1e} m)",
+                c0[0], c0[1], c0[2], c1[0], c1[1], c1[2]
+            );
+            if rel > 1e-9 || shift > 1e-9 * a1.sqrt() {
+                log::warn!("levels {from} and {to} carry different loads (area differs by {rel:.1e}, centroid by {shift:.1e} m): the refined field answers a different problem");
+            }
+        }
+        _ => log::info!(
+            "levels {from} and {to} have node-set loads (vx-pyramid --region nodes): their resultants may differ"
+        ),
+    }
 }

@@ -6,7 +6,7 @@
 use anyhow::{bail, Result};
 
 use crate::dynamics::modal::interpolate_frames;
-use crate::model::Trajectory;
+use crate::model::{Level, Trajectory};
 
 /// Error of one frame of the candidate against the reference.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -178,18 +178,27 @@ pub struct TableRow {
     pub label: String,
     pub level: u32,
     pub comparison: Comparison,
+    /// The candidate's own last frame, on its own level: strain energy (J)
+    /// and, where its level has load weights, the loaded surface's mean
+    /// displacement (m).
+    pub strain: f64,
+    pub loaded_mean: Option<f64>,
 }
 
 /// Text table: one row per candidate against the reference.
 pub fn format_table(rows: &[TableRow]) -> String {
     let mut s = String::from(
-        "candidate\tlevel\tmax_rel_l2\tfinal_rel_l2\tmax_error_m\tfreq_hz\tref_freq_hz\tpeak_s\tref_peak_s\n",
+        "candidate\tlevel\tmax_rel_l2\tfinal_rel_l2\tmax_error_m\tfreq_hz\tref_freq_hz\tpeak_s\tref_peak_s\tstrain_j\tloaded_mean_m\n",
     );
     for r in rows {
         let c = &r.comparison;
         let last = c.frames.last().map(|f| f.rel_l2).unwrap_or(0.0);
+        let loaded = r
+            .loaded_mean
+            .map(|m| format!("{m:.4e}"))
+            .unwrap_or_else(|| "-".into());
         s.push_str(&format!(
-            "{}\t{}\t{:.4e}\t{:.4e}\t{:.4e}\t{:.4}\t{:.4}\t{:.4}\t{:.4}\n",
+            "{}\t{}\t{:.4e}\t{:.4e}\t{:.4e}\t{:.4}\t{:.4}\t{:.4}\t{:.4}\t{:.4e}\t{loaded}\n",
             r.label,
             r.level,
             c.max_rel_l2(),
@@ -198,10 +207,27 @@ pub fn format_table(rows: &[TableRow]) -> String {
             c.frequency.0,
             c.frequency.1,
             c.peak_time.0,
-            c.peak_time.1
+            c.peak_time.1,
+            r.strain,
         ));
     }
     s
+}
+
+/// The loaded surface's mean displacement, |sum w_i u_i| / sum w_i, on a
+/// level with load weights (None without them).
+pub fn loaded_mean(level: &Level, u: &[[f64; 3]]) -> Option<f64> {
+    let (area, _) = crate::pyramid::load_resultant(level)?;
+    let mean = [0, 1, 2].map(|a| {
+        level
+            .loaded_nodes
+            .iter()
+            .zip(&level.load_weights)
+            .map(|(&n, w)| w * u.get(n as usize).map_or(0.0, |d| d[a]))
+            .sum::<f64>()
+            / area
+    });
+    Some((mean[0] * mean[0] + mean[1] * mean[1] + mean[2] * mean[2]).sqrt())
 }
 
 #[cfg(test)]
@@ -279,7 +305,9 @@ mod tests {
             format_table(&[TableRow {
                 label: "x".into(),
                 level: 2,
-                comparison: c
+                comparison: c,
+                strain: 0.0,
+                loaded_mean: None,
             }])
             .lines()
             .count()

@@ -940,6 +940,27 @@ fn face_weights(level: &Level, faces: &[Face]) -> Vec<(u32, f64)> {
         .collect()
 }
 
+/// The resultant of a uniform unit traction on `level`'s loaded surface:
+/// the loaded area (m^2) and its centroid (m), from `load_weights` (None
+/// without them: node sets carry no area). Equal on every level of a
+/// hierarchy built with [`Region::Faces`].
+pub fn load_resultant(level: &Level) -> Option<(f64, [f64; 3])> {
+    if level.load_weights.is_empty() || level.load_weights.len() != level.loaded_nodes.len() {
+        return None;
+    }
+    let area: f64 = level.load_weights.iter().sum();
+    let centroid = [0, 1, 2].map(|a| {
+        let first: f64 = level
+            .loaded_nodes
+            .iter()
+            .zip(&level.load_weights)
+            .map(|(&n, w)| w * level.nodes[n as usize][a])
+            .sum();
+        first / area
+    });
+    Some((area, centroid))
+}
+
 /// The fixed nodes of `level` for the support `faces`. Rule: a node is
 /// fixed when the support its shape function integrates is at least a
 /// quarter of one face of this level's voxels (each scan face measured
@@ -1285,6 +1306,9 @@ mod tests {
             (area, first)
         };
         let (area1, first1) = moments(&h.levels[0]);
+        let (a, c) = load_resultant(&h.levels[0]).unwrap();
+        assert_eq!(a, area1);
+        assert!((0..3).all(|i| (c[i] * a - first1[i]).abs() <= 1e-15 * area1));
         assert!(area1 > 0.0);
         for l in &h.levels {
             assert_eq!(l.loaded_nodes.len(), l.load_weights.len());

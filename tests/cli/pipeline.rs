@@ -82,6 +82,58 @@ fn demo_pipelines_run_and_rerun_incrementally() {
     )
     .ok();
     assert!(info.stdout().contains("936 frames"), "{}", info.stdout());
+    // The convergence table over the levels: the static case's error
+    // against level 1 and the loaded-surface mean's error both shrink
+    // monotonically from level 8 to level 2. (This half-resolution phantom's
+    // level 16 has 2 voxels along the muscle, and its 32 mm layer holds the
+    // whole 4 mm support: it is out of order here; on the full phantom the
+    // errors shrink from 16, docs/dynamics.md.)
+    let table = std::fs::read_to_string(muscle.join("compare_static.txt")).unwrap();
+    let rows: Vec<Vec<&str>> = table
+        .lines()
+        .skip(1)
+        .map(|l| l.split('\t').collect())
+        .collect();
+    let levels: Vec<&str> = rows.iter().map(|r| r[1]).collect();
+    assert_eq!(levels, ["16", "8", "4", "2", "1"], "{table}");
+    let num = |r: &Vec<&str>, c: usize| r[c].parse::<f64>().unwrap();
+    let reference_mean = num(&rows[4], 10);
+    for w in rows[1..4].windows(2) {
+        assert!(
+            num(&w[1], 2) < num(&w[0], 2),
+            "rel L2 not shrinking:\n{table}"
+        );
+        let (e0, e1) = (
+            num(&w[0], 10) - reference_mean,
+            num(&w[1], 10) - reference_mean,
+        );
+        assert!(e1.abs() < e0.abs(), "loaded mean not converging:\n{table}");
+    }
+    assert_eq!(num(&rows[4], 2), 0.0);
+    // The level-8 run refined to level 2 answers the same load: vx-refine
+    // finds the loaded area and centroid equal on both levels.
+    let refine = run(
+        "vx-refine",
+        &[
+            &muscle.join("global_s8.h5").display().to_string(),
+            "--hierarchy",
+            &muscle.join("hierarchy.h5").display().to_string(),
+            "--to",
+            "2",
+            "--system",
+            &muscle.join("system_2.h5").display().to_string(),
+            "-o",
+            &d.join("refined_check.h5").display().to_string(),
+            "-v",
+        ],
+    )
+    .ok();
+    assert!(
+        refine.stderr().contains("loaded surface: level 8")
+            && !refine.stderr().contains("different loads"),
+        "{}",
+        refine.stderr()
+    );
     // Its energy ledger closes: kinetic + spring + gravitational + the
     // damping and contact losses stay within 1 % of the initial total over
     // the fall, the bounces, the friction and the rest (issue 23).

@@ -391,3 +391,57 @@ fn bad_input_one_line_errors() {
     assert!(!t.join("o.h5").exists() && !t.join("o.xmf").exists());
     assert!(leftovers(&t.path).is_empty());
 }
+
+#[test]
+fn coarse_materials_keep_the_scan_mass_and_galerkin_needs_the_scan_level() {
+    // A slanted slab: coarse voxels of level 2 are partly filled.
+    let t = TestDir::new("pyramid-coarse-material");
+    let mask = Array3::from_shape_fn((12, 8, 8), |(k, j, i)| (i + j + k < 14 && k >= 1) as u8);
+    write_labels(&t.join("l.h5"), &mask);
+    let scan_mass =
+        mask.iter().filter(|&&m| m != 0).count() as f64 * SPACING.iter().product::<f64>() * 1060.0;
+    for (levels, h) in [("1,2", "with_scan.h5"), ("2", "coarse_only.h5")] {
+        run(
+            "vx-pyramid",
+            &[&t.arg("l.h5"), "-o", &t.arg(h), "--levels", levels, "-q"],
+        )
+        .ok();
+    }
+    for rule in ["fraction", "galerkin"] {
+        let out = format!("s_{rule}.h5");
+        run(
+            "vx-assemble",
+            &[
+                &t.arg("with_scan.h5"),
+                "--level",
+                "2",
+                "--coarse-material",
+                rule,
+                "-o",
+                &t.arg(&out),
+                "-q",
+            ],
+        )
+        .ok();
+        let sys = hdf5_in_process(|| io::system::read(&t.join(&out))).unwrap();
+        let mass: f64 = sys.mass.iter().sum::<f64>() / 3.0;
+        assert!(
+            (mass - scan_mass).abs() <= 1e-12 * scan_mass,
+            "{rule}: {mass} vs {scan_mass}"
+        );
+    }
+    run(
+        "vx-assemble",
+        &[
+            &t.arg("coarse_only.h5"),
+            "--level",
+            "2",
+            "--coarse-material",
+            "galerkin",
+            "-o",
+            &t.arg("x.h5"),
+        ],
+    )
+    .one_line_error(&["no level 1", "--coarse-material fraction"]);
+    assert!(!t.join("x.h5").exists());
+}

@@ -289,7 +289,7 @@ pub fn check_matrix_free_k(
     }
     if err > 1e-9 * norm {
         bail!(
-            "K differs from the voxel-brick K that multigrid rebuilds from the elements, materials and voxel size (relative difference {:.1e}): the system was assembled by another rule; use --solver direct",
+            "K differs from the voxel-brick K that multigrid rebuilds from the elements, materials and voxel size (relative difference {:.1e}): the system was assembled by another rule (such as vx-assemble --coarse-material galerkin); use --solver direct",
             err / norm.max(f64::MIN_POSITIVE)
         );
     }
