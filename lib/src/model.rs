@@ -304,6 +304,9 @@ pub struct Energy {
     pub external_work: f64,
     /// Energy dissipated by damping (and contact) since t = 0.
     pub damping_loss: f64,
+    /// Energy removed by the time integrator's own numerical dissipation
+    /// since t = 0 (the seed scheme; 0 for the others).
+    pub numerical_loss: f64,
 }
 
 /// Which per-element field a trajectory carries for colouring.

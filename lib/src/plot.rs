@@ -42,13 +42,14 @@ pub struct Plot {
 }
 
 /// Distinct series colours.
-pub const PALETTE: [[u8; 3]; 6] = [
+pub const PALETTE: [[u8; 3]; 7] = [
     [31, 119, 180],
     [214, 39, 40],
     [44, 160, 44],
     [255, 127, 14],
     [148, 103, 189],
     [140, 86, 75],
+    [227, 119, 194],
 ];
 
 /// "Nice" tick positions covering [lo, hi] (steps 1, 2, 5 x 10^k).
@@ -480,14 +481,23 @@ pub fn energies(traj: &Trajectory, width: u32, height: u32) -> Result<Plot> {
         mk("external work", 2, &|e| e.external_work),
         mk("damping loss", 3, &|e| e.damping_loss),
     ];
-    if f.iter().any(|fr| fr.energy.gravitational != 0.0) {
+    let gravity = f.iter().any(|fr| fr.energy.gravitational != 0.0);
+    if gravity {
         series.push(mk("gravitational", 4, &|e| e.gravitational));
     }
-    // The balance's name says what it sums (G only where gravity acts).
-    let gravity = f.iter().any(|fr| fr.energy.gravitational != 0.0);
-    let total = if gravity { "K+U+G+D-W" } else { "K+U+D-W" };
-    series.push(mk(total, 5, &|e| {
-        e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work
+    let numerical = f.iter().any(|fr| fr.energy.numerical_loss != 0.0);
+    if numerical {
+        series.push(mk("numerical loss", 6, &|e| e.numerical_loss));
+    }
+    // The balance's name says what it sums (G only where gravity acts, N
+    // only for a numerically dissipative scheme).
+    let total = format!(
+        "K+U{}+D{}-W",
+        if gravity { "+G" } else { "" },
+        if numerical { "+N" } else { "" }
+    );
+    series.push(mk(&total, 5, &|e| {
+        e.kinetic + e.strain + e.gravitational + e.damping_loss + e.numerical_loss - e.external_work
     }));
     Ok(Plot {
         title: format!(

@@ -20,7 +20,11 @@
 //! Energies per frame: kinetic `v^T M v / 2`, strain `u^T K u / 2`, external
 //! work `sum (f_n + f_n+1)/2 . (u_n+1 - u_n)`, damping loss
 //! `sum dt vbar^T C vbar` with the step's mean velocity — for Newmark these
-//! balance exactly (kinetic + strain = work - loss to round-off).
+//! balance exactly (kinetic + strain = work - loss to round-off). The seed
+//! scheme books its own step identity: work `sum f_n+1 . delta`, damping
+//! `sum dt (v_n + v_n+1)/2 . C v_n+1` and its numerical dissipation
+//! `sum (dv^T M dv + delta^T K delta) / 2` (delta = u_n+1 - u_n, dv =
+//! v_n+1 - v_n) as `numerical_loss`, so its balance closes too.
 
 use std::time::Instant;
 
@@ -78,6 +82,19 @@ pub(crate) struct Emitter<'a, 'b> {
 
 impl Emitter<'_, '_> {
     pub fn emit(&mut self, t: f64, u: &[f64], v: &[f64], work: f64, loss: f64) -> Result<()> {
+        self.emit_with(t, u, v, work, loss, 0.0)
+    }
+
+    /// [`Emitter::emit`] with the integrator's own numerical loss.
+    pub fn emit_with(
+        &mut self,
+        t: f64,
+        u: &[f64],
+        v: &[f64],
+        work: f64,
+        loss: f64,
+        numerical: f64,
+    ) -> Result<()> {
         let start = Instant::now();
         let energy = Energy {
             kinetic: self.sys.kinetic(v),
@@ -85,6 +102,7 @@ impl Emitter<'_, '_> {
             gravitational: 0.0,
             external_work: work,
             damping_loss: loss,
+            numerical_loss: numerical,
         };
         let displacement = self.sys.expand(u);
         let stress = (self.out.stress)(&displacement);
@@ -274,6 +292,12 @@ fn seed(
     let mut rhs = vec![0.0; n];
     let mut v = vec![0.0; n];
     let mut x = vec![0.0; n];
+    // The scheme's own velocity before the first step, (u - u(-dt)) / dt.
+    // Its kinetic energy differs from v0's by O(dt^2): the start-up's part
+    // of the numerical books (so frame 1 on balances to round-off).
+    let mut v_prev: Vec<f64> = (0..n).map(|i| (u[i] - u_prev[i]) / dt).collect();
+    let mut delta = vec![0.0; n];
+    let mut numerical = sys.kinetic(&v0) - sys.kinetic(&v_prev);
     for step in 1..=sc.steps() {
         let t = step as f64 * dt;
         loads.force_into(t, &mut f_new);
@@ -293,18 +317,32 @@ fn seed(
         x.copy_from_slice(&u);
         fac.solve(&rhs, &mut x)?;
         std::mem::swap(&mut rhs, &mut x);
-        work += step_work(&f, &f_new, &u, &rhs);
         for i in 0..n {
-            v[i] = (rhs[i] - u[i]) / dt; // the paper's eq. 16
+            delta[i] = rhs[i] - u[i];
+            v[i] = delta[i] / dt; // the paper's eq. 16
         }
+        // The step's exact books: the scheme times (u_new - u) gives
+        // dK + dU + dt (v_prev + v)/2 . C v + [dv^T M dv + delta^T K delta] / 2
+        // = f_new . delta; the bracket is the scheme's numerical dissipation.
+        work += dot(&f_new, &delta);
         if sys.alpha != 0.0 || sys.beta != 0.0 {
-            loss += dt * sys.damping_power(&v, &mut scratch);
+            let mean: Vec<f64> = (0..n).map(|i| 0.5 * (v[i] + v_prev[i])).collect();
+            let mut c = sys.alpha * (0..n).map(|i| sys.m[i] * mean[i] * v[i]).sum::<f64>();
+            if sys.beta != 0.0 {
+                sys.k_mul_into(&v, &mut scratch);
+                c += sys.beta * dot(&mean, &scratch);
+            }
+            loss += dt * c;
         }
+        sys.k_mul_into(&delta, &mut scratch);
+        let jump: f64 = (0..n).map(|i| sys.m[i] * (v[i] - v_prev[i]).powi(2)).sum();
+        numerical += 0.5 * (jump + dot(&delta, &scratch));
+        v_prev.copy_from_slice(&v);
         std::mem::swap(&mut u_prev, &mut u);
         std::mem::swap(&mut u, &mut rhs);
         std::mem::swap(&mut f, &mut f_new);
         if step % sc.frame_every == 0 {
-            em.emit(t, &u, &v, work, loss)?;
+            em.emit_with(t, &u, &v, work, loss, numerical)?;
         }
     }
     stats.step_seconds = loop_start.elapsed().as_secs_f64();
@@ -518,6 +556,34 @@ mod tests {
             .map(|f| (total(&f.energy) - f.energy.external_work).abs() / wmax)
             .fold(0.0, f64::max);
         assert!(worst < 1e-6, "energy balance error {worst}");
+    }
+
+    #[test]
+    fn the_seed_schemes_books_close_with_its_numerical_dissipation() {
+        // Damped (alpha and beta) under a step load, at a coarse step (the
+        // chain's lowest omega dt about 0.3): the scheme loses much energy
+        // to its own dissipation, and the books hold it.
+        let fs = FreeSystem::new(&chain(6, 1.0e4, 0.1, 3.0, 1e-4), None, None).unwrap();
+        let sc = scenario(2e-3, 0.5, 5, Some([30.0, 0.0, 10.0]));
+        let frames = run(&fs, &sc, Scheme::Seed).unwrap();
+        let wmax = frames
+            .iter()
+            .map(|f| f.energy.external_work)
+            .fold(0.0, f64::max);
+        let last = frames.last().unwrap().energy;
+        assert!(last.numerical_loss > 0.01 * wmax, "{last:?}");
+        assert!(last.damping_loss > 0.0);
+        let worst = frames
+            .iter()
+            .map(|f| {
+                let e = f.energy;
+                (total(&e) + e.damping_loss + e.numerical_loss - e.external_work).abs() / wmax
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-12, "books off by {worst} of the work");
+        // Without the numerical term they would not close.
+        let open = (total(&last) + last.damping_loss - last.external_work).abs() / wmax;
+        assert!(open > 10.0 * worst, "{open} vs {worst}");
     }
 
     #[test]

@@ -421,6 +421,7 @@ pub fn simulate(
             gravitational: 0.0,
             external_work: work,
             damping_loss: loss,
+            numerical_loss: 0.0,
         };
         sink.push(Frame {
             time: t,

@@ -8,7 +8,8 @@
 //! - `/time` (T) s; `/displacement` (T x N x 3) m; `/velocity` (T x N x 3)
 //!   m/s, optional; `/stress_von_mises` (T x E) Pa or `/stress_density`
 //!   (T x E) J/m^3; `/energy/{kinetic,strain,gravitational,external_work,
-//!   damping_loss}` (T) J;
+//!   damping_loss,numerical_loss}` (T) J (`numerical_loss` optional on
+//!   read: files before it lack it);
 //! - optional rest geometry `/geometry/nodes` (N x 3) m and
 //!   `/geometry/elements` (E x 8), which the XDMF sidecar refers to.
 
@@ -24,13 +25,16 @@ use super::{
 };
 use crate::model::{Energy, Frame, Precision, StressField, Trajectory, TrajectoryHeader};
 
-const ENERGY_TERMS: [&str; 5] = [
+const ENERGY_TERMS: [&str; 6] = [
     "kinetic",
     "strain",
     "gravitational",
     "external_work",
     "damping_loss",
+    "numerical_loss",
 ];
+/// Energy terms a reader may find missing (written since a later version).
+const OPTIONAL_TERMS: [&str; 1] = ["numerical_loss"];
 
 /// How a [`TrajectoryWriter`] stores the frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -358,6 +362,7 @@ impl TrajectoryWriter {
             en.gravitational,
             en.external_work,
             en.damping_loss,
+            en.numerical_loss,
         ];
         for (series, v) in self.energy.iter_mut().zip(values) {
             series.push(file, [v]).map_err(err)?;
@@ -466,6 +471,7 @@ fn check_frame_finite(dest: &str, t: usize, frame: &Frame, precision: Precision)
         ("gravitational", en.gravitational),
         ("external_work", en.external_work),
         ("damping_loss", en.damping_loss),
+        ("numerical_loss", en.numerical_loss),
     ] {
         if !v.is_finite() {
             bail!("{dest}: frame {t} (t = {at:.6e} s) has {name} energy {v}: the simulation diverged; use a smaller --dt or check the input");
@@ -633,7 +639,11 @@ impl TrajectoryReader {
         }
         check_shape(&r, header.stress_field.dataset(), &[t, e])?;
         for term in ENERGY_TERMS {
-            check_shape(&r, &format!("energy/{term}"), &[t])?;
+            let name = format!("energy/{term}");
+            if OPTIONAL_TERMS.contains(&term) && !r.has(&name) {
+                continue;
+            }
+            check_shape(&r, &name, &[t])?;
         }
         Ok(TrajectoryReader { r, header, times })
     }
@@ -688,9 +698,12 @@ impl TrajectoryReader {
                     .err(format!("dataset {sname}: cannot read frame {i}: {e}"))
             })?;
         self.r.check_finite(sname, &stress)?;
-        let mut en = [0.0; 5];
+        let mut en = [0.0; 6];
         for (k, term) in ENERGY_TERMS.iter().enumerate() {
             let name = format!("energy/{term}");
+            if OPTIONAL_TERMS.contains(term) && !self.r.has(&name) {
+                continue;
+            }
             let ds = self.r.dataset(&name)?;
             let v: Array1<f64> = ds.read_slice_1d(s![i..i + 1]).map_err(|e| {
                 self.r
@@ -710,6 +723,7 @@ impl TrajectoryReader {
                 gravitational: en[2],
                 external_work: en[3],
                 damping_loss: en[4],
+                numerical_loss: en[5],
             },
         })
     }
@@ -833,6 +847,7 @@ mod tests {
                 gravitational: 0.0,
                 external_work: 3.0,
                 damping_loss: t as f64,
+                numerical_loss: 0.0,
             },
         }
     }

@@ -169,6 +169,7 @@ impl FrameSpec {
                 gravitational: bufs.gravitational.iter().sum(),
                 external_work: 0.0,
                 damping_loss: dissipated,
+                numerical_loss: 0.0,
             },
         })
     }
