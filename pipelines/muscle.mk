@@ -196,13 +196,18 @@ $(MUSCLE_RENDER)/spectrum.png: $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $$(call sett
 	@mkdir -p $(MUSCLE_RENDER)
 	$(MT) $(PLOT) spectrum $< -o $@
 
+# The convergence table's relative L2 against the voxel size, log-log.
+$(MUSCLE_RENDER)/convergence.png: $(MUSCLE_OUT)/compare_static.txt $$(call settings,$(MUSCLE_OUT)/.settings/plot,PLOT) | tools
+	@mkdir -p $(MUSCLE_RENDER)
+	$(MT) $(PLOT) convergence $< --columns level,max_rel_l2 -o $@
+
 MUSCLE_PRODUCTS := \
   $(foreach f,$(STATIC_FORCES),$(MUSCLE_RENDER)/static_$(f)N.png) \
   $(MUSCLE_RENDER)/global_s$(DYN_COARSE).gif \
   $(foreach l,$(DYN_LOCAL_LEVELS),$(MUSCLE_RENDER)/local_s$(l).gif) \
   $(MUSCLE_RENDER)/refined_volume_s$(DYN_FINE).gif \
   $(MUSCLE_RENDER)/energies.png $(MUSCLE_RENDER)/loaded_displacement.png $(MUSCLE_RENDER)/spectrum.png \
-  $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt $(MUSCLE_OUT)/compare_static.txt
+  $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt $(MUSCLE_OUT)/compare_static.txt $(MUSCLE_RENDER)/convergence.png
 
 # --- summary ---
 $(MUSCLE_OUT)/summary.md: $(MUSCLE_PRODUCTS) pipelines/summary.sh

@@ -20,7 +20,8 @@ use voxsim::plot;
 (kinetic, strain, external work, damping loss and their balance vs time); displacement TRAJECTORY \
 --nodes 1,2,3 or --set fixed|loaded --hierarchy H (a component or the magnitude vs time; the mean \
 for more than 6 nodes); spectrum MODES (natural frequencies per mode, from a voxsim/modes file \
-or a text file of frequencies in Hz); convergence TABLE (first column against the others, log-log)."
+or a text file of frequencies in Hz); convergence TABLE (first column against the others, log-log; --columns picks them by header name, \
+e.g. --columns level,max_rel_l2 on vx-compare --table output)."
 )]
 struct Args {
     #[command(subcommand)]
@@ -69,6 +70,10 @@ enum What {
     Convergence {
         /// Table file (whitespace or comma separated).
         table: PathBuf,
+        /// Plot only these header columns, the first as x (the others may
+        /// then hold text, as vx-compare --table writes).
+        #[arg(long, value_delimiter = ',', value_name = "X,Y,...")]
+        columns: Vec<String>,
     },
 }
 
@@ -164,11 +169,11 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                     .with_context(|| modes.display().to_string())?
             }
         }
-        What::Convergence { table } => {
+        What::Convergence { table, columns } => {
             let text = std::fs::read_to_string(table)
                 .with_context(|| format!("{}: cannot read", table.display()))?;
             plot::convergence(
-                &plot::parse_table(&text, &table.display().to_string())?,
+                &plot::parse_table_columns(&text, &table.display().to_string(), columns)?,
                 w,
                 h,
             )?

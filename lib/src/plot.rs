@@ -642,6 +642,12 @@ pub struct Table {
 /// Parse a table (lines starting with '#' are comments). `source` names
 /// the input in errors.
 pub fn parse_table(text: &str, source: &str) -> Result<Table> {
+    parse_table_columns(text, source, &[])
+}
+
+/// [`parse_table`] keeping only the named columns, in the order given (the
+/// first is x); the other cells may be text. Empty `keep`: every column.
+pub fn parse_table_columns(text: &str, source: &str, keep: &[String]) -> Result<Table> {
     let mut lines = text
         .lines()
         .enumerate()
@@ -655,7 +661,22 @@ pub fn parse_table(text: &str, source: &str) -> Result<Table> {
     let Some((_, head)) = lines.next() else {
         bail!("{source}: empty table (expected a header row and numeric rows)")
     };
-    let columns = split(head);
+    let all = split(head);
+    let picked: Vec<usize> = if keep.is_empty() {
+        (0..all.len()).collect()
+    } else {
+        keep.iter()
+            .map(|k| {
+                all.iter().position(|c| c == k).ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{source}: no column {k:?} (the header has {})",
+                        all.join(", ")
+                    )
+                })
+            })
+            .collect::<Result<_>>()?
+    };
+    let columns: Vec<String> = picked.iter().map(|&c| all[c].clone()).collect();
     if columns.len() < 2 {
         bail!(
             "{source}: header has {} column(s); expected at least 2 (x and one y)",
@@ -665,16 +686,17 @@ pub fn parse_table(text: &str, source: &str) -> Result<Table> {
     let mut rows = Vec::new();
     for (i, l) in lines {
         let cells = split(l);
-        if cells.len() != columns.len() {
+        if cells.len() != all.len() {
             bail!(
                 "{source}: line {}: {} values, expected {} (one per header column)",
                 i + 1,
                 cells.len(),
-                columns.len()
+                all.len()
             );
         }
-        let row = cells
+        let row = picked
             .iter()
+            .map(|&k| &cells[k])
             .map(|c| {
                 c.parse::<f64>()
                     .map_err(|_| anyhow::anyhow!("{source}: line {}: {c:?} is not a number", i + 1))
@@ -868,6 +890,15 @@ mod tests {
             .contains("line 2"));
         assert!(parse_table("h e\n1 2 3\n", "t").is_err());
         assert!(parse_table("", "t").is_err());
+        // Chosen columns of a table with text cells (vx-compare --table).
+        let text = "candidate level max_rel_l2\nconv_s8 8 0.26\nconv_s4 4 0.12\n";
+        assert!(parse_table(text, "t").is_err());
+        let keep = ["level".to_string(), "max_rel_l2".to_string()];
+        let t = parse_table_columns(text, "t", &keep).unwrap();
+        assert_eq!(t.columns, keep);
+        assert_eq!(t.rows, vec![vec![8.0, 0.26], vec![4.0, 0.12]]);
+        let err = parse_table_columns(text, "t", &["size".to_string(), "level".to_string()]);
+        assert!(err.unwrap_err().to_string().contains("no column \"size\""));
         let img = render(&convergence(&t, 300, 200).unwrap()).unwrap();
         assert_eq!(img.width, 300);
     }

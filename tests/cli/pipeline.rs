@@ -64,6 +64,8 @@ fn demo_pipelines_run_and_rerun_incrementally() {
         "render/global_s8.gif",
         "render/local_s2.gif",
         "compare_s2.txt",
+        "compare_static.txt",
+        "render/convergence.png",
     ] {
         assert!(muscle.join(f).is_file(), "missing {f}\n{log}");
     }
