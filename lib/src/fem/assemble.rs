@@ -213,6 +213,9 @@ impl Pattern {
     }
 
     /// Fill the CSR values of K from the matrix `matrix(e)` of each element.
+    ///
+    /// Panics when an element's node is missing from the pattern, which
+    /// only a pattern built from other elements can cause.
     pub fn fill_stiffness_with<'m>(
         &self,
         elements: &[[u32; 8]],
@@ -230,8 +233,12 @@ impl Pattern {
                 let ke = matrix(e as usize);
                 let a = a as usize;
                 for (b, &nb) in el.iter().enumerate() {
-                    // nb is a neighbour of n by construction.
-                    let k = nbrs.binary_search(&nb).unwrap_or(0);
+                    // nb is a neighbour of n by construction (the pattern
+                    // was built from these elements); a miss would add
+                    // stiffness into the wrong entry, so it is a bug.
+                    let k = nbrs
+                        .binary_search(&nb)
+                        .expect("element node missing from the sparsity pattern: the pattern was built from other elements");
                     for r in 0..3 {
                         let krow = &ke[3 * a + r];
                         let out = &mut rows[r * len + 3 * k..r * len + 3 * k + 3];
@@ -310,9 +317,16 @@ pub fn assemble_timed(
     let n_nodes = level.nodes.len();
     // Element materials; only materials in use are kept, in table order.
     let n_el = level.elements.len();
+    if level.material.len() != n_el {
+        bail!(
+            "level {}: {} class labels for {n_el} elements (one per element expected)",
+            level.scale,
+            level.material.len()
+        );
+    }
     let mut raw = Vec::with_capacity(n_el);
     for e in 0..n_el {
-        let label = level.material.get(e).copied().unwrap_or(0);
+        let label = level.material[e];
         let Some(i) = table.lookup(label) else {
             bail!(
                 "level {}: element {e} has class label {label} but the material table has no entry for it (add a material with label = {label}, or a default)",
@@ -542,6 +556,16 @@ mod tests {
             y[i] = row.iter().map(|(j, v)| v * x[j]).sum();
         }
         y
+    }
+
+    #[test]
+    fn a_level_without_a_label_per_element_is_refused() {
+        // Once a missing label silently became label 0.
+        let mut level = box_level([2, 1, 1], [1e-3; 3]);
+        level.material.pop();
+        let table = MaterialTable::homogeneous(steel());
+        let err = assemble(&level, &table, 0.0, 0.0).unwrap_err().to_string();
+        assert!(err.contains("1 class labels for 2 elements"), "{err}");
     }
 
     #[test]
