@@ -191,7 +191,6 @@ impl Axis {
 
 /// Where a plot's frame sits for a y axis: its tick labels set the left
 /// margin.
-#[derive(Clone)]
 struct Layout {
     yticks: Vec<(f64, String)>,
     ylab_w: i64,
@@ -331,7 +330,8 @@ pub fn render(plot: &Plot) -> Result<Image> {
         right,
         top,
         bottom,
-    } = layout.clone();
+    } = &layout;
+    let (ylab_w, left, right, top, bottom) = (*ylab_w, *left, *right, *top, *bottom);
     let to_px = |p: [f64; 2]| layout.to_px(&xa, &ya, p);
     let sv = |x: f64, y: f64| ScreenVert { x, y, z: 1.0 };
     let xticks = xa.ticks(7);
@@ -351,7 +351,7 @@ pub fn render(plot: &Plot) -> Result<Image> {
             }
         }
     }
-    for (v, label) in &yticks {
+    for (v, label) in yticks {
         if let Some(fy) = ya.frac(*v) {
             let y = bottom as f64 - fy * (bottom - top) as f64;
             c.rect(left, y as i64, right - left, 1, grid);

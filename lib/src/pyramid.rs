@@ -526,8 +526,8 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
     let faces = match settings.region {
         Region::Faces => {
             let all = boundary_faces(scan, &occ, labels.spacing, labels.origin);
+            let centres: Vec<[f64; 3]> = all.iter().map(|f| f.centre).collect();
             let pick = |name: &str, sel: &Selector| -> Result<Vec<Face>> {
-                let centres: Vec<[f64; 3]> = all.iter().map(|f| f.centre).collect();
                 let chosen: Vec<Face> = sel
                     .select(&centres, long_axis, tol)
                     .into_iter()

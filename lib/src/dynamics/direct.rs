@@ -326,11 +326,11 @@ fn seed(
         // = f_new . delta; the bracket is the scheme's numerical dissipation.
         work += dot(&f_new, &delta);
         if sys.alpha != 0.0 || sys.beta != 0.0 {
-            let mean: Vec<f64> = (0..n).map(|i| 0.5 * (v[i] + v_prev[i])).collect();
-            let mut c = sys.alpha * (0..n).map(|i| sys.m[i] * mean[i] * v[i]).sum::<f64>();
+            let mean = |i: usize| 0.5 * (v[i] + v_prev[i]);
+            let mut c = sys.alpha * (0..n).map(|i| sys.m[i] * mean(i) * v[i]).sum::<f64>();
             if sys.beta != 0.0 {
                 sys.k_mul_into(&v, &mut scratch);
-                c += sys.beta * dot(&mean, &scratch);
+                c += sys.beta * (0..n).map(|i| mean(i) * scratch[i]).sum::<f64>();
             }
             loss += dt * c;
         }
