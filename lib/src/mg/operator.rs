@@ -1,15 +1,17 @@
 //! The matrix-free fine-level operator `a K + b M` of a voxel mesh.
 //!
 //! Every voxel is the same box, so K u is the sum over elements of one
-//! 24x24 matrix per material times the element's 24 displacements. An apply
-//! runs in two passes: each element's 24 forces K_e u_e (a dense mat-vec the
-//! compiler vectorizes), then each node sums its corners' forces in
-//! ascending element order: no CSR of K, no write conflicts, and the same
-//! bits for any thread count. Vectors are full DOF vectors
-//! (`3 * node + component`); fixed DOFs are held at zero on input and
-//! output.
-
-use std::sync::Mutex;
+//! 24x24 matrix per material times the element's 24 displacements (a dense
+//! mat-vec the compiler vectorizes). The nodes are cut into contiguous
+//! ranges, one parallel task each; a task computes the forces of every
+//! element touching its range, in ascending element order, and adds only
+//! those on its own nodes. So each node sums its corners in ascending
+//! element order whatever the ranges: no CSR of K, no force buffer, no write
+//! conflicts, and the same bits for any thread count. Elements on a range's
+//! edge are computed by both neighbours (about 5 % more work on the phantom;
+//! mesh nodes and elements come in lattice order). Vectors are full DOF
+//! vectors (`3 * node + component`); fixed DOFs are held at zero on input
+//! and output.
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
@@ -17,13 +19,23 @@ use rayon::prelude::*;
 use crate::fem::element::{brick_stiffness, ElementMatrix};
 use crate::model::FemSystem;
 
-/// Nodes handled per parallel task.
+/// Nodes handled per parallel task of the diagonal.
 const NODE_CHUNK: usize = 256;
-/// Elements handled per parallel task.
-const ELEMENT_CHUNK: usize = 512;
+/// Fewest nodes in one range of an apply: smaller ranges repeat more edge
+/// elements.
+const MIN_RANGE_NODES: usize = 4096;
+
+/// A contiguous node range of an apply and the elements touching it.
+#[derive(Debug, Clone)]
+struct NodeRange {
+    start: usize,
+    end: usize,
+    /// Ascending.
+    elements: Vec<u32>,
+}
 
 /// K and the lumped M of a voxel mesh without an assembled K.
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct ElementOperator {
     pub n_nodes: usize,
     pub elements: Vec<[u32; 8]>,
@@ -39,25 +51,8 @@ pub struct ElementOperator {
     pub free: Vec<bool>,
     /// Diagonal of K per DOF (zero where fixed).
     pub k_diag: Vec<f64>,
-    /// Element force buffers, reused across applies.
-    buffers: Mutex<Vec<Vec<[f64; 24]>>>,
-}
-
-impl Clone for ElementOperator {
-    fn clone(&self) -> Self {
-        ElementOperator {
-            n_nodes: self.n_nodes,
-            elements: self.elements.clone(),
-            element_material: self.element_material.clone(),
-            matrices: self.matrices.clone(),
-            node_ptr: self.node_ptr.clone(),
-            node_elem: self.node_elem.clone(),
-            mass: self.mass.clone(),
-            free: self.free.clone(),
-            k_diag: self.k_diag.clone(),
-            buffers: Mutex::new(Vec::new()),
-        }
-    }
+    /// The node ranges of an apply (they cover 0..n_nodes in order).
+    ranges: Vec<NodeRange>,
 }
 
 impl ElementOperator {
@@ -121,10 +116,37 @@ impl ElementOperator {
             mass: sys.mass.clone(),
             free,
             k_diag: Vec::new(),
-            buffers: Mutex::new(Vec::new()),
+            ranges: Vec::new(),
         };
         op.k_diag = op.diagonal_of_k();
+        op.ranges = op.node_ranges(rayon::current_num_threads());
         Ok(op)
+    }
+
+    /// Two ranges per thread (for balance), each at least
+    /// `MIN_RANGE_NODES`. The ranges change only how much edge work is
+    /// repeated, never the result.
+    fn node_ranges(&self, threads: usize) -> Vec<NodeRange> {
+        let count = (2 * threads.max(1))
+            .min(self.n_nodes.div_ceil(MIN_RANGE_NODES))
+            .max(1);
+        let size = self.n_nodes.div_ceil(count).max(1);
+        (0..self.n_nodes.max(1))
+            .step_by(size)
+            .map(|start| {
+                let end = (start + size).min(self.n_nodes);
+                let mut elements: Vec<u32> = (start..end)
+                    .flat_map(|n| self.node_elements(n).iter().map(|&(e, _)| e))
+                    .collect();
+                elements.sort_unstable();
+                elements.dedup();
+                NodeRange {
+                    start,
+                    end,
+                    elements,
+                }
+            })
+            .collect()
     }
 
     pub fn ndof(&self) -> usize {
@@ -164,64 +186,57 @@ impl ElementOperator {
     pub fn apply(&self, a: f64, b: f64, x: &[f64], y: &mut [f64]) {
         assert_eq!(x.len(), self.ndof());
         assert_eq!(y.len(), self.ndof());
-        let mut forces = self
-            .buffers
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .pop()
-            .unwrap_or_default();
-        forces.resize(self.elements.len(), [0.0; 24]);
-        forces
-            .par_chunks_mut(ELEMENT_CHUNK)
-            .enumerate()
-            .for_each(|(c, chunk)| {
-                for (k, fe) in chunk.iter_mut().enumerate() {
-                    let e = c * ELEMENT_CHUNK + k;
-                    let el = &self.elements[e];
-                    let ke = &self.matrices[self.element_material[e] as usize];
-                    let mut ue = [0.0; 24];
-                    for (q, &nb) in el.iter().enumerate() {
-                        let s = 3 * nb as usize;
-                        ue[3 * q..3 * q + 3].copy_from_slice(&x[s..s + 3]);
-                    }
-                    // K_e is symmetric: its row j is its column j.
-                    let mut acc = [0.0; 24];
-                    for (j, row) in ke.iter().enumerate() {
-                        let uj = ue[j];
-                        for i in 0..24 {
-                            acc[i] += uj * row[i];
-                        }
-                    }
-                    *fe = acc;
+        let mut parts: Vec<&mut [f64]> = Vec::with_capacity(self.ranges.len());
+        let mut rest = y;
+        for r in &self.ranges {
+            let (head, tail) = rest.split_at_mut(3 * (r.end - r.start));
+            parts.push(head);
+            rest = tail;
+        }
+        parts
+            .into_par_iter()
+            .zip(self.ranges.par_iter())
+            .for_each(|(out, range)| self.apply_range(a, b, x, range, out));
+    }
+
+    /// One range of an apply: `out` is y on the range's nodes.
+    fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
+        out.iter_mut().for_each(|v| *v = 0.0);
+        let (lo, hi) = (range.start as u32, range.end as u32);
+        for &e in &range.elements {
+            let el = &self.elements[e as usize];
+            let ke = &self.matrices[self.element_material[e as usize] as usize];
+            let mut ue = [0.0; 24];
+            for (q, &nb) in el.iter().enumerate() {
+                let s = 3 * nb as usize;
+                ue[3 * q..3 * q + 3].copy_from_slice(&x[s..s + 3]);
+            }
+            // K_e is symmetric: its row j is its column j.
+            let mut acc = [0.0; 24];
+            for (j, row) in ke.iter().enumerate() {
+                let uj = ue[j];
+                for i in 0..24 {
+                    acc[i] += uj * row[i];
                 }
-            });
-        y.par_chunks_mut(3 * NODE_CHUNK)
-            .enumerate()
-            .for_each(|(c, chunk)| {
-                for (k, out) in chunk.chunks_exact_mut(3).enumerate() {
-                    let n = c * NODE_CHUNK + k;
-                    let mut kx = [0.0; 3];
-                    for &(e, q) in self.node_elements(n) {
-                        let fe = &forces[e as usize];
-                        let q = 3 * q as usize;
-                        kx[0] += fe[q];
-                        kx[1] += fe[q + 1];
-                        kx[2] += fe[q + 2];
-                    }
-                    for r in 0..3 {
-                        let d = 3 * n + r;
-                        out[r] = if self.free[d] {
-                            a * kx[r] + b * self.mass[d] * x[d]
-                        } else {
-                            0.0
-                        };
-                    }
+            }
+            for (q, &nb) in el.iter().enumerate() {
+                if (lo..hi).contains(&nb) {
+                    let s = 3 * (nb - lo) as usize;
+                    out[s] += acc[3 * q];
+                    out[s + 1] += acc[3 * q + 1];
+                    out[s + 2] += acc[3 * q + 2];
                 }
-            });
-        self.buffers
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .push(forces);
+            }
+        }
+        let first = 3 * range.start;
+        for (i, v) in out.iter_mut().enumerate() {
+            let d = first + i;
+            *v = if self.free[d] {
+                a * *v + b * self.mass[d] * x[d]
+            } else {
+                0.0
+            };
+        }
     }
 
     /// Y = a K X + b M X for `k` vectors stored one after another.
