@@ -79,6 +79,16 @@ fn times(a: &Mat<f64>, c: &Mat<f64>) -> Mat<f64> {
     out
 }
 
+/// A -= B C.
+fn subtract_times(a: &mut Mat<f64>, b: &Mat<f64>, c: &Mat<f64>) {
+    matmul(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), -1.0, par());
+}
+
+/// A += B C.
+fn add_times(a: &mut Mat<f64>, b: &Mat<f64>, c: &Mat<f64>) {
+    matmul(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), 1.0, par());
+}
+
 /// Columns side by side.
 fn hcat(blocks: &[&Mat<f64>]) -> Mat<f64> {
     let n = blocks[0].nrows();
@@ -251,15 +261,23 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             x.ncols()
         );
     }
-    drop(kx);
-    let mut p: Option<Mat<f64>> = None;
+    // K X and K P are carried along the basis updates, and only K W is
+    // applied; K X is rebuilt every REFRESH iterations and before
+    // convergence is accepted (the carried one drifts by rounding, and
+    // residuals near 1e-9 then stall).
+    const REFRESH: usize = 6;
+    let mut p: Option<(Mat<f64>, Mat<f64>)> = None;
     let mut applications = 0usize;
     let mut iterations = 0usize;
+    let mut fresh = true;
+    let mut since_refresh = 0usize;
     let mut residuals;
     loop {
-        // K X afresh each iteration (an implicitly updated K X drifts, and
-        // the residuals stall near 1e-9).
-        let kx = apply_k(&x);
+        if since_refresh >= REFRESH && !fresh {
+            kx = apply_k(&x);
+            fresh = true;
+            since_refresh = 0;
+        }
         let mx = mass_times(&mass, &x);
         let mut r = Mat::<f64>::zeros(n, x.ncols());
         let lambda_ref = lambda.iter().fold(0.0f64, |a, v| a.max(v.abs()));
@@ -284,7 +302,14 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             residuals[..k].iter().fold(0.0f64, |a, &v| a.max(v))
         );
         if active.iter().all(|&j| j >= k) {
-            break;
+            if fresh {
+                break;
+            }
+            // Confirm with a K X applied afresh.
+            kx = apply_k(&x);
+            fresh = true;
+            since_refresh = 0;
+            continue;
         }
         if iterations >= max_iter {
             let worst = residuals[..k].iter().fold(0.0f64, |a, &v| a.max(v));
@@ -293,6 +318,8 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             );
         }
         iterations += 1;
+        since_refresh += 1;
+        fresh = false;
         // W = T R on the active columns.
         let mut w = Mat::<f64>::zeros(n, active.len());
         for (c, &j) in active.iter().enumerate() {
@@ -300,32 +327,28 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             applications += 1;
         }
         drop(r);
+        let kw = apply_k(&w);
         // [W, P] M-orthogonal to X (twice, for rounding), then
         // M-orthonormal among themselves: X stays as accurate as it is.
-        let mut b = match p.take() {
-            Some(pp) => hcat(&[&w, &pp]),
-            None => w,
+        // Their K images follow each transform.
+        let (mut b, mut kb) = match p.take() {
+            Some((pp, kpp)) => (hcat(&[&w, &pp]), hcat(&[&kw, &kpp])),
+            None => (w, kw),
         };
         for _ in 0..2 {
             let c = gram(&mx, &b);
-            let xc = times(&x, &c);
-            for j in 0..b.ncols() {
-                b.col_as_slice_mut(j)
-                    .par_iter_mut()
-                    .zip(xc.col_as_slice(j).par_iter())
-                    .for_each(|(v, y)| *v -= y);
-            }
+            subtract_times(&mut b, &x, &c);
+            subtract_times(&mut kb, &kx, &c);
         }
         let q = svqb(&b, &mass, 1e-14)?;
         let b = times(&b, &q);
-        let kb = apply_k(&b);
+        let kb = times(&kb, &q);
         // Rayleigh-Ritz on [X, B] by blocks (no copy of the n x 3m basis).
         drop(mx);
         let (nx, nb) = (x.ncols(), b.ncols());
         let hxx = to_na(&gram(&x, &kx));
         let hxb = to_na(&gram(&x, &kb));
         let hbb = to_na(&gram(&b, &kb));
-        drop((kx, kb));
         let h = nalgebra::DMatrix::from_fn(nx + nb, nx + nb, |i, j| match (i < nx, j < nx) {
             (true, true) => hxx[(i, j)],
             (true, false) => hxb[(i, j - nx)],
@@ -338,18 +361,13 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         let cb_all = Mat::from_fn(nb, mm, |i, j| vecs[(nx + i, j)]);
         // P: the new vectors' component in [W, P], on the active columns.
         let cb = Mat::from_fn(nb, active.len(), |i, col| cb_all[(i, active[col])]);
-        let pb = times(&b, &cb_all);
         let mut x_new = times(&x, &cx);
-        for j in 0..mm {
-            x_new
-                .col_as_slice_mut(j)
-                .par_iter_mut()
-                .zip(pb.col_as_slice(j).par_iter())
-                .for_each(|(a, b)| *a += b);
-        }
-        drop(pb);
-        p = Some(times(&b, &cb));
+        add_times(&mut x_new, &b, &cb_all);
+        let mut kx_new = times(&kx, &cx);
+        add_times(&mut kx_new, &kb, &cb_all);
+        p = Some((times(&b, &cb), times(&kb, &cb)));
         x = x_new;
+        kx = kx_new;
         lambda = vals[..mm].to_vec();
     }
     let vectors = (0..k).map(|j| x.col_as_slice(j).to_vec()).collect();
