@@ -195,6 +195,8 @@ pub struct SolverReport {
     pub method: String,
     /// Relative residual asked for (mg).
     pub tol: f64,
+    /// Earlier corrections each solve could start from (mg).
+    pub projection: usize,
     /// Linear solves done.
     pub solves: usize,
     /// PCG iterations over all solves, and the most in one solve (mg).

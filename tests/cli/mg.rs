@@ -157,12 +157,14 @@ fn mg_matches_direct_on_the_phantom_static_newmark_and_modes() {
     // Newmark at level 8 (the pipeline's dynamic level): every step's solve
     // by mg, warm-started; trajectories within 1e-7.
     let mut paths = Vec::new();
-    for solver in ["mg", "direct"] {
-        let out = d.arg(&format!("newmark_{solver}.h5"));
+    for (solver, projection) in [("mg", "48"), ("direct", "48"), ("mg", "0")] {
+        let out = d.arg(&format!("newmark_{solver}_{projection}.h5"));
         run(
             "vx-simulate",
             &[
                 &sys8,
+                "--projection",
+                projection,
                 "--method",
                 "direct",
                 "--scheme",
@@ -193,6 +195,23 @@ fn mg_matches_direct_on_the_phantom_static_newmark_and_modes() {
     assert!(err <= 1e-7, "Newmark mg against direct {err:e}");
     // One solve per step.
     assert_eq!(root_attr_u64(&paths[0], "solver_solves"), 30);
+    // Starting from the earlier solutions changes the start, not the
+    // answer, and saves iterations.
+    let err = relative_difference(&trajectory(&paths[2]), &trajectory(&paths[1]));
+    assert!(
+        err <= 1e-7,
+        "Newmark mg without projection against direct {err:e}"
+    );
+    assert_eq!(root_attr_u64(&paths[0], "solver_projection"), 48);
+    assert_eq!(root_attr_u64(&paths[2], "solver_projection"), 0);
+    let (with, without) = (
+        root_attr_u64(&paths[0], "solver_iterations"),
+        root_attr_u64(&paths[2], "solver_iterations"),
+    );
+    assert!(
+        with < without,
+        "{with} PCG iterations with projection, {without} without"
+    );
 }
 
 #[test]

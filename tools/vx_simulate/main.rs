@@ -91,6 +91,11 @@ struct Args {
     /// mg: most PCG iterations per solve.
     #[arg(long, default_value_t = 500)]
     max_iter: usize,
+    /// mg, direct integration: earlier solutions kept to start each step's
+    /// solve from their best combination (Fischer 1998); 0 turns it off.
+    /// Default 48, fewer where they would take more than 512 MiB.
+    #[arg(long)]
+    projection: Option<usize>,
     #[command(
         flatten,
         next_help_heading = "Mass-spring options (voxsim/springs input)"
@@ -269,6 +274,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let iterative = IterativeSettings {
         tol: args.tol,
         max_iter: args.max_iter,
+        projection: args.projection,
     };
     let (free, solver) = solvers::prepare(&mut sys, kind, &k_rows, iterative, sc.alpha, sc.beta)
         .with_context(|| s.input.display().to_string())?;

@@ -9,6 +9,7 @@ use anyhow::{bail, Result};
 
 use super::{Factorized, Factorizer, FreeSystem};
 use crate::fem::solver::{check_attached, SparseCholesky};
+use crate::mg::projection::{SolutionSpace, DEFAULT_CAPACITY};
 use crate::mg::{MgHierarchy, MgSettings, MgSolver, AUTO_THRESHOLD_DOFS};
 use crate::model::{FemSystem, SolverReport};
 
@@ -38,6 +39,9 @@ pub struct IterativeSettings {
     /// Relative residual ||b - A x|| / ||b|| to reach.
     pub tol: f64,
     pub max_iter: usize,
+    /// Earlier corrections kept per matrix to start each solve from
+    /// (`mg::projection`); None: [`projection_capacity`].
+    pub projection: Option<usize>,
 }
 
 impl Default for IterativeSettings {
@@ -45,8 +49,18 @@ impl Default for IterativeSettings {
         IterativeSettings {
             tol: 1e-8,
             max_iter: 500,
+            projection: None,
         }
     }
+}
+
+/// Memory the default solution space may take.
+const PROJECTION_BYTES: usize = 512 << 20;
+
+/// Corrections a solution space keeps by default for `ndof` DOFs:
+/// [`DEFAULT_CAPACITY`], fewer where two vectors each would exceed 512 MiB.
+pub fn projection_capacity(ndof: usize) -> usize {
+    DEFAULT_CAPACITY.min(PROJECTION_BYTES / (16 * ndof.max(1)))
 }
 
 /// Supernodal sparse Cholesky with the mesh's nested-dissection ordering
@@ -121,6 +135,9 @@ impl MgFactorizer {
         let log = Mutex::new(SolverReport {
             method: "mg".into(),
             tol: settings.tol,
+            projection: settings
+                .projection
+                .unwrap_or_else(|| projection_capacity(hier.fine.ndof())),
             setup_seconds: hier.setup_seconds,
             ..Default::default()
         });
@@ -143,6 +160,8 @@ impl MgFactorizer {
 
 struct MgFactor<'a> {
     solver: MgSolver,
+    /// Earlier solutions with this matrix, to start the next one from.
+    space: Mutex<SolutionSpace>,
     free: Vec<usize>,
     log: &'a Mutex<SolverReport>,
 }
@@ -156,7 +175,11 @@ impl Factorized for MgFactor<'_> {
             bf[d] = b[i];
             xf[d] = x[i];
         }
-        let stats = self.solver.solve(&bf, &mut xf)?;
+        let stats = self.space.lock().unwrap_or_else(|e| e.into_inner()).solve(
+            &self.solver,
+            &bf,
+            &mut xf,
+        )?;
         for (i, &d) in self.free.iter().enumerate() {
             x[i] = xf[d];
         }
@@ -187,8 +210,13 @@ impl Factorizer for MgFactorizer {
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .setup_seconds += solver.setup_seconds;
+        let capacity = self
+            .settings
+            .projection
+            .unwrap_or_else(|| projection_capacity(self.hier.fine.ndof()));
         Ok(Box::new(MgFactor {
             solver,
+            space: Mutex::new(SolutionSpace::new(capacity)),
             free,
             log: &self.log,
         }))

@@ -266,7 +266,8 @@ impl TrajectoryWriter {
     /// Record how the run's linear systems were solved: root attributes
     /// `solver` and, for mg, `solver_tol`, `solver_solves`,
     /// `solver_iterations` (all solves), `solver_max_iterations` (one solve)
-    /// and `solver_residual` (largest final relative residual).
+    /// `solver_residual` (largest final relative residual) and
+    /// `solver_projection` (earlier corrections a solve starts from).
     pub fn set_solver(&mut self, report: &crate::model::SolverReport) -> Result<()> {
         let f = &self.out.file;
         write_str_attr(f, "solver", &report.method)?;
@@ -276,6 +277,7 @@ impl TrajectoryWriter {
             write_u64_attr(f, "solver_iterations", report.iterations as u64)?;
             write_u64_attr(f, "solver_max_iterations", report.max_iterations as u64)?;
             super::write_f64_attr(f, "solver_residual", report.residual)?;
+            write_u64_attr(f, "solver_projection", report.projection as u64)?;
         }
         Ok(())
     }

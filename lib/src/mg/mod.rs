@@ -28,6 +28,7 @@ pub mod galerkin;
 pub mod grid;
 pub mod lobpcg;
 pub mod operator;
+pub mod projection;
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -218,7 +219,7 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// y += alpha x.
-fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
+pub(crate) fn axpy(alpha: f64, x: &[f64], y: &mut [f64]) {
     y.par_chunks_mut(CHUNK)
         .zip(x.par_chunks(CHUNK))
         .for_each(|(yc, xc)| yc.iter_mut().zip(xc).for_each(|(y, x)| *y += alpha * x));
@@ -509,6 +510,20 @@ impl MgSolver {
     /// DOFs) by PCG, x holding the initial guess on entry.
     pub fn solve(&self, rhs: &[f64], x: &mut [f64]) -> Result<SolveStats> {
         let t0 = Instant::now();
+        let Some((mut r, bnorm)) = self.start(rhs, x)? else {
+            return Ok(SolveStats {
+                seconds: t0.elapsed().as_secs_f64(),
+                ..Default::default()
+            });
+        };
+        let mut stats = self.pcg(x, &mut r, bnorm)?;
+        stats.seconds = t0.elapsed().as_secs_f64();
+        Ok(stats)
+    }
+
+    /// Mask rhs and x to the free DOFs and check them; the residual
+    /// rhs - A x and ||rhs||, or None (x zeroed) when rhs is zero.
+    pub(crate) fn start(&self, rhs: &[f64], x: &mut [f64]) -> Result<Option<(Vec<f64>, f64)>> {
         let n = self.ndof(0);
         assert_eq!(rhs.len(), n);
         assert_eq!(x.len(), n);
@@ -529,21 +544,27 @@ impl MgSolver {
         let bnorm = dot(&rhs, &rhs).sqrt();
         if bnorm == 0.0 {
             x.iter_mut().for_each(|v| *v = 0.0);
-            return Ok(SolveStats {
-                seconds: t0.elapsed().as_secs_f64(),
-                ..Default::default()
-            });
+            return Ok(None);
         }
         let mut ap = vec![0.0; n];
         self.apply(0, x, &mut ap);
-        let mut r: Vec<f64> = rhs.iter().zip(&ap).map(|(b, a)| b - a).collect();
-        let mut res = dot(&r, &r).sqrt() / bnorm;
+        let r: Vec<f64> = rhs.iter().zip(&ap).map(|(b, a)| b - a).collect();
+        Ok(Some((r, bnorm)))
+    }
+
+    /// PCG from x with residual r = b - A x until ||r|| <= tol ||b||
+    /// (`bnorm`); r holds the final (recursive) residual on return.
+    pub(crate) fn pcg(&self, x: &mut [f64], r: &mut [f64], bnorm: f64) -> Result<SolveStats> {
+        let n = self.ndof(0);
+        let free = &self.hier.fine.free;
+        let mut ap = vec![0.0; n];
+        let mut res = dot(r, r).sqrt() / bnorm;
         let mut z = vec![0.0; n];
         let mut it = 0;
         if res > self.tol {
-            self.precondition(&r, &mut z);
+            self.precondition(r, &mut z);
             let mut p = z.clone();
-            let mut rz = dot(&r, &z);
+            let mut rz = dot(r, &z);
             while it < self.max_iter {
                 it += 1;
                 self.apply(0, &p, &mut ap);
@@ -555,13 +576,13 @@ impl MgSolver {
                 }
                 let alpha = rz / pap;
                 axpy(alpha, &p, x);
-                axpy(-alpha, &ap, &mut r);
-                res = dot(&r, &r).sqrt() / bnorm;
+                axpy(-alpha, &ap, r);
+                res = dot(r, r).sqrt() / bnorm;
                 if res <= self.tol {
                     break;
                 }
-                self.precondition(&r, &mut z);
-                let rz_new = dot(&r, &z);
+                self.precondition(r, &mut z);
+                let rz_new = dot(r, &z);
                 let beta = rz_new / rz;
                 rz = rz_new;
                 p.par_iter_mut()
@@ -580,7 +601,7 @@ impl MgSolver {
         Ok(SolveStats {
             iterations: it,
             relative_residual: res,
-            seconds: t0.elapsed().as_secs_f64(),
+            seconds: 0.0,
         })
     }
 }

@@ -399,3 +399,63 @@ fn a_semidefinite_coarse_matrix_is_factored_and_consistent_systems_solved() {
         );
     }
 }
+
+#[test]
+fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
+    use super::projection::SolutionSpace;
+    let sys = block([8, 6, 10], true);
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(300)).unwrap());
+    let c = 4.0 / (1e-3f64 * 1e-3);
+    let solver = MgSolver::new(hier, 1.0, c, 1e-10, 100).unwrap();
+    let f = top_load(&sys);
+    let n = sys.ndof();
+    // A second right-hand side independent of the first.
+    let g: Vec<f64> = crate::mg::pseudo_random(n, 11)
+        .iter()
+        .enumerate()
+        .map(|(d, v)| if hier_free(&sys, d) { *v } else { 0.0 })
+        .collect();
+    let mut space = SolutionSpace::new(4);
+    let solve_both = |space: &mut SolutionSpace, b: &[f64]| {
+        let mut plain = vec![0.0; n];
+        let plain_stats = solver.solve(b, &mut plain).unwrap();
+        let mut projected = vec![0.0; n];
+        let stats = space.solve(&solver, b, &mut projected).unwrap();
+        let err = plain
+            .iter()
+            .zip(&projected)
+            .map(|(a, b)| (a - b).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        let norm = plain.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(err <= 1e-8 * norm, "relative difference {:e}", err / norm);
+        assert!(stats.relative_residual <= 1e-10);
+        (plain_stats.iterations, stats.iterations)
+    };
+    let (plain, first) = solve_both(&mut space, &f);
+    assert_eq!(first, plain, "an empty space changes nothing");
+    assert!(plain > 3);
+    assert_eq!(space.len(), 1);
+    // A multiple of a solved right-hand side lies in the span: no iterations.
+    let f3: Vec<f64> = f.iter().map(|v| -3.0 * v).collect();
+    let (_, again) = solve_both(&mut space, &f3);
+    assert_eq!(again, 0);
+    // A combination of two solved ones too, once both are in.
+    solve_both(&mut space, &g);
+    assert_eq!(space.len(), 2);
+    let mix: Vec<f64> = f.iter().zip(&g).map(|(a, b)| 0.7 * a - 2.0 * b).collect();
+    let (plain_mix, projected_mix) = solve_both(&mut space, &mix);
+    assert!(plain_mix > 3);
+    assert!(projected_mix <= 1, "{projected_mix} iterations");
+    // The capacity bounds the space.
+    for seed in 20..26 {
+        let h = crate::mg::pseudo_random(n, seed);
+        let h: Vec<f64> = h
+            .iter()
+            .enumerate()
+            .map(|(d, v)| if hier_free(&sys, d) { *v } else { 0.0 })
+            .collect();
+        solve_both(&mut space, &h);
+    }
+    assert_eq!(space.len(), 4);
+}
