@@ -4,7 +4,9 @@ full-size phantoms, and the library benchmark programs in lib/examples."""
 import json
 import os
 import re
+import shutil
 import subprocess
+import sys
 
 # Noise levels (full-scale units) of the segmentation accuracy table.
 SEGMENT_NOISE = [0.0, 0.02, 0.03, 0.05, 0.08, 0.1]
@@ -215,6 +217,76 @@ def peers(ctx, record, sysf, s, row):
             record(f"ratio.{peer[5:]}_over_mg", row[peer] / row[mine], "", level=s)
 
 
+def root_attr(path, name):
+    """A root attribute of an HDF5 file, by h5py in the bench's venv."""
+    code = "import sys, h5py; print(h5py.File(sys.argv[1], 'r').attrs[sys.argv[2]])"
+    p = subprocess.run([sys.executable, "-c", code, path, name], capture_output=True, text=True)
+    return float(p.stdout) if p.returncode == 0 else None
+
+
+def large_case(ctx, record, run_timed, scale, fit_exponent, levels):
+    """The muscle phantom at --scale SCALE (0.5: 280x440x142, its finest
+    level ~2.8M DOF): setup plus one static mg solve, its peak RSS and PCG
+    iterations, and how time and iterations grow from the levels above."""
+    q = ["-q", "--threads", "2"]
+    d = lambda name: w(ctx, f"large_{name}")
+    p = subprocess.run([tool(ctx, "vx-phantom"), "muscle", "--scale", str(scale), "-o", d("slices"), "--truth", d("truth.h5")], capture_output=True, text=True, check=True)
+    meta = dict(l.split(" ", 1) for l in p.stdout.splitlines() if " " in l)
+    subprocess.run([tool(ctx, "vx-segment"), d("slices"), "-o", d("labels.h5"), "--spacing", meta["spacing"].strip(), "--seed", meta["seed"].strip()] + q, check=True)
+    subprocess.run([tool(ctx, "vx-pyramid"), d("labels.h5"), "-o", d("hierarchy.h5"), "--levels", "1,2", "--fixed", "bottom:long:4mm", "--loaded", "top:long:4mm"] + q, check=True)
+    material = os.path.join(os.path.dirname(os.path.abspath(__file__)), "muscle-material.toml")
+    sysf = d("system_1.h5")
+    sec, rss, _ = run_timed([tool(ctx, "vx-assemble"), d("hierarchy.h5"), "--level", "1", "-o", sysf, "--material", material] + q, 1)
+    out = {"assemble_s": sec, "assemble_rss": rss}
+    record("large.assemble", sec, "s", note=f"--scale {scale} phantom, finest level")
+    record("large.assemble.peak_rss", rss, "MiB")
+    static = d("static_mg.h5")
+    sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "--solver", "mg", "-o", static] + q, 1)
+    out.update(static_mg_s=sec, static_mg_rss=rss, iterations=root_attr(static, "solver_iterations"))
+    free = None
+    code = "import sys, h5py; f = h5py.File(sys.argv[1], 'r'); print(3 * len(f['nodes']) - len(f['fixed_dofs']))"
+    pf = subprocess.run([sys.executable, "-c", code, sysf], capture_output=True, text=True)
+    if pf.returncode == 0:
+        free = int(pf.stdout)
+    out["free_dofs"] = free
+    record("large.static_mg", sec, "s", sizes={"free_dofs": free}, note="whole process: read, hierarchy, one PCG solve to 1e-8")
+    record("large.static_mg.peak_rss", rss, "MiB")
+    if out["iterations"] is not None:
+        record("large.static_mg.iterations", out["iterations"], "")
+    # Growth from the phantom's levels 4, 2, 1 to this case.
+    xs, ys, its = [], [], []
+    for s in (4, 2, 1):
+        row = levels.get(s, {})
+        f = w(ctx, f"static_mg_{s}.h5")
+        if "static_mg_s" in row and os.path.exists(f):
+            code = "import sys, h5py; f = h5py.File(sys.argv[1], 'r'); print(f.attrs['n_nodes'])"
+            pn = subprocess.run([sys.executable, "-c", code, f], capture_output=True, text=True)
+            if pn.returncode == 0:
+                xs.append(float(pn.stdout))
+                ys.append(row["static_mg_s"])
+                its.append(root_attr(f, "solver_iterations"))
+    code = "import sys, h5py; print(h5py.File(sys.argv[1], 'r').attrs['n_nodes'])"
+    pn = subprocess.run([sys.executable, "-c", code, static], capture_output=True, text=True)
+    if pn.returncode == 0 and xs:
+        xs.append(float(pn.stdout))
+        ys.append(sec)
+        e = fit_exponent(xs, ys)
+        if e is not None:
+            out["exponent"] = e
+            record("large.exponent.static_mg", e, "", note="whole static mg process time ~ nodes^exponent, levels 4, 2, 1 and the large case")
+        known = [i for i in its if i]
+        if known and out["iterations"]:
+            growth = out["iterations"] / min(known) - 1.0
+            out["iteration_growth"] = growth
+            out["level_iterations"] = its
+            record("large.iteration_growth", growth, "", note="PCG iterations of the large case over the fewest of levels 4, 2, 1, minus 1")
+    for f in (sysf, d("labels.h5"), d("truth.h5")):
+        if os.path.exists(f):
+            os.remove(f)
+    shutil.rmtree(d("slices"), ignore_errors=True)
+    return out
+
+
 def run(ctx, record, run_timed, run_records, fit_exponent):
     runs = ctx["runs"]
     t = {"levels": {}, "headline": {}}
@@ -286,6 +358,9 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
         for f in (sysf,):
             if s == 1 and os.path.exists(f):
                 os.remove(f)
+
+    if not ctx["quick"]:
+        t["large"] = large_case(ctx, record, run_timed, 0.5, fit_exponent, t["levels"])
 
     nodes = [table[s][1] for s in levels if s in table and "assemble_s" in t["levels"][s]]
     for key in ("assemble_s", "static_s", "modes_s"):
@@ -398,6 +473,14 @@ def report(result, t):
                 ratio = lambda a, b: f"{row[a] / row[b]:.1f}x" if a in row and b in row else "-"
                 its = f"{row['peer.pyamg_cg.iterations']:.0f}" if "peer.pyamg_cg.iterations" in row else "-"
                 out.append(f"| {s} | {f('peer.cholmod.static')} | {ratio('peer.cholmod.static', 'static_mg_s')} | {f('peer.cholmod_eigsh.modes')} | {ratio('peer.cholmod_eigsh.modes', 'modes_mg_s')} | {f('peer.pyamg_cg.static')} | {its} | {ratio('peer.pyamg_cg.static', 'static_mg_s')} | {f('peer.pyamg_lobpcg.modes')} | {ratio('peer.pyamg_lobpcg.modes', 'modes_mg_s')} |")
+    big = t.get("large")
+    if big:
+        its = ", ".join(f"{i:.0f}" for i in big.get("level_iterations", []) if i)
+        out += ["", "## The large case: the --scale 0.5 phantom's finest level", "",
+                f"{big.get('free_dofs') or 0:,} free DOFs. vx-assemble {big['assemble_s']:.1f} s ({big['assemble_rss']:.0f} MiB peak). "
+                f"Static 1000 N by mg, whole process (read, hierarchy, one PCG solve to 1e-8): {big['static_mg_s']:.1f} s, peak RSS {big['static_mg_rss']:.0f} MiB (issue target: within 8 GB), "
+                f"{big['iterations'] or 0:.0f} PCG iterations against {its} at levels 4, 2, 1 (growth {100 * big.get('iteration_growth', float('nan')):.0f} %, target at most 30 %); "
+                f"time ~ nodes^{big.get('exponent', float('nan')):.2f} over levels 4, 2, 1 and this case (target at most 1.15)."]
     out += ["", "## Where the FEM time goes, per level (in-library, 2 threads)", "",
             "| voxel size | free DOF | nnz(K) | assembly s | ordering s | symbolic s | numeric s | nnz(L) | factor GFLOP | GFLOP/s | one solve s | 20 modes s | of which solves s | OP x |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

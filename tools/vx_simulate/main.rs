@@ -82,7 +82,10 @@ struct Args {
     beta: Option<f64>,
     /// Linear solver of the implicit FEM solves: sparse Cholesky (direct),
     /// multigrid-preconditioned CG on the voxel hierarchy (mg, matrix-free),
-    /// or mg above 100,000 free DOFs and direct below (auto).
+    /// or mg above 100,000 free DOFs and direct below (auto); for direct
+    /// integration auto keeps the sparse Cholesky above 100,000 too when its
+    /// factor fits in half the available memory (one factor serves every
+    /// step, faster there than a PCG solve per step).
     #[arg(long, value_enum, default_value_t = SolverArg::Auto)]
     solver: SolverArg,
     /// mg: relative residual ||b - A x|| / ||b|| each solve must reach.
@@ -237,13 +240,26 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let (mut sys, k_rows) = voxsim::io::system::read_without_stiffness(&s.input, 256)?;
     // The explicit scheme solves nothing; its stability bound reads the
     // assembled K.
-    let kind = if scheme == Scheme::Central && method == "direct" {
+    let asked = if scheme == Scheme::Central && method == "direct" {
         SolverKind::Direct
     } else {
         args.solver.kind()
-    }
-    .resolve(sys.ndof() - sys.fixed_dofs.len());
-    if kind == SolverKind::Direct {
+    };
+    let n_free = sys.ndof() - sys.fixed_dofs.len();
+    let kind = if method == "direct" && asked.resolve(n_free) == SolverKind::Mg {
+        // Every step solves with one matrix: auto weighs one factor for all.
+        if asked == SolverKind::Auto {
+            sys.stiffness = voxsim::io::system::read_stiffness(&s.input, sys.ndof())?;
+        }
+        asked
+            .resolve_for_many_solves(&sys, voxsim::memory::available())
+            .with_context(|| s.input.display().to_string())?
+    } else {
+        asked.resolve(n_free)
+    };
+    if kind == SolverKind::Mg {
+        sys.stiffness = sprs::CsMat::zero((0, 0));
+    } else if sys.stiffness.rows() != sys.ndof() {
         sys.stiffness = voxsim::io::system::read_stiffness(&s.input, sys.ndof())?;
     }
     let precision = if s.precision == "f64" {

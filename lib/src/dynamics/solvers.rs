@@ -31,6 +31,51 @@ impl SolverKind {
             k => k,
         }
     }
+
+    /// Direct or Mg for a run of many solves with one matrix (direct
+    /// integration). `auto` then keeps the sparse Cholesky whenever its
+    /// factor fits in half of the `available` memory, as one factor serves
+    /// every step: on the phantom's finest level (341k free DOFs) 210
+    /// Newmark steps took 171 s direct (factor 61 s, then 0.5 s a step)
+    /// and 380-415 s by multigrid (about 20 PCG iterations of 0.1 s a step).
+    /// Multigrid where the factor would not fit. `sys.stiffness` must hold
+    /// K when `self` is Auto and the system is above the threshold.
+    pub fn resolve_for_many_solves(
+        self,
+        sys: &FemSystem,
+        available: Option<u64>,
+    ) -> Result<SolverKind> {
+        let n_free = sys.ndof() - sys.fixed_dofs.len();
+        if self != SolverKind::Auto || n_free <= AUTO_THRESHOLD_DOFS {
+            return Ok(self.resolve(n_free));
+        }
+        let need = direct_factor_bytes(sys)?;
+        let fits = available.is_none_or(|a| need <= a / 2);
+        log::info!(
+            "--solver auto, {n_free} free DOFs and one matrix for every step: the sparse Cholesky needs about {}, {} of memory available, so {}",
+            crate::memory::format_bytes(need),
+            available.map_or("an unknown amount".to_string(), crate::memory::format_bytes),
+            if fits { "direct (one factor for all steps)" } else { "mg" }
+        );
+        Ok(if fits {
+            SolverKind::Direct
+        } else {
+            SolverKind::Mg
+        })
+    }
+}
+
+/// Memory the direct solver's factor of the free K takes, by the symbolic
+/// analysis with the solver's own ordering: L's values plus the matrix
+/// (the estimate `SparseCholesky::factor_within` refuses by).
+pub fn direct_factor_bytes(sys: &FemSystem) -> Result<u64> {
+    if sys.stiffness.rows() != sys.ndof() {
+        bail!("the factor estimate needs the assembled K (internal: K was not read)");
+    }
+    let free = FreeSystem::new(sys, None, None)?;
+    let k = free.k_csr()?;
+    let chol = SparseCholesky::analyse(k, &free.ordering)?;
+    Ok(8 * chol.nnz_l() as u64 + 16 * k.nnz() as u64)
 }
 
 /// Iteration limits of the multigrid solves.
@@ -322,4 +367,53 @@ pub fn check_matrix_free_k(
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fem::assemble::{assemble, box_level, MaterialTable};
+    use crate::model::Material;
+
+    #[test]
+    fn auto_keeps_one_factor_for_many_steps_only_when_it_fits() {
+        // 36 x 36 x 30 voxels, clamped at z = 0: above the mg threshold.
+        let mut level = box_level([36, 36, 30], [1e-3; 3]);
+        level.fixed_nodes = (0..level.nodes.len() as u32)
+            .filter(|&n| level.node_grid[n as usize][2] == 0)
+            .collect();
+        let table = MaterialTable::homogeneous(Material {
+            name: "m".into(),
+            label: 1,
+            youngs_modulus: 1e5,
+            poisson_ratio: 0.3,
+            density: 1000.0,
+        });
+        let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
+        let n_free = sys.ndof() - sys.fixed_dofs.len();
+        assert!(n_free > AUTO_THRESHOLD_DOFS);
+        let need = direct_factor_bytes(&sys).unwrap();
+        // The estimate is the bound the direct solver refuses by.
+        let free = FreeSystem::new(&sys, None, None).unwrap();
+        let k = free.k_csr().unwrap();
+        let refused = SparseCholesky::factor_within(k, &free.ordering, Some(need - 1));
+        assert!(refused.is_err_and(|e| e.to_string().contains("--solver mg")));
+        let auto = SolverKind::Auto;
+        assert_eq!(auto.resolve(n_free), SolverKind::Mg);
+        let pick = |avail| auto.resolve_for_many_solves(&sys, avail).unwrap();
+        assert_eq!(pick(None), SolverKind::Direct);
+        assert_eq!(pick(Some(2 * need)), SolverKind::Direct);
+        assert_eq!(pick(Some(2 * need - 2)), SolverKind::Mg);
+        // An explicit choice is kept.
+        assert_eq!(
+            SolverKind::Mg.resolve_for_many_solves(&sys, None).unwrap(),
+            SolverKind::Mg
+        );
+        assert_eq!(
+            SolverKind::Direct
+                .resolve_for_many_solves(&sys, Some(1))
+                .unwrap(),
+            SolverKind::Direct
+        );
+    }
 }
