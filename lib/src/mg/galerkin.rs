@@ -223,6 +223,10 @@ pub struct BlockCsr {
     pub indices: Vec<u32>,
     pub k: Vec<f64>,
     pub m: Vec<f64>,
+    /// The same pattern by node blocks: node i's neighbour blocks are
+    /// block_ptr[i]..block_ptr[i+1], their nodes block_cols (ascending).
+    pub block_ptr: Vec<usize>,
+    pub block_cols: Vec<u32>,
 }
 
 impl BlockCsr {
@@ -266,6 +270,53 @@ impl BlockCsr {
                 *yi = s;
             }
         });
+    }
+
+    /// Values `a` (on the scalar pattern) reordered block by block, each
+    /// 3x3 block row-major: the layout of [`BlockCsr::block_mul_into`].
+    pub fn to_blocks(&self, a: &[f64]) -> Vec<f64> {
+        let mut out = vec![0.0; 9 * self.block_cols.len()];
+        out.par_chunks_mut(9).enumerate().for_each(|(b, v)| {
+            // Block b of node i: row 3i + r holds it at 3 (b - first).
+            let i = self.block_ptr.partition_point(|&p| p <= b) - 1;
+            let slot = b - self.block_ptr[i];
+            for r in 0..3 {
+                let start = self.indptr[3 * i + r] + 3 * slot;
+                v[3 * r..3 * r + 3].copy_from_slice(&a[start..start + 3]);
+            }
+        });
+        out
+    }
+
+    /// y = A x with A's values by blocks ([`BlockCsr::to_blocks`]): each
+    /// column index and x triple read once for three rows, and each row
+    /// summed in the column order of [`BlockCsr::mul_into`], so the result
+    /// has the same bits.
+    pub fn block_mul_into(&self, blocks: &[f64], x: &[f64], y: &mut [f64]) {
+        const NODES: usize = 512;
+        y.par_chunks_mut(3 * NODES)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, yn) in chunk.chunks_exact_mut(3).enumerate() {
+                    let i = c * NODES + k;
+                    let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+                    for p in self.block_ptr[i]..self.block_ptr[i + 1] {
+                        let j = 3 * self.block_cols[p] as usize;
+                        let (x0, x1, x2) = (x[j], x[j + 1], x[j + 2]);
+                        let v = &blocks[9 * p..9 * p + 9];
+                        s0 += v[0] * x0;
+                        s0 += v[1] * x1;
+                        s0 += v[2] * x2;
+                        s1 += v[3] * x0;
+                        s1 += v[4] * x1;
+                        s1 += v[5] * x2;
+                        s2 += v[6] * x0;
+                        s2 += v[7] * x1;
+                        s2 += v[8] * x2;
+                    }
+                    yn.copy_from_slice(&[s0, s1, s2]);
+                }
+            });
     }
 
     /// Diagonal of values `a`.
@@ -338,7 +389,12 @@ pub fn assemble(grid: &Grid, cells: &CellMatrices) -> BlockCsr {
     let mut indices = Vec::with_capacity(total);
     let mut k = Vec::with_capacity(total);
     let mut m = Vec::with_capacity(total);
+    let mut block_ptr = Vec::with_capacity(n_nodes + 1);
+    block_ptr.push(0usize);
+    let mut block_cols = Vec::with_capacity(total / 9);
     for (nbrs, kv, mv) in rows {
+        block_cols.extend_from_slice(&nbrs);
+        block_ptr.push(block_cols.len());
         let len = 3 * nbrs.len();
         for r in 0..3 {
             for &nb in &nbrs {
@@ -356,5 +412,7 @@ pub fn assemble(grid: &Grid, cells: &CellMatrices) -> BlockCsr {
         indices,
         k,
         m,
+        block_ptr,
+        block_cols,
     }
 }

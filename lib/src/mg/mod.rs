@@ -164,8 +164,12 @@ impl MgHierarchy {
 
 /// One level's operator and smoother data for a given shift.
 struct ShiftedLevel {
-    /// Coarse levels: values of a K + b M on the level's pattern.
+    /// Coarse levels: values of a K + b M on the level's pattern (during
+    /// setup only).
     values: Vec<f64>,
+    /// The same values by node blocks (`BlockCsr::to_blocks`), for the
+    /// cycle's products.
+    blocks: Vec<f64>,
     dinv: Vec<f64>,
     lambda_max: f64,
 }
@@ -264,14 +268,17 @@ impl MgSolver {
             .collect();
         levels.push(ShiftedLevel {
             values: Vec::new(),
+            blocks: Vec::new(),
             dinv: inverse(&fine_diag),
             lambda_max: 0.0,
         });
         for csr in &hier.coarse {
             let values = csr.combine(a, b);
             let diag = csr.diagonal(&values);
+            let blocks = csr.to_blocks(&values);
             levels.push(ShiftedLevel {
                 values,
+                blocks,
                 dinv: inverse(&diag),
                 lambda_max: 0.0,
             });
@@ -305,6 +312,10 @@ impl MgSolver {
                 solver.levels[0].lambda_max = solver.estimate_lambda_max(0);
             }
         }
+        // The cycle reads the block copies only.
+        for lv in &mut solver.levels {
+            lv.values = Vec::new();
+        }
         solver.setup_seconds = t0.elapsed().as_secs_f64();
         Ok(solver)
     }
@@ -326,7 +337,7 @@ impl MgSolver {
         if l == 0 {
             self.hier.fine.apply(self.a, self.b, x, y);
         } else {
-            self.hier.coarse[l - 1].mul_into(&self.levels[l].values, x, y);
+            self.hier.coarse[l - 1].block_mul_into(&self.levels[l].blocks, x, y);
         }
     }
 

@@ -146,6 +146,10 @@ fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
                 .collect();
             let mut y = vec![0.0; n];
             csr.mul_into(&csr.k, &x, &mut y);
+            // The block layout the cycle uses gives the same bits.
+            let mut yb = vec![0.0; n];
+            csr.block_mul_into(&csr.to_blocks(&csr.k), &x, &mut yb);
+            assert!(y.iter().zip(&yb).all(|(a, b)| a.to_bits() == b.to_bits()));
             let xmax = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             assert!(
