@@ -20,12 +20,11 @@ use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 use super::{MgHierarchy, MgSolver};
 use crate::eigen::arpack::{shift_invert, ShiftInvertParams};
-use crate::fem::solver::par;
 
 /// Settings of a LOBPCG run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,42 +50,77 @@ pub struct Eigenpairs {
     pub preconditioner_applications: usize,
 }
 
-/// A^T B.
+/// Rows per task of the tall-skinny products. The blocks are n x (a few
+/// dozen): faer's own parallel GEMM spun in its barriers for half the CPU
+/// time of a run here, so the rows are split over rayon instead, each
+/// piece a sequential GEMM.
+const GEMM_ROWS: usize = 8192;
+
+/// A^T B: sequential products of fixed row chunks, summed in order (the
+/// same bits for any thread count).
 fn gram(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
+    let n = a.nrows();
+    let parts: Vec<Mat<f64>> = (0..n.div_ceil(GEMM_ROWS).max(1))
+        .into_par_iter()
+        .map(|c| {
+            let r0 = (c * GEMM_ROWS).min(n);
+            let rows = GEMM_ROWS.min(n - r0);
+            let mut g = Mat::<f64>::zeros(a.ncols(), b.ncols());
+            matmul(
+                g.as_mut(),
+                Accum::Replace,
+                a.subrows(r0, rows).transpose(),
+                b.subrows(r0, rows),
+                1.0,
+                Par::Seq,
+            );
+            g
+        })
+        .collect();
     let mut g = Mat::<f64>::zeros(a.ncols(), b.ncols());
-    matmul(
-        g.as_mut(),
-        Accum::Replace,
-        a.transpose(),
-        b.as_ref(),
-        1.0,
-        par(),
-    );
+    for part in &parts {
+        g += part;
+    }
     g
+}
+
+/// out (+)= alpha A C by halves of the rows in parallel, each output row
+/// computed by one sequential GEMM.
+fn rows_times(
+    out: MatMut<'_, f64>,
+    accum: Accum,
+    a: MatRef<'_, f64>,
+    c: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    if out.nrows() <= GEMM_ROWS {
+        matmul(out, accum, a, c, alpha, Par::Seq);
+        return;
+    }
+    let mid = (out.nrows() / 2).div_ceil(GEMM_ROWS) * GEMM_ROWS;
+    let (top, bottom) = out.split_at_row_mut(mid);
+    let (a_top, a_bottom) = a.split_at_row(mid);
+    rayon::join(
+        || rows_times(top, accum, a_top, c, alpha),
+        || rows_times(bottom, accum, a_bottom, c, alpha),
+    );
 }
 
 /// A C.
 fn times(a: &Mat<f64>, c: &Mat<f64>) -> Mat<f64> {
     let mut out = Mat::<f64>::zeros(a.nrows(), c.ncols());
-    matmul(
-        out.as_mut(),
-        Accum::Replace,
-        a.as_ref(),
-        c.as_ref(),
-        1.0,
-        par(),
-    );
+    rows_times(out.as_mut(), Accum::Replace, a.as_ref(), c.as_ref(), 1.0);
     out
 }
 
 /// A -= B C.
 fn subtract_times(a: &mut Mat<f64>, b: &Mat<f64>, c: &Mat<f64>) {
-    matmul(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), -1.0, par());
+    rows_times(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), -1.0);
 }
 
 /// A += B C.
 fn add_times(a: &mut Mat<f64>, b: &Mat<f64>, c: &Mat<f64>) {
-    matmul(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), 1.0, par());
+    rows_times(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), 1.0);
 }
 
 /// Columns side by side.
@@ -332,7 +366,11 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         // M-orthonormal among themselves: X stays as accurate as it is.
         // Their K images follow each transform.
         let (mut b, mut kb) = match p.take() {
-            Some((pp, kpp)) => (hcat(&[&w, &pp]), hcat(&[&kw, &kpp])),
+            Some((pp, kpp)) => {
+                let pair = (hcat(&[&w, &pp]), hcat(&[&kw, &kpp]));
+                drop((w, kw));
+                pair
+            }
             None => (w, kw),
         };
         for _ in 0..2 {
