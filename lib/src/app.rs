@@ -64,6 +64,18 @@ pub fn finite(s: &str) -> Result<f64, String> {
     number(s)
 }
 
+/// Three comma-separated finite numbers X,Y,Z (a force, gravity, a
+/// velocity).
+pub fn vec3(s: &str) -> Result<[f64; 3], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y, z] = parts[..] else {
+        return Err(format!(
+            "expected three comma-separated numbers X,Y,Z, found {s:?}"
+        ));
+    };
+    Ok([number(x)?, number(y)?, number(z)?])
+}
+
 /// A finite number > 0.
 pub fn positive(s: &str) -> Result<f64, String> {
     let v = number(s)?;
@@ -291,4 +303,17 @@ macro_rules! impl_has_common {
             }
         }
     };
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vec3_takes_three_finite_numbers_only() {
+        assert_eq!(vec3("0, -9.81,1e3"), Ok([0.0, -9.81, 1000.0]));
+        for bad in ["1,2", "1,2,3,4", "1,x,3", "1,inf,3", "", "1,,3"] {
+            assert!(vec3(bad).is_err(), "{bad:?}");
+        }
+    }
 }

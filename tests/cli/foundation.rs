@@ -119,7 +119,28 @@ fn info_rejects_non_hdf5_with_one_line() {
 
 #[test]
 fn every_tool_has_help_and_version() {
-    for tool in ["vx-info", "vx-diff"] {
+    // Every [[bin]] of the manifest, so a new tool is covered too.
+    let manifest =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml")).unwrap();
+    let mut tools = Vec::new();
+    let mut in_bin = false;
+    for line in manifest.lines().map(str::trim) {
+        if line.starts_with('[') {
+            in_bin = line == "[[bin]]";
+        } else if in_bin {
+            if let Some(name) = line.strip_prefix("name = \"") {
+                tools.push(name.trim_end_matches('"').to_string());
+            }
+        }
+    }
+    assert_eq!(
+        tools.len(),
+        std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/tools"))
+            .unwrap()
+            .count(),
+        "one [[bin]] per entry of tools/: {tools:?}"
+    );
+    for tool in tools.iter().map(String::as_str) {
         let h = run(tool, &["--help"]).ok();
         assert!(
             h.stdout().contains("Usage"),

@@ -55,7 +55,7 @@ struct Args {
     method: String,
     /// Step load: total force (N) on the loaded nodes from t = 0; replaces
     /// the scenario's loads.
-    #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = parse_vec3)]
+    #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = voxsim::app::vec3)]
     force: Option<[f64; 3]>,
     /// voxsim/modes file for --method modal.
     #[arg(long, value_name = "MODES")]
@@ -124,25 +124,6 @@ impl SolverArg {
             SolverArg::Auto => SolverKind::Auto,
         }
     }
-}
-
-fn parse_vec3(s: &str) -> Result<[f64; 3], String> {
-    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
-    if parts.len() != 3 {
-        return Err(format!(
-            "expected three comma-separated numbers FX,FY,FZ, found {s:?}"
-        ));
-    }
-    let mut v = [0.0; 3];
-    for (i, p) in parts.iter().enumerate() {
-        v[i] = p
-            .parse::<f64>()
-            .map_err(|_| format!("{p:?} is not a number"))?;
-        if !v[i].is_finite() {
-            return Err(format!("{p:?} is not finite"));
-        }
-    }
-    Ok(v)
 }
 
 fn main() {

@@ -81,15 +81,7 @@ const DEFAULT_FRAMES: usize = 936;
 const DEFAULT_FRAME_INTERVAL: f64 = 0.004;
 
 fn parse_vec3(flag: &str, s: &str) -> Result<[f64; 3]> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|_| anyhow!("{flag} {s}: expected three comma-separated numbers X,Y,Z"))?;
-    match v[..] {
-        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([x, y, z]),
-        _ => voxsim::usage_bail!("{flag} {s}: expected three comma-separated finite numbers X,Y,Z"),
-    }
+    voxsim::app::vec3(s).map_err(|e| voxsim::usage_err!("{flag} {s}: {e}"))
 }
 
 fn parse_tilt(s: &str) -> Result<([f64; 3], f64)> {
