@@ -119,17 +119,19 @@ impl ElementOperator {
             ranges: Vec::new(),
         };
         op.k_diag = op.diagonal_of_k();
-        op.ranges = op.node_ranges(rayon::current_num_threads());
+        // Two ranges per thread (for balance), each of at least
+        // MIN_RANGE_NODES.
+        let count = (2 * rayon::current_num_threads())
+            .min(n_nodes.div_ceil(MIN_RANGE_NODES))
+            .max(1);
+        op.ranges = op.node_ranges(count);
         Ok(op)
     }
 
-    /// Two ranges per thread (for balance), each at least
-    /// `MIN_RANGE_NODES`. The ranges change only how much edge work is
-    /// repeated, never the result.
-    fn node_ranges(&self, threads: usize) -> Vec<NodeRange> {
-        let count = (2 * threads.max(1))
-            .min(self.n_nodes.div_ceil(MIN_RANGE_NODES))
-            .max(1);
+    /// `count` contiguous ranges of about equal size. The ranges change only
+    /// how much edge work is repeated, never the result.
+    fn node_ranges(&self, count: usize) -> Vec<NodeRange> {
+        let count = count.max(1);
         let size = self.n_nodes.div_ceil(count).max(1);
         (0..self.n_nodes.max(1))
             .step_by(size)
@@ -201,6 +203,26 @@ impl ElementOperator {
 
     /// One range of an apply: `out` is y on the range's nodes.
     fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2, the only feature the function enables.
+            unsafe { self.apply_range_avx2(a, b, x, range, out) };
+            return;
+        }
+        self.apply_range_body(a, b, x, range, out);
+    }
+
+    /// The same code compiled with 4-wide vectors. Rust never fuses a
+    /// multiply and an add, so the results have the same bits as the
+    /// 2-wide baseline.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn apply_range_avx2(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
+        self.apply_range_body(a, b, x, range, out);
+    }
+
+    #[inline(always)]
+    fn apply_range_body(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
         out.iter_mut().for_each(|v| *v = 0.0);
         let (lo, hi) = (range.start as u32, range.end as u32);
         for &e in &range.elements {
@@ -353,6 +375,40 @@ mod tests {
             assert!((y2[i] - 2.0 * y[i]).abs() <= 1e-12 * norm);
             assert_eq!(y2[i], y2[i + sys.ndof()]);
         }
+    }
+
+    #[test]
+    fn the_vector_kernel_gives_the_baseline_bits() {
+        let mut level = box_level([7, 5, 6], [2e-3, 2e-3, 3e-3]);
+        level.fixed_nodes = (0..level.nodes.len() as u32)
+            .filter(|&n| level.node_grid[n as usize][2] == 0)
+            .collect();
+        let sys = assemble(
+            &level,
+            &MaterialTable::homogeneous(material(1, 3e4)),
+            0.0,
+            0.0,
+        )
+        .unwrap();
+        let mut op = ElementOperator::new(&sys).unwrap();
+        // Several ranges, so edges are exercised too.
+        op.ranges = op.node_ranges(5);
+        let mut x = crate::mg::pseudo_random(sys.ndof(), 5);
+        for &d in &sys.fixed_dofs {
+            x[d as usize] = 0.0;
+        }
+        let mut y = vec![0.0; sys.ndof()];
+        op.apply(1.3, 7.0, &x, &mut y);
+        let mut base = vec![0.0; sys.ndof()];
+        for r in &op.ranges {
+            op.apply_range_body(1.3, 7.0, &x, r, &mut base[3 * r.start..3 * r.end]);
+        }
+        assert!(y.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()));
+        // And one range gives the same bits as five.
+        op.ranges = op.node_ranges(1);
+        let mut one = vec![0.0; sys.ndof()];
+        op.apply(1.3, 7.0, &x, &mut one);
+        assert!(y.iter().zip(&one).all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     #[test]
