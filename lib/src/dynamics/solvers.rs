@@ -35,10 +35,9 @@ impl SolverKind {
     /// Direct or Mg for a run of many solves with one matrix (direct
     /// integration). `auto` then keeps the sparse Cholesky whenever its
     /// factor fits in half of the `available` memory, as one factor serves
-    /// every step: on the phantom's finest level (341k free DOFs) 210
-    /// Newmark steps took 171 s direct (factor 61 s, then 0.5 s a step)
-    /// and 380-415 s by multigrid (about 20 PCG iterations of 0.1 s a step).
-    /// Multigrid where the factor would not fit. `sys.stiffness` must hold
+    /// every step, and paying for it once beats about 20 PCG iterations a
+    /// step (the Newmark columns of `make bench`). Multigrid where the
+    /// factor would not fit. `sys.stiffness` must hold
     /// K when `self` is Auto and the system is above the threshold.
     pub fn resolve_for_many_solves(
         self,
