@@ -203,22 +203,7 @@ impl ElementOperator {
 
     /// One range of an apply: `out` is y on the range's nodes.
     fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, the only feature the function enables.
-            unsafe { self.apply_range_avx2(a, b, x, range, out) };
-            return;
-        }
-        self.apply_range_body(a, b, x, range, out);
-    }
-
-    /// The same code compiled with 4-wide vectors. Rust never fuses a
-    /// multiply and an add, so the results have the same bits as the
-    /// 2-wide baseline.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    fn apply_range_avx2(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
-        self.apply_range_body(a, b, x, range, out);
+        apply_range_dispatch(self, a, b, x, range, out);
     }
 
     #[inline(always)]
@@ -304,6 +289,21 @@ impl ElementOperator {
             .map(|n| (0..3).filter(|&c| self.free[3 * n + c]).count())
             .sum()
     }
+}
+
+/// The element loop compiled for AVX2 too and picked at run time by the
+/// multiversion crate (4-wide vectors; Rust never fuses a multiply and an
+/// add, so the results have the same bits as the SSE2 baseline).
+#[multiversion::multiversion(targets("x86_64+avx2"))]
+fn apply_range_dispatch(
+    op: &ElementOperator,
+    a: f64,
+    b: f64,
+    x: &[f64],
+    range: &NodeRange,
+    out: &mut [f64],
+) {
+    op.apply_range_body(a, b, x, range, out);
 }
 
 #[cfg(test)]

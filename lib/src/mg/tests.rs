@@ -413,12 +413,15 @@ fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
     let solver = MgSolver::new(hier, 1.0, c, 1e-10, 100).unwrap();
     let f = top_load(&sys);
     let n = sys.ndof();
-    // A second right-hand side independent of the first.
-    let g: Vec<f64> = crate::mg::pseudo_random(n, 11)
-        .iter()
-        .enumerate()
-        .map(|(d, v)| if hier_free(&sys, d) { *v } else { 0.0 })
-        .collect();
+    // Pseudo-random right-hand sides, zero at the fixed DOFs.
+    let random_free = |seed| -> Vec<f64> {
+        crate::mg::pseudo_random(n, seed)
+            .iter()
+            .enumerate()
+            .map(|(d, v)| if hier_free(&sys, d) { *v } else { 0.0 })
+            .collect()
+    };
+    let g = random_free(11);
     let mut space = SolutionSpace::new(4);
     let solve_both = |space: &mut SolutionSpace, b: &[f64]| {
         let mut plain = vec![0.0; n];
@@ -453,13 +456,7 @@ fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
     assert!(projected_mix <= 1, "{projected_mix} iterations");
     // The capacity bounds the space.
     for seed in 20..26 {
-        let h = crate::mg::pseudo_random(n, seed);
-        let h: Vec<f64> = h
-            .iter()
-            .enumerate()
-            .map(|(d, v)| if hier_free(&sys, d) { *v } else { 0.0 })
-            .collect();
-        solve_both(&mut space, &h);
+        solve_both(&mut space, &random_free(seed));
     }
     assert_eq!(space.len(), 4);
 }
