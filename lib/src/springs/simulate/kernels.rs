@@ -1,0 +1,640 @@
+//! The spring-force kernels: the stepping view of a system ([`Model`]),
+//! its force order, the partition into node ranges, and the per-node sums
+//! every scheme calls.
+
+use super::*;
+
+/// Springs below this count are handled on one thread (rayon's overhead
+/// would dominate); every path gives identical bits.
+pub(super) const PARALLEL_SPRINGS: usize = 40_000;
+pub(super) const CHUNK: usize = 4096;
+
+/// One part of the spring-force partition: a contiguous range of nodes,
+/// with the springs that reach into it from below (lower end before the
+/// range), in the force order. The part's own springs are those whose lower
+/// end is in the range (see [`Model::upper`]); springs across two parts are
+/// evaluated by both.
+pub(super) struct Part {
+    pub(super) nodes: std::ops::Range<usize>,
+    pub(super) incoming: Vec<Incoming>,
+    /// The nodes outside the range whose positions the part's forces read
+    /// (other threads wrote them in the step before), ascending.
+    pub(super) halo: Vec<u32>,
+    /// The part's nodes in other parts' halos, ascending.
+    pub(super) exported: Vec<u32>,
+    /// The springs of the nodes from the range's start to here all end in
+    /// the range.
+    pub(super) inner_end: usize,
+}
+
+/// A spring whose lower end lies before a part and whose upper end lies in
+/// it.
+#[derive(Clone, Copy)]
+pub(super) struct Incoming {
+    pub(super) lower: u32,
+    /// The upper end's index within the part.
+    pub(super) upper_local: u32,
+    pub(super) stiffness: f64,
+    pub(super) rest: f64,
+}
+
+/// Where the force loop puts each spring's potential energy, by the
+/// spring's index in the force order (nowhere, or a frame's buffer).
+pub(super) trait EnergySink {
+    const ON: bool;
+    fn store(&mut self, spring: usize, energy: f64);
+}
+
+pub(super) struct NoEnergy;
+
+impl EnergySink for NoEnergy {
+    const ON: bool = false;
+    #[inline(always)]
+    fn store(&mut self, _: usize, _: f64) {}
+}
+
+/// A spring as seen from its lower end.
+#[derive(Clone, Copy)]
+pub(super) struct UpperEnd {
+    pub(super) node: u32,
+    pub(super) stiffness: f64,
+    pub(super) rest: f64,
+}
+
+/// Precomputed, read-only view of a system for stepping.
+///
+/// The force order: every spring is oriented from its lower to its upper
+/// node index and the springs are grouped by lower end, in node order. Each
+/// node's spring force is summed in that order (first the springs coming up
+/// into it, then its own), on every path and for any thread count, so the
+/// bits never depend on how the work is split. The order also lets the
+/// force loop keep a node's own sum in registers.
+pub(super) struct Model<'a> {
+    pub(super) sys: &'a SpringSystem,
+    pub(super) pinned: Vec<bool>,
+    /// 1 / m per node (the same bits as dividing each time).
+    pub(super) inv_mass: Vec<f64>,
+    /// Springs with lower end a: `upper[first[a]..first[a + 1]]`.
+    pub(super) first: Vec<u32>,
+    pub(super) upper: Vec<UpperEnd>,
+    /// The system's index of each spring in the force order.
+    pub(super) system_index: Vec<u32>,
+    /// Node -> incident springs as CSR, in the force order; entry = 2 *
+    /// spring + (0 at a, 1 at b) in the system's own numbering and
+    /// orientation.
+    pub(super) inc_offsets: Vec<u32>,
+    pub(super) inc: Vec<u32>,
+    pub(super) parallel: bool,
+    /// Spring forces by parts in parallel, one part per worker thread (none:
+    /// one serial pass).
+    pub(super) parts: Vec<Part>,
+    pub(super) gravity: V3,
+    /// Per coordinate (3 per node, for [`Model::update_nodes`]): 1 / m and
+    /// whether the node is free (not pinned); the gravity per coordinate of
+    /// one block of nodes (the same for every block).
+    pub(super) inv_mass3: Vec<f64>,
+    pub(super) free3: Vec<bool>,
+    pub(super) gravity_block: Vec<f64>,
+    pub(super) advance: Advance,
+}
+
+impl<'a> Model<'a> {
+    pub(super) fn new(sys: &'a SpringSystem, gravity: V3) -> Self {
+        let n = sys.nodes.len();
+        // The force loop reads positions unchecked (the readers validate
+        // files; a system built in code must hold to it too).
+        assert!(
+            sys.pairs.iter().flatten().all(|&i| (i as usize) < n),
+            "a spring end is not a node"
+        );
+        // Springs grouped by lower end (a counting sort), by upper end
+        // within a group.
+        let mut first = vec![0u32; n + 1];
+        for [a, b] in &sys.pairs {
+            first[*a.min(b) as usize + 1] += 1;
+        }
+        for i in 0..n {
+            first[i + 1] += first[i];
+        }
+        let mut fill = first.clone();
+        let mut order = vec![0u32; sys.pairs.len()];
+        for (s, [a, b]) in sys.pairs.iter().enumerate() {
+            let slot = &mut fill[*a.min(b) as usize];
+            order[*slot as usize] = s as u32;
+            *slot += 1;
+        }
+        let upper_of = |s: u32| {
+            let [a, b] = sys.pairs[s as usize];
+            a.max(b)
+        };
+        for a in 0..n {
+            order[first[a] as usize..first[a + 1] as usize].sort_by_key(|s| upper_of(*s));
+        }
+        let upper = order
+            .iter()
+            .map(|&s| UpperEnd {
+                node: upper_of(s),
+                stiffness: sys.stiffness[s as usize],
+                rest: sys.rest_length[s as usize],
+            })
+            .collect();
+
+        let mut count = vec![0u32; n + 1];
+        for [a, b] in &sys.pairs {
+            count[*a as usize + 1] += 1;
+            count[*b as usize + 1] += 1;
+        }
+        for i in 0..n {
+            count[i + 1] += count[i];
+        }
+        let mut fill = count.clone();
+        let mut inc = vec![0u32; 2 * sys.pairs.len()];
+        for &s in &order {
+            let [a, b] = sys.pairs[s as usize];
+            for (side, node) in [(0u32, a), (1, b)] {
+                let slot = &mut fill[node as usize];
+                inc[*slot as usize] = 2 * s + side;
+                *slot += 1;
+            }
+        }
+        let mut pinned = vec![false; n];
+        for f in &sys.fixed_nodes {
+            if let Some(p) = pinned.get_mut(*f as usize) {
+                *p = true;
+            }
+        }
+        let parallel = sys.pairs.len() >= PARALLEL_SPRINGS;
+        let inv_mass: Vec<f64> = sys.masses.iter().map(|m| 1.0 / m).collect();
+        let mut model = Model {
+            sys,
+            inv_mass3: inv_mass.iter().flat_map(|m| [*m; 3]).collect(),
+            gravity_block: (0..SUM_BLOCK).flat_map(|_| gravity).collect(),
+            free3: pinned.iter().flat_map(|p| [!*p; 3]).collect(),
+            advance: Advance::detect(),
+            system_index: order,
+            pinned,
+            inv_mass,
+            first,
+            upper,
+            inc_offsets: count,
+            inc,
+            parallel,
+            parts: Vec::new(),
+            gravity,
+        };
+        let threads = rayon::current_num_threads();
+        if parallel && threads > 1 {
+            model.parts = model.partition(threads);
+        }
+        model
+    }
+
+    /// Split the nodes into `p` contiguous ranges with about equal numbers
+    /// of spring ends, each with the springs that reach into it from below.
+    pub(super) fn partition(&self, p: usize) -> Vec<Part> {
+        let n = self.sys.nodes.len();
+        let ends = self.inc.len();
+        let mut parts: Vec<Part> = Vec::with_capacity(p);
+        let mut start = 0;
+        for t in 1..=p {
+            let end = if t == p {
+                n
+            } else {
+                let target = ends * t / p;
+                let cut = self.inc_offsets.partition_point(|&o| (o as usize) < target);
+                // Whole blocks of the per-step sums (see SUM_BLOCK).
+                let cut = (cut + SUM_BLOCK / 2) / SUM_BLOCK * SUM_BLOCK;
+                cut.clamp(start, n)
+            };
+            parts.push(Part {
+                nodes: start..end,
+                incoming: Vec::new(),
+                halo: Vec::new(),
+                exported: Vec::new(),
+                inner_end: start,
+            });
+            start = end;
+        }
+        let ends: Vec<usize> = parts.iter().map(|q| q.nodes.end).collect();
+        let owner = |node: usize| ends.partition_point(|&end| end <= node);
+        let mut lists = vec![Vec::new(); p];
+        let mut halos = vec![Vec::new(); p];
+        for a in 0..n {
+            let pa = owner(a);
+            for s in self.own_springs(a) {
+                let pb = owner(s.node as usize);
+                if pb != pa {
+                    halos[pa].push(s.node);
+                    halos[pb].push(a as u32);
+                    lists[pb].push(Incoming {
+                        lower: a as u32,
+                        upper_local: s.node - parts[pb].nodes.start as u32,
+                        stiffness: s.stiffness,
+                        rest: s.rest,
+                    });
+                }
+            }
+        }
+        for ((part, list), mut halo) in parts.iter_mut().zip(lists).zip(halos) {
+            halo.sort_unstable();
+            halo.dedup();
+            part.incoming = list;
+            part.halo = halo;
+        }
+        let mut exported = vec![Vec::new(); p];
+        for part in &parts {
+            for &i in &part.halo {
+                exported[owner(i as usize)].push(i);
+            }
+        }
+        for (part, mut e) in parts.iter_mut().zip(exported) {
+            e.sort_unstable();
+            e.dedup();
+            part.exported = e;
+            let r = part.nodes.clone();
+            let leaves = |a: &usize| {
+                self.own_springs(*a)
+                    .iter()
+                    .any(|s| s.node as usize >= r.end)
+            };
+            part.inner_end = r.clone().find(leaves).unwrap_or(r.end);
+        }
+        parts
+    }
+
+    /// The springs whose lower end is node a, in the force order.
+    #[inline(always)]
+    pub(super) fn own_springs(&self, a: usize) -> &[UpperEnd] {
+        &self.upper[self.first[a] as usize..self.first[a + 1] as usize]
+    }
+
+    /// Adds the forces of node a's own springs to `acc` (a's sum so far)
+    /// and returns it; subtracts each at its upper end if that lies in
+    /// `out`, which holds the nodes from `lo`.
+    #[inline(always)]
+    pub(super) fn add_own_springs(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+    ) -> V3 {
+        self.add_own_springs_with(a, x, acc, out, lo, &mut NoEnergy)
+    }
+
+    /// [`Model::add_own_springs`], also handing each spring's potential
+    /// energy to `energy` (computed from the same length, with the
+    /// operations of [`frame::FrameSpec::springs_part`], so the same bits).
+    #[inline(always)]
+    pub(super) fn add_own_springs_with<E: EnergySink>(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
+        // SAFETY: without ALL_IN every access is checked.
+        unsafe { self.add_own_springs_in::<E, false>(a, x, acc, out, lo, energy) }
+    }
+
+    /// [`Model::add_own_springs_with`], without bounds checks with `ALL_IN`.
+    ///
+    /// SAFETY: with `ALL_IN`, every upper end b of a's springs lies in
+    /// `out` (b - lo < out.len()) and in `x`.
+    #[inline(always)]
+    pub(super) unsafe fn add_own_springs_in<E: EnergySink, const ALL_IN: bool>(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
+        #[cfg(target_arch = "x86_64")]
+        {
+            self.add_own_springs_sse2::<E, ALL_IN>(a, x, acc, out, lo, energy)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            self.add_own_springs_scalar(a, x, acc, out, lo, energy)
+        }
+    }
+
+    /// [`Model::add_own_springs`] in plain Rust: the reference for the
+    /// SSE2 version and the code on other architectures.
+    #[inline(always)]
+    #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+    pub(super) fn add_own_springs_scalar<E: EnergySink>(
+        &self,
+        a: usize,
+        x: &[V3],
+        mut acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
+        let xa = x[a];
+        let first = self.first[a] as usize;
+        for (j, s) in self.own_springs(a).iter().enumerate() {
+            let b = s.node as usize;
+            if E::ON {
+                let d = sub(x[b], xa);
+                let e = dot3(d, d).sqrt() - s.rest;
+                energy.store(first + j, 0.5 * s.stiffness * e * e);
+            }
+            let f = force(xa, x[b], s.stiffness, s.rest);
+            for c in 0..3 {
+                acc[c] += f[c];
+            }
+            // b > a >= lo, so the subtraction cannot wrap.
+            if let Some(ob) = out.get_mut(b - lo) {
+                for c in 0..3 {
+                    ob[c] -= f[c];
+                }
+            }
+        }
+        acc
+    }
+
+    /// [`Model::add_own_springs`] in SSE2 (part of every x86-64 CPU), two
+    /// springs at a time, one per lane: the same IEEE operations in the
+    /// same order as [`force`], and the forces added to a's sum in spring
+    /// order, hence the same bits as the scalar code, with half the square
+    /// roots and divisions issued and fewer instructions per spring. An odd
+    /// last spring goes alone, with x and y in one register. With `ALL_IN`
+    /// it skips the bounds checks.
+    ///
+    /// SAFETY: with `ALL_IN`, the promise of [`Model::add_own_springs_in`]
+    /// with it.
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    pub(super) unsafe fn add_own_springs_sse2<E: EnergySink, const ALL_IN: bool>(
+        &self,
+        a: usize,
+        x: &[V3],
+        acc: V3,
+        out: &mut [V3],
+        lo: usize,
+        energy: &mut E,
+    ) -> V3 {
+        use std::arch::x86_64::*;
+        // SAFETY: SSE2 is in the x86-64 baseline; every pointer comes from
+        // an element ([f64; 3]: xy at 0, z at 2) that is bounds-checked or,
+        // with ALL_IN, in bounds by the caller's promise, and the unaligned
+        // loads and stores stay within it.
+        unsafe {
+            let pa = x[a].as_ptr();
+            let (xa_xy, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
+            let (xa, ya, za2) = (
+                _mm_set1_pd(*pa),
+                _mm_set1_pd(*pa.add(1)),
+                _mm_set1_pd(*pa.add(2)),
+            );
+            let (mut acc_xy, mut acc_z) = (_mm_loadu_pd(acc.as_ptr()), _mm_load_sd(&acc[2]));
+            let first = self.first[a] as usize;
+            let springs = self.own_springs(a);
+            // Subtracts f (x, y in one register, z in the low lane of the
+            // other) at b's end when b lies in `out`.
+            let mut scatter = |b: usize, f_xy: __m128d, f_z: __m128d| {
+                // b > a >= lo, so the subtraction cannot wrap.
+                let ob = if ALL_IN {
+                    Some(out.get_unchecked_mut(b - lo))
+                } else {
+                    out.get_mut(b - lo)
+                };
+                if let Some(ob) = ob {
+                    let pb = ob.as_mut_ptr();
+                    _mm_storeu_pd(pb, _mm_sub_pd(_mm_loadu_pd(pb), f_xy));
+                    _mm_store_sd(pb.add(2), _mm_sub_sd(_mm_load_sd(pb.add(2)), f_z));
+                }
+            };
+            let mut pairs = springs.chunks_exact(2);
+            for (p, pair) in pairs.by_ref().enumerate() {
+                let (s1, s2) = (&pair[0], &pair[1]);
+                let (b1, b2) = (s1.node as usize, s2.node as usize);
+                let (p1, p2) = if ALL_IN {
+                    (x.get_unchecked(b1).as_ptr(), x.get_unchecked(b2).as_ptr())
+                } else {
+                    (x[b1].as_ptr(), x[b2].as_ptr())
+                };
+                let (xy1, xy2) = (_mm_loadu_pd(p1), _mm_loadu_pd(p2));
+                let dx = _mm_sub_pd(_mm_unpacklo_pd(xy1, xy2), xa);
+                let dy = _mm_sub_pd(_mm_unpackhi_pd(xy1, xy2), ya);
+                let dz = _mm_sub_pd(_mm_loadh_pd(_mm_load_sd(p1.add(2)), p2.add(2)), za2);
+                // (dx dx + dy dy) + dz dz, as dot3.
+                let ll = _mm_add_pd(
+                    _mm_add_pd(_mm_mul_pd(dx, dx), _mm_mul_pd(dy, dy)),
+                    _mm_mul_pd(dz, dz),
+                );
+                let l = _mm_sqrt_pd(ll);
+                let stretch = _mm_sub_pd(l, _mm_set_pd(s2.rest, s1.rest));
+                if E::ON {
+                    let mut e = [0.0; 2];
+                    _mm_storeu_pd(e.as_mut_ptr(), stretch);
+                    energy.store(first + 2 * p, 0.5 * s1.stiffness * e[0] * e[0]);
+                    energy.store(first + 2 * p + 1, 0.5 * s2.stiffness * e[1] * e[1]);
+                }
+                // k (l - L) / l, as force.
+                let k = _mm_set_pd(s2.stiffness, s1.stiffness);
+                let c = _mm_div_pd(_mm_mul_pd(k, stretch), l);
+                let (fx, fy, fz) = (_mm_mul_pd(c, dx), _mm_mul_pd(c, dy), _mm_mul_pd(c, dz));
+                let (f1_xy, f2_xy) = (_mm_unpacklo_pd(fx, fy), _mm_unpackhi_pd(fx, fy));
+                let f2_z = _mm_unpackhi_pd(fz, fz);
+                acc_xy = _mm_add_pd(_mm_add_pd(acc_xy, f1_xy), f2_xy);
+                acc_z = _mm_add_sd(_mm_add_sd(acc_z, fz), f2_z);
+                scatter(b1, f1_xy, fz);
+                scatter(b2, f2_xy, f2_z);
+            }
+            if let [s] = pairs.remainder() {
+                let b = s.node as usize;
+                let pb = if ALL_IN { x.get_unchecked(b) } else { &x[b] }.as_ptr();
+                let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa_xy);
+                let d_z = _mm_sub_sd(_mm_load_sd(pb.add(2)), za);
+                let sq = _mm_mul_pd(d_xy, d_xy);
+                let ll = _mm_add_sd(
+                    _mm_add_sd(sq, _mm_unpackhi_pd(sq, sq)),
+                    _mm_mul_sd(d_z, d_z),
+                );
+                let l = _mm_sqrt_sd(ll, ll);
+                let stretch = _mm_sub_sd(l, _mm_set_sd(s.rest));
+                if E::ON {
+                    let e = _mm_cvtsd_f64(stretch);
+                    energy.store(first + springs.len() - 1, 0.5 * s.stiffness * e * e);
+                }
+                let k_stretch = _mm_mul_sd(_mm_set_sd(s.stiffness), stretch);
+                let c = _mm_div_sd(k_stretch, l);
+                let f_xy = _mm_mul_pd(_mm_unpacklo_pd(c, c), d_xy);
+                let f_z = _mm_mul_sd(c, d_z);
+                acc_xy = _mm_add_pd(acc_xy, f_xy);
+                acc_z = _mm_add_sd(acc_z, f_z);
+                scatter(b, f_xy, f_z);
+            }
+            let mut sum = [0.0; 3];
+            _mm_storeu_pd(sum.as_mut_ptr(), acc_xy);
+            _mm_store_sd(&mut sum[2], acc_z);
+            sum
+        }
+    }
+
+    /// The springs at node i: 2 * spring + (0 at its a end, 1 at b).
+    pub(super) fn incident(&self, i: usize) -> &[u32] {
+        &self.inc[self.inc_offsets[i] as usize..self.inc_offsets[i + 1] as usize]
+    }
+
+    /// Potential energy 1/2 k (l - L)^2 of spring s (system numbering).
+    pub(super) fn spring_energy(&self, s: usize, x: &[V3]) -> f64 {
+        let [a, b] = self.sys.pairs[s];
+        let d = sub(x[b as usize], x[a as usize]);
+        let e = dot3(d, d).sqrt() - self.sys.rest_length[s];
+        0.5 * self.sys.stiffness[s] * e * e
+    }
+
+    /// Sum per-spring vectors `w` (acting +w on a, -w on b) into per-node
+    /// `out`, in the force order.
+    pub(super) fn gather_into(&self, w: &[V3], out: &mut [V3]) {
+        out.par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(c, chunk)| {
+                for (k, o) in chunk.iter_mut().enumerate() {
+                    let i = c * CHUNK + k;
+                    let mut acc = [0.0; 3];
+                    for e in self.incident(i) {
+                        let wv = w[(*e >> 1) as usize];
+                        if e & 1 == 0 {
+                            for a in 0..3 {
+                                acc[a] += wv[a];
+                            }
+                        } else {
+                            for a in 0..3 {
+                                acc[a] -= wv[a];
+                            }
+                        }
+                    }
+                    *o = acc;
+                }
+            });
+    }
+
+    /// Spring force on each node, summed in the force order (see [`Model`]),
+    /// so the serial pass, the parallel parts and the gather give the same
+    /// bits.
+    pub(super) fn spring_forces_into(&self, x: &[V3], out: &mut [V3]) {
+        if self.parts.is_empty() {
+            out.fill([0.0; 3]);
+            for a in 0..out.len() {
+                out[a] = self.add_own_springs(a, x, out[a], out, 0);
+            }
+            return;
+        }
+        let mut pieces = Vec::with_capacity(self.parts.len());
+        let mut rest = out;
+        for part in &self.parts {
+            let (head, tail) = rest.split_at_mut(part.nodes.len());
+            pieces.push(head);
+            rest = tail;
+        }
+        self.parts
+            .par_iter()
+            .zip(pieces)
+            .for_each(|(part, out)| self.part_forces(part, x, out));
+    }
+
+    /// The spring forces on the nodes of one part (`out` is that part of the
+    /// node array): first the springs coming up into it, then each node's
+    /// own, so every node sums the same terms in the same order as the
+    /// serial pass.
+    pub(super) fn part_forces(&self, part: &Part, x: &[V3], out: &mut [V3]) {
+        self.part_forces_with(part, x, out, &mut NoEnergy)
+    }
+
+    /// [`Model::part_forces`], also handing the potential energy of each of
+    /// the part's own springs (lower end in it) to `energy`.
+    pub(super) fn part_forces_with<E: EnergySink>(
+        &self,
+        part: &Part,
+        x: &[V3],
+        out: &mut [V3],
+        energy: &mut E,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if self.advance != Advance::Portable {
+            // SAFETY: `Advance::detect` picks AVX2 or AVX-512 only where the
+            // CPU has them, and with them AVX.
+            return unsafe { self.part_forces_avx(part, x, out, energy) };
+        }
+        self.part_forces_inline(part, x, out, energy)
+    }
+
+    /// [`Model::part_forces_with`] with the SSE2 kernel's instructions in
+    /// their AVX (three-operand) encoding: the same operations, so the same
+    /// bits, with the register copies of the two-operand forms gone.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    pub(super) unsafe fn part_forces_avx<E: EnergySink>(
+        &self,
+        part: &Part,
+        x: &[V3],
+        out: &mut [V3],
+        energy: &mut E,
+    ) {
+        self.part_forces_inline(part, x, out, energy)
+    }
+
+    #[inline(always)]
+    pub(super) fn part_forces_inline<E: EnergySink>(
+        &self,
+        part: &Part,
+        x: &[V3],
+        out: &mut [V3],
+        energy: &mut E,
+    ) {
+        out.fill([0.0; 3]);
+        let lo = part.nodes.start;
+        for s in &part.incoming {
+            let b = s.upper_local as usize;
+            let f = force(x[s.lower as usize], x[lo + b], s.stiffness, s.rest);
+            for c in 0..3 {
+                out[b][c] -= f[c];
+            }
+        }
+        assert!(x.len() == self.sys.nodes.len() && out.len() == part.nodes.len());
+        for a in part.nodes.start..part.inner_end {
+            // SAFETY: the springs of nodes before `inner_end` end in the
+            // part (see `partition`), and every node is in x.
+            out[a - lo] =
+                unsafe { self.add_own_springs_in::<E, true>(a, x, out[a - lo], out, lo, energy) };
+        }
+        for a in part.inner_end..part.nodes.end {
+            out[a - lo] = self.add_own_springs_with(a, x, out[a - lo], out, lo, energy);
+        }
+    }
+
+    /// Accelerations of every node: springs / m + g - b v; zero at pinned
+    /// nodes.
+    pub(super) fn accel_into(&self, x: &[V3], v: &[V3], acc: &mut [V3]) {
+        self.spring_forces_into(x, acc);
+        let (g, b) = (self.gravity, self.sys.damping);
+        let nodes = acc.iter_mut().zip(v).zip(&self.inv_mass).zip(&self.pinned);
+        for (((a, v), inv_m), pinned) in nodes {
+            *a = if *pinned {
+                [0.0; 3]
+            } else {
+                accel(*a, *v, *inv_m, g, b)
+            };
+        }
+    }
+}
+
+/// Force on a of the spring a-b with stiffness k and rest length l0 (eq. 3):
+/// k (l - L) d / l.
+#[inline(always)]
+pub(super) fn force(xa: V3, xb: V3, k: f64, l0: f64) -> V3 {
+    let d = sub(xb, xa);
+    let l = dot3(d, d).sqrt();
+    let c = k * (l - l0) / l;
+    [c * d[0], c * d[1], c * d[2]]
+}
