@@ -17,11 +17,6 @@ pub(super) const CHUNK: usize = 4096;
 pub(super) struct Part {
     pub(super) nodes: std::ops::Range<usize>,
     pub(super) incoming: Vec<Incoming>,
-    /// The nodes outside the range whose positions the part's forces read
-    /// (other threads wrote them in the step before), ascending.
-    pub(super) halo: Vec<u32>,
-    /// The part's nodes in other parts' halos, ascending.
-    pub(super) exported: Vec<u32>,
     /// The springs of the nodes from the range's start to here all end in
     /// the range.
     pub(super) inner_end: usize,
@@ -95,7 +90,6 @@ pub(super) struct Model<'a> {
     pub(super) inv_mass3: Vec<f64>,
     pub(super) free3: Vec<bool>,
     pub(super) gravity_block: Vec<f64>,
-    pub(super) advance: Advance,
 }
 
 impl<'a> Model<'a> {
@@ -170,7 +164,6 @@ impl<'a> Model<'a> {
             inv_mass3: inv_mass.iter().flat_map(|m| [*m; 3]).collect(),
             gravity_block: (0..SUM_BLOCK).flat_map(|_| gravity).collect(),
             free3: pinned.iter().flat_map(|p| [!*p; 3]).collect(),
-            advance: Advance::detect(),
             system_index: order,
             pinned,
             inv_mass,
@@ -209,8 +202,6 @@ impl<'a> Model<'a> {
             parts.push(Part {
                 nodes: start..end,
                 incoming: Vec::new(),
-                halo: Vec::new(),
-                exported: Vec::new(),
                 inner_end: start,
             });
             start = end;
@@ -218,14 +209,11 @@ impl<'a> Model<'a> {
         let ends: Vec<usize> = parts.iter().map(|q| q.nodes.end).collect();
         let owner = |node: usize| ends.partition_point(|&end| end <= node);
         let mut lists = vec![Vec::new(); p];
-        let mut halos = vec![Vec::new(); p];
         for a in 0..n {
             let pa = owner(a);
             for s in self.own_springs(a) {
                 let pb = owner(s.node as usize);
                 if pb != pa {
-                    halos[pa].push(s.node);
-                    halos[pb].push(a as u32);
                     lists[pb].push(Incoming {
                         lower: a as u32,
                         upper_local: s.node - parts[pb].nodes.start as u32,
@@ -235,22 +223,8 @@ impl<'a> Model<'a> {
                 }
             }
         }
-        for ((part, list), mut halo) in parts.iter_mut().zip(lists).zip(halos) {
-            halo.sort_unstable();
-            halo.dedup();
+        for (part, list) in parts.iter_mut().zip(lists) {
             part.incoming = list;
-            part.halo = halo;
-        }
-        let mut exported = vec![Vec::new(); p];
-        for part in &parts {
-            for &i in &part.halo {
-                exported[owner(i as usize)].push(i);
-            }
-        }
-        for (part, mut e) in parts.iter_mut().zip(exported) {
-            e.sort_unstable();
-            e.dedup();
-            part.exported = e;
             let r = part.nodes.clone();
             let leaves = |a: &usize| {
                 self.own_springs(*a)
@@ -554,27 +528,6 @@ impl<'a> Model<'a> {
     /// [`Model::part_forces`], also handing the potential energy of each of
     /// the part's own springs (lower end in it) to `energy`.
     pub(super) fn part_forces_with<E: EnergySink>(
-        &self,
-        part: &Part,
-        x: &[V3],
-        out: &mut [V3],
-        energy: &mut E,
-    ) {
-        #[cfg(target_arch = "x86_64")]
-        if self.advance != Advance::Portable {
-            // SAFETY: `Advance::detect` picks AVX2 or AVX-512 only where the
-            // CPU has them, and with them AVX.
-            return unsafe { self.part_forces_avx(part, x, out, energy) };
-        }
-        self.part_forces_inline(part, x, out, energy)
-    }
-
-    /// [`Model::part_forces_with`] with the SSE2 kernel's instructions in
-    /// their AVX (three-operand) encoding: the same operations, so the same
-    /// bits, with the register copies of the two-operand forms gone.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx")]
-    pub(super) unsafe fn part_forces_avx<E: EnergySink>(
         &self,
         part: &Part,
         x: &[V3],

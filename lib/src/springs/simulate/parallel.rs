@@ -1,7 +1,8 @@
 //! Symplectic Euler on persistent threads, one node range each, stepping
-//! in lockstep behind a spin barrier. Every `unsafe` block of the springs
-//! module is here: the buffers the threads share, each access justified by
-//! the step protocol of [`euler_threaded`].
+//! in lockstep behind a spin barrier, and the buffers those threads share.
+//! Every shared-buffer `unsafe` block of the crate is here, each justified
+//! by the step protocol of [`euler_threaded`]; the only other `unsafe` of
+//! the springs module is the SSE2 force kernel in `kernels`.
 
 use super::*;
 
@@ -17,51 +18,6 @@ impl EnergySink for EnergyInto<'_> {
         // protocol of `euler_threaded` keeps readers out meanwhile).
         unsafe { self.0.write(spring, energy) }
     }
-}
-
-/// Whether the CPU has PREFETCHW (CPUID 8000_0001h, ECX bit 8), to ask for
-/// a cache line with the intent to write it.
-pub(super) fn cpu_has_prefetchw() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::__cpuid;
-        __cpuid(0x8000_0000).eax >= 0x8000_0001 && __cpuid(0x8000_0001).ecx & (1 << 8) != 0
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-/// Asks for the cache lines of the positions `x[i]` of `nodes` (to read,
-/// or with `for_write` to write), all at once. Each thread of [`euler_threaded`] reads the positions other threads
-/// wrote in the step before next to their ranges, and writes positions they
-/// read; fetched one by one as the loops reach them, those lines cost the
-/// 2-thread chair about a tenth of its time.
-///
-/// SAFETY: `x` points to at least `max(nodes) + 1` positions (a prefetch
-/// never faults, nor changes memory); with `for_write`, the CPU has
-/// PREFETCHW ([`cpu_has_prefetchw`]).
-#[inline(always)]
-pub(super) unsafe fn prefetch_nodes(x: *const V3, nodes: &[u32], for_write: bool) {
-    #[cfg(target_arch = "x86_64")]
-    for &i in nodes {
-        let p = x.add(i as usize) as *const f64;
-        // A position may straddle two lines: ask for its first and last
-        // coordinates.
-        if for_write {
-            std::arch::asm!(
-                "prefetchw [{0}]",
-                "prefetchw [{0} + 16]",
-                in(reg) p,
-                options(nostack, readonly, preserves_flags)
-            );
-        } else {
-            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            _mm_prefetch(p as *const i8, _MM_HINT_T0);
-            _mm_prefetch(p.add(2) as *const i8, _MM_HINT_T0);
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = (x, nodes, for_write);
 }
 
 /// From this many springs, with more than one worker, symplectic Euler runs
@@ -373,7 +329,6 @@ pub(super) fn euler_threaded(
     let slot = |step: usize| &slots[slot_of(step)];
     // Whether step - lag is a frame step (after frame 0, made before).
     let frame_at = |step: usize, lag: usize| step > lag && (step - lag).is_multiple_of(every);
-    let prefetch_for_write = cpu_has_prefetchw();
 
     // Step `step` of part p with its share of the frames being built.
     // SAFETY (the callers' duty): every thread has finished step - 1 and
@@ -385,10 +340,6 @@ pub(super) fn euler_threaded(
         // The positions next to this part the others have just written,
         // and those of this part they read in the step before from the
         // buffer written now.
-        prefetch_nodes(before.ptr, &part.halo, false);
-        if prefetch_for_write {
-            prefetch_nodes(after.ptr, &part.exported, true);
-        }
         if frame_at(step, 2) {
             let (buf, voxels) = (slot(step - 2), spec.voxel_range(p, parts.len()));
             let stress = buf.stress.range_mut(voxels.clone());

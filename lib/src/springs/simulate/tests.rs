@@ -491,33 +491,6 @@ fn big_block() -> SpringSystem {
 }
 
 #[test]
-fn each_part_prefetches_exactly_the_positions_it_shares() {
-    let sys = block([8, 6, 5], 0.0);
-    let model = Model::new(&sys, [0.0; 3]);
-    let parts = model.partition(3);
-    let owner = |i: usize| parts.iter().position(|q| q.nodes.contains(&i)).unwrap();
-    let mut halos = vec![std::collections::BTreeSet::new(); 3];
-    for [a, b] in &sys.pairs {
-        let (a, b) = (*a as usize, *b as usize);
-        if owner(a) != owner(b) {
-            halos[owner(a)].insert(b as u32);
-            halos[owner(b)].insert(a as u32);
-        }
-    }
-    for (p, part) in parts.iter().enumerate() {
-        assert!(!part.halo.is_empty(), "part {p} shares no springs");
-        assert_eq!(part.halo, halos[p].iter().copied().collect::<Vec<_>>());
-        let exported: std::collections::BTreeSet<u32> = halos
-            .iter()
-            .flatten()
-            .copied()
-            .filter(|&i| owner(i as usize) == p)
-            .collect();
-        assert_eq!(part.exported, exported.into_iter().collect::<Vec<_>>());
-    }
-}
-
-#[test]
 fn a_parts_unchecked_nodes_are_those_before_its_first_spring_out() {
     let sys = block([8, 6, 5], 0.0);
     let model = Model::new(&sys, [0.0; 3]);
@@ -639,7 +612,7 @@ fn parallel_and_serial_force_paths_agree_bit_for_bit() {
 }
 
 #[test]
-fn every_node_update_path_gives_the_bits_of_the_per_node_formula() {
+fn the_flat_node_update_gives_the_bits_of_the_per_node_formula() {
     // 40 nodes (long enough for the vector loops), every fifth pinned,
     // with values that round.
     let n = 40;
@@ -676,17 +649,7 @@ fn every_node_update_path_gives_the_bits_of_the_per_node_formula() {
     let inv_mass: Vec<f64> = inv_m.iter().flat_map(|m| [*m; 3]).collect();
     let gravity: Vec<f64> = (0..n).flat_map(|_| g).collect();
     let free: Vec<bool> = (0..3 * n).map(|i| (i / 3) % 5 != 0).collect();
-    let mut paths = vec![Advance::Portable];
-    #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") {
-            paths.push(Advance::Avx2);
-        }
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            paths.push(Advance::Avx512);
-        }
-    }
-    for path in paths {
         let (mut x, mut v) = (vec![f64::NAN; 3 * n], v0.clone());
         let block = FlatBlock {
             x_in: &x0,
@@ -697,10 +660,10 @@ fn every_node_update_path_gives_the_bits_of_the_per_node_formula() {
             gravity: &gravity,
             free: &free,
         };
-        path.run(block, dt, b);
-        assert_eq!(x, x_ref, "{path:?}");
-        assert_eq!(v, v_ref, "{path:?}");
-        assert_eq!(x[15..18], x0[15..18], "a pinned node moved on {path:?}");
+        advance_flat(block, dt, b);
+        assert_eq!(x, x_ref);
+        assert_eq!(v, v_ref);
+        assert_eq!(x[15..18], x0[15..18], "a pinned node moved");
     }
 }
 

@@ -99,7 +99,7 @@ impl Model<'_> {
                 inv_mass: &self.inv_mass3[c.clone()],
                 free: &self.free3[c],
             };
-            self.advance.run(flat, dt, b);
+            advance_flat(flat, dt, b);
             let (mut power, mut removed, mut lowest) = (0.0, 0.0, 0.0f64);
             let m = &masses[i0..i0 + xb.len()];
             // Pinned nodes need no zeroing: their velocity is zero from the
@@ -151,46 +151,8 @@ pub(super) struct FlatBlock<'a> {
     pub(super) free: &'a [bool],
 }
 
-/// The widest vector instructions the CPU offers for [`FlatBlock`]. Every
-/// path runs the same element-wise IEEE operations in the same order (Rust
-/// never fuses a multiply and an add), so every path gives the same bits.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub(super) enum Advance {
-    Portable,
-    #[cfg(target_arch = "x86_64")]
-    Avx2,
-    #[cfg(target_arch = "x86_64")]
-    Avx512,
-}
-
-impl Advance {
-    pub(super) fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Advance::Avx512;
-            }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                return Advance::Avx2;
-            }
-        }
-        Advance::Portable
-    }
-
-    /// Velocity, then position with the new velocity, per coordinate:
-    /// v += dt (f / m + g - b v) (no acceleration where pinned), x += dt v.
-    pub(super) fn run(self, block: FlatBlock, dt: f64, b: f64) {
-        match self {
-            Advance::Portable => advance_flat(block, dt, b),
-            // SAFETY: `detect` picks these only where the CPU has them.
-            #[cfg(target_arch = "x86_64")]
-            Advance::Avx2 => unsafe { advance_flat_avx2(block, dt, b) },
-            #[cfg(target_arch = "x86_64")]
-            Advance::Avx512 => unsafe { advance_flat_avx512(block, dt, b) },
-        }
-    }
-}
-
+/// Velocity, then position with the new velocity, per coordinate:
+/// v += dt (f / m + g - b v) (no acceleration where pinned), x += dt v.
 #[inline(always)]
 pub(super) fn advance_flat(block: FlatBlock, dt: f64, b: f64) {
     let FlatBlock {
@@ -210,16 +172,4 @@ pub(super) fn advance_flat(block: FlatBlock, dt: f64, b: f64) {
         *v += dt * a;
         *x_out = x_in + dt * *v;
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-pub(super) unsafe fn advance_flat_avx2(block: FlatBlock, dt: f64, b: f64) {
-    advance_flat(block, dt, b)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn advance_flat_avx512(block: FlatBlock, dt: f64, b: f64) {
-    advance_flat(block, dt, b)
 }
