@@ -76,6 +76,36 @@ pub fn vec3(s: &str) -> Result<[f64; 3], String> {
     Ok([number(x)?, number(y)?, number(z)?])
 }
 
+/// A tilt AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or
+/// 1,1,0,25): a non-zero axis and the angle in degrees.
+pub fn tilt(s: &str) -> Result<([f64; 3], f64), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let bad = || {
+        format!("expected AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25), found {s:?}")
+    };
+    let (axis, deg) = match parts[..] {
+        [a, d] => {
+            let axis = match a {
+                "x" | "X" => [1.0, 0.0, 0.0],
+                "y" | "Y" => [0.0, 1.0, 0.0],
+                "z" | "Z" => [0.0, 0.0, 1.0],
+                _ => return Err(bad()),
+            };
+            (axis, number(d).map_err(|_| bad())?)
+        }
+        [x, y, z, d] => {
+            let n = |t: &str| number(t).map_err(|_| bad());
+            ([n(x)?, n(y)?, n(z)?], n(d)?)
+        }
+        _ => return Err(bad()),
+    };
+    let len = axis.iter().map(|a| a * a).sum::<f64>().sqrt();
+    if !(len.is_finite() && len > 0.0) {
+        return Err(bad());
+    }
+    Ok((axis, deg))
+}
+
 /// A finite number > 0.
 pub fn positive(s: &str) -> Result<f64, String> {
     let v = number(s)?;
@@ -308,6 +338,15 @@ macro_rules! impl_has_common {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tilt_takes_a_named_or_given_nonzero_axis_and_degrees() {
+        assert_eq!(tilt("x,30"), Ok(([1.0, 0.0, 0.0], 30.0)));
+        assert_eq!(tilt("1,1,0,25"), Ok(([1.0, 1.0, 0.0], 25.0)));
+        for bad in ["w,10", "0,0,0,5", "x", "x,inf", "1,2,3", "x,30,1"] {
+            assert!(tilt(bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn vec3_takes_three_finite_numbers_only() {

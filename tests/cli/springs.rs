@@ -72,6 +72,30 @@ fn simulate_refuses_an_unstable_dt_and_bad_flags() {
         .usage_error(&["--substeps", "midpoint"]);
     run("vx-simulate", &[&input, "-o", &out, "--deflate", "0"])
         .usage_error(&["--deflate", "1 to 9"]);
+    // The same rules broken by a scenario file name the file and the key
+    // (exit 1), and a flag that fixes the value wins over the file.
+    let scenario = dir.arg("bad.toml");
+    std::fs::write(&scenario, "scheme = \"newmark\"\nframes = 3\n").unwrap();
+    run(
+        "vx-simulate",
+        &[&input, "-o", &out, "--scenario", &scenario],
+    )
+    .one_line_error(&["bad.toml", "scheme", "euler, midpoint or implicit"]);
+    run(
+        "vx-simulate",
+        &[
+            &input,
+            "-o",
+            &out,
+            "--scenario",
+            &scenario,
+            "--scheme",
+            "midpoint",
+            "--substeps",
+            "0",
+        ],
+    )
+    .usage_error(&["--substeps 0", "at least 1"]);
     assert_eq!(leftovers(&dir.path), Vec::<String>::new());
 }
 

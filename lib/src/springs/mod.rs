@@ -8,10 +8,13 @@
 //! - [`simulate`] integrates the lattice in time (symplectic Euler, the
 //!   paper's modified midpoint method, and a linearly implicit Euler scheme)
 //!   with gravity, damping and a ground plane with restitution and friction;
+//! - [`scenario`] turns a run's request (scenario keys and flags) into
+//!   simulation settings: the time-step and frame policy;
 //! - [`stability`] bounds the lattice's highest frequency under any
 //!   deformation (Lanczos on the spring graph Laplacian), which sets the
 //!   explicit schemes' time-step limit.
 
 pub mod lattice;
+pub mod scenario;
 pub mod simulate;
 pub mod stability;
