@@ -5,14 +5,13 @@
 //! grid, and its per-frame green-to-red stress map with a bias.
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _};
+use anyhow::bail;
 use clap::Parser;
 use voxsim::app::{self, CommonArgs, Context};
 use voxsim::io::image_out::{FrameDir, GifWriter};
-use voxsim::model::{Level, StressField};
-use voxsim::render::{
-    self, CameraSpec, ColorMap, FieldInfo, FrameInput, Mode, Range, RenderOptions, Renderer,
-};
+use voxsim::model::Level;
+use voxsim::render::sequence::{Field, Pass, Sequence};
+use voxsim::render::{self, CameraSpec, ColorMap, Mode, Range, RenderOptions};
 
 /// Render frames (PNG per frame, optional animated GIF) of a voxel mesh.
 #[derive(Parser, Debug)]
@@ -40,19 +39,20 @@ struct Args {
     /// Level (voxel size in scan voxels); default: the trajectory's level, else the finest.
     #[arg(long)]
     level: Option<u32>,
-    /// wireframe, surface or volume.
-    #[arg(long, default_value = "surface")]
-    mode: String,
+    /// Rendering mode.
+    #[arg(long, value_enum, default_value_t = ModeArg::Surface)]
+    mode: ModeArg,
     /// Image size WxH, pixels.
-    #[arg(long, default_value = "512x512")]
-    size: String,
+    #[arg(long, default_value = "512x512", value_parser = size)]
+    size: (u32, u32),
     /// Frames to render (0-based): "all", "3", "0-9", "0-40:5", comma lists.
     #[arg(long, default_value = "all")]
     frames: String,
     /// Colour by: stress (the trajectory's stress field), displacement
-    /// (element mean |u|), intensity (the level's), or none.
-    #[arg(long)]
-    field: Option<String>,
+    /// (element mean |u|), intensity (the level's), or none [default: stress
+    /// with a trajectory, else none].
+    #[arg(long, value_enum)]
+    field: Option<FieldArg>,
     /// Colour-map index of zero (0..=254): values map to [bias, 255].
     #[arg(long, default_value_t = 64)]
     bias: u32,
@@ -61,8 +61,8 @@ struct Args {
     /// bar reads ">="), frame (each frame's maximum, as the paper), global
     /// (the maximum over the rendered frames), MAX or MIN,MAX in field units.
     /// Stress and displacement start at 0, intensity at its minimum.
-    #[arg(long, default_value = "robust")]
-    range: String,
+    #[arg(long, default_value = "robust", value_parser = range)]
+    range: Range,
     /// Camera azimuth, degrees (in the x-y plane from +x towards +y).
     #[arg(long, default_value_t = -60.0, allow_negative_numbers = true, value_parser = voxsim::app::finite)]
     azimuth: f64,
@@ -76,14 +76,14 @@ struct Args {
     #[arg(long, default_value_t = 30.0, value_parser = voxsim::app::positive)]
     fov: f64,
     /// Look-at point x,y,z in metres (default: centre of the trajectory's box).
-    #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true)]
-    target: Option<String>,
+    #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true, value_parser = voxsim::app::vec3)]
+    target: Option<[f64; 3]>,
     /// Background colour (#rrggbb or r,g,b).
-    #[arg(long, default_value = "#181a20")]
-    background: String,
+    #[arg(long, default_value = "#181a20", value_parser = color)]
+    background: [u8; 3],
     /// Surface colour when no field is shown (#rrggbb or r,g,b).
-    #[arg(long, default_value = "#d6b4a0")]
-    color: String,
+    #[arg(long, default_value = "#d6b4a0", value_parser = color)]
+    color: [u8; 3],
     /// Surface: smooth (node) normals.
     #[arg(long)]
     smooth: bool,
@@ -132,59 +132,61 @@ fn main() {
     app::run("vx-render", try_main)
 }
 
-#[derive(Clone, Copy, PartialEq)]
-enum Field {
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum ModeArg {
+    Wireframe,
+    Surface,
+    Volume,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+enum FieldArg {
     Stress,
     Displacement,
     Intensity,
     None,
 }
 
+fn size(s: &str) -> Result<(u32, u32), String> {
+    render::parse_size(s).map_err(|e| e.to_string())
+}
+
+fn range(s: &str) -> Result<Range, String> {
+    s.parse::<Range>().map_err(|e| e.to_string())
+}
+
+fn color(s: &str) -> Result<[u8; 3], String> {
+    render::parse_color(s).map_err(|e| e.to_string())
+}
+
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     // Validate options before reading anything.
     // (each one a usage error: exit 2).
-    let mode: Mode = args.mode.parse().map_err(app::usage)?;
-    let (width, height) = render::parse_size(&args.size).map_err(app::usage)?;
-    let colormap = ColorMap::new(args.bias).map_err(|e| app::usage(format!("--bias: {e:#}")))?;
-    let range: Range = args.range.parse().map_err(app::usage)?;
-    let background = render::parse_color(&args.background)
-        .map_err(|e| app::usage(format!("--background: {e:#}")))?;
-    let base_color =
-        render::parse_color(&args.color).map_err(|e| app::usage(format!("--color: {e:#}")))?;
-    let target = match &args.target {
-        Some(t) => {
-            let v: Vec<f64> = t
-                .split(',')
-                .map(|c| c.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .map_err(|_| {
-                    voxsim::usage_err!("--target: expected X,Y,Z in metres, found {t:?}")
-                })?;
-            Some(
-                <[f64; 3]>::try_from(v)
-                    .map_err(|_| voxsim::usage_err!("--target: expected 3 values, found {t:?}"))?,
-            )
-        }
-        None => None,
+    let mode = match args.mode {
+        ModeArg::Wireframe => Mode::Wireframe,
+        ModeArg::Surface => Mode::Surface,
+        ModeArg::Volume => Mode::Volume,
     };
+    let (width, height) = args.size;
+    let colormap = ColorMap::new(args.bias).map_err(|e| app::usage(format!("--bias: {e:#}")))?;
     if !(args.fps > 0.0 && args.fps <= 100.0) {
         voxsim::usage_bail!("--fps: expected 0 < fps <= 100, found {}", args.fps);
     }
-    let field = match args.field.as_deref() {
+    let field = match args.field {
         None if args.trajectory.is_some() => Field::Stress,
-        None => Field::None,
-        Some("stress") => Field::Stress,
-        Some("displacement") => Field::Displacement,
-        Some("intensity") => Field::Intensity,
-        Some("none") => Field::None,
-        Some(f) => voxsim::usage_bail!(
-            "--field: expected stress, displacement, intensity or none, found {f:?}"
-        ),
+        None | Some(FieldArg::None) => Field::None,
+        Some(FieldArg::Stress) => Field::Stress,
+        Some(FieldArg::Displacement) => Field::Displacement,
+        Some(FieldArg::Intensity) => Field::Intensity,
     };
     if args.trajectory.is_none() && matches!(field, Field::Stress | Field::Displacement) {
         voxsim::usage_bail!(
             "--field {}: needs a TRAJECTORY argument (or use --field intensity/none)",
-            args.field.as_deref().unwrap_or("")
+            if field == Field::Stress {
+                "stress"
+            } else {
+                "displacement"
+            }
         );
     }
 
@@ -235,112 +237,11 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         }
         vec![0]
     };
-    let info = match (field, &header) {
-        (Field::Stress, Some(h)) => Some(FieldInfo {
-            name: match h.stress_field {
-                StressField::VonMises => "von Mises stress",
-                StressField::Density => "stress density",
-            }
-            .into(),
-            units: h.stress_field.units().into(),
-        }),
-        (Field::Displacement, _) => Some(FieldInfo {
-            name: "displacement".into(),
-            units: "m".into(),
-        }),
-        (Field::Intensity, _) => Some(FieldInfo {
-            name: "intensity".into(),
-            units: String::new(),
-        }),
-        _ => None,
-    };
-
-    // Loads the selected frames in chunks; `None` = rest shape.
+    // `None` = the rest shape.
     let load = |i: usize| -> anyhow::Result<Option<voxsim::model::Frame>> {
         match &reader {
             Some(r) => Ok(Some(r.frame(i)?)),
             None => Ok(None),
-        }
-    };
-    let values_of = |f: &Option<voxsim::model::Frame>| -> anyhow::Result<Option<Vec<f64>>> {
-        Ok(match (field, f) {
-            (Field::Stress, Some(f)) => Some(f.stress.clone()),
-            (Field::Displacement, Some(f)) => {
-                render::check_frame(
-                    level,
-                    &FrameInput {
-                        displacement: Some(&f.displacement),
-                        values: None,
-                        max: 0.0,
-                        time: None,
-                        ..Default::default()
-                    },
-                )?;
-                Some(render::element_displacement(level, &f.displacement))
-            }
-            (Field::Intensity, _) => Some(level.intensity.iter().map(|&v| v as f64).collect()),
-            _ => None,
-        })
-    };
-
-    // Pass 1 (only what is needed): the whole trajectory's box for the camera
-    // and ground, and the global maximum.
-    let bar = ctx.progress(selection.len() as u64, "scanning");
-    let mut bbox = render::camera::bbox_empty();
-    let mut global_max = 0.0f64;
-    let mut global_min = f64::INFINITY;
-    // The values of every rendered frame, for the robust range's percentile.
-    let mut pooled: Vec<f64> = Vec::new();
-    for &i in &selection {
-        let f = load(i)?;
-        if let Some(fr) = &f {
-            render::check_frame(
-                level,
-                &FrameInput {
-                    displacement: Some(&fr.displacement),
-                    values: None,
-                    max: 0.0,
-                    time: None,
-                    ..Default::default()
-                },
-            )
-            .with_context(|| format!("frame {i}"))?;
-        }
-        let b = render::trajectory_bbox(level, [f.as_ref().map(|fr| &fr.displacement[..])]);
-        render::camera::bbox_add(&mut bbox, b.0);
-        render::camera::bbox_add(&mut bbox, b.1);
-        if let Some(v) = values_of(&f)? {
-            global_max = global_max.max(render::colormap::max_finite(&v));
-            global_min = global_min.min(render::colormap::min_finite(&v));
-            if range == Range::Robust {
-                pooled.extend(v.iter().copied().filter(|x| x.is_finite()));
-            }
-        }
-        bar.inc(1);
-    }
-    bar.finish_and_clear();
-    // Stress and displacement maps start at 0; an intensity map at the
-    // field's minimum (scan values do not start at 0).
-    let starts_at_min = matches!(field, Field::Intensity);
-    let low = |frame_min: f64| if starts_at_min { frame_min } else { 0.0 };
-    let robust_max =
-        render::colormap::percentile(pooled.into_iter(), render::colormap::ROBUST_PERCENTILE)
-            .unwrap_or(0.0);
-    let global_min = if global_min.is_finite() {
-        global_min
-    } else {
-        0.0
-    };
-    // (min, max) of the map for a frame's values.
-    let ends = |v: &[f64]| -> (f64, f64) {
-        match range {
-            Range::Frame => (
-                low(render::colormap::min_finite(v)),
-                render::colormap::max_finite(v),
-            ),
-            Range::Global => (low(global_min), global_max),
-            Range::Robust => (low(global_min), robust_max.max(low(global_min))),
-            Range::Fixed { min, max } => (min, max),
         }
     };
 
@@ -351,13 +252,13 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             elevation_deg: args.elevation,
             distance: args.distance,
             fov_deg: args.fov,
-            target,
+            target: args.target,
             width,
             height,
         },
-        background,
+        background: args.background,
         colormap,
-        base_color,
+        base_color: args.color,
         smooth_normals: args.smooth,
         boundary_edges_only: args.boundary_edges,
         depth_cue: args.depth_cue,
@@ -373,7 +274,14 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             ..Default::default()
         },
     };
-    let renderer = Renderer::new(level, options, info, bbox)?;
+    let sequence = Sequence {
+        level,
+        field,
+        stress_field: header.as_ref().map(|h| h.stress_field),
+        range: args.range,
+        options,
+        frames: &selection,
+    };
 
     let out = FrameDir::create(&args.output)?;
     let delay_ms = (1000.0 / args.fps).round() as u32;
@@ -388,52 +296,40 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Some(p) => Some(GifWriter::create(p, delay_ms)?),
         None => None,
     };
-    let bar = ctx.progress(selection.len() as u64, "rendering");
-    let chunk = 2 * render::worker_threads().max(1);
-    let mut number = 1;
-    for ids in selection.chunks(chunk) {
-        let frames: Vec<Option<voxsim::model::Frame>> = ids
-            .iter()
-            .map(|&i| load(i))
-            .collect::<anyhow::Result<_>>()?;
-        let values: Vec<Option<Vec<f64>>> = frames
-            .iter()
-            .map(&values_of)
-            .collect::<anyhow::Result<_>>()?;
-        let inputs: Vec<FrameInput> = frames
-            .iter()
-            .zip(&values)
-            .map(|(f, v)| {
-                let (min, max) = v.as_deref().map(ends).unwrap_or((0.0, 0.0));
-                let clipped = v
-                    .as_deref()
-                    .is_some_and(|v| v.iter().any(|&x| x > max * (1.0 + 1e-12)));
-                FrameInput {
-                    displacement: f.as_ref().map(|f| &f.displacement[..]),
-                    values: v.as_deref(),
-                    max,
-                    min,
-                    clipped,
-                    time: f.as_ref().map(|f| f.time),
-                }
-            })
-            .collect();
-        let images = renderer
-            .render_all(&inputs)
-            .with_context(|| format!("frames {ids:?}"))?;
-        for img in &images {
-            out.write_frame(number, img)?;
-            if let Some(g) = gif_inside.as_mut() {
-                g.add(img)?;
-            }
-            if let Some(g) = gif_outside.as_mut() {
-                g.add(img)?;
-            }
+    let (scanning, rendering) = (
+        ctx.progress(selection.len() as u64, "scanning"),
+        std::cell::OnceCell::new(),
+    );
+    let mut number = 0;
+    sequence.render(
+        load,
+        |img| {
             number += 1;
-            bar.inc(1);
-        }
+            out.write_frame(number, img)?;
+            for g in [gif_inside.as_mut(), gif_outside.as_mut()]
+                .into_iter()
+                .flatten()
+            {
+                g.add(img)?;
+            }
+            Ok(())
+        },
+        |pass, done, total| match pass {
+            Pass::Scan => {
+                scanning.set_position(done as u64);
+                if done == total {
+                    scanning.finish_and_clear();
+                }
+            }
+            Pass::Render => {
+                let bar = rendering.get_or_init(|| ctx.progress(total as u64, "rendering"));
+                bar.set_position(done as u64);
+            }
+        },
+    )?;
+    if let Some(bar) = rendering.get() {
+        bar.finish_and_clear();
     }
-    bar.finish_and_clear();
     if let Some(g) = gif_inside {
         g.finish()?;
     }
@@ -441,6 +337,6 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         g.finish()?;
     }
     out.commit()?;
-    log::info!("wrote {} frames to {}", number - 1, args.output.display());
+    log::info!("wrote {number} frames to {}", args.output.display());
     Ok(())
 }

@@ -201,6 +201,35 @@ pub trait HasCommon {
     fn common(&self) -> &CommonArgs;
 }
 
+/// Help and version as clap prints them; any other argument error as one
+/// line (clap's message with its hints joined, without the usage block),
+/// exit status 2.
+fn exit_on_clap_error(tool: &str, e: clap::Error) -> ! {
+    use clap::error::ErrorKind;
+    if matches!(
+        e.kind(),
+        ErrorKind::DisplayHelp
+            | ErrorKind::DisplayVersion
+            | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+    ) {
+        e.exit();
+    }
+    let text = e.render().to_string();
+    let mut parts: Vec<&str> = Vec::new();
+    let mut in_usage = false;
+    for line in text.lines().map(str::trim) {
+        if line.starts_with("Usage:") {
+            in_usage = true;
+        } else if line.is_empty() {
+            in_usage = false;
+        } else if !in_usage && !line.starts_with("For more information") {
+            parts.push(line.strip_prefix("error: ").unwrap_or(line));
+        }
+    }
+    eprintln!("{tool}: error: {} (see --help)", parts.join(" "));
+    std::process::exit(2);
+}
+
 /// Run a tool: parse arguments (clap exits 2 on usage errors), set up logging
 /// and threads, call `try_main`, and map an error to one line on stderr and
 /// exit status 1.
@@ -223,7 +252,10 @@ where
     let command = A::command()
         .allow_negative_numbers(true)
         .mut_subcommands(|c| c.allow_negative_numbers(true));
-    let args = A::from_arg_matches(&command.get_matches()).unwrap_or_else(|e| e.exit());
+    let args = command
+        .try_get_matches()
+        .and_then(|m| A::from_arg_matches(&m))
+        .unwrap_or_else(|e| exit_on_clap_error(tool, e));
     let common = args.common().clone();
     init_logging(tool, &common);
     if let Err(e) = init_threads(common.threads) {

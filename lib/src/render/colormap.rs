@@ -40,15 +40,11 @@ impl std::str::FromStr for Range {
             other => match other.split_once(',') {
                 None => match number(other) {
                     Some(max) if max > 0.0 => Ok(Range::Fixed { min: 0.0, max }),
-                    _ => bail!(
-                        "--range: expected robust, frame, global, MAX or MIN,MAX, found {other:?}"
-                    ),
+                    _ => bail!("expected robust, frame, global, MAX or MIN,MAX, found {other:?}"),
                 },
                 Some((a, b)) => match (number(a), number(b)) {
                     (Some(min), Some(max)) if min < max => Ok(Range::Fixed { min, max }),
-                    _ => bail!(
-                        "--range: expected MIN,MAX with MIN < MAX (field units), found {other:?}"
-                    ),
+                    _ => bail!("expected MIN,MAX with MIN < MAX (field units), found {other:?}"),
                 },
             },
         }
@@ -97,9 +93,7 @@ impl Default for ColorMap {
 impl ColorMap {
     pub fn new(bias: u32) -> Result<Self> {
         if bias > 254 {
-            bail!(
-                "--bias: expected an integer in 0..=254 (index of the minimum value), found {bias}"
-            );
+            bail!("expected an integer in 0..=254 (index of the minimum value), found {bias}");
         }
         Ok(ColorMap { bias: bias as u8 })
     }

@@ -12,6 +12,7 @@ pub mod camera;
 pub mod colormap;
 pub mod font;
 pub mod raster;
+pub mod sequence;
 pub mod surface;
 pub mod volume;
 pub mod wireframe;
@@ -44,18 +45,6 @@ pub enum Mode {
     Wireframe,
     Surface,
     Volume,
-}
-
-impl std::str::FromStr for Mode {
-    type Err = anyhow::Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "wireframe" => Ok(Mode::Wireframe),
-            "surface" => Ok(Mode::Surface),
-            "volume" => Ok(Mode::Volume),
-            _ => bail!("--mode: expected wireframe, surface or volume, found {s:?}"),
-        }
-    }
 }
 
 /// Everything that selects how frames look (not what they show).
@@ -693,14 +682,14 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
 
 /// Parse "WxH".
 pub fn parse_size(s: &str) -> Result<(u32, u32)> {
-    let err = || anyhow::anyhow!("--size: expected WxH in pixels, e.g. 512x512, found {s:?}");
+    let err = || anyhow::anyhow!("expected WxH in pixels, e.g. 512x512, found {s:?}");
     let (w, h) = s.split_once(['x', 'X']).ok_or_else(err)?;
     let (w, h) = (
         w.trim().parse::<u32>().map_err(|_| err())?,
         h.trim().parse::<u32>().map_err(|_| err())?,
     );
     if w == 0 || h == 0 || w > 16384 || h > 16384 {
-        bail!("--size: each side must be 1..=16384 pixels, found {s:?}");
+        bail!("each side must be 1..=16384 pixels, found {s:?}");
     }
     Ok((w, h))
 }
