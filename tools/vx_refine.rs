@@ -11,9 +11,6 @@ use voxsim::io::trajectory::{TrajectoryReader, TrajectoryWriter};
 use voxsim::model::{Precision, StressField, TrajectoryHeader};
 use voxsim::refine::Refiner;
 
-#[path = "vx_simulate/fem_glue.rs"]
-mod fem_glue;
-
 /// Map a trajectory from a coarse level of the hierarchy to a finer level.
 #[derive(Parser, Debug)]
 #[command(
@@ -60,7 +57,7 @@ fn main() {
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let reader = TrajectoryReader::open(&args.input)?;
-    let hier = fem_glue::read_hierarchy(&args.hierarchy)?;
+    let hier = voxsim::io::hierarchy::read(&args.hierarchy)?;
     let refiner = Refiner::new(&hier, reader.header.level, args.to).with_context(|| {
         format!(
             "--to {} ({} with {})",
@@ -83,7 +80,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         .level(args.to)
         .ok_or_else(|| voxsim::usage_err!("--to {}: no such level", args.to))?;
     report_loads(&hier, reader.header.level, args.to);
-    let stress = fem_glue::level_stress_fn(level, args.system.as_deref())?;
+    let stress = level_stress_fn(level, args.system.as_deref())?;
     let mut inputs: Vec<&std::path::Path> = vec![&args.input, &args.hierarchy];
     if let Some(s) = &args.system {
         inputs.push(s);
@@ -144,4 +141,35 @@ fn report_loads(hier: &voxsim::model::Hierarchy, from: u32, to: u32) {
             "levels {from} and {to} have node-set loads (vx-pyramid --region nodes): their resultants may differ"
         ),
     }
+}
+
+/// Per-element von Mises stress on the target level, with the materials of
+/// that level's system file (zero stress, with a warning, without one).
+type StressFn = Box<dyn Fn(&[[f64; 3]]) -> Vec<f64> + Sync>;
+
+fn level_stress_fn(
+    level: &voxsim::model::Level,
+    system: Option<&std::path::Path>,
+) -> anyhow::Result<StressFn> {
+    let n_elements = level.elements.len();
+    let Some(path) = system else {
+        log::warn!("no --system given: stresses of the refined trajectory are set to zero");
+        return Ok(Box::new(move |_u: &[[f64; 3]]| vec![0.0; n_elements]));
+    };
+    let sys = voxsim::io::system::read(path)?;
+    if sys.nodes.len() != level.nodes.len() || sys.elements.len() != n_elements {
+        anyhow::bail!(
+            "{}: {} nodes / {} elements, but level {} of the hierarchy has {} / {}: give the system of level {}",
+            path.display(),
+            sys.nodes.len(),
+            sys.elements.len(),
+            level.scale,
+            level.nodes.len(),
+            n_elements,
+            level.scale
+        );
+    }
+    Ok(Box::new(move |u: &[[f64; 3]]| {
+        voxsim::fem::element::von_mises_per_element(&sys, u.as_flattened())
+    }))
 }

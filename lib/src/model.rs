@@ -128,8 +128,10 @@ pub struct LevelMap {
     pub inside: Vec<bool>,
 }
 
-/// An isotropic linear-elastic material.
-#[derive(Debug, Clone, PartialEq)]
+/// An isotropic linear-elastic material (also an entry of the material
+/// TOML, see [`crate::fem::material`]).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Material {
     pub name: String,
     /// Class label this material applies to.

@@ -3,25 +3,15 @@
 //! voxel bricks (the paper's section 4.2, eqs. 10-14), lumped mass.
 use std::path::PathBuf;
 
-use anyhow::{bail, Context as _};
+use anyhow::{anyhow, bail, Context as _};
 use clap::Parser;
-use serde::Deserialize;
 use voxsim::app::{self, CommonArgs, Context};
-use voxsim::fem::assemble::{assemble_timed, MaterialTable};
-use voxsim::model::Material;
+use voxsim::fem::assemble::assemble_timed;
+use voxsim::fem::material::{skeletal_muscle, MaterialTable};
 
 mod shared;
 mod springs;
 use shared::{AssembleShared, Model};
-
-/// Default material: relaxed human skeletal muscle. Young's modulus 25 kPa:
-/// sonoelastography of relaxed quadriceps, 25 +- 6 kPa at 60 Hz (Levinson,
-/// Shinagawa & Sato 1995, J. Biomech. 28:1145); Poisson's ratio 0.45 (nearly
-/// incompressible; 0.5 is not admissible for this element); density 1060
-/// kg/m^3 (Mendez & Keys 1960, Metabolism 9:184).
-const MUSCLE_E: f64 = 25.0e3;
-const MUSCLE_NU: f64 = 0.45;
-const MUSCLE_RHO: f64 = 1060.0;
 
 /// Assemble the stiffness and mass matrices of one hierarchy level.
 #[derive(Parser, Debug)]
@@ -98,88 +88,25 @@ enum CoarseMaterial {
     Full,
 }
 
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MaterialFile {
-    default: Option<String>,
-    material: Vec<MaterialEntry>,
-}
-
-#[derive(Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MaterialEntry {
-    name: String,
-    label: u8,
-    youngs_modulus: f64,
-    poisson_ratio: f64,
-    density: f64,
-}
-
-fn read_material_file(path: &std::path::Path) -> anyhow::Result<MaterialTable> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read material file", path.display()))?;
-    let file: MaterialFile = toml::from_str(&text).map_err(|e| {
-        anyhow::anyhow!("{}: invalid material file: {}", path.display(), e.message())
-    })?;
-    if file.material.is_empty() {
-        bail!("{}: no [[material]] entries", path.display());
-    }
-    let materials: Vec<Material> = file
-        .material
-        .into_iter()
-        .map(|m| Material {
-            name: m.name,
-            label: m.label,
-            youngs_modulus: m.youngs_modulus,
-            poisson_ratio: m.poisson_ratio,
-            density: m.density,
-        })
-        .collect();
-    for (i, m) in materials.iter().enumerate() {
-        if materials[..i].iter().any(|o| o.label == m.label) {
-            bail!(
-                "{}: label {} appears in more than one [[material]]",
-                path.display(),
-                m.label
-            );
-        }
-    }
-    let fallback = match file.default {
-        None => None,
-        Some(name) => match materials.iter().position(|m| m.name == name) {
-            Some(i) => Some(i),
-            None => bail!(
-                "{}: default = {name:?} names no [[material]] entry",
-                path.display()
-            ),
-        },
-    };
-    let table = MaterialTable {
-        materials,
-        fallback,
-    };
-    table
-        .validate()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    Ok(table)
-}
-
 fn material_table(args: &FemArgs) -> anyhow::Result<MaterialTable> {
     if let Some(path) = &args.material {
-        return read_material_file(path);
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read material file", path.display()))?;
+        return MaterialTable::from_toml(&text).map_err(|e| anyhow!("{}: {e}", path.display()));
     }
-    let m = Material {
-        name: if args.youngs.is_none() && args.poisson.is_none() && args.density.is_none() {
-            "skeletal muscle (default)".into()
-        } else {
+    let muscle = skeletal_muscle();
+    let given = args.youngs.is_some() || args.poisson.is_some() || args.density.is_some();
+    let table = MaterialTable::homogeneous(voxsim::model::Material {
+        name: if given {
             "homogeneous".into()
+        } else {
+            muscle.name
         },
-        label: 1,
-        youngs_modulus: args.youngs.unwrap_or(MUSCLE_E),
-        poisson_ratio: args.poisson.unwrap_or(MUSCLE_NU),
-        density: args.density.unwrap_or(MUSCLE_RHO),
-    };
-    let table = MaterialTable::homogeneous(m);
+        youngs_modulus: args.youngs.unwrap_or(muscle.youngs_modulus),
+        poisson_ratio: args.poisson.unwrap_or(muscle.poisson_ratio),
+        density: args.density.unwrap_or(muscle.density),
+        ..muscle
+    });
     table
         .validate()
         .map_err(|e| voxsim::usage_err!("--youngs/--poisson/--density: {e}"))?;

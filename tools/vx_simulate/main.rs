@@ -18,7 +18,6 @@ use voxsim::model::{
     Energy, FemSystem, Frame, Precision, StressField, Trajectory, TrajectoryHeader,
 };
 
-mod fem_glue;
 mod shared;
 mod springs;
 
@@ -300,7 +299,8 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let mut writer = TrajectoryWriter::create_with(&s.output, &header, &prov, s.write_options()?)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
     let mut sink = WriterSink(writer);
-    let stress_fn = fem_glue::stress_fn(&sys)?;
+    let stress_fn =
+        |u: &[[f64; 3]]| voxsim::fem::element::von_mises_per_element(&sys, u.as_flattened());
     let out = Output {
         with_velocity: s.with_velocity,
         stress: &stress_fn,
@@ -340,7 +340,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             let modes_path = args.modes.as_ref().ok_or_else(|| {
                 voxsim::usage_err!("--method modal needs --modes MODES.h5 (from vx-modes)")
             })?;
-            let modes = fem_glue::read_modes(modes_path)?;
+            let modes = voxsim::io::modes::read(modes_path)?;
             if args.region && modes.region_nodes.is_none() {
                 voxsim::usage_bail!(
                     "--region: {} holds modes of the whole mesh; compute region modes with vx-modes --region",
@@ -444,7 +444,7 @@ fn load_base(
             sys.level
         )
     })?;
-    let hier = fem_glue::read_hierarchy(h)?;
+    let hier = voxsim::io::hierarchy::read(h)?;
     let r = voxsim::refine::Refiner::new(&hier, t.header.level, sys.level)
         .with_context(|| h.display().to_string())?;
     if r.n_fine_nodes != sys.nodes.len() {

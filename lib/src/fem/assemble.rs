@@ -18,63 +18,7 @@ use sprs::CsMat;
 use super::element::{brick_stiffness, ElementMatrix};
 use crate::model::{FemSystem, Level, Material};
 
-/// Materials by class label, plus an optional material for every label not
-/// listed.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct MaterialTable {
-    pub materials: Vec<Material>,
-    /// Index into `materials` used for labels without their own entry.
-    pub fallback: Option<usize>,
-}
-
-impl MaterialTable {
-    /// One material for every element.
-    pub fn homogeneous(material: Material) -> Self {
-        MaterialTable {
-            materials: vec![material],
-            fallback: Some(0),
-        }
-    }
-
-    /// Index of the material of class `label`.
-    pub fn lookup(&self, label: u8) -> Option<usize> {
-        self.materials
-            .iter()
-            .position(|m| m.label == label)
-            .or(self.fallback)
-    }
-
-    /// Check each material's values are physical.
-    pub fn validate(&self) -> Result<()> {
-        if self.materials.is_empty() {
-            bail!("material table is empty: give at least one material");
-        }
-        for m in &self.materials {
-            if !(m.youngs_modulus.is_finite() && m.youngs_modulus > 0.0) {
-                bail!(
-                    "material {:?}: Young's modulus must be a positive number of pascals, found {}",
-                    m.name,
-                    m.youngs_modulus
-                );
-            }
-            if !(m.poisson_ratio.is_finite() && m.poisson_ratio > -1.0 && m.poisson_ratio < 0.5) {
-                bail!(
-                    "material {:?}: Poisson's ratio must lie in (-1, 0.5), found {} (0.5 is incompressible and not supported by this displacement element)",
-                    m.name,
-                    m.poisson_ratio
-                );
-            }
-            if !(m.density.is_finite() && m.density > 0.0) {
-                bail!(
-                    "material {:?}: density must be positive (kg/m^3), found {}",
-                    m.name,
-                    m.density
-                );
-            }
-        }
-        Ok(())
-    }
-}
+pub use super::material::MaterialTable;
 
 /// The (element, corner) pairs of each node, ascending element, as CSR over
 /// the nodes (a counting sort). Every node index must be below `n_nodes`.

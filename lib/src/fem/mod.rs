@@ -6,6 +6,7 @@ pub mod assemble;
 pub mod composite;
 pub mod element;
 pub mod free;
+pub mod material;
 pub mod ordering;
 pub mod solver;
 pub mod statics;
