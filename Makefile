@@ -23,7 +23,7 @@ BIN ?= $(CURDIR)/target/$(if $(filter dev,$(PROFILE)),debug,$(PROFILE))
 OUT ?= out
 STAMP := target/.deps-ok
 
-.PHONY: all deps build tools test demo bench golden fuzz lint clean muscle chair
+.PHONY: all deps build tools test test-checked demo bench golden fuzz lint clean muscle chair
 
 all: build
 
@@ -54,10 +54,15 @@ tools: $(if $(NO_BUILD),,build)
 test: deps
 	$(CARGO) test --workspace --profile $(PROFILE)
 
-# Regenerate the golden files under fixtures/golden on purpose (after a
+# The library tests with overflow checks and debug assertions on (CI).
+test-checked: deps
+	$(CARGO) test -p voxsim --lib --profile test-checked
+
+# Regenerate the golden files (fixtures/golden, fixtures/render) on purpose (after a
 # deliberate change of results); never part of `make test`.
 golden: deps
 	VOXSIM_UPDATE_GOLDEN=1 $(CARGO) test --profile $(PROFILE) --test cli golden
+	VOXSIM_UPDATE_GOLDEN=1 $(CARGO) test --profile $(PROFILE) -p voxsim --lib render::tests::golden_images
 
 # The mutation suite at full size (make test runs 200 variants a schema):
 # every schema's golden files corrupted FUZZ_VARIANTS ways, through every

@@ -497,11 +497,12 @@ mod tests {
         assert_eq!(a.truth.mask[[z, y, x]], 1);
     }
 
-    /// Prints the target's voxel and node counts per mip-map level (the
-    /// paper's Table 1); run with --ignored --nocapture.
+    /// The paper's Table 1 for the full phantom: the target's voxels per
+    /// mip-map level (fill 0.5) shrink by about 8 a level, from about 120k
+    /// scan voxels, and the target is exactly the target tissue.
     #[test]
-    #[ignore]
     fn table1_counts_of_the_full_phantom() {
+        let mut voxels = Vec::new();
         let p = muscle(&MuscleSettings::default());
         let m = &p.truth.mask;
         let (nz, ny, nx) = m.dim();
@@ -520,14 +521,17 @@ mod tests {
                 *o = u8::from(2 * c >= s * s * s);
             }
             let v = occ.iter().filter(|v| **v != 0).count();
-            eprintln!(
-                "level {s}: {v} voxels, {} nodes",
-                crate::voxelize::corner_count(&occ)
-            );
+            assert!(crate::voxelize::corner_count(&occ) > v, "level {s}");
+            voxels.push(v);
         }
         let counts: Vec<usize> = (0..tissue::COUNT as u8)
             .map(|t| p.truth.labels.iter().filter(|l| **l == t).count())
             .collect();
-        eprintln!("tissue counts {counts:?} seed {:?}", p.seed_voxel);
+        assert_eq!(voxels[0], counts[tissue::TARGET as usize]);
+        assert!((100_000..140_000).contains(&voxels[0]), "{voxels:?}");
+        for w in voxels.windows(2) {
+            let ratio = w[0] as f64 / w[1] as f64;
+            assert!((6.0..10.0).contains(&ratio), "{voxels:?}");
+        }
     }
 }

@@ -403,7 +403,7 @@ mod tests {
     }
 }
 
-/// Benchmark entry point (for `make bench`): voxelize a UV sphere of about
+/// Benchmark entry point (lib/examples/voxelize_bench.rs): voxelize a UV sphere of about
 /// `triangles` triangles at `resolution`; returns (seconds, triangles).
 pub fn bench_sphere(triangles: usize, resolution: usize) -> Result<(f64, usize)> {
     let n = ((triangles as f64).sqrt().round() as usize).max(8);
@@ -415,14 +415,4 @@ pub fn bench_sphere(triangles: usize, resolution: usize) -> Result<(f64, usize)>
         bail!("empty voxelization");
     }
     Ok((secs, mesh.triangles.len()))
-}
-
-#[cfg(test)]
-mod bench_tests {
-    #[test]
-    #[ignore]
-    fn voxelize_100k_triangles_at_128() {
-        let (s, n) = super::bench_sphere(100_000, 128).unwrap();
-        eprintln!("voxelize {n} triangles at 128: {s:.3} s");
-    }
 }

@@ -5,10 +5,9 @@
 //! of results, and say why in the commit.
 //!
 //! Tolerances: outputs are deterministic for a fixed thread count, so on the
-//! same kind of machine they match to the bit; the stated tolerances (relative
-//! 1e-9, absolute 1e-12 m/Pa-scale) only absorb last-bit differences of a
-//! different libm or CPU. Mode shapes get absolute 1e-9 (their sign is fixed
-//! by ARPACK's fixed starting vector).
+//! same kind of machine they match to the bit; the tolerances only absorb
+//! last-bit differences of a different libm or CPU. They are stated once, in
+//! [`TOLERANCES`], per golden file.
 
 use std::path::{Path, PathBuf};
 
@@ -36,12 +35,43 @@ fn fixture(d: &TestDir, name: &str) -> String {
     }
 }
 
+/// (file, absolute, relative) tolerance of each golden file, for vx-diff:
+/// - 0: integer labels and masks, exact;
+/// - f64 geometry and matrices: relative 1e-9 (rounding of another libm,
+///   amplified a little by sums), absolute 1e-12 for values near zero;
+/// - mode shapes: absolute 1e-9, relative 1e-7 (eigenvectors from an
+///   iterative solve to its tolerance; their sign is fixed by ARPACK's
+///   fixed starting vector);
+/// - trajectories, stored as f32: relative 1e-6 (a few f32 ulps, 1.2e-7
+///   each); the chair's absolute 1e-9 covers f32 rounding of coordinates
+///   near zero after a bounce.
+const TOLERANCES: &[(&str, &str, &str)] = &[
+    ("truth.h5", "0", "0"),
+    ("labels.h5", "1e-12", "1e-9"),
+    ("hierarchy.h5", "1e-12", "1e-9"),
+    ("system.h5", "1e-12", "1e-9"),
+    ("modes.h5", "1e-9", "1e-7"),
+    ("static.h5", "1e-12", "1e-6"),
+    ("direct.h5", "1e-12", "1e-6"),
+    ("modal.h5", "1e-12", "1e-6"),
+    ("refined.h5", "1e-12", "1e-6"),
+    ("chair_labels.h5", "0", "0"),
+    ("chair_hierarchy.h5", "1e-12", "1e-9"),
+    ("chair_springs.h5", "1e-12", "1e-9"),
+    ("chair_trajectory.h5", "1e-9", "1e-6"),
+];
+
 fn go(d: &TestDir, tool: &str, args: &[&str]) -> Run {
     run_in(tool, args, Some(&d.path)).ok()
 }
 
-/// Compare an output with its golden file (or store it when updating).
-fn check(d: &TestDir, name: &str, abs: &str, rel: &str) {
+/// Compare an output with its golden file at its [`TOLERANCES`] (or store
+/// it when updating).
+fn check(d: &TestDir, name: &str) {
+    let &(_, abs, rel) = TOLERANCES
+        .iter()
+        .find(|(file, _, _)| *file == name)
+        .unwrap_or_else(|| panic!("{name} has no entry in TOLERANCES"));
     let out = d.join(name);
     let gold = golden_dir().join(name);
     if updating() {
@@ -97,7 +127,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "truth.h5", "0", "0");
+    check(&d, "truth.h5");
     let spacing = p
         .stdout()
         .lines()
@@ -127,7 +157,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "labels.h5", "1e-12", "1e-9");
+    check(&d, "labels.h5");
     let labels = fixture(&d, "labels.h5");
     go(
         &d,
@@ -146,7 +176,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "hierarchy.h5", "1e-12", "1e-9");
+    check(&d, "hierarchy.h5");
     let hier = fixture(&d, "hierarchy.h5");
     go(
         &d,
@@ -165,10 +195,10 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "system.h5", "1e-12", "1e-9");
+    check(&d, "system.h5");
     let sys = fixture(&d, "system.h5");
     go(&d, "vx-modes", &[&sys, "--modes", "6", "-o", "modes.h5", t]).ok();
-    check(&d, "modes.h5", "1e-9", "1e-7");
+    check(&d, "modes.h5");
     let modes = fixture(&d, "modes.h5");
     go(
         &d,
@@ -185,7 +215,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "static.h5", "1e-12", "1e-6");
+    check(&d, "static.h5");
     go(
         &d,
         "vx-simulate",
@@ -207,7 +237,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "direct.h5", "1e-12", "1e-6");
+    check(&d, "direct.h5");
     go(
         &d,
         "vx-simulate",
@@ -231,7 +261,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "modal.h5", "1e-12", "1e-6");
+    check(&d, "modal.h5");
     let direct = fixture(&d, "direct.h5");
     go(
         &d,
@@ -248,7 +278,7 @@ fn golden_muscle_chain() {
         ],
     )
     .ok();
-    check(&d, "refined.h5", "1e-12", "1e-6");
+    check(&d, "refined.h5");
 }
 
 #[test]
@@ -269,7 +299,7 @@ fn golden_chair_chain() {
         ],
     )
     .ok();
-    check(&d, "chair_labels.h5", "0", "0");
+    check(&d, "chair_labels.h5");
     let labels = fixture(&d, "chair_labels.h5");
     go(
         &d,
@@ -288,7 +318,7 @@ fn golden_chair_chain() {
         ],
     )
     .ok();
-    check(&d, "chair_hierarchy.h5", "1e-12", "1e-9");
+    check(&d, "chair_hierarchy.h5");
     let hier = fixture(&d, "chair_hierarchy.h5");
     go(
         &d,
@@ -307,7 +337,7 @@ fn golden_chair_chain() {
         ],
     )
     .ok();
-    check(&d, "chair_springs.h5", "1e-12", "1e-9");
+    check(&d, "chair_springs.h5");
     let springs = fixture(&d, "chair_springs.h5");
     go(
         &d,
@@ -326,7 +356,7 @@ fn golden_chair_chain() {
         ],
     )
     .ok();
-    check(&d, "chair_trajectory.h5", "1e-9", "1e-6");
+    check(&d, "chair_trajectory.h5");
 }
 
 #[test]
@@ -340,4 +370,16 @@ fn golden_files_stay_small() {
         total < 4 << 20,
         "fixtures/golden is {total} bytes; keep it under 4 MiB"
     );
+}
+
+#[test]
+fn every_golden_file_has_a_stated_tolerance() {
+    let mut files: Vec<String> = std::fs::read_dir(golden_dir())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    let mut listed: Vec<String> = TOLERANCES.iter().map(|t| t.0.to_string()).collect();
+    listed.sort();
+    assert_eq!(files, listed, "fixtures/golden and TOLERANCES disagree");
 }

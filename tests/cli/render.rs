@@ -220,7 +220,47 @@ fn plots() {
     for f in ["e.png", "d.png", "d2.png", "s.png", "c.png"] {
         let img = voxsim::io::image_out::read_png(&t.join(f)).unwrap();
         assert_eq!((img.width, img.height), (800, 500), "{f}");
+        let drawn = Curve::new(&t.join(f), voxsim::plot::PALETTE[0]).columns();
+        assert!(!drawn.is_empty(), "{f}: no pixel of the first series");
     }
+    // The curves where the data puts them: the energies rise linearly from
+    // 0, kinetic at half the strain energy's rate (write_inputs), and node
+    // 40's displacement rises over most of the plot height.
+    let e = t.join("e.png");
+    let (kinetic, strain) = (
+        Curve::new(&e, voxsim::plot::PALETTE[0]),
+        Curve::new(&e, voxsim::plot::PALETTE[1]),
+    );
+    let (k0, k1) = kinetic.ends();
+    assert!(k1[0] - k0[0] > 580.0, "kinetic spans {k0:?} to {k1:?}");
+    // Slopes from column 400 to the end (the start is crowded).
+    let slope = |c: &Curve| {
+        let end = c.ends().1;
+        (c.row(400).expect("a curve pixel in column 400") - end[1]) / (end[0] - 400.0)
+    };
+    let ratio = slope(&kinetic) / slope(&strain);
+    assert!(
+        (ratio - 0.5).abs() < 0.03,
+        "kinetic / strain slope: {ratio:.3}"
+    );
+    let (n0, n1) = Curve::new(&t.join("d.png"), voxsim::plot::PALETTE[1]).ends();
+    assert!(
+        n0[1] - n1[1] > 300.0,
+        "node 40 rises only from {n0:?} to {n1:?}"
+    );
+    // Three stems, modes 1, 2, 3 evenly spaced, with their markers at
+    // 12.5, 30 and 41.2 Hz: the marker rows on one linear axis.
+    let spectrum = Curve::new(&t.join("s.png"), voxsim::plot::PALETTE[0]);
+    let stems = runs(&spectrum.columns());
+    assert_eq!(stems.len(), 3, "markers at columns {stems:?}");
+    assert!(((stems[1] - stems[0]) / (stems[2] - stems[0]) - 0.5).abs() < 0.01);
+    let row = |x: f64| spectrum.row(x as u32).unwrap();
+    let got = (row(stems[0]) - row(stems[2])) / (row(stems[1]) - row(stems[2]));
+    let want = (12.5 - 41.2) / (30.0 - 41.2);
+    assert!(
+        (got - want).abs() < 0.03,
+        "marker rows in ratio {got:.3}, data {want:.3}"
+    );
     run(
         "vx-plot",
         &[
@@ -234,6 +274,69 @@ fn plots() {
     )
     .one_line_error(&["9999", "out of range"]);
     assert!(!t.join("x.png").exists());
+}
+
+/// A plot image, read to find where a series' colour is drawn: pixels of
+/// `color` blended with the white background at least half-way (the lines
+/// are antialiased).
+struct Curve {
+    img: image::RgbImage,
+    color: [u8; 3],
+}
+
+impl Curve {
+    fn new(png: &std::path::Path, color: [u8; 3]) -> Self {
+        Curve {
+            img: image::open(png).unwrap().to_rgb8(),
+            color,
+        }
+    }
+
+    fn is_tint(&self, p: [u8; 3]) -> bool {
+        let w: Vec<f64> = (0..3)
+            .map(|k| (255.0 - p[k] as f64) / (255.0 - self.color[k] as f64))
+            .collect();
+        w[0] > 0.5 && w.iter().all(|&v| (v - w[0]).abs() < 0.08)
+    }
+
+    /// The mean row of the colour's pixels in column x.
+    fn row(&self, x: u32) -> Option<f64> {
+        let rows: Vec<u32> = (0..self.img.height())
+            .filter(|&y| self.is_tint(self.img.get_pixel(x, y).0))
+            .collect();
+        (!rows.is_empty()).then(|| rows.iter().sum::<u32>() as f64 / rows.len() as f64)
+    }
+
+    /// The columns holding the colour, ascending.
+    fn columns(&self) -> Vec<u32> {
+        (0..self.img.width())
+            .filter(|&x| self.row(x).is_some())
+            .collect()
+    }
+
+    /// The first and last [column, row] right of the legend swatches
+    /// (x >= 80).
+    fn ends(&self) -> ([f64; 2], [f64; 2]) {
+        let at = |x: u32| self.row(x).map(|y| [x as f64, y]);
+        let first = (80..self.img.width())
+            .find_map(at)
+            .expect("no curve pixels");
+        let last = (80..self.img.width()).rev().find_map(at).unwrap();
+        (first, last)
+    }
+}
+
+/// The centres of runs of consecutive columns.
+fn runs(cols: &[u32]) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut start = 0;
+    for i in 1..=cols.len() {
+        if i == cols.len() || cols[i] != cols[i - 1] + 1 {
+            out.push(0.5 * (cols[start] + cols[i - 1]) as f64);
+            start = i;
+        }
+    }
+    out
 }
 
 /// Colour-map bins (tenths of red / (red + green)) among the pixels that

@@ -1,7 +1,7 @@
 //! Renderer tests: analytic silhouettes, an analytic volume integral,
 //! determinism across thread counts, deformation, legend colours, and
 //! small golden images (fixtures/render/*.png; regenerate with
-//! VOXSIM_UPDATE_GOLDEN=1 cargo test -p voxsim render).
+//! `make golden`, which sets VOXSIM_UPDATE_GOLDEN=1).
 
 use super::*;
 use crate::render::testmesh::block;

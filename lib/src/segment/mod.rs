@@ -463,16 +463,3 @@ pub mod bench {
         })
     }
 }
-
-#[cfg(test)]
-mod bench_tests {
-    /// Full-size check: `cargo test -p voxsim --lib full_phantom -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn full_phantom_dice_and_time() {
-        for noise in [0.0, 0.02, 0.03, 0.05, 0.08, 0.1] {
-            let r = super::bench::phantom_row(noise, 1.0, None).unwrap();
-            eprintln!("{r:?}");
-        }
-    }
-}
