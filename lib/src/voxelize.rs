@@ -323,6 +323,20 @@ pub mod shapes {
     }
 }
 
+/// Benchmark entry point (lib/examples/voxelize_bench.rs): voxelize a UV sphere of about
+/// `triangles` triangles at `resolution`; returns (seconds, triangles).
+pub fn bench_sphere(triangles: usize, resolution: usize) -> Result<(f64, usize)> {
+    let n = ((triangles as f64).sqrt().round() as usize).max(8);
+    let mesh = shapes::sphere(0.1, n);
+    let t = std::time::Instant::now();
+    let l = voxelize(&mesh, Grid::Resolution(resolution))?;
+    let secs = t.elapsed().as_secs_f64();
+    if l.mask.is_empty() {
+        bail!("empty voxelization");
+    }
+    Ok((secs, mesh.triangles.len()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -401,18 +415,4 @@ mod tests {
         m.vertices[3][1] = f64::NAN;
         assert!(validate(&m).unwrap_err().to_string().contains("not finite"));
     }
-}
-
-/// Benchmark entry point (lib/examples/voxelize_bench.rs): voxelize a UV sphere of about
-/// `triangles` triangles at `resolution`; returns (seconds, triangles).
-pub fn bench_sphere(triangles: usize, resolution: usize) -> Result<(f64, usize)> {
-    let n = ((triangles as f64).sqrt().round() as usize).max(8);
-    let mesh = shapes::sphere(0.1, n);
-    let t = std::time::Instant::now();
-    let l = voxelize(&mesh, Grid::Resolution(resolution))?;
-    let secs = t.elapsed().as_secs_f64();
-    if l.mask.is_empty() {
-        bail!("empty voxelization");
-    }
-    Ok((secs, mesh.triangles.len()))
 }
