@@ -12,11 +12,9 @@
 //! [`SparseCholesky::refactor`] only redoes the numeric factorization when
 //! only values change (e.g. K* = K + M/dt^2 for a new dt).
 //!
-//! Cost at the phantom's voxel size 1 (340,596 free DOF): 2.25 TFLOP for the
-//! numeric factorization, which runs at about 40-55 GFLOP/s on the 2 cores
-//! it was measured on, where faer's dense product itself reaches 63-85
-//! GFLOP/s (`lib/examples/machine_bench`); a solve streams nnz(L) = 562M
-//! values twice, so it is bound by memory bandwidth (about 12 GB/s there).
+//! Cost: the numeric factorization is bound by dense supernode products
+//! (compute), a solve streams nnz(L) twice (memory bandwidth); bench/REPORT.md
+//! has the figures at each level.
 
 use std::time::Instant;
 
