@@ -8,6 +8,7 @@ pub mod compare;
 pub mod dynamics;
 pub mod eigen;
 pub mod fem;
+pub mod geom;
 pub mod io;
 pub mod memory;
 pub mod mg;

@@ -1047,15 +1047,7 @@ fn non_collinear(level: &Level, nodes: &[u32]) -> bool {
 // ---------------------------------------------------------------------------
 // Inter-level maps
 
-/// Trilinear shape-function weights of the 8 VTK-ordered corners at local
-/// coordinates `l` in [0,1]^3.
-pub fn trilinear_weights(l: [f64; 3]) -> [f64; 8] {
-    VTK_HEX_CORNERS.map(|c| {
-        (0..3)
-            .map(|a| if c[a] == 1 { l[a] } else { 1.0 - l[a] })
-            .product::<f64>()
-    })
-}
+pub use crate::geom::hex::trilinear_weights;
 
 /// Position at local coordinates `l` of element `e` of `level`.
 pub fn interpolate(level: &Level, e: u32, l: [f64; 3]) -> [f64; 3] {

@@ -25,22 +25,7 @@ pub struct Refiner {
     identity: bool,
 }
 
-/// Trilinear weights of the 8 corners (VTK_HEXAHEDRON order) at local
-/// coordinates in [0,1]^3.
-pub fn trilinear_weights(l: [f64; 3]) -> [f64; 8] {
-    let [x, y, z] = l;
-    let (a, b, c) = (1.0 - x, 1.0 - y, 1.0 - z);
-    [
-        a * b * c,
-        x * b * c,
-        x * y * c,
-        a * y * c,
-        a * b * z,
-        x * b * z,
-        x * y * z,
-        a * y * z,
-    ]
-}
+pub use crate::geom::hex::trilinear_weights;
 
 impl Refiner {
     /// Map level `from` (coarse) to level `to` (finer or equal).
@@ -138,49 +123,11 @@ pub(crate) mod tests {
     use super::*;
     use crate::model::Level;
 
-    /// A box of `n^3` voxels of edge `h` at scale `scale`, nodes numbered by
-    /// (k, j, i).
+    /// A box of `n^3` voxels of edge `h` at scale `scale`.
     pub fn block_level(n: usize, h: f64, scale: u32) -> Level {
-        let m = n + 1;
-        let id = |i: usize, j: usize, k: usize| (i + m * (j + m * k)) as u32;
-        let mut nodes = Vec::new();
-        let mut node_grid = Vec::new();
-        for k in 0..m {
-            for j in 0..m {
-                for i in 0..m {
-                    nodes.push([i as f64 * h, j as f64 * h, k as f64 * h]);
-                    node_grid.push([i as i32, j as i32, k as i32]);
-                }
-            }
-        }
-        let mut elements = Vec::new();
-        let mut voxels = Vec::new();
-        for k in 0..n {
-            for j in 0..n {
-                for i in 0..n {
-                    voxels.push([i as i32, j as i32, k as i32]);
-                    elements.push([
-                        id(i, j, k),
-                        id(i + 1, j, k),
-                        id(i + 1, j + 1, k),
-                        id(i, j + 1, k),
-                        id(i, j, k + 1),
-                        id(i + 1, j, k + 1),
-                        id(i + 1, j + 1, k + 1),
-                        id(i, j + 1, k + 1),
-                    ]);
-                }
-            }
-        }
         Level {
             scale,
-            voxel_size: [h; 3],
-            grid_dims: [n; 3],
-            voxels,
-            elements,
-            nodes,
-            node_grid,
-            ..Default::default()
+            ..crate::geom::box_level([n; 3], [h; 3])
         }
     }
 

@@ -432,53 +432,7 @@ pub fn assemble_composite(
     Ok((system, timings))
 }
 
-/// A box-shaped level of `nx x ny x nz` voxels of edge lengths `h`, nodes
-/// numbered with x fastest; for tests, examples and benchmarks.
-pub fn box_level(dims: [usize; 3], h: [f64; 3]) -> Level {
-    let [nx, ny, nz] = dims;
-    let node = |i: usize, j: usize, k: usize| (i + (nx + 1) * (j + (ny + 1) * k)) as u32;
-    let mut nodes = Vec::new();
-    let mut node_grid = Vec::new();
-    for k in 0..=nz {
-        for j in 0..=ny {
-            for i in 0..=nx {
-                nodes.push([i as f64 * h[0], j as f64 * h[1], k as f64 * h[2]]);
-                node_grid.push([i as i32, j as i32, k as i32]);
-            }
-        }
-    }
-    let mut voxels = Vec::new();
-    let mut elements = Vec::new();
-    for k in 0..nz {
-        for j in 0..ny {
-            for i in 0..nx {
-                voxels.push([i as i32, j as i32, k as i32]);
-                let mut el = [0u32; 8];
-                for (a, c) in super::element::CORNERS.iter().enumerate() {
-                    el[a] = node(i + c[0], j + c[1], k + c[2]);
-                }
-                elements.push(el);
-            }
-        }
-    }
-    let n_el = elements.len();
-    Level {
-        scale: 1,
-        voxel_size: h,
-        grid_dims: dims,
-        voxels,
-        elements,
-        nodes,
-        node_grid,
-        intensity: vec![1.0; n_el],
-        material: vec![1; n_el],
-        fixed_nodes: Vec::new(),
-        loaded_nodes: Vec::new(),
-        load_weights: Vec::new(),
-        fraction: Vec::new(),
-        maps: Vec::new(),
-    }
-}
+pub use crate::geom::box_level;
 
 #[cfg(test)]
 mod tests {

@@ -13,21 +13,7 @@
 use crate::model::{FemSystem, Material};
 use rayon::prelude::*;
 
-/// Local corner offsets (0 or 1 per axis) in VTK_HEXAHEDRON order
-/// ([`crate::model::VTK_HEX_CORNERS`] as indices).
-pub const CORNERS: [[usize; 3]; 8] = {
-    let mut out = [[0usize; 3]; 8];
-    let mut a = 0;
-    while a < 8 {
-        let mut c = 0;
-        while c < 3 {
-            out[a][c] = crate::model::VTK_HEX_CORNERS[a][c] as usize;
-            c += 1;
-        }
-        a += 1;
-    }
-    out
-};
+pub use crate::geom::hex::CORNERS;
 
 /// 6x6 isotropic elasticity matrix (Voigt, engineering shear).
 pub fn elasticity_matrix(youngs: f64, poisson: f64) -> [[f64; 6]; 6] {

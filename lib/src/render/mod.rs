@@ -728,6 +728,7 @@ pub fn element_displacement(level: &Level, displacement: &[[f64; 3]]) -> Vec<f64
 
 /// Small meshes for tests, examples and benchmarks.
 pub mod testmesh {
+    use crate::geom::hex::CORNERS;
     use crate::model::Level;
 
     /// A solid block of nx x ny x nz cubes of edge h at the origin; fixed
@@ -769,7 +770,7 @@ pub mod testmesh {
         let key = |i: i32, j: i32, k: i32| (k as usize * ny + j as usize) * nx + i as usize;
         for v in voxels {
             for c in 0..8 {
-                let (di, dj, dk) = OFFS[c];
+                let [di, dj, dk] = CORNERS[c].map(|v| v as i32);
                 id[key(v[0] + di, v[1] + dj, v[2] + dk)] = 0;
             }
         }
@@ -792,7 +793,7 @@ pub mod testmesh {
             .map(|v| {
                 let mut el = [0u32; 8];
                 for (c, e) in el.iter_mut().enumerate() {
-                    let (di, dj, dk) = OFFS[c];
+                    let [di, dj, dk] = CORNERS[c].map(|v| v as i32);
                     *e = id[key(v[0] + di, v[1] + dj, v[2] + dk)];
                 }
                 el
@@ -822,17 +823,6 @@ pub mod testmesh {
             maps: Vec::new(),
         }
     }
-
-    const OFFS: [(i32, i32, i32); 8] = [
-        (0, 0, 0),
-        (1, 0, 0),
-        (1, 1, 0),
-        (0, 1, 0),
-        (0, 0, 1),
-        (1, 0, 1),
-        (1, 1, 1),
-        (0, 1, 1),
-    ];
 }
 
 #[cfg(test)]

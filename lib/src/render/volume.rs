@@ -75,27 +75,7 @@ struct Frag {
     front: bool,
 }
 
-/// Corner offsets of the VTK hexahedron.
-const OFFS: [[f64; 3]; 8] = [
-    [0.0, 0.0, 0.0],
-    [1.0, 0.0, 0.0],
-    [1.0, 1.0, 0.0],
-    [0.0, 1.0, 0.0],
-    [0.0, 0.0, 1.0],
-    [1.0, 0.0, 1.0],
-    [1.0, 1.0, 1.0],
-    [0.0, 1.0, 1.0],
-];
-
-/// Trilinear shape functions at local coordinates xi.
-fn shape(xi: [f64; 3]) -> [f64; 8] {
-    let mut n = [0.0; 8];
-    for (c, o) in OFFS.iter().enumerate() {
-        let f = |a: usize| if o[a] > 0.5 { xi[a] } else { 1.0 - xi[a] };
-        n[c] = f(0) * f(1) * f(2);
-    }
-    n
-}
+use crate::geom::hex::{trilinear_weights as shape, CORNERS};
 
 /// Local coordinates of p in the trilinear cell with corners x (Newton from
 /// `guess`, stopping once the position residual is below `tol` metres);
@@ -120,9 +100,9 @@ pub fn inverse_trilinear(
             return Some(xi);
         }
         let mut j = [[0.0f64; 3]; 3]; // j[row = x comp][col = d/dxi_a]
-        for (c, o) in OFFS.iter().enumerate() {
-            let g = |a: usize| if o[a] > 0.5 { xi[a] } else { 1.0 - xi[a] };
-            let dg = |a: usize| if o[a] > 0.5 { 1.0 } else { -1.0 };
+        for (c, o) in CORNERS.iter().enumerate() {
+            let g = |a: usize| if o[a] == 1 { xi[a] } else { 1.0 - xi[a] };
+            let dg = |a: usize| if o[a] == 1 { 1.0 } else { -1.0 };
             let (g0, g1, g2) = (g(0), g(1), g(2));
             let d = [dg(0) * g1 * g2, g0 * dg(1) * g2, g0 * g1 * dg(2)];
             for r in 0..3 {
@@ -352,7 +332,7 @@ mod tests {
 
     #[test]
     fn inverse_trilinear_round_trips_in_a_sheared_cell() {
-        let mut x = OFFS;
+        let mut x = CORNERS.map(|c| c.map(|v| v as f64));
         for c in &mut x {
             c[0] += 0.3 * c[2] + 0.1 * c[1] * c[2];
             c[2] *= 1.5;
