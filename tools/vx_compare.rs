@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context as _};
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::compare::{compare, format_table, TableRow};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Compare trajectories: per-frame relative L2 and max displacement error,
 /// dominant frequency and peak time.
@@ -47,7 +47,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 fn main() {
     app::run("vx-compare", try_main)

@@ -29,10 +29,10 @@ struct Args {
     /// Second file (e.g. the golden file).
     b: PathBuf,
     /// Absolute tolerance.
-    #[arg(long = "abs", default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
+    #[arg(long = "abs", default_value_t = 0.0, value_parser = voxsim_cli::non_negative)]
     abs: f64,
     /// Relative tolerance (relative to the second file's value).
-    #[arg(long = "rel", default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
+    #[arg(long = "rel", default_value_t = 0.0, value_parser = voxsim_cli::non_negative)]
     rel: f64,
     /// Count NaN against NaN as equal (NaN against a number always differs).
     #[arg(long)]

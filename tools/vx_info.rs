@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::io::{inspect, summary};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Show schema, provenance history and every dataset of voxsim files.
 #[derive(Parser, Debug)]
@@ -33,7 +33,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 fn main() {
     app::run("vx-info", try_main)

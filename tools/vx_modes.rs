@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::eigen::modes::{compute_modes, compute_modes_mg, MgModeSettings, ModeSettings, Region};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Compute the lowest vibration modes of a voxsim/system.
 #[derive(Parser, Debug)]
@@ -36,7 +36,7 @@ struct Args {
     #[arg(long = "modes", short = 'k', default_value_t = 20)]
     modes: usize,
     /// Shift sigma, rad^2/s^2 (default 0 for a constrained body, -1e-6 max(K_ii/M_ii) for a free one).
-    #[arg(long, allow_hyphen_values = true, value_parser = voxsim::app::finite)]
+    #[arg(long, allow_hyphen_values = true, value_parser = voxsim_cli::finite)]
     sigma: Option<f64>,
     /// Eigen solver: ARPACK shift-invert on a sparse Cholesky of K (direct),
     /// LOBPCG preconditioned by a multigrid V-cycle, without a factor of the
@@ -47,7 +47,7 @@ struct Args {
     /// direct: relative accuracy of ARPACK's Ritz values (0 = machine
     /// precision; default 1e-12). mg: the residual every mode must reach
     /// (default 1e-9).
-    #[arg(long, value_parser = voxsim::app::positive)]
+    #[arg(long, value_parser = voxsim_cli::positive)]
     tol: Option<f64>,
     /// direct: most implicit restarts of ARPACK (default 1000). mg: most
     /// LOBPCG iterations (default 300).
@@ -66,7 +66,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 enum SolverArg {
@@ -90,7 +90,7 @@ fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
             .filter(|t| !t.is_empty())
         {
             let n: u32 = tok.parse().map_err(|_| {
-                voxsim::usage_err!(
+                voxsim_cli::usage_err!(
                     "--region: {}: expected node indices, found {tok:?}",
                     path.display()
                 )
@@ -98,7 +98,7 @@ fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
             nodes.push(n);
         }
         if nodes.is_empty() {
-            voxsim::usage_bail!("--region: {}: no node indices", path.display());
+            voxsim_cli::usage_bail!("--region: {}: no node indices", path.display());
         }
         return Ok((Region::Nodes(nodes), Some(path)));
     }
@@ -106,22 +106,24 @@ fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
         .split(',')
         .map(|t| t.trim().parse::<f64>())
         .collect::<Result<_, _>>()
-        .map_err(|_| voxsim::usage_err!("--region: expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {text:?}"))?;
+        .map_err(|_| voxsim_cli::usage_err!("--region: expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {text:?}"))?;
     if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
-        voxsim::usage_bail!(
+        voxsim_cli::usage_bail!(
             "--region: expected 6 finite numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX, found {text:?}"
         );
     }
     let (min, max) = ([v[0], v[1], v[2]], [v[3], v[4], v[5]]);
     if (0..3).any(|c| min[c] > max[c]) {
-        voxsim::usage_bail!("--region: box minimum {min:?} exceeds maximum {max:?} on some axis");
+        voxsim_cli::usage_bail!(
+            "--region: box minimum {min:?} exceeds maximum {max:?} on some axis"
+        );
     }
     Ok((Region::Box { min, max }, None))
 }
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if args.modes == 0 {
-        voxsim::usage_bail!("--modes must be at least 1");
+        voxsim_cli::usage_bail!("--modes must be at least 1");
     }
     let (region, region_file) = match &args.region {
         Some(t) => {
@@ -155,7 +157,9 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             ("--ncv", args.ncv.is_some()),
         ] {
             if given {
-                voxsim::usage_bail!("{flag} applies to --solver direct only (ARPACK shift-invert)");
+                voxsim_cli::usage_bail!(
+                    "{flag} applies to --solver direct only (ARPACK shift-invert)"
+                );
             }
         }
         let settings = MgModeSettings {
@@ -181,7 +185,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         return voxsim::io::modes::write(&args.output, &modes, &prov);
     }
     if args.block.is_some() {
-        voxsim::usage_bail!("--block applies to --solver mg only (LOBPCG)");
+        voxsim_cli::usage_bail!("--block applies to --solver mg only (LOBPCG)");
     }
     system.stiffness = voxsim::io::system::read_stiffness(&args.input, system.ndof())?;
     let settings = ModeSettings {

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::phantom;
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Generate the built-in phantom data (muscle slice stack or chair mesh).
 #[derive(Parser, Debug)]
@@ -34,7 +34,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 #[derive(Subcommand, Debug)]
 enum What {
@@ -47,17 +47,17 @@ enum What {
         #[arg(long)]
         truth: Option<PathBuf>,
         /// Rician noise sigma, in full-scale units (tissue intensities 0.02..0.88).
-        #[arg(long, default_value_t = 0.03, value_parser = voxsim::app::non_negative)]
+        #[arg(long, default_value_t = 0.03, value_parser = voxsim_cli::non_negative)]
         noise: f64,
         /// Peak-to-peak amplitude of the multiplicative bias field.
-        #[arg(long, default_value_t = 0.15, value_parser = voxsim::app::finite)]
+        #[arg(long, default_value_t = 0.15, value_parser = voxsim_cli::finite)]
         bias: f64,
         /// Random seed (noise and bias field).
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Voxel count reduction per axis (2 = 70x110x36; 0.5 = 280x440x142,
         /// the large test case); the object keeps its physical size.
-        #[arg(long, default_value_t = 1.0, value_parser = voxsim::app::positive)]
+        #[arg(long, default_value_t = 1.0, value_parser = voxsim_cli::positive)]
         scale: f64,
     },
     /// Chair triangle mesh (OBJ).
@@ -84,13 +84,13 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             scale,
         } => {
             if !(noise.is_finite() && noise >= 0.0) {
-                voxsim::usage_bail!("--noise: expected a non-negative number, found {noise}");
+                voxsim_cli::usage_bail!("--noise: expected a non-negative number, found {noise}");
             }
             if !(bias.is_finite() && (0.0..1.0).contains(&bias)) {
-                voxsim::usage_bail!("--bias: expected 0 <= bias < 1, found {bias}");
+                voxsim_cli::usage_bail!("--bias: expected 0 <= bias < 1, found {bias}");
             }
             if !(scale.is_finite() && (0.25..=16.0).contains(&scale)) {
-                voxsim::usage_bail!("--scale: expected 0.25..16, found {scale}");
+                voxsim_cli::usage_bail!("--scale: expected 0.25..16, found {scale}");
             }
             let settings = phantom::MuscleSettings {
                 noise,

@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::plot;
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Plot energies, displacements, spectra or convergence tables to PNG.
 #[derive(Parser, Debug)]
@@ -35,7 +35,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 #[derive(Subcommand, Debug)]
 enum What {
@@ -83,7 +83,7 @@ fn main() {
 
 fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
     let Some(output) = args.output.clone() else {
-        voxsim::usage_bail!("--output: give the PNG file to write (-o plot.png)")
+        voxsim_cli::usage_bail!("--output: give the PNG file to write (-o plot.png)")
     };
     let (w, h) = voxsim::render::parse_size(&args.size)?;
     let p = match &args.what {
@@ -102,13 +102,13 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                 "y" => 1,
                 "z" => 2,
                 "mag" | "magnitude" => 3,
-                c => voxsim::usage_bail!("--component: expected x, y, z or mag, found {c:?}"),
+                c => voxsim_cli::usage_bail!("--component: expected x, y, z or mag, found {c:?}"),
             };
             let traj = voxsim::io::trajectory::read(trajectory)?;
             let nodes = match (set.as_deref(), nodes.is_empty()) {
                 (Some(s), true) => {
                     let Some(hp) = hierarchy else {
-                        voxsim::usage_bail!("--set {s}: needs --hierarchy HIERARCHY")
+                        voxsim_cli::usage_bail!("--set {s}: needs --hierarchy HIERARCHY")
                     };
                     let hier = voxsim::io::hierarchy::read(hp)?;
                     let level = hier.level(traj.header.level).ok_or_else(|| {
@@ -121,12 +121,14 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                     match s {
                         "fixed" => level.fixed_nodes.clone(),
                         "loaded" => level.loaded_nodes.clone(),
-                        _ => voxsim::usage_bail!("--set: expected fixed or loaded, found {s:?}"),
+                        _ => {
+                            voxsim_cli::usage_bail!("--set: expected fixed or loaded, found {s:?}")
+                        }
                     }
                 }
                 (None, false) => nodes.clone(),
-                (Some(_), false) => voxsim::usage_bail!("--nodes and --set: give one of them"),
-                (None, true) => voxsim::usage_bail!(
+                (Some(_), false) => voxsim_cli::usage_bail!("--nodes and --set: give one of them"),
+                (None, true) => voxsim_cli::usage_bail!(
                     "--nodes: give node indices (e.g. --nodes 40,41) or --set loaded --hierarchy H"
                 ),
             };

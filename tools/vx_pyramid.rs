@@ -6,8 +6,8 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::pyramid::{self, PyramidSettings, Selector};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Build the multiresolution voxel hierarchy (voxsim/hierarchy) of a labels file.
 #[derive(Parser, Debug)]
@@ -59,7 +59,7 @@ struct Args {
     levels: Vec<u32>,
     /// Keep only coarse voxels at least this fraction full, in (0, 1]
     /// (default: every voxel covering the object; needs --region nodes).
-    #[arg(long, value_parser = voxsim::app::fraction)]
+    #[arg(long, value_parser = voxsim_cli::fraction)]
     fill: Option<f64>,
     /// How --fixed and --loaded select: boundary faces of the scan
     /// inherited by every level, or each level's nodes.
@@ -80,7 +80,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
 enum RegionArg {
@@ -104,7 +104,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let mut sorted = args.levels.clone();
     sorted.sort_unstable();
     if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-        voxsim::usage_bail!("--levels: level {} is given twice", w[0]);
+        voxsim_cli::usage_bail!("--levels: level {} is given twice", w[0]);
     }
     let settings = PyramidSettings {
         scales: args.levels.clone(),

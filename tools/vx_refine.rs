@@ -6,10 +6,10 @@ use std::path::PathBuf;
 
 use anyhow::Context as _;
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::io::trajectory::{TrajectoryReader, TrajectoryWriter};
 use voxsim::model::{Precision, StressField, TrajectoryHeader};
 use voxsim::refine::Refiner;
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Map a trajectory from a coarse level of the hierarchy to a finer level.
 #[derive(Parser, Debug)]
@@ -49,7 +49,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 fn main() {
     app::run("vx-refine", try_main)
@@ -78,7 +78,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
     let level = hier
         .level(args.to)
-        .ok_or_else(|| voxsim::usage_err!("--to {}: no such level", args.to))?;
+        .ok_or_else(|| voxsim_cli::usage_err!("--to {}: no such level", args.to))?;
     report_loads(&hier, reader.header.level, args.to);
     let stress = level_stress_fn(level, args.system.as_deref())?;
     let mut inputs: Vec<&std::path::Path> = vec![&args.input, &args.hierarchy];

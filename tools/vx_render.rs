@@ -7,11 +7,11 @@ use std::path::PathBuf;
 
 use anyhow::bail;
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::io::image_out::{FrameDir, GifWriter};
 use voxsim::model::Level;
 use voxsim::render::sequence::{Field, Pass, Sequence};
 use voxsim::render::{self, CameraSpec, ColorMap, Mode, Range, RenderOptions};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Render frames (PNG per frame, optional animated GIF) of a voxel mesh.
 #[derive(Parser, Debug)]
@@ -64,19 +64,19 @@ struct Args {
     #[arg(long, default_value = "robust", value_parser = range)]
     range: Range,
     /// Camera azimuth, degrees (in the x-y plane from +x towards +y).
-    #[arg(long, default_value_t = -60.0, allow_negative_numbers = true, value_parser = voxsim::app::finite)]
+    #[arg(long, default_value_t = -60.0, allow_negative_numbers = true, value_parser = voxsim_cli::finite)]
     azimuth: f64,
     /// Camera elevation above the x-y plane, degrees.
-    #[arg(long, default_value_t = 20.0, allow_negative_numbers = true, value_parser = voxsim::app::finite)]
+    #[arg(long, default_value_t = 20.0, allow_negative_numbers = true, value_parser = voxsim_cli::finite)]
     elevation: f64,
     /// Eye distance from the target, metres (default: fit the whole trajectory).
-    #[arg(long, value_parser = voxsim::app::positive)]
+    #[arg(long, value_parser = voxsim_cli::positive)]
     distance: Option<f64>,
     /// Vertical field of view, degrees.
-    #[arg(long, default_value_t = 30.0, value_parser = voxsim::app::positive)]
+    #[arg(long, default_value_t = 30.0, value_parser = voxsim_cli::positive)]
     fov: f64,
     /// Look-at point x,y,z in metres (default: centre of the trajectory's box).
-    #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true, value_parser = voxsim::app::vec3)]
+    #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true, value_parser = voxsim_cli::vec3)]
     target: Option<[f64; 3]>,
     /// Background colour (#rrggbb or r,g,b).
     #[arg(long, default_value = "#181a20", value_parser = color)]
@@ -91,13 +91,13 @@ struct Args {
     #[arg(long)]
     boundary_edges: bool,
     /// Wireframe: fade of far lines towards the background, 0..1.
-    #[arg(long, default_value_t = 0.6, value_parser = voxsim::app::fraction)]
+    #[arg(long, default_value_t = 0.6, value_parser = voxsim_cli::fraction)]
     depth_cue: f64,
     /// Volume: opacity per voxel length at full density, (0, 1).
-    #[arg(long, default_value_t = 0.25, value_parser = voxsim::app::fraction)]
+    #[arg(long, default_value_t = 0.25, value_parser = voxsim_cli::fraction)]
     opacity: f64,
     /// Volume: sampling step in voxel lengths.
-    #[arg(long, default_value_t = 0.5, value_parser = voxsim::app::positive)]
+    #[arg(long, default_value_t = 0.5, value_parser = voxsim_cli::positive)]
     step: f64,
     /// No fixed (blue) / loaded (yellow) node markers.
     #[arg(long)]
@@ -121,12 +121,12 @@ struct Args {
     #[arg(long, value_name = "GIF")]
     animation: Option<PathBuf>,
     /// Animation frames per second.
-    #[arg(long, default_value_t = 10.0, value_parser = voxsim::app::positive)]
+    #[arg(long, default_value_t = 10.0, value_parser = voxsim_cli::positive)]
     fps: f64,
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 fn main() {
     app::run("vx-render", try_main)
@@ -170,7 +170,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let (width, height) = args.size;
     let colormap = ColorMap::new(args.bias).map_err(|e| app::usage(format!("--bias: {e:#}")))?;
     if !(args.fps > 0.0 && args.fps <= 100.0) {
-        voxsim::usage_bail!("--fps: expected 0 < fps <= 100, found {}", args.fps);
+        voxsim_cli::usage_bail!("--fps: expected 0 < fps <= 100, found {}", args.fps);
     }
     let field = match args.field {
         None if args.trajectory.is_some() => Field::Stress,
@@ -180,7 +180,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Some(FieldArg::Intensity) => Field::Intensity,
     };
     if args.trajectory.is_none() && matches!(field, Field::Stress | Field::Displacement) {
-        voxsim::usage_bail!(
+        voxsim_cli::usage_bail!(
             "--field {}: needs a TRAJECTORY argument (or use --field intensity/none)",
             if field == Field::Stress {
                 "stress"
@@ -231,7 +231,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         render::parse_frames(&args.frames, n_frames)?
     } else {
         if args.frames != "all" && args.frames != "0" {
-            voxsim::usage_bail!(
+            voxsim_cli::usage_bail!(
                 "--frames: without a TRAJECTORY there is only the rest shape (frame 0)"
             );
         }

@@ -7,9 +7,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail};
 use clap::{Parser, ValueEnum};
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::io::volume;
 use voxsim::segment::{self, Method, Selection};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
 enum MethodArg {
@@ -75,10 +75,10 @@ struct Args {
     #[arg(long, value_enum, default_value_t = MethodArg::Fcm)]
     method: MethodArg,
     /// Lower bound of the manual window (--method threshold).
-    #[arg(long, value_parser = voxsim::app::finite)]
+    #[arg(long, value_parser = voxsim_cli::finite)]
     low: Option<f64>,
     /// Upper bound of the manual window (--method threshold).
-    #[arg(long, value_parser = voxsim::app::finite)]
+    #[arg(long, value_parser = voxsim_cli::finite)]
     high: Option<f64>,
     /// Number of classes (default: from the histogram valleys).
     #[arg(long)]
@@ -114,7 +114,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 fn main() {
     app::run("vx-segment", try_main)
@@ -127,7 +127,7 @@ fn parse_list<T: std::str::FromStr>(opt: &str, s: &str, n: usize) -> anyhow::Res
         .collect::<Result<_, _>>()
         .map_err(|_| anyhow!("{opt}: expected {n} comma-separated numbers, found \"{s}\""))?;
     if v.len() != n {
-        voxsim::usage_bail!("{opt}: expected {n} comma-separated numbers, found \"{s}\"");
+        voxsim_cli::usage_bail!("{opt}: expected {n} comma-separated numbers, found \"{s}\"");
     }
     Ok(v)
 }
@@ -143,12 +143,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         Some(s) => {
             let v: Vec<f64> = parse_list("--spacing", s, 3)?;
             if v.iter().any(|x| !x.is_finite() || *x <= 0.0) {
-                voxsim::usage_bail!(
+                voxsim_cli::usage_bail!(
                     "--spacing: expected 3 positive lengths in metres, found \"{s}\""
                 );
             }
             if v.iter().any(|x| *x > 0.1) {
-                voxsim::usage_bail!("--spacing: {s} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)");
+                voxsim_cli::usage_bail!("--spacing: {s} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)");
             }
             Some([v[0], v[1], v[2]])
         }
@@ -159,7 +159,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         MethodArg::Otsu => Method::Otsu,
         MethodArg::Threshold => match (args.low, args.high) {
             (Some(low), Some(high)) => Method::Threshold { low, high },
-            _ => voxsim::usage_bail!("--method threshold needs --low A and --high B"),
+            _ => voxsim_cli::usage_bail!("--method threshold needs --low A and --high B"),
         },
     };
     let selection = if let Some(s) = &args.seed {
@@ -170,7 +170,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     } else if let Some(r) = &args.range {
         let v: Vec<f64> = parse_list("--range", r, 2)?;
         if v[0].is_nan() || v[1].is_nan() || v[0] > v[1] {
-            voxsim::usage_bail!("--range: expected LO <= HI, found \"{r}\"");
+            voxsim_cli::usage_bail!("--range: expected LO <= HI, found \"{r}\"");
         }
         Selection::Range(v[0], v[1])
     } else if matches!(method, Method::Threshold { .. }) {
@@ -179,13 +179,13 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         bail!("choose the target object with --seed X,Y,Z, --class K or --range LO,HI");
     };
     if args.bins < 16 || args.bins > 65536 {
-        voxsim::usage_bail!("--bins: expected 16..65536, found {}", args.bins);
+        voxsim_cli::usage_bail!("--bins: expected 16..65536, found {}", args.bins);
     }
 
     // Read.
     let (vol, input_files): (volume::Volume, Vec<PathBuf>) = if args.raw {
         if args.inputs.len() != 1 {
-            voxsim::usage_bail!(
+            voxsim_cli::usage_bail!(
                 "--raw takes exactly one input file, found {}",
                 args.inputs.len()
             );
@@ -193,12 +193,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         let dims = args
             .dims
             .as_deref()
-            .ok_or_else(|| voxsim::usage_err!("--raw needs --dims X,Y,Z"))?;
+            .ok_or_else(|| voxsim_cli::usage_err!("--raw needs --dims X,Y,Z"))?;
         let d: Vec<usize> = parse_list("--dims", dims, 3)?;
         let dtype: volume::Dtype = args
             .dtype
             .parse()
-            .map_err(|e| voxsim::usage_err!("--dtype: {e}"))?;
+            .map_err(|e| voxsim_cli::usage_err!("--dtype: {e}"))?;
         let v = volume::read_raw(
             &args.inputs[0],
             [d[0], d[1], d[2]],

@@ -5,8 +5,8 @@
 use std::path::PathBuf;
 
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::voxelize::{self, Grid};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 /// Voxelize an OBJ or STL triangle mesh into a voxsim/labels file.
 #[derive(Parser, Debug)]
@@ -33,15 +33,15 @@ struct Args {
     #[arg(long, conflicts_with = "voxel_size")]
     resolution: Option<usize>,
     /// Voxel edge length in metres.
-    #[arg(long, value_parser = voxsim::app::positive)]
+    #[arg(long, value_parser = voxsim_cli::positive)]
     voxel_size: Option<f64>,
     /// Factor from file units to metres (e.g. 0.001 for millimetres).
-    #[arg(long, default_value_t = 1.0, value_parser = voxsim::app::positive)]
+    #[arg(long, default_value_t = 1.0, value_parser = voxsim_cli::positive)]
     unit: f64,
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 fn main() {
     app::run("vx-voxelize", try_main)
@@ -49,7 +49,7 @@ fn main() {
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if !(args.unit.is_finite() && args.unit > 0.0) {
-        voxsim::usage_bail!("--unit: expected a positive factor, found {}", args.unit);
+        voxsim_cli::usage_bail!("--unit: expected a positive factor, found {}", args.unit);
     }
     let grid = match (args.resolution, args.voxel_size) {
         (_, Some(h)) => Grid::VoxelSize(h),

@@ -133,11 +133,16 @@ fn every_tool_has_help_and_version() {
             }
         }
     }
+    // Every entry of tools/ but cli.rs (the tools' shared library) is one
+    // executable.
+    let entries = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/tools"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().file_name() != "cli.rs")
+        .count();
+    assert!(manifest.contains("path = \"tools/cli.rs\""));
     assert_eq!(
         tools.len(),
-        std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/tools"))
-            .unwrap()
-            .count(),
+        entries,
         "one [[bin]] per entry of tools/: {tools:?}"
     );
     for tool in tools.iter().map(String::as_str) {

@@ -5,9 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::{anyhow, bail, Context as _};
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::fem::assemble::assemble_timed;
 use voxsim::fem::material::{skeletal_muscle, MaterialTable};
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 mod shared;
 mod springs;
@@ -50,24 +50,24 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 #[derive(clap::Args, Debug, Clone)]
 struct FemArgs {
     /// Young's modulus, Pa (homogeneous material; default 25e3, relaxed muscle).
-    #[arg(long, value_name = "PA", value_parser = voxsim::app::positive)]
+    #[arg(long, value_name = "PA", value_parser = voxsim_cli::positive)]
     youngs: Option<f64>,
     /// Poisson's ratio (default 0.45).
-    #[arg(long, value_name = "NU", value_parser = voxsim::app::finite)]
+    #[arg(long, value_name = "NU", value_parser = voxsim_cli::finite)]
     poisson: Option<f64>,
     /// Density, kg/m^3 (default 1060).
-    #[arg(long, value_name = "KG_M3", value_parser = voxsim::app::positive)]
+    #[arg(long, value_name = "KG_M3", value_parser = voxsim_cli::positive)]
     density: Option<f64>,
     /// Rayleigh mass-proportional damping alpha, 1/s (C = alpha M + beta K).
-    #[arg(long, default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
+    #[arg(long, default_value_t = 0.0, value_parser = voxsim_cli::non_negative)]
     alpha: f64,
     /// Rayleigh stiffness-proportional damping beta, s.
-    #[arg(long, default_value_t = 0.0, value_parser = voxsim::app::non_negative)]
+    #[arg(long, default_value_t = 0.0, value_parser = voxsim_cli::non_negative)]
     beta: f64,
     /// TOML table of materials by class label (see --help); excludes
     /// --youngs/--poisson/--density.
@@ -109,7 +109,7 @@ fn material_table(args: &FemArgs) -> anyhow::Result<MaterialTable> {
     });
     table
         .validate()
-        .map_err(|e| voxsim::usage_err!("--youngs/--poisson/--density: {e}"))?;
+        .map_err(|e| voxsim_cli::usage_err!("--youngs/--poisson/--density: {e}"))?;
     Ok(table)
 }
 
@@ -128,7 +128,7 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let s = &args.shared;
     for (name, v) in [("--alpha", args.fem.alpha), ("--beta", args.fem.beta)] {
         if !(v.is_finite() && v >= 0.0) {
-            voxsim::usage_bail!("{name} must be a non-negative number, found {v}");
+            voxsim_cli::usage_bail!("{name} must be a non-negative number, found {v}");
         }
     }
     let table = material_table(&args.fem)?;

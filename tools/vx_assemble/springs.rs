@@ -5,9 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::{anyhow, Context as _, Result};
 use serde::Deserialize;
-use voxsim::app::Context;
 use voxsim::model::SpringKind;
 use voxsim::springs::lattice::{self, LatticeSettings, Stiffness};
+use voxsim_cli::Context;
 
 use crate::shared::AssembleShared;
 
@@ -17,23 +17,23 @@ pub struct SpringArgs {
     /// Springs: Young's modulus (Pa) from which the stiffness per kind is
     /// derived (k_structural = 8/15 E h, k_shear = 3/10 E h, k_flexion =
     /// 1/15 E h; default 2e5, a soft rubbery chair).
-    #[arg(long, value_name = "PA", value_parser = voxsim::app::positive)]
+    #[arg(long, value_name = "PA", value_parser = voxsim_cli::positive)]
     pub spring_youngs: Option<f64>,
     /// Springs: stiffness of the structural springs, N/m (overrides E).
-    #[arg(long, value_name = "N_PER_M", value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_name = "N_PER_M", value_parser = voxsim_cli::non_negative)]
     pub k_structural: Option<f64>,
     /// Springs: stiffness of the shear springs, N/m (overrides E).
-    #[arg(long, value_name = "N_PER_M", value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_name = "N_PER_M", value_parser = voxsim_cli::non_negative)]
     pub k_shear: Option<f64>,
     /// Springs: stiffness of the flexion springs, N/m (overrides E).
-    #[arg(long, value_name = "N_PER_M", value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_name = "N_PER_M", value_parser = voxsim_cli::non_negative)]
     pub k_flexion: Option<f64>,
     /// Springs: density, kg/m^3 (default 600, wood); each voxel adds
     /// rho V / 8 to each corner node.
-    #[arg(long, value_name = "KG_M3", value_parser = voxsim::app::positive)]
+    #[arg(long, value_name = "KG_M3", value_parser = voxsim_cli::positive)]
     pub spring_density: Option<f64>,
     /// Springs: velocity damping b of eq. 2 per unit mass, 1/s (default 1).
-    #[arg(long, value_name = "PER_S", value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_name = "PER_S", value_parser = voxsim_cli::non_negative)]
     pub spring_damping: Option<f64>,
     /// Springs: TOML file with any of youngs_modulus, k_structural, k_shear,
     /// k_flexion, density, damping; flags override it.
@@ -71,7 +71,9 @@ fn settings(args: &SpringArgs, voxel_size: [f64; 3]) -> Result<LatticeSettings> 
         .or(file.youngs_modulus)
         .unwrap_or(DEFAULT_YOUNGS);
     if !(youngs.is_finite() && youngs > 0.0) {
-        voxsim::usage_bail!("--spring-youngs: expected a positive modulus in Pa, found {youngs}");
+        voxsim_cli::usage_bail!(
+            "--spring-youngs: expected a positive modulus in Pa, found {youngs}"
+        );
     }
     let derived = lattice::derived_stiffness(youngs, voxel_size);
     let given = [
@@ -83,7 +85,7 @@ fn settings(args: &SpringArgs, voxel_size: [f64; 3]) -> Result<LatticeSettings> 
     for (i, kind) in SpringKind::ALL.iter().enumerate() {
         if let Some(v) = given[i] {
             if !(v.is_finite() && v >= 0.0) {
-                voxsim::usage_bail!(
+                voxsim_cli::usage_bail!(
                     "--k-{}: expected a stiffness >= 0 N/m, found {v}",
                     kind.name()
                 );
@@ -96,7 +98,7 @@ fn settings(args: &SpringArgs, voxel_size: [f64; 3]) -> Result<LatticeSettings> 
         .or(file.density)
         .unwrap_or(DEFAULT_DENSITY);
     if !(density.is_finite() && density > 0.0) {
-        voxsim::usage_bail!(
+        voxsim_cli::usage_bail!(
             "--spring-density: expected a positive density in kg/m^3, found {density}"
         );
     }
@@ -105,7 +107,7 @@ fn settings(args: &SpringArgs, voxel_size: [f64; 3]) -> Result<LatticeSettings> 
         .or(file.damping)
         .unwrap_or(DEFAULT_DAMPING);
     if !(damping.is_finite() && damping >= 0.0) {
-        voxsim::usage_bail!(
+        voxsim_cli::usage_bail!(
             "--spring-damping: expected a damping rate >= 0 (1/s), found {damping}"
         );
     }

@@ -7,7 +7,6 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context as _};
 use clap::Parser;
-use voxsim::app::{self, CommonArgs, Context};
 use voxsim::dynamics::direct::{self, Output, Scheme};
 use voxsim::dynamics::modal::{self, ModalBasis, ModalSettings};
 use voxsim::dynamics::scenario::{Overrides, Scenario};
@@ -17,6 +16,7 @@ use voxsim::io::trajectory::TrajectoryWriter;
 use voxsim::model::{
     Energy, FemSystem, Frame, Precision, StressField, Trajectory, TrajectoryHeader,
 };
+use voxsim_cli::{self as app, CommonArgs, Context};
 
 mod shared;
 mod springs;
@@ -54,7 +54,7 @@ struct Args {
     method: String,
     /// Step load: total force (N) on the loaded nodes from t = 0; replaces
     /// the scenario's loads.
-    #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = voxsim::app::vec3)]
+    #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = voxsim_cli::vec3)]
     force: Option<[f64; 3]>,
     /// voxsim/modes file for --method modal.
     #[arg(long, value_name = "MODES")]
@@ -74,10 +74,10 @@ struct Args {
     #[arg(long, value_name = "HIERARCHY")]
     hierarchy: Option<PathBuf>,
     /// Rayleigh damping alpha (1/s), overriding the system and scenario.
-    #[arg(long, value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_parser = voxsim_cli::non_negative)]
     alpha: Option<f64>,
     /// Rayleigh damping beta (s), overriding the system and scenario.
-    #[arg(long, value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_parser = voxsim_cli::non_negative)]
     beta: Option<f64>,
     /// Linear solver of the implicit FEM solves: sparse Cholesky (direct),
     /// multigrid-preconditioned CG on the voxel hierarchy (mg, matrix-free),
@@ -88,7 +88,7 @@ struct Args {
     #[arg(long, value_enum, default_value_t = SolverArg::Auto)]
     solver: SolverArg,
     /// mg: relative residual ||b - A x|| / ||b|| each solve must reach.
-    #[arg(long, default_value_t = 1e-8, value_parser = voxsim::app::positive)]
+    #[arg(long, default_value_t = 1e-8, value_parser = voxsim_cli::positive)]
     tol: f64,
     /// mg: most PCG iterations per solve.
     #[arg(long, default_value_t = 500)]
@@ -106,7 +106,7 @@ struct Args {
     #[command(flatten)]
     common: CommonArgs,
 }
-voxsim::impl_has_common!(Args);
+voxsim_cli::impl_has_common!(Args);
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
 enum SolverArg {
@@ -174,7 +174,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
     for (name, v) in [("--alpha", args.alpha), ("--beta", args.beta)] {
         if let Some(v) = v {
             if !(v.is_finite() && v >= 0.0) {
-                voxsim::usage_bail!("{name} {v}: expected a non-negative number");
+                voxsim_cli::usage_bail!("{name} {v}: expected a non-negative number");
             }
         }
     }
@@ -198,7 +198,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             ("--base", args.base.is_some()),
         ] {
             if given {
-                voxsim::usage_bail!(
+                voxsim_cli::usage_bail!(
                     "{flag} applies to --method modal only (found --method {method})"
                 );
             }
@@ -208,11 +208,11 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         (None, _) => Scheme::Newmark,
         (Some(name), "direct") => Scheme::parse(name)?,
         (Some(_), m) => {
-            voxsim::usage_bail!("--scheme applies to --method direct only (found --method {m})")
+            voxsim_cli::usage_bail!("--scheme applies to --method direct only (found --method {m})")
         }
     };
     if method == "modal" && args.modes.is_none() {
-        voxsim::usage_bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
+        voxsim_cli::usage_bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
     }
     let sc = load_scenario(args)?;
     // K is read only for the direct solver; multigrid checks some of its
@@ -338,11 +338,11 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         ),
         _ => {
             let modes_path = args.modes.as_ref().ok_or_else(|| {
-                voxsim::usage_err!("--method modal needs --modes MODES.h5 (from vx-modes)")
+                voxsim_cli::usage_err!("--method modal needs --modes MODES.h5 (from vx-modes)")
             })?;
             let modes = voxsim::io::modes::read(modes_path)?;
             if args.region && modes.region_nodes.is_none() {
-                voxsim::usage_bail!(
+                voxsim_cli::usage_bail!(
                     "--region: {} holds modes of the whole mesh; compute region modes with vx-modes --region",
                     modes_path.display()
                 );
@@ -437,7 +437,7 @@ fn load_base(
         return Ok(t);
     }
     let h = hierarchy.ok_or_else(|| {
-        voxsim::usage_err!(
+        voxsim_cli::usage_err!(
             "--base {} is level {} but the system is level {}: give --hierarchy to map it",
             path.display(),
             t.header.level,

@@ -21,11 +21,11 @@ pub struct SimShared {
     /// Time step, s [default: FEM 1e-3 (or the scenario's); springs: the
     /// scheme's recommended stable step, shortened to divide the 4 ms frame
     /// interval].
-    #[arg(long, value_parser = voxsim::app::positive)]
+    #[arg(long, value_parser = voxsim_cli::positive)]
     pub dt: Option<f64>,
     /// Simulated duration, s [default: FEM 0.21 (or the scenario's);
     /// springs: (frames - 1) x 4 ms].
-    #[arg(long, value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_parser = voxsim_cli::non_negative)]
     pub duration: Option<f64>,
     /// Write every n-th step as a frame [default: FEM 10 (or the
     /// scenario's); springs: the steps of one 4 ms frame interval].
@@ -49,7 +49,7 @@ impl SimShared {
     pub fn write_options(&self) -> anyhow::Result<voxsim::io::trajectory::WriteOptions> {
         if let Some(level) = self.deflate {
             if !(1..=9).contains(&level) {
-                voxsim::usage_bail!("--deflate {level}: expected a level from 1 to 9");
+                voxsim_cli::usage_bail!("--deflate {level}: expected a level from 1 to 9");
             }
         }
         Ok(voxsim::io::trajectory::WriteOptions {

@@ -5,11 +5,11 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{Context as _, Result};
-use voxsim::app::Context;
 use voxsim::io::trajectory::TrajectoryWriter;
 use voxsim::model::{Precision, StressField, TrajectoryHeader};
 use voxsim::springs::scenario::{InvalidValue, SpringRun, SpringScenario};
 use voxsim::springs::simulate;
+use voxsim_cli::Context;
 
 use crate::shared::SimShared;
 
@@ -31,29 +31,29 @@ pub struct SpringArgs {
     pub frames: Option<usize>,
     /// Springs: initial height of the lowest node above the ground, m
     /// (default 0.5).
-    #[arg(long, value_name = "M", value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_name = "M", value_parser = voxsim_cli::non_negative)]
     pub height: Option<f64>,
     /// Springs: initial tilt about the centre of mass: AXIS,DEGREES with AXIS
     /// x, y, z or AX,AY,AZ (e.g. x,30 or 1,1,0,25).
-    #[arg(long, value_name = "AXIS,DEGREES", allow_hyphen_values = true, value_parser = voxsim::app::tilt)]
+    #[arg(long, value_name = "AXIS,DEGREES", allow_hyphen_values = true, value_parser = voxsim_cli::tilt)]
     pub tilt: Option<([f64; 3], f64)>,
     /// Springs: initial velocity of every node, m/s.
-    #[arg(long, value_name = "VX,VY,VZ", allow_hyphen_values = true, value_parser = voxsim::app::vec3)]
+    #[arg(long, value_name = "VX,VY,VZ", allow_hyphen_values = true, value_parser = voxsim_cli::vec3)]
     pub velocity: Option<[f64; 3]>,
     /// Springs: initial angular velocity about the centre of mass, rad/s.
-    #[arg(long, value_name = "WX,WY,WZ", allow_hyphen_values = true, value_parser = voxsim::app::vec3)]
+    #[arg(long, value_name = "WX,WY,WZ", allow_hyphen_values = true, value_parser = voxsim_cli::vec3)]
     pub spin: Option<[f64; 3]>,
     /// Springs: gravitational acceleration, m/s^2 (default 0,0,-9.81).
-    #[arg(long, value_name = "GX,GY,GZ", allow_hyphen_values = true, value_parser = voxsim::app::vec3)]
+    #[arg(long, value_name = "GX,GY,GZ", allow_hyphen_values = true, value_parser = voxsim_cli::vec3)]
     pub gravity: Option<[f64; 3]>,
     /// Springs: velocity damping b per unit mass, 1/s (overrides the file).
-    #[arg(long, value_name = "PER_S", value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_name = "PER_S", value_parser = voxsim_cli::non_negative)]
     pub damping: Option<f64>,
     /// Springs: ground coefficient of restitution in [0, 1] (default 0.5).
-    #[arg(long, value_parser = voxsim::app::fraction)]
+    #[arg(long, value_parser = voxsim_cli::fraction)]
     pub restitution: Option<f64>,
     /// Springs: ground Coulomb friction coefficient (default 0.5).
-    #[arg(long, value_parser = voxsim::app::non_negative)]
+    #[arg(long, value_parser = voxsim_cli::non_negative)]
     pub friction: Option<f64>,
     /// Springs: the ground plane z = 0 (default on).
     #[arg(long, value_enum)]
@@ -95,7 +95,7 @@ fn explain(e: anyhow::Error, flags: &SpringScenario, file: Option<&Path>) -> any
             "tilt_axis" | "tilt_degrees" => "--tilt".to_string(),
             key => format!("--{}", key.replace('_', "-")),
         };
-        return voxsim::usage_err!("{flag} {}", bad.message);
+        return voxsim_cli::usage_err!("{flag} {}", bad.message);
     }
     match file {
         Some(p) => anyhow::anyhow!("{}: {bad}", p.display()),

@@ -1,4 +1,5 @@
-//! What every tool shares: common options, the `main` -> `try_main` wrapper
+//! What every tool shares (the `voxsim_cli` library of the tools package;
+//! the `voxsim` library has no command-line code): common options, the `main` -> `try_main` wrapper
 //! with exit codes, logging, the thread pool and progress bars.
 //!
 //! Exit codes: 0 success, 1 failure (bad input, numerical failure, I/O),
@@ -11,7 +12,7 @@ use std::time::Duration;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
-use crate::io::Provenance;
+use voxsim::io::Provenance;
 
 /// A bad option value found after clap parsed the arguments (a NaN time
 /// step, a negative size, two options that exclude each other). It exits
@@ -36,13 +37,13 @@ pub fn usage(message: impl std::fmt::Display) -> anyhow::Error {
 /// `anyhow!` for a usage error (exit status 2).
 #[macro_export]
 macro_rules! usage_err {
-    ($($t:tt)*) => { $crate::app::usage(format!($($t)*)) };
+    ($($t:tt)*) => { $crate::usage(format!($($t)*)) };
 }
 
 /// `bail!` with a usage error (exit status 2).
 #[macro_export]
 macro_rules! usage_bail {
-    ($($t:tt)*) => { return Err($crate::app::usage(format!($($t)*))) };
+    ($($t:tt)*) => { return Err($crate::usage(format!($($t)*))) };
 }
 
 /// clap value parsers for numbers: a malformed number is rejected while the
@@ -246,7 +247,7 @@ where
     }
     // Ctrl-C, SIGTERM and SIGHUP remove the temporary outputs of the run;
     // 130 is the shell's status for a run ended by SIGINT.
-    let _ = ctrlc::set_handler(|| crate::io::remove_pending_outputs_and_exit(130));
+    let _ = ctrlc::set_handler(|| voxsim::io::remove_pending_outputs_and_exit(130));
     // Negative numbers are values, not options: `--dt -1` must reach the
     // value check (and fail there as a usage error), not read as `-1`.
     let command = A::command()
@@ -359,8 +360,8 @@ fn shell_quote(arg: &str) -> String {
 #[macro_export]
 macro_rules! impl_has_common {
     ($t:ty) => {
-        impl $crate::app::HasCommon for $t {
-            fn common(&self) -> &$crate::app::CommonArgs {
+        impl $crate::HasCommon for $t {
+            fn common(&self) -> &$crate::CommonArgs {
                 &self.common
             }
         }
