@@ -137,6 +137,22 @@ pub fn fraction(s: &str) -> Result<f64, String> {
     }
 }
 
+/// Stored precision of trajectory frames, as an option value.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PrecisionArg {
+    F32,
+    F64,
+}
+
+impl From<PrecisionArg> for voxsim::model::Precision {
+    fn from(p: PrecisionArg) -> Self {
+        match p {
+            PrecisionArg::F32 => voxsim::model::Precision::F32,
+            PrecisionArg::F64 => voxsim::model::Precision::F64,
+        }
+    }
+}
+
 /// Options every tool takes (flattened into each tool's arguments).
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct CommonArgs {

@@ -44,8 +44,8 @@ struct Args {
     #[arg(short, long)]
     output: PathBuf,
     /// Stored precision (default: the input's).
-    #[arg(long, value_parser = ["f32", "f64"])]
-    precision: Option<String>,
+    #[arg(long, value_enum)]
+    precision: Option<voxsim_cli::PrecisionArg>,
     #[command(flatten)]
     common: CommonArgs,
 }
@@ -86,11 +86,10 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         inputs.push(s);
     }
     let prov = ctx.provenance(&inputs)?;
-    let precision = match args.precision.as_deref() {
-        Some("f64") => Precision::F64,
-        Some(_) => Precision::F32,
-        None => reader.header.precision,
-    };
+    let precision = args
+        .precision
+        .map(Precision::from)
+        .unwrap_or(reader.header.precision);
     let header = TrajectoryHeader {
         level: args.to,
         method: "refined".to_string(),

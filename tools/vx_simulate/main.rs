@@ -50,8 +50,8 @@ struct Args {
     #[command(flatten)]
     shared: SimShared,
     /// Solution method for FEM systems.
-    #[arg(long, value_parser = ["static", "direct", "modal"], default_value = "direct")]
-    method: String,
+    #[arg(long, value_enum, default_value_t = Method::Direct)]
+    method: Method,
     /// Step load: total force (N) on the loaded nodes from t = 0; replaces
     /// the scenario's loads.
     #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = voxsim_cli::vec3)]
@@ -107,6 +107,23 @@ struct Args {
     common: CommonArgs,
 }
 voxsim_cli::impl_has_common!(Args);
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Method {
+    Static,
+    Direct,
+    Modal,
+}
+
+impl Method {
+    fn name(self) -> &'static str {
+        match self {
+            Method::Static => "static",
+            Method::Direct => "direct",
+            Method::Modal => "modal",
+        }
+    }
+}
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
 enum SolverArg {
@@ -189,7 +206,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
 
 fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let s = &args.shared;
-    let method = args.method.as_str();
+    let method = args.method.name();
     if method != "modal" {
         for (flag, given) in [
             ("--modes", args.modes.is_some()),
@@ -242,11 +259,7 @@ fn simulate_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     } else if sys.stiffness.rows() != sys.ndof() {
         sys.stiffness = voxsim::io::system::read_stiffness(&s.input, sys.ndof())?;
     }
-    let precision = if s.precision == "f64" {
-        Precision::F64
-    } else {
-        Precision::F32
-    };
+    let precision: Precision = s.precision.into();
     let header = TrajectoryHeader {
         level: sys.level,
         method: method.to_string(),

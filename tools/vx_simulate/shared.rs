@@ -32,8 +32,8 @@ pub struct SimShared {
     #[arg(long, value_name = "N")]
     pub frame_every: Option<usize>,
     /// Stored precision of frames.
-    #[arg(long, value_parser = ["f32", "f64"], default_value = "f32")]
-    pub precision: String,
+    #[arg(long, value_enum, default_value_t = voxsim_cli::PrecisionArg::F32)]
+    pub precision: voxsim_cli::PrecisionArg,
     /// Also store per-node velocities.
     #[arg(long)]
     pub with_velocity: bool,

@@ -127,11 +127,7 @@ pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
         .resolve(&sys, shared.with_velocity)
         .map_err(|e| explain(e, &flags, file))?;
     let (dt, frames) = (settings.dt, settings.frames);
-    let precision = if shared.precision == "f64" {
-        Precision::F64
-    } else {
-        Precision::F32
-    };
+    let precision: Precision = shared.precision.into();
     let header = TrajectoryHeader {
         level: sys.level,
         method: "springs".into(),
