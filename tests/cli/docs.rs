@@ -7,7 +7,6 @@
 //! run; a `sh` block anywhere must be runnable as written.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use crate::util::*;
 
@@ -58,7 +57,7 @@ fn the_tutorial_runs_as_written_and_says_what_it_does() {
         bin_dir.display(),
         std::env::var("PATH").unwrap_or_default()
     );
-    let out = Command::new("bash")
+    let out = crate::util::command("bash")
         .arg("-c")
         .arg(&script)
         .current_dir(&d.path)

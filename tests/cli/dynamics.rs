@@ -7,11 +7,6 @@ use voxsim::model::{Energy, Frame, Precision, StressField, Trajectory, Trajector
 
 use crate::util::*;
 
-/// Spawn a tool while no in-process HDF5 file is open (see util::hdf5_in_process).
-fn run_locked(tool: &str, args: &[&str]) -> Run {
-    hdf5_in_process(|| run(tool, args))
-}
-
 fn write_trajectory(path: &Path, scale: f64) {
     let frames = (0..30)
         .map(|i| {
@@ -39,16 +34,14 @@ fn write_trajectory(path: &Path, scale: f64) {
         },
         frames,
     };
-    hdf5_in_process(|| {
-        voxsim::io::trajectory::write(path, &traj, None, &Provenance::default()).unwrap()
-    });
+    voxsim::io::trajectory::write(path, &traj, None, &Provenance::default()).unwrap();
 }
 
 #[test]
 fn compare_of_a_trajectory_with_itself_is_zero() {
     let d = TestDir::new("compare-self");
     write_trajectory(&d.join("a.h5"), 1e-3);
-    let r = run_locked(
+    let r = run(
         "vx-compare",
         &[&d.arg("a.h5"), &d.arg("a.h5"), "--json", &d.arg("c.json")],
     )
@@ -71,7 +64,7 @@ fn compare_measures_a_scaled_trajectory_and_tabulates() {
     write_trajectory(&d.join("ref.h5"), 1e-3);
     write_trajectory(&d.join("a.h5"), 1.2e-3);
     write_trajectory(&d.join("b.h5"), 1.05e-3);
-    let r = run_locked(
+    let r = run(
         "vx-compare",
         &[&d.arg("ref.h5"), &d.arg("a.h5"), &d.arg("b.h5"), "--table"],
     )
@@ -92,9 +85,8 @@ fn compare_refuses_mismatched_or_bad_inputs() {
     let d = TestDir::new("compare-bad");
     write_trajectory(&d.join("a.h5"), 1e-3);
     std::fs::write(d.join("junk.h5"), b"not hdf5").unwrap();
-    run_locked("vx-compare", &[&d.arg("a.h5"), &d.arg("junk.h5")])
-        .one_line_error(&["junk.h5", "HDF5"]);
-    run_locked(
+    run("vx-compare", &[&d.arg("a.h5"), &d.arg("junk.h5")]).one_line_error(&["junk.h5", "HDF5"]);
+    run(
         "vx-compare",
         &[&d.arg("a.h5"), &d.arg("a.h5"), &d.arg("a.h5")],
     )
@@ -106,11 +98,11 @@ fn compare_refuses_mismatched_or_bad_inputs() {
 fn simulate_reports_bad_scenarios_and_inputs_in_one_line() {
     let d = TestDir::new("simulate-bad");
     write_trajectory(&d.join("t.h5"), 1e-3);
-    run_locked("vx-simulate", &[&d.arg("t.h5"), "-o", &d.arg("o.h5")])
+    run("vx-simulate", &[&d.arg("t.h5"), "-o", &d.arg("o.h5")])
         .one_line_error(&["t.h5", "voxsim/trajectory"]);
-    run_locked("vx-simulate", &[&d.arg("missing.h5"), "-o", &d.arg("o.h5")])
+    run("vx-simulate", &[&d.arg("missing.h5"), "-o", &d.arg("o.h5")])
         .one_line_error(&["missing.h5"]);
-    run_locked(
+    run(
         "vx-simulate",
         &[&d.arg("t.h5"), "-o", &d.arg("o.h5"), "--force", "1,2"],
     )
@@ -138,12 +130,12 @@ fn write_block(dir: &TestDir, name: &str) -> String {
     };
     let sys = assemble(&level, &MaterialTable::homogeneous(material), 0.5, 1e-4).unwrap();
     let path = dir.join(name);
-    hdf5_in_process(|| voxsim::io::system::write(&path, &sys, &Provenance::default()).unwrap());
+    voxsim::io::system::write(&path, &sys, &Provenance::default()).unwrap();
     path.display().to_string()
 }
 
 fn read(path: &str) -> Trajectory {
-    hdf5_in_process(|| voxsim::io::trajectory::read(Path::new(path)).unwrap())
+    voxsim::io::trajectory::read(Path::new(path)).unwrap()
 }
 
 #[test]
@@ -151,7 +143,7 @@ fn static_direct_and_modal_runs_of_a_block() {
     let d = TestDir::new("simulate-block");
     let sys = write_block(&d, "sys.h5");
     // Static: linear in the load, one frame, stresses > 0.
-    run_locked(
+    run(
         "vx-simulate",
         &[
             &sys,
@@ -164,7 +156,7 @@ fn static_direct_and_modal_runs_of_a_block() {
         ],
     )
     .ok();
-    run_locked(
+    run(
         "vx-simulate",
         &[
             &sys,
@@ -196,7 +188,7 @@ fn static_direct_and_modal_runs_of_a_block() {
     }
     assert!(s1.frames[0].stress.iter().all(|&s| s > 0.0));
     // Direct (default Newmark): 22 frames, heavily damped run settles to static.
-    run_locked(
+    run(
         "vx-simulate",
         &[
             &sys,
@@ -228,8 +220,8 @@ fn static_direct_and_modal_runs_of_a_block() {
         .fold(0.0, f64::max);
     assert!(err < 1e-3 * top, "{err} vs {top}");
     // Modal with modes from vx-modes.
-    run_locked("vx-modes", &[&sys, "-o", &d.arg("m.h5"), "--modes", "6"]).ok();
-    run_locked(
+    run("vx-modes", &[&sys, "-o", &d.arg("m.h5"), "--modes", "6"]).ok();
+    run(
         "vx-simulate",
         &[
             &sys,
@@ -252,7 +244,7 @@ fn static_direct_and_modal_runs_of_a_block() {
         .iter()
         .all(|f| f.displacement.iter().flatten().all(|x| x.is_finite())));
     // Self-comparison through the tool.
-    run_locked("vx-compare", &[&d.arg("mo.h5"), &d.arg("mo.h5")]).ok();
+    run("vx-compare", &[&d.arg("mo.h5"), &d.arg("mo.h5")]).ok();
     assert!(d.join("mo.xmf").exists());
 }
 
@@ -261,7 +253,7 @@ fn simulate_refuses_unstable_central_dt_and_unknown_scenario_keys() {
     let d = TestDir::new("simulate-refuse");
     let sys = write_block(&d, "sys.h5");
     let out = d.arg("o.h5");
-    run_locked(
+    run(
         "vx-simulate",
         &[
             &sys, "--scheme", "central", "--dt", "1e-2", "--force", "0,0,1", "-o", &out,
@@ -269,7 +261,7 @@ fn simulate_refuses_unstable_central_dt_and_unknown_scenario_keys() {
     )
     .one_line_error(&["stability limit", "--dt"]);
     std::fs::write(d.join("s.toml"), "duration = 0.1\ndt_step = 0.001\n").unwrap();
-    run_locked(
+    run(
         "vx-simulate",
         &[&sys, "--scenario", &d.arg("s.toml"), "-o", &out],
     )
@@ -279,13 +271,13 @@ fn simulate_refuses_unstable_central_dt_and_unknown_scenario_keys() {
         "[[load]]\nkind = \"step\"\nforce = [0, 0, 1]\nrise = 0.1\n",
     )
     .unwrap();
-    run_locked(
+    run(
         "vx-simulate",
         &[&sys, "--scenario", &d.arg("r.toml"), "-o", &out],
     )
     .one_line_error(&["rise", "step"]);
-    run_locked("vx-simulate", &[&sys, "--method", "modal", "-o", &out]).usage_error(&["--modes"]);
-    run_locked(
+    run("vx-simulate", &[&sys, "--method", "modal", "-o", &out]).usage_error(&["--modes"]);
+    run(
         "vx-simulate",
         &[&sys, "--method", "static", "--modes", &sys, "-o", &out],
     )
@@ -325,7 +317,7 @@ fn write_two_level_hierarchy(path: &Path) -> voxsim::model::Hierarchy {
         dims: [4; 3],
         levels: vec![fine, coarse],
     };
-    hdf5_in_process(|| voxsim::io::hierarchy::write(path, &h, &Provenance::default()).unwrap());
+    voxsim::io::hierarchy::write(path, &h, &Provenance::default()).unwrap();
     h
 }
 
@@ -367,10 +359,8 @@ fn refine_is_exact_for_linear_fields_and_identity_on_the_same_level() {
         frames,
     };
     let input = d.join("coarse.h5");
-    hdf5_in_process(|| {
-        voxsim::io::trajectory::write(&input, &traj, None, &Provenance::default()).unwrap()
-    });
-    run_locked(
+    voxsim::io::trajectory::write(&input, &traj, None, &Provenance::default()).unwrap();
+    run(
         "vx-refine",
         &[
             &d.arg("coarse.h5"),
@@ -392,7 +382,7 @@ fn refine_is_exact_for_linear_fields_and_identity_on_the_same_level() {
             assert!((u[c] - e[c]).abs() < 1e-12, "{p:?}: {u:?} vs {e:?}");
         }
     }
-    run_locked(
+    run(
         "vx-refine",
         &[
             &d.arg("coarse.h5"),
@@ -409,7 +399,7 @@ fn refine_is_exact_for_linear_fields_and_identity_on_the_same_level() {
     for (a, b) in same.frames.iter().zip(&traj.frames) {
         assert_eq!(a.displacement, b.displacement);
     }
-    run_locked(
+    run(
         "vx-refine",
         &[
             &d.arg("coarse.h5"),

@@ -34,7 +34,7 @@ fn trajectory(scale: f64) -> Trajectory {
 
 fn write(dir: &TestDir, name: &str, t: &Trajectory, prov: &Provenance) -> String {
     let p = dir.join(name);
-    hdf5_in_process(|| io::trajectory::write(&p, t, None, prov)).unwrap();
+    io::trajectory::write(&p, t, None, prov).unwrap();
     p.display().to_string()
 }
 

@@ -11,7 +11,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -475,7 +475,7 @@ fn make_variant(golden: &Path, kind: Kind, rng: &mut Rng, dest: &Path) -> String
         }
         Kind::NonFinite | Kind::BadIndex | Kind::HugeShape => {
             std::fs::copy(golden, dest).unwrap();
-            hdf5_in_process(|| structural_variant(dest, kind, rng))
+            structural_variant(dest, kind, rng)
         }
     }
 }
@@ -612,7 +612,7 @@ fn limited_run(
 ) -> (Option<i32>, bool, String) {
     let out = std::fs::File::create(logs.join("stdout")).unwrap();
     let err = std::fs::File::create(logs.join("stderr")).unwrap();
-    let mut c = Command::new(bin(tool));
+    let mut c = crate::util::command(bin(tool));
     c.args(args)
         .current_dir(dir)
         .env("SOURCE_DATE_EPOCH", "1700000000")
@@ -620,7 +620,8 @@ fn limited_run(
         .stdin(Stdio::null())
         .stdout(out)
         .stderr(err);
-    // SAFETY: setrlimit and close_range are async-signal-safe.
+    // (util::command already closes inherited descriptors.)
+    // SAFETY: setrlimit is async-signal-safe.
     unsafe {
         use std::os::unix::process::CommandExt;
         c.pre_exec(|| {
@@ -629,7 +630,6 @@ fn limited_run(
                 rlim_max: MEMORY_LIMIT,
             };
             libc::setrlimit(libc::RLIMIT_AS, &lim);
-            libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, 0u32);
             Ok(())
         });
     }
@@ -953,20 +953,11 @@ fn write_report(path: &Path, table: &str) {
 /// Start `tool` in `dir`, wait until its temporary output appears, send
 /// `signal`, and return its exit status and what it left in `dir`.
 fn interrupt(tool: &str, args: &[&str], dir: &Path, signal: i32) -> (Option<i32>, Vec<String>) {
-    let mut c = Command::new(bin(tool));
+    let mut c = crate::util::command(bin(tool));
     c.args(args)
         .current_dir(dir)
         .stdout(Stdio::null())
         .stderr(Stdio::null());
-    // Other tests hold HDF5 files open in this process (see util::run_in).
-    // SAFETY: close_range is async-signal-safe.
-    unsafe {
-        use std::os::unix::process::CommandExt;
-        c.pre_exec(|| {
-            libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, 0u32);
-            Ok(())
-        });
-    }
     let mut child = c.spawn().unwrap();
     let start = Instant::now();
     while leftovers(dir).is_empty() {
@@ -1279,7 +1270,7 @@ fn reported_corruptions_give_one_line_errors() {
     // A volume declared 10000^3 and never written.
     let huge = "huge.h5";
     std::fs::copy(golden_dir().join("labels.h5"), d.join(huge)).unwrap();
-    hdf5_in_process(|| {
+    {
         let f = hdf5::File::open_rw(d.join(huge)).unwrap();
         for name in ["mask", "labels", "intensity"] {
             f.unlink(name).unwrap();
@@ -1289,7 +1280,7 @@ fn reported_corruptions_give_one_line_errors() {
                 .create(name)
                 .unwrap();
         }
-    });
+    };
     for (tool, args) in [
         ("vx-pyramid", vec![huge, "-o", "h.h5", "--levels", "1"]),
         ("vx-info", vec![huge]),
@@ -1310,12 +1301,12 @@ fn diff_finds_nan_and_inf_in_either_file() {
     std::fs::copy(golden_dir().join("modes.h5"), d.join("a.h5")).unwrap();
     for (name, value) in [("nan.h5", f64::NAN), ("inf.h5", f64::INFINITY)] {
         std::fs::copy(golden_dir().join("modes.h5"), d.join(name)).unwrap();
-        hdf5_in_process(|| {
+        {
             let f = hdf5::File::open_rw(d.join(name)).unwrap();
             let ds = f.dataset("eigenvalues").unwrap();
             let v = vec![value; ds.size()];
             ds.write(&v).unwrap();
-        });
+        };
         for (x, y) in [("a.h5", name), (name, "a.h5")] {
             let r = run_in("vx-diff", &[x, y, "--rel", "0.01"], Some(&d.path));
             assert_eq!(r.code(), 1, "{x} vs {y}: {}", r.stdout());
@@ -1358,12 +1349,12 @@ fn free_body_rigid_modes_have_small_residuals() {
     go("vx-assemble", &["h.h5", "--level", "4", "-o", "s.h5"]);
     let r = go("vx-modes", &["s.h5", "--modes", "8", "-o", "m.h5"]);
     assert!(!r.stderr().contains("residual"), "{}", r.stderr());
-    let (values, residuals) = hdf5_in_process(|| {
+    let (values, residuals) = {
         let f = hdf5::File::open(d.join("m.h5")).unwrap();
         let v: Vec<f64> = f.dataset("eigenvalues").unwrap().read_raw().unwrap();
         let r: Vec<f64> = f.dataset("residuals").unwrap().read_raw().unwrap();
         (v, r)
-    });
+    };
     // Six rigid-body modes (|lambda| at round-off against the first
     // deformation mode), then deformation modes; all converged.
     assert!(
@@ -1399,7 +1390,7 @@ fn a_closed_stdout_ends_a_tool_quietly() {
         libc::close(fds[0]);
         <std::fs::File as std::os::fd::FromRawFd>::from_raw_fd(fds[1])
     };
-    let out = Command::new(bin("vx-info"))
+    let out = crate::util::command(bin("vx-info"))
         .arg(golden_dir().join("modes.h5"))
         .stdout(Stdio::from(write_end))
         .stderr(Stdio::piped())

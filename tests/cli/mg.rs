@@ -64,7 +64,7 @@ fn phantom_systems(d: &TestDir) -> (String, String) {
 }
 
 fn trajectory(path: &str) -> voxsim::model::Trajectory {
-    hdf5_in_process(|| voxsim::io::trajectory::read(Path::new(path)).unwrap())
+    voxsim::io::trajectory::read(Path::new(path)).unwrap()
 }
 
 /// Largest per-frame ||a - b|| over the largest ||b|| of the run.
@@ -95,17 +95,17 @@ fn relative_difference(a: &voxsim::model::Trajectory, b: &voxsim::model::Traject
 }
 
 fn root_attr_u64(path: &str, name: &str) -> u64 {
-    hdf5_in_process(|| {
+    {
         let f = hdf5::File::open(path).unwrap();
         f.attr(name).unwrap().read_scalar::<u64>().unwrap()
-    })
+    }
 }
 
 fn root_attr_f64(path: &str, name: &str) -> f64 {
-    hdf5_in_process(|| {
+    {
         let f = hdf5::File::open(path).unwrap();
         f.attr(name).unwrap().read_scalar::<f64>().unwrap()
-    })
+    }
 }
 
 /// vx-simulate's static 1000 N case at --tol 1e-10, f64 frames.
@@ -234,12 +234,12 @@ fn mg_modes_match_arpack_at_level_4() {
         ],
     )
     .ok();
-    let (a, b) = hdf5_in_process(|| {
+    let (a, b) = {
         (
             voxsim::io::modes::read(Path::new(&mg)).unwrap(),
             voxsim::io::modes::read(Path::new(&direct)).unwrap(),
         )
-    });
+    };
     assert_eq!(a.method, "lobpcg-mg");
     assert_eq!(b.method, "arpack-shift-invert");
     for (x, y) in a.eigenvalues.iter().zip(&b.eigenvalues) {
@@ -248,7 +248,7 @@ fn mg_modes_match_arpack_at_level_4() {
     assert!(a.residuals.iter().all(|&r| r <= 1e-8), "{:?}", a.residuals);
     // Principal angles between the two 12-dimensional subspaces (M inner
     // product): the part of each mg vector outside ARPACK's.
-    let sys = hdf5_in_process(|| voxsim::io::system::read(Path::new(&sys4)).unwrap());
+    let sys = voxsim::io::system::read(Path::new(&sys4)).unwrap();
     let m = &sys.mass;
     let mdot =
         |p: &[f64], q: &[f64]| -> f64 { p.iter().zip(q).zip(m).map(|((p, q), m)| p * m * q).sum() };
@@ -318,13 +318,13 @@ fn mg_failures_are_one_line_errors() {
     .usage_error(&["--region", "--solver direct"]);
     // A free body: no multigrid (K is singular), with the direct path's words.
     let free = d.arg("free.h5");
-    hdf5_in_process(|| {
+    {
         let mut s = voxsim::io::system::read(Path::new(&sys4)).unwrap();
         s.fixed_dofs.clear();
         s.fixed_nodes.clear();
         voxsim::io::system::write(Path::new(&free), &s, &voxsim::io::Provenance::default())
             .unwrap();
-    });
+    };
     run(
         "vx-simulate",
         &[

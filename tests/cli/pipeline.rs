@@ -2,7 +2,6 @@
 //! reduced phantom, incremental re-runs, and a stage replaced by a script.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use crate::util::*;
 
@@ -12,7 +11,7 @@ fn repo() -> PathBuf {
 
 fn make(out: &Path, args: &[&str]) -> (i32, String) {
     let bin_dir = bin("vx-info").parent().unwrap().to_path_buf();
-    let output = Command::new("make")
+    let output = crate::util::command("make")
         .current_dir(repo())
         .arg("-j2")
         .arg(format!("OUT={}", out.display()))
@@ -139,8 +138,7 @@ fn demo_pipelines_run_and_rerun_incrementally() {
     // Its energy ledger closes: kinetic + spring + gravitational + the
     // damping and contact losses stay within 1 % of the initial total over
     // the fall, the bounces, the friction and the rest (issue 23).
-    let traj =
-        hdf5_in_process(|| voxsim::io::trajectory::read(&chair.join("trajectory.h5")).unwrap());
+    let traj = voxsim::io::trajectory::read(&chair.join("trajectory.h5")).unwrap();
     let total = |e: &voxsim::model::Energy| {
         e.kinetic + e.strain + e.gravitational + e.damping_loss - e.external_work
     };
@@ -232,7 +230,7 @@ fn a_stage_can_be_replaced_by_a_script_writing_the_documented_layout() {
         ),
     )
     .unwrap();
-    let status = Command::new("chmod")
+    let status = crate::util::command("chmod")
         .arg("+x")
         .arg(&script)
         .status()

@@ -23,7 +23,7 @@ fn write_labels(path: &Path, mask: &Array3<u8>) {
         thresholds: vec![],
         method: "test".into(),
     };
-    hdf5_in_process(|| io::labels::write(path, &labels, &Provenance::default())).unwrap();
+    io::labels::write(path, &labels, &Provenance::default()).unwrap();
 }
 
 /// Voxels [lo, lo+size) set in an (nx, ny, nz) grid.
@@ -60,7 +60,7 @@ fn box_levels_counts_and_sets() {
         ],
     )
     .ok();
-    let h = hdf5_in_process(|| io::hierarchy::read(&t.join("h.h5"))).unwrap();
+    let h = io::hierarchy::read(&t.join("h.h5")).unwrap();
     assert_eq!(
         h.levels.iter().map(|l| l.scale).collect::<Vec<_>>(),
         vec![1, 2, 4, 8]
@@ -108,7 +108,7 @@ fn box_levels_counts_and_sets() {
         ],
     )
     .ok();
-    let h = hdf5_in_process(|| io::hierarchy::read(&t.join("f.h5"))).unwrap();
+    let h = io::hierarchy::read(&t.join("f.h5")).unwrap();
     for l in &h.levels {
         let s = l.scale as usize;
         let area: f64 = l.load_weights.iter().sum();
@@ -127,11 +127,11 @@ fn box_levels_counts_and_sets() {
         assert!(l.fraction.iter().all(|&f| f == 1.0));
     }
     // Provenance: the command is in the history and the input is hashed.
-    let prov = hdf5_in_process(|| {
+    let prov = {
         io::open(&t.join("h.h5"), io::HIERARCHY)
             .unwrap()
             .provenance()
-    });
+    };
     assert!(prov.history.last().unwrap().contains("vx-pyramid"));
     assert_eq!(prov.inputs.len(), 1);
     assert_eq!(
@@ -174,8 +174,8 @@ fn same_bytes_for_any_thread_count() {
         ],
     )
     .ok();
-    let a = hdf5_in_process(|| io::hierarchy::read(&t.join("a.h5"))).unwrap();
-    let b = hdf5_in_process(|| io::hierarchy::read(&t.join("b.h5"))).unwrap();
+    let a = io::hierarchy::read(&t.join("a.h5")).unwrap();
+    let b = io::hierarchy::read(&t.join("b.h5")).unwrap();
     assert_eq!(a, b);
 }
 
@@ -196,7 +196,7 @@ fn disconnected_pieces_dropped_with_warning_or_kept() {
         "{}",
         r.stderr()
     );
-    let a = hdf5_in_process(|| io::hierarchy::read(&t.join("a.h5"))).unwrap();
+    let a = io::hierarchy::read(&t.join("a.h5")).unwrap();
     assert_eq!(a.levels[0].voxels.len(), 64);
     run(
         "vx-pyramid",
@@ -211,7 +211,7 @@ fn disconnected_pieces_dropped_with_warning_or_kept() {
         ],
     )
     .ok();
-    let b = hdf5_in_process(|| io::hierarchy::read(&t.join("b.h5"))).unwrap();
+    let b = io::hierarchy::read(&t.join("b.h5")).unwrap();
     assert_eq!(b.levels[0].voxels.len(), 66);
     assert_eq!(b.levels[0].nodes.len(), 125 + 7 + 8);
 }
@@ -246,10 +246,10 @@ fn xdmf_sidecar_matches_hdf5() {
         ],
     )
     .ok();
-    let h = hdf5_in_process(|| io::hierarchy::read(&t.join("hier.h5"))).unwrap();
+    let h = io::hierarchy::read(&t.join("hier.h5")).unwrap();
     let text = std::fs::read_to_string(t.join("hier.xmf")).unwrap();
     let doc = roxmltree::Document::parse(&text).expect("well-formed XML");
-    hdf5_in_process(|| {
+    {
         let file = hdf5::File::open(t.join("hier.h5")).unwrap();
         let root = doc.root_element();
         assert_eq!(root.tag_name().name(), "Xdmf");
@@ -312,7 +312,7 @@ fn xdmf_sidecar_matches_hdf5() {
             assert_eq!(set, level.fixed_nodes);
             assert!(flags.iter().all(|&f| f <= 1));
         }
-    });
+    };
 }
 
 #[test]
@@ -423,7 +423,7 @@ fn coarse_materials_keep_the_scan_mass_and_galerkin_needs_the_scan_level() {
             ],
         )
         .ok();
-        let sys = hdf5_in_process(|| io::system::read(&t.join(&out))).unwrap();
+        let sys = io::system::read(&t.join(&out)).unwrap();
         let mass: f64 = sys.mass.iter().sum::<f64>() / 3.0;
         assert!(
             (mass - scan_mass).abs() <= 1e-12 * scan_mass,

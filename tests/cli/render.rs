@@ -1,13 +1,7 @@
 //! vx-render and vx-plot end to end: frames and GIF written atomically,
 //! deterministic across thread counts, clear errors for mismatched inputs.
 
-use crate::util::{hdf5_in_process, leftovers, run_in, Run, TestDir};
-
-/// Spawn a tool while no in-process HDF5 write is running (a child would
-/// inherit the open descriptor and keep the file locked).
-fn run(tool: &str, args: &[&str]) -> Run {
-    hdf5_in_process(|| crate::util::run(tool, args))
-}
+use crate::util::{leftovers, run, run_in, TestDir};
 use voxsim::io::Provenance;
 use voxsim::model::{
     Energy, Frame, Hierarchy, Precision, StressField, Trajectory, TrajectoryHeader,
@@ -24,7 +18,7 @@ fn write_inputs(t: &TestDir, frames: usize) -> (String, String) {
         levels: vec![level.clone()],
     };
     let prov = Provenance::default();
-    hdf5_in_process(|| voxsim::io::hierarchy::write(&t.join("h.h5"), &hier, &prov)).unwrap();
+    voxsim::io::hierarchy::write(&t.join("h.h5"), &hier, &prov).unwrap();
     let header = TrajectoryHeader {
         level: 2,
         method: "direct".into(),
@@ -58,7 +52,7 @@ fn write_inputs(t: &TestDir, frames: usize) -> (String, String) {
         })
         .collect();
     let traj = Trajectory { header, frames };
-    hdf5_in_process(|| voxsim::io::trajectory::write(&t.join("t.h5"), &traj, None, &prov)).unwrap();
+    voxsim::io::trajectory::write(&t.join("t.h5"), &traj, None, &prov).unwrap();
     (t.arg("h.h5"), t.arg("t.h5"))
 }
 
@@ -163,10 +157,7 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
         dims: [6, 4, 8],
         levels: vec![other],
     };
-    hdf5_in_process(|| {
-        voxsim::io::hierarchy::write(&t.join("h2.h5"), &hier, &Provenance::default())
-    })
-    .unwrap();
+    { voxsim::io::hierarchy::write(&t.join("h2.h5"), &hier, &Provenance::default()) }.unwrap();
     run("vx-render", &[&t.arg("h2.h5"), &tr, "-o", &out]).one_line_error(&["nodes", "--level"]);
     assert!(!t.join("out").exists());
     assert!(leftovers(&t.path).is_empty());
@@ -383,7 +374,7 @@ fn the_default_range_spreads_colour_over_the_body() {
         if !range.is_empty() {
             args.extend(["--range", range]);
         }
-        hdf5_in_process(|| run_in("vx-render", &args, Some(&t.path))).ok();
+        run_in("vx-render", &args, Some(&t.path)).ok();
         colour_bins(&t.join(&format!("{out}/frame_00001.png")))
     };
     let (robust, body) = render("", "robust");
@@ -439,7 +430,7 @@ fn the_chair_volume_render_shows_the_chair() {
             "-q",
         ];
         args.extend(extra);
-        hdf5_in_process(|| run_in("vx-render", &args, Some(&t.path))).ok();
+        run_in("vx-render", &args, Some(&t.path)).ok();
         covered_mask(&t.join(&format!("{out}/frame_00001.png")))
     };
     let silhouette = render(&["--mode", "surface"], "surface");

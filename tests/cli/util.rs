@@ -137,37 +137,19 @@ impl Run {
     }
 }
 
-/// HDF5 opens files without O_CLOEXEC: a tool spawned while this test
-/// process has an HDF5 file open inherits the descriptor and keeps the file
-/// locked. Spawning and in-process HDF5 writes therefore take turns.
-static SPAWN: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-/// Run `f` (which writes HDF5 files in this process) without a tool being
-/// spawned meanwhile.
-pub fn hdf5_in_process<T>(f: impl FnOnce() -> T) -> T {
-    let _guard = SPAWN.lock().unwrap_or_else(|p| p.into_inner());
-    f()
-}
-
 /// Run a tool with arguments (with a fixed SOURCE_DATE_EPOCH so outputs are
 /// byte-reproducible).
 pub fn run(tool: &str, args: &[&str]) -> Run {
     run_in(tool, args, None)
 }
 
-pub fn run_in(tool: &str, args: &[&str], cwd: Option<&Path>) -> Run {
-    let mut c = Command::new(bin(tool));
-    c.args(args)
-        .env("SOURCE_DATE_EPOCH", "1700000000")
-        .env_remove("RUST_BACKTRACE");
-    if let Some(d) = cwd {
-        c.current_dir(d);
-    }
-    // Other test threads open HDF5 files in this process; HDF5 opens them
-    // without O_CLOEXEC (voxsim marks them just after), so a child forked in
-    // that gap would inherit the descriptor and its file lock, and the file
-    // could not be opened again while the child runs. Close everything but
-    // stdio in the child before exec.
+/// A command that inherits no descriptor but stdio: other test threads
+/// open HDF5 files in this process, and HDF5 opens them without
+/// O_CLOEXEC, so a child would inherit a descriptor and its file lock, and
+/// the file could not be opened again while the child runs. Every test
+/// spawns through here (the tools themselves spawn nothing).
+pub fn command(program: impl AsRef<std::ffi::OsStr>) -> Command {
+    let mut c = Command::new(program);
     // SAFETY: close_range and close are async-signal-safe.
     unsafe {
         use std::os::unix::process::CommandExt;
@@ -179,6 +161,17 @@ pub fn run_in(tool: &str, args: &[&str], cwd: Option<&Path>) -> Run {
             }
             Ok(())
         });
+    }
+    c
+}
+
+pub fn run_in(tool: &str, args: &[&str], cwd: Option<&Path>) -> Run {
+    let mut c = command(bin(tool));
+    c.args(args)
+        .env("SOURCE_DATE_EPOCH", "1700000000")
+        .env_remove("RUST_BACKTRACE");
+    if let Some(d) = cwd {
+        c.current_dir(d);
     }
     let out = c
         .output()

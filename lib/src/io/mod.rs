@@ -405,7 +405,6 @@ impl H5Writer {
             .with_fcpl(|p| p.obj_track_times(false))
             .create(guard.path())
             .map_err(|e| anyhow!("{}: cannot create HDF5 file: {e}", dest.display()))?;
-        set_cloexec(&file);
         write_str_attr(&file, "schema", schema.name)?;
         file.new_attr::<u32>()
             .shape(2)
@@ -768,23 +767,6 @@ pub(crate) fn read_str_list_attr(loc: &Location, name: &str) -> Result<Vec<Strin
     v.iter().map(|s| checked_text(s.as_bytes(), name)).collect()
 }
 
-/// Mark the file's descriptor close-on-exec. HDF5 opens files without
-/// O_CLOEXEC, so a program that spawns others while it has a file open (a
-/// test harness, a pipeline driver) would hand them the descriptor and its
-/// file lock, and the children would then fail to open that file.
-fn set_cloexec(file: &hdf5::File) {
-    hdf5::sync::sync(|| unsafe {
-        let mut handle: *mut std::ffi::c_void = std::ptr::null_mut();
-        let ok =
-            hdf5_sys::h5f::H5Fget_vfd_handle(file.id(), hdf5_sys::h5p::H5P_DEFAULT, &mut handle);
-        if ok >= 0 && !handle.is_null() {
-            // The default (sec2) driver's handle is a pointer to its int fd.
-            let fd = *(handle as *const libc::c_int);
-            libc::fcntl(fd, libc::F_SETFD, libc::FD_CLOEXEC);
-        }
-    });
-}
-
 const HDF5_SIGNATURE: [u8; 8] = [0x89, b'H', b'D', b'F', b'\r', b'\n', 0x1a, b'\n'];
 
 /// Offset of the HDF5 superblock (0 or a user block's size), if any.
@@ -1050,7 +1032,6 @@ pub fn open_any(path: &Path) -> Result<H5Reader> {
             e
         )
     })?;
-    set_cloexec(&file);
     let schema = if file.attr("schema").is_ok() {
         Some(
             read_str_attr(&file, "schema")
