@@ -8,14 +8,14 @@ use clap::Parser;
 use voxsim::voxelize::{self, Grid};
 use voxsim_cli::{self as app, CommonArgs, Context};
 
-/// Voxelize an OBJ or STL triangle mesh into a voxsim/labels file.
+/// Voxelize an OBJ, STL or PLY triangle mesh into a voxsim/labels file.
 #[derive(Parser, Debug)]
 #[command(
     name = "vx-voxelize",
     after_help = "Examples:\n  vx-voxelize chair.obj -o labels.h5 --resolution 21",
     version,
     about,
-    long_about = "Voxelize a triangle mesh (OBJ, or STL ASCII/binary; coordinates in metres times --unit) into \
+    long_about = "Voxelize a triangle mesh (OBJ, STL ASCII/binary, or PLY ASCII/binary; coordinates in metres times --unit) into \
 a voxsim/labels file: /mask = 1 where the voxel centre is inside, /labels = /mask, /intensity = 1 inside.\n\n\
 The grid is cubic: --voxel-size H metres, or --resolution N voxels along the longest side of the bounding \
 box (default 21, at which vx-phantom's chair is one voxel per design unit, 924 nodes), with one voxel of \
@@ -24,7 +24,7 @@ voted 2 of 3, so closed meshes come out exactly and small holes or inconsistent 
 single rays."
 )]
 struct Args {
-    /// Input mesh (.obj or .stl).
+    /// Input mesh (.obj, .stl or .ply).
     input: PathBuf,
     /// Output voxsim/labels file.
     #[arg(short, long)]

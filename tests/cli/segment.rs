@@ -235,6 +235,53 @@ fn chair_voxelizes_to_about_900_nodes() {
     assert!((vv - mv).abs() < 1e-3 * mv, "{vv} vs {mv}");
 }
 
+/// A binary PLY of the sphere (float vertices, uchar/uint lists), as a
+/// scanner would write it.
+fn ply_binary(m: &voxsim::phantom::Mesh) -> Vec<u8> {
+    let mut out = format!(
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar uint vertex_indices\nend_header\n",
+        m.vertices.len(),
+        m.triangles.len()
+    )
+    .into_bytes();
+    for v in &m.vertices {
+        for c in v {
+            out.extend((*c as f32).to_le_bytes());
+        }
+    }
+    for tri in &m.triangles {
+        out.push(3);
+        for i in tri {
+            out.extend(i.to_le_bytes());
+        }
+    }
+    out
+}
+
+#[test]
+fn ply_sphere_voxelizes_as_its_stl() {
+    let t = TestDir::new("ply");
+    let s = voxsim::voxelize::shapes::sphere(0.02, 48);
+    std::fs::write(t.join("s.stl"), voxsim::io::mesh::stl_binary(&s)).unwrap();
+    std::fs::write(t.join("s.ply"), ply_binary(&s)).unwrap();
+    for f in ["s.stl", "s.ply"] {
+        let args = [
+            t.arg(f),
+            "-o".into(),
+            t.arg(&format!("{f}.h5")),
+            "--resolution".into(),
+            "32".into(),
+        ];
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        run("vx-voxelize", &args).ok();
+    }
+    // Both store f32 vertices: the same masks, voxel for voxel.
+    let a = voxsim::io::labels::read(&t.join("s.stl.h5")).unwrap();
+    let b = voxsim::io::labels::read(&t.join("s.ply.h5")).unwrap();
+    assert!(a.mask.iter().any(|&v| v == 1));
+    assert_eq!(a.mask, b.mask);
+}
+
 #[test]
 fn stl_sphere_volume_within_one_percent() {
     let t = TestDir::new("stl");
@@ -389,6 +436,12 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
     run("vx-voxelize", &[&t.arg("nan.obj"), "-o", &out]).one_line_error(&["nan.obj", "not finite"]);
     std::fs::write(t.join("bad.stl"), b"\x00\x01garbage").unwrap();
     run("vx-voxelize", &[&t.arg("bad.stl"), "-o", &out]).one_line_error(&["bad.stl", "STL"]);
+    std::fs::write(
+        t.join("bad.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\nabc\n",
+    )
+    .unwrap();
+    run("vx-voxelize", &[&t.arg("bad.ply"), "-o", &out]).one_line_error(&["bad.ply", "PLY"]);
     assert!(!t.join("o.h5").exists());
     assert!(leftovers(&t.path).is_empty(), "{:?}", leftovers(&t.path));
 }

@@ -1,5 +1,6 @@
-//! Triangle mesh files: Wavefront OBJ (read/write) and STL (ASCII and
-//! binary, read). Coordinates are taken as metres (times `scale`).
+//! Triangle mesh files: Wavefront OBJ (read/write), STL (ASCII and binary,
+//! read) and PLY (ASCII and binary, read, through the `ply-rs-bw` crate).
+//! Coordinates are taken as metres (times `scale`).
 
 use std::io::Write as _;
 use std::path::Path;
@@ -9,7 +10,7 @@ use anyhow::{anyhow, bail, Context as _, Result};
 use super::AtomicOutput;
 use crate::phantom::Mesh;
 
-/// Read an OBJ or STL mesh (by extension; STL binary/ASCII by content),
+/// Read an OBJ, STL or PLY mesh (by extension; STL binary/ASCII by content),
 /// multiplying coordinates by `scale`, then check it.
 pub fn read(path: &Path, scale: f64) -> Result<Mesh> {
     let bytes =
@@ -21,8 +22,9 @@ pub fn read(path: &Path, scale: f64) -> Result<Mesh> {
     let mut mesh = match ext.as_str() {
         "obj" => parse_obj(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?,
         "stl" => parse_stl(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?,
+        "ply" => parse_ply(&bytes).map_err(|e| anyhow!("{}: {e}", path.display()))?,
         other => bail!(
-            "{}: unknown mesh extension \"{other}\" (expected .obj or .stl)",
+            "{}: unknown mesh extension \"{other}\" (expected .obj, .stl or .ply)",
             path.display()
         ),
     };
@@ -147,6 +149,80 @@ pub fn parse_stl(bytes: &[u8]) -> Result<Mesh> {
     Ok(m)
 }
 
+/// Parse PLY (ASCII, binary little or big endian): the `vertex` element's
+/// x, y, z and the `face` element's `vertex_indices` (or `vertex_index`)
+/// lists, polygons fan-triangulated; other elements and properties are
+/// ignored.
+pub fn parse_ply(bytes: &[u8]) -> Result<Mesh> {
+    use ply_rs_bw::ply::{DefaultElement, Property};
+    let parser = ply_rs_bw::parser::Parser::<DefaultElement>::new();
+    let ply = parser
+        .read_ply(&mut std::io::Cursor::new(bytes))
+        .map_err(|e| {
+            let text = e.to_string();
+            let one_line: Vec<&str> = text.lines().map(str::trim).collect();
+            anyhow!("not a valid PLY file: {}", one_line.join("; "))
+        })?;
+    let scalar = |p: &Property| -> Option<f64> {
+        Some(match *p {
+            Property::Char(v) => v as f64,
+            Property::UChar(v) => v as f64,
+            Property::Short(v) => v as f64,
+            Property::UShort(v) => v as f64,
+            Property::Int(v) => v as f64,
+            Property::UInt(v) => v as f64,
+            Property::Float(v) => v as f64,
+            Property::Double(v) => v,
+            _ => return None,
+        })
+    };
+    let index_list = |p: &Property| -> Option<Vec<i64>> {
+        Some(match p {
+            Property::ListChar(v) => v.iter().map(|&i| i as i64).collect(),
+            Property::ListUChar(v) => v.iter().map(|&i| i as i64).collect(),
+            Property::ListShort(v) => v.iter().map(|&i| i as i64).collect(),
+            Property::ListUShort(v) => v.iter().map(|&i| i as i64).collect(),
+            Property::ListInt(v) => v.iter().map(|&i| i as i64).collect(),
+            Property::ListUInt(v) => v.iter().map(|&i| i as i64).collect(),
+            _ => return None,
+        })
+    };
+    let Some(vertices) = ply.payload.get("vertex") else {
+        bail!("no \"vertex\" element");
+    };
+    let mut m = Mesh::default();
+    for (i, v) in vertices.iter().enumerate() {
+        let c = |k: &str| {
+            v.get(k)
+                .and_then(scalar)
+                .ok_or_else(|| anyhow!("vertex {i}: no numeric property \"{k}\""))
+        };
+        m.vertices.push([c("x")?, c("y")?, c("z")?]);
+    }
+    let n = m.vertices.len() as i64;
+    for (f, face) in ply.payload.get("face").into_iter().flatten().enumerate() {
+        let idx = face
+            .get("vertex_indices")
+            .or_else(|| face.get("vertex_index"))
+            .and_then(index_list)
+            .ok_or_else(|| anyhow!("face {f}: no integer list \"vertex_indices\""))?;
+        if idx.len() < 3 {
+            bail!(
+                "face {f}: a face needs at least 3 vertices, found {}",
+                idx.len()
+            );
+        }
+        if let Some(&bad) = idx.iter().find(|&&i| i < 0 || i >= n) {
+            bail!("face {f}: vertex index {bad} out of range ({n} vertices)");
+        }
+        for w in 1..idx.len() - 1 {
+            m.triangles
+                .push([idx[0] as u32, idx[w] as u32, idx[w + 1] as u32]);
+        }
+    }
+    Ok(m)
+}
+
 /// Write a mesh as OBJ (atomically).
 pub fn write_obj(path: &Path, mesh: &Mesh, comment: &str) -> Result<()> {
     let out = AtomicOutput::new(path)?;
@@ -221,6 +297,76 @@ mod tests {
             assert_eq!(m.triangles.len(), chair.triangles.len());
             assert!((crate::voxelize::mesh_volume(&m) - vol).abs() < 1e-6 * vol);
         }
+    }
+
+    /// The chair as PLY: ASCII with quads split into triangles by hand and
+    /// binary little endian with triangles (float vertices, uchar/int lists).
+    fn chair_ply(mesh: &Mesh, binary: bool) -> Vec<u8> {
+        let format = if binary {
+            "binary_little_endian"
+        } else {
+            "ascii"
+        };
+        let mut out = format!(
+            "ply\nformat {format} 1.0\ncomment voxsim test\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
+            mesh.vertices.len(),
+            mesh.triangles.len()
+        )
+        .into_bytes();
+        for v in &mesh.vertices {
+            if binary {
+                for c in v {
+                    out.extend((*c as f32).to_le_bytes());
+                }
+                out.push(7);
+            } else {
+                out.extend(format!("{} {} {} 7\n", v[0] as f32, v[1] as f32, v[2] as f32).bytes());
+            }
+        }
+        for t in &mesh.triangles {
+            if binary {
+                out.push(3);
+                for i in t {
+                    out.extend((*i as i32).to_le_bytes());
+                }
+            } else {
+                out.extend(format!("3 {} {} {}\n", t[0], t[1], t[2]).bytes());
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn ply_ascii_and_binary_read_the_same_mesh() {
+        let chair = crate::phantom::chair();
+        let vol = crate::voxelize::mesh_volume(&chair);
+        let dir = tempfile::tempdir().unwrap();
+        for binary in [false, true] {
+            let p = dir.path().join(if binary { "b.ply" } else { "a.ply" });
+            std::fs::write(&p, chair_ply(&chair, binary)).unwrap();
+            let m = read(&p, 1.0).unwrap();
+            assert_eq!(m.triangles, chair.triangles, "binary {binary}");
+            // f32 coordinates: the volume to f32 rounding.
+            assert!((crate::voxelize::mesh_volume(&m) - vol).abs() < 1e-5 * vol);
+        }
+        // A quad is fan-triangulated.
+        let quad = b"ply\nformat ascii 1.0\nelement vertex 4\nproperty double x\nproperty double y\nproperty double z\nelement face 1\nproperty list uchar uint vertex_index\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
+        assert_eq!(
+            parse_ply(quad).unwrap().triangles,
+            vec![[0, 1, 2], [0, 2, 3]]
+        );
+        let bad_index = String::from_utf8_lossy(quad).replace("4 0 1 2 3", "3 0 1 9");
+        let e = parse_ply(bad_index.as_bytes()).unwrap_err().to_string();
+        assert!(e.contains("out of range"), "{e}");
+        let e = parse_ply(
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\nabc\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.starts_with("not a valid PLY file") && !e.contains('\n'),
+            "{e}"
+        );
     }
 
     #[test]
