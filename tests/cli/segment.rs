@@ -235,35 +235,12 @@ fn chair_voxelizes_to_about_900_nodes() {
     assert!((vv - mv).abs() < 1e-3 * mv, "{vv} vs {mv}");
 }
 
-/// A binary PLY of the sphere (float vertices, uchar/uint lists), as a
-/// scanner would write it.
-fn ply_binary(m: &voxsim::phantom::Mesh) -> Vec<u8> {
-    let mut out = format!(
-        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar uint vertex_indices\nend_header\n",
-        m.vertices.len(),
-        m.triangles.len()
-    )
-    .into_bytes();
-    for v in &m.vertices {
-        for c in v {
-            out.extend((*c as f32).to_le_bytes());
-        }
-    }
-    for tri in &m.triangles {
-        out.push(3);
-        for i in tri {
-            out.extend(i.to_le_bytes());
-        }
-    }
-    out
-}
-
 #[test]
 fn ply_sphere_voxelizes_as_its_stl() {
     let t = TestDir::new("ply");
     let s = voxsim::voxelize::shapes::sphere(0.02, 48);
     std::fs::write(t.join("s.stl"), voxsim::io::mesh::stl_binary(&s)).unwrap();
-    std::fs::write(t.join("s.ply"), ply_binary(&s)).unwrap();
+    std::fs::write(t.join("s.ply"), voxsim::io::mesh::ply_bytes(&s, true)).unwrap();
     for f in ["s.stl", "s.ply"] {
         let args = [
             t.arg(f),

@@ -244,6 +244,40 @@ pub fn write_obj(path: &Path, mesh: &Mesh, comment: &str) -> Result<()> {
     out.commit()
 }
 
+/// PLY bytes of a mesh, ASCII or binary little endian (float vertices,
+/// uchar/int index lists; for tests and conversions).
+pub fn ply_bytes(mesh: &Mesh, binary: bool) -> Vec<u8> {
+    let format = if binary {
+        "binary_little_endian"
+    } else {
+        "ascii"
+    };
+    let mut out = format!(
+        "ply\nformat {format} 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        mesh.vertices.len(),
+        mesh.triangles.len()
+    )
+    .into_bytes();
+    for v in &mesh.vertices {
+        let v = v.map(|c| c as f32);
+        if binary {
+            v.iter().for_each(|c| out.extend(c.to_le_bytes()));
+        } else {
+            out.extend(format!("{} {} {}\n", v[0], v[1], v[2]).bytes());
+        }
+    }
+    for tri in &mesh.triangles {
+        if binary {
+            out.push(3);
+            tri.iter()
+                .for_each(|&i| out.extend((i as i32).to_le_bytes()));
+        } else {
+            out.extend(format!("3 {} {} {}\n", tri[0], tri[1], tri[2]).bytes());
+        }
+    }
+    out
+}
+
 /// Binary STL bytes of a mesh (for tests and conversions).
 pub fn stl_binary(mesh: &Mesh) -> Vec<u8> {
     let mut b = vec![0u8; 80];
@@ -299,43 +333,6 @@ mod tests {
         }
     }
 
-    /// The chair as PLY: ASCII with quads split into triangles by hand and
-    /// binary little endian with triangles (float vertices, uchar/int lists).
-    fn chair_ply(mesh: &Mesh, binary: bool) -> Vec<u8> {
-        let format = if binary {
-            "binary_little_endian"
-        } else {
-            "ascii"
-        };
-        let mut out = format!(
-            "ply\nformat {format} 1.0\ncomment voxsim test\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
-            mesh.vertices.len(),
-            mesh.triangles.len()
-        )
-        .into_bytes();
-        for v in &mesh.vertices {
-            if binary {
-                for c in v {
-                    out.extend((*c as f32).to_le_bytes());
-                }
-                out.push(7);
-            } else {
-                out.extend(format!("{} {} {} 7\n", v[0] as f32, v[1] as f32, v[2] as f32).bytes());
-            }
-        }
-        for t in &mesh.triangles {
-            if binary {
-                out.push(3);
-                for i in t {
-                    out.extend((*i as i32).to_le_bytes());
-                }
-            } else {
-                out.extend(format!("3 {} {} {}\n", t[0], t[1], t[2]).bytes());
-            }
-        }
-        out
-    }
-
     #[test]
     fn ply_ascii_and_binary_read_the_same_mesh() {
         let chair = crate::phantom::chair();
@@ -343,14 +340,14 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         for binary in [false, true] {
             let p = dir.path().join(if binary { "b.ply" } else { "a.ply" });
-            std::fs::write(&p, chair_ply(&chair, binary)).unwrap();
+            std::fs::write(&p, ply_bytes(&chair, binary)).unwrap();
             let m = read(&p, 1.0).unwrap();
             assert_eq!(m.triangles, chair.triangles, "binary {binary}");
             // f32 coordinates: the volume to f32 rounding.
             assert!((crate::voxelize::mesh_volume(&m) - vol).abs() < 1e-5 * vol);
         }
-        // A quad is fan-triangulated.
-        let quad = b"ply\nformat ascii 1.0\nelement vertex 4\nproperty double x\nproperty double y\nproperty double z\nelement face 1\nproperty list uchar uint vertex_index\nend_header\n0 0 0\n1 0 0\n1 1 0\n0 1 0\n4 0 1 2 3\n";
+        // A quad is fan-triangulated; other properties are ignored.
+        let quad = b"ply\nformat ascii 1.0\nelement vertex 4\nproperty double x\nproperty double y\nproperty double z\nproperty uchar red\nelement face 1\nproperty list uchar uint vertex_index\nend_header\n0 0 0 5\n1 0 0 5\n1 1 0 5\n0 1 0 5\n4 0 1 2 3\n";
         assert_eq!(
             parse_ply(quad).unwrap().triangles,
             vec![[0, 1, 2], [0, 2, 3]]
