@@ -17,6 +17,7 @@
 //!   path of `eigen::modes`).
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use anyhow::{bail, Result};
 use faer::linalg::matmul::matmul;
@@ -56,21 +57,38 @@ pub struct Eigenpairs {
 /// piece a sequential GEMM.
 const GEMM_ROWS: usize = 8192;
 
-/// A^T B: sequential products of fixed row chunks, summed in order (the
-/// same bits for any thread count).
-fn gram(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
-    let n = a.nrows();
-    let parts: Vec<Mat<f64>> = (0..n.div_ceil(GEMM_ROWS).max(1))
+/// Row chunks of the tall-skinny products: fixed by n alone, so sums come
+/// in the same order for any thread count.
+fn chunks(n: usize) -> impl IndexedParallelIterator<Item = (usize, usize)> {
+    (0..n.div_ceil(GEMM_ROWS).max(1))
         .into_par_iter()
-        .map(|c| {
+        .map(move |c| {
             let r0 = (c * GEMM_ROWS).min(n);
-            let rows = GEMM_ROWS.min(n - r0);
+            (r0, GEMM_ROWS.min(n - r0))
+        })
+}
+
+/// A^T diag(w) B (B alone without w): sequential products of fixed row
+/// chunks, summed in order (the same bits for any thread count).
+fn gram_weighted(a: MatRef<'_, f64>, w: Option<&[f64]>, b: MatRef<'_, f64>) -> Mat<f64> {
+    let parts: Vec<Mat<f64>> = chunks(a.nrows())
+        .map(|(r0, rows)| {
             let mut g = Mat::<f64>::zeros(a.ncols(), b.ncols());
+            let b_rows = b.subrows(r0, rows);
+            let scaled;
+            let rhs = match w {
+                Some(w) => {
+                    let w = &w[r0..r0 + rows];
+                    scaled = Mat::from_fn(rows, b.ncols(), |i, j| b_rows[(i, j)] * w[i]);
+                    scaled.as_ref()
+                }
+                None => b_rows,
+            };
             matmul(
                 g.as_mut(),
                 Accum::Replace,
                 a.subrows(r0, rows).transpose(),
-                b.subrows(r0, rows),
+                rhs,
                 1.0,
                 Par::Seq,
             );
@@ -84,58 +102,77 @@ fn gram(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
     g
 }
 
-/// out (+)= alpha A C by halves of the rows in parallel, each output row
-/// computed by one sequential GEMM.
-fn rows_times(
-    out: MatMut<'_, f64>,
-    accum: Accum,
-    a: MatRef<'_, f64>,
-    c: MatRef<'_, f64>,
+/// A^T B.
+fn gram(a: MatRef<'_, f64>, b: MatRef<'_, f64>) -> Mat<f64> {
+    gram_weighted(a, None, b)
+}
+
+/// A^T M B with the lumped mass M.
+fn mgram(a: MatRef<'_, f64>, mass: &[f64], b: MatRef<'_, f64>) -> Mat<f64> {
+    gram_weighted(a, Some(mass), b)
+}
+
+/// out += sum of A_i C_i over the pieces, by halves of the rows in
+/// parallel; each leaf chunk of the output is formed whole (all pieces) while
+/// it is in cache.
+fn combine_rows(
+    mut out: MatMut<'_, f64>,
+    pieces: &[(MatRef<'_, f64>, MatRef<'_, f64>)],
     alpha: f64,
 ) {
-    if out.nrows() <= GEMM_ROWS {
-        matmul(out, accum, a, c, alpha, Par::Seq);
+    let rows = out.nrows();
+    if rows <= GEMM_ROWS {
+        for (a, c) in pieces {
+            if a.ncols() > 0 {
+                matmul(out.as_mut(), Accum::Add, *a, *c, alpha, Par::Seq);
+            }
+        }
         return;
     }
-    let mid = (out.nrows() / 2).div_ceil(GEMM_ROWS) * GEMM_ROWS;
+    let mid = (rows / 2).div_ceil(GEMM_ROWS) * GEMM_ROWS;
     let (top, bottom) = out.split_at_row_mut(mid);
-    let (a_top, a_bottom) = a.split_at_row(mid);
+    let (tops, bottoms): (Vec<_>, Vec<_>) = pieces
+        .iter()
+        .map(|(a, c)| {
+            let (at, ab) = a.split_at_row(mid);
+            ((at, *c), (ab, *c))
+        })
+        .unzip();
     rayon::join(
-        || rows_times(top, accum, a_top, c, alpha),
-        || rows_times(bottom, accum, a_bottom, c, alpha),
+        || combine_rows(top, &tops, alpha),
+        || combine_rows(bottom, &bottoms, alpha),
     );
 }
 
-/// A C.
-fn times(a: &Mat<f64>, c: &Mat<f64>) -> Mat<f64> {
-    let mut out = Mat::<f64>::zeros(a.nrows(), c.ncols());
-    rows_times(out.as_mut(), Accum::Replace, a.as_ref(), c.as_ref(), 1.0);
+/// sum of A_i C_i: the blocks [A_1 A_2 ...] times the coefficients stacked
+/// in the same order.
+fn combine(pieces: &[(MatRef<'_, f64>, MatRef<'_, f64>)]) -> Mat<f64> {
+    let n = pieces[0].0.nrows();
+    let q = pieces[0].1.ncols();
+    let mut out = Mat::<f64>::zeros(n, q);
+    combine_rows(out.as_mut(), pieces, 1.0);
     out
 }
 
 /// A -= B C.
-fn subtract_times(a: &mut Mat<f64>, b: &Mat<f64>, c: &Mat<f64>) {
-    rows_times(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), -1.0);
+fn subtract_times(a: &mut Mat<f64>, b: MatRef<'_, f64>, c: &Mat<f64>) {
+    combine_rows(a.as_mut(), &[(b, c.as_ref())], -1.0);
 }
 
-/// A += B C.
-fn add_times(a: &mut Mat<f64>, b: &Mat<f64>, c: &Mat<f64>) {
-    rows_times(a.as_mut(), Accum::Add, b.as_ref(), c.as_ref(), 1.0);
+/// Every column of `m` as a mutable slice, in parallel.
+fn par_columns(m: &mut Mat<f64>) -> impl IndexedParallelIterator<Item = &mut [f64]> {
+    m.par_col_iter_mut().map(|c| {
+        c.try_as_col_major_mut()
+            .expect("the columns of an owned matrix are contiguous")
+            .as_slice_mut()
+    })
 }
 
-/// Columns side by side.
-fn hcat(blocks: &[&Mat<f64>]) -> Mat<f64> {
-    let n = blocks[0].nrows();
-    let q: usize = blocks.iter().map(|b| b.ncols()).sum();
-    let mut out = Mat::<f64>::zeros(n, q);
-    let mut j = 0;
-    for b in blocks {
-        for c in 0..b.ncols() {
-            out.col_as_slice_mut(j).copy_from_slice(b.col_as_slice(c));
-            j += 1;
-        }
-    }
-    out
+fn column(m: MatRef<'_, f64>, j: usize) -> &[f64] {
+    m.col(j)
+        .try_as_col_major()
+        .expect("the columns of an owned matrix are contiguous")
+        .as_slice()
 }
 
 fn to_na(m: &Mat<f64>) -> nalgebra::DMatrix<f64> {
@@ -158,22 +195,10 @@ fn sym_eig(h: &nalgebra::DMatrix<f64>) -> (Vec<f64>, nalgebra::DMatrix<f64>) {
     (vals, vecs)
 }
 
-/// Columns scaled row-wise by the lumped mass.
-fn mass_times(mass: &[f64], s: &Mat<f64>) -> Mat<f64> {
-    let mut out = Mat::<f64>::zeros(s.nrows(), s.ncols());
-    for j in 0..s.ncols() {
-        out.col_as_slice_mut(j)
-            .par_iter_mut()
-            .zip(s.col_as_slice(j).par_iter().zip(mass.par_iter()))
-            .for_each(|(o, (x, m))| *o = x * m);
-    }
-    out
-}
-
-/// SVQB: a transform Q with (S Q)^T M (S Q) = I, dropping directions whose
-/// scaled Gram eigenvalue is below `drop` of the largest.
-fn svqb(s: &Mat<f64>, mass: &[f64], drop: f64) -> Result<Mat<f64>> {
-    let g = to_na(&gram(s, &mass_times(mass, s)));
+/// SVQB on a Gram matrix G = S^T M S: a transform Q with
+/// (S Q)^T M (S Q) = I, dropping directions whose scaled Gram eigenvalue
+/// is below `drop` of the largest.
+fn svqb_of_gram(g: &nalgebra::DMatrix<f64>, drop: f64) -> Result<nalgebra::DMatrix<f64>> {
     let q = g.nrows();
     let d: Vec<f64> = (0..q)
         .map(|i| {
@@ -192,10 +217,34 @@ fn svqb(s: &Mat<f64>, mass: &[f64], drop: f64) -> Result<Mat<f64>> {
         bail!("LOBPCG: the search basis collapsed (zero M-norm)");
     }
     let keep: Vec<usize> = (0..q).filter(|&i| vals[i] > drop * top).collect();
-    let out = nalgebra::DMatrix::from_fn(q, keep.len(), |i, c| {
+    Ok(nalgebra::DMatrix::from_fn(q, keep.len(), |i, c| {
         d[i] * vecs[(i, keep[c])] / vals[keep[c]].sqrt()
-    });
-    Ok(from_na(&out))
+    }))
+}
+
+/// SVQB of the columns of S in the M inner product.
+fn svqb(s: MatRef<'_, f64>, mass: &[f64], drop: f64) -> Result<Mat<f64>> {
+    Ok(from_na(&svqb_of_gram(&to_na(&mgram(s, mass, s)), drop)?))
+}
+
+/// Where a run spent its time, seconds.
+#[derive(Debug, Clone, Copy, Default)]
+struct PhaseTimes {
+    precondition: f64,
+    apply: f64,
+    residuals: f64,
+    orthogonalize: f64,
+    rayleigh_ritz: f64,
+    update: f64,
+    /// The V-cycle's setup and the coarse-level start.
+    start: f64,
+}
+
+fn timed<T>(acc: &mut f64, f: impl FnOnce() -> T) -> T {
+    let t = Instant::now();
+    let out = f();
+    *acc += t.elapsed().as_secs_f64();
+    out
 }
 
 /// Start vectors: the lowest `m` eigenvectors of a Galerkin coarse level,
@@ -253,6 +302,13 @@ fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
 }
 
 /// The `k` lowest eigenpairs of the hierarchy's fine K and M.
+///
+/// The basis of each Rayleigh-Ritz step is S = [X, P, W], kept
+/// M-orthonormal (Hetmaniuk & Lehoucq 2006; Duersch et al. 2018): X and P
+/// come out of the previous step as S times orthonormal coefficients (P's
+/// orthogonalized against X's in that small space), so only W has to be made
+/// M-orthogonal to [X, P] on the long vectors, and the [X, P] block of
+/// S^T K S is known from the small space.
 pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<Eigenpairs> {
     let LobpcgSettings {
         k,
@@ -266,70 +322,87 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
     if k == 0 || k > n_free {
         bail!("cannot compute {k} modes of a system with {n_free} free DOFs");
     }
+    let t_start = Instant::now();
     let prec = MgSolver::new(hier.clone(), 1.0, 0.0, 1e-8, 1)?;
     let fine = &hier.fine;
     let mass: Vec<f64> = (0..n)
         .map(|d| if fine.free[d] { fine.mass[d] } else { 0.0 })
         .collect();
-    let apply_k = |x: &Mat<f64>| -> Mat<f64> {
+    let mut times = PhaseTimes::default();
+    // Columns are independent: applied in parallel (each apply is itself
+    // parallel, and its bits do not depend on the threads).
+    let apply_k = |x: MatRef<'_, f64>| -> Mat<f64> {
         let mut y = Mat::<f64>::zeros(n, x.ncols());
-        for j in 0..x.ncols() {
-            fine.apply(1.0, 0.0, x.col_as_slice(j), y.col_as_slice_mut(j));
-        }
+        par_columns(&mut y)
+            .enumerate()
+            .for_each(|(j, yj)| fine.apply(1.0, 0.0, column(x, j), yj));
         y
     };
     // Initial Rayleigh-Ritz.
     let x0 = coarse_start(&hier, m)?;
-    let q = svqb(&x0, &mass, 1e-14)?;
-    let mut x = times(&x0, &q);
+    let q = svqb(x0.as_ref(), &mass, 1e-14)?;
+    let x1 = combine(&[(x0.as_ref(), q.as_ref())]);
     drop(x0);
-    let mut kx = apply_k(&x);
-    let (vals, vecs) = sym_eig(&to_na(&gram(&x, &kx)));
+    let kx1 = apply_k(x1.as_ref());
+    let (vals, vecs) = sym_eig(&to_na(&gram(x1.as_ref(), kx1.as_ref())));
     let c = from_na(&vecs.columns(0, m.min(vecs.ncols())).into_owned());
-    x = times(&x, &c);
-    kx = times(&kx, &c);
-    let mut lambda: Vec<f64> = vals[..x.ncols()].to_vec();
-    if x.ncols() < k {
+    // [X, P] side by side: X the first nx columns.
+    let mut xp = combine(&[(x1.as_ref(), c.as_ref())]);
+    let mut kxp = combine(&[(kx1.as_ref(), c.as_ref())]);
+    drop((x1, kx1));
+    let nx = xp.ncols();
+    let mut lambda: Vec<f64> = vals[..nx].to_vec();
+    if nx < k {
         bail!(
-            "LOBPCG: the start block spans only {} directions, fewer than the {k} modes asked for",
-            x.ncols()
+            "LOBPCG: the start block spans only {nx} directions, fewer than the {k} modes asked for"
         );
     }
+    times.start = t_start.elapsed().as_secs_f64();
+    // [X, P]^T K [X, P], from the small space.
+    let mut h_xp = nalgebra::DMatrix::from_diagonal(&nalgebra::DVector::from_vec(lambda.clone()));
     // K X and K P are carried along the basis updates, and only K W is
-    // applied; K X is rebuilt every REFRESH iterations and before
-    // convergence is accepted (the carried one drifts by rounding, and
+    // applied; both are rebuilt every REFRESH iterations and before
+    // convergence is accepted (the carried ones drift by rounding, and
     // residuals near 1e-9 then stall).
     const REFRESH: usize = 6;
-    let mut p: Option<(Mat<f64>, Mat<f64>)> = None;
     let mut applications = 0usize;
     let mut iterations = 0usize;
     let mut fresh = true;
     let mut since_refresh = 0usize;
-    let mut residuals;
+    let mut residuals: Vec<f64>;
     loop {
         if since_refresh >= REFRESH && !fresh {
-            kx = apply_k(&x);
+            kxp = timed(&mut times.apply, || apply_k(xp.as_ref()));
+            h_xp = to_na(&timed(&mut times.rayleigh_ritz, || {
+                gram(xp.as_ref(), kxp.as_ref())
+            }));
             fresh = true;
             since_refresh = 0;
         }
-        let mx = mass_times(&mass, &x);
-        let mut r = Mat::<f64>::zeros(n, x.ncols());
+        let np = xp.ncols() - nx;
         let lambda_ref = lambda.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-        residuals = Vec::with_capacity(x.ncols());
-        for j in 0..x.ncols() {
-            let (kxj, mxj) = (kx.col_as_slice(j), mx.col_as_slice(j));
-            let rj = r.col_as_slice_mut(j);
-            rj.par_iter_mut()
-                .zip(kxj.par_iter().zip(mxj.par_iter()))
-                .for_each(|(r, (a, b))| *r = a - lambda[j] * b);
-            let num = super::dot(rj, rj).sqrt();
-            let den = super::dot(kxj, kxj)
-                .sqrt()
-                .max(lambda_ref * super::dot(mxj, mxj).sqrt())
-                .max(f64::MIN_POSITIVE);
-            residuals.push(num / den);
-        }
-        let active: Vec<usize> = (0..x.ncols()).filter(|&j| residuals[j] > tol).collect();
+        let mut r = Mat::<f64>::zeros(n, nx);
+        residuals = timed(&mut times.residuals, || {
+            par_columns(&mut r)
+                .enumerate()
+                .map(|(j, rj)| {
+                    let (kxj, xj) = (column(kxp.as_ref(), j), column(xp.as_ref(), j));
+                    let mut mx2 = 0.0;
+                    for (((r, a), x), mi) in rj.iter_mut().zip(kxj).zip(xj).zip(&mass) {
+                        let mxi = mi * x;
+                        *r = a - lambda[j] * mxi;
+                        mx2 += mxi * mxi;
+                    }
+                    let num = super::dot(rj, rj).sqrt();
+                    let den = super::dot(kxj, kxj)
+                        .sqrt()
+                        .max(lambda_ref * mx2.sqrt())
+                        .max(f64::MIN_POSITIVE);
+                    num / den
+                })
+                .collect()
+        });
+        let active: Vec<usize> = (0..nx).filter(|&j| residuals[j] > tol).collect();
         log::debug!(
             "LOBPCG iteration {iterations}: {} active vectors, largest residual of the wanted {:.2e}",
             active.len(),
@@ -339,8 +412,9 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             if fresh {
                 break;
             }
-            // Confirm with a K X applied afresh.
-            kx = apply_k(&x);
+            // Confirm with K X applied afresh.
+            kxp = timed(&mut times.apply, || apply_k(xp.as_ref()));
+            h_xp = to_na(&gram(xp.as_ref(), kxp.as_ref()));
             fresh = true;
             since_refresh = 0;
             continue;
@@ -354,61 +428,101 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         iterations += 1;
         since_refresh += 1;
         fresh = false;
-        // W = T R on the active columns.
+        // W = T R on the active columns, one V-cycle each, in parallel.
         let mut w = Mat::<f64>::zeros(n, active.len());
-        for (c, &j) in active.iter().enumerate() {
-            prec.precondition(r.col_as_slice(j), w.col_as_slice_mut(c));
-            applications += 1;
-        }
-        drop(r);
-        let kw = apply_k(&w);
-        // [W, P] M-orthogonal to X (twice, for rounding), then
-        // M-orthonormal among themselves: X stays as accurate as it is.
-        // Their K images follow each transform.
-        let (mut b, mut kb) = match p.take() {
-            Some((pp, kpp)) => {
-                let pair = (hcat(&[&w, &pp]), hcat(&[&kw, &kpp]));
-                drop((w, kw));
-                pair
-            }
-            None => (w, kw),
-        };
-        for _ in 0..2 {
-            let c = gram(&mx, &b);
-            subtract_times(&mut b, &x, &c);
-            subtract_times(&mut kb, &kx, &c);
-        }
-        let q = svqb(&b, &mass, 1e-14)?;
-        let b = times(&b, &q);
-        let kb = times(&kb, &q);
-        // Rayleigh-Ritz on [X, B] by blocks (no copy of the n x 3m basis).
-        drop(mx);
-        let (nx, nb) = (x.ncols(), b.ncols());
-        let hxx = to_na(&gram(&x, &kx));
-        let hxb = to_na(&gram(&x, &kb));
-        let hbb = to_na(&gram(&b, &kb));
-        let h = nalgebra::DMatrix::from_fn(nx + nb, nx + nb, |i, j| match (i < nx, j < nx) {
-            (true, true) => hxx[(i, j)],
-            (true, false) => hxb[(i, j - nx)],
-            (false, true) => hxb[(j, i - nx)],
-            (false, false) => hbb[(i - nx, j - nx)],
+        timed(&mut times.precondition, || {
+            par_columns(&mut w)
+                .zip(active.par_iter())
+                .for_each(|(wc, &j)| prec.precondition(column(r.as_ref(), j), wc))
         });
-        let (vals, vecs) = sym_eig(&h);
+        applications += active.len();
+        drop(r);
+        // W M-orthogonal to [X, P] (classical Gram-Schmidt twice), then
+        // M-orthonormal by SVQB.
+        let w = timed(&mut times.orthogonalize, || -> Result<Mat<f64>> {
+            for _ in 0..2 {
+                let c = mgram(xp.as_ref(), &mass, w.as_ref());
+                subtract_times(&mut w, xp.as_ref(), &c);
+            }
+            let q = svqb(w.as_ref(), &mass, 1e-14)?;
+            Ok(combine(&[(w.as_ref(), q.as_ref())]))
+        })?;
+        let kw = timed(&mut times.apply, || apply_k(w.as_ref()));
+        // Rayleigh-Ritz on S = [X, P, W].
+        let nw = w.ncols();
+        let nxp = nx + np;
+        let s = nxp + nw;
+        let (h, vals, vecs) = timed(&mut times.rayleigh_ritz, || {
+            let hs = to_na(&gram(xp.as_ref(), kw.as_ref()));
+            let hww = to_na(&gram(w.as_ref(), kw.as_ref()));
+            let h = nalgebra::DMatrix::from_fn(s, s, |i, j| match (i < nxp, j < nxp) {
+                (true, true) => h_xp[(i, j)],
+                (true, false) => hs[(i, j - nxp)],
+                (false, true) => hs[(j, i - nxp)],
+                (false, false) => hww[(i - nxp, j - nxp)],
+            });
+            let (vals, vecs) = sym_eig(&h);
+            (h, vals, vecs)
+        });
         let mm = nx.min(vecs.ncols());
-        let cx = Mat::from_fn(nx, mm, |i, j| vecs[(i, j)]);
-        let cb_all = Mat::from_fn(nb, mm, |i, j| vecs[(nx + i, j)]);
-        // P: the new vectors' component in [W, P], on the active columns.
-        let cb = Mat::from_fn(nb, active.len(), |i, col| cb_all[(i, active[col])]);
-        let mut x_new = times(&x, &cx);
-        add_times(&mut x_new, &b, &cb_all);
-        let mut kx_new = times(&kx, &cx);
-        add_times(&mut kx_new, &kb, &cb_all);
-        p = Some((times(&b, &cb), times(&kb, &cb)));
-        x = x_new;
-        kx = kx_new;
+        let cx = vecs.columns(0, mm).into_owned();
+        // P: the new active vectors' component in [P, W], made orthonormal
+        // to X's coefficients (twice) and among itself in the small space.
+        let mut y = nalgebra::DMatrix::from_fn(s, active.len(), |i, c| {
+            if i < nx {
+                0.0
+            } else {
+                vecs[(i, active[c])]
+            }
+        });
+        let before: Vec<f64> = y.column_iter().map(|c| c.norm()).collect();
+        for _ in 0..2 {
+            let proj = cx.transpose() * &y;
+            y -= &cx * proj;
+        }
+        for (c, b) in before.iter().enumerate() {
+            // A column left with nothing outside X (to rounding) is dropped.
+            if y.column(c).norm() <= 1e-12 * b {
+                y.column_mut(c).fill(0.0);
+            }
+        }
+        let y = if y.ncols() > 0 && y.iter().any(|v| *v != 0.0) {
+            &y * svqb_of_gram(&(y.transpose() * &y), 1e-14)?
+        } else {
+            nalgebra::DMatrix::zeros(s, 0)
+        };
+        let coef = nalgebra::DMatrix::from_fn(s, mm + y.ncols(), |i, j| {
+            if j < mm {
+                cx[(i, j)]
+            } else {
+                y[(i, j - mm)]
+            }
+        });
+        h_xp = coef.transpose() * &h * &coef;
+        let coef = from_na(&coef);
+        let (c_xp, c_w) = coef.as_ref().split_at_row(nxp);
+        let (xp_new, kxp_new) = timed(&mut times.update, || {
+            rayon::join(
+                || combine(&[(xp.as_ref(), c_xp), (w.as_ref(), c_w)]),
+                || combine(&[(kxp.as_ref(), c_xp), (kw.as_ref(), c_w)]),
+            )
+        });
+        xp = xp_new;
+        kxp = kxp_new;
         lambda = vals[..mm].to_vec();
+        debug_assert_eq!(mm, nx);
     }
-    let vectors = (0..k).map(|j| x.col_as_slice(j).to_vec()).collect();
+    log::debug!(
+        "LOBPCG time, s: setup and start {:.2}, preconditioner {:.2}, K applies {:.2}, residuals {:.2}, orthogonalization {:.2}, Rayleigh-Ritz {:.2}, basis update {:.2}",
+        times.start,
+        times.precondition,
+        times.apply,
+        times.residuals,
+        times.orthogonalize,
+        times.rayleigh_ritz,
+        times.update
+    );
+    let vectors = (0..k).map(|j| column(xp.as_ref(), j).to_vec()).collect();
     Ok(Eigenpairs {
         values: lambda[..k].to_vec(),
         vectors,

@@ -460,3 +460,51 @@ fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
     }
     assert_eq!(space.len(), 4);
 }
+
+#[test]
+fn lobpcg_is_bit_for_bit_repeatable_for_a_thread_count() {
+    // Over 2 x 8192 DOFs, so the tall-skinny products split into several
+    // row chunks. (Across thread counts the start differs in its last bits:
+    // the coarse level's sparse Cholesky splits its dense updates by
+    // threads.)
+    let sys = block_h([24, 14, 16], [1e-3, 1.1e-3, 1.3e-3], true);
+    assert!(sys.ndof() > 2 * 8192);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let hier = Arc::new(MgHierarchy::new(&sys, settings(400)).unwrap());
+            let found = lobpcg::lowest_modes(
+                hier,
+                lobpcg::LobpcgSettings {
+                    k: 4,
+                    block: 6,
+                    tol: 1e-8,
+                    max_iter: 100,
+                },
+            )
+            .unwrap();
+            let mut bits: Vec<u64> = found.values.iter().map(|v| v.to_bits()).collect();
+            for v in &found.vectors {
+                bits.extend(v.iter().map(|x| x.to_bits()));
+            }
+            bits
+        })
+    };
+    let same = |a: &[u64], b: &[u64]| -> Result<(), String> {
+        match a.iter().zip(b).position(|(x, y)| x != y) {
+            None if a.len() == b.len() => Ok(()),
+            None => Err(format!("lengths {} and {}", a.len(), b.len())),
+            Some(i) => Err(format!(
+                "first difference at {i}: {} against {}",
+                f64::from_bits(a[i]),
+                f64::from_bits(b[i])
+            )),
+        }
+    };
+    same(&run(1), &run(1)).unwrap();
+    same(&run(2), &run(2)).unwrap();
+    same(&run(3), &run(3)).unwrap();
+}
