@@ -127,6 +127,32 @@ pub fn non_negative(s: &str) -> Result<f64, String> {
     }
 }
 
+/// A parser of numbers strictly between `lo` and `hi`.
+pub fn between(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync {
+    move |s| {
+        let v = number(s)?;
+        if v > lo && v < hi {
+            Ok(v)
+        } else {
+            Err(format!(
+                "expected a number between {lo} and {hi} (both excluded), found {s:?}"
+            ))
+        }
+    }
+}
+
+/// A parser of numbers from `lo` to `hi`, both included.
+pub fn from_to(lo: f64, hi: f64) -> impl Fn(&str) -> Result<f64, String> + Clone + Send + Sync {
+    move |s| {
+        let v = number(s)?;
+        if (lo..=hi).contains(&v) {
+            Ok(v)
+        } else {
+            Err(format!("expected a number from {lo} to {hi}, found {s:?}"))
+        }
+    }
+}
+
 /// A number in [0, 1].
 pub fn fraction(s: &str) -> Result<f64, String> {
     let v = number(s)?;
@@ -387,6 +413,17 @@ macro_rules! impl_has_common {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn interval_parsers_keep_their_ends() {
+        let open = between(1.0, 170.0);
+        assert_eq!(open("30"), Ok(30.0));
+        assert!(open("1").is_err() && open("170").is_err() && open("nan").is_err());
+        let closed = from_to(0.05, 2.0);
+        assert_eq!(closed("0.05"), Ok(0.05));
+        assert_eq!(closed("2"), Ok(2.0));
+        assert!(closed("2.5").is_err() && closed("0").is_err());
+    }
 
     #[test]
     fn tilt_takes_a_named_or_given_nonzero_axis_and_degrees() {

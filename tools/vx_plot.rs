@@ -4,7 +4,7 @@
 //! time, natural frequencies), drawn with voxsim's own rasterizer and font.
 use std::path::PathBuf;
 
-use anyhow::Context as _;
+use anyhow::{bail, Context as _};
 use clap::{Parser, Subcommand};
 use voxsim::plot;
 use voxsim_cli::{self as app, CommonArgs, Context};
@@ -29,9 +29,9 @@ struct Args {
     /// Output PNG file.
     #[arg(short, long, global = true)]
     output: Option<PathBuf>,
-    /// Image size WxH, pixels.
-    #[arg(long, default_value = "800x500", global = true)]
-    size: String,
+    /// Image size WxH, pixels (160x120 to 8192x8192).
+    #[arg(long, default_value = "800x500", global = true, value_parser = plot_size)]
+    size: (u32, u32),
     #[command(flatten)]
     common: CommonArgs,
 }
@@ -85,7 +85,7 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
     let Some(output) = args.output.clone() else {
         voxsim_cli::usage_bail!("--output: give the PNG file to write (-o plot.png)")
     };
-    let (w, h) = voxsim::render::parse_size(&args.size)?;
+    let (w, h) = args.size;
     let p = match &args.what {
         What::Energies { trajectory } => {
             plot::energies(&voxsim::io::trajectory::read(trajectory)?, w, h)?
@@ -132,6 +132,24 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
                     "--nodes: give node indices (e.g. --nodes 40,41) or --set loaded --hierarchy H"
                 ),
             };
+            let n = traj.header.n_nodes;
+            if let Some(bad) = nodes.iter().find(|&&k| k as usize >= n) {
+                let given = match set.as_deref() {
+                    Some(s) => format!(
+                        "--set {s} (from {})",
+                        hierarchy
+                            .as_ref()
+                            .map(|p| p.display().to_string())
+                            .unwrap_or_default()
+                    ),
+                    None => "--nodes".into(),
+                };
+                bail!(
+                    "{given}: node {bad} out of range: {} has {n} nodes (0..{})",
+                    trajectory.display(),
+                    n.saturating_sub(1)
+                );
+            }
             let mut p = plot::displacement(&traj, &nodes, comp, w, h)?;
             // Say which set the curve stands for, and that a large set is
             // its mean (the library names it "mean of N nodes").
@@ -183,4 +201,16 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
     };
     let img = plot::render(&p)?;
     voxsim::io::image_out::write_png(&output, &img)
+}
+
+/// WxH within the sizes a plot can be drawn at.
+fn plot_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = voxsim::render::parse_size(s).map_err(|e| e.to_string())?;
+    if (160..=8192).contains(&w) && (120..=8192).contains(&h) {
+        Ok((w, h))
+    } else {
+        Err(format!(
+            "plots need 160x120 to 8192x8192 pixels, found {s:?}"
+        ))
+    }
 }

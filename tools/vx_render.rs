@@ -5,7 +5,7 @@
 //! grid, and its per-frame green-to-red stress map with a bias.
 use std::path::PathBuf;
 
-use anyhow::bail;
+use anyhow::{bail, Context as _};
 use clap::Parser;
 use voxsim::io::image_out::{FrameDir, GifWriter};
 use voxsim::model::Level;
@@ -73,7 +73,7 @@ struct Args {
     #[arg(long, value_parser = voxsim_cli::positive)]
     distance: Option<f64>,
     /// Vertical field of view, degrees.
-    #[arg(long, default_value_t = 30.0, value_parser = voxsim_cli::positive)]
+    #[arg(long, default_value_t = 30.0, value_parser = voxsim_cli::between(1.0, 170.0))]
     fov: f64,
     /// Look-at point x,y,z in metres (default: centre of the trajectory's box).
     #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true, value_parser = voxsim_cli::vec3)]
@@ -94,10 +94,10 @@ struct Args {
     #[arg(long, default_value_t = 0.6, value_parser = voxsim_cli::fraction)]
     depth_cue: f64,
     /// Volume: opacity per voxel length at full density, (0, 1).
-    #[arg(long, default_value_t = 0.25, value_parser = voxsim_cli::fraction)]
+    #[arg(long, default_value_t = 0.25, value_parser = voxsim_cli::between(0.0, 1.0))]
     opacity: f64,
-    /// Volume: sampling step in voxel lengths.
-    #[arg(long, default_value_t = 0.5, value_parser = voxsim_cli::positive)]
+    /// Volume: sampling step in voxel lengths, 0.05..=2.
+    #[arg(long, default_value_t = 0.5, value_parser = voxsim_cli::from_to(0.05, 2.0))]
     step: f64,
     /// No fixed (blue) / loaded (yellow) node markers.
     #[arg(long)]
@@ -228,7 +228,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     }
     let n_frames = reader.as_ref().map(|r| r.n_frames()).unwrap_or(1);
     let selection = if args.trajectory.is_some() {
-        render::parse_frames(&args.frames, n_frames)?
+        render::parse_frames(&args.frames, n_frames)
+            .with_context(|| format!("--frames {}", args.frames))?
     } else {
         if args.frames != "all" && args.frames != "0" {
             voxsim_cli::usage_bail!(

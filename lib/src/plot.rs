@@ -215,7 +215,11 @@ impl Layout {
         let top = gh + 14 * si;
         let bottom = h as i64 - 2 * gh - 16 * si;
         if right - left < 40 || bottom - top < 40 {
-            bail!("--size: {}x{} is too small for this plot's labels", w, h);
+            bail!(
+                "{}x{} pixels is too small for this plot's labels: make the image larger",
+                w,
+                h
+            );
         }
         Ok(Layout {
             yticks,
@@ -272,7 +276,7 @@ fn legend_covers(
 pub fn render(plot: &Plot) -> Result<Image> {
     if plot.width < 160 || plot.height < 120 || plot.width > 8192 || plot.height > 8192 {
         bail!(
-            "--size: plots need 160x120 to 8192x8192 pixels, found {}x{}",
+            "plots need 160x120 to 8192x8192 pixels, found {}x{}",
             plot.width,
             plot.height
         );
@@ -524,15 +528,15 @@ pub fn displacement(
     height: u32,
 ) -> Result<Plot> {
     if nodes.is_empty() {
-        bail!("--nodes: no nodes selected");
+        bail!("no nodes selected to plot");
     }
     if component > 3 {
-        bail!("--component: expected x, y, z or mag");
+        bail!("displacement component {component}: expected 0, 1, 2 (x, y, z) or 3 (magnitude)");
     }
     let n = traj.header.n_nodes;
     if let Some(bad) = nodes.iter().find(|&&k| k as usize >= n) {
         bail!(
-            "--nodes: node {bad} out of range: the trajectory has {n} nodes (0..{})",
+            "node {bad} out of range: the trajectory has {n} nodes (0..{})",
             n.saturating_sub(1)
         );
     }

@@ -147,6 +147,11 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
     run("vx-render", &[&h, &tr, "--mode", "ray", "-o", &out]).usage_error(&["--mode"]);
     run("vx-render", &[&h, &tr, "--bias", "300", "-o", &out]).usage_error(&["--bias"]);
     run("vx-render", &[&h, &tr, "--size", "0x3", "-o", &out]).usage_error(&["--size"]);
+    // Flags outside the renderer's ranges are refused by name before any
+    // work.
+    run("vx-render", &[&h, &tr, "--fov", "200", "-o", &out]).usage_error(&["--fov", "170"]);
+    run("vx-render", &[&h, &tr, "--opacity", "1", "-o", &out]).usage_error(&["--opacity"]);
+    run("vx-render", &[&h, &tr, "--step", "3", "-o", &out]).usage_error(&["--step", "2"]);
     run("vx-render", &[&h, &t.arg("missing.h5"), "-o", &out]).one_line_error(&["missing.h5"]);
     // A trajectory of another mesh (more nodes) at the same level number.
     let mut other = block(3, 2, 4, 0.01);
@@ -168,6 +173,32 @@ fn plots() {
     let t = TestDir::new("plot");
     let (h, tr) = write_inputs(&t, 4);
     run("vx-plot", &["energies", &tr, "-o", &t.arg("e.png")]).ok();
+    run(
+        "vx-plot",
+        &[
+            "energies",
+            &tr,
+            "--size",
+            "100x100",
+            "-o",
+            &t.arg("small.png"),
+        ],
+    )
+    .usage_error(&["--size", "160x120"]);
+    assert!(!t.join("small.png").exists());
+    run(
+        "vx-plot",
+        &[
+            "displacement",
+            &tr,
+            "--nodes",
+            "0,99999",
+            "-o",
+            &t.arg("far.png"),
+        ],
+    )
+    .one_line_error(&["--nodes", "99999", "out of range"]);
+    assert!(!t.join("far.png").exists());
     run(
         "vx-plot",
         &[

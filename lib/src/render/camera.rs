@@ -113,19 +113,19 @@ impl Camera {
     pub fn with_margin(spec: &CameraSpec, bbox: &BBox, margin: u32) -> Result<Camera> {
         if spec.width == 0 || spec.height == 0 || spec.width > 16384 || spec.height > 16384 {
             bail!(
-                "--size: expected WxH with 1..=16384 pixels each, found {}x{}",
+                "image size must be 1..=16384 pixels each way, found {}x{}",
                 spec.width,
                 spec.height
             );
         }
         if !(spec.fov_deg > 1.0 && spec.fov_deg < 170.0) {
             bail!(
-                "--fov: expected degrees in (1, 170), found {}",
+                "camera field of view must be in (1, 170) degrees, found {}",
                 spec.fov_deg
             );
         }
         if !spec.azimuth_deg.is_finite() || !spec.elevation_deg.is_finite() {
-            bail!("--azimuth/--elevation: expected finite degrees");
+            bail!("camera azimuth and elevation must be finite degrees");
         }
         if !(bbox.0.iter().chain(bbox.1.iter()).all(|v| v.is_finite())) {
             bail!("camera: the scene's bounding box is empty or not finite (no nodes?)");
@@ -142,7 +142,7 @@ impl Camera {
         let half_h = (half_v.tan() * aspect).atan();
         let distance = match spec.distance {
             Some(d) if d.is_finite() && d > 0.0 => d,
-            Some(d) => bail!("--distance: expected a positive distance in metres, found {d}"),
+            Some(d) => bail!("camera distance must be a positive number of metres, found {d}"),
             // The sphere around the target holding the box just fits the
             // narrower field of view, with a small margin.
             None => {

@@ -415,7 +415,7 @@ impl<'a> Renderer<'a> {
         options.volume.validate()?;
         if !(0.0..=1.0).contains(&options.depth_cue) {
             bail!(
-                "--depth-cue: expected a value in [0, 1], found {}",
+                "wireframe depth cue must be in [0, 1], found {}",
                 options.depth_cue
             );
         }
@@ -638,9 +638,7 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
         return Ok((0..n).collect());
     }
     let bad = |p: &str| {
-        anyhow::anyhow!(
-            "--frames: cannot read {p:?}; expected e.g. \"all\", \"3\", \"0-9\", \"0-40:5\""
-        )
+        anyhow::anyhow!("cannot read {p:?}; expected e.g. \"all\", \"3\", \"0-9\", \"0-40:5\"")
     };
     let mut out = Vec::new();
     for part in sel.split(',').map(str::trim).filter(|p| !p.is_empty()) {
@@ -649,7 +647,7 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
             None => (part, 1),
         };
         if step == 0 {
-            bail!("--frames: step in {part:?} must be at least 1");
+            bail!("step in {part:?} must be at least 1");
         }
         let (a, b) = match range.split_once('-') {
             Some((a, b)) => (
@@ -662,18 +660,18 @@ pub fn parse_frames(sel: &str, n: usize) -> Result<Vec<usize>> {
             }
         };
         if a > b {
-            bail!("--frames: range {part:?} runs backwards");
+            bail!("range {part:?} runs backwards");
         }
         if b >= n {
             bail!(
-                "--frames: frame index {b} out of range: the trajectory has {n} frames (0..={})",
+                "frame index {b} out of range: the trajectory has {n} frames (0..={})",
                 n - 1
             );
         }
         out.extend((a..=b).step_by(step));
     }
     if out.is_empty() {
-        bail!("--frames: {sel:?} selects no frames");
+        bail!("{sel:?} selects no frames");
     }
     out.sort_unstable();
     out.dedup();

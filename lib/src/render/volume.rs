@@ -48,13 +48,13 @@ impl VolumeOptions {
     pub fn validate(&self) -> Result<()> {
         if !(self.opacity > 0.0 && self.opacity < 1.0) {
             bail!(
-                "--opacity: expected opacity per voxel in (0, 1), found {}",
+                "volume opacity per voxel length must be in (0, 1), found {}",
                 self.opacity
             );
         }
         if !(self.step >= 0.05 && self.step <= 2.0) {
             bail!(
-                "--step: expected a sampling step of 0.05..=2 voxel lengths, found {}",
+                "volume sampling step must be 0.05..=2 voxel lengths, found {}",
                 self.step
             );
         }

@@ -16,7 +16,7 @@
 use std::path::Path;
 
 use anyhow::{anyhow, Context as _, Result};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::model::SpringSystem;
 use crate::springs::simulate::{self, Ground, Placement, Scheme, SimSettings};
@@ -27,7 +27,7 @@ pub const DEFAULT_FRAMES: usize = 936;
 pub const DEFAULT_FRAME_INTERVAL: f64 = 0.004;
 
 /// The keys of a springs scenario; every one optional.
-#[derive(Deserialize, Default, Debug, Clone, PartialEq)]
+#[derive(Deserialize, Serialize, Default, Debug, Clone, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct SpringScenario {
     /// euler (default), midpoint or implicit.
@@ -138,25 +138,17 @@ impl SpringScenario {
         }
     }
 
-    /// Whether `key` (as in [`InvalidValue::key`]) is set here.
+    /// Whether `key` (as in [`InvalidValue::key`]) is set here. The keys
+    /// come from the struct's own serialization (unset keys are left out),
+    /// so a new key needs no list here.
     pub fn is_set(&self, key: &str) -> bool {
+        let table = toml::Table::try_from(self).expect("a scenario serializes to a TOML table");
         match key {
-            "scheme" => self.scheme.is_some(),
-            "dt" => self.dt.is_some(),
-            "duration" => self.duration.is_some(),
-            "frame_every" => self.frame_every.is_some(),
-            "frames" => self.frames.is_some(),
-            "substeps" => self.substeps.is_some(),
-            "height" => self.height.is_some(),
-            "tilt_axis" | "tilt_degrees" => self.tilt_axis.is_some() || self.tilt_degrees.is_some(),
-            "velocity" => self.velocity.is_some(),
-            "spin" => self.spin.is_some(),
-            "gravity" => self.gravity.is_some(),
-            "damping" => self.damping.is_some(),
-            "restitution" => self.restitution.is_some(),
-            "friction" => self.friction.is_some(),
-            "ground" => self.ground.is_some(),
-            _ => false,
+            // The tilt is one value: an axis with its angle.
+            "tilt_axis" | "tilt_degrees" => {
+                table.contains_key("tilt_axis") || table.contains_key("tilt_degrees")
+            }
+            _ => table.contains_key(key),
         }
     }
 
@@ -428,5 +420,41 @@ mod tests {
         .apply_damping(&mut sys2)
         .unwrap_err();
         assert_eq!(key_of(e), "damping");
+    }
+
+    #[test]
+    fn is_set_knows_every_key_of_a_scenario_file() {
+        // One line per key, as a user would write it.
+        let lines = [
+            "scheme = \"midpoint\"",
+            "dt = 1e-4",
+            "duration = 1.0",
+            "frame_every = 10",
+            "frames = 20",
+            "substeps = 3",
+            "height = 0.2",
+            "tilt_axis = [1.0, 0.0, 0.0]",
+            "velocity = [0.0, 0.0, -1.0]",
+            "spin = [0.0, 0.0, 1.0]",
+            "gravity = [0.0, 0.0, -9.81]",
+            "damping = 0.1",
+            "restitution = 0.4",
+            "friction = 0.3",
+            "ground = false",
+        ];
+        for line in lines {
+            let key = line.split(' ').next().unwrap();
+            let one: SpringScenario = toml::from_str(line).unwrap();
+            assert!(one.is_set(key), "{key}");
+            let others: Vec<&str> = lines
+                .iter()
+                .map(|l| l.split(' ').next().unwrap())
+                .filter(|k| *k != key && !(key == "tilt_axis" && *k == "tilt_degrees"))
+                .filter(|k| one.is_set(k))
+                .collect();
+            assert!(others.is_empty(), "{key} also reports {others:?}");
+        }
+        assert!(!SpringScenario::default().is_set("dt"));
+        assert!(!SpringScenario::default().is_set("no_such_key"));
     }
 }
