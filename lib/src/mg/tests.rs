@@ -37,6 +37,15 @@ fn settings(coarsest: usize) -> MgSettings {
 }
 
 /// The load of a top face pulled sideways and up.
+/// f run on a rayon pool of `threads` threads.
+fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
 fn top_load(sys: &FemSystem) -> Vec<f64> {
     let ztop = sys.nodes.iter().fold(0.0f64, |m, p| m.max(p[2]));
     let mut f = vec![0.0; sys.ndof()];
@@ -266,11 +275,7 @@ fn solves_are_bit_for_bit_repeatable_and_thread_count_independent() {
     let sys = block([10, 6, 9], true);
     let f = top_load(&sys);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        with_threads(threads, || {
             let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
             let solver = MgSolver::new(hier, 1.0, 0.0, 1e-9, 100).unwrap();
             let mut x = vec![0.0; sys.ndof()];
@@ -470,11 +475,7 @@ fn lobpcg_is_bit_for_bit_repeatable_for_a_thread_count() {
     let sys = block_h([24, 14, 16], [1e-3, 1.1e-3, 1.3e-3], true);
     assert!(sys.ndof() > 2 * 8192);
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
-        pool.install(|| {
+        with_threads(threads, || {
             let hier = Arc::new(MgHierarchy::new(&sys, settings(400)).unwrap());
             let found = lobpcg::lowest_modes(
                 hier,
