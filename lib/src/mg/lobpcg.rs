@@ -369,15 +369,18 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
     let mut iterations = 0usize;
     let mut fresh = true;
     let mut since_refresh = 0usize;
+    // Convergence was seen on carried images: check it on fresh ones.
+    let mut confirm = false;
     let mut residuals: Vec<f64>;
     loop {
-        if since_refresh >= REFRESH && !fresh {
+        if (since_refresh >= REFRESH || confirm) && !fresh {
             kxp = timed(&mut times.apply, || apply_k(xp.as_ref()));
             h_xp = to_na(&timed(&mut times.rayleigh_ritz, || {
                 gram(xp.as_ref(), kxp.as_ref())
             }));
             fresh = true;
             since_refresh = 0;
+            confirm = false;
         }
         let np = xp.ncols() - nx;
         let lambda_ref = lambda.iter().fold(0.0f64, |a, v| a.max(v.abs()));
@@ -412,11 +415,7 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             if fresh {
                 break;
             }
-            // Confirm with K X applied afresh.
-            kxp = timed(&mut times.apply, || apply_k(xp.as_ref()));
-            h_xp = to_na(&gram(xp.as_ref(), kxp.as_ref()));
-            fresh = true;
-            since_refresh = 0;
+            confirm = true;
             continue;
         }
         if iterations >= max_iter {
@@ -464,8 +463,7 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
             let (vals, vecs) = sym_eig(&h);
             (h, vals, vecs)
         });
-        let mm = nx.min(vecs.ncols());
-        let cx = vecs.columns(0, mm).into_owned();
+        let cx = vecs.columns(0, nx).into_owned();
         // P: the new active vectors' component in [P, W], made orthonormal
         // to X's coefficients (twice) and among itself in the small space.
         let mut y = nalgebra::DMatrix::from_fn(s, active.len(), |i, c| {
@@ -491,11 +489,11 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         } else {
             nalgebra::DMatrix::zeros(s, 0)
         };
-        let coef = nalgebra::DMatrix::from_fn(s, mm + y.ncols(), |i, j| {
-            if j < mm {
+        let coef = nalgebra::DMatrix::from_fn(s, nx + y.ncols(), |i, j| {
+            if j < nx {
                 cx[(i, j)]
             } else {
-                y[(i, j - mm)]
+                y[(i, j - nx)]
             }
         });
         h_xp = coef.transpose() * &h * &coef;
@@ -509,8 +507,7 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         });
         xp = xp_new;
         kxp = kxp_new;
-        lambda = vals[..mm].to_vec();
-        debug_assert_eq!(mm, nx);
+        lambda = vals[..nx].to_vec();
     }
     log::debug!(
         "LOBPCG time, s: setup and start {:.2}, preconditioner {:.2}, K applies {:.2}, residuals {:.2}, orthogonalization {:.2}, Rayleigh-Ritz {:.2}, basis update {:.2}",
