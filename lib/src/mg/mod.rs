@@ -29,6 +29,7 @@ pub mod grid;
 pub mod lobpcg;
 pub mod operator;
 pub mod projection;
+mod stencil;
 
 use std::sync::Arc;
 use std::time::Instant;

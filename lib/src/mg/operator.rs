@@ -1,21 +1,20 @@
 //! The matrix-free fine-level operator `a K + b M` of a voxel mesh.
 //!
-//! Every voxel is the same box, so K u is the sum over elements of one
-//! 24x24 matrix per material times the element's 24 displacements (a dense
-//! mat-vec the compiler vectorizes). The nodes are cut into contiguous
-//! ranges, one parallel task each; a task computes the forces of every
-//! element touching its range, in ascending element order, and adds only
-//! those on its own nodes. So each node sums its corners in ascending
-//! element order whatever the ranges: no CSR of K, no force buffer, no write
-//! conflicts, and the same bits for any thread count. Elements on a range's
-//! edge are computed by both neighbours (about 5 % more work on the phantom;
-//! mesh nodes and elements come in lattice order). Vectors are full DOF
-//! vectors (`3 * node + component`); fixed DOFs are held at zero on input
-//! and output.
+//! Every voxel is the same box, so K is one 24x24 matrix per material.
+//! Interior nodes (8 cells of one material) apply it as the band of their
+//! common 27-point stencil (`stencil`); the other nodes, on surfaces and
+//! material interfaces, sum their cells' K_e rows times the cells'
+//! displacements, in ascending element order. The nodes are cut into
+//! contiguous ranges, one parallel task each, and every node is written by
+//! the task that owns it: no CSR of K, no force buffer, no write conflicts,
+//! and the same bits for any thread count. Vectors are full DOF vectors
+//! (`3 * node + component`); fixed DOFs are held at zero on input and
+//! output.
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
+use super::stencil::{self, Band, Lanes, Run};
 use crate::fem::element::{brick_stiffness, ElementMatrix};
 use crate::model::FemSystem;
 
@@ -25,13 +24,18 @@ const NODE_CHUNK: usize = 256;
 /// elements.
 const MIN_RANGE_NODES: usize = 4096;
 
-/// A contiguous node range of an apply and the elements touching it.
+/// A contiguous node range of an apply: its interior runs (the band of
+/// `stencil`) and the other nodes (the element sum).
 #[derive(Debug, Clone)]
 struct NodeRange {
     start: usize,
     end: usize,
-    /// Ascending.
-    elements: Vec<u32>,
+    runs: Vec<Run>,
+    /// Nodes in no run, ascending.
+    rest: Vec<u32>,
+    /// Elements with a corner in `rest`, ascending, and the mask of those
+    /// corners.
+    rest_elements: Vec<(u32, u8)>,
 }
 
 /// K and the lumped M of a voxel mesh without an assembled K.
@@ -53,6 +57,10 @@ pub struct ElementOperator {
     pub k_diag: Vec<f64>,
     /// The node ranges of an apply (they cover 0..n_nodes in order).
     ranges: Vec<NodeRange>,
+    /// The lattice axis interior runs follow.
+    row_axis: usize,
+    /// One band per material.
+    bands: Vec<Band>,
 }
 
 impl ElementOperator {
@@ -117,8 +125,16 @@ impl ElementOperator {
             free,
             k_diag: Vec::new(),
             ranges: Vec::new(),
+            row_axis: 0,
+            bands: Vec::new(),
         };
         op.k_diag = op.diagonal_of_k();
+        op.row_axis = stencil::row_axis(op.n_nodes, &|n| op.interior(n));
+        op.bands = op
+            .matrices
+            .iter()
+            .map(|ke| Band::new(ke, op.row_axis))
+            .collect();
         // Two ranges per thread (for balance), each of at least
         // MIN_RANGE_NODES.
         let count = (2 * rayon::current_num_threads())
@@ -137,18 +153,50 @@ impl ElementOperator {
             .step_by(size)
             .map(|start| {
                 let end = (start + size).min(self.n_nodes);
-                let mut elements: Vec<u32> = (start..end)
-                    .flat_map(|n| self.node_elements(n).iter().map(|&(e, _)| e))
-                    .collect();
-                elements.sort_unstable();
-                elements.dedup();
+                let (mut runs, mut rest) = (Vec::new(), Vec::new());
+                stencil::runs_in_range(
+                    start,
+                    end,
+                    self.n_nodes,
+                    self.row_axis,
+                    &|n| self.interior(n),
+                    &mut runs,
+                    &mut rest,
+                );
+                let mut masks = std::collections::BTreeMap::<u32, u8>::new();
+                for &n in &rest {
+                    for &(e, corner) in self.node_elements(n as usize) {
+                        *masks.entry(e).or_default() |= 1 << corner;
+                    }
+                }
                 NodeRange {
                     start,
                     end,
-                    elements,
+                    runs,
+                    rest,
+                    rest_elements: masks.into_iter().collect(),
                 }
             })
             .collect()
+    }
+
+    /// Node n's 27 neighbours and material when its 8 cells all exist with
+    /// one material.
+    fn interior(&self, n: usize) -> Option<([u32; 27], u16)> {
+        stencil::interior_neighbours(
+            &self.elements,
+            &self.element_material,
+            self.node_elements(n),
+        )
+    }
+
+    /// Nodes whose K rows the band applies.
+    pub fn band_nodes(&self) -> usize {
+        self.ranges
+            .iter()
+            .flat_map(|r| &r.runs)
+            .map(|run| run.len as usize)
+            .sum()
     }
 
     pub fn ndof(&self) -> usize {
@@ -203,14 +251,33 @@ impl ElementOperator {
 
     /// One range of an apply: `out` is y on the range's nodes.
     fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
-        apply_range_dispatch(self, a, b, x, range, out);
+        #[cfg(target_arch = "x86_64")]
+        if let Some(simd) = pulp::x86::V3::try_new() {
+            let lanes = stencil::Avx2(simd);
+            return simd.vectorize(|| self.apply_range_with(lanes, a, b, x, range, out));
+        }
+        self.apply_range_with(stencil::Plain, a, b, x, range, out)
     }
 
     #[inline(always)]
-    fn apply_range_body(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
-        out.iter_mut().for_each(|v| *v = 0.0);
-        let (lo, hi) = (range.start as u32, range.end as u32);
-        for &e in &range.elements {
+    fn apply_range_with<L: Lanes>(
+        &self,
+        lanes: L,
+        a: f64,
+        b: f64,
+        x: &[f64],
+        range: &NodeRange,
+        out: &mut [f64],
+    ) {
+        let lo = range.start as u32;
+        for &n in &range.rest {
+            let s = 3 * (n - lo) as usize;
+            out[s..s + 3].fill(0.0);
+        }
+        // The rest: each node sums its cells' K_e rows times the cells'
+        // displacements, in ascending element order (K_e is symmetric, so
+        // its rows of a corner are that corner's force rows).
+        for &(e, mask) in &range.rest_elements {
             let el = &self.elements[e as usize];
             let ke = &self.matrices[self.element_material[e as usize] as usize];
             let mut ue = [0.0; 24];
@@ -218,22 +285,19 @@ impl ElementOperator {
                 let s = 3 * nb as usize;
                 ue[3 * q..3 * q + 3].copy_from_slice(&x[s..s + 3]);
             }
-            // K_e is symmetric: its row j is its column j.
-            let mut acc = [0.0; 24];
-            for (j, row) in ke.iter().enumerate() {
-                let uj = ue[j];
-                for i in 0..24 {
-                    acc[i] += uj * row[i];
-                }
-            }
             for (q, &nb) in el.iter().enumerate() {
-                if (lo..hi).contains(&nb) {
+                if mask & (1 << q) != 0 {
                     let s = 3 * (nb - lo) as usize;
-                    out[s] += acc[3 * q];
-                    out[s + 1] += acc[3 * q + 1];
-                    out[s + 2] += acc[3 * q + 2];
+                    for r in 0..3 {
+                        out[s + r] += stencil::dot24(lanes, &ke[3 * q + r], &ue);
+                    }
                 }
             }
+        }
+        for run in &range.runs {
+            let s = 3 * (run.first - lo) as usize;
+            let len = 3 * run.len as usize;
+            self.bands[run.material as usize].apply(lanes, run, x, &mut out[s..s + len]);
         }
         let first = 3 * range.start;
         for (i, v) in out.iter_mut().enumerate() {
@@ -291,21 +355,6 @@ impl ElementOperator {
     }
 }
 
-/// The element loop compiled for AVX2 too and picked at run time by the
-/// multiversion crate (4-wide vectors; Rust never fuses a multiply and an
-/// add, so the results have the same bits as the SSE2 baseline).
-#[multiversion::multiversion(targets("x86_64+avx2"))]
-fn apply_range_dispatch(
-    op: &ElementOperator,
-    a: f64,
-    b: f64,
-    x: &[f64],
-    range: &NodeRange,
-    out: &mut [f64],
-) {
-    op.apply_range_body(a, b, x, range, out);
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -322,14 +371,28 @@ mod tests {
         }
     }
 
-    fn check_against_csr(two_materials: bool) {
-        let mut level = box_level([5, 4, 3], [2e-3, 2e-3, 3e-3]);
+    /// A 10 x 8 x 7 block with a 3 x 2 shaft through it along z (so
+    /// inner surfaces too), clamped at z = 0; with two materials split at
+    /// x = 4. Nodes z slowest, x fastest, as the hierarchy numbers them.
+    fn holed_block(two_materials: bool) -> (FemSystem, MaterialTable) {
+        let mut voxels = Vec::new();
+        for k in 0..7 {
+            for j in 0..8 {
+                for i in 0..10 {
+                    if !((4..7).contains(&i) && (3..5).contains(&j)) {
+                        voxels.push([i, j, k]);
+                    }
+                }
+            }
+        }
+        let mut level =
+            crate::springs::lattice::level_from_voxels(&voxels, [2e-3, 2.5e-3, 3e-3], [0.0; 3]);
         level.fixed_nodes = (0..level.nodes.len() as u32)
             .filter(|&n| level.node_grid[n as usize][2] == 0)
             .collect();
         let table = if two_materials {
             for (e, v) in level.voxels.iter().enumerate() {
-                level.material[e] = if v[0] < 2 { 1 } else { 2 };
+                level.material[e] = if v[0] < 4 { 1 } else { 2 };
             }
             MaterialTable {
                 materials: vec![material(1, 1e4), material(2, 7e5)],
@@ -339,14 +402,19 @@ mod tests {
             MaterialTable::homogeneous(material(1, 3e4))
         };
         let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
-        let op = ElementOperator::new(&sys).unwrap();
-        let mut x = crate::mg::pseudo_random(sys.ndof(), 3);
-        for &d in &sys.fixed_dofs {
-            x[d as usize] = 0.0;
-        }
-        let (a, b) = (1.7, 2.5e3);
-        let mut y = vec![0.0; sys.ndof()];
-        op.apply(a, b, &x, &mut y);
+        (sys, table)
+    }
+
+    /// max |y - (a K + b M) x| over the free DOFs against max |y|, with the
+    /// file's CSR K.
+    fn error_against_csr(
+        sys: &FemSystem,
+        op: &ElementOperator,
+        x: &[f64],
+        y: &[f64],
+        a: f64,
+        b: f64,
+    ) -> f64 {
         let mut fixed = vec![false; sys.ndof()];
         for &d in &sys.fixed_dofs {
             fixed[d as usize] = true;
@@ -366,11 +434,40 @@ mod tests {
                 assert!((op.k_diag[i] - kd).abs() <= 1e-12 * kd);
             }
         }
-        assert!(err <= 1e-12 * norm, "max error {err:e} against {norm:e}");
+        err / norm
+    }
+
+    fn free_random(sys: &FemSystem, seed: u64) -> Vec<f64> {
+        let mut x = crate::mg::pseudo_random(sys.ndof(), seed);
+        for &d in &sys.fixed_dofs {
+            x[d as usize] = 0.0;
+        }
+        x
+    }
+
+    fn check_against_csr(two_materials: bool) {
+        let (sys, _) = holed_block(two_materials);
+        let op = ElementOperator::new(&sys).unwrap();
+        // Both paths are exercised: the band on interior rows of one
+        // material, the element sum on the surfaces and the interface.
+        // (Interior rows whose last pass would read past the last node stay
+        // with the element sum: a few on the top layer.)
+        let interior = (0..op.n_nodes)
+            .filter(|&n| op.interior(n).is_some())
+            .count();
+        assert!(op.band_nodes() <= interior && 10 * op.band_nodes() >= 9 * interior);
+        assert_eq!(op.row_axis, 0);
+        let x = free_random(&sys, 3);
+        let (a, b) = (1.7, 2.5e3);
+        let mut y = vec![0.0; sys.ndof()];
+        op.apply(a, b, &x, &mut y);
+        let err = error_against_csr(&sys, &op, &x, &y, a, b);
+        assert!(err <= 1e-12, "relative error {err:e}");
         // The block form applies the same operator to each vector.
         let x2: Vec<f64> = x.iter().chain(x.iter()).map(|v| 2.0 * v).collect();
         let mut y2 = vec![0.0; x2.len()];
         op.apply_block(a, b, &x2, &mut y2, 2);
+        let norm = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for i in 0..sys.ndof() {
             assert!((y2[i] - 2.0 * y[i]).abs() <= 1e-12 * norm);
             assert_eq!(y2[i], y2[i + sys.ndof()]);
@@ -378,37 +475,89 @@ mod tests {
     }
 
     #[test]
-    fn the_vector_kernel_gives_the_baseline_bits() {
-        let mut level = box_level([7, 5, 6], [2e-3, 2e-3, 3e-3]);
-        level.fixed_nodes = (0..level.nodes.len() as u32)
-            .filter(|&n| level.node_grid[n as usize][2] == 0)
-            .collect();
-        let sys = assemble(
-            &level,
-            &MaterialTable::homogeneous(material(1, 3e4)),
-            0.0,
-            0.0,
-        )
-        .unwrap();
+    fn the_result_does_not_depend_on_the_ranges_and_the_lanes_agree() {
+        let (sys, _) = holed_block(true);
         let mut op = ElementOperator::new(&sys).unwrap();
-        // Several ranges, so edges are exercised too.
+        let x = free_random(&sys, 5);
+        let apply_with = |op: &ElementOperator, plain: bool| {
+            let mut y = vec![0.0; sys.ndof()];
+            for r in &op.ranges {
+                let out = &mut y[3 * r.start..3 * r.end];
+                if plain {
+                    op.apply_range_with(stencil::Plain, 1.3, 7.0, &x, r, out);
+                } else {
+                    op.apply_range(1.3, 7.0, &x, r, out);
+                }
+            }
+            y
+        };
+        // Ranges cut runs and share elements: the bits stay.
         op.ranges = op.node_ranges(5);
-        let mut x = crate::mg::pseudo_random(sys.ndof(), 5);
-        for &d in &sys.fixed_dofs {
-            x[d as usize] = 0.0;
-        }
+        let five = apply_with(&op, false);
         let mut y = vec![0.0; sys.ndof()];
         op.apply(1.3, 7.0, &x, &mut y);
-        let mut base = vec![0.0; sys.ndof()];
-        for r in &op.ranges {
-            op.apply_range_body(1.3, 7.0, &x, r, &mut base[3 * r.start..3 * r.end]);
-        }
-        assert!(y.iter().zip(&base).all(|(a, b)| a.to_bits() == b.to_bits()));
-        // And one range gives the same bits as five.
+        assert!(y.iter().zip(&five).all(|(a, b)| a.to_bits() == b.to_bits()));
         op.ranges = op.node_ranges(1);
-        let mut one = vec![0.0; sys.ndof()];
-        op.apply(1.3, 7.0, &x, &mut one);
-        assert!(y.iter().zip(&one).all(|(a, b)| a.to_bits() == b.to_bits()));
+        let one = apply_with(&op, false);
+        assert!(one
+            .iter()
+            .zip(&five)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        // Plain lanes (no FMA) give the same sums to rounding.
+        let plain = apply_with(&op, true);
+        let norm = one.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let diff = one
+            .iter()
+            .zip(&plain)
+            .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(diff <= 1e-14 * norm, "{diff:e} against {norm:e}");
+    }
+
+    #[test]
+    fn rows_along_z_are_found_when_z_is_numbered_fastest() {
+        let (mut sys, _) = holed_block(false);
+        // Renumber the nodes x slowest, z fastest.
+        let grid: Vec<[i64; 3]> = sys
+            .nodes
+            .iter()
+            .map(|p| [0, 1, 2].map(|a| (p[a] / sys.voxel_size[a]).round() as i64))
+            .collect();
+        let mut order: Vec<usize> = (0..grid.len()).collect();
+        order.sort_by_key(|&n| (grid[n][0], grid[n][1], grid[n][2]));
+        let mut new_index = vec![0u32; order.len()];
+        for (new, &old) in order.iter().enumerate() {
+            new_index[old] = new as u32;
+        }
+        let perm_dof = |d: usize| 3 * new_index[d / 3] as usize + d % 3;
+        sys.nodes = order.iter().map(|&o| sys.nodes[o]).collect();
+        for el in &mut sys.elements {
+            *el = el.map(|n| new_index[n as usize]);
+        }
+        let mut mass = vec![0.0; sys.mass.len()];
+        for (d, &m) in sys.mass.iter().enumerate() {
+            mass[perm_dof(d)] = m;
+        }
+        sys.mass = mass;
+        let mut fixed: Vec<u32> = sys
+            .fixed_dofs
+            .iter()
+            .map(|&d| perm_dof(d as usize) as u32)
+            .collect();
+        fixed.sort_unstable();
+        sys.fixed_dofs = fixed;
+        let mut tri = sprs::TriMat::new((sys.ndof(), sys.ndof()));
+        for (v, (i, j)) in sys.stiffness.iter() {
+            tri.add_triplet(perm_dof(i), perm_dof(j), *v);
+        }
+        sys.stiffness = tri.to_csr();
+        let op = ElementOperator::new(&sys).unwrap();
+        assert_eq!(op.row_axis, 2);
+        assert!(op.band_nodes() > 0);
+        let x = free_random(&sys, 9);
+        let mut y = vec![0.0; sys.ndof()];
+        op.apply(0.9, 40.0, &x, &mut y);
+        let err = error_against_csr(&sys, &op, &x, &y, 0.9, 40.0);
+        assert!(err <= 1e-12, "relative error {err:e}");
     }
 
     #[test]
