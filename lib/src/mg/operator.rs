@@ -561,6 +561,52 @@ mod tests {
     }
 
     #[test]
+    fn rigid_motions_give_no_force_on_a_free_body() {
+        let (mut sys, _) = holed_block(true);
+        sys.fixed_dofs.clear();
+        let op = ElementOperator::new(&sys).unwrap();
+        assert!(op.band_nodes() > 0);
+        let scale = op.k_diag.iter().fold(0.0f64, |m, v| m.max(*v));
+        for mode in 0..6 {
+            // Translations along x, y, z and rotations about them.
+            let x: Vec<f64> = (0..sys.ndof())
+                .map(|d| {
+                    let p = sys.nodes[d / 3];
+                    let c = d % 3;
+                    match mode {
+                        0..=2 => (c == mode) as u8 as f64,
+                        3 => [0.0, -p[2], p[1]][c],
+                        4 => [p[2], 0.0, -p[0]][c],
+                        _ => [-p[1], p[0], 0.0][c],
+                    }
+                })
+                .collect();
+            let mut y = vec![0.0; sys.ndof()];
+            op.apply(1.0, 0.0, &x, &mut y);
+            let xmax = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(
+                ymax <= 1e-12 * scale * xmax,
+                "mode {mode}: |K x| = {ymax:e}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_band_keeps_the_stencil_entries_that_do_not_cancel() {
+        // 153 of the 243 stencil entries are nonzero for a box of any edge
+        // lengths; they fill 75 of the 99 band diagonals.
+        for h in [[1e-3; 3], [3.3e-4, 3.3e-4, 1e-3]] {
+            let ke = brick_stiffness(h, 1e5, 0.45);
+            for axis in 0..3 {
+                let band = Band::new(&ke, axis);
+                assert_eq!(band.terms(), 75);
+                assert_eq!(band.nonzeros(), 153);
+            }
+        }
+    }
+
+    #[test]
     fn matrix_free_apply_equals_assembled_k_one_material() {
         check_against_csr(false);
     }

@@ -130,6 +130,22 @@ impl Band {
         Band { terms }
     }
 
+    /// Band diagonals kept.
+    #[cfg(test)]
+    pub fn terms(&self) -> usize {
+        self.terms.len()
+    }
+
+    /// Distinct nonzero stencil entries: each appears once per period of
+    /// 3 outputs in its diagonal.
+    #[cfg(test)]
+    pub fn nonzeros(&self) -> usize {
+        self.terms
+            .iter()
+            .map(|(_, _, c)| c[..3].iter().filter(|&&v| v != 0.0).count())
+            .sum()
+    }
+
     /// K x on the run's nodes into `out` (3 * len values). Every output
     /// sums its terms in the same order, whatever the run or thread.
     #[inline(always)]
