@@ -443,34 +443,47 @@ impl MgSolver {
         let mut ad = vec![0.0; n];
         if zero_start {
             r.copy_from_slice(b);
-            x.iter_mut().for_each(|v| *v = 0.0);
         } else {
             self.apply(l, x, &mut ad);
             r.par_iter_mut()
                 .zip(b.par_iter().zip(ad.par_iter()))
                 .for_each(|(r, (b, a))| *r = b - a);
         }
-        let mut d: Vec<f64> = r
-            .par_iter()
-            .zip(lv.dinv.par_iter())
-            .map(|(r, di)| r * di / theta)
-            .collect();
+        // The first step; x += d as x = 0 + d when starting from zero.
+        let mut d = vec![0.0; n];
+        d.par_chunks_mut(CHUNK)
+            .zip(x.par_chunks_mut(CHUNK))
+            .zip(r.par_chunks(CHUNK).zip(lv.dinv.par_chunks(CHUNK)))
+            .for_each(|((d, x), (r, dinv))| {
+                for i in 0..d.len() {
+                    d[i] = r[i] * dinv[i] / theta;
+                    x[i] = if zero_start { 0.0 } else { x[i] } + d[i];
+                }
+            });
         let degree = self.hier.settings.degree.max(1);
         for i in 1..=degree {
-            axpy(1.0, &d, x);
             if i == degree && !want_residual {
                 break;
             }
             self.apply(l, &d, &mut ad);
-            axpy(-1.0, &ad, r);
             if i == degree {
+                axpy(-1.0, &ad, r);
                 break;
             }
             let rho_new = 1.0 / (2.0 * sigma - rho);
             let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
-            d.par_iter_mut()
-                .zip(r.par_iter().zip(lv.dinv.par_iter()))
-                .for_each(|(d, (r, di))| *d = c1 * *d + c2 * r * di);
+            // r -= A d, the next direction, and x += it, in one pass.
+            d.par_chunks_mut(CHUNK)
+                .zip(x.par_chunks_mut(CHUNK))
+                .zip(r.par_chunks_mut(CHUNK).zip(ad.par_chunks(CHUNK)))
+                .zip(lv.dinv.par_chunks(CHUNK))
+                .for_each(|(((d, x), (r, ad)), dinv)| {
+                    for i in 0..d.len() {
+                        r[i] -= ad[i];
+                        d[i] = c1 * d[i] + c2 * r[i] * dinv[i];
+                        x[i] += d[i];
+                    }
+                });
             rho = rho_new;
         }
     }
