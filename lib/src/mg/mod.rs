@@ -212,6 +212,18 @@ pub(crate) fn pseudo_random(n: usize, seed: u64) -> Vec<f64> {
         .collect()
 }
 
+/// Component c at point p of rigid motion `mode`: translations along x,
+/// y, z (0-2), then rotations about them (3-5). For the null-space tests.
+#[cfg(test)]
+pub(crate) fn rigid_motion(mode: usize, p: [f64; 3], c: usize) -> f64 {
+    match mode {
+        0..=2 => (c == mode) as u8 as f64,
+        3 => [0.0, -p[2], p[1]][c],
+        4 => [p[2], 0.0, -p[0]][c],
+        _ => [-p[1], p[0], 0.0][c],
+    }
+}
+
 /// Sum of a[i] * b[i] in fixed chunks, added in order: the same bits for
 /// any thread count.
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {

@@ -568,18 +568,8 @@ mod tests {
         assert!(op.band_nodes() > 0);
         let scale = op.k_diag.iter().fold(0.0f64, |m, v| m.max(*v));
         for mode in 0..6 {
-            // Translations along x, y, z and rotations about them.
             let x: Vec<f64> = (0..sys.ndof())
-                .map(|d| {
-                    let p = sys.nodes[d / 3];
-                    let c = d % 3;
-                    match mode {
-                        0..=2 => (c == mode) as u8 as f64,
-                        3 => [0.0, -p[2], p[1]][c],
-                        4 => [p[2], 0.0, -p[0]][c],
-                        _ => [-p[1], p[0], 0.0][c],
-                    }
-                })
+                .map(|d| crate::mg::rigid_motion(mode, sys.nodes[d / 3], d % 3))
                 .collect();
             let mut y = vec![0.0; sys.ndof()];
             op.apply(1.0, 0.0, &x, &mut y);

@@ -143,14 +143,7 @@ fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
                         gi[1] as f64 * h[1],
                         gi[2] as f64 * h[2],
                     ];
-                    let c = d % 3;
-                    match mode {
-                        0..=2 => (c == mode) as u8 as f64,
-                        // Rotations about x, y, z.
-                        3 => [0.0, -p[2], p[1]][c],
-                        4 => [p[2], 0.0, -p[0]][c],
-                        _ => [-p[1], p[0], 0.0][c],
-                    }
+                    crate::mg::rigid_motion(mode, p, d % 3)
                 })
                 .collect();
             let mut y = vec![0.0; n];
