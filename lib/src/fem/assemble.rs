@@ -55,6 +55,10 @@ pub struct Pattern {
     /// ascending (CSR over nodes).
     pub node_nbr_ptr: Vec<usize>,
     pub node_nbrs: Vec<u32>,
+    /// Beside each `node_elems` entry (e, a) of node n: for each corner b
+    /// of element e, the position of its node in n's neighbour list, so
+    /// filling K needs no search.
+    pub corner_slots: Vec<[u16; 8]>,
     /// DOF-level CSR pattern of K.
     pub indptr: Vec<usize>,
     pub indices: Vec<usize>,
@@ -98,6 +102,25 @@ impl Pattern {
             node_nbr_ptr.push(node_nbr_ptr.last().copied().unwrap_or(0) + l.len());
         }
         let node_nbrs: Vec<u32> = nbr_lists.into_iter().flatten().collect();
+        let mut corner_slots = vec![[0u16; 8]; node_elems.len()];
+        let mut too_many = None;
+        for n in 0..n_nodes {
+            let nbrs = &node_nbrs[node_nbr_ptr[n]..node_nbr_ptr[n + 1]];
+            if nbrs.len() > u16::MAX as usize {
+                too_many = Some((n, nbrs.len()));
+                break;
+            }
+            for i in node_elem_ptr[n]..node_elem_ptr[n + 1] {
+                let el = &elements[node_elems[i].0 as usize];
+                for (slot, nb) in corner_slots[i].iter_mut().zip(el) {
+                    // Every corner is in the list: it was built from them.
+                    *slot = nbrs.partition_point(|&m| m < *nb) as u16;
+                }
+            }
+        }
+        if let Some((n, count)) = too_many {
+            bail!("node {n} shares elements with {count} nodes, more than a voxel mesh can (at most 27): the elements overlap");
+        }
         // DOF pattern: a dense 3x3 block per neighbouring node pair.
         let ndof = 3 * n_nodes;
         let mut indptr = Vec::with_capacity(ndof + 1);
@@ -127,6 +150,7 @@ impl Pattern {
             node_elems,
             node_nbr_ptr,
             node_nbrs,
+            corner_slots,
             indptr,
             indices,
         })
@@ -172,17 +196,22 @@ impl Pattern {
             rows.iter_mut().for_each(|v| *v = 0.0);
             let nbrs = &self.node_nbrs[self.node_nbr_ptr[n]..self.node_nbr_ptr[n + 1]];
             let len = 3 * nbrs.len();
-            for &(e, a) in &self.node_elems[self.node_elem_ptr[n]..self.node_elem_ptr[n + 1]] {
+            let entries = self.node_elem_ptr[n]..self.node_elem_ptr[n + 1];
+            for (&(e, a), slots) in self.node_elems[entries.clone()]
+                .iter()
+                .zip(&self.corner_slots[entries])
+            {
                 let el = &elements[e as usize];
                 let ke = matrix(e as usize);
                 let a = a as usize;
-                for (b, &nb) in el.iter().enumerate() {
-                    // nb is a neighbour of n by construction (the pattern
-                    // was built from these elements); a miss would add
-                    // stiffness into the wrong entry, so it is a bug.
-                    let k = nbrs
-                        .binary_search(&nb)
-                        .expect("element node missing from the sparsity pattern: the pattern was built from other elements");
+                for (b, (&nb, &slot)) in el.iter().zip(slots).enumerate() {
+                    // A pattern built from other elements would add
+                    // stiffness into the wrong entry: that is a bug.
+                    let k = slot as usize;
+                    assert!(
+                        nbrs.get(k) == Some(&nb),
+                        "element node missing from the sparsity pattern: the pattern was built from other elements"
+                    );
                     for r in 0..3 {
                         let krow = &ke[3 * a + r];
                         let out = &mut rows[r * len + 3 * k..r * len + 3 * k + 3];
