@@ -211,6 +211,23 @@ pub struct SolverReport {
     pub setup_seconds: f64,
 }
 
+impl SolverReport {
+    /// One log line of the multigrid solves (None for direct).
+    pub fn mg_summary(&self) -> Option<String> {
+        (self.method == "mg").then(|| {
+            format!(
+                "mg: {} solves, {} PCG iterations (at most {} in one), largest relative residual {:.2e}; setup {:.3} s, solves {:.3} s",
+                self.solves,
+                self.iterations,
+                self.max_iterations,
+                self.residual,
+                self.setup_seconds,
+                self.seconds
+            )
+        })
+    }
+}
+
 /// Spring kinds of the paper's section 4.1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 #[repr(u8)]

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use sprs::CsMat;
 
 pub use crate::fem::free::{FreeSystem, Stiffness};
-use crate::model::Frame;
+use crate::model::{Energy, Frame};
 use scenario::{Law, Scenario};
 
 // ---------------------------------------------------------------------------
@@ -252,6 +252,27 @@ pub struct RunStats {
     pub stable_dt: Option<f64>,
 }
 
+impl std::fmt::Display for RunStats {
+    /// One log line: counts, and where the time went.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} steps, {} frames: setup {:.3} s, steps {:.3} s ({:.3e} s/step), frames {:.3} s ({:.3e} s/frame)",
+            self.steps,
+            self.frames,
+            self.setup_seconds,
+            self.step_seconds,
+            self.step_seconds / self.steps.max(1) as f64,
+            self.frame_seconds,
+            self.frame_seconds / self.frames.max(1) as f64,
+        )?;
+        if let Some(d) = self.stable_dt {
+            write!(f, ", stable dt {d:.3e} s")?;
+        }
+        Ok(())
+    }
+}
+
 /// The initial state on the free DOFs (uniform displacement/velocity plus
 /// an optional static pre-deformation).
 pub fn initial_state(
@@ -294,6 +315,34 @@ pub fn static_solve(
     let mut f = vec![0.0; sys.n()];
     loads.force_into(t, &mut f);
     solve_fresh(factorizer.factor(sys, 1.0, 0.0)?.as_ref(), &f)
+}
+
+/// The static response to the loads at t = 0 as one frame at rest: full
+/// node displacements, their stress, and the strain energy (equal to the
+/// work of a quasi-static load).
+pub fn static_frame(
+    sys: &FreeSystem,
+    loads: &LoadSet,
+    factorizer: &dyn Factorizer,
+    out: &direct::Output,
+) -> Result<Frame> {
+    let u = static_solve(sys, loads, 0.0, factorizer)?;
+    let mut scratch = vec![0.0; sys.n()];
+    let strain = sys.strain(&u, &mut scratch);
+    let displacement = sys.expand(&u);
+    Ok(Frame {
+        time: 0.0,
+        stress: (out.stress)(&displacement),
+        velocity: out
+            .with_velocity
+            .then(|| vec![[0.0; 3]; displacement.len()]),
+        displacement,
+        energy: Energy {
+            strain,
+            external_work: strain,
+            ..Default::default()
+        },
+    })
 }
 
 #[cfg(test)]
