@@ -77,6 +77,56 @@ pub fn vec3(s: &str) -> Result<[f64; 3], String> {
     Ok([number(x)?, number(y)?, number(z)?])
 }
 
+/// A voxel size X,Y,Z in metres: three positive lengths, none over 10 cm
+/// (larger ones are millimetres given as metres).
+pub fn spacing(s: &str) -> Result<[f64; 3], String> {
+    let v = vec3(s)?;
+    if v.iter().any(|&x| x <= 0.0) {
+        return Err(format!(
+            "expected three positive lengths in metres, found {s:?}"
+        ));
+    }
+    if v.iter().any(|&x| x > 0.1) {
+        return Err(format!(
+            "{s:?} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)"
+        ));
+    }
+    Ok(v)
+}
+
+/// Three comma-separated voxel indices (non-negative integers) X,Y,Z.
+pub fn index3(s: &str) -> Result<[usize; 3], String> {
+    let bad = || format!("expected three comma-separated integers X,Y,Z >= 0, found {s:?}");
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [x, y, z] = parts[..] else {
+        return Err(bad());
+    };
+    let int = |t: &str| t.parse::<usize>().map_err(|_| bad());
+    Ok([int(x)?, int(y)?, int(z)?])
+}
+
+/// Three comma-separated positive integers X,Y,Z (a volume's size).
+pub fn dims3(s: &str) -> Result<[usize; 3], String> {
+    let d = index3(s)?;
+    if d.contains(&0) {
+        return Err(format!("expected three sizes of at least 1, found {s:?}"));
+    }
+    Ok(d)
+}
+
+/// An interval LO,HI of finite numbers with LO <= HI.
+pub fn interval(s: &str) -> Result<(f64, f64), String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [lo, hi] = parts[..] else {
+        return Err(format!("expected LO,HI, found {s:?}"));
+    };
+    let (lo, hi) = (number(lo)?, number(hi)?);
+    if lo > hi {
+        return Err(format!("expected LO <= HI, found {s:?}"));
+    }
+    Ok((lo, hi))
+}
+
 /// A tilt AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or
 /// 1,1,0,25): a non-zero axis and the angle in degrees.
 pub fn tilt(s: &str) -> Result<([f64; 3], f64), String> {
@@ -431,6 +481,25 @@ mod tests {
         assert_eq!(tilt("1,1,0,25"), Ok(([1.0, 1.0, 0.0], 25.0)));
         for bad in ["w,10", "0,0,0,5", "x", "x,inf", "1,2,3", "x,30,1"] {
             assert!(tilt(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn volume_parsers_check_what_a_volume_needs() {
+        assert_eq!(spacing("3.3e-4,3.3e-4,1e-3"), Ok([3.3e-4, 3.3e-4, 1e-3]));
+        for bad in ["1,1,1", "0,1e-3,1e-3", "-1e-3,1e-3,1e-3", "1e-3,1e-3"] {
+            assert!(spacing(bad).is_err(), "{bad}");
+        }
+        assert_eq!(index3("0, 12,3"), Ok([0, 12, 3]));
+        for bad in ["1,2", "1,-2,3", "1,2.5,3", "a,b,c"] {
+            assert!(index3(bad).is_err(), "{bad}");
+        }
+        assert_eq!(dims3("256,256,1"), Ok([256, 256, 1]));
+        assert!(dims3("256,0,1").is_err());
+        assert_eq!(interval("-1,1"), Ok((-1.0, 1.0)));
+        assert_eq!(interval("2,2"), Ok((2.0, 2.0)));
+        for bad in ["5,1", "1", "1,2,3", "nan,1"] {
+            assert!(interval(bad).is_err(), "{bad}");
         }
     }
 

@@ -60,8 +60,8 @@ struct Args {
     #[arg(long)]
     raw: bool,
     /// Raw volume size X,Y,Z in voxels.
-    #[arg(long, value_name = "X,Y,Z")]
-    dims: Option<String>,
+    #[arg(long, value_name = "X,Y,Z", value_parser = voxsim_cli::dims3)]
+    dims: Option<[usize; 3]>,
     /// Raw sample type: u8, u16, i16 or f32.
     #[arg(long, default_value = "u16")]
     dtype: String,
@@ -69,8 +69,8 @@ struct Args {
     #[arg(long, value_enum, default_value_t = Endian::Little)]
     endian: Endian,
     /// Voxel size X,Y,Z in metres (when the input does not record one).
-    #[arg(long, value_name = "X,Y,Z")]
-    spacing: Option<String>,
+    #[arg(long, value_name = "X,Y,Z", value_parser = voxsim_cli::spacing)]
+    spacing: Option<[f64; 3]>,
     /// Classification method.
     #[arg(long, value_enum, default_value_t = MethodArg::Fcm)]
     method: MethodArg,
@@ -84,14 +84,14 @@ struct Args {
     #[arg(long)]
     classes: Option<usize>,
     /// Seed voxel x,y,z (indices along x, y, z of the input).
-    #[arg(long, value_name = "X,Y,Z", conflicts_with_all = ["class", "range"])]
-    seed: Option<String>,
+    #[arg(long, value_name = "X,Y,Z", conflicts_with_all = ["class", "range"], value_parser = voxsim_cli::index3)]
+    seed: Option<[usize; 3]>,
     /// Target class index (0 = darkest).
     #[arg(long, conflicts_with = "range")]
     class: Option<usize>,
     /// Target intensity range LO,HI: classes whose centre lies in it.
-    #[arg(long, value_name = "LO,HI")]
-    range: Option<String>,
+    #[arg(long, value_name = "LO,HI", value_parser = voxsim_cli::interval)]
+    range: Option<(f64, f64)>,
     /// Opening radius in voxels (0 = none).
     #[arg(long = "open", default_value_t = 1)]
     open_radius: usize,
@@ -106,8 +106,8 @@ struct Args {
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=100))]
     spatial: u16,
     /// Histogram bins.
-    #[arg(long, default_value_t = 256)]
-    bins: usize,
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=65536))]
+    bins: u32,
     /// Do not store /membership.
     #[arg(long)]
     no_membership: bool,
@@ -120,18 +120,6 @@ fn main() {
     app::run("vx-segment", try_main)
 }
 
-fn parse_list<T: std::str::FromStr>(opt: &str, s: &str, n: usize) -> anyhow::Result<Vec<T>> {
-    let v: Vec<T> = s
-        .split(',')
-        .map(|t| t.trim().parse::<T>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| anyhow!("{opt}: expected {n} comma-separated numbers, found \"{s}\""))?;
-    if v.len() != n {
-        voxsim_cli::usage_bail!("{opt}: expected {n} comma-separated numbers, found \"{s}\"");
-    }
-    Ok(v)
-}
-
 fn is_nifti(p: &Path) -> bool {
     let n = p.to_string_lossy().to_ascii_lowercase();
     n.ends_with(".nii") || n.ends_with(".nii.gz")
@@ -139,21 +127,6 @@ fn is_nifti(p: &Path) -> bool {
 
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     // Validate options before any work.
-    let spacing_opt = match &args.spacing {
-        Some(s) => {
-            let v: Vec<f64> = parse_list("--spacing", s, 3)?;
-            if v.iter().any(|x| !x.is_finite() || *x <= 0.0) {
-                voxsim_cli::usage_bail!(
-                    "--spacing: expected 3 positive lengths in metres, found \"{s}\""
-                );
-            }
-            if v.iter().any(|x| *x > 0.1) {
-                voxsim_cli::usage_bail!("--spacing: {s} is more than 10 cm per voxel; give metres (e.g. 0.00033,0.00033,0.001)");
-            }
-            Some([v[0], v[1], v[2]])
-        }
-        None => None,
-    };
     let method = match args.method {
         MethodArg::Fcm => Method::Fcm,
         MethodArg::Otsu => Method::Otsu,
@@ -162,25 +135,17 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             _ => voxsim_cli::usage_bail!("--method threshold needs --low A and --high B"),
         },
     };
-    let selection = if let Some(s) = &args.seed {
-        let v: Vec<usize> = parse_list("--seed", s, 3)?;
-        Selection::Seed([v[0], v[1], v[2]])
+    let selection = if let Some(seed) = args.seed {
+        Selection::Seed(seed)
     } else if let Some(k) = args.class {
         Selection::Class(k)
-    } else if let Some(r) = &args.range {
-        let v: Vec<f64> = parse_list("--range", r, 2)?;
-        if v[0].is_nan() || v[1].is_nan() || v[0] > v[1] {
-            voxsim_cli::usage_bail!("--range: expected LO <= HI, found \"{r}\"");
-        }
-        Selection::Range(v[0], v[1])
+    } else if let Some((lo, hi)) = args.range {
+        Selection::Range(lo, hi)
     } else if matches!(method, Method::Threshold { .. }) {
         Selection::Class(1)
     } else {
         bail!("choose the target object with --seed X,Y,Z, --class K or --range LO,HI");
     };
-    if args.bins < 16 || args.bins > 65536 {
-        voxsim_cli::usage_bail!("--bins: expected 16..65536, found {}", args.bins);
-    }
 
     // Read.
     let (vol, input_files): (volume::Volume, Vec<PathBuf>) = if args.raw {
@@ -192,19 +157,12 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         }
         let dims = args
             .dims
-            .as_deref()
             .ok_or_else(|| voxsim_cli::usage_err!("--raw needs --dims X,Y,Z"))?;
-        let d: Vec<usize> = parse_list("--dims", dims, 3)?;
         let dtype: volume::Dtype = args
             .dtype
             .parse()
             .map_err(|e| voxsim_cli::usage_err!("--dtype: {e}"))?;
-        let v = volume::read_raw(
-            &args.inputs[0],
-            [d[0], d[1], d[2]],
-            dtype,
-            args.endian == Endian::Big,
-        )?;
+        let v = volume::read_raw(&args.inputs[0], dims, dtype, args.endian == Endian::Big)?;
         (v, args.inputs.clone())
     } else if args.inputs.len() == 1 && is_nifti(&args.inputs[0]) {
         (volume::read_nifti(&args.inputs[0])?, args.inputs.clone())
@@ -218,7 +176,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         };
         (volume::read_slices(&files)?, files)
     };
-    let spacing = match (vol.spacing, spacing_opt) {
+    let spacing = match (vol.spacing, args.spacing) {
         (_, Some(s)) => s,
         (Some(s), None) => s,
         (None, None) => bail!(
@@ -233,7 +191,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         method: method.clone(),
         classes: args.classes,
         selection,
-        bins: args.bins,
+        bins: args.bins as usize,
         spatial: args.spatial as usize,
         open_radius: args.open_radius,
         close_radius: args.close_radius,
