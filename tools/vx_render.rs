@@ -203,18 +203,9 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     let Some(scale) = scale else {
         bail!("{}: the hierarchy has no levels", args.hierarchy.display())
     };
-    let level: &Level = hierarchy.level(scale).ok_or_else(|| {
-        let have: Vec<String> = hierarchy
-            .levels
-            .iter()
-            .map(|l| l.scale.to_string())
-            .collect();
-        anyhow::anyhow!(
-            "{}: no level {scale} (levels: {}); choose --level",
-            args.hierarchy.display(),
-            have.join(", ")
-        )
-    })?;
+    let level: &Level = hierarchy
+        .require_level(scale)
+        .map_err(|e| anyhow::anyhow!("{}: {e}; choose --level", args.hierarchy.display()))?;
     if let (Some(h), Some(t)) = (&header, &args.trajectory) {
         if h.level != scale
             || h.n_nodes != level.nodes.len()

@@ -60,6 +60,18 @@ impl Hierarchy {
     pub fn level(&self, scale: u32) -> Option<&Level> {
         self.levels.iter().find(|l| l.scale == scale)
     }
+
+    /// The level of voxel size `scale`, or an error listing the levels
+    /// there are.
+    pub fn require_level(&self, scale: u32) -> anyhow::Result<&Level> {
+        self.level(scale).ok_or_else(|| {
+            let have: Vec<String> = self.levels.iter().map(|l| l.scale.to_string()).collect();
+            anyhow::anyhow!(
+                "no level {scale} (the hierarchy has levels {})",
+                have.join(", ")
+            )
+        })
+    }
 }
 
 /// Corner offsets (di, dj, dk) of a voxel in VTK_HEXAHEDRON order: the node

@@ -138,19 +138,9 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     }
     let prov = ctx.provenance(&inputs)?;
     let hierarchy = voxsim::io::hierarchy::read(&s.input)?;
-    let Some(level) = hierarchy.level(s.level) else {
-        let have: Vec<String> = hierarchy
-            .levels
-            .iter()
-            .map(|l| l.scale.to_string())
-            .collect();
-        bail!(
-            "{}: no level {} (the hierarchy has levels {}); choose one with --level",
-            s.input.display(),
-            s.level,
-            have.join(", ")
-        );
-    };
+    let level = hierarchy
+        .require_level(s.level)
+        .map_err(|e| anyhow::anyhow!("{}: {e}; choose one with --level", s.input.display()))?;
     let full;
     let level = if args.fem.coarse_material == CoarseMaterial::Full && !level.fraction.is_empty() {
         full = voxsim::model::Level {
