@@ -13,10 +13,11 @@
 //! (j counts the row's DOFs; line_l is the neighbour row's node beside the
 //! row's first node). The coefficients repeat with period 3 in j, so 12
 //! outputs (4 nodes, 3 vectors of 4) take each coefficient vector once and
-//! read x by contiguous windows: no gather, no scatter, and the compiler
-//! vectorizes it. That is about half the arithmetic of applying the 8
-//! element matrices and none of the index traffic. Nodes on the surface or
-//! between materials keep the element sum (`ElementOperator`).
+//! read x by contiguous windows: no gather, no scatter. The vectors are
+//! explicit ([`Lanes`]): LLVM does not form them from the loop-carried
+//! sums. That is about half the arithmetic of applying the 8 element
+//! matrices and none of the index traffic. Nodes on the surface or between
+//! materials keep the element sum (`ElementOperator`).
 //!
 //! Each output sums its terms in one fixed order whatever the run, block
 //! or thread it falls in, so results do not depend on the thread count.
