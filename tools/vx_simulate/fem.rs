@@ -9,7 +9,7 @@ use voxsim::io::trajectory::TrajectoryWriter;
 use voxsim::model::{Frame, Precision, StressField, TrajectoryHeader};
 use voxsim_cli::Context;
 
-use crate::{modal, Args};
+use crate::{modal, Args, Method};
 
 /// Streams frames into the trajectory writer.
 struct WriterSink(TrajectoryWriter);
@@ -50,7 +50,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
 pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let s = &args.shared;
     let method = args.method.name();
-    if method != "modal" {
+    if args.method != Method::Modal {
         for (flag, given) in [
             ("--modes", args.modes.is_some()),
             ("--static-correction", args.static_correction),
@@ -64,14 +64,17 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             }
         }
     }
-    let scheme = match (&s.scheme, method) {
+    let scheme = match (&s.scheme, args.method) {
         (None, _) => Scheme::Newmark,
-        (Some(name), "direct") => Scheme::parse(name)?,
+        (Some(name), Method::Direct) => Scheme::parse(name)?,
         (Some(_), m) => {
-            voxsim_cli::usage_bail!("--scheme applies to --method direct only (found --method {m})")
+            voxsim_cli::usage_bail!(
+                "--scheme applies to --method direct only (found --method {})",
+                m.name()
+            )
         }
     };
-    if method == "modal" && args.modes.is_none() {
+    if args.method == Method::Modal && args.modes.is_none() {
         voxsim_cli::usage_bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
     }
     let sc = load_scenario(args)?;
@@ -80,13 +83,13 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let (mut sys, k_rows) = voxsim::io::system::read_without_stiffness(&s.input, 256)?;
     // The explicit scheme solves nothing; its stability bound reads the
     // assembled K.
-    let asked = if scheme == Scheme::Central && method == "direct" {
+    let asked = if scheme == Scheme::Central && args.method == Method::Direct {
         SolverKind::Direct
     } else {
         args.solver.kind()
     };
     let n_free = sys.ndof() - sys.fixed_dofs.len();
-    let kind = if method == "direct" && asked.resolve(n_free) == SolverKind::Mg {
+    let kind = if args.method == Method::Direct && asked.resolve(n_free) == SolverKind::Mg {
         // Every step solves with one matrix: auto weighs one factor for all.
         if asked == SolverKind::Auto {
             sys.stiffness = voxsim::io::system::read_stiffness(&s.input, sys.ndof())?;
@@ -106,10 +109,10 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let header = TrajectoryHeader {
         level: sys.level,
         method: method.to_string(),
-        scheme: match method {
-            "direct" => scheme.name().to_string(),
-            "modal" => "modal-exact".to_string(),
-            _ => String::new(),
+        scheme: match args.method {
+            Method::Direct => scheme.name().to_string(),
+            Method::Modal => "modal-exact".to_string(),
+            Method::Static => String::new(),
         },
         n_nodes: sys.nodes.len(),
         n_elements: sys.elements.len(),
@@ -117,7 +120,7 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         precision,
         with_velocity: s.with_velocity,
     };
-    let frames = if method == "static" {
+    let frames = if args.method == Method::Static {
         1
     } else {
         sc.steps() / sc.frame_every.max(1) + 1
@@ -162,8 +165,8 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         stress: &stress_fn,
     };
     let bar = ctx.spinner(&format!("{method} solve"));
-    let stats = match method {
-        "static" => {
+    let stats = match args.method {
+        Method::Static => {
             let t0 = std::time::Instant::now();
             let frame = voxsim::dynamics::static_frame(&free, &loads, factorizer, &out)
                 .with_context(|| s.input.display().to_string())?;
@@ -171,11 +174,11 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             log::info!("static solve: {:.3} s", t0.elapsed().as_secs_f64());
             None
         }
-        "direct" => Some(
+        Method::Direct => Some(
             direct::simulate(&free, &loads, &sc, scheme, factorizer, out, &mut sink)
                 .with_context(|| s.input.display().to_string())?,
         ),
-        _ => Some(modal::run(
+        Method::Modal => Some(modal::run(
             args, &sys, &free, &loads, &sc, factorizer, out, &mut sink,
         )?),
     };

@@ -102,7 +102,7 @@ struct Args {
 }
 voxsim_cli::impl_has_common!(Args);
 
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 enum Method {
     Static,
     Direct,

@@ -274,9 +274,8 @@ impl ElementOperator {
             let s = 3 * (n - lo) as usize;
             out[s..s + 3].fill(0.0);
         }
-        // The rest: each node sums its cells' K_e rows times the cells'
-        // displacements, in ascending element order (K_e is symmetric, so
-        // its rows of a corner are that corner's force rows).
+        // The rest: each node sums, in ascending element order, its cells'
+        // K_e rows of its corner times the cells' displacements.
         for &(e, mask) in &range.rest_elements {
             let el = &self.elements[e as usize];
             let ke = &self.matrices[self.element_material[e as usize] as usize];
