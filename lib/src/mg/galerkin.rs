@@ -319,6 +319,23 @@ impl BlockCsr {
             });
     }
 
+    /// The diagonal 3x3 block of each node from values by blocks
+    /// ([`BlockCsr::to_blocks`]).
+    pub fn diagonal_blocks(&self, blocks: &[f64]) -> Vec<[f64; 9]> {
+        (0..self.block_ptr.len() - 1)
+            .map(|i| {
+                let row = self.block_ptr[i]..self.block_ptr[i + 1];
+                match self.block_cols[row.clone()].binary_search(&(i as u32)) {
+                    Ok(p) => {
+                        let p = row.start + p;
+                        blocks[9 * p..9 * p + 9].try_into().expect("9 values")
+                    }
+                    Err(_) => [0.0; 9],
+                }
+            })
+            .collect()
+    }
+
     /// Diagonal of values `a`.
     pub fn diagonal(&self, a: &[f64]) -> Vec<f64> {
         (0..self.n())

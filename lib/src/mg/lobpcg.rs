@@ -251,9 +251,11 @@ fn timed<T>(acc: &mut f64, f: impl FnOnce() -> T) -> T {
 /// prolonged to the fine level; pseudo-random vectors without one.
 fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
     let n = hier.fine.ndof();
-    // The finest coarse level small enough to factor at once.
+    // The finest coarse level of at most 10,000 DOFs: at the phantom's
+    // finest level the 31k-DOF level's start took 4.3 s and saved no
+    // iteration over the 5.7k-DOF level's (0.4 s).
     let level = (1..hier.n_levels())
-        .find(|&l| 3 * hier.grids[l].n_nodes() <= 60_000 && 3 * hier.grids[l].n_nodes() > 4 * m);
+        .find(|&l| 3 * hier.grids[l].n_nodes() <= 10_000 && 3 * hier.grids[l].n_nodes() > 4 * m);
     let Some(l) = level else {
         let r = super::pseudo_random(n * m, 1);
         return Ok(Mat::from_fn(n, m, |i, j| {
@@ -264,6 +266,7 @@ fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
             }
         }));
     };
+    let t0 = Instant::now();
     let csr = &hier.coarse[l - 1];
     let kvals = csr.combine(1.0, 0.0);
     let chol = super::factor_coarse(&csr.to_csmat(&kvals))
@@ -282,6 +285,10 @@ fn coarse_start(hier: &MgHierarchy, m: usize) -> Result<Mat<f64>> {
         |x| chol.solve_in_place(x),
         |x, y| csr.mul_into(&csr.m, x, y),
     )?;
+    log::debug!(
+        "LOBPCG start: {m} eigenvectors of coarse level {l} ({nc} DOFs) in {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
     let mut start = Mat::<f64>::zeros(n, m);
     for (j, v) in pairs.vectors.iter().enumerate().take(m) {
         let mut cur = v.clone();
@@ -324,6 +331,7 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
     }
     let t_start = Instant::now();
     let prec = MgSolver::new(hier.clone(), 1.0, 0.0, 1e-8, 1)?;
+    log::debug!("LOBPCG: V-cycle set up in {:.2} s", prec.setup_seconds);
     let fine = &hier.fine;
     let mass: Vec<f64> = (0..n)
         .map(|d| if fine.free[d] { fine.mass[d] } else { 0.0 })

@@ -12,8 +12,10 @@
 //!   ([`galerkin`]). K and M are kept apart, so `a K + b M` for any shift
 //!   (Newmark's K_eff, the paper's K*) costs no new setup but the
 //!   smoother's eigenvalue estimate and the coarsest factor.
-//! - Smoother: Chebyshev polynomial in D^-1 A (degree 2, on
-//!   [0.1, 1.1] x the Lanczos estimate of its top eigenvalue): symmetric, so
+//! - Smoother: Chebyshev polynomial in D^-1 A, D the 3x3 diagonal block
+//!   of each node (degree 2, on [0.1, 1.1] x the Lanczos estimate of its
+//!   top eigenvalue; the node blocks take 19 PCG iterations at the
+//!   phantom's finest level where the scalar diagonal took 22): symmetric, so
 //!   a V-cycle with the same smoother before and after is a valid CG
 //!   preconditioner; thread-parallel and the same bits for any thread
 //!   count (every reduction sums fixed-size chunks in order).
@@ -171,7 +173,10 @@ struct ShiftedLevel {
     /// The same values by node blocks (`BlockCsr::to_blocks`), for the
     /// cycle's products.
     blocks: Vec<f64>,
-    dinv: Vec<f64>,
+    /// The smoother's D: each node's 3x3 diagonal block (rows and columns
+    /// of inactive DOFs zero), and its inverse.
+    dblocks: Vec<[f64; 9]>,
+    dinv: Vec<[f64; 9]>,
     lambda_max: f64,
 }
 
@@ -276,23 +281,23 @@ impl MgSolver {
         let mut levels = Vec::with_capacity(hier.n_levels());
         // Fine level: matrix-free.
         let fine = &hier.fine;
-        let fine_diag: Vec<f64> = (0..fine.ndof())
-            .map(|d| a * fine.k_diag[d] + b * fine.mass[d])
-            .collect();
+        let dblocks = fine.diagonal_blocks(a, b);
         levels.push(ShiftedLevel {
             values: Vec::new(),
             blocks: Vec::new(),
-            dinv: inverse(&fine_diag),
+            dinv: dblocks.iter().map(block_inverse).collect(),
+            dblocks,
             lambda_max: 0.0,
         });
         for csr in &hier.coarse {
             let values = csr.combine(a, b);
-            let diag = csr.diagonal(&values);
             let blocks = csr.to_blocks(&values);
+            let dblocks = csr.diagonal_blocks(&blocks);
             levels.push(ShiftedLevel {
                 values,
                 blocks,
-                dinv: inverse(&diag),
+                dinv: dblocks.iter().map(block_inverse).collect(),
+                dblocks,
                 lambda_max: 0.0,
             });
         }
@@ -363,26 +368,30 @@ impl MgSolver {
     /// product (the estimate approaches it from below).
     fn estimate_lambda_max(&self, l: usize) -> f64 {
         let n = self.ndof(l);
-        let dinv = &self.levels[l].dinv;
+        let lv = &self.levels[l];
         let steps = 12.min(n);
         // Deterministic start: a smooth-free pattern on the active DOFs.
         let mut v: Vec<f64> = (0..n)
             .map(|i| {
-                if dinv[i] == 0.0 {
+                if lv.dinv[i / 3][4 * (i % 3)] == 0.0 {
                     0.0
                 } else {
                     1.0 + ((i * 7919) % 17) as f64 / 17.0
                 }
             })
             .collect();
+        // sqrt(x^T D x).
         let dnorm = |x: &[f64]| -> f64 {
             let parts: Vec<f64> = x
-                .par_chunks(CHUNK)
-                .zip(dinv.par_chunks(CHUNK))
-                .map(|(x, di)| {
-                    x.iter()
-                        .zip(di)
-                        .map(|(x, d)| if *d == 0.0 { 0.0 } else { x * x / d })
+                .par_chunks(3 * NODE_CHUNK)
+                .zip(lv.dblocks.par_chunks(NODE_CHUNK))
+                .map(|(x, blocks)| {
+                    x.chunks_exact(3)
+                        .zip(blocks)
+                        .map(|(x, d)| {
+                            let dx = block_mul(d, x);
+                            x[0] * dx[0] + x[1] * dx[1] + x[2] * dx[2]
+                        })
                         .sum::<f64>()
                 })
                 .collect();
@@ -401,12 +410,23 @@ impl MgSolver {
             self.apply(l, &v, &mut av);
             let alpha = dot(&av, &v);
             // w = D^-1 A v - alpha v - beta v_prev
-            let mut w: Vec<f64> = av
-                .par_iter()
-                .zip(dinv.par_iter())
-                .zip(v.par_iter().zip(v_prev.par_iter()))
-                .map(|((a, d), (x, xp))| a * d - alpha * x - beta_prev * xp)
-                .collect();
+            let mut w = vec![0.0; n];
+            w.par_chunks_mut(3 * NODE_CHUNK)
+                .zip(av.par_chunks(3 * NODE_CHUNK))
+                .zip(
+                    v.par_chunks(3 * NODE_CHUNK)
+                        .zip(v_prev.par_chunks(3 * NODE_CHUNK)),
+                )
+                .zip(lv.dinv.par_chunks(NODE_CHUNK))
+                .for_each(|(((w, av), (v, vp)), dinv)| {
+                    for (k, di) in dinv.iter().enumerate() {
+                        let z = block_mul(di, &av[3 * k..3 * k + 3]);
+                        for c in 0..3 {
+                            let i = 3 * k + c;
+                            w[i] = z[c] - alpha * v[i] - beta_prev * vp[i];
+                        }
+                    }
+                });
             alphas.push(alpha);
             let beta = dnorm(&w);
             if beta <= 1e-14 * alpha.abs() {
@@ -463,13 +483,20 @@ impl MgSolver {
         }
         // The first step; x += d as x = 0 + d when starting from zero.
         let mut d = vec![0.0; n];
-        d.par_chunks_mut(CHUNK)
-            .zip(x.par_chunks_mut(CHUNK))
-            .zip(r.par_chunks(CHUNK).zip(lv.dinv.par_chunks(CHUNK)))
+        d.par_chunks_mut(3 * NODE_CHUNK)
+            .zip(x.par_chunks_mut(3 * NODE_CHUNK))
+            .zip(
+                r.par_chunks(3 * NODE_CHUNK)
+                    .zip(lv.dinv.par_chunks(NODE_CHUNK)),
+            )
             .for_each(|((d, x), (r, dinv))| {
-                for i in 0..d.len() {
-                    d[i] = r[i] * dinv[i] / theta;
-                    x[i] = if zero_start { 0.0 } else { x[i] } + d[i];
+                for (k, di) in dinv.iter().enumerate() {
+                    let z = block_mul(di, &r[3 * k..3 * k + 3]);
+                    for c in 0..3 {
+                        let i = 3 * k + c;
+                        d[i] = z[c] / theta;
+                        x[i] = if zero_start { 0.0 } else { x[i] } + d[i];
+                    }
                 }
             });
         let degree = self.hier.settings.degree.max(1);
@@ -485,15 +512,24 @@ impl MgSolver {
             let rho_new = 1.0 / (2.0 * sigma - rho);
             let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
             // r -= A d, the next direction, and x += it, in one pass.
-            d.par_chunks_mut(CHUNK)
-                .zip(x.par_chunks_mut(CHUNK))
-                .zip(r.par_chunks_mut(CHUNK).zip(ad.par_chunks(CHUNK)))
-                .zip(lv.dinv.par_chunks(CHUNK))
+            d.par_chunks_mut(3 * NODE_CHUNK)
+                .zip(x.par_chunks_mut(3 * NODE_CHUNK))
+                .zip(
+                    r.par_chunks_mut(3 * NODE_CHUNK)
+                        .zip(ad.par_chunks(3 * NODE_CHUNK)),
+                )
+                .zip(lv.dinv.par_chunks(NODE_CHUNK))
                 .for_each(|(((d, x), (r, ad)), dinv)| {
-                    for i in 0..d.len() {
+                    for i in 0..r.len() {
                         r[i] -= ad[i];
-                        d[i] = c1 * d[i] + c2 * r[i] * dinv[i];
-                        x[i] += d[i];
+                    }
+                    for (k, di) in dinv.iter().enumerate() {
+                        let z = block_mul(di, &r[3 * k..3 * k + 3]);
+                        for c in 0..3 {
+                            let i = 3 * k + c;
+                            d[i] = c1 * d[i] + c2 * z[c];
+                            x[i] += d[i];
+                        }
                     }
                 });
             rho = rho_new;
@@ -643,10 +679,53 @@ impl MgSolver {
     }
 }
 
-fn inverse(d: &[f64]) -> Vec<f64> {
-    d.iter()
-        .map(|&v| if v > 0.0 { 1.0 / v } else { 0.0 })
-        .collect()
+/// Nodes per task of the smoother's node-block loops.
+const NODE_CHUNK: usize = 1024;
+
+/// A 3x3 row-major block times a 3-vector.
+fn block_mul(b: &[f64; 9], x: &[f64]) -> [f64; 3] {
+    [
+        b[0] * x[0] + b[1] * x[1] + b[2] * x[2],
+        b[3] * x[0] + b[4] * x[1] + b[5] * x[2],
+        b[6] * x[0] + b[7] * x[1] + b[8] * x[2],
+    ]
+}
+
+/// The inverse of a node's diagonal block on its active DOFs (positive
+/// diagonal), zero in the rows and columns of the others. A block that is
+/// not invertible there (it never is in a definite system) falls back to
+/// the inverse of its diagonal.
+fn block_inverse(b: &[f64; 9]) -> [f64; 9] {
+    let active = [b[0] > 0.0, b[4] > 0.0, b[8] > 0.0];
+    let m = nalgebra::Matrix3::from_fn(|r, c| {
+        if active[r] && active[c] {
+            b[3 * r + c]
+        } else if r == c {
+            1.0
+        } else {
+            0.0
+        }
+    });
+    let mut out = [0.0; 9];
+    match m.try_inverse() {
+        Some(inv) => {
+            for r in 0..3 {
+                for c in 0..3 {
+                    if active[r] && active[c] {
+                        out[3 * r + c] = inv[(r, c)];
+                    }
+                }
+            }
+        }
+        None => {
+            for r in 0..3 {
+                if active[r] {
+                    out[4 * r] = 1.0 / b[4 * r];
+                }
+            }
+        }
+    }
+    out
 }
 
 #[cfg(test)]

@@ -231,6 +231,35 @@ impl ElementOperator {
         d
     }
 
+    /// The 3x3 diagonal block of a K + b M per node, row-major, with the
+    /// rows and columns of fixed DOFs zero.
+    pub fn diagonal_blocks(&self, a: f64, b: f64) -> Vec<[f64; 9]> {
+        (0..self.n_nodes)
+            .into_par_iter()
+            .map(|n| {
+                let mut out = [0.0; 9];
+                for &(e, c) in self.node_elements(n) {
+                    let ke = &self.matrices[self.element_material[e as usize] as usize];
+                    let c = 3 * c as usize;
+                    for r in 0..3 {
+                        for s in 0..3 {
+                            out[3 * r + s] += a * ke[c + r][c + s];
+                        }
+                    }
+                }
+                for r in 0..3 {
+                    out[4 * r] += b * self.mass[3 * n + r];
+                    for s in 0..3 {
+                        if !self.free[3 * n + r] || !self.free[3 * n + s] {
+                            out[3 * r + s] = 0.0;
+                        }
+                    }
+                }
+                out
+            })
+            .collect()
+    }
+
     /// y = a K x + b M x on the free DOFs (x must be zero at fixed DOFs; y
     /// is zero there).
     pub fn apply(&self, a: f64, b: f64, x: &[f64], y: &mut [f64]) {
@@ -431,6 +460,23 @@ mod tests {
             if !fixed[i] {
                 let kd = sys.stiffness.get(i, i).copied().unwrap();
                 assert!((op.k_diag[i] - kd).abs() <= 1e-12 * kd);
+            }
+        }
+        // The node blocks of the smoother: a K + b M's 3x3 diagonal blocks
+        // on the free DOFs.
+        for (n, block) in op.diagonal_blocks(a, b).iter().enumerate() {
+            for r in 0..3 {
+                for c in 0..3 {
+                    let (i, j) = (3 * n + r, 3 * n + c);
+                    let want = if fixed[i] || fixed[j] {
+                        0.0
+                    } else {
+                        a * sys.stiffness.get(i, j).copied().unwrap_or(0.0)
+                            + if i == j { b * sys.mass[i] } else { 0.0 }
+                    };
+                    let scale = a * sys.stiffness.get(i, i).copied().unwrap();
+                    assert!((block[3 * r + c] - want).abs() <= 1e-12 * scale, "node {n}");
+                }
             }
         }
         err / norm

@@ -502,3 +502,33 @@ fn lobpcg_is_bit_for_bit_repeatable_for_a_thread_count() {
     same(&run(2), &run(2)).unwrap();
     same(&run(3), &run(3)).unwrap();
 }
+
+#[test]
+fn node_block_inverse_inverts_the_active_dofs_and_zeroes_the_rest() {
+    let b = [4.0, 1.0, 0.5, 1.0, 3.0, -0.2, 0.5, -0.2, 2.0];
+    let inv = super::block_inverse(&b);
+    for r in 0..3 {
+        for c in 0..3 {
+            let p: f64 = (0..3).map(|k| inv[3 * r + k] * b[3 * k + c]).sum();
+            assert!((p - (r == c) as u8 as f64).abs() < 1e-14, "({r}, {c}): {p}");
+        }
+    }
+    // DOF 1 inactive (zero row and column): the inverse of the 0/2 block.
+    let masked = [4.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.5, 0.0, 2.0];
+    let inv = super::block_inverse(&masked);
+    let det = 4.0 * 2.0 - 0.25;
+    let want = [
+        2.0 / det,
+        0.0,
+        -0.5 / det,
+        0.0,
+        0.0,
+        0.0,
+        -0.5 / det,
+        0.0,
+        4.0 / det,
+    ];
+    for (v, w) in inv.iter().zip(want) {
+        assert!((v - w).abs() < 1e-15, "{inv:?}");
+    }
+}
