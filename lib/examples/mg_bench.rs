@@ -85,6 +85,15 @@ fn main() -> anyhow::Result<()> {
         )
     };
     let apply = time(&mut || solver.apply_fine(&x, &mut y));
+    let level_apply: Vec<f64> = (0..hier.n_levels())
+        .map(|l| {
+            let nl = 3 * hier.grids[l].n_nodes();
+            let xl: Vec<f64> = (0..nl).map(|d| ((d * 7919) % 23) as f64 - 11.0).collect();
+            let xl: Vec<f64> = if l == 0 { x.clone() } else { xl };
+            let mut yl = vec![0.0; nl];
+            time(&mut || solver.apply_level(l, &xl, &mut yl))
+        })
+        .collect();
     let mut z = vec![0.0; n];
     let vcycle = time(&mut || solver.precondition(&x, &mut z));
     let (mut restrict, mut prolong) = (0.0, 0.0);
@@ -109,7 +118,7 @@ fn main() -> anyhow::Result<()> {
     // node-element lists, mass and masks.
     let flops_apply = 2.0 * 72.0 * (8 * hier.fine.elements.len()) as f64;
     println!(
-        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
+        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"level_apply_s\": {:?}, \"band_nodes\": {:?}, \"level_nodes\": {:?}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
         path,
         hier.free_dofs().len(),
         hier.level_dofs(),
@@ -120,6 +129,12 @@ fn main() -> anyhow::Result<()> {
         shift_setup,
         apply,
         flops_apply / apply / 1e9,
+        level_apply
+            .iter()
+            .map(|t| (t * 1e6).round() / 1e6)
+            .collect::<Vec<_>>(),
+        hier.band_nodes(),
+        hier.grids.iter().map(|g| g.n_nodes()).collect::<Vec<_>>(),
         vcycle,
         restrict,
         prolong,

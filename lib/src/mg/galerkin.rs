@@ -298,25 +298,30 @@ impl BlockCsr {
             .enumerate()
             .for_each(|(c, chunk)| {
                 for (k, yn) in chunk.chunks_exact_mut(3).enumerate() {
-                    let i = c * NODES + k;
-                    let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
-                    for p in self.block_ptr[i]..self.block_ptr[i + 1] {
-                        let j = 3 * self.block_cols[p] as usize;
-                        let (x0, x1, x2) = (x[j], x[j + 1], x[j + 2]);
-                        let v = &blocks[9 * p..9 * p + 9];
-                        s0 += v[0] * x0;
-                        s0 += v[1] * x1;
-                        s0 += v[2] * x2;
-                        s1 += v[3] * x0;
-                        s1 += v[4] * x1;
-                        s1 += v[5] * x2;
-                        s2 += v[6] * x0;
-                        s2 += v[7] * x1;
-                        s2 += v[8] * x2;
-                    }
-                    yn.copy_from_slice(&[s0, s1, s2]);
+                    yn.copy_from_slice(&self.block_row(c * NODES + k, blocks, x));
                 }
             });
+    }
+
+    /// Node i's three rows of A x, values by blocks.
+    #[inline]
+    pub fn block_row(&self, i: usize, blocks: &[f64], x: &[f64]) -> [f64; 3] {
+        let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+        for p in self.block_ptr[i]..self.block_ptr[i + 1] {
+            let j = 3 * self.block_cols[p] as usize;
+            let (x0, x1, x2) = (x[j], x[j + 1], x[j + 2]);
+            let v = &blocks[9 * p..9 * p + 9];
+            s0 += v[0] * x0;
+            s0 += v[1] * x1;
+            s0 += v[2] * x2;
+            s1 += v[3] * x0;
+            s1 += v[4] * x1;
+            s1 += v[5] * x2;
+            s2 += v[6] * x0;
+            s2 += v[7] * x1;
+            s2 += v[8] * x2;
+        }
+        [s0, s1, s2]
     }
 
     /// The diagonal 3x3 block of each node from values by blocks

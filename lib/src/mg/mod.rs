@@ -9,7 +9,8 @@
 //! - Operators: matrix-free on the fine level ([`operator`]: one 24x24
 //!   matrix per material, no CSR of the fine K); Galerkin P^T A P on the
 //!   coarse levels, assembled sparse once per system from cell matrices
-//!   ([`galerkin`]). K and M are kept apart, so `a K + b M` for any shift
+//!   ([`galerkin`]), their interior rows applied as bands like the fine
+//!   level's ([`coarse_band`]). K and M are kept apart, so `a K + b M` for any shift
 //!   (Newmark's K_eff, the paper's K*) costs no new setup but the
 //!   smoother's eigenvalue estimate and the coarsest factor.
 //! - Smoother: Chebyshev polynomial in D^-1 A, D the 3x3 diagonal block
@@ -26,6 +27,7 @@
 //! read-only neighbours, so a box partition with a halo (a later
 //! distributed run) wraps these kernels rather than rewriting them.
 
+mod coarse_band;
 pub mod galerkin;
 pub mod grid;
 pub mod lobpcg;
@@ -41,9 +43,11 @@ use rayon::prelude::*;
 
 use crate::fem::solver::SparseCholesky;
 use crate::model::FemSystem;
+use coarse_band::CoarseBand;
 use galerkin::BlockCsr;
 use grid::{Grid, Prolongation};
 pub use operator::ElementOperator;
+use stencil::Band;
 
 /// Free DOFs above which `--solver auto` picks multigrid.
 pub const AUTO_THRESHOLD_DOFS: usize = 100_000;
@@ -79,6 +83,8 @@ pub struct MgHierarchy {
     pub prolongations: Vec<Prolongation>,
     /// coarse[l - 1]: the Galerkin K and M of level l >= 1.
     pub coarse: Vec<BlockCsr>,
+    /// coarse_bands[l - 1]: the interior runs of level l.
+    coarse_bands: Vec<CoarseBand>,
     /// Active DOFs of each coarse level (reached by some free fine DOF).
     active: Vec<Vec<bool>>,
     pub settings: MgSettings,
@@ -113,6 +119,7 @@ impl MgHierarchy {
         let mut grids = vec![Grid::from_mesh(positions, h, &fine.elements)?];
         let mut prolongations = Vec::new();
         let mut coarse = Vec::new();
+        let mut coarse_bands = Vec::new();
         let mut active = Vec::new();
         let mut cells: Option<galerkin::CellMatrices> = None;
         loop {
@@ -130,6 +137,7 @@ impl MgHierarchy {
                 Some(c) => galerkin::next_coarse_cells(c, g, &cg, &parent),
             };
             let csr = galerkin::assemble(&cg, &next);
+            coarse_bands.push(CoarseBand::new(&cg, &next));
             let diag = csr.diagonal(&csr.k);
             active.push(diag.iter().map(|&d| d != 0.0).collect());
             coarse.push(csr);
@@ -142,6 +150,7 @@ impl MgHierarchy {
             grids,
             prolongations,
             coarse,
+            coarse_bands,
             active,
             settings,
             setup_seconds: t0.elapsed().as_secs_f64(),
@@ -150,6 +159,14 @@ impl MgHierarchy {
 
     pub fn n_levels(&self) -> usize {
         self.grids.len()
+    }
+
+    /// Per level, the nodes whose rows the band applies (the rest sum
+    /// element or block rows).
+    pub fn band_nodes(&self) -> Vec<usize> {
+        std::iter::once(self.fine.band_nodes())
+            .chain(self.coarse_bands.iter().map(|b| b.band_nodes()))
+            .collect()
     }
 
     /// DOFs per level, finest first.
@@ -173,6 +190,8 @@ struct ShiftedLevel {
     /// The same values by node blocks (`BlockCsr::to_blocks`), for the
     /// cycle's products.
     blocks: Vec<f64>,
+    /// Coarse levels: the bands of the interior runs.
+    bands: Vec<Band>,
     /// The smoother's D: each node's 3x3 diagonal block (rows and columns
     /// of inactive DOFs zero), and its inverse.
     dblocks: Vec<[f64; 9]>,
@@ -285,17 +304,19 @@ impl MgSolver {
         levels.push(ShiftedLevel {
             values: Vec::new(),
             blocks: Vec::new(),
+            bands: Vec::new(),
             dinv: dblocks.iter().map(block_inverse).collect(),
             dblocks,
             lambda_max: 0.0,
         });
-        for csr in &hier.coarse {
+        for (csr, band) in hier.coarse.iter().zip(&hier.coarse_bands) {
             let values = csr.combine(a, b);
             let blocks = csr.to_blocks(&values);
             let dblocks = csr.diagonal_blocks(&blocks);
             levels.push(ShiftedLevel {
                 values,
                 blocks,
+                bands: band.bands(a, b),
                 dinv: dblocks.iter().map(block_inverse).collect(),
                 dblocks,
                 lambda_max: 0.0,
@@ -355,13 +376,29 @@ impl MgSolver {
         if l == 0 {
             self.hier.fine.apply(self.a, self.b, x, y);
         } else {
-            self.hier.coarse[l - 1].block_mul_into(&self.levels[l].blocks, x, y);
+            let lv = &self.levels[l];
+            self.hier.coarse_bands[l - 1].apply(
+                &lv.bands,
+                &self.hier.coarse[l - 1],
+                &lv.blocks,
+                x,
+                y,
+            );
         }
     }
 
     /// y = A x on the fine level (full DOF vectors, zero at fixed DOFs).
     pub fn apply_fine(&self, x: &[f64], y: &mut [f64]) {
         self.apply(0, x, y);
+    }
+
+    /// y = A_l x on level l (3 values per node of grid l): where a cycle's
+    /// time goes, for the benchmarks.
+    pub fn apply_level(&self, l: usize, x: &[f64], y: &mut [f64]) {
+        assert!(l < self.levels.len(), "level {l} of {}", self.levels.len());
+        assert_eq!(x.len(), self.ndof(l));
+        assert_eq!(y.len(), self.ndof(l));
+        self.apply(l, x, y);
     }
 
     /// Top eigenvalue of D^-1 A_l by 12 Lanczos steps in the D inner

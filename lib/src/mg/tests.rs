@@ -532,3 +532,66 @@ fn node_block_inverse_inverts_the_active_dofs_and_zeroes_the_rest() {
         assert!((v - w).abs() < 1e-15, "{inv:?}");
     }
 }
+
+#[test]
+fn coarse_band_rows_equal_the_assembled_galerkin_rows() {
+    // 20 x 16 x 14 voxels with a shaft along z, two materials split at
+    // x = 10, clamped at z = 0: coarse levels with interior runs of two
+    // classes, partial cells, material interfaces and masked supports.
+    let mut voxels = Vec::new();
+    for k in 0..14 {
+        for j in 0..16 {
+            for i in 0..20 {
+                if !((13..16).contains(&i) && (6..9).contains(&j)) {
+                    voxels.push([i, j, k]);
+                }
+            }
+        }
+    }
+    let mut level =
+        crate::springs::lattice::level_from_voxels(&voxels, [1e-3, 1e-3, 1.2e-3], [0.0; 3]);
+    level.fixed_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 0)
+        .collect();
+    for (e, v) in level.voxels.iter().enumerate() {
+        level.material[e] = if v[0] < 10 { 1 } else { 2 };
+    }
+    let mut soft = material(1e4);
+    soft.label = 1;
+    let mut stiff = material(6e5);
+    stiff.label = 2;
+    let table = MaterialTable {
+        materials: vec![soft, stiff],
+        fallback: None,
+    };
+    let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
+    assert!(hier.n_levels() >= 3, "{} levels", hier.n_levels());
+    let band = hier.band_nodes();
+    assert!(
+        band[1] > 0 && band[1] < hier.grids[1].n_nodes(),
+        "level 1: {} of {} nodes in the band",
+        band[1],
+        hier.grids[1].n_nodes()
+    );
+    for (a, b) in [(1.0, 0.0), (0.5, 3e7)] {
+        let solver = MgSolver::new(hier.clone(), a, b, 1e-8, 10).unwrap();
+        for l in 1..hier.n_levels() {
+            let csr = &hier.coarse[l - 1];
+            let x = pseudo_random(csr.n(), l as u64);
+            let mut want = vec![0.0; csr.n()];
+            csr.mul_into(&csr.combine(a, b), &x, &mut want);
+            let mut got = vec![0.0; csr.n()];
+            solver.apply_level(l, &x, &mut got);
+            let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0.0f64, |m, (g, w)| m.max((g - w).abs()));
+            assert!(
+                err <= 1e-12 * scale,
+                "level {l}, shift ({a}, {b}): error {err:e} of {scale:e}"
+            );
+        }
+    }
+}
