@@ -42,20 +42,21 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or(default)
     };
     let reps = opt("--reps", 7);
+    let t = Instant::now();
+    let mut sys = voxsim::io::system::read(std::path::Path::new(path))?;
+    let read = t.elapsed().as_secs_f64();
+    sys.stiffness = sprs::CsMat::zero((0, 0));
+    let base = MgSettings::for_materials(&sys.materials);
     let settings = MgSettings {
-        degree: opt("--degree", MgSettings::default().degree),
-        coarsest_dofs: opt("--coarsest", MgSettings::default().coarsest_dofs),
+        degree: opt("--degree", base.degree),
+        coarsest_dofs: opt("--coarsest", base.coarsest_dofs),
         lower: args
             .iter()
             .position(|a| a == "--lower")
             .and_then(|i| args.get(i + 1))
             .and_then(|v| v.parse().ok())
-            .unwrap_or(MgSettings::default().lower),
+            .unwrap_or(base.lower),
     };
-    let t = Instant::now();
-    let mut sys = voxsim::io::system::read(std::path::Path::new(path))?;
-    let read = t.elapsed().as_secs_f64();
-    sys.stiffness = sprs::CsMat::zero((0, 0));
     let t = Instant::now();
     let hier = Arc::new(MgHierarchy::new(&sys, settings)?);
     let setup = t.elapsed().as_secs_f64();

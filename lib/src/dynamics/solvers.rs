@@ -309,7 +309,10 @@ pub fn prepare(
     let n_free = sys.ndof() - sys.fixed_dofs.len();
     match kind.resolve(n_free) {
         SolverKind::Mg => {
-            let hier = Arc::new(MgHierarchy::new(sys, MgSettings::default())?);
+            let hier = Arc::new(MgHierarchy::new(
+                sys,
+                MgSettings::for_materials(&sys.materials),
+            )?);
             check_matrix_free_k(&hier, k_rows)?;
             sys.stiffness = sprs::CsMat::zero((0, 0));
             let free = FreeSystem::matrix_free(sys, hier.fine.clone(), alpha, beta)?;

@@ -375,7 +375,11 @@ pub fn compute_modes_mg(
     }
     let t0 = Instant::now();
     let hier = std::sync::Arc::new(
-        crate::mg::MgHierarchy::new(system, crate::mg::MgSettings::default()).map_err(|e| {
+        crate::mg::MgHierarchy::new(
+            system,
+            crate::mg::MgSettings::for_materials(&system.materials),
+        )
+        .map_err(|e| {
             anyhow::anyhow!("{e} (for a free body's rigid-body modes use --solver direct)")
         })?,
     );

@@ -14,12 +14,25 @@
 //!   (Newmark's K_eff, the paper's K*) costs no new setup but the
 //!   smoother's eigenvalue estimate and the coarsest factor.
 //! - Smoother: Chebyshev polynomial in D^-1 A, D the 3x3 diagonal block
-//!   of each node (degree 2, on [0.1, 1.1] x the Lanczos estimate of its
-//!   top eigenvalue; the node blocks take 19 PCG iterations at the
-//!   phantom's finest level where the scalar diagonal took 22): symmetric, so
+//!   of each node (degree 3, on [lower, 1.1] x the Lanczos estimate of its
+//!   top eigenvalue, lower 0.03 for the muscle): symmetric, so
 //!   a V-cycle with the same smoother before and after is a valid CG
 //!   preconditioner; thread-parallel and the same bits for any thread
 //!   count (every reduction sums fixed-size chunks in order).
+//!
+//!   At Poisson's ratio 0.45 (the muscle) the near-divergence-free error
+//!   sits low in D^-1 A's spectrum, about mu / (lambda + 2 mu) = 0.09 of
+//!   its top, and a smoother whose interval starts at 0.1 leaves it to
+//!   the coarse levels, which see it poorly: PCG took 19 iterations on the
+//!   phantom's level 2 against 10 with nu = 0.3, and 19 on its finest
+//!   level. The wide interval needs degree 3: 13 iterations on the finest
+//!   level, and 19 at `--scale 0.5` (2.7M DOFs)
+//!   where degree 2 on [0.1, 1.1] took 29; the scalar diagonal instead of
+//!   the node blocks took 22 at the finest level. So the interval's lower
+//!   end follows the largest Poisson ratio ([`MgSettings::for_materials`]):
+//!   at nu = 0.3 the wide interval would smooth the high frequencies less
+//!   (after 6 two-grid cycles on a cube, a factor of 0.40 against 0.14 at
+//!   0.095).
 //! - Coarsest level: the supernodal sparse Cholesky of `fem::solver`.
 //! - Solve: PCG with one V-cycle as the preconditioner ([`MgSolver::solve`]).
 //!
@@ -42,7 +55,7 @@ use anyhow::{bail, Result};
 use rayon::prelude::*;
 
 use crate::fem::solver::SparseCholesky;
-use crate::model::FemSystem;
+use crate::model::{FemSystem, Material};
 use coarse_band::CoarseBand;
 use galerkin::BlockCsr;
 use grid::{Grid, Prolongation};
@@ -65,13 +78,37 @@ pub struct MgSettings {
 }
 
 impl Default for MgSettings {
+    /// The settings for Poisson's ratio 0.3.
     fn default() -> Self {
         MgSettings {
             coarsest_dofs: 4000,
-            degree: 2,
-            lower: 0.1,
+            degree: 3,
+            lower: lower_for_poisson_ratio(0.3),
         }
     }
+}
+
+impl MgSettings {
+    /// The settings for these materials: the smoothed interval reaches
+    /// down to a third of mu / (lambda + 2 mu) of the largest Poisson
+    /// ratio, where near-divergence-free error sits in D^-1 A's spectrum.
+    pub fn for_materials(materials: &[Material]) -> Self {
+        let nu = materials
+            .iter()
+            .map(|m| m.poisson_ratio)
+            .fold(0.0f64, f64::max);
+        MgSettings {
+            lower: lower_for_poisson_ratio(nu),
+            ..Default::default()
+        }
+    }
+}
+
+/// (1 - 2 nu) / (6 (1 - nu)): a third of mu / (lambda + 2 mu); 0.095 at
+/// nu = 0.3, 0.03 at nu = 0.45, kept at least 0.005.
+fn lower_for_poisson_ratio(nu: f64) -> f64 {
+    let nu = nu.clamp(0.0, 0.499);
+    ((1.0 - 2.0 * nu) / (6.0 * (1.0 - nu))).max(0.005)
 }
 
 /// The levels of one system: grids, transfers and coarse operators.

@@ -595,3 +595,44 @@ fn coarse_band_rows_equal_the_assembled_galerkin_rows() {
         }
     }
 }
+
+#[test]
+fn the_smoothed_interval_follows_the_poisson_ratio() {
+    let with_nu = |nu: f64| Material {
+        poisson_ratio: nu,
+        ..material(1e5)
+    };
+    let lower = |nus: &[f64]| {
+        let mats: Vec<Material> = nus.iter().map(|&nu| with_nu(nu)).collect();
+        MgSettings::for_materials(&mats).lower
+    };
+    assert!((lower(&[0.3]) - 2.0 / 21.0).abs() < 1e-15);
+    // The largest ratio decides.
+    assert!((lower(&[0.3, 0.45]) - 1.0 / 33.0).abs() < 1e-15);
+    // On a nearly incompressible block, the interval for its ratio takes
+    // fewer iterations than the one for 0.3.
+    // The phantom's anisotropic voxels, so that there are 4 levels.
+    let mut level = box_level([32, 32, 10], [0.33e-3, 0.33e-3, 1e-3]);
+    level.fixed_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 0)
+        .collect();
+    let sys = assemble(&level, &MaterialTable::homogeneous(with_nu(0.45)), 0.0, 0.0).unwrap();
+    let iterations = |s: MgSettings| {
+        let hier = Arc::new(
+            MgHierarchy::new(
+                &sys,
+                MgSettings {
+                    coarsest_dofs: 500,
+                    ..s
+                },
+            )
+            .unwrap(),
+        );
+        let solver = MgSolver::new(hier, 1.0, 0.0, 1e-8, 200).unwrap();
+        let mut x = vec![0.0; sys.ndof()];
+        solver.solve(&top_load(&sys), &mut x).unwrap().iterations
+    };
+    let own = iterations(MgSettings::for_materials(&sys.materials));
+    let generic = iterations(MgSettings::default());
+    assert!(own < generic, "{own} iterations against {generic}");
+}
