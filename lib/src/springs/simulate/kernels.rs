@@ -17,9 +17,6 @@ pub(super) const CHUNK: usize = 4096;
 pub(super) struct Part {
     pub(super) nodes: std::ops::Range<usize>,
     pub(super) incoming: Vec<Incoming>,
-    /// The springs of the nodes from the range's start to here all end in
-    /// the range.
-    pub(super) inner_end: usize,
 }
 
 /// A spring whose lower end lies before a part and whose upper end lies in
@@ -202,7 +199,6 @@ impl<'a> Model<'a> {
             parts.push(Part {
                 nodes: start..end,
                 incoming: Vec::new(),
-                inner_end: start,
             });
             start = end;
         }
@@ -225,13 +221,6 @@ impl<'a> Model<'a> {
         }
         for (part, list) in parts.iter_mut().zip(lists) {
             part.incoming = list;
-            let r = part.nodes.clone();
-            let leaves = |a: &usize| {
-                self.own_springs(*a)
-                    .iter()
-                    .any(|s| s.node as usize >= r.end)
-            };
-            part.inner_end = r.clone().find(leaves).unwrap_or(r.end);
         }
         parts
     }
@@ -270,39 +259,13 @@ impl<'a> Model<'a> {
         lo: usize,
         energy: &mut E,
     ) -> V3 {
-        // SAFETY: without ALL_IN every access is checked.
-        unsafe { self.add_own_springs_in::<E, false>(a, x, acc, out, lo, energy) }
+        self.add_own_springs_scalar(a, x, acc, out, lo, energy)
     }
 
-    /// [`Model::add_own_springs_with`], without bounds checks with `ALL_IN`.
-    ///
-    /// SAFETY: with `ALL_IN`, every upper end b of a's springs lies in
-    /// `out` (b - lo < out.len()) and in `x`.
+    /// The springs of node a in plain Rust, each with the operations of
+    /// [`force`], so every path that sums them gets the same bits.
     #[inline(always)]
-    pub(super) unsafe fn add_own_springs_in<E: EnergySink, const ALL_IN: bool>(
-        &self,
-        a: usize,
-        x: &[V3],
-        acc: V3,
-        out: &mut [V3],
-        lo: usize,
-        energy: &mut E,
-    ) -> V3 {
-        #[cfg(target_arch = "x86_64")]
-        {
-            self.add_own_springs_sse2::<E, ALL_IN>(a, x, acc, out, lo, energy)
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            self.add_own_springs_scalar(a, x, acc, out, lo, energy)
-        }
-    }
-
-    /// [`Model::add_own_springs`] in plain Rust: the reference for the
-    /// SSE2 version and the code on other architectures.
-    #[inline(always)]
-    #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
-    pub(super) fn add_own_springs_scalar<E: EnergySink>(
+    fn add_own_springs_scalar<E: EnergySink>(
         &self,
         a: usize,
         x: &[V3],
@@ -332,126 +295,6 @@ impl<'a> Model<'a> {
             }
         }
         acc
-    }
-
-    /// [`Model::add_own_springs`] in SSE2 (part of every x86-64 CPU), two
-    /// springs at a time, one per lane: the same IEEE operations in the
-    /// same order as [`force`], and the forces added to a's sum in spring
-    /// order, hence the same bits as the scalar code, with half the square
-    /// roots and divisions issued and fewer instructions per spring. An odd
-    /// last spring goes alone, with x and y in one register. With `ALL_IN`
-    /// it skips the bounds checks.
-    ///
-    /// SAFETY: with `ALL_IN`, the promise of [`Model::add_own_springs_in`]
-    /// with it.
-    #[cfg(target_arch = "x86_64")]
-    #[inline(always)]
-    pub(super) unsafe fn add_own_springs_sse2<E: EnergySink, const ALL_IN: bool>(
-        &self,
-        a: usize,
-        x: &[V3],
-        acc: V3,
-        out: &mut [V3],
-        lo: usize,
-        energy: &mut E,
-    ) -> V3 {
-        use std::arch::x86_64::*;
-        // SAFETY: SSE2 is in the x86-64 baseline; every pointer comes from
-        // an element ([f64; 3]: xy at 0, z at 2) that is bounds-checked or,
-        // with ALL_IN, in bounds by the caller's promise, and the unaligned
-        // loads and stores stay within it.
-        unsafe {
-            let pa = x[a].as_ptr();
-            let (xa_xy, za) = (_mm_loadu_pd(pa), _mm_load_sd(pa.add(2)));
-            let (xa, ya, za2) = (
-                _mm_set1_pd(*pa),
-                _mm_set1_pd(*pa.add(1)),
-                _mm_set1_pd(*pa.add(2)),
-            );
-            let (mut acc_xy, mut acc_z) = (_mm_loadu_pd(acc.as_ptr()), _mm_load_sd(&acc[2]));
-            let first = self.first[a] as usize;
-            let springs = self.own_springs(a);
-            // Subtracts f (x, y in one register, z in the low lane of the
-            // other) at b's end when b lies in `out`.
-            let mut scatter = |b: usize, f_xy: __m128d, f_z: __m128d| {
-                // b > a >= lo, so the subtraction cannot wrap.
-                let ob = if ALL_IN {
-                    Some(out.get_unchecked_mut(b - lo))
-                } else {
-                    out.get_mut(b - lo)
-                };
-                if let Some(ob) = ob {
-                    let pb = ob.as_mut_ptr();
-                    _mm_storeu_pd(pb, _mm_sub_pd(_mm_loadu_pd(pb), f_xy));
-                    _mm_store_sd(pb.add(2), _mm_sub_sd(_mm_load_sd(pb.add(2)), f_z));
-                }
-            };
-            let mut pairs = springs.chunks_exact(2);
-            for (p, pair) in pairs.by_ref().enumerate() {
-                let (s1, s2) = (&pair[0], &pair[1]);
-                let (b1, b2) = (s1.node as usize, s2.node as usize);
-                let (p1, p2) = if ALL_IN {
-                    (x.get_unchecked(b1).as_ptr(), x.get_unchecked(b2).as_ptr())
-                } else {
-                    (x[b1].as_ptr(), x[b2].as_ptr())
-                };
-                let (xy1, xy2) = (_mm_loadu_pd(p1), _mm_loadu_pd(p2));
-                let dx = _mm_sub_pd(_mm_unpacklo_pd(xy1, xy2), xa);
-                let dy = _mm_sub_pd(_mm_unpackhi_pd(xy1, xy2), ya);
-                let dz = _mm_sub_pd(_mm_loadh_pd(_mm_load_sd(p1.add(2)), p2.add(2)), za2);
-                // (dx dx + dy dy) + dz dz, as dot3.
-                let ll = _mm_add_pd(
-                    _mm_add_pd(_mm_mul_pd(dx, dx), _mm_mul_pd(dy, dy)),
-                    _mm_mul_pd(dz, dz),
-                );
-                let l = _mm_sqrt_pd(ll);
-                let stretch = _mm_sub_pd(l, _mm_set_pd(s2.rest, s1.rest));
-                if E::ON {
-                    let mut e = [0.0; 2];
-                    _mm_storeu_pd(e.as_mut_ptr(), stretch);
-                    energy.store(first + 2 * p, 0.5 * s1.stiffness * e[0] * e[0]);
-                    energy.store(first + 2 * p + 1, 0.5 * s2.stiffness * e[1] * e[1]);
-                }
-                // k (l - L) / l, as force.
-                let k = _mm_set_pd(s2.stiffness, s1.stiffness);
-                let c = _mm_div_pd(_mm_mul_pd(k, stretch), l);
-                let (fx, fy, fz) = (_mm_mul_pd(c, dx), _mm_mul_pd(c, dy), _mm_mul_pd(c, dz));
-                let (f1_xy, f2_xy) = (_mm_unpacklo_pd(fx, fy), _mm_unpackhi_pd(fx, fy));
-                let f2_z = _mm_unpackhi_pd(fz, fz);
-                acc_xy = _mm_add_pd(_mm_add_pd(acc_xy, f1_xy), f2_xy);
-                acc_z = _mm_add_sd(_mm_add_sd(acc_z, fz), f2_z);
-                scatter(b1, f1_xy, fz);
-                scatter(b2, f2_xy, f2_z);
-            }
-            if let [s] = pairs.remainder() {
-                let b = s.node as usize;
-                let pb = if ALL_IN { x.get_unchecked(b) } else { &x[b] }.as_ptr();
-                let d_xy = _mm_sub_pd(_mm_loadu_pd(pb), xa_xy);
-                let d_z = _mm_sub_sd(_mm_load_sd(pb.add(2)), za);
-                let sq = _mm_mul_pd(d_xy, d_xy);
-                let ll = _mm_add_sd(
-                    _mm_add_sd(sq, _mm_unpackhi_pd(sq, sq)),
-                    _mm_mul_sd(d_z, d_z),
-                );
-                let l = _mm_sqrt_sd(ll, ll);
-                let stretch = _mm_sub_sd(l, _mm_set_sd(s.rest));
-                if E::ON {
-                    let e = _mm_cvtsd_f64(stretch);
-                    energy.store(first + springs.len() - 1, 0.5 * s.stiffness * e * e);
-                }
-                let k_stretch = _mm_mul_sd(_mm_set_sd(s.stiffness), stretch);
-                let c = _mm_div_sd(k_stretch, l);
-                let f_xy = _mm_mul_pd(_mm_unpacklo_pd(c, c), d_xy);
-                let f_z = _mm_mul_sd(c, d_z);
-                acc_xy = _mm_add_pd(acc_xy, f_xy);
-                acc_z = _mm_add_sd(acc_z, f_z);
-                scatter(b, f_xy, f_z);
-            }
-            let mut sum = [0.0; 3];
-            _mm_storeu_pd(sum.as_mut_ptr(), acc_xy);
-            _mm_store_sd(&mut sum[2], acc_z);
-            sum
-        }
     }
 
     /// The springs at node i: 2 * spring + (0 at its a end, 1 at b).
@@ -554,14 +397,7 @@ impl<'a> Model<'a> {
                 out[b][c] -= f[c];
             }
         }
-        assert!(x.len() == self.sys.nodes.len() && out.len() == part.nodes.len());
-        for a in part.nodes.start..part.inner_end {
-            // SAFETY: the springs of nodes before `inner_end` end in the
-            // part (see `partition`), and every node is in x.
-            out[a - lo] =
-                unsafe { self.add_own_springs_in::<E, true>(a, x, out[a - lo], out, lo, energy) };
-        }
-        for a in part.inner_end..part.nodes.end {
+        for a in part.nodes.clone() {
             out[a - lo] = self.add_own_springs_with(a, x, out[a - lo], out, lo, energy);
         }
     }

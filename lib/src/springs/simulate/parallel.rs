@@ -1,8 +1,8 @@
 //! Symplectic Euler on persistent threads, one node range each, stepping
 //! in lockstep behind a spin barrier, and the buffers those threads share.
 //! Every shared-buffer `unsafe` block of the crate is here, each justified
-//! by the step protocol of [`euler_threaded`]; the only other `unsafe` of
-//! the springs module is the SSE2 force kernel in `kernels`.
+//! by the step protocol of [`euler_threaded`]; no other code of the
+//! springs module uses `unsafe`.
 
 use super::*;
 

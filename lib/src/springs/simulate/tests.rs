@@ -491,29 +491,6 @@ fn big_block() -> SpringSystem {
 }
 
 #[test]
-fn a_parts_unchecked_nodes_are_those_before_its_first_spring_out() {
-    let sys = block([8, 6, 5], 0.0);
-    let model = Model::new(&sys, [0.0; 3]);
-    for count in [1, 2, 3] {
-        for part in model.partition(count) {
-            let r = part.nodes.clone();
-            let leaves = |a: usize| {
-                model
-                    .own_springs(a)
-                    .iter()
-                    .any(|s| s.node as usize >= r.end)
-            };
-            assert!((r.start..part.inner_end).all(|a| !leaves(a)), "{r:?}");
-            assert!(part.inner_end == r.end || leaves(part.inner_end), "{r:?}");
-            assert_eq!(
-                part.inner_end == r.end,
-                count == 1 || r.end == sys.nodes.len()
-            );
-        }
-    }
-}
-
-#[test]
 fn parallel_and_serial_force_paths_agree_bit_for_bit() {
     let sys = big_block();
     assert!(sys.pairs.len() >= PARALLEL_SPRINGS);
@@ -526,14 +503,7 @@ fn parallel_and_serial_force_paths_agree_bit_for_bit() {
     let mut serial = vec![[0.0; 3]; x.len()];
     model.spring_forces_into(&x, &mut serial);
     assert!(serial.iter().any(|f| f[0] != 0.0));
-    // The portable kernel gives the same bits as the SSE2 one.
-    let mut portable = vec![[0.0; 3]; x.len()];
-    for a in 0..x.len() {
-        portable[a] =
-            model.add_own_springs_scalar(a, &x, portable[a], &mut portable, 0, &mut NoEnergy);
-    }
-    assert_eq!(portable, serial);
-    // And both agree with the springs summed independently, to rounding.
+    // It agrees with the springs summed independently, to rounding.
     let mut direct = vec![[0.0; 3]; x.len()];
     for (s, [a, b]) in sys.pairs.iter().enumerate() {
         let (a, b) = (*a as usize, *b as usize);
@@ -601,14 +571,6 @@ fn parallel_and_serial_force_paths_agree_bit_for_bit() {
     }
     assert_eq!(out, serial);
     assert_eq!(sink.0, separate, "energies from the force loop");
-    let (mut sink, mut out) = (
-        Collect(vec![f64::NAN; sys.pairs.len()]),
-        vec![[0.0; 3]; x.len()],
-    );
-    for a in 0..x.len() {
-        out[a] = model.add_own_springs_scalar(a, &x, out[a], &mut out, 0, &mut sink);
-    }
-    assert_eq!(sink.0, separate, "energies from the portable loop");
 }
 
 #[test]
