@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::galerkin::{BlockCsr, CellMass, CellMatrices};
 use super::grid::Grid;
-use super::stencil::{self, Band, Lanes, Run};
+use super::stencil::{self, Band, Lanes, NodeRange};
 use crate::fem::element::ElementMatrix;
 
 /// Class of a cell whose matrices no class shares.
@@ -25,17 +25,6 @@ const NO_CLASS: u16 = u16::MAX;
 /// Fewer cells than this do not make a class (a band is not worth it).
 const MIN_CLASS_CELLS: usize = 64;
 const MAX_CLASSES: usize = 64;
-/// Nodes per range at least (as the fine operator).
-const MIN_RANGE_NODES: usize = 4096;
-
-/// A contiguous node range: its runs and the nodes in none.
-#[derive(Debug, Clone)]
-struct NodeRange {
-    start: usize,
-    end: usize,
-    runs: Vec<Run>,
-    rest: Vec<u32>,
-}
 
 /// The band runs of one coarse level.
 #[derive(Debug, Clone)]
@@ -128,26 +117,8 @@ impl CoarseBand {
                 .filter(|&(_, c)| c != NO_CLASS)
         };
         let row_axis = stencil::row_axis(n_nodes, &interior);
-        let count = (2 * rayon::current_num_threads())
-            .min(n_nodes.div_ceil(MIN_RANGE_NODES))
-            .max(1);
-        let size = n_nodes.div_ceil(count).max(1);
-        let ranges = (0..n_nodes.max(1))
-            .step_by(size)
-            .map(|start| {
-                let end = (start + size).min(n_nodes);
-                let (mut runs, mut rest) = (Vec::new(), Vec::new());
-                stencil::runs_in_range(
-                    start, end, n_nodes, row_axis, &interior, &mut runs, &mut rest,
-                );
-                NodeRange {
-                    start,
-                    end,
-                    runs,
-                    rest,
-                }
-            })
-            .collect();
+        let ranges =
+            stencil::node_ranges(n_nodes, stencil::range_count(n_nodes), row_axis, &interior);
         CoarseBand {
             ranges,
             row_axis,
@@ -157,11 +128,7 @@ impl CoarseBand {
 
     /// Nodes the band applies.
     pub fn band_nodes(&self) -> usize {
-        self.ranges
-            .iter()
-            .flat_map(|r| &r.runs)
-            .map(|run| run.len as usize)
-            .sum()
+        stencil::band_nodes(self.ranges.iter())
     }
 
     /// The bands of a K + b M, one per class.

@@ -14,27 +14,19 @@
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
-use super::stencil::{self, Band, Lanes, Run};
+use super::stencil::{self, Band, Lanes, NodeRange};
 use crate::fem::element::{brick_stiffness, ElementMatrix};
 use crate::model::FemSystem;
 
 /// Nodes handled per parallel task of the diagonal.
 const NODE_CHUNK: usize = 256;
-/// Fewest nodes in one range of an apply: smaller ranges repeat more edge
-/// elements.
-const MIN_RANGE_NODES: usize = 4096;
 
-/// A contiguous node range of an apply: its interior runs (the band of
-/// `stencil`) and the other nodes (the element sum).
+/// A node range of an apply: its runs (the band of `stencil`) and, for the
+/// other nodes (the element sum), the elements with a corner among them,
+/// ascending, with the mask of those corners.
 #[derive(Debug, Clone)]
-struct NodeRange {
-    start: usize,
-    end: usize,
-    runs: Vec<Run>,
-    /// Nodes in no run, ascending.
-    rest: Vec<u32>,
-    /// Elements with a corner in `rest`, ascending, and the mask of those
-    /// corners.
+struct ElementRange {
+    nodes: NodeRange,
     rest_elements: Vec<(u32, u8)>,
 }
 
@@ -56,7 +48,7 @@ pub struct ElementOperator {
     /// Diagonal of K per DOF (zero where fixed).
     pub k_diag: Vec<f64>,
     /// The node ranges of an apply (they cover 0..n_nodes in order).
-    ranges: Vec<NodeRange>,
+    ranges: Vec<ElementRange>,
     /// The lattice axis interior runs follow.
     row_axis: usize,
     /// One band per material.
@@ -135,45 +127,23 @@ impl ElementOperator {
             .iter()
             .map(|ke| Band::new(ke, op.row_axis))
             .collect();
-        // Two ranges per thread (for balance), each of at least
-        // MIN_RANGE_NODES.
-        let count = (2 * rayon::current_num_threads())
-            .min(n_nodes.div_ceil(MIN_RANGE_NODES))
-            .max(1);
-        op.ranges = op.node_ranges(count);
+        op.ranges = op.node_ranges(stencil::range_count(n_nodes));
         Ok(op)
     }
 
-    /// `count` contiguous ranges of about equal size. The ranges change only
-    /// how much edge work is repeated, never the result.
-    fn node_ranges(&self, count: usize) -> Vec<NodeRange> {
-        let count = count.max(1);
-        let size = self.n_nodes.div_ceil(count).max(1);
-        (0..self.n_nodes.max(1))
-            .step_by(size)
-            .map(|start| {
-                let end = (start + size).min(self.n_nodes);
-                let (mut runs, mut rest) = (Vec::new(), Vec::new());
-                stencil::runs_in_range(
-                    start,
-                    end,
-                    self.n_nodes,
-                    self.row_axis,
-                    &|n| self.interior(n),
-                    &mut runs,
-                    &mut rest,
-                );
+    /// `count` contiguous ranges ([`stencil::node_ranges`]).
+    fn node_ranges(&self, count: usize) -> Vec<ElementRange> {
+        stencil::node_ranges(self.n_nodes, count, self.row_axis, &|n| self.interior(n))
+            .into_iter()
+            .map(|nodes| {
                 let mut masks = std::collections::BTreeMap::<u32, u8>::new();
-                for &n in &rest {
+                for &n in &nodes.rest {
                     for &(e, corner) in self.node_elements(n as usize) {
                         *masks.entry(e).or_default() |= 1 << corner;
                     }
                 }
-                NodeRange {
-                    start,
-                    end,
-                    runs,
-                    rest,
+                ElementRange {
+                    nodes,
                     rest_elements: masks.into_iter().collect(),
                 }
             })
@@ -192,11 +162,7 @@ impl ElementOperator {
 
     /// Nodes whose K rows the band applies.
     pub fn band_nodes(&self) -> usize {
-        self.ranges
-            .iter()
-            .flat_map(|r| &r.runs)
-            .map(|run| run.len as usize)
-            .sum()
+        stencil::band_nodes(self.ranges.iter().map(|r| &r.nodes))
     }
 
     pub fn ndof(&self) -> usize {
@@ -268,7 +234,7 @@ impl ElementOperator {
         let mut parts: Vec<&mut [f64]> = Vec::with_capacity(self.ranges.len());
         let mut rest = y;
         for r in &self.ranges {
-            let (head, tail) = rest.split_at_mut(3 * (r.end - r.start));
+            let (head, tail) = rest.split_at_mut(3 * (r.nodes.end - r.nodes.start));
             parts.push(head);
             rest = tail;
         }
@@ -279,7 +245,7 @@ impl ElementOperator {
     }
 
     /// One range of an apply: `out` is y on the range's nodes.
-    fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &NodeRange, out: &mut [f64]) {
+    fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &ElementRange, out: &mut [f64]) {
         #[cfg(target_arch = "x86_64")]
         if let Some(simd) = pulp::x86::V3::try_new() {
             let lanes = stencil::Avx2(simd);
@@ -295,11 +261,11 @@ impl ElementOperator {
         a: f64,
         b: f64,
         x: &[f64],
-        range: &NodeRange,
+        range: &ElementRange,
         out: &mut [f64],
     ) {
-        let lo = range.start as u32;
-        for &n in &range.rest {
+        let lo = range.nodes.start as u32;
+        for &n in &range.nodes.rest {
             let s = 3 * (n - lo) as usize;
             out[s..s + 3].fill(0.0);
         }
@@ -322,12 +288,12 @@ impl ElementOperator {
                 }
             }
         }
-        for run in &range.runs {
+        for run in &range.nodes.runs {
             let s = 3 * (run.first - lo) as usize;
             let len = 3 * run.len as usize;
             self.bands[run.material as usize].apply(lanes, run, x, &mut out[s..s + len]);
         }
-        let first = 3 * range.start;
+        let first = 3 * range.nodes.start;
         for (i, v) in out.iter_mut().enumerate() {
             let d = first + i;
             *v = if self.free[d] {
@@ -527,7 +493,7 @@ mod tests {
         let apply_with = |op: &ElementOperator, plain: bool| {
             let mut y = vec![0.0; sys.ndof()];
             for r in &op.ranges {
-                let out = &mut y[3 * r.start..3 * r.end];
+                let out = &mut y[3 * r.nodes.start..3 * r.nodes.end];
                 if plain {
                     op.apply_range_with(stencil::Plain, 1.3, 7.0, &x, r, out);
                 } else {

@@ -291,10 +291,64 @@ fn rows_consecutive(nbr: &[u32; 27], axis: usize) -> bool {
     })
 }
 
+/// A contiguous node range of an apply: its runs and the nodes in none
+/// (ascending), which the operator sums its own way.
+#[derive(Debug, Clone)]
+pub(super) struct NodeRange {
+    pub start: usize,
+    pub end: usize,
+    pub runs: Vec<Run>,
+    pub rest: Vec<u32>,
+}
+
+/// Fewest nodes in one range: smaller ranges repeat more edge work.
+const MIN_RANGE_NODES: usize = 4096;
+
+/// Ranges for the current thread pool: two per thread (for balance), each
+/// of at least MIN_RANGE_NODES.
+pub(super) fn range_count(n_nodes: usize) -> usize {
+    (2 * rayon::current_num_threads())
+        .min(n_nodes.div_ceil(MIN_RANGE_NODES))
+        .max(1)
+}
+
+/// `count` contiguous ranges of about equal size with their runs. The
+/// ranges change only how much edge work is repeated, never the result.
+pub(super) fn node_ranges(
+    n_nodes: usize,
+    count: usize,
+    axis: usize,
+    neighbours: &dyn Fn(usize) -> Option<([u32; 27], u16)>,
+) -> Vec<NodeRange> {
+    let size = n_nodes.div_ceil(count.max(1)).max(1);
+    (0..n_nodes.max(1))
+        .step_by(size)
+        .map(|start| {
+            let end = (start + size).min(n_nodes);
+            let (mut runs, mut rest) = (Vec::new(), Vec::new());
+            runs_in_range(start, end, n_nodes, axis, neighbours, &mut runs, &mut rest);
+            NodeRange {
+                start,
+                end,
+                runs,
+                rest,
+            }
+        })
+        .collect()
+}
+
+/// Nodes in the ranges' runs.
+pub(super) fn band_nodes<'a>(ranges: impl Iterator<Item = &'a NodeRange>) -> usize {
+    ranges
+        .flat_map(|r| &r.runs)
+        .map(|run| run.len as usize)
+        .sum()
+}
+
 /// The runs of one node range: `neighbours(n)` gives node n's 27
 /// neighbours and material when it is interior. Nodes not in a run are
 /// listed in `rest`, ascending.
-pub(super) fn runs_in_range(
+fn runs_in_range(
     start: usize,
     end: usize,
     n_nodes: usize,
