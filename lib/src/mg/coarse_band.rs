@@ -153,14 +153,7 @@ impl CoarseBand {
     /// y = A x: the runs by `bands`, the other nodes by their block rows of
     /// `csr` with values `blocks` ([`BlockCsr::to_blocks`]).
     pub fn apply(&self, bands: &[Band], csr: &BlockCsr, blocks: &[f64], x: &[f64], y: &mut [f64]) {
-        let mut parts: Vec<&mut [f64]> = Vec::with_capacity(self.ranges.len());
-        let mut rest = y;
-        for r in &self.ranges {
-            let (head, tail) = rest.split_at_mut(3 * (r.end - r.start));
-            parts.push(head);
-            rest = tail;
-        }
-        parts
+        stencil::split_by_ranges(self.ranges.iter(), y)
             .into_par_iter()
             .zip(self.ranges.par_iter())
             .for_each(|(out, range)| {

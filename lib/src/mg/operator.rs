@@ -18,9 +18,6 @@ use super::stencil::{self, Band, Lanes, NodeRange};
 use crate::fem::element::{brick_stiffness, ElementMatrix};
 use crate::model::FemSystem;
 
-/// Nodes handled per parallel task of the diagonal.
-const NODE_CHUNK: usize = 256;
-
 /// A node range of an apply: its runs (the band of `stencil`) and, for the
 /// other nodes (the element sum), the elements with a corner among them,
 /// ascending, with the mask of those corners.
@@ -45,8 +42,6 @@ pub struct ElementOperator {
     pub mass: Vec<f64>,
     /// False at fixed DOFs.
     pub free: Vec<bool>,
-    /// Diagonal of K per DOF (zero where fixed).
-    pub k_diag: Vec<f64>,
     /// The node ranges of an apply (they cover 0..n_nodes in order).
     ranges: Vec<ElementRange>,
     /// The lattice axis interior runs follow.
@@ -115,12 +110,10 @@ impl ElementOperator {
             node_elem,
             mass: sys.mass.clone(),
             free,
-            k_diag: Vec::new(),
             ranges: Vec::new(),
             row_axis: 0,
             bands: Vec::new(),
         };
-        op.k_diag = op.diagonal_of_k();
         op.row_axis = stencil::row_axis(op.n_nodes, &|n| op.interior(n));
         op.bands = op
             .matrices
@@ -174,29 +167,6 @@ impl ElementOperator {
         &self.node_elem[self.node_ptr[n]..self.node_ptr[n + 1]]
     }
 
-    fn diagonal_of_k(&self) -> Vec<f64> {
-        let mut d = vec![0.0; self.ndof()];
-        d.par_chunks_mut(3 * NODE_CHUNK)
-            .enumerate()
-            .for_each(|(c, chunk)| {
-                for (k, out) in chunk.chunks_exact_mut(3).enumerate() {
-                    let n = c * NODE_CHUNK + k;
-                    for &(e, a) in self.node_elements(n) {
-                        let ke = &self.matrices[self.element_material[e as usize] as usize];
-                        for r in 0..3 {
-                            out[r] += ke[3 * a as usize + r][3 * a as usize + r];
-                        }
-                    }
-                    for r in 0..3 {
-                        if !self.free[3 * n + r] {
-                            out[r] = 0.0;
-                        }
-                    }
-                }
-            });
-        d
-    }
-
     /// The 3x3 diagonal block of a K + b M per node, row-major, with the
     /// rows and columns of fixed DOFs zero.
     pub fn diagonal_blocks(&self, a: f64, b: f64) -> Vec<[f64; 9]> {
@@ -231,14 +201,7 @@ impl ElementOperator {
     pub fn apply(&self, a: f64, b: f64, x: &[f64], y: &mut [f64]) {
         assert_eq!(x.len(), self.ndof());
         assert_eq!(y.len(), self.ndof());
-        let mut parts: Vec<&mut [f64]> = Vec::with_capacity(self.ranges.len());
-        let mut rest = y;
-        for r in &self.ranges {
-            let (head, tail) = rest.split_at_mut(3 * (r.nodes.end - r.nodes.start));
-            parts.push(head);
-            rest = tail;
-        }
-        parts
+        stencil::split_by_ranges(self.ranges.iter().map(|r| &r.nodes), y)
             .into_par_iter()
             .zip(self.ranges.par_iter())
             .for_each(|(out, range)| self.apply_range(a, b, x, range, out));
@@ -423,10 +386,6 @@ mod tests {
             };
             err = err.max((y[i] - want).abs());
             norm = norm.max(want.abs());
-            if !fixed[i] {
-                let kd = sys.stiffness.get(i, i).copied().unwrap();
-                assert!((op.k_diag[i] - kd).abs() <= 1e-12 * kd);
-            }
         }
         // The node blocks of the smoother: a K + b M's 3x3 diagonal blocks
         // on the free DOFs.
@@ -577,7 +536,10 @@ mod tests {
         sys.fixed_dofs.clear();
         let op = ElementOperator::new(&sys).unwrap();
         assert!(op.band_nodes() > 0);
-        let scale = op.k_diag.iter().fold(0.0f64, |m, v| m.max(*v));
+        let scale = op
+            .diagonal_blocks(1.0, 0.0)
+            .iter()
+            .fold(0.0f64, |m, b| m.max(b[0]).max(b[4]).max(b[8]));
         for mode in 0..6 {
             let x: Vec<f64> = (0..sys.ndof())
                 .map(|d| crate::mg::rigid_motion(mode, sys.nodes[d / 3], d % 3))

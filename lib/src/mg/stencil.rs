@@ -337,6 +337,22 @@ pub(super) fn node_ranges(
         .collect()
 }
 
+/// y (3 values a node) cut into the ranges' slices, in order, so that
+/// each task writes its own.
+pub(super) fn split_by_ranges<'r, 'y>(
+    ranges: impl Iterator<Item = &'r NodeRange>,
+    y: &'y mut [f64],
+) -> Vec<&'y mut [f64]> {
+    let mut parts = Vec::new();
+    let mut rest = y;
+    for r in ranges {
+        let (head, tail) = rest.split_at_mut(3 * (r.end - r.start));
+        parts.push(head);
+        rest = tail;
+    }
+    parts
+}
+
 /// Nodes in the ranges' runs.
 pub(super) fn band_nodes<'a>(ranges: impl Iterator<Item = &'a NodeRange>) -> usize {
     ranges
