@@ -633,6 +633,8 @@ where
                 offset[a] = (o % shape[a]) as hdf5_sys::h5::hsize_t;
                 o /= shape[a];
             }
+            // SAFETY: `ds` is an open dataset, `offset` has one entry per
+            // dimension, and `z` (z.len() bytes) outlives the call.
             let rc = hdf5::sync::sync(|| unsafe {
                 hdf5_sys::h5d::H5Dwrite_chunk(
                     ds.id(),

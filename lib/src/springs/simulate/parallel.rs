@@ -122,6 +122,9 @@ pub(super) struct Shared<T> {
     pub(super) len: usize,
 }
 
+// SAFETY: the pointer is only dereferenced through the unsafe accessors
+// below, whose callers keep to the step protocol (one writer per element
+// between barriers), and T itself may move between threads.
 unsafe impl<T: Send> Sync for Shared<T> {}
 unsafe impl<T: Send> Send for Shared<T> {}
 
@@ -431,6 +434,8 @@ pub(super) fn euler_threaded(
             summary.spring_updates += springs;
             summary.steps = step;
             if frame_at(step, 2) {
+                // SAFETY: as above: until the next barrier the other
+                // threads write frames in other buffer sets (frame_slots).
                 let view = unsafe { slot(step - 2).view() };
                 let d = frame_dissipated[slot_of(step - 2)];
                 on_frame(spec.finish(step - 2, view, d)?)?;
