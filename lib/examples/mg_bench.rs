@@ -1,6 +1,6 @@
 //! Multigrid benchmark: where a V-cycle's time goes, on a system file.
 //!
-//! Usage: mg_bench SYSTEM.h5 [--reps N] [--degree D]
+//! Usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S]
 //!
 //! Prints one JSON object: hierarchy setup, per-level DOFs, the median
 //! time of a fine-level apply, a smoother sweep, the transfers, the
@@ -33,7 +33,7 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let path = args
         .first()
-        .ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D]"))?;
+        .ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S]"))?;
     let opt = |name: &str, default: usize| -> usize {
         args.iter()
             .position(|a| a == name)
@@ -56,6 +56,7 @@ fn main() -> anyhow::Result<()> {
             .and_then(|i| args.get(i + 1))
             .and_then(|v| v.parse().ok())
             .unwrap_or(base.lower),
+        lanczos_steps: opt("--lanczos", base.lanczos_steps),
     };
     let t = Instant::now();
     let hier = Arc::new(MgHierarchy::new(&sys, settings)?);
@@ -111,6 +112,15 @@ fn main() -> anyhow::Result<()> {
             f[3 * node as usize + 2] = share;
         }
     }
+    if args.iter().any(|a| a == "--gravity") {
+        for d in 0..n {
+            f[d] = if d % 3 == 2 && hier.fine.free[d] {
+                hier.fine.mass[d] * 9.81
+            } else {
+                0.0
+            };
+        }
+    }
     let mut u = vec![0.0; n];
     let t = Instant::now();
     let stats = solver.solve(&f, &mut u)?;
@@ -119,7 +129,7 @@ fn main() -> anyhow::Result<()> {
     // node-element lists, mass and masks.
     let flops_apply = 2.0 * 72.0 * (8 * hier.fine.elements.len()) as f64;
     println!(
-        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"level_apply_s\": {:?}, \"band_nodes\": {:?}, \"level_nodes\": {:?}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
+        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"level_apply_s\": {:?}, \"band_nodes\": {:?}, \"level_nodes\": {:?}, \"lambda_max\": {:?}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
         path,
         hier.free_dofs().len(),
         hier.level_dofs(),
@@ -136,6 +146,9 @@ fn main() -> anyhow::Result<()> {
             .collect::<Vec<_>>(),
         hier.band_nodes(),
         hier.grids.iter().map(|g| g.n_nodes()).collect::<Vec<_>>(),
+        (0..hier.n_levels().saturating_sub(1))
+            .map(|l| solver.lambda_max(l))
+            .collect::<Vec<_>>(),
         vcycle,
         restrict,
         prolong,

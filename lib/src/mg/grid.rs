@@ -4,6 +4,11 @@
 //! coarse cell exists where *any* fine cell under it does, so the coarse
 //! domain covers every fine voxel and trilinear interpolation from the
 //! coarse nodes reaches every fine node from inside a coarse cell.
+//! The multigrid levels also keep the object's topology: parts that meet
+//! in no fine node get coarse cells and nodes of their own (see
+//! [`Grid::coarsen`]), so one coarse position can hold several cells and
+//! one lattice point several nodes. Everything downstream reads cells and
+//! nodes by index, never by lattice position.
 //!
 //! Scans have anisotropic voxels (0.33 x 0.33 x 1 mm for the phantom), and
 //! a point smoother cannot damp the error along the strongly coupled short
@@ -117,6 +122,15 @@ impl Grid {
     /// The coarse grid (any-child rule, coarsening [`Grid::coarsened_axes`]),
     /// the coarse cell of each of this grid's cells, and the trilinear
     /// prolongation from coarse to fine nodes.
+    ///
+    /// Topology is kept (Nesme et al. 2009; Dick, Georgii & Westermann
+    /// 2011): the fine cells under one coarse position that share no node
+    /// become separate coarse cells, and two coarse cells share a corner
+    /// node only when their fine cells share a node. Otherwise a coarse node
+    /// would tie together parts that touch only through a gap (a thin
+    /// column beside the body), the coarse levels could not move them
+    /// apart, and the V-cycle would slow down as a finer scan resolves more
+    /// of them.
     pub fn coarsen(&self) -> Result<(Grid, Vec<u32>, Prolongation)> {
         let axes = self.coarsened_axes();
         let r: [i32; 3] = axes.map(|a| if a { 2 } else { 1 });
@@ -127,9 +141,6 @@ impl Grid {
                 g[2].div_euclid(r[2]),
             ]
         };
-        let mut ckeys: Vec<u64> = self.cells.iter().map(|&c| key(half(c))).collect();
-        ckeys.par_sort_unstable();
-        ckeys.dedup();
         let unkey = |k: u64| {
             [
                 (k & 0x1f_ffff) as i32,
@@ -137,45 +148,106 @@ impl Grid {
                 (k >> 42) as i32,
             ]
         };
-        let cells: Vec<[i32; 3]> = ckeys.iter().map(|&k| unkey(k)).collect();
-        let mut nkeys: Vec<u64> = cells
+        // Fine cells by coarse position, ascending cell within a position.
+        let mut order: Vec<(u64, u32)> = self
+            .cells
             .iter()
-            .flat_map(|c| {
-                VTK_HEX_CORNERS
-                    .iter()
-                    .map(move |o| key([c[0] + o[0], c[1] + o[1], c[2] + o[2]]))
-            })
+            .enumerate()
+            .map(|(e, &c)| (key(half(c)), e as u32))
             .collect();
-        nkeys.par_sort_unstable();
-        nkeys.dedup();
-        let nodes: Vec<[i32; 3]> = nkeys.iter().map(|&k| unkey(k)).collect();
-        let node_of =
-            |g: [i32; 3]| -> Option<u32> { nkeys.binary_search(&key(g)).ok().map(|i| i as u32) };
-        let cell_nodes: Vec<[u32; 8]> = cells
-            .iter()
-            .map(|c| {
-                let mut out = [0u32; 8];
-                for (a, o) in VTK_HEX_CORNERS.iter().enumerate() {
-                    // Every corner of a coarse cell was inserted above.
-                    out[a] = node_of([c[0] + o[0], c[1] + o[1], c[2] + o[2]]).unwrap_or(u32::MAX);
+        order.par_sort_unstable();
+        // One coarse cell per node-connected group of fine cells under a
+        // position, in order of position, then of the group's first cell.
+        let mut parent = vec![u32::MAX; self.n_cells()];
+        let mut cells: Vec<[i32; 3]> = Vec::new();
+        for group in order.chunk_by(|a, b| a.0 == b.0) {
+            let members: Vec<usize> = group.iter().map(|&(_, e)| e as usize).collect();
+            let mut comp: Vec<usize> = (0..members.len()).collect();
+            for i in 0..members.len() {
+                for j in 0..i {
+                    let (a, b) = (&self.cell_nodes[members[i]], &self.cell_nodes[members[j]]);
+                    if a.iter().any(|n| b.contains(n)) {
+                        let (ri, rj) = (find(&mut comp, i), find(&mut comp, j));
+                        comp[ri.max(rj)] = ri.min(rj);
+                    }
+                }
+            }
+            let first = cells.len();
+            let mut ids = vec![u32::MAX; members.len()];
+            for i in 0..members.len() {
+                let root = find(&mut comp, i);
+                if ids[root] == u32::MAX {
+                    ids[root] = cells.len() as u32;
+                    cells.push(unkey(group[0].0));
+                }
+                parent[members[i]] = ids[root];
+            }
+            debug_assert!(cells.len() > first);
+        }
+        // Coarse cells that meet in a fine node: their common corners are
+        // one node.
+        let (ptr, corners) = crate::fem::assemble::node_corners(self.n_nodes(), &self.cell_nodes);
+        let mut pairs: Vec<(u32, u32)> = (0..self.n_nodes())
+            .into_par_iter()
+            .flat_map_iter(|n| {
+                let mut ps: Vec<u32> = corners[ptr[n]..ptr[n + 1]]
+                    .iter()
+                    .map(|&(e, _)| parent[e as usize])
+                    .collect();
+                ps.sort_unstable();
+                ps.dedup();
+                let mut out = Vec::new();
+                for i in 0..ps.len() {
+                    for j in 0..i {
+                        out.push((ps[j], ps[i]));
+                    }
                 }
                 out
             })
             .collect();
-        let parent: Vec<u32> = self
-            .cells
-            .par_iter()
-            .map(|&c| {
-                ckeys
-                    .binary_search(&key(half(c)))
-                    .map(|i| i as u32)
-                    .unwrap_or(u32::MAX)
-            })
+        pairs.par_sort_unstable();
+        pairs.dedup();
+        let corner_of = |c: u32, a: usize| {
+            let p = cells[c as usize];
+            let o = VTK_HEX_CORNERS[a];
+            [p[0] + o[0], p[1] + o[1], p[2] + o[2]]
+        };
+        let mut slot: Vec<usize> = (0..8 * cells.len()).collect();
+        for &(c, d) in &pairs {
+            for a in 0..8 {
+                for b in 0..8 {
+                    if corner_of(c, a) == corner_of(d, b) {
+                        let (x, y) = (
+                            find(&mut slot, 8 * c as usize + a),
+                            find(&mut slot, 8 * d as usize + b),
+                        );
+                        slot[x.max(y)] = x.min(y);
+                    }
+                }
+            }
+        }
+        // Each slot's root is the smallest slot of its class.
+        let roots: Vec<usize> = (0..slot.len()).map(|s| find(&mut slot, s)).collect();
+        // Nodes in lattice order (k, j, i), then by their first slot.
+        let mut classes: Vec<(u64, usize)> = (0..roots.len())
+            .filter(|&s| roots[s] == s)
+            .map(|s| (key(corner_of((s / 8) as u32, s % 8)), s))
             .collect();
-        // Trilinear weights per fine node: per axis an even index sits on a
+        classes.par_sort_unstable();
+        let mut node_of_root = vec![u32::MAX; slot.len()];
+        for (id, &(_, s)) in classes.iter().enumerate() {
+            node_of_root[s] = id as u32;
+        }
+        let nodes: Vec<[i32; 3]> = classes.iter().map(|&(k, _)| unkey(k)).collect();
+        let cell_nodes: Vec<[u32; 8]> = (0..cells.len())
+            .map(|c| std::array::from_fn(|a| node_of_root[roots[8 * c + a]]))
+            .collect();
+        // Trilinear weights per fine node, from the coarse cell of its first
+        // cell (every coarse cell around a fine node has the same nodes at
+        // the corners its weights use): per axis an even index sits on a
         // coarse node, an odd one halfway between two.
-        let mut ptr = Vec::with_capacity(self.nodes.len() + 1);
-        ptr.push(0usize);
+        let mut ptr_p = Vec::with_capacity(self.nodes.len() + 1);
+        ptr_p.push(0usize);
         let mut idx = Vec::with_capacity(self.nodes.len() * 3);
         let mut w = Vec::with_capacity(self.nodes.len() * 3);
         for (n, &g) in self.nodes.iter().enumerate() {
@@ -188,6 +260,13 @@ impl Grid {
                     [(v.div_euclid(2), 0.5), (v.div_euclid(2) + 1, 0.5)]
                 }
             };
+            let Some(&(e, _)) = corners[ptr[n]..ptr[n + 1]].first() else {
+                // A node of no cell has no stiffness either: nothing to
+                // correct.
+                ptr_p.push(idx.len());
+                continue;
+            };
+            let c = parent[e as usize];
             let (ax, ay, az) = (axis(g[0], r[0]), axis(g[1], r[1]), axis(g[2], r[2]));
             let mut entries: Vec<(u32, f64)> = Vec::with_capacity(8);
             for &(k, wz) in &az {
@@ -197,10 +276,10 @@ impl Grid {
                         if wt == 0.0 {
                             continue;
                         }
-                        let Some(m) = node_of([i, j, k]) else {
+                        let Some(a) = (0..8).find(|&a| corner_of(c, a) == [i, j, k]) else {
                             bail!("fine node {n} at lattice {g:?} has no coarse cell around it (internal error in the coarsening)");
                         };
-                        entries.push((m, wt));
+                        entries.push((cell_nodes[c as usize][a], wt));
                     }
                 }
             }
@@ -209,9 +288,9 @@ impl Grid {
                 idx.push(m);
                 w.push(wt);
             }
-            ptr.push(idx.len());
+            ptr_p.push(idx.len());
         }
-        let p = Prolongation::new(nodes.len(), ptr, idx, w);
+        let p = Prolongation::new(nodes.len(), ptr_p, idx, w);
         let h = [
             self.h[0] * r[0] as f64,
             self.h[1] * r[1] as f64,
@@ -228,6 +307,15 @@ impl Grid {
             p,
         ))
     }
+}
+
+/// Union-find root of `i` (with path halving).
+fn find(up: &mut [usize], mut i: usize) -> usize {
+    while up[i] != i {
+        up[i] = up[up[i]];
+        i = up[i];
+    }
+    i
 }
 
 /// Node-level trilinear prolongation (the same weights for each of the
@@ -396,6 +484,73 @@ mod tests {
         let lhs: f64 = fine.iter().zip(&f).map(|(a, b)| a * b).sum();
         let rhs: f64 = coarse_vals.iter().zip(&rc).map(|(a, b)| a * b).sum();
         assert!((lhs - rhs).abs() < 1e-9 * lhs.abs());
+    }
+
+    /// A fork: two prongs two cells wide on a base two cells tall, with a
+    /// one-cell slot between them (x = 2, z >= 2).
+    fn fork() -> Grid {
+        let level = box_level([5, 2, 8], [1.0; 3]);
+        let elements: Vec<[u32; 8]> = level
+            .voxels
+            .iter()
+            .zip(&level.elements)
+            .filter(|(v, _)| !(v[0] == 2 && v[2] >= 2))
+            .map(|(_, e)| *e)
+            .collect();
+        Grid::from_mesh(&level.nodes, [1.0; 3], &elements).unwrap()
+    }
+
+    #[test]
+    fn coarse_nodes_do_not_bridge_a_slot() {
+        let grid = fork();
+        let (coarse, _, p) = grid.coarsen().unwrap();
+        // The coarse nodes of each prong, above the base's coarse layer.
+        let reach = |prong: std::ops::Range<i32>| -> std::collections::BTreeSet<usize> {
+            (0..grid.n_nodes())
+                .filter(|&n| prong.contains(&grid.nodes[n][0]) && grid.nodes[n][2] >= 4)
+                .flat_map(|n| p.row(n).map(|(m, _)| m).collect::<Vec<_>>())
+                .collect()
+        };
+        let (a, b) = (reach(0..2), reach(4..6));
+        assert!(!a.is_empty() && !b.is_empty());
+        assert!(
+            a.is_disjoint(&b),
+            "coarse nodes {:?} serve both prongs",
+            a.intersection(&b).collect::<Vec<_>>()
+        );
+        // So the slot's plane x = 2 holds two coarse nodes per lattice point
+        // there, and the coarse grid more nodes than lattice points.
+        let mut points = coarse.nodes.clone();
+        points.sort();
+        points.dedup();
+        assert!(coarse.n_nodes() > points.len());
+        // One level down, a coarse position spans both prongs: they become
+        // two cells there (the 8 fine cells under a position always share a
+        // node, so this first happens on the second coarsening).
+        let (coarser, _, _) = coarse.coarsen().unwrap();
+        let mut positions = coarser.cells.clone();
+        positions.sort();
+        positions.dedup();
+        assert!(coarser.n_cells() > positions.len());
+        // Each prong still interpolates linear fields exactly.
+        let field = |g: [i32; 3], s: f64| {
+            [
+                g[0] as f64 * s + 0.5 * g[2] as f64 * s,
+                g[1] as f64 * s,
+                -(g[2] as f64) * s,
+            ]
+        };
+        let coarse_vals: Vec<f64> = coarse.nodes.iter().flat_map(|&g| field(g, 2.0)).collect();
+        let mut fine = vec![0.0; 3 * grid.n_nodes()];
+        p.prolong_add(&coarse_vals, &mut fine, None);
+        for (n, &g) in grid.nodes.iter().enumerate() {
+            for d in 0..3 {
+                assert!(
+                    (fine[3 * n + d] - field(g, 1.0)[d]).abs() < 1e-12,
+                    "node {n}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -75,6 +75,8 @@ pub struct MgSettings {
     /// Lower end of the smoothed interval, as a fraction of the top
     /// eigenvalue estimate of D^-1 A.
     pub lower: f64,
+    /// Lanczos steps of that estimate.
+    pub lanczos_steps: usize,
 }
 
 impl Default for MgSettings {
@@ -84,6 +86,7 @@ impl Default for MgSettings {
             coarsest_dofs: 4000,
             degree: 3,
             lower: lower_for_poisson_ratio(0.3),
+            lanczos_steps: 12,
         }
     }
 }
@@ -438,12 +441,17 @@ impl MgSolver {
         self.apply(l, x, y);
     }
 
-    /// Top eigenvalue of D^-1 A_l by 12 Lanczos steps in the D inner
+    /// The smoother's estimate of the top eigenvalue of D^-1 A_l.
+    pub fn lambda_max(&self, l: usize) -> f64 {
+        self.levels[l].lambda_max
+    }
+
+    /// Top eigenvalue of D^-1 A_l by Lanczos steps in the D inner
     /// product (the estimate approaches it from below).
     fn estimate_lambda_max(&self, l: usize) -> f64 {
         let n = self.ndof(l);
         let lv = &self.levels[l];
-        let steps = 12.min(n);
+        let steps = self.hier.settings.lanczos_steps.min(n);
         // Deterministic start: a smooth-free pattern on the active DOFs.
         let mut v: Vec<f64> = (0..n)
             .map(|i| {

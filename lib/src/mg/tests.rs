@@ -58,11 +58,37 @@ fn top_load(sys: &FemSystem) -> Vec<f64> {
     f
 }
 
+/// A fork clamped at z = 0: two prongs on a base, a one-cell slot between
+/// them (x = 2, z >= 2), so coarse nodes at the slot are doubled.
+fn fork() -> FemSystem {
+    let mut level = box_level([5, 2, 8], [1e-3; 3]);
+    let keep: Vec<bool> = level
+        .voxels
+        .iter()
+        .map(|v| !(v[0] == 2 && v[2] >= 2))
+        .collect();
+    let mut k = keep.iter();
+    level.voxels.retain(|_| *k.next().unwrap());
+    let mut k = keep.iter();
+    level.elements.retain(|_| *k.next().unwrap());
+    level.material.truncate(level.elements.len());
+    level.intensity.truncate(level.elements.len());
+    level.fixed_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 0)
+        .collect();
+    assemble(&level, &MaterialTable::homogeneous(material(1e5)), 0.0, 0.0).unwrap()
+}
+
 #[test]
 fn galerkin_coarse_operator_equals_dense_triple_product() {
     // An odd-sized block clamped on one face: masked and partial cells;
-    // anisotropic voxels, so the first level coarsens x and y only.
-    let sys = block_h([5, 3, 4], [1e-3, 1e-3, 2.5e-3], true);
+    // anisotropic voxels, so the first level coarsens x and y only. And the
+    // fork, whose coarse level doubles the nodes at its slot.
+    galerkin_equals_dense_triple_product(block_h([5, 3, 4], [1e-3, 1e-3, 2.5e-3], true));
+    galerkin_equals_dense_triple_product(fork());
+}
+
+fn galerkin_equals_dense_triple_product(sys: FemSystem) {
     let hier = MgHierarchy::new(&sys, settings(1)).unwrap();
     assert!(hier.n_levels() >= 2);
     let p = &hier.prolongations[0];
