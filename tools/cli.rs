@@ -127,6 +127,41 @@ pub fn interval(s: &str) -> Result<(f64, f64), String> {
     Ok((lo, hi))
 }
 
+/// A region of `--region`: a box in metres, or a text file of node indices.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RegionArg {
+    Box { min: [f64; 3], max: [f64; 3] },
+    NodeFile(std::path::PathBuf),
+}
+
+/// "XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX" in metres (minimum <= maximum on every
+/// axis), or "nodes:FILE".
+pub fn region(s: &str) -> Result<RegionArg, String> {
+    if let Some(path) = s.strip_prefix("nodes:") {
+        if path.is_empty() {
+            return Err("expected nodes:FILE with a file name".into());
+        }
+        return Ok(RegionArg::NodeFile(path.into()));
+    }
+    let bad =
+        || format!("expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {s:?}");
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| number(t.trim()))
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad())?;
+    let [x0, y0, z0, x1, y1, z1] = v[..] else {
+        return Err(bad());
+    };
+    let (min, max) = ([x0, y0, z0], [x1, y1, z1]);
+    if (0..3).any(|c| min[c] > max[c]) {
+        return Err(format!(
+            "box minimum {min:?} exceeds maximum {max:?} on some axis"
+        ));
+    }
+    Ok(RegionArg::Box { min, max })
+}
+
 /// A tilt AXIS,DEGREES with AXIS x, y, z or AX,AY,AZ (e.g. x,30 or
 /// 1,1,0,25): a non-zero axis and the angle in degrees.
 pub fn tilt(s: &str) -> Result<([f64; 3], f64), String> {
@@ -473,6 +508,31 @@ mod tests {
         assert_eq!(closed("0.05"), Ok(0.05));
         assert_eq!(closed("2"), Ok(2.0));
         assert!(closed("2.5").is_err() && closed("0").is_err());
+    }
+
+    #[test]
+    fn region_is_an_ordered_box_or_a_node_file() {
+        assert_eq!(
+            region("0,0,0.045,1,1,1"),
+            Ok(RegionArg::Box {
+                min: [0.0, 0.0, 0.045],
+                max: [1.0, 1.0, 1.0]
+            })
+        );
+        assert_eq!(
+            region("nodes:set.txt"),
+            Ok(RegionArg::NodeFile("set.txt".into()))
+        );
+        for bad in [
+            "1,2,3",
+            "0,0,0,1,1",
+            "0,0,0,1,1,nan",
+            "0,2,0,1,1,1",
+            "nodes:",
+            "a,b,c,d,e,f",
+        ] {
+            assert!(region(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -4,10 +4,9 @@
 //! shift-invert mode (Lehoucq, Sorensen & Yang 1998, ARPACK Users' Guide).
 use std::path::PathBuf;
 
-use anyhow::Context as _;
 use clap::Parser;
 use voxsim::eigen::modes::{compute_modes, compute_modes_mg, MgModeSettings, ModeSettings, Region};
-use voxsim_cli::{self as app, CommonArgs, Context};
+use voxsim_cli::{self as app, CommonArgs, Context, RegionArg};
 
 /// Compute the lowest vibration modes of a voxsim/system.
 #[derive(Parser, Debug)]
@@ -61,8 +60,8 @@ struct Args {
     ncv: Option<usize>,
     /// Region: a box "XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX" in metres, or "nodes:FILE"
     /// with node indices (whitespace or comma separated).
-    #[arg(long, allow_hyphen_values = true)]
-    region: Option<String>,
+    #[arg(long, allow_hyphen_values = true, value_parser = voxsim_cli::region)]
+    region: Option<RegionArg>,
     #[command(flatten)]
     common: CommonArgs,
 }
@@ -79,57 +78,22 @@ fn main() {
     app::run("vx-modes", try_main)
 }
 
-fn parse_region(text: &str) -> anyhow::Result<(Region, Option<PathBuf>)> {
-    if let Some(path) = text.strip_prefix("nodes:") {
-        let path = PathBuf::from(path);
-        let body = std::fs::read_to_string(&path)
-            .with_context(|| format!("--region: cannot read node file {}", path.display()))?;
-        let mut nodes = Vec::new();
-        for tok in body
-            .split(|c: char| c.is_whitespace() || c == ',')
-            .filter(|t| !t.is_empty())
-        {
-            let n: u32 = tok.parse().map_err(|_| {
-                voxsim_cli::usage_err!(
-                    "--region: {}: expected node indices, found {tok:?}",
-                    path.display()
-                )
-            })?;
-            nodes.push(n);
-        }
-        if nodes.is_empty() {
-            voxsim_cli::usage_bail!("--region: {}: no node indices", path.display());
-        }
-        return Ok((Region::Nodes(nodes), Some(path)));
-    }
-    let v: Vec<f64> = text
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| voxsim_cli::usage_err!("--region: expected XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX in metres or nodes:FILE, found {text:?}"))?;
-    if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
-        voxsim_cli::usage_bail!(
-            "--region: expected 6 finite numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX, found {text:?}"
-        );
-    }
-    let (min, max) = ([v[0], v[1], v[2]], [v[3], v[4], v[5]]);
-    if (0..3).any(|c| min[c] > max[c]) {
-        voxsim_cli::usage_bail!(
-            "--region: box minimum {min:?} exceeds maximum {max:?} on some axis"
-        );
-    }
-    Ok((Region::Box { min, max }, None))
-}
-
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     if args.modes == 0 {
         voxsim_cli::usage_bail!("--modes must be at least 1");
     }
     let (region, region_file) = match &args.region {
-        Some(t) => {
-            let (r, f) = parse_region(t)?;
-            (Some(r), f)
-        }
+        Some(RegionArg::Box { min, max }) => (
+            Some(Region::Box {
+                min: *min,
+                max: *max,
+            }),
+            None,
+        ),
+        Some(RegionArg::NodeFile(path)) => (
+            Some(Region::Nodes(voxsim::io::read_node_list(path)?)),
+            Some(path.clone()),
+        ),
         None => (None, None),
     };
     let mut inputs = vec![args.input.as_path()];

@@ -95,6 +95,16 @@ fn modes_bad_inputs() {
     run("vx-modes", &[&sys, "-o", &out, "--modes", "1000"]).one_line_error(&["free DOFs"]);
     run("vx-modes", &[&sys, "-o", &out, "--region", "1,2,3"]).usage_error(&["--region"]);
     run("vx-modes", &[&sys, "-o", &out, "--region", "5,5,5,6,6,6"]).one_line_error(&["region"]);
+    run("vx-modes", &[&sys, "-o", &out, "--region", "0,0,2,1,1,1"])
+        .usage_error(&["--region", "exceeds"]);
+    std::fs::write(dir.join("set.txt"), "0 1, 2\nthree\n").unwrap();
+    let set = format!("nodes:{}", dir.arg("set.txt"));
+    run("vx-modes", &[&sys, "-o", &out, "--region", &set])
+        .one_line_error(&["set.txt", "\"three\""]);
+    std::fs::write(dir.join("empty.txt"), " \n").unwrap();
+    let empty = format!("nodes:{}", dir.arg("empty.txt"));
+    run("vx-modes", &[&sys, "-o", &out, "--region", &empty])
+        .one_line_error(&["empty.txt", "no node"]);
     // A modes file is not a system.
     run("vx-modes", &[&sys, "-o", &out, "--modes", "2"]).ok();
     run("vx-modes", &[&out, "-o", &dir.arg("x.h5")]).one_line_error(&["schema", "voxsim/system"]);

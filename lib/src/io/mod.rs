@@ -171,6 +171,29 @@ impl Provenance {
     }
 }
 
+/// Node indices from a text file, separated by whitespace or commas (a
+/// region's node set).
+pub fn read_node_list(path: &Path) -> Result<Vec<u32>> {
+    let body = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the node list", path.display()))?;
+    let nodes = body
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            t.parse::<u32>().map_err(|_| {
+                anyhow::anyhow!(
+                    "{}: expected node indices (integers >= 0), found {t:?}",
+                    path.display()
+                )
+            })
+        })
+        .collect::<Result<Vec<u32>>>()?;
+    if nodes.is_empty() {
+        bail!("{}: the node list holds no node indices", path.display());
+    }
+    Ok(nodes)
+}
+
 /// SHA-256 of a file's bytes, hex.
 pub fn sha256_file(path: &Path) -> Result<String> {
     use std::io::Read;
