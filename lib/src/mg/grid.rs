@@ -172,7 +172,6 @@ impl Grid {
                     }
                 }
             }
-            let first = cells.len();
             let mut ids = vec![u32::MAX; members.len()];
             for i in 0..members.len() {
                 let root = find(&mut comp, i);
@@ -182,7 +181,6 @@ impl Grid {
                 }
                 parent[members[i]] = ids[root];
             }
-            debug_assert!(cells.len() > first);
         }
         // Coarse cells that meet in a fine node: their common corners are
         // one node.
@@ -486,18 +484,10 @@ mod tests {
         assert!((lhs - rhs).abs() < 1e-9 * lhs.abs());
     }
 
-    /// A fork: two prongs two cells wide on a base two cells tall, with a
-    /// one-cell slot between them (x = 2, z >= 2).
+    /// The fork of the multigrid tests as a lattice.
     fn fork() -> Grid {
-        let level = box_level([5, 2, 8], [1.0; 3]);
-        let elements: Vec<[u32; 8]> = level
-            .voxels
-            .iter()
-            .zip(&level.elements)
-            .filter(|(v, _)| !(v[0] == 2 && v[2] >= 2))
-            .map(|(_, e)| *e)
-            .collect();
-        Grid::from_mesh(&level.nodes, [1.0; 3], &elements).unwrap()
+        let sys = crate::mg::tests::fork();
+        Grid::from_mesh(&sys.nodes, sys.voxel_size, &sys.elements).unwrap()
     }
 
     #[test]

@@ -58,9 +58,10 @@ fn top_load(sys: &FemSystem) -> Vec<f64> {
     f
 }
 
-/// A fork clamped at z = 0: two prongs on a base, a one-cell slot between
-/// them (x = 2, z >= 2), so coarse nodes at the slot are doubled.
-fn fork() -> FemSystem {
+/// A fork clamped at z = 0: two prongs two cells wide on a base two cells
+/// tall, a one-cell slot between them (x = 2, z >= 2), so coarse nodes at
+/// the slot are doubled.
+pub(super) fn fork() -> FemSystem {
     let mut level = box_level([5, 2, 8], [1e-3; 3]);
     let keep: Vec<bool> = level
         .voxels
