@@ -59,6 +59,11 @@ enum What {
         /// the large test case); the object keeps its physical size.
         #[arg(long, default_value_t = 1.0, value_parser = voxsim_cli::positive)]
         scale: f64,
+        /// Give the target thin parts: six sheets 0.8 mm thick reaching 6 mm
+        /// out of it, three ending in tubes 1.2 mm across (thinner than
+        /// vx-segment's opening, as in real scans).
+        #[arg(long)]
+        thin: bool,
     },
     /// Chair triangle mesh (OBJ).
     Chair {
@@ -82,6 +87,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             bias,
             seed,
             scale,
+            thin,
         } => {
             if !(noise.is_finite() && noise >= 0.0) {
                 voxsim_cli::usage_bail!("--noise: expected a non-negative number, found {noise}");
@@ -96,6 +102,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
                 noise,
                 bias,
                 seed,
+                thin,
                 ..phantom::MuscleSettings::scaled(scale)
             };
             let spin = ctx.spinner("phantom");

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail};
 use clap::{Parser, ValueEnum};
 use voxsim::io::volume;
-use voxsim::segment::{self, Method, Selection};
+use voxsim::segment::{self, Method, Opening, Selection, SpatialWeights};
 use voxsim_cli::{self as app, CommonArgs, Context};
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
@@ -16,6 +16,18 @@ enum MethodArg {
     Fcm,
     Otsu,
     Threshold,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+enum WeightsArg {
+    Edge,
+    Box,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+enum OpeningArg {
+    Reconstruct,
+    Plain,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
@@ -41,11 +53,19 @@ one, and give the class count unless --classes is set (when the histogram of the
 more persistent valleys, as when noise has blurred a small class into a shoulder of a larger one, its \
 valleys are used: averaging divides the noise by about 5 and keeps the class means). Fuzzy c-means \
 (m = 2) initialised from those thresholds gives each voxel a membership per class, refined by a spatial \
-neighbourhood term (--spatial iterations); labels are the class of maximum membership. Method otsu: \
+neighbourhood term (--spatial iterations; --spatial-weights edge weights each of the 26 neighbours by its \
+intensity similarity, on a scale of the image noise, so that a sheet one voxel thick keeps its class while an \
+isolated noisy voxel still takes its neighbours'); labels are the class of maximum membership. Method otsu: \
 multi-level Otsu thresholds with the same class count (baseline). Method threshold: the window [--low, --high] (class 1).\n\n\
 The object: the class of --seed x,y,z (voxel indices), or --class K, or the classes whose centre lies in \
---range LO,HI; opened and closed with a (2r+1)^3 cube, restricted to the 26-connected component holding \
-the seed (else the largest), and its interior holes filled.\n\n\
+--range LO,HI; closed and opened with a (2r+1)^3 cube, restricted to the 26-connected component holding \
+the seed (else the largest), and its interior holes filled. --opening reconstruct (default) then gives back \
+what the opening removed where it belongs to that component: not partial-volume shells (runs no wider than \
+the cube between a darker and a brighter class), not voxels whose intensity, alone or averaged over a 3x3 \
+square through them, is not the object's, and not the far half of a bridge to another component of at least \
+1 % of the object's size.\n\n\
+--reference MASK (voxsim/labels .h5, NIfTI or slices on the same grid; nonzero = object) prints the Dice of \
+the result, and with -v the voxels each step removed and added and how many of those were wrong.\n\n\
 Output (voxsim/labels): /intensity, /labels, /mask, /membership (fcm; omit with --no-membership), \
 attributes spacing, origin, thresholds, method."
 )]
@@ -95,6 +115,18 @@ struct Args {
     /// Opening radius in voxels (0 = none).
     #[arg(long = "open", default_value_t = 1)]
     open_radius: usize,
+    /// What the opening does with the parts it removes: reconstruct gives
+    /// back those that belong to the object's core (thin sheets and tubes
+    /// of the object; not partial-volume shells between a darker and a
+    /// brighter class, nor the far half of a bridge to another object);
+    /// plain keeps them removed.
+    #[arg(long, value_enum, default_value_t = OpeningArg::Reconstruct)]
+    opening: OpeningArg,
+    /// A reference mask (voxsim/labels .h5, NIfTI, or slices; nonzero =
+    /// object) on the same grid: print the Dice, and with -v what each
+    /// step wrongly removed and added.
+    #[arg(long, value_name = "MASK")]
+    reference: Option<PathBuf>,
     /// Closing radius in voxels (0 = none).
     #[arg(long = "close", default_value_t = 1)]
     close_radius: usize,
@@ -105,6 +137,11 @@ struct Args {
     /// pass over the volume).
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(0..=100))]
     spatial: u16,
+    /// How the spatial term weights the 26 neighbours: edge by intensity
+    /// similarity (thin sheets keep their class), box equally with the
+    /// voxel itself (Chuang et al. 2006).
+    #[arg(long, value_enum, default_value_t = WeightsArg::Edge)]
+    spatial_weights: WeightsArg,
     /// Histogram bins.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=65536))]
     bins: u32,
@@ -193,17 +230,49 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         selection,
         bins: args.bins as usize,
         spatial: args.spatial as usize,
+        neighbourhood: match args.spatial_weights {
+            WeightsArg::Edge => SpatialWeights::Edge,
+            WeightsArg::Box => SpatialWeights::Box,
+        },
         open_radius: args.open_radius,
+        opening: match args.opening {
+            OpeningArg::Reconstruct => Opening::Reconstruct,
+            OpeningArg::Plain => Opening::Plain,
+        },
         close_radius: args.close_radius,
         fill_holes: !args.no_fill,
         membership: !args.no_membership,
         ..Default::default()
     };
+    let reference = match &args.reference {
+        Some(p) => Some(volume::read_mask(p)?),
+        None => None,
+    };
     let spin = ctx.spinner("segment");
-    let seg = segment::segment(&vol.data, &settings)
-        .map_err(|e| anyhow!("{}: {e}", args.inputs[0].display()))?;
+    let seg =
+        segment::segment_with_reference(&vol.data, &settings, reference.as_ref()).map_err(|e| {
+            match &args.reference {
+                Some(r) if e.to_string().starts_with("the reference mask") => {
+                    anyhow!("{}: {e} ({})", r.display(), args.inputs[0].display())
+                }
+                _ => anyhow!("{}: {e}", args.inputs[0].display()),
+            }
+        })?;
     spin.finish_and_clear();
+    for step in &seg.trace {
+        match (step.removed_in_reference, step.added_outside_reference) {
+            (Some(wr), Some(wa)) => log::info!(
+                "{:<24} {:>9} voxels  removed {:>8} ({:>8} in the reference)  added {:>8} ({:>8} outside it)",
+                step.name, step.voxels, step.removed, wr, step.added, wa
+            ),
+            _ => log::info!(
+                "{:<24} {:>9} voxels  removed {:>8}  added {:>8}",
+                step.name, step.voxels, step.removed, step.added
+            ),
+        }
+    }
     let voxels = seg.mask.iter().filter(|v| **v != 0).count();
+    let dice = reference.as_ref().map(|r| segment::dice(&seg.mask, r));
     log::info!(
         "thresholds {:?}, centres {:?}, object {voxels} voxels",
         seg.thresholds,
@@ -236,6 +305,9 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
                 .join(",")
         );
         println!("object_voxels {voxels}");
+        if let Some(d) = dice {
+            println!("dice {d:.4}");
+        }
     }
     Ok(())
 }

@@ -55,6 +55,8 @@ pub struct MuscleSettings {
     /// Point-spread blur sigma in millimetres (x/y, z).
     pub blur_mm: [f64; 2],
     pub seed: u64,
+    /// Add thin sheets and tubes to the target ([`in_thin_part`]).
+    pub thin: bool,
 }
 
 /// Full-resolution grid and its spacing (metres).
@@ -69,6 +71,7 @@ impl Default for MuscleSettings {
             bias: 0.2,
             blur_mm: [0.3, 0.6],
             seed: 1,
+            thin: false,
         }
     }
 }
@@ -171,24 +174,34 @@ fn triangle_sd(p: [f64; 2], v: &[[f64; 2]; 3]) -> f64 {
     }
 }
 
-/// Target muscle: a rounded triangle whose centre, size and orientation
-/// vary smoothly along z (tendon-narrow at the epicondyle, broad at the
-/// ulna). Returns true when (x,y,z) mm is inside.
-fn in_target(x: f64, y: f64, z: f64) -> bool {
-    const Z0: f64 = 3.0; // ulnar end
-    const Z1: f64 = 68.0; // epicondylar end
+/// The target's ulnar and epicondylar ends (z, mm).
+const TARGET_Z: [f64; 2] = [3.0, 68.0];
+
+/// The target's cross-section at height z mm: centre (x, y), circumradius
+/// and rotation (rad) of its rounded triangle; None beyond its ends.
+fn target_section(z: f64) -> Option<([f64; 2], f64, f64)> {
     const R0: f64 = 14.0; // circumradius at the ulnar end, mm
     const R1: f64 = 7.2; // taper
-    if !(Z0..=Z1).contains(&z) {
-        return false;
+    let [z0, z1] = TARGET_Z;
+    if !(z0..=z1).contains(&z) {
+        return None;
     }
-    let t = (z - Z0) / (Z1 - Z0);
+    let t = (z - z0) / (z1 - z0);
     // Slightly curved centreline.
     let cx = 23.0 + 2.0 * t - 2.0 * (std::f64::consts::PI * t).sin();
     let cy = 52.0 - 4.0 * t;
     // Tapering circumradius and a slow twist.
-    let r = R0 - R1 * t;
-    let rot = 0.25 + 0.5 * t;
+    Some(([cx, cy], R0 - R1 * t, 0.25 + 0.5 * t))
+}
+
+/// Target muscle: a rounded triangle whose centre, size and orientation
+/// vary smoothly along z (tendon-narrow at the epicondyle, broad at the
+/// ulna). Returns true when (x,y,z) mm is inside.
+fn in_target(x: f64, y: f64, z: f64) -> bool {
+    let Some(([cx, cy], r, rot)) = target_section(z) else {
+        return false;
+    };
+    let [z0, z1] = TARGET_Z;
     // Flattened triangle: thinner in y (towards the skin).
     let mut v = [[0.0; 2]; 3];
     for (k, vk) in v.iter_mut().enumerate() {
@@ -197,9 +210,39 @@ fn in_target(x: f64, y: f64, z: f64) -> bool {
         *vk = [cx + ux, cy + uy];
     }
     // Round ends so the muscle tapers into its attachments.
-    let end = ((z - Z0).min(Z1 - z) / 4.0).min(1.0);
+    let end = ((z - z0).min(z1 - z) / 4.0).min(1.0);
     let round = 1.5;
     triangle_sd([x, y], &v) <= round * end - (1.0 - end) * 2.0
+}
+
+/// Thin parts of the target (the `thin` phantom): six sheets 0.8 mm thick
+/// (2.4 voxels in-plane at full resolution) that leave the muscle between
+/// and at its corners and reach 6 mm beyond its circumradius, twisting
+/// with it, over the middle 45 mm of its length; every other one ends in
+/// a tube 1.2 mm across along z. Like the aponeuroses and tendon sheets of
+/// a real muscle, they are thinner than vx-segment's opening.
+fn in_thin_part(x: f64, y: f64, z: f64) -> bool {
+    const SHEET_MM: f64 = 0.8;
+    const REACH_MM: f64 = 6.0;
+    const TUBE_MM: f64 = 1.2;
+    let Some(([cx, cy], r, rot)) = target_section(z) else {
+        return false;
+    };
+    let mid = 0.5 * (TARGET_Z[0] + TARGET_Z[1]);
+    if (z - mid).abs() > 22.5 {
+        return false;
+    }
+    let (px, py) = (x - cx, y - cy);
+    (0..6).any(|k| {
+        let a = rot + std::f64::consts::TAU * (k as f64 + 0.25) / 6.0;
+        let (ux, uy) = (a.cos(), a.sin());
+        let along = px * ux + py * uy;
+        let across = (-px * uy + py * ux).abs();
+        let end = r + REACH_MM;
+        let sheet = (0.0..=end).contains(&along) && across <= 0.5 * SHEET_MM;
+        let tube = k % 2 == 0 && (along - end).hypot(across) <= 0.5 * TUBE_MM;
+        sheet || tube
+    })
 }
 
 /// Bone at (x,y,z) mm: Some(true) = cortex, Some(false) = marrow.
@@ -219,8 +262,8 @@ fn in_bone(x: f64, y: f64, z: f64) -> Option<bool> {
     None
 }
 
-/// Tissue at (x,y,z) mm.
-fn tissue_at(x: f64, y: f64, z: f64) -> u8 {
+/// Tissue at (x,y,z) mm; `thin` adds the target's thin parts.
+fn tissue_at(x: f64, y: f64, z: f64, thin: bool) -> u8 {
     let [fx, fy, _] = fov_mm();
     let (cx, cy) = (fx * 0.5, fy * 0.5);
     let e = ((x - cx) / 21.5).powi(2) + ((y - cy) / 34.5).powi(2);
@@ -244,6 +287,10 @@ fn tissue_at(x: f64, y: f64, z: f64) -> u8 {
     }
     if e > 0.82 {
         return tissue::FAT;
+    }
+    // The thin parts replace only the surrounding muscle.
+    if thin && in_thin_part(x, y, z) {
+        return tissue::TARGET;
     }
     tissue::NEIGHBOUR
 }
@@ -301,15 +348,24 @@ pub fn muscle(settings: &MuscleSettings) -> MusclePhantom {
         for j in 0..ny {
             for i in 0..nx {
                 let mut counts = [0u16; tissue::COUNT];
+                // Target samples of the muscle's body, without its thin
+                // parts: the seed is picked from these.
+                let mut body = 0u16;
                 for oz in &offsets {
                     for oy in &offsets {
                         for ox in &offsets {
-                            let t = tissue_at(
+                            let p = [
                                 (i as f64 + ox) * h[0],
                                 (j as f64 + oy) * h[1],
                                 (k as f64 + oz) * h[2],
-                            );
+                            ];
+                            let t = tissue_at(p[0], p[1], p[2], settings.thin);
                             counts[t as usize] += 1;
+                            if t == tissue::TARGET
+                                && (!settings.thin || in_target(p[0], p[1], p[2]))
+                            {
+                                body += 1;
+                            }
                         }
                     }
                 }
@@ -318,7 +374,7 @@ pub fn muscle(settings: &MuscleSettings) -> MusclePhantom {
                     v += tissue::INTENSITY[t] * *c as f32;
                 }
                 clean[[k, j, i]] = v / total;
-                target_frac[[k, j, i]] = counts[tissue::TARGET as usize] as f32 / total;
+                target_frac[[k, j, i]] = body as f32 / total;
                 // Ground truth: the majority tissue of the voxel.
                 let (best, _) = counts
                     .iter()

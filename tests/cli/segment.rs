@@ -85,6 +85,106 @@ fn fcm_segmentation_is_accurate_and_beats_otsu() {
 }
 
 #[test]
+fn thin_phantom_sheets_are_kept_and_the_trace_names_each_step() {
+    // The full-size thin phantom: its sheets are 2-3 voxels thick, below
+    // the opening's cube; the opening by reconstruction keeps them.
+    let t = TestDir::new("seg-thin");
+    let (slices, truth) = (t.arg("slices"), t.arg("truth.h5"));
+    let r = run(
+        "vx-phantom",
+        &["muscle", "--thin", "-o", &slices, "--truth", &truth],
+    )
+    .ok();
+    let (spacing, seed) = (
+        stdout_value(&r.stdout(), "spacing"),
+        stdout_value(&r.stdout(), "seed"),
+    );
+    let mut dice_of = Vec::new();
+    for opening in ["reconstruct", "plain"] {
+        let out = t.arg(&format!("{opening}.h5"));
+        let r = run(
+            "vx-segment",
+            &[
+                &slices,
+                "-o",
+                &out,
+                "--spacing",
+                &spacing,
+                "--seed",
+                &seed,
+                "--opening",
+                opening,
+                "--reference",
+                &truth,
+                "-v",
+            ],
+        )
+        .ok();
+        let d: f64 = stdout_value(&r.stdout(), "dice").parse().unwrap();
+        // The printed Dice is that of the written mask.
+        let written = dice(
+            &read_u8(&t.join(&format!("{opening}.h5")), "mask"),
+            &read_u8(&t.join("truth.h5"), "mask"),
+        );
+        assert!((d - written).abs() < 1e-4, "{d} {written}");
+        let err = r.stderr();
+        for step in [
+            "spatial term",
+            "closing",
+            "opening",
+            "component",
+            "hole filling",
+        ] {
+            assert!(err.contains(step), "no {step} in {err}");
+        }
+        assert!(err.contains("in the reference"), "{err}");
+        dice_of.push(d);
+    }
+    eprintln!(
+        "thin phantom: reconstruct {:.4}, plain {:.4}",
+        dice_of[0], dice_of[1]
+    );
+    assert!(dice_of[0] >= 0.95, "{dice_of:?}");
+    assert!(dice_of[0] - dice_of[1] > 0.02, "{dice_of:?}");
+    // A reference on another grid is one line naming both files.
+    let (small, small_truth) = (t.arg("small"), t.arg("small.h5"));
+    run(
+        "vx-phantom",
+        &[
+            "muscle",
+            "--scale",
+            "4",
+            "-o",
+            &small,
+            "--truth",
+            &small_truth,
+        ],
+    )
+    .ok();
+    run(
+        "vx-segment",
+        &[
+            &slices,
+            "-o",
+            &t.arg("bad.h5"),
+            "--spacing",
+            &spacing,
+            "--seed",
+            &seed,
+            "--reference",
+            &small_truth,
+        ],
+    )
+    .fails_with(1)
+    .one_line_error(&[
+        "small.h5",
+        "the reference mask has 35x55x18 voxels",
+        "slices",
+    ]);
+    assert!(!t.join("bad.h5").exists());
+}
+
+#[test]
 fn automatic_class_count_separates_the_target_at_high_noise() {
     // At noise 0.08 the target's histogram peak is only a shoulder: the
     // class count must still come out as 4 (target not merged with its

@@ -246,6 +246,20 @@ fn decode(bytes: &[u8], dtype: Dtype, big: bool) -> Vec<f32> {
         .collect()
 }
 
+/// A reference mask for comparison: the `/mask` of a voxsim/labels file
+/// (`.h5`), or the nonzero voxels of a NIfTI file or slice stack.
+pub fn read_mask(path: &Path) -> Result<Array3<u8>> {
+    let name = path.to_string_lossy().to_ascii_lowercase();
+    let volume = if name.ends_with(".h5") {
+        return Ok(super::labels::read(path)?.mask);
+    } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
+        read_nifti(path)?
+    } else {
+        read_slices(&slice_files(path)?)?
+    };
+    Ok(volume.data.mapv(|v| u8::from(v != 0.0)))
+}
+
 /// Read a single-file NIfTI-1 volume (`.nii`, or gzipped `.nii.gz`).
 /// Spacing comes from pixdim with xyzt_units (no unit given: millimetres);
 /// the orientation matrices are not applied (voxel order is kept).

@@ -2,6 +2,17 @@
 //! from the histogram thresholds, with an optional spatial membership
 //! term (Chuang et al. 2006: memberships reweighted by their sum over the
 //! 3x3x3 neighbourhood) that makes the classification robust to noise.
+//!
+//! The plain neighbourhood sum blurs thin structures away: a voxel of a
+//! sheet one or two voxels thick has most of its 26 neighbours in the
+//! tissue around it, so the sum votes it into that tissue. The edge-aware
+//! sum ([`Neighbourhood::Edge`]) weights each neighbour j of voxel i by
+//! exp(-(x_i - x_j)^2 / (2 s^2)), normalised over the 26 and without the
+//! voxel itself: the neighbours of the sheet's own intensity carry the
+//! vote, while a voxel that noise lifted away from all its neighbours
+//! (equally far from each) still gets their plain average. s is a multiple
+//! of the image noise, estimated from the differences of adjacent voxels
+//! ([`noise_sigma`]).
 
 use std::borrow::Cow;
 
@@ -252,15 +263,131 @@ pub(super) fn box3(src: &[f32], dst: &mut [f32], dims: [usize; 3]) {
         });
 }
 
+/// How the spatial term sums a voxel's neighbourhood.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Neighbourhood {
+    /// The 3x3x3 box, the voxel included (Chuang et al. 2006).
+    Box,
+    /// The 26 neighbours weighted by intensity similarity with this scale
+    /// (module docs).
+    Edge { sigma: f64 },
+}
+
+/// Robust noise standard deviation of `intensity`: the median absolute
+/// difference of x-adjacent voxels, both above the darkest class centre
+/// `floor` (so a flat zero background does not count), over 0.6745 sqrt 2.
+pub fn noise_sigma(intensity: &Array3<f32>, floor: f64) -> f64 {
+    let x = flat(intensity);
+    let nx = intensity.dim().2;
+    let mut d: Vec<f32> = Vec::new();
+    if nx >= 2 {
+        for row in x.chunks(nx) {
+            for w in row.windows(2) {
+                if w[0] as f64 > floor && w[1] as f64 > floor {
+                    d.push((w[1] - w[0]).abs());
+                }
+            }
+        }
+    }
+    if d.is_empty() {
+        return 0.0;
+    }
+    let mid = d.len() / 2;
+    let (_, m, _) = d.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    *m as f64 / (0.6745 * std::f64::consts::SQRT_2)
+}
+
+/// The similarity scale of the edge-aware term for these centres: twice
+/// the standard deviation of the difference of two voxels of one tissue,
+/// at least a tenth of the smallest gap between class centres (a
+/// noise-free image still averages within a tissue's gradual shading).
+pub fn edge_sigma(intensity: &Array3<f32>, centres: &[f64]) -> f64 {
+    let floor = centres.first().copied().unwrap_or(f64::NEG_INFINITY);
+    let gap = centres
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min);
+    let gap = if gap.is_finite() { gap } else { 1.0 };
+    (2.0 * std::f64::consts::SQRT_2 * noise_sigma(intensity, floor)).max(0.1 * gap)
+}
+
+/// Weights exp(-t / 2) for t = (d / s)^2 in [0, EDGE_RANGE), by table.
+const EDGE_RANGE: f64 = 40.0;
+const EDGE_TABLE: usize = 4096;
+
+/// `h` = the edge-aware neighbourhood average of each class plane of `u`
+/// (module docs); a voxel whose neighbours all have zero weight takes
+/// their plain average.
+fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) {
+    let [nz, ny, nx] = dims;
+    let n = nz * ny * nx;
+    if n == 0 {
+        return;
+    }
+    let table: Vec<f32> = (0..EDGE_TABLE)
+        .map(|i| (-0.5 * (i as f64 + 0.5) * EDGE_RANGE / EDGE_TABLE as f64).exp() as f32)
+        .collect();
+    let scale = (EDGE_TABLE as f64 / EDGE_RANGE) / (sigma * sigma).max(f64::MIN_POSITIVE);
+    let planes: Vec<&[f32]> = u.chunks(n).collect();
+    plane_chunks(h, n)
+        .into_par_iter()
+        .enumerate()
+        .for_each(|(j, mut out)| {
+            let len = out.first().map_or(0, |p| p.len());
+            let mut nb: Vec<(usize, f32)> = Vec::with_capacity(26);
+            for local in 0..len {
+                let i = j * CHUNK + local;
+                let (z, y, xx) = (i / (ny * nx), (i / nx) % ny, i % nx);
+                nb.clear();
+                let xi = x[i] as f64;
+                for dz in -1isize..=1 {
+                    let zz = z as isize + dz;
+                    if zz < 0 || zz >= nz as isize {
+                        continue;
+                    }
+                    for dy in -1isize..=1 {
+                        let yy = y as isize + dy;
+                        if yy < 0 || yy >= ny as isize {
+                            continue;
+                        }
+                        for dx in -1isize..=1 {
+                            let xn = xx as isize + dx;
+                            if xn < 0 || xn >= nx as isize || (dz, dy, dx) == (0, 0, 0) {
+                                continue;
+                            }
+                            let q = (zz as usize * ny + yy as usize) * nx + xn as usize;
+                            let d = x[q] as f64 - xi;
+                            let t = (d * d * scale) as usize;
+                            nb.push((q, table.get(t).copied().unwrap_or(0.0)));
+                        }
+                    }
+                }
+                let mut wsum: f32 = nb.iter().map(|(_, w)| *w).sum();
+                if wsum <= 0.0 {
+                    nb.iter_mut().for_each(|(_, w)| *w = 1.0);
+                    wsum = nb.len() as f32;
+                }
+                for (hk, uk) in out.iter_mut().zip(&planes) {
+                    hk[local] = if wsum > 0.0 {
+                        nb.iter().map(|(q, w)| w * uk[*q]).sum::<f32>() / wsum
+                    } else {
+                        uk[i]
+                    };
+                }
+            }
+        });
+}
+
 /// Per-voxel memberships `[class][z][y][x]` for the given centres; with
 /// `spatial` > 0 iterations, each class membership is multiplied by its
-/// neighbourhood sum and renormalised, and the centres are re-estimated
-/// from the final memberships (a class whose memberships all vanish keeps
-/// its centre).
+/// neighbourhood sum (`neighbourhood`) and renormalised, and the centres
+/// are re-estimated from the final memberships (a class whose memberships
+/// all vanish keeps its centre).
 pub fn classify(
     intensity: &Array3<f32>,
     centres: &[f64],
     spatial: usize,
+    neighbourhood: Neighbourhood,
 ) -> (Array4<f32>, Vec<f64>) {
     let (nz, ny, nx) = intensity.dim();
     let c = centres.len();
@@ -279,8 +406,13 @@ pub fn classify(
     };
     for it in 0..spatial {
         // h_k = neighbourhood sum of u_k; u_k <- u_k h_k / sum_j u_j h_j.
-        for (src, dst) in ub.chunks(n).zip(h.chunks_mut(n)) {
-            box3(src, dst, [nz, ny, nx]);
+        match neighbourhood {
+            Neighbourhood::Box => {
+                for (src, dst) in ub.chunks(n).zip(h.chunks_mut(n)) {
+                    box3(src, dst, [nz, ny, nx]);
+                }
+            }
+            Neighbourhood::Edge { sigma } => edge_sums(&x, ub, &mut h, [nz, ny, nx], sigma),
         }
         let last = it + 1 == spatial;
         let hs = plane_chunks_ref(&h, n);
@@ -426,7 +558,7 @@ mod tests {
             (&int, vec![1010.0, 1100.0, 1250.5]),
             (&frac, vec![1.01, 1.1, 1.2505]),
         ] {
-            let (u, _) = classify(img, &centres, 0);
+            let (u, _) = classify(img, &centres, 0, Neighbourhood::Box);
             assert_eq!(u.as_slice().unwrap(), &direct(img, &centres)[..]);
         }
     }
@@ -459,9 +591,58 @@ mod tests {
     fn spatial_term_removes_isolated_noise() {
         let mut img = Array3::<f32>::from_elem((5, 5, 5), 0.0);
         img[[2, 2, 2]] = 0.6; // a lone voxel nearer the bright class
-        let (u, _) = classify(&img, &[0.0, 1.0], 0);
+        let (u, _) = classify(&img, &[0.0, 1.0], 0, Neighbourhood::Box);
         assert_eq!(hard_labels(&u)[[2, 2, 2]], 1);
-        let (u, _) = classify(&img, &[0.0, 1.0], 1);
+        let (u, _) = classify(&img, &[0.0, 1.0], 1, Neighbourhood::Box);
         assert_eq!(hard_labels(&u)[[2, 2, 2]], 0);
+        // The edge-aware sum too: the lone voxel is equally unlike all its
+        // neighbours, so they vote with equal weights.
+        let edge = Neighbourhood::Edge { sigma: 0.1 };
+        let (u, _) = classify(&img, &[0.0, 1.0], 1, edge);
+        assert_eq!(hard_labels(&u)[[2, 2, 2]], 0);
+    }
+
+    #[test]
+    fn edge_aware_term_keeps_a_one_voxel_sheet_that_the_box_erases() {
+        // A bright sheet one voxel thick, slightly noisy, in a dark block:
+        // each sheet voxel has 8 sheet neighbours of 26, so the box sum
+        // loses most of the sheet (all but some border voxels).
+        let mut img = Array3::<f32>::zeros((9, 9, 9));
+        let mut rng = crate::phantom::Rng::new(3);
+        for v in img.iter_mut() {
+            *v = (0.05 * rng.normal_pair().0) as f32;
+        }
+        for y in 0..9 {
+            for x in 0..9 {
+                img[[4, y, x]] += 0.7;
+            }
+        }
+        let centres = [0.0, 1.0];
+        let sheet = |u: &Array4<f32>| {
+            let l = hard_labels(u);
+            (0..9)
+                .flat_map(|y| (0..9).map(move |x| (y, x)))
+                .filter(|&(y, x)| l[[4, y, x]] == 1)
+                .count()
+        };
+        let (u, _) = classify(&img, &centres, 0, Neighbourhood::Box);
+        assert_eq!(sheet(&u), 81);
+        let (u, _) = classify(&img, &centres, 2, Neighbourhood::Box);
+        assert!(sheet(&u) < 27, "box kept {}", sheet(&u));
+        let sigma = edge_sigma(&img, &centres);
+        assert!((0.1..0.3).contains(&sigma), "{sigma}");
+        let (u, _) = classify(&img, &centres, 2, Neighbourhood::Edge { sigma });
+        assert_eq!(sheet(&u), 81);
+    }
+
+    #[test]
+    fn noise_sigma_of_gaussian_noise() {
+        let mut img = Array3::<f32>::zeros((20, 20, 50));
+        let mut rng = crate::phantom::Rng::new(5);
+        for v in img.iter_mut() {
+            *v = (1.0 + 0.1 * rng.normal_pair().0) as f32;
+        }
+        let s = noise_sigma(&img, 0.0);
+        assert!((s - 0.1).abs() < 0.005, "{s}");
     }
 }

@@ -16,10 +16,12 @@ pub mod fcm;
 pub mod histogram;
 pub mod morphology;
 pub mod otsu;
+pub mod reconstruct;
 
 use anyhow::{bail, Result};
 use ndarray::{Array3, Array4};
 
+use fcm::Neighbourhood;
 use histogram::{Histogram, ValleySettings};
 
 /// How voxels are classified.
@@ -31,6 +33,27 @@ pub enum Method {
     Otsu,
     /// Manual window [low, high]: classes 0 below, 1 inside, 2 above.
     Threshold { low: f64, high: f64 },
+}
+
+/// How the spatial FCM term weights a voxel's neighbours.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SpatialWeights {
+    /// By intensity similarity: thin structures keep their class
+    /// ([`fcm::Neighbourhood::Edge`]).
+    Edge,
+    /// Equally, the voxel included (Chuang et al. 2006).
+    Box,
+}
+
+/// How the opening treats the parts it removes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Opening {
+    /// Give back the removed voxels that belong to the object's core
+    /// (`reconstruct`): thin bridges to other objects stay cut, thin
+    /// parts of the object come back.
+    Reconstruct,
+    /// Plain opening: every part thinner than the cube goes.
+    Plain,
 }
 
 /// Which voxels form the target object before cleaning.
@@ -54,8 +77,10 @@ pub struct Settings {
     pub valleys: ValleySettings,
     /// Spatial FCM iterations (0 = plain intensity FCM).
     pub spatial: usize,
+    pub neighbourhood: SpatialWeights,
     /// Opening and closing radii in voxels (cube 2r+1).
     pub open_radius: usize,
+    pub opening: Opening,
     pub close_radius: usize,
     pub fill_holes: bool,
     /// Keep per-class memberships in the output.
@@ -71,7 +96,9 @@ impl Default for Settings {
             bins: 256,
             valleys: ValleySettings::default(),
             spatial: 2,
+            neighbourhood: SpatialWeights::Edge,
             open_radius: 1,
+            opening: Opening::Reconstruct,
             close_radius: 1,
             fill_holes: true,
             membership: true,
@@ -89,6 +116,77 @@ pub struct Segmentation {
     pub thresholds: Vec<f64>,
     /// Class centres (mean intensities), ascending.
     pub centres: Vec<f64>,
+    /// What each step of the object extraction did.
+    pub trace: Vec<Step>,
+}
+
+/// The voxels one step of the object extraction removed and added, and,
+/// given a reference mask, how many of those were right.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub name: &'static str,
+    /// Object voxels after the step.
+    pub voxels: usize,
+    pub removed: usize,
+    pub added: usize,
+    /// Removed voxels that the reference holds (wrongly removed).
+    pub removed_in_reference: Option<usize>,
+    /// Added voxels that the reference does not hold (wrongly added).
+    pub added_outside_reference: Option<usize>,
+}
+
+impl Step {
+    /// The change from `before` to `after` (None: from the empty mask,
+    /// counting the reference voxels missed as removed).
+    fn between(
+        name: &'static str,
+        before: Option<&Array3<u8>>,
+        after: &Array3<u8>,
+        reference: Option<&Array3<u8>>,
+    ) -> Step {
+        let mut step = Step {
+            name,
+            voxels: 0,
+            removed: 0,
+            added: 0,
+            removed_in_reference: reference.map(|_| 0),
+            added_outside_reference: reference.map(|_| 0),
+        };
+        let n = after.len();
+        let before_it: Box<dyn Iterator<Item = bool>> = match before {
+            Some(m) => Box::new(m.iter().map(|v| *v != 0)),
+            None => Box::new(std::iter::repeat_n(false, n)),
+        };
+        let reference_it: Box<dyn Iterator<Item = Option<bool>>> = match reference {
+            Some(r) => Box::new(r.iter().map(|v| Some(*v != 0))),
+            None => Box::new(std::iter::repeat_n(None, n)),
+        };
+        for ((a, b), r) in after
+            .iter()
+            .map(|v| *v != 0)
+            .zip(before_it)
+            .zip(reference_it)
+        {
+            step.voxels += usize::from(a);
+            let lost = match before {
+                Some(_) => b && !a,
+                None => !a && r == Some(true),
+            };
+            if lost {
+                step.removed += 1;
+                if let (Some(c), Some(true)) = (step.removed_in_reference.as_mut(), r) {
+                    *c += 1;
+                }
+            }
+            if a && !b {
+                step.added += 1;
+                if let (Some(c), Some(false)) = (step.added_outside_reference.as_mut(), r) {
+                    *c += 1;
+                }
+            }
+        }
+        step
+    }
 }
 
 /// Thresholds from the persistent histogram valleys, forced to `classes`
@@ -155,9 +253,33 @@ fn labels_from_thresholds(intensity: &Array3<f32>, t: &[f64]) -> Array3<u8> {
 
 /// Classify `intensity` and extract the target object.
 pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
+    segment_with_reference(intensity, s, None)
+}
+
+/// [`segment`], with the trace counting the voxels each step wrongly
+/// removed or added against `reference` (same shape; nonzero = object).
+pub fn segment_with_reference(
+    intensity: &Array3<f32>,
+    s: &Settings,
+    reference: Option<&Array3<u8>>,
+) -> Result<Segmentation> {
     let (nz, ny, nx) = intensity.dim();
     if nz * ny * nx == 0 {
         bail!("the volume is empty");
+    }
+    if let Some(r) = reference {
+        if r.dim() != intensity.dim() {
+            let (a, b) = (r.dim(), intensity.dim());
+            bail!(
+                "the reference mask has {}x{}x{} voxels, the volume {}x{}x{}",
+                a.2,
+                a.1,
+                a.0,
+                b.2,
+                b.1,
+                b.0
+            );
+        }
     }
     if let Some(v) = intensity.iter().find(|v| !v.is_finite()) {
         bail!("the volume holds a non-finite intensity ({v})");
@@ -173,7 +295,7 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
         }
     }
     let h = Histogram::of(&fcm::flat(intensity), s.bins);
-    let (labels, membership, thresholds, centres) = match &s.method {
+    let (labels, membership, thresholds, centres, plain) = match &s.method {
         Method::Fcm => {
             let t = match s.classes {
                 Some(_) => auto_thresholds(&h, s.classes, &s.valleys),
@@ -184,9 +306,19 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
             }
             let init = fcm::initial_centres(&h, &t);
             let centres = fcm::fcm_histogram(&h, &init, 300, 1e-7);
-            let (u, centres) = fcm::classify(intensity, &centres, s.spatial);
+            // The labels before the spatial term, for the trace's first step.
+            let plain = (reference.is_some() && s.spatial > 0).then(|| {
+                fcm::hard_labels(&fcm::classify(intensity, &centres, 0, Neighbourhood::Box).0)
+            });
+            let neighbourhood = match s.neighbourhood {
+                SpatialWeights::Box => Neighbourhood::Box,
+                SpatialWeights::Edge => Neighbourhood::Edge {
+                    sigma: fcm::edge_sigma(intensity, &centres),
+                },
+            };
+            let (u, centres) = fcm::classify(intensity, &centres, s.spatial, neighbourhood);
             let labels = fcm::hard_labels(&u);
-            (labels, s.membership.then_some(u), t, centres)
+            (labels, s.membership.then_some(u), t, centres, plain)
         }
         Method::Otsu => {
             let c = match s.classes {
@@ -197,7 +329,7 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
             let t = otsu::multi_otsu(&h, c);
             let labels = labels_from_thresholds(intensity, &t);
             let centres = fcm::initial_centres(&h, &t);
-            (labels, None, t, centres)
+            (labels, None, t, centres, None)
         }
         Method::Threshold { low, high } => {
             if !(low.is_finite() && high.is_finite() && low < high) {
@@ -219,15 +351,13 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
                 None,
                 t,
                 vec![0.5 * (h.lo + low), 0.5 * (low + high), 0.5 * (high + h.hi)],
+                None,
             )
         }
     };
     let classes = centres.len();
-    let (raw, seed) = match &s.selection {
+    let (chosen, seed) = match &s.selection {
         Selection::Seed([x, y, z]) => {
-            if *x >= nx || *y >= ny || *z >= nz {
-                bail!("--seed {x},{y},{z}: outside the volume of {nx}x{ny}x{nz} voxels");
-            }
             let class = labels[[*z, *y, *x]];
             if matches!(s.method, Method::Threshold { .. }) && class != 1 {
                 bail!(
@@ -235,7 +365,8 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
                     intensity[[*z, *y, *x]]
                 );
             }
-            (labels.mapv(|l| u8::from(l == class)), Some([*z, *y, *x]))
+            let chosen: Vec<bool> = (0..classes).map(|k| k == class as usize).collect();
+            (chosen, Some([*z, *y, *x]))
         }
         Selection::Class(k) => {
             if *k >= classes {
@@ -244,7 +375,7 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
                     classes - 1
                 );
             }
-            (labels.mapv(|l| u8::from(l as usize == *k)), None)
+            ((0..classes).map(|j| j == *k).collect(), None)
         }
         Selection::Range(lo, hi) => {
             let chosen: Vec<bool> = centres.iter().map(|c| c >= lo && c <= hi).collect();
@@ -253,35 +384,135 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
                     "--range {lo},{hi}: no class centre lies in the range (centres {centres:.4?})"
                 );
             }
-            (labels.mapv(|l| u8::from(chosen[l as usize])), None)
+            (chosen, None)
         }
     };
+    let select = |l: &Array3<u8>| l.mapv(|l| u8::from(chosen.get(l as usize) == Some(&true)));
+    let raw = select(&labels);
     if raw.iter().all(|v| *v == 0) {
         bail!("the selected object is empty");
     }
+    let mut trace = Vec::new();
+    match &plain {
+        Some(p) => {
+            let before = select(p);
+            trace.push(Step::between(
+                "classes (intensity only)",
+                None,
+                &before,
+                reference,
+            ));
+            trace.push(Step::between(
+                "spatial term",
+                Some(&before),
+                &raw,
+                reference,
+            ));
+        }
+        None => trace.push(Step::between("classes", None, &raw, reference)),
+    }
     // Close first (noise pits inside the object would make the opening's
     // erosion eat it), then open (cut thin bridges and partial-volume shells).
-    let mut mask = morphology::close(&raw, s.close_radius);
-    mask = morphology::open(&mask, s.open_radius);
-    let kept = match seed {
-        Some(p) => {
-            if mask[p] == 0 {
-                bail!(
-                    "--seed {},{},{}: the voxel is not part of the object after morphological cleaning (pick a voxel deeper inside, or lower --open)",
-                    p[2],
-                    p[1],
-                    p[0]
-                );
-            }
-            components::keep_component(&mask, Some(p))
-        }
-        None => components::keep_component(&mask, None),
+    let closed = morphology::close(&raw, s.close_radius);
+    trace.push(Step::between("closing", Some(&raw), &closed, reference));
+    let not_at_seed = |p: [usize; 3]| {
+        anyhow::anyhow!(
+            "--seed {},{},{}: the voxel is not part of the object after morphological cleaning (pick a voxel deeper inside, or lower --open)",
+            p[2],
+            p[1],
+            p[0]
+        )
     };
-    let Some(mut mask) = kept else {
-        bail!("the selected object is empty after morphological cleaning (lower --open)");
+    let empty = "the selected object is empty after morphological cleaning (lower --open)";
+    let mut mask = if s.opening == Opening::Reconstruct && s.open_radius > 0 {
+        let first = chosen.iter().position(|c| *c).unwrap_or(0) as u8;
+        let last = chosen.iter().rposition(|c| *c).unwrap_or(0) as u8;
+        // Intensities that classify as the object: nearest centre for FCM,
+        // the thresholds otherwise.
+        let (f, l) = (first as usize, last as usize);
+        let window = if s.method == Method::Fcm {
+            (
+                f.checked_sub(1)
+                    .map_or(f64::NEG_INFINITY, |k| 0.5 * (centres[k] + centres[f])),
+                centres
+                    .get(l + 1)
+                    .map_or(f64::INFINITY, |c| 0.5 * (centres[l] + c)),
+            )
+        } else {
+            (
+                f.checked_sub(1)
+                    .and_then(|k| thresholds.get(k))
+                    .map_or(f64::NEG_INFINITY, |t| *t),
+                thresholds.get(l).map_or(f64::INFINITY, |t| *t),
+            )
+        };
+        let noise = fcm::noise_sigma(intensity, centres.first().copied().unwrap_or(0.0));
+        let classes = reconstruct::Classes {
+            labels: &labels,
+            first,
+            last,
+            intensity,
+            window,
+            noise,
+        };
+        let rec = reconstruct::open_reconstruct(&closed, &classes, s.open_radius, seed);
+        let Some(rec) = rec else {
+            match seed {
+                Some(p) => return Err(not_at_seed(p)),
+                None => bail!("{empty}"),
+            }
+        };
+        log::debug!(
+            "opening by reconstruction: {} removed voxels given back, {} partial-volume mixtures and {} without the object's intensity left out",
+            rec.restored,
+            rec.mixtures,
+            rec.faint
+        );
+        trace.push(Step::between(
+            "opening",
+            Some(&closed),
+            &rec.opened,
+            reference,
+        ));
+        let core = ndarray::Zip::from(&rec.mask)
+            .and(&rec.opened)
+            .map_collect(|m, o| m & o);
+        trace.push(Step::between(
+            "component",
+            Some(&rec.opened),
+            &core,
+            reference,
+        ));
+        trace.push(Step::between(
+            "reconstruction",
+            Some(&core),
+            &rec.mask,
+            reference,
+        ));
+        rec.mask
+    } else {
+        let opened = morphology::open(&closed, s.open_radius);
+        trace.push(Step::between("opening", Some(&closed), &opened, reference));
+        if let Some(p) = seed {
+            if opened[p] == 0 {
+                return Err(not_at_seed(p));
+            }
+        }
+        let Some(kept) = components::keep_component(&opened, seed) else {
+            bail!("{empty}");
+        };
+        trace.push(Step::between("component", Some(&opened), &kept, reference));
+        kept
     };
     if s.fill_holes {
-        mask = morphology::fill_holes(&mask);
+        let filled = morphology::fill_holes(&mask);
+        trace.push(Step::between(
+            "hole filling",
+            Some(&mask),
+            &filled,
+            reference,
+        ));
+        mask = filled;
     }
     Ok(Segmentation {
         labels,
@@ -289,6 +520,7 @@ pub fn segment(intensity: &Array3<f32>, s: &Settings) -> Result<Segmentation> {
         membership,
         thresholds,
         centres,
+        trace,
     })
 }
 
@@ -395,6 +627,128 @@ mod tests {
             .contains("--class"));
         let flat = Array3::<f32>::from_elem((4, 4, 4), 1.0);
         assert!(segment(&flat, &Settings::default()).is_err());
+    }
+
+    /// Dice of the default segmentation (with `opening` and spatial
+    /// `weights`) of the full-size phantom, and its trace.
+    fn full_size(
+        settings: &phantom::MuscleSettings,
+        opening: Opening,
+        weights: SpatialWeights,
+    ) -> (f64, Vec<Step>) {
+        let p = phantom::muscle(settings);
+        let s = Settings {
+            selection: Selection::Seed(p.seed_voxel),
+            opening,
+            neighbourhood: weights,
+            ..Default::default()
+        };
+        let seg = segment_with_reference(&p.truth.intensity, &s, Some(&p.truth.mask)).unwrap();
+        (dice(&seg.mask, &p.truth.mask), seg.trace)
+    }
+
+    #[test]
+    fn thin_sheets_survive_the_opening_by_reconstruction() {
+        let settings = phantom::MuscleSettings {
+            thin: true,
+            ..Default::default()
+        };
+        let (new, trace) = full_size(&settings, Opening::Reconstruct, SpatialWeights::Edge);
+        let (old, _) = full_size(&settings, Opening::Plain, SpatialWeights::Box);
+        eprintln!("thin phantom: dice {new:.4}, plain opening and box term {old:.4}");
+        assert!(new >= 0.95, "{new}");
+        // The plain opening loses the sheets.
+        assert!(new - old > 0.02, "{new} {old}");
+        // The trace says where: the opening removes thousands of object
+        // voxels, and the reconstruction gives back most of them and adds
+        // few wrong ones.
+        let step = |name: &str| trace.iter().find(|s| s.name == name).unwrap().clone();
+        let (opening, rec) = (step("opening"), step("reconstruction"));
+        let lost = opening.removed_in_reference.unwrap();
+        let wrong = rec.added_outside_reference.unwrap();
+        assert!(lost > 5000, "{opening:?}");
+        assert!(rec.added - wrong > lost * 3 / 4, "{rec:?} {opening:?}");
+        assert!(wrong * 10 < rec.added, "{rec:?}");
+    }
+
+    #[test]
+    fn full_size_phantom_dice_at_two_noise_levels() {
+        for (noise, bound) in [(0.03, 0.98), (0.08, 0.95)] {
+            let settings = phantom::MuscleSettings {
+                noise,
+                ..Default::default()
+            };
+            let (d, trace) = full_size(&settings, Opening::Reconstruct, SpatialWeights::Edge);
+            assert!(d >= bound, "noise {noise}: dice {d} < {bound}; {trace:?}");
+        }
+    }
+
+    #[test]
+    fn the_trace_adds_up_to_the_result() {
+        let p = phantom::muscle(&phantom::MuscleSettings::scaled(2.0));
+        let s = Settings {
+            selection: Selection::Seed(p.seed_voxel),
+            ..Default::default()
+        };
+        let seg = segment_with_reference(&p.truth.intensity, &s, Some(&p.truth.mask)).unwrap();
+        let names: Vec<&str> = seg.trace.iter().map(|s| s.name).collect();
+        assert_eq!(
+            names,
+            [
+                "classes (intensity only)",
+                "spatial term",
+                "closing",
+                "opening",
+                "component",
+                "reconstruction",
+                "hole filling"
+            ]
+        );
+        // Each step's count is the previous one minus removed plus added.
+        for w in seg.trace.windows(2) {
+            assert_eq!(
+                w[1].voxels,
+                w[0].voxels - w[1].removed + w[1].added,
+                "{w:?}"
+            );
+        }
+        let last = seg.trace.last().unwrap();
+        let voxels = seg.mask.iter().filter(|v| **v != 0).count();
+        assert_eq!(last.voxels, voxels);
+        // The first step's "removed" are the reference voxels outside the
+        // class; with the later steps' they give the final misses.
+        let missed = p
+            .truth
+            .mask
+            .iter()
+            .zip(seg.mask.iter())
+            .filter(|(r, m)| **r != 0 && **m == 0)
+            .count();
+        let removed: usize = seg
+            .trace
+            .iter()
+            .map(|s| s.removed_in_reference.unwrap())
+            .sum();
+        let readded: usize = seg
+            .trace
+            .iter()
+            .skip(1)
+            .map(|s| s.added - s.added_outside_reference.unwrap())
+            .sum();
+        assert_eq!(missed, removed - readded);
+        // Without a reference the counts are still there, the reference
+        // columns are not.
+        let plain = segment(&p.truth.intensity, &s).unwrap();
+        assert_eq!(plain.mask, seg.mask);
+        assert!(plain.trace.iter().all(|s| s.removed_in_reference.is_none()));
+        // A reference of another shape is refused.
+        let small = Array3::<u8>::zeros((2, 2, 2));
+        let e = segment_with_reference(&p.truth.intensity, &s, Some(&small)).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("the reference mask has 2x2x2 voxels"),
+            "{e}"
+        );
     }
 
     #[test]
