@@ -9,6 +9,7 @@ benchmarks print their own records as JSON lines (one object per line with
 name/value/unit and optional level/sizes).
 
 Usage: bench.py --bin DIR --examples DIR --out DIR [--runs N] [--quick]
+                [--peers-python PY] [--no-mri]
 """
 
 import argparse
@@ -126,14 +127,15 @@ def main():
     ap.add_argument("--out", required=True)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--peers-python", default=None, help="python of the venv with scipy, scikit-sparse and pyamg")
+    ap.add_argument("--peers-python", default=None, help="python of the venv with scipy, scikit-sparse, pyamg and nibabel")
+    ap.add_argument("--no-mri", action="store_true", help="skip the segmentation of real MRI volumes (run with --quick too otherwise)")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     import bench_stages  # noqa: E402  (the stage list lives beside this file)
 
     load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="voxsim-bench-") as work:
-        ctx = {"bin": a.bin, "examples": a.examples, "work": work, "runs": a.runs, "quick": a.quick, "peers_python": a.peers_python}
+        ctx = {"bin": a.bin, "examples": a.examples, "work": work, "runs": a.runs, "quick": a.quick, "peers_python": a.peers_python, "mri": not a.no_mri}
         tables = bench_stages.run(ctx, record, run_timed, run_records, fit_exponent)
     result = {"machine": dict(machine(), load_start=load_start, load_end=os.getloadavg()[0]), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "records": RECORDS}
     with open(os.path.join(a.out, "results.json"), "w") as f:

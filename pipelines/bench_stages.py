@@ -8,6 +8,8 @@ import shutil
 import subprocess
 import sys
 
+import bench_mri
+
 # Noise levels (full-scale units) of the segmentation accuracy table.
 SEGMENT_NOISE = [0.0, 0.02, 0.03, 0.05, 0.08, 0.1]
 
@@ -306,6 +308,11 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
     # Accuracy against the ground truth over noise levels, automatic class
     # count (in-library, phantom generation excluded from the times).
     t["segment_dice"] = example_records(ctx, record, "segment_bench", [",".join(str(n) for n in SEGMENT_NOISE)], "segment")
+    # vx-segment on brain templates from PyPI wheels against the packages'
+    # own tissue maps (pipelines/bench_mri.py, prepared in the bench venv);
+    # a couple of minutes, so --quick runs it too, --no-mri skips it.
+    if ctx.get("mri", True):
+        t["segment_mri"] = bench_mri.run(ctx, record, run_timed)
     sec, rss, _ = run_timed([tool(ctx, "vx-pyramid"), w(ctx, "labels.h5"), "-o", w(ctx, "hierarchy.h5"), "--levels", "1,2,4,8,16", "--fixed", "bottom:long:4mm", "--loaded", "top:long:4mm"] + q, runs)
     record("pyramid.full_phantom_5_levels", sec, "s")
     record("pyramid.peak_rss", rss, "MiB")
@@ -451,6 +458,7 @@ def report(result, t):
                 "| noise | classes fcm / otsu | Dice fcm | Dice otsu | fcm s | otsu s |", "|---|---|---|---|---|---|"]
         for o in rows:
             out.append(f"| {o['noise']} | {o['classes_fcm']} / {o['classes_otsu']} | {o['dice_fcm']:.4f} | {o['dice_otsu']:.4f} | {o['fcm_s']:.3f} | {o['otsu_s']:.3f} |")
+    out += bench_mri.report(t.get("segment_mri"))
     mg_rows = [s for s in sorted(t.get("levels", {}), reverse=True) if "static_mg_s" in t["levels"][s]]
     if mg_rows:
         out += ["", "## Multigrid (--solver mg) against the sparse Cholesky (--solver direct), same systems, same run", "",

@@ -51,7 +51,12 @@ Method fcm (default, the paper's section 5.1): the intensity histogram is filter
 transform at several scales; thresholds are the valleys that persist from the coarse scale down to the fine \
 one, and give the class count unless --classes is set (when the histogram of the 3x3x3 local means holds \
 more persistent valleys, as when noise has blurred a small class into a shoulder of a larger one, its \
-valleys are used: averaging divides the noise by about 5 and keeps the class means). Fuzzy c-means \
+valleys are used: averaging divides the noise by about 5 and keeps the class means). Real scans often \
+show no valley between tissues (a CSF ramp into the grey-matter peak), so the automatic count is at least \
+Otsu's: starting from 2, a class more is counted while it at least halves the within-class variance that \
+the multi-Otsu partition leaves and every class holds 1 % of the voxels (at most 8); when that count is \
+larger, its multi-Otsu thresholds are used. The histogram spans the intensities up to the 99.9th percentile \
+when the few brighter voxels above it would otherwise take more than a third of its range. Fuzzy c-means \
 (m = 2) initialised from those thresholds gives each voxel a membership per class, refined by a spatial \
 neighbourhood term (--spatial iterations; --spatial-weights edge weights each of the 26 neighbours by its \
 intensity similarity, on a scale of the image noise, so that a sheet one voxel thick keeps its class while an \

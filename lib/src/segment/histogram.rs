@@ -11,28 +11,45 @@ pub struct Histogram {
 }
 
 impl Histogram {
-    /// Histogram of the finite values of `data` over their [min, max].
+    /// Histogram of the finite values of `data` over [min, hi]: hi is the
+    /// maximum, or the 99.9th percentile when the sparse tail above it is
+    /// longer than half the range below it (a few very bright voxels, as
+    /// vessels or artefacts in a real scan, would otherwise squeeze every
+    /// tissue into a handful of bins); values above hi count in the last bin.
     pub fn of(data: &[f32], bins: usize) -> Histogram {
         let bins = bins.max(2);
-        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for &v in data.iter().filter(|v| v.is_finite()) {
-            lo = lo.min(v as f64);
-            hi = hi.max(v as f64);
-        }
-        if !lo.is_finite() {
+        let mut finite: Vec<f32> = data.iter().copied().filter(|v| v.is_finite()).collect();
+        if finite.is_empty() {
             return Histogram {
                 lo: 0.0,
                 hi: 1.0,
                 counts: vec![0.0; bins],
             };
         }
-        if hi <= lo {
-            hi = lo + 1.0;
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for &v in &finite {
+            lo = lo.min(v as f64);
+            hi = hi.max(v as f64);
         }
+        let at = ((finite.len() - 1) as f64 * 0.999) as usize;
+        let (_, p, _) = finite.select_nth_unstable_by(at, |a, b| a.total_cmp(b));
+        let p = *p as f64;
+        if hi - p > 0.5 * (p - lo) && p > lo {
+            hi = p;
+        }
+        drop(finite);
+        Histogram::over(data, bins, lo, hi)
+    }
+
+    /// Histogram of the finite values of `data` over [lo, hi] (values
+    /// outside count in the end bins).
+    pub fn over(data: &[f32], bins: usize, lo: f64, hi: f64) -> Histogram {
+        let bins = bins.max(2);
+        let hi = if hi > lo { hi } else { lo + 1.0 };
         let mut counts = vec![0.0; bins];
         let scale = bins as f64 / (hi - lo);
         for &v in data.iter().filter(|v| v.is_finite()) {
-            let b = (((v as f64 - lo) * scale) as usize).min(bins - 1);
+            let b = (((v as f64 - lo).max(0.0) * scale) as usize).min(bins - 1);
             counts[b] += 1.0;
         }
         Histogram { lo, hi, counts }
@@ -197,6 +214,20 @@ mod tests {
             assert!((cj.iter().sum::<f64>() - 16.0).abs() < 1e-9);
         }
         assert!(c[2][32] < c[0][32]);
+    }
+
+    #[test]
+    fn a_sparse_bright_tail_does_not_squeeze_the_range() {
+        // 10,000 voxels in [0, 1] and 5 outliers at 100.
+        let mut data: Vec<f32> = (0..10_000).map(|i| i as f32 / 9_999.0).collect();
+        data.extend([100.0; 5]);
+        let h = Histogram::of(&data, 100);
+        assert!(h.hi < 1.01 && h.hi > 0.99, "{}", h.hi);
+        assert_eq!(h.counts.iter().sum::<f64>(), 10_005.0);
+        assert!(h.counts[99] >= 5.0);
+        // Without a tail the range is [min, max].
+        let h = Histogram::of(&data[..10_000], 100);
+        assert_eq!((h.lo, h.hi), (0.0, 1.0));
     }
 
     #[test]

@@ -3,7 +3,8 @@
 //! intensity histogram finds the thresholds automatically as the valleys
 //! that persist across scales (for the automatic class count, also those of
 //! the histogram of 3x3x3 local means, whose lower noise resolves a class
-//! that is only a shoulder in the intensity histogram); fuzzy c-means
+//! that is only a shoulder in the intensity histogram, and at least Otsu's
+//! own count, each class halving the within-class variance left); fuzzy c-means
 //! clustering, initialised from those thresholds, gives every voxel a
 //! membership per class (with a spatial neighbourhood term against noise);
 //! hard labels are the class of maximum membership. The object is picked by
@@ -227,10 +228,15 @@ pub fn local_means(intensity: &Array3<f32>) -> Array3<f32> {
 
 /// Thresholds when the class count is automatic: the persistent valleys of
 /// the intensity histogram `h`, unless more valleys persist in the
-/// histogram of the 3x3x3 local means (averaging 27 voxels divides
+/// histogram of the 3x3x3 local means, over the same range (averaging 27 voxels divides
 /// independent noise by about 5 and keeps the class means, so a class that
 /// noise has blurred into a shoulder of a larger peak gets its valley
-/// back); then those valleys. Ties keep the intensity histogram's.
+/// back); then those valleys. Ties keep the intensity histogram's. A real
+/// scan's tissues often make no valley at all (a CSF ramp into the grey
+/// matter peak, grey and white matter as one skewed hump), so the count is
+/// at least Otsu's ([`otsu::variance_class_count`]: each further class
+/// halves the within-class variance left, and holds 1 % of the voxels);
+/// when that count is larger, its multi-Otsu thresholds are used.
 pub fn auto_count_thresholds(
     intensity: &Array3<f32>,
     h: &Histogram,
@@ -238,12 +244,16 @@ pub fn auto_count_thresholds(
 ) -> Vec<f64> {
     let t = auto_thresholds(h, None, vs);
     let means = local_means(intensity);
-    let hm = Histogram::of(&fcm::flat(&means), h.counts.len());
+    // Over the intensity histogram's range, so that a bright tail the
+    // means smear out does not squeeze it.
+    let hm = Histogram::over(&fcm::flat(&means), h.counts.len(), h.lo, h.hi);
     let tm = auto_thresholds(&hm, None, vs);
-    if tm.len() > t.len() {
-        tm
+    let valleys = if tm.len() > t.len() { tm } else { t };
+    let by_variance = otsu::variance_class_count(h);
+    if by_variance > valleys.len() + 1 {
+        otsu::multi_otsu(h, by_variance)
     } else {
-        t
+        valleys
     }
 }
 
@@ -604,6 +614,42 @@ mod tests {
             auto_count_thresholds(&q.truth.intensity, &hq, &vs),
             auto_thresholds(&hq, None, &vs)
         );
+    }
+
+    #[test]
+    fn a_few_very_bright_voxels_do_not_hide_the_classes() {
+        // Three tissues in a 40^3 volume and 0.05 % of voxels at 50 times
+        // the brightest (vessels, artefacts): over [min, max] every tissue
+        // would fall into the first few of 256 bins, with no valley left.
+        let mut rng = phantom::Rng::new(7);
+        let mut img = Array3::<f32>::zeros((40, 40, 40));
+        for ((z, _, x), v) in img.indexed_iter_mut() {
+            let mean = if z < 14 {
+                0.1
+            } else if x < 20 {
+                0.5
+            } else {
+                0.9
+            };
+            *v = (mean + 0.03 * rng.normal_pair().0) as f32;
+        }
+        for i in 0..32 {
+            img[[20 + i % 4, i, 5]] = 45.0;
+        }
+        let flat: Vec<f32> = img.iter().copied().collect();
+        let vs = ValleySettings::default();
+        let h = Histogram::of(&flat, 256);
+        assert!(h.hi < 1.2, "{}", h.hi);
+        let t = auto_thresholds(&h, None, &vs);
+        assert_eq!(t.len(), 2, "{t:?}");
+        assert!(
+            (0.25..0.4).contains(&t[0]) && (0.6..0.8).contains(&t[1]),
+            "{t:?}"
+        );
+        assert_eq!(otsu::variance_class_count(&h), 3);
+        // Over [min, max] the three tissues share 6 of the 256 bins.
+        let squeezed = Histogram::over(&flat, 256, h.lo, 45.0);
+        assert!(auto_thresholds(&squeezed, None, &vs).len() < 2);
     }
 
     #[test]
