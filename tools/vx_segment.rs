@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail};
 use clap::{Parser, ValueEnum};
 use voxsim::io::volume;
-use voxsim::segment::{self, Method, Opening, Selection, SpatialWeights};
+use voxsim::segment::{self, BiasMode, Method, Opening, Selection, SpatialWeights};
 use voxsim_cli::{self as app, CommonArgs, Context};
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
@@ -16,6 +16,13 @@ enum MethodArg {
     Fcm,
     Otsu,
     Threshold,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
+enum BiasArg {
+    Auto,
+    On,
+    Off,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
@@ -57,7 +64,10 @@ Otsu's: starting from 2, a class more is counted while it at least halves the wi
 the multi-Otsu partition leaves and every class holds 1 % of the voxels (at most 8); when that count is \
 larger, its multi-Otsu thresholds are used. The histogram spans the intensities up to the 99.9th percentile \
 when the few brighter voxels above it would otherwise take more than a third of its range. Fuzzy c-means \
-(m = 2) initialised from those thresholds gives each voxel a membership per class, refined by a spatial \
+(m = 2) initialised from those thresholds gives each voxel a membership per class (first, with \
+--bias-field auto, a smooth multiplicative gain, log-polynomial of degree 3 in position, is fitted to the \
+confidently classified voxels and divided out where that lowers the FCM objective by 10 % or more; the \
+stored /intensity stays the input), refined by a spatial \
 neighbourhood term (--spatial iterations; --spatial-weights edge weights each of the 26 neighbours by its \
 intensity similarity, on a scale of the image noise, so that a sheet one voxel thick keeps its class while an \
 isolated noisy voxel still takes its neighbours'); labels are the class of maximum membership. Method otsu: \
@@ -147,6 +157,11 @@ struct Args {
     /// voxel itself (Chuang et al. 2006).
     #[arg(long, value_enum, default_value_t = WeightsArg::Edge)]
     spatial_weights: WeightsArg,
+    /// Remove a smooth multiplicative bias field before FCM: auto where
+    /// it lowers the FCM objective by 10 % or more (the image shows a
+    /// drift), on always, off never.
+    #[arg(long, value_enum, default_value_t = BiasArg::Auto)]
+    bias_field: BiasArg,
     /// Histogram bins.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(16..=65536))]
     bins: u32,
@@ -235,6 +250,11 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         selection,
         bins: args.bins as usize,
         spatial: args.spatial as usize,
+        bias: match args.bias_field {
+            BiasArg::Auto => BiasMode::Auto,
+            BiasArg::On => BiasMode::On,
+            BiasArg::Off => BiasMode::Off,
+        },
         neighbourhood: match args.spatial_weights {
             WeightsArg::Edge => SpatialWeights::Edge,
             WeightsArg::Box => SpatialWeights::Box,
@@ -264,6 +284,19 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             }
         })?;
     spin.finish_and_clear();
+    if let Some(b) = seg.bias {
+        log::info!(
+            "bias field: peak-to-peak {:.1} %, FCM objective {:.4} -> {:.4}: {}",
+            100.0 * b.amplitude,
+            b.objective.0,
+            b.objective.1,
+            if b.applied {
+                "removed"
+            } else {
+                "left (no drift)"
+            }
+        );
+    }
     for step in &seg.trace {
         match (step.removed_in_reference, step.added_outside_reference) {
             (Some(wr), Some(wa)) => log::info!(

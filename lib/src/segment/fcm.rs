@@ -30,7 +30,7 @@ const MAX_TABLE: usize = 1 << 17;
 
 /// Fuzzifier m = 2: memberships u_k = 1 / sum_j (d_k/d_j)^2. `d2` is
 /// scratch space of at least `centres.len()` values.
-fn memberships_with(v: f64, centres: &[f64], d2: &mut [f64], out: &mut [f64]) {
+pub(super) fn memberships_with(v: f64, centres: &[f64], d2: &mut [f64], out: &mut [f64]) {
     let d2 = &mut d2[..centres.len()];
     for (d, c) in d2.iter_mut().zip(centres) {
         *d = (v - c) * (v - c);
@@ -329,36 +329,73 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
         .collect();
     let scale = (EDGE_TABLE as f64 / EDGE_RANGE) / (sigma * sigma).max(f64::MIN_POSITIVE);
     let planes: Vec<&[f32]> = u.chunks(n).collect();
+    // Flat offsets of the 26 neighbours of an interior voxel.
+    let mut offsets = [0isize; 26];
+    let mut k = 0;
+    for dz in -1isize..=1 {
+        for dy in -1isize..=1 {
+            for dx in -1isize..=1 {
+                if (dz, dy, dx) != (0, 0, 0) {
+                    offsets[k] = (dz * ny as isize + dy) * nx as isize + dx;
+                    k += 1;
+                }
+            }
+        }
+    }
     plane_chunks(h, n)
         .into_par_iter()
         .enumerate()
         .for_each(|(j, mut out)| {
             let len = out.first().map_or(0, |p| p.len());
             let mut nb: Vec<(usize, f32)> = Vec::with_capacity(26);
+            let first = j * CHUNK;
+            let (mut z, mut y, mut xx) = (first / (ny * nx), (first / nx) % ny, first % nx);
             for local in 0..len {
-                let i = j * CHUNK + local;
-                let (z, y, xx) = (i / (ny * nx), (i / nx) % ny, i % nx);
+                let i = first + local;
+                if local > 0 {
+                    xx += 1;
+                    if xx == nx {
+                        xx = 0;
+                        y += 1;
+                        if y == ny {
+                            y = 0;
+                            z += 1;
+                        }
+                    }
+                }
                 nb.clear();
                 let xi = x[i] as f64;
-                for dz in -1isize..=1 {
-                    let zz = z as isize + dz;
-                    if zz < 0 || zz >= nz as isize {
-                        continue;
+                let weight = |q: usize| {
+                    let d = x[q] as f64 - xi;
+                    table.get((d * d * scale) as usize).copied().unwrap_or(0.0)
+                };
+                let interior = (1..nz.saturating_sub(1)).contains(&z)
+                    && (1..ny.saturating_sub(1)).contains(&y)
+                    && (1..nx.saturating_sub(1)).contains(&xx);
+                if interior {
+                    for o in offsets {
+                        let q = (i as isize + o) as usize;
+                        nb.push((q, weight(q)));
                     }
-                    for dy in -1isize..=1 {
-                        let yy = y as isize + dy;
-                        if yy < 0 || yy >= ny as isize {
+                } else {
+                    for dz in -1isize..=1 {
+                        let zz = z as isize + dz;
+                        if zz < 0 || zz >= nz as isize {
                             continue;
                         }
-                        for dx in -1isize..=1 {
-                            let xn = xx as isize + dx;
-                            if xn < 0 || xn >= nx as isize || (dz, dy, dx) == (0, 0, 0) {
+                        for dy in -1isize..=1 {
+                            let yy = y as isize + dy;
+                            if yy < 0 || yy >= ny as isize {
                                 continue;
                             }
-                            let q = (zz as usize * ny + yy as usize) * nx + xn as usize;
-                            let d = x[q] as f64 - xi;
-                            let t = (d * d * scale) as usize;
-                            nb.push((q, table.get(t).copied().unwrap_or(0.0)));
+                            for dx in -1isize..=1 {
+                                let xn = xx as isize + dx;
+                                if xn < 0 || xn >= nx as isize || (dz, dy, dx) == (0, 0, 0) {
+                                    continue;
+                                }
+                                let q = (zz as usize * ny + yy as usize) * nx + xn as usize;
+                                nb.push((q, weight(q)));
+                            }
                         }
                     }
                 }
@@ -367,9 +404,10 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
                     nb.iter_mut().for_each(|(_, w)| *w = 1.0);
                     wsum = nb.len() as f32;
                 }
+                let inv = if wsum > 0.0 { 1.0 / wsum } else { 0.0 };
                 for (hk, uk) in out.iter_mut().zip(&planes) {
                     hk[local] = if wsum > 0.0 {
-                        nb.iter().map(|(q, w)| w * uk[*q]).sum::<f32>() / wsum
+                        nb.iter().map(|(q, w)| w * uk[*q]).sum::<f32>() * inv
                     } else {
                         uk[i]
                     };

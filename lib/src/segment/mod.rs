@@ -12,6 +12,7 @@
 //! restricted to one 26-connected component and its holes filled.
 //! Baselines: multi-Otsu thresholds, or a manual intensity window.
 
+pub mod bias;
 pub mod components;
 pub mod fcm;
 pub mod histogram;
@@ -34,6 +35,16 @@ pub enum Method {
     Otsu,
     /// Manual window [low, high]: classes 0 below, 1 inside, 2 above.
     Threshold { low: f64, high: f64 },
+}
+
+/// Whether a bias field is removed before FCM ([`bias`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BiasMode {
+    /// Where it lowers the FCM objective by 10 % or more.
+    Auto,
+    /// Always.
+    On,
+    Off,
 }
 
 /// How the spatial FCM term weights a voxel's neighbours.
@@ -79,6 +90,7 @@ pub struct Settings {
     /// Spatial FCM iterations (0 = plain intensity FCM).
     pub spatial: usize,
     pub neighbourhood: SpatialWeights,
+    pub bias: BiasMode,
     /// Opening and closing radii in voxels (cube 2r+1).
     pub open_radius: usize,
     pub opening: Opening,
@@ -98,6 +110,7 @@ impl Default for Settings {
             valleys: ValleySettings::default(),
             spatial: 2,
             neighbourhood: SpatialWeights::Edge,
+            bias: BiasMode::Auto,
             open_radius: 1,
             opening: Opening::Reconstruct,
             close_radius: 1,
@@ -119,6 +132,17 @@ pub struct Segmentation {
     pub centres: Vec<f64>,
     /// What each step of the object extraction did.
     pub trace: Vec<Step>,
+    /// The bias field fit (FCM with `--bias auto|on`): peak-to-peak
+    /// amplitude, FCM objective before and after, whether it was removed.
+    pub bias: Option<BiasReport>,
+}
+
+/// What [`bias::correct`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BiasReport {
+    pub amplitude: f64,
+    pub objective: (f64, f64),
+    pub applied: bool,
 }
 
 /// The voxels one step of the object extraction removed and added, and,
@@ -305,6 +329,8 @@ pub fn segment_with_reference(
         }
     }
     let h = Histogram::of(&fcm::flat(intensity), s.bins);
+    let mut report = None;
+    let mut corrected: Option<Array3<f32>> = None;
     let (labels, membership, thresholds, centres, plain) = match &s.method {
         Method::Fcm => {
             let t = match s.classes {
@@ -315,7 +341,24 @@ pub fn segment_with_reference(
                 bail!("no histogram valley found: the volume has a single intensity class (give --classes N or use --method threshold)");
             }
             let init = fcm::initial_centres(&h, &t);
-            let centres = fcm::fcm_histogram(&h, &init, 300, 1e-7);
+            let mut centres = fcm::fcm_histogram(&h, &init, 300, 1e-7);
+            let mut t = t;
+            if s.bias != BiasMode::Off {
+                let b = bias::correct(intensity, &centres, s.bins, s.bias == BiasMode::On)?;
+                report = Some(BiasReport {
+                    amplitude: b.amplitude,
+                    objective: b.objective,
+                    applied: b.applied,
+                });
+                if b.applied {
+                    // The thresholds of the corrected histogram, same count.
+                    let hc = Histogram::of(&fcm::flat(&b.image), s.bins);
+                    t = auto_thresholds(&hc, Some(t.len() + 1), &s.valleys);
+                    centres = b.centres;
+                    corrected = Some(b.image);
+                }
+            }
+            let intensity = corrected.as_ref().unwrap_or(intensity);
             // The labels before the spatial term, for the trace's first step.
             let plain = (reference.is_some() && s.spatial > 0).then(|| {
                 fcm::hard_labels(&fcm::classify(intensity, &centres, 0, Neighbourhood::Box).0)
@@ -365,6 +408,8 @@ pub fn segment_with_reference(
             )
         }
     };
+    // The rest sees the corrected image, where there is one.
+    let intensity = corrected.as_ref().unwrap_or(intensity);
     let classes = centres.len();
     let (chosen, seed) = match &s.selection {
         Selection::Seed([x, y, z]) => {
@@ -531,6 +576,7 @@ pub fn segment_with_reference(
         thresholds,
         centres,
         trace,
+        bias: report,
     })
 }
 
