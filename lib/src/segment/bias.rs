@@ -294,6 +294,18 @@ mod tests {
         (img, clean, b)
     }
 
+    /// Relative standard deviation of image / clean over the tissue.
+    fn relative_sd(image: &Array3<f32>, clean: &Array3<f32>) -> f64 {
+        let ratio: Vec<f64> = image
+            .iter()
+            .zip(clean.iter())
+            .filter(|(_, c)| **c > 0.1)
+            .map(|(a, b)| *a as f64 / *b as f64)
+            .collect();
+        let mean = ratio.iter().sum::<f64>() / ratio.len() as f64;
+        (ratio.iter().map(|q| (q / mean - 1.0).powi(2)).sum::<f64>() / ratio.len() as f64).sqrt()
+    }
+
     #[test]
     fn a_linear_gain_is_found_and_removed() {
         let (img, clean, gain) = two_tissues(0.2, 1);
@@ -314,28 +326,10 @@ mod tests {
             hi / lo - 1.0
         );
         // In the tissue the corrected image is the clean one up to noise
-        // and one scale.
-        let ratio: Vec<f64> = r
-            .image
-            .iter()
-            .zip(clean.iter())
-            .filter(|(_, c)| **c > 0.1)
-            .map(|(a, b)| *a as f64 / *b as f64)
-            .collect();
-        let mean = ratio.iter().sum::<f64>() / ratio.len() as f64;
-        let sd = (ratio.iter().map(|q| (q / mean - 1.0).powi(2)).sum::<f64>() / ratio.len() as f64)
-            .sqrt();
+        // and one scale; the uncorrected image's spread is the gain's.
+        let sd = relative_sd(&r.image, &clean);
         assert!(sd < 0.03, "{sd}");
-        // The uncorrected image's spread is the gain's.
-        let raw: Vec<f64> = img
-            .iter()
-            .zip(clean.iter())
-            .filter(|(_, c)| **c > 0.1)
-            .map(|(a, b)| *a as f64 / *b as f64)
-            .collect();
-        let m0 = raw.iter().sum::<f64>() / raw.len() as f64;
-        let sd0 =
-            (raw.iter().map(|q| (q / m0 - 1.0).powi(2)).sum::<f64>() / raw.len() as f64).sqrt();
+        let sd0 = relative_sd(&img, &clean);
         assert!(sd0 > 3.0 * sd, "{sd0} {sd}");
     }
 

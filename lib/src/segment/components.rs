@@ -17,6 +17,12 @@ fn padded(mask: &Array3<u8>) -> (Vec<u8>, [isize; 26], [usize; 2]) {
             }
         }
     }
+    (buf, neighbour_offsets(sz, sy), [sz, sy])
+}
+
+/// Flat offsets of the 26 neighbours of a voxel in a C-order buffer with
+/// strides `sz` (planes) and `sy` (rows), in (dz, dy, dx) scan order.
+pub(super) fn neighbour_offsets(sz: usize, sy: usize) -> [isize; 26] {
     let mut offsets = [0isize; 26];
     let mut k = 0;
     for dz in -1isize..=1 {
@@ -29,7 +35,7 @@ fn padded(mask: &Array3<u8>) -> (Vec<u8>, [isize; 26], [usize; 2]) {
             }
         }
     }
-    (buf, offsets, [sz, sy])
+    offsets
 }
 
 /// `f` of the padded-buffer values of the voxels of an (nz, ny, nx) volume.

@@ -330,18 +330,7 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
     let scale = (EDGE_TABLE as f64 / EDGE_RANGE) / (sigma * sigma).max(f64::MIN_POSITIVE);
     let planes: Vec<&[f32]> = u.chunks(n).collect();
     // Flat offsets of the 26 neighbours of an interior voxel.
-    let mut offsets = [0isize; 26];
-    let mut k = 0;
-    for dz in -1isize..=1 {
-        for dy in -1isize..=1 {
-            for dx in -1isize..=1 {
-                if (dz, dy, dx) != (0, 0, 0) {
-                    offsets[k] = (dz * ny as isize + dy) * nx as isize + dx;
-                    k += 1;
-                }
-            }
-        }
-    }
+    let offsets = super::components::neighbour_offsets(ny * nx, nx);
     plane_chunks(h, n)
         .into_par_iter()
         .enumerate()
