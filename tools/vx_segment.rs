@@ -269,20 +269,31 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         membership: !args.no_membership,
         ..Default::default()
     };
+    // The grid is checked here, where both file names are known.
     let reference = match &args.reference {
-        Some(p) => Some(volume::read_mask(p)?),
+        Some(p) => {
+            let r = volume::read_mask(p)?;
+            if r.dim() != vol.data.dim() {
+                let (a, b) = (r.dim(), vol.data.dim());
+                bail!(
+                    "{}: the reference mask has {}x{}x{} voxels, the volume {}x{}x{} ({})",
+                    p.display(),
+                    a.2,
+                    a.1,
+                    a.0,
+                    b.2,
+                    b.1,
+                    b.0,
+                    args.inputs[0].display()
+                );
+            }
+            Some(r)
+        }
         None => None,
     };
     let spin = ctx.spinner("segment");
-    let seg =
-        segment::segment_with_reference(&vol.data, &settings, reference.as_ref()).map_err(|e| {
-            match &args.reference {
-                Some(r) if e.to_string().starts_with("the reference mask") => {
-                    anyhow!("{}: {e} ({})", r.display(), args.inputs[0].display())
-                }
-                _ => anyhow!("{}: {e}", args.inputs[0].display()),
-            }
-        })?;
+    let seg = segment::segment_with_reference(&vol.data, &settings, reference.as_ref())
+        .map_err(|e| anyhow!("{}: {e}", args.inputs[0].display()))?;
     spin.finish_and_clear();
     if let Some(b) = seg.bias {
         log::info!(
