@@ -104,3 +104,101 @@ mod tests {
         }
     }
 }
+
+/// Voxel-to-world affines: 4x4 row-major matrices mapping the voxel centre
+/// index (i, j, k, 1) = (x, y, z, 1) to world RAS+ coordinates in metres:
+/// +x towards the patient's right, +y anterior, +z superior (NIfTI's and
+/// nibabel's convention; DICOM and NRRD LPS coordinates have x and y
+/// negated).
+pub mod affine {
+    pub type Affine = [[f64; 4]; 4];
+
+    /// The scan grid's own frame: axis-aligned, voxel (0,0,0)'s outer
+    /// corner at `origin`; what a file without an orientation gets.
+    pub fn grid(spacing: [f64; 3], origin: [f64; 3]) -> Affine {
+        let mut a = [[0.0; 4]; 4];
+        for r in 0..3 {
+            a[r][r] = spacing[r];
+            a[r][3] = origin[r] + 0.5 * spacing[r];
+        }
+        a[3][3] = 1.0;
+        a
+    }
+
+    /// `a` applied to the (fractional) voxel index `p`.
+    pub fn apply(a: &Affine, p: [f64; 3]) -> [f64; 3] {
+        std::array::from_fn(|r| a[r][0] * p[0] + a[r][1] * p[1] + a[r][2] * p[2] + a[r][3])
+    }
+
+    /// Column lengths: the voxel size along each index axis.
+    pub fn spacing(a: &Affine) -> [f64; 3] {
+        std::array::from_fn(|c| (0..3).map(|r| a[r][c] * a[r][c]).sum::<f64>().sqrt())
+    }
+
+    /// Determinant of the 3x3 part; zero for a degenerate affine.
+    pub fn det3(a: &Affine) -> f64 {
+        a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1])
+            - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
+            + a[0][2] * (a[1][0] * a[2][1] - a[1][1] * a[2][0])
+    }
+
+    /// A world point for a point `p` in the grid frame (metres from the
+    /// grid origin's corner, as node positions are stored): the grid frame
+    /// is first turned back into voxel-centre indices.
+    pub fn grid_to_world(a: &Affine, spacing: [f64; 3], origin: [f64; 3], p: [f64; 3]) -> [f64; 3] {
+        apply(
+            a,
+            std::array::from_fn(|c| (p[c] - origin[c]) / spacing[c] - 0.5),
+        )
+    }
+
+    /// The affine of a level whose voxels are `scale` scan voxels wide:
+    /// level voxel index `q` covers scan indices `scale*q .. scale*q+scale-1`,
+    /// so its centre is scan index `scale*q + (scale-1)/2`.
+    pub fn coarsened(a: &Affine, scale: usize) -> Affine {
+        let s = scale as f64;
+        let mut out = *a;
+        for r in 0..3 {
+            out[r][3] = a[r][3] + (0..3).map(|c| a[r][c] * 0.5 * (s - 1.0)).sum::<f64>();
+            for c in 0..3 {
+                out[r][c] = a[r][c] * s;
+            }
+        }
+        out
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn grid_frame_is_the_identity_on_node_positions() {
+            let (sp, o) = ([1e-3, 2e-3, 3e-3], [0.1, -0.2, 0.3]);
+            let a = grid(sp, o);
+            let p = [0.1 + 5e-3, -0.2 + 7e-3, 0.3 + 9e-3];
+            let w = grid_to_world(&a, sp, o, p);
+            for c in 0..3 {
+                assert!((w[c] - p[c]).abs() < 1e-15, "{w:?} {p:?}");
+            }
+            assert_eq!(spacing(&a), sp);
+            assert!((det3(&a) - 6e-9).abs() < 1e-20);
+        }
+
+        #[test]
+        fn coarsened_level_centres_sit_on_their_fine_voxels_centre() {
+            let a = [
+                [0.0, -2e-3, 0.0, 0.01],
+                [1e-3, 0.0, 0.0, 0.02],
+                [0.0, 0.0, 3e-3, -0.03],
+                [0.0, 0.0, 0.0, 1.0],
+            ];
+            let c = coarsened(&a, 4);
+            // Coarse voxel (1, 2, 0) covers fine 4..7, 8..11, 0..3.
+            let want = apply(&a, [5.5, 9.5, 1.5]);
+            let got = apply(&c, [1.0, 2.0, 0.0]);
+            for r in 0..3 {
+                assert!((want[r] - got[r]).abs() < 1e-15);
+            }
+        }
+    }
+}

@@ -1,8 +1,13 @@
 //! Scanned-volume readers: slice stacks (a directory or a glob of 8/16-bit
 //! PNG or TIFF files, natural order), raw volumes (the form of the Visible
-//! Human files) and NIfTI-1 (`.nii`, `.nii.gz`). Output voxels are
-//! `[z][y][x]` f32 with the stored values unchanged (NIfTI: times
-//! scl_slope plus scl_inter); spacing in metres when the file has it.
+//! Human files), NIfTI-1 and -2 ([`nifti`]), NRRD ([`nrrd`]) and DICOM
+//! ([`dicom`]). Output voxels are `[z][y][x]` f32 holding the file's
+//! physical values (its rescale slope and intercept applied); spacing in
+//! metres and the voxel-to-world affine (RAS metres) when the file has them.
+
+pub mod dicom;
+pub mod nifti;
+pub mod nrrd;
 
 use std::cmp::Ordering;
 use std::io::Read as _;
@@ -11,12 +16,105 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Context as _, Result};
 use ndarray::Array3;
 
+use crate::geom::affine::Affine;
+pub use nifti::{bytes as nifti_bytes, read as read_nifti};
+
 /// A volume as read.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Volume {
     pub data: Array3<f32>,
     /// Voxel size (x, y, z) in metres, when the file records one.
     pub spacing: Option<[f64; 3]>,
+    /// Voxel-centre index to world RAS+ metres, when the file records an
+    /// orientation ([`crate::geom::affine`]).
+    pub affine: Option<Affine>,
+    /// Names of label values, when the file carries them (a 3D Slicer
+    /// `.seg.nrrd`'s segments), ascending by value.
+    pub label_names: Vec<(i64, String)>,
+}
+
+impl Volume {
+    fn plain(data: Array3<f32>) -> Volume {
+        Volume {
+            data,
+            spacing: None,
+            affine: None,
+            label_names: Vec::new(),
+        }
+    }
+}
+
+/// The kinds of volume input, told apart by name and content.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    Nifti,
+    Nrrd,
+    /// A DICOM file, or a directory of them.
+    Dicom,
+    /// A directory or glob of PNG/TIFF slices.
+    Slices,
+}
+
+impl Format {
+    /// The format of one input path: NIfTI and NRRD by extension, DICOM by
+    /// the DICM marker (of the file, or of a directory's files), else a
+    /// slice stack.
+    pub fn of(path: &Path) -> Format {
+        let n = path.to_string_lossy().to_ascii_lowercase();
+        let n = n.strip_suffix(".gz").unwrap_or(&n);
+        if [".nii", ".hdr", ".img"].iter().any(|e| n.ends_with(e)) {
+            Format::Nifti
+        } else if n.ends_with(".nrrd") || n.ends_with(".nhdr") {
+            Format::Nrrd
+        } else if (path.is_file() && dicom::is_dicom_file(path))
+            || n.ends_with(".dcm")
+            || (path.is_dir() && dicom::is_dicom_dir(path))
+        {
+            Format::Dicom
+        } else {
+            Format::Slices
+        }
+    }
+}
+
+/// Choices a reader may need.
+#[derive(Debug, Clone, Default)]
+pub struct ReadOptions {
+    /// The DICOM SeriesInstanceUID to read from a directory of several.
+    pub series: Option<String>,
+}
+
+/// Read one volume input (a NIfTI, NRRD or DICOM file, a DICOM series
+/// directory, or a slice directory/glob); also returns the files read, for
+/// provenance.
+pub fn read_volume(path: &Path, opts: &ReadOptions) -> Result<(Volume, Vec<PathBuf>)> {
+    match Format::of(path) {
+        Format::Nifti => Ok((nifti::read(path)?, vec![path.to_path_buf()])),
+        Format::Nrrd => Ok((nrrd::read(path)?, vec![path.to_path_buf()])),
+        Format::Dicom => Ok((
+            dicom::read(path, opts.series.as_deref())?,
+            vec![path.to_path_buf()],
+        )),
+        Format::Slices => {
+            let files = slice_files(path)?;
+            Ok((read_slices(&files)?, files))
+        }
+    }
+}
+
+/// A file's bytes, gunzipped when they start with the gzip magic.
+pub(crate) fn read_maybe_gz(path: &Path, what: &str) -> Result<Vec<u8>> {
+    let raw =
+        std::fs::read(path).with_context(|| format!("{}: cannot read {what}", path.display()))?;
+    if raw.starts_with(&[0x1f, 0x8b]) {
+        let mut out = Vec::new();
+        flate2::read::GzDecoder::new(&raw[..])
+            .read_to_end(&mut out)
+            .map_err(|e| anyhow!("{}: corrupt gzip data: {e}", path.display()))?;
+        Ok(out)
+    } else {
+        Ok(raw)
+    }
 }
 
 /// Sample type of a raw volume.
@@ -120,7 +218,7 @@ pub fn slice_files(input: &Path) -> Result<Vec<PathBuf>> {
         (dir, Some(name))
     } else {
         bail!(
-            "{}: not a directory, glob pattern, .nii/.nii.gz file or --raw volume",
+            "{}: not a directory, glob pattern, NIfTI, NRRD or DICOM file",
             input.display()
         );
     };
@@ -196,10 +294,7 @@ pub fn read_slices(files: &[PathBuf]) -> Result<Volume> {
         data.extend_from_slice(&v);
     }
     let data = Array3::from_shape_vec((files.len(), h, w), data)?;
-    Ok(Volume {
-        data,
-        spacing: None,
-    })
+    Ok(Volume::plain(data))
 }
 
 /// Read a raw volume of `dims` (x, y, z) samples, x fastest.
@@ -224,10 +319,7 @@ pub fn read_raw(path: &Path, dims: [usize; 3], dtype: Dtype, big_endian: bool) -
     }
     let values = decode(&bytes, dtype, big_endian);
     let data = Array3::from_shape_vec((dims[2], dims[1], dims[0]), values)?;
-    Ok(Volume {
-        data,
-        spacing: None,
-    })
+    Ok(Volume::plain(data))
 }
 
 fn decode(bytes: &[u8], dtype: Dtype, big: bool) -> Vec<f32> {
@@ -247,190 +339,13 @@ fn decode(bytes: &[u8], dtype: Dtype, big: bool) -> Vec<f32> {
 }
 
 /// A reference mask for comparison: the `/mask` of a voxsim/labels file
-/// (`.h5`), or the nonzero voxels of a NIfTI file or slice stack.
+/// (`.h5`), or the nonzero voxels of any volume input.
 pub fn read_mask(path: &Path) -> Result<Array3<u8>> {
-    let name = path.to_string_lossy().to_ascii_lowercase();
-    let volume = if name.ends_with(".h5") {
+    if path.to_string_lossy().to_ascii_lowercase().ends_with(".h5") {
         return Ok(super::labels::read(path)?.mask);
-    } else if name.ends_with(".nii") || name.ends_with(".nii.gz") {
-        read_nifti(path)?
-    } else {
-        read_slices(&slice_files(path)?)?
-    };
+    }
+    let (volume, _) = read_volume(path, &ReadOptions::default())?;
     Ok(volume.data.mapv(|v| u8::from(v != 0.0)))
-}
-
-/// Read a single-file NIfTI-1 volume (`.nii`, or gzipped `.nii.gz`).
-/// Spacing comes from pixdim with xyzt_units (no unit given: millimetres);
-/// the orientation matrices are not applied (voxel order is kept).
-pub fn read_nifti(path: &Path) -> Result<Volume> {
-    let raw = std::fs::read(path)
-        .with_context(|| format!("{}: cannot read NIfTI file", path.display()))?;
-    let bytes = if raw.starts_with(&[0x1f, 0x8b]) {
-        let mut out = Vec::new();
-        flate2::read::GzDecoder::new(&raw[..])
-            .read_to_end(&mut out)
-            .map_err(|e| anyhow!("{}: corrupt gzip data: {e}", path.display()))?;
-        out
-    } else {
-        raw
-    };
-    let err = |m: String| anyhow!("{}: {m}", path.display());
-    if bytes.len() < 352 {
-        return Err(err(format!(
-            "too short for a NIfTI-1 header ({} bytes)",
-            bytes.len()
-        )));
-    }
-    let big = match (
-        i32::from_le_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]),
-        i32::from_be_bytes([bytes[0], bytes[1], bytes[2], bytes[3]]),
-    ) {
-        (348, _) => false,
-        (_, 348) => true,
-        _ => return Err(err("not a NIfTI-1 file (sizeof_hdr is not 348)".into())),
-    };
-    if &bytes[344..347] != b"n+1" {
-        return Err(err(
-            "only single-file NIfTI-1 (magic \"n+1\") is supported".into()
-        ));
-    }
-    let i16_at = |o: usize| {
-        if big {
-            i16::from_be_bytes([bytes[o], bytes[o + 1]])
-        } else {
-            i16::from_le_bytes([bytes[o], bytes[o + 1]])
-        }
-    };
-    let f32_at = |o: usize| {
-        let b = [bytes[o], bytes[o + 1], bytes[o + 2], bytes[o + 3]];
-        if big {
-            f32::from_be_bytes(b)
-        } else {
-            f32::from_le_bytes(b)
-        }
-    };
-    let ndim = i16_at(40);
-    if !(1..=7).contains(&ndim) {
-        return Err(err(format!("dim[0] = {ndim}, expected 1..7")));
-    }
-    let mut dims = [1usize; 3];
-    for (a, d) in dims.iter_mut().enumerate().take((ndim as usize).min(3)) {
-        let v = i16_at(42 + 2 * a);
-        if v < 1 {
-            return Err(err(format!("dim[{}] = {v}, expected >= 1", a + 1)));
-        }
-        *d = v as usize;
-    }
-    for a in 3..ndim as usize {
-        if i16_at(42 + 2 * a) > 1 {
-            return Err(err(format!(
-                "a {ndim}-D image (dim[{}] = {}): only 3-D volumes are supported",
-                a + 1,
-                i16_at(42 + 2 * a)
-            )));
-        }
-    }
-    let datatype = i16_at(70);
-    let vox_offset = f32_at(108);
-    let (slope, inter) = (f32_at(112), f32_at(116));
-    let unit = match bytes[123] & 0x07 {
-        1 => 1.0,
-        3 => 1e-6,
-        _ => 1e-3,
-    };
-    let pix = [f32_at(80), f32_at(84), f32_at(88)];
-    let n = dims.iter().product::<usize>();
-    let off = vox_offset.max(352.0) as usize;
-    let size = match datatype {
-        2 | 256 => 1,
-        4 | 512 => 2,
-        8 | 16 | 768 => 4,
-        64 => 8,
-        other => {
-            return Err(err(format!(
-            "NIfTI datatype {other} is not supported (u8, i8, i16, u16, i32, u32, f32, f64 are)"
-        )))
-        }
-    };
-    if bytes.len() < off + n * size {
-        return Err(err(format!(
-            "truncated: {} voxels of {size} bytes need {} bytes after offset {off}, found {}",
-            n,
-            n * size,
-            bytes.len().saturating_sub(off)
-        )));
-    }
-    let d = &bytes[off..off + n * size];
-    let mut values: Vec<f32> = d
-        .chunks_exact(size)
-        .map(|c| {
-            let mut b8 = [0u8; 8];
-            b8[..size].copy_from_slice(c);
-            if big {
-                b8[..size].reverse();
-            }
-            match datatype {
-                2 => c[0] as f32,
-                256 => c[0] as i8 as f32,
-                4 => i16::from_le_bytes([b8[0], b8[1]]) as f32,
-                512 => u16::from_le_bytes([b8[0], b8[1]]) as f32,
-                8 => i32::from_le_bytes([b8[0], b8[1], b8[2], b8[3]]) as f32,
-                768 => u32::from_le_bytes([b8[0], b8[1], b8[2], b8[3]]) as f32,
-                16 => f32::from_le_bytes([b8[0], b8[1], b8[2], b8[3]]),
-                _ => f64::from_le_bytes(b8) as f32,
-            }
-        })
-        .collect();
-    if slope != 0.0 && slope.is_finite() && inter.is_finite() && (slope != 1.0 || inter != 0.0) {
-        values.iter_mut().for_each(|v| *v = *v * slope + inter);
-    }
-    let spacing = if pix.iter().all(|p| p.is_finite() && *p > 0.0) {
-        Some([
-            pix[0] as f64 * unit,
-            pix[1] as f64 * unit,
-            pix[2] as f64 * unit,
-        ])
-    } else {
-        None
-    };
-    let data = Array3::from_shape_vec((dims[2], dims[1], dims[0]), values)?;
-    Ok(Volume { data, spacing })
-}
-
-/// A minimal NIfTI-1 (`n+1`, f32, little endian, spacing in mm) writer,
-/// for tests and conversions.
-pub fn nifti_bytes(data: &Array3<f32>, spacing_m: [f64; 3]) -> Vec<u8> {
-    let (nz, ny, nx) = data.dim();
-    let mut h = vec![0u8; 352];
-    h[0..4].copy_from_slice(&348i32.to_le_bytes());
-    for (i, v) in [3i16, nx as i16, ny as i16, nz as i16, 1, 1, 1, 1]
-        .iter()
-        .enumerate()
-    {
-        h[40 + 2 * i..42 + 2 * i].copy_from_slice(&v.to_le_bytes());
-    }
-    h[70..72].copy_from_slice(&16i16.to_le_bytes());
-    h[72..74].copy_from_slice(&32i16.to_le_bytes());
-    for (i, v) in [
-        1.0f32,
-        (spacing_m[0] * 1e3) as f32,
-        (spacing_m[1] * 1e3) as f32,
-        (spacing_m[2] * 1e3) as f32,
-    ]
-    .iter()
-    .enumerate()
-    {
-        h[76 + 4 * i..80 + 4 * i].copy_from_slice(&v.to_le_bytes());
-    }
-    h[108..112].copy_from_slice(&352f32.to_le_bytes());
-    h[112..116].copy_from_slice(&1f32.to_le_bytes());
-    h[123] = 2; // millimetres
-    h[344..348].copy_from_slice(b"n+1\0");
-    for v in data.iter() {
-        h.extend_from_slice(&v.to_le_bytes());
-    }
-    h
 }
 
 /// Write one 16-bit grayscale PNG slice (values clamped to 0..65535).
@@ -525,3 +440,6 @@ mod tests {
         assert!(e.contains("a2.png") || e.contains("a3.png"), "{e}");
     }
 }
+
+#[cfg(test)]
+mod scan_tests;
