@@ -495,6 +495,9 @@ macro_rules! impl_has_common {
     };
 }
 
+#[path = "cli/input.rs"]
+pub mod input;
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -9,6 +9,7 @@ use anyhow::{anyhow, bail};
 use clap::{Parser, ValueEnum};
 use voxsim::io::volume;
 use voxsim::segment::{self, BiasMode, Method, Opening, Selection, SpatialWeights};
+use voxsim_cli::input::{self, VolumeArgs};
 use voxsim_cli::{self as app, CommonArgs, Context};
 
 #[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
@@ -37,12 +38,6 @@ enum OpeningArg {
     Plain,
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum, PartialEq)]
-enum Endian {
-    Little,
-    Big,
-}
-
 /// Segment a scanned volume into classes and one target object.
 #[derive(Parser, Debug)]
 #[command(
@@ -51,9 +46,15 @@ enum Endian {
     version,
     about,
     long_about = "Segment a scanned volume into a voxsim/labels file.\n\n\
-Input: a directory of 8/16-bit PNG or TIFF slices, a glob pattern (e.g. 'slices/s*.png', quoted) or the \
-slice files themselves (natural order); a NIfTI-1 .nii/.nii.gz file; or a raw volume with --raw --dims \
---dtype --endian. Spacing comes from the NIfTI header, else --spacing (metres).\n\n\
+Input: a DICOM series (a directory of single-frame files, sorted by ImagePositionPatient along the \
+slice normal; --series UID where it holds several) or one multi-frame DICOM file; NIfTI-1 or -2 \
+(.nii, .nii.gz, .hdr/.img; orientation from the sform, else the qform); NRRD (.nrrd, .nhdr); a \
+directory of 8/16-bit PNG or TIFF slices, a glob pattern (e.g. 'slices/s*.png', quoted) or the slice \
+files themselves (natural order); or a raw volume with --raw --dims --dtype --endian. Voxel values are \
+the file's physical values (rescale slope and intercept applied). Spacing and the voxel-to-world \
+orientation come from the file; --spacing (metres) is needed where it records none, and overrides it \
+with a warning. The orientation is stored as the affine attribute (RAS metres; the grid frame where the \
+file has none).\n\n\
 Method fcm (default, the paper's section 5.1): the intensity histogram is filtered by the a trous wavelet \
 transform at several scales; thresholds are the valleys that persist from the coarse scale down to the fine \
 one, and give the class count unless --classes is set (when the histogram of the 3x3x3 local means holds \
@@ -82,30 +83,19 @@ square through them, is not the object's, and not the far half of a bridge to an
 --reference MASK (voxsim/labels .h5, NIfTI or slices on the same grid; nonzero = object) prints the Dice of \
 the result, and with -v the voxels each step removed and added and how many of those were wrong.\n\n\
 Output (voxsim/labels): /intensity, /labels, /mask, /membership (fcm; omit with --no-membership), \
-attributes spacing, origin, thresholds, method."
+attributes spacing, origin, affine, thresholds, method."
 )]
 struct Args {
-    /// Slice directory, glob pattern or slice files; a .nii/.nii.gz file; or a raw file with --raw.
+    /// A DICOM series directory or file, NIfTI (.nii, .nii.gz, .hdr/.img),
+    /// NRRD (.nrrd, .nhdr), a slice directory, glob or slice files; or a
+    /// raw file with --raw.
     #[arg(required = true)]
     inputs: Vec<PathBuf>,
     /// Output voxsim/labels file.
     #[arg(short, long)]
     output: PathBuf,
-    /// Read the input as a raw volume (needs --dims and --dtype).
-    #[arg(long)]
-    raw: bool,
-    /// Raw volume size X,Y,Z in voxels.
-    #[arg(long, value_name = "X,Y,Z", value_parser = voxsim_cli::dims3)]
-    dims: Option<[usize; 3]>,
-    /// Raw sample type: u8, u16, i16 or f32.
-    #[arg(long, default_value = "u16")]
-    dtype: String,
-    /// Raw byte order.
-    #[arg(long, value_enum, default_value_t = Endian::Little)]
-    endian: Endian,
-    /// Voxel size X,Y,Z in metres (when the input does not record one).
-    #[arg(long, value_name = "X,Y,Z", value_parser = voxsim_cli::spacing)]
-    spacing: Option<[f64; 3]>,
+    #[command(flatten)]
+    volume: VolumeArgs,
     /// Classification method.
     #[arg(long, value_enum, default_value_t = MethodArg::Fcm)]
     method: MethodArg,
@@ -177,11 +167,6 @@ fn main() {
     app::run("vx-segment", try_main)
 }
 
-fn is_nifti(p: &Path) -> bool {
-    let n = p.to_string_lossy().to_ascii_lowercase();
-    n.ends_with(".nii") || n.ends_with(".nii.gz")
-}
-
 fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     // Validate options before any work.
     let method = match args.method {
@@ -205,42 +190,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     };
 
     // Read.
-    let (vol, input_files): (volume::Volume, Vec<PathBuf>) = if args.raw {
-        if args.inputs.len() != 1 {
-            voxsim_cli::usage_bail!(
-                "--raw takes exactly one input file, found {}",
-                args.inputs.len()
-            );
-        }
-        let dims = args
-            .dims
-            .ok_or_else(|| voxsim_cli::usage_err!("--raw needs --dims X,Y,Z"))?;
-        let dtype: volume::Dtype = args
-            .dtype
-            .parse()
-            .map_err(|e| voxsim_cli::usage_err!("--dtype: {e}"))?;
-        let v = volume::read_raw(&args.inputs[0], dims, dtype, args.endian == Endian::Big)?;
-        (v, args.inputs.clone())
-    } else if args.inputs.len() == 1 && is_nifti(&args.inputs[0]) {
-        (volume::read_nifti(&args.inputs[0])?, args.inputs.clone())
-    } else {
-        let files = if args.inputs.len() == 1 {
-            volume::slice_files(&args.inputs[0])?
-        } else {
-            let mut f = args.inputs.clone();
-            f.sort_by(|a, b| volume::natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
-            f
-        };
-        (volume::read_slices(&files)?, files)
-    };
-    let spacing = match (vol.spacing, args.spacing) {
-        (_, Some(s)) => s,
-        (Some(s), None) => s,
-        (None, None) => bail!(
-            "{}: the input records no voxel size; give --spacing X,Y,Z in metres",
-            args.inputs[0].display()
-        ),
-    };
+    let input = input::read(&args.inputs, &args.volume)?;
+    let (vol, input_files, spacing) = (input.volume, input.files, input.spacing);
     let refs: Vec<&Path> = input_files.iter().map(|p| p.as_path()).collect();
     let prov = ctx.provenance(&refs)?;
 
@@ -334,6 +285,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         membership: seg.membership,
         spacing,
         origin: [0.0; 3],
+        affine: input.affine,
+        label_names: Vec::new(),
         thresholds: seg.thresholds.clone(),
         method: match method {
             Method::Fcm => "fcm",

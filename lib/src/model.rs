@@ -28,6 +28,12 @@ pub struct Labels {
     pub spacing: [f64; 3],
     /// Outer corner of voxel (0,0,0), metres.
     pub origin: [f64; 3],
+    /// Voxel-centre index to world RAS+ metres ([`crate::geom::affine`]):
+    /// the scan's orientation, or the grid frame when it had none.
+    pub affine: crate::geom::affine::Affine,
+    /// Names of label values (from a label map's segment names or lookup
+    /// table), ascending; empty when the classes are unnamed.
+    pub label_names: Vec<(u8, String)>,
     /// Intensity thresholds that separated the classes (ascending).
     pub thresholds: Vec<f64>,
     /// How the labels were made: "fcm", "otsu", "threshold", "voxelize", "phantom".
@@ -49,6 +55,9 @@ pub struct Hierarchy {
     pub spacing: [f64; 3],
     /// Outer corner of scan voxel (0,0,0), metres.
     pub origin: [f64; 3],
+    /// Scan voxel-centre index to world RAS+ metres (the labels' affine);
+    /// a level of scale s uses [`crate::geom::affine::coarsened`].
+    pub affine: crate::geom::affine::Affine,
     /// Scan grid size (nx, ny, nz).
     pub dims: [usize; 3],
     /// Levels in ascending voxel size (finest first).

@@ -439,6 +439,8 @@ pub fn muscle(settings: &MuscleSettings) -> MusclePhantom {
         membership: None,
         spacing: sp,
         origin: [0.0; 3],
+        affine: crate::geom::affine::grid(sp, [0.0; 3]),
+        label_names: Vec::new(),
         thresholds: Vec::new(),
         method: "phantom".into(),
     };

@@ -62,7 +62,9 @@ pub enum EndAxis {
     Long,
 }
 
-/// A node-set selector in physical coordinates (metres).
+/// A node-set selector in world coordinates (metres): the labels' affine
+/// applied to the grid frame, which is the grid frame itself for a scan
+/// without an orientation.
 ///
 /// Syntax (lengths in metres, or with a `mm` suffix):
 /// - `none`: the empty set (allowed to be empty);
@@ -519,14 +521,25 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
         .collect();
     let classes: Vec<u8> = labels.labels.as_standard_layout().iter().copied().collect();
 
-    let long_axis = principal_axis(scan, &occ, labels.spacing);
+    // Selectors work in world coordinates: the scan's orientation (the
+    // grid frame itself when it had none), so "bottom:z" is the inferior
+    // end of an oriented scan whatever its voxel order.
+    let world = |p: &[f64; 3]| {
+        crate::geom::affine::grid_to_world(&labels.affine, labels.spacing, labels.origin, *p)
+    };
+    let to_world = |ps: &[[f64; 3]]| -> Vec<[f64; 3]> { ps.iter().map(world).collect() };
+    let long_axis = world_direction(
+        &labels.affine,
+        labels.spacing,
+        principal_axis(scan, &occ, labels.spacing),
+    );
     report.long_axis = long_axis;
 
     let tol = 1e-6 * labels.spacing.iter().copied().fold(f64::INFINITY, f64::min);
     let faces = match settings.region {
         Region::Faces => {
             let all = boundary_faces(scan, &occ, labels.spacing, labels.origin);
-            let centres: Vec<[f64; 3]> = all.iter().map(|f| f.centre).collect();
+            let centres: Vec<[f64; 3]> = all.iter().map(|f| world(&f.centre)).collect();
             let pick = |name: &str, sel: &Selector| -> Result<Vec<Face>> {
                 let chosen: Vec<Face> = sel
                     .select(&centres, long_axis, tol)
@@ -561,13 +574,14 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
                 level.fixed_nodes = support_nodes(&level, fixed)?;
             }
             None => {
+                let nodes = to_world(&level.nodes);
                 for (name, sel, out) in [
                     ("fixed", &settings.fixed, &mut level.fixed_nodes),
                     ("loaded", &settings.loaded, &mut level.loaded_nodes),
                 ] {
-                    *out = sel.select(&level.nodes, long_axis, tol);
+                    *out = sel.select(&nodes, long_axis, tol);
                     if out.is_empty() && !matches!(sel, Selector::None) {
-                        let (lo, hi) = bounds(&level.nodes);
+                        let (lo, hi) = bounds(&nodes);
                         bail!(
                             "level {s}: the {name} selector \"{sel}\" selects no node (level {s} spans x {:.6}..{:.6}, y {:.6}..{:.6}, z {:.6}..{:.6} m); widen the selector or drop level {s}",
                             lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]
@@ -596,6 +610,7 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
         Hierarchy {
             spacing: labels.spacing,
             origin: labels.origin,
+            affine: labels.affine,
             dims: [nx, ny, nz],
             levels,
         },
@@ -645,6 +660,26 @@ fn principal_axis(scan: Grid, occ: &[bool], spacing: [f64; 3]) -> [f64; 3] {
         *c *= sign / norm;
     }
     u
+}
+
+/// A grid-frame direction `u` in world coordinates (the affine without
+/// its voxel size), unit length, its largest component positive as
+/// [`principal_axis`] signs it.
+fn world_direction(a: &crate::geom::affine::Affine, spacing: [f64; 3], u: [f64; 3]) -> [f64; 3] {
+    let w: [f64; 3] =
+        std::array::from_fn(|r| (0..3).map(|c| a[r][c] / spacing[c] * u[c]).sum::<f64>());
+    if w == u {
+        return u; // the grid frame: keep the bits
+    }
+    let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let mut big = 0;
+    for k in 1..3 {
+        if w[k].abs() > w[big].abs() {
+            big = k;
+        }
+    }
+    let sign = if w[big] < 0.0 { -1.0 } else { 1.0 };
+    w.map(|x| x * sign / norm)
 }
 
 fn bounds(nodes: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
@@ -1231,6 +1266,8 @@ mod tests {
             membership: None,
             spacing: [H, 2.0 * H, 1.5 * H],
             origin: [0.01, -0.02, 0.003],
+            affine: crate::geom::affine::grid([H, 2.0 * H, 1.5 * H], [0.01, -0.02, 0.003]),
+            label_names: Vec::new(),
             thresholds: vec![],
             method: "test".into(),
         }

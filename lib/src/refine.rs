@@ -158,6 +158,7 @@ pub(crate) mod tests {
         Hierarchy {
             spacing: [1.0; 3],
             origin: [0.0; 3],
+            affine: crate::geom::affine::grid([1.0; 3], [0.0; 3]),
             dims: [2 * n; 3],
             levels: vec![fine, coarse],
         }

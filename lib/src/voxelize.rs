@@ -237,6 +237,8 @@ pub fn voxelize(mesh: &Mesh, grid: Grid) -> Result<Labels> {
         membership: None,
         spacing: [h; 3],
         origin,
+        affine: crate::geom::affine::grid([h; 3], origin),
+        label_names: Vec::new(),
         thresholds: Vec::new(),
         method: "voxelize".into(),
     })

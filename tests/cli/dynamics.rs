@@ -314,6 +314,7 @@ fn write_two_level_hierarchy(path: &Path) -> voxsim::model::Hierarchy {
     let h = voxsim::model::Hierarchy {
         spacing: [1e-3; 3],
         origin: [0.0; 3],
+        affine: voxsim::geom::affine::grid([1e-3; 3], [0.0; 3]),
         dims: [4; 3],
         levels: vec![fine, coarse],
     };

@@ -130,6 +130,7 @@ fn write_hierarchy(dir: &TestDir) -> String {
     let h = voxsim::model::Hierarchy {
         spacing: [1e-3; 3],
         origin: [0.0; 3],
+        affine: voxsim::geom::affine::grid([1e-3; 3], [0.0; 3]),
         dims: [4, 4, 8],
         levels,
     };

@@ -133,11 +133,11 @@ fn every_tool_has_help_and_version() {
             }
         }
     }
-    // Every entry of tools/ but cli.rs (the tools' shared library) is one
-    // executable.
+    // Every entry of tools/ but cli.rs and cli/ (the tools' shared
+    // library) is one executable.
     let entries = std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/tools"))
         .unwrap()
-        .filter(|e| e.as_ref().unwrap().file_name() != "cli.rs")
+        .filter(|e| !["cli.rs", "cli"].contains(&e.as_ref().unwrap().file_name().to_str().unwrap()))
         .count();
     assert!(manifest.contains("path = \"tools/cli.rs\""));
     assert_eq!(

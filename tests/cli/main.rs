@@ -14,5 +14,6 @@ mod mg;
 mod pipeline;
 mod pyramid;
 mod render;
+mod scans;
 mod segment;
 mod springs;

@@ -20,6 +20,8 @@ fn write_labels(path: &Path, mask: &Array3<u8>) {
         membership: None,
         spacing: SPACING,
         origin: ORIGIN,
+        affine: voxsim::geom::affine::grid(SPACING, ORIGIN),
+        label_names: Vec::new(),
         thresholds: vec![],
         method: "test".into(),
     };

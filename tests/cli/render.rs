@@ -14,6 +14,7 @@ fn write_inputs(t: &TestDir, frames: usize) -> (String, String) {
     let hier = Hierarchy {
         spacing: [0.005; 3],
         origin: [0.0; 3],
+        affine: voxsim::geom::affine::grid([0.005; 3], [0.0; 3]),
         dims: [4, 4, 8],
         levels: vec![level.clone()],
     };
@@ -159,6 +160,7 @@ fn bad_inputs_give_one_line_errors_and_no_output() {
     let hier = Hierarchy {
         spacing: [0.005; 3],
         origin: [0.0; 3],
+        affine: voxsim::geom::affine::grid([0.005; 3], [0.0; 3]),
         dims: [6, 4, 8],
         levels: vec![other],
     };

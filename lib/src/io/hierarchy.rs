@@ -36,6 +36,7 @@ fn write_into(w: &H5Writer, h: &Hierarchy) -> Result<()> {
     let root = w.file.as_group()?;
     write_f64s_attr(&root, "spacing", &h.spacing)?;
     write_f64s_attr(&root, "origin", &h.origin)?;
+    super::write_affine_attr(&root, &h.affine)?;
     write_u64s_attr(&root, "dims", &h.dims.map(|d| d as u64))?;
     let scales: Vec<u64> = h.levels.iter().map(|l| l.scale as u64).collect();
     write_u64s_attr(&root, "levels", &scales)?;
@@ -162,6 +163,7 @@ pub fn read(path: &Path) -> Result<Hierarchy> {
     Ok(Hierarchy {
         spacing,
         origin,
+        affine: r.affine_attr("/", spacing, origin)?,
         dims,
         levels,
     })
@@ -445,6 +447,7 @@ mod tests {
         Hierarchy {
             spacing: [h; 3],
             origin: [0.0; 3],
+            affine: crate::geom::affine::grid([h; 3], [0.0; 3]),
             dims: [2, 1, 1],
             levels: vec![fine, coarse],
         }

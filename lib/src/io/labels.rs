@@ -97,6 +97,13 @@ pub fn write(path: &Path, labels: &Labels, prov: &Provenance) -> Result<()> {
     write_str_attr(&w.file, "method", &labels.method)?;
     write_str_attr(&w.file, "spacing_units", "m")?;
     write_str_attr(&w.file, "origin_units", "m")?;
+    super::write_affine_attr(&w.file, &labels.affine)?;
+    if !labels.label_names.is_empty() {
+        let values: Vec<u64> = labels.label_names.iter().map(|l| l.0 as u64).collect();
+        let names: Vec<String> = labels.label_names.iter().map(|l| l.1.clone()).collect();
+        super::write_u64s_attr(&w.file, "label_values", &values)?;
+        super::write_str_list_attr(&w.file, "label_names", &names)?;
+    }
     w.finish()
 }
 
@@ -151,6 +158,21 @@ pub fn read(path: &Path) -> Result<Labels> {
     } else {
         String::new()
     };
+    let label_names = if r.has_attr("/", "label_names") {
+        let values = r.attr_u64s("/", "label_values", None)?;
+        let names = r.attr_strs("/", "label_names")?;
+        if values.len() != names.len() || values.iter().any(|&v| v > 255) {
+            return Err(r.err(format!(
+                "attributes label_values and label_names: expected one value 0..255 per name, \
+                 found {} values and {} names",
+                values.len(),
+                names.len()
+            )));
+        }
+        values.into_iter().map(|v| v as u8).zip(names).collect()
+    } else {
+        Vec::new()
+    };
     let out = Labels {
         intensity,
         labels,
@@ -158,6 +180,8 @@ pub fn read(path: &Path) -> Result<Labels> {
         membership,
         spacing,
         origin,
+        affine: r.affine_attr("/", spacing, origin)?,
+        label_names,
         thresholds,
         method,
     };
@@ -192,6 +216,8 @@ mod tests {
             membership,
             spacing: [0.33e-3, 0.33e-3, 1e-3],
             origin: [0.0, -1e-3, 2e-3],
+            affine: crate::geom::affine::grid([0.33e-3, 0.33e-3, 1e-3], [0.0, -1e-3, 2e-3]),
+            label_names: Vec::new(),
             thresholds: vec![10.0, 20.5],
             method: "fcm".into(),
         }

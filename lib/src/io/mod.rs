@@ -741,6 +741,18 @@ pub fn write_f64s_attr(loc: &Location, name: &str, values: &[f64]) -> Result<()>
         .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
 }
 
+/// A voxel-to-world affine as a 4x4 f64 attribute `affine` (row-major,
+/// metres) with its `affine_units`.
+pub fn write_affine_attr(loc: &Location, a: &crate::geom::affine::Affine) -> Result<()> {
+    let flat: Vec<f64> = a.iter().flatten().copied().collect();
+    loc.new_attr::<f64>()
+        .shape([4, 4])
+        .create("affine")
+        .and_then(|at| at.write_raw(&flat))
+        .map_err(|e| anyhow!("cannot write attribute affine: {e}"))?;
+    write_str_attr(loc, "affine_units", "m")
+}
+
 pub fn write_u64s_attr(loc: &Location, name: &str, values: &[u64]) -> Result<()> {
     loc.new_attr::<u64>()
         .shape(values.len())
@@ -1345,6 +1357,38 @@ impl H5Reader {
             )));
         }
         Ok(v)
+    }
+
+    /// The `affine` attribute of `obj` ([`write_affine_attr`]), checked
+    /// against the grid's `spacing`; a file without one (older files, other
+    /// writers) gets the grid frame [`crate::geom::affine::grid`].
+    pub fn affine_attr(
+        &self,
+        obj: &str,
+        spacing: [f64; 3],
+        origin: [f64; 3],
+    ) -> Result<crate::geom::affine::Affine> {
+        use crate::geom::affine;
+        if !self.has_attr(obj, "affine") {
+            return Ok(affine::grid(spacing, origin));
+        }
+        let v = self.attr_f64s(obj, "affine", Some(16))?;
+        let a: affine::Affine = std::array::from_fn(|r| std::array::from_fn(|c| v[4 * r + c]));
+        if a[3] != [0.0, 0.0, 0.0, 1.0] {
+            return Err(self.err(format!(
+                "attribute affine of {obj}: the last row must be 0 0 0 1, found {:?}",
+                a[3]
+            )));
+        }
+        let cols = affine::spacing(&a);
+        let mismatch = (0..3).any(|c| (cols[c] - spacing[c]).abs() > 1e-6 * spacing[c]);
+        if mismatch || affine::det3(&a) == 0.0 {
+            return Err(self.err(format!(
+                "attribute affine of {obj}: its column lengths {cols:?} m must equal \
+                 the spacing {spacing:?} m"
+            )));
+        }
+        Ok(a)
     }
 
     pub fn attr_f64(&self, obj: &str, name: &str) -> Result<f64> {

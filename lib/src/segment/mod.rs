@@ -16,6 +16,7 @@ pub mod bias;
 pub mod components;
 pub mod fcm;
 pub mod histogram;
+pub mod labelmap;
 pub mod morphology;
 pub mod otsu;
 pub mod reconstruct;

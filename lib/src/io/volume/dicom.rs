@@ -236,8 +236,9 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// Read a DICOM series (a directory) or one DICOM file; `series` picks a
-/// SeriesInstanceUID when the directory holds several.
-pub fn read(path: &Path, series: Option<&str>) -> Result<Volume> {
+/// SeriesInstanceUID when the directory holds several. Also returns the
+/// files of the series read.
+pub fn read(path: &Path, series: Option<&str>) -> Result<(Volume, Vec<PathBuf>)> {
     let files = if path.is_dir() {
         let f = files_in(path)?;
         if f.is_empty() {
@@ -430,10 +431,11 @@ pub fn read(path: &Path, series: Option<&str>) -> Result<Volume> {
     }
     affine[3][3] = 1.0;
     let dz = dot(step, step).sqrt();
-    Ok(Volume {
+    let volume = Volume {
         data,
         spacing: Some([dx * 1e-3, dy * 1e-3, dz * 1e-3]),
         affine: Some(affine),
         label_names: Vec::new(),
-    })
+    };
+    Ok((volume, instances.into_iter().map(|i| i.file).collect()))
 }

@@ -91,15 +91,48 @@ pub fn read_volume(path: &Path, opts: &ReadOptions) -> Result<(Volume, Vec<PathB
     match Format::of(path) {
         Format::Nifti => Ok((nifti::read(path)?, vec![path.to_path_buf()])),
         Format::Nrrd => Ok((nrrd::read(path)?, vec![path.to_path_buf()])),
-        Format::Dicom => Ok((
-            dicom::read(path, opts.series.as_deref())?,
-            vec![path.to_path_buf()],
-        )),
+        Format::Dicom => dicom::read(path, opts.series.as_deref()),
         Format::Slices => {
             let files = slice_files(path)?;
             Ok((read_slices(&files)?, files))
         }
     }
+}
+
+/// A colour lookup table naming label values, in FreeSurfer's
+/// FreeSurferColorLUT.txt layout (`value name R G B A` per line, `#`
+/// comments), as ITK-SNAP and 3D Slicer also read it.
+pub fn read_lut(path: &Path) -> Result<Vec<(i64, String)>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read lookup table", path.display()))?;
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            continue;
+        }
+        let mut t = line.split_whitespace();
+        let (Some(v), Some(name)) = (t.next(), t.next()) else {
+            bail!(
+                "{}: line {}: expected VALUE NAME R G B A",
+                path.display(),
+                n + 1
+            );
+        };
+        let v: i64 = v.parse().map_err(|_| {
+            anyhow!(
+                "{}: line {}: label value {v:?} is not a whole number",
+                path.display(),
+                n + 1
+            )
+        })?;
+        out.push((v, name.to_string()));
+    }
+    if out.is_empty() {
+        bail!("{}: no label lines (VALUE NAME R G B A)", path.display());
+    }
+    out.sort();
+    Ok(out)
 }
 
 /// A file's bytes, gunzipped when they start with the gzip magic.

@@ -336,12 +336,21 @@ pub fn read(path: &Path) -> Result<Volume> {
             .for_each(|v| *v = (*v as f64 * slope + inter) as f32);
     }
     let spacing = [1, 2, 3].map(|a| h.pixdim[a] * h.unit);
+    let affine = affine(&h);
+    if let Some(a) = &affine {
+        if crate::geom::affine::det3(a) == 0.0 {
+            let form = if h.sform_code > 0 { "sform" } else { "qform" };
+            return Err(err(format!(
+                "the {form} is degenerate (its 3x3 part is singular)"
+            )));
+        }
+    }
     let [nx, ny, nz] = h.dims;
     let data = Array3::from_shape_vec((nz, ny, nx), values)?;
     Ok(Volume {
         data,
         spacing: Some(spacing),
-        affine: affine(&h),
+        affine,
         label_names: Vec::new(),
     })
 }
