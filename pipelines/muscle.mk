@@ -8,8 +8,12 @@
 #   -> frames and GIFs.
 #
 # Every stage is a file target; variables choose tools, options and data:
-#   SLICES=dir/     run on your own slices (with SPACING=x,y,z in metres and
-#                   SEED_VOXEL=i,j,k inside the target object)
+#   SLICES=path     run on your own scan: a DICOM series directory, a NIfTI or
+#                   NRRD file, or a slice directory, with SEED_VOXEL=i,j,k
+#                   inside the target object; SPACING=x,y,z (metres) only
+#                   where the scan records no voxel size (slices, raw)
+#   LABELMAP=path   start from an existing segmentation instead (vx-labels):
+#                   LABEL=values-or-names (default all nonzero), LUT=table
 #   SEGMENT=prog    replace vx-segment (likewise PYRAMID, ASSEMBLE, MODES,
 #                   SIMULATE, REFINE, COMPARE, RENDER, PLOT)
 #   METHOD=direct|modal   how the level-8 global run is computed
@@ -55,14 +59,24 @@ $(MUSCLE_OUT)/phantom.txt: $$(call settings,$(MUSCLE_OUT)/.settings/phantom,PHAN
 	  --noise $(MUSCLE_NOISE) --seed $(MUSCLE_PHANTOM_SEED) $(MUSCLE_PHANTOM_OPTS) > $@.tmp && mv $@.tmp $@
 else
 MUSCLE_SLICES := $(SLICES)
-SPACING ?= $(error SLICES is set: give SPACING=x,y,z, the voxel size in metres)
 MUSCLE_SEED_ARG = $(if $(SEED_VOXEL),--seed $(SEED_VOXEL))
-MUSCLE_SLICES_STAMP := $(wildcard $(SLICES)/*)
+# A directory's files, or the file itself.
+MUSCLE_SLICES_STAMP := $(if $(wildcard $(SLICES)/.),$(wildcard $(SLICES)/*),$(SLICES))
 endif
+MUSCLE_SPACING_ARG = $(if $(SPACING),--spacing $(SPACING))
 
+ifeq ($(LABELMAP),)
 $(MUSCLE_LABELS): $(MUSCLE_SLICES_STAMP) $$(call settings,$(MUSCLE_OUT)/.settings/segment,SEGMENT MUSCLE_SEGMENT_OPTS SLICES SPACING SEED_VOXEL) | tools
 	@mkdir -p $(MUSCLE_OUT)
-	$(MT) $(SEGMENT) $(MUSCLE_SLICES) -o $@ --spacing $(SPACING) $(MUSCLE_SEED_ARG) $(MUSCLE_SEGMENT_OPTS)
+	$(MT) $(SEGMENT) $(MUSCLE_SLICES) -o $@ $(MUSCLE_SPACING_ARG) $(MUSCLE_SEED_ARG) $(MUSCLE_SEGMENT_OPTS)
+else
+LABELS_TOOL ?= $(BIN)/vx-labels
+MUSCLE_LABELS_OPTS ?=
+$(MUSCLE_LABELS): $(LABELMAP) $(LUT) $$(call settings,$(MUSCLE_OUT)/.settings/labels,LABELS_TOOL LABELMAP LABEL LUT SPACING SEED_VOXEL MUSCLE_LABELS_OPTS) | tools
+	@mkdir -p $(MUSCLE_OUT)
+	$(MT) $(LABELS_TOOL) $(LABELMAP) -o $@ $(if $(LABEL),--label $(LABEL)) $(if $(LUT),--lut $(LUT)) \
+	  $(MUSCLE_SPACING_ARG) $(MUSCLE_SEED_ARG) $(MUSCLE_LABELS_OPTS)
+endif
 
 # --- pyramid ---
 # Multiresolution hierarchy (the paper's Table 1). Fixed (bottom) and loaded

@@ -427,8 +427,20 @@ fn init_logging(tool: &str, common: &CommonArgs) {
         }
     };
     let tool = tool.to_string();
-    let _ = env_logger::Builder::new()
-        .filter_level(level)
+    // Only voxsim's own messages: a dependency's log lines (a codec's
+    // "Invalid marker size") would turn one-line errors into several;
+    // -vvv shows everything.
+    let mut builder = env_logger::Builder::new();
+    if level == log::LevelFilter::Trace {
+        builder.filter_level(level);
+    } else {
+        builder
+            .filter_level(log::LevelFilter::Off)
+            .filter_module("voxsim", level)
+            .filter_module("voxsim_cli", level)
+            .filter_module(&tool.replace('-', "_"), level);
+    }
+    let _ = builder
         .format(move |buf, record| {
             use std::io::Write;
             writeln!(

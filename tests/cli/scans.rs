@@ -293,13 +293,7 @@ fn bad_scans_and_label_maps_exit_1_with_one_line_and_no_output() {
         ("j2k.dcm", &["JPEG 2000"][..]),
         ("bad_zero_pixdim.nii", &["pixdim[2] = 0"][..]),
     ] {
-        let r = run("vx-segment", &[&scan(input), "-o", &out, "--seed", "1,1,1"]);
-        // Mixed series is a usage problem (exit 2: choose --series).
-        if input == "bad_mixed" {
-            r.usage_error(needles);
-        } else {
-            r.one_line_error(needles);
-        }
+        run("vx-segment", &[&scan(input), "-o", &out, "--seed", "1,1,1"]).one_line_error(needles);
         assert!(!t.join("o.h5").exists(), "{input}: partial output");
     }
     run(

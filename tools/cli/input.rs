@@ -73,7 +73,7 @@ pub fn read(inputs: &[PathBuf], args: &VolumeArgs) -> Result<Input> {
             if e.to_string()
                 .contains("choose one by its SeriesInstanceUID")
             {
-                crate::usage(format!("{e} (give --series UID)"))
+                anyhow::anyhow!("{e} (give --series UID)")
             } else {
                 e
             }

@@ -1043,6 +1043,30 @@ fn check_attribute_message(d: &[u8]) -> std::result::Result<(), String> {
     if !(1..=5).contains(&dt_version) || dt_class > 10 {
         return Err(format!("datatype version {dt_version} class {dt_class}"));
     }
+    // A variable-length type (voxsim's strings) holds its base type after
+    // its 8-byte header; HDF5 crashes on a damaged one too. A string's base
+    // is 1-byte characters; a sequence's is not itself compound, enum,
+    // variable-length or array (no voxsim file holds one); base versions
+    // above 3 (HDF5 1.12's references and later) crash HDF5 1.10 here.
+    if dt_class == 9 {
+        if dtype < 20 {
+            return Err("variable-length datatype without its base type".into());
+        }
+        let (b_version, b_class) = (d[dt_at + 8] >> 4, d[dt_at + 8] & 0x0f);
+        let b_size = u32::from_le_bytes(d[dt_at + 12..dt_at + 16].try_into().unwrap());
+        let string = d[dt_at + 1] & 0x0f == 1;
+        let ok = (1..=3).contains(&b_version)
+            && if string {
+                b_class == 0 && b_size == 1
+            } else {
+                matches!(b_class, 0..=5 | 7)
+            };
+        if !ok {
+            return Err(format!(
+                "variable-length datatype with base version {b_version} class {b_class} size {b_size}"
+            ));
+        }
+    }
     let (ds_version, rank) = (d[ds_at], d[ds_at + 1]);
     if !(1..=2).contains(&ds_version) || rank > 32 {
         return Err(format!("dataspace version {ds_version} rank {rank}"));

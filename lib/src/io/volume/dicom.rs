@@ -142,6 +142,13 @@ fn open(file: &Path) -> Result<Instance> {
             )));
         }
     }
+    if let Some(p) = text(obj, tags::PHOTOMETRIC_INTERPRETATION) {
+        if !p.starts_with("MONOCHROME") {
+            return Err(err(format!(
+                "photometric interpretation {p}: only grayscale (MONOCHROME1/2) images are volumes"
+            )));
+        }
+    }
     let n_frames = obj
         .get(tags::NUMBER_OF_FRAMES)
         .and_then(|e| e.to_int::<i64>().ok())
@@ -303,13 +310,17 @@ pub fn read(path: &Path, series: Option<&str>) -> Result<(Volume, Vec<PathBuf>)>
     let r = [g0.orientation[0], g0.orientation[1], g0.orientation[2]];
     let c = [g0.orientation[3], g0.orientation[4], g0.orientation[5]];
     let normal = cross(r, c);
-    if (dot(normal, normal).sqrt() - 1.0).abs() > 1e-3 || dot(r, c).abs() > 1e-3 {
+    let len = dot(normal, normal).sqrt();
+    if (len - 1.0).abs() > 1e-3 || dot(r, c).abs() > 1e-3 {
         bail!(
             "{}: ImageOrientationPatient {:?} is not two orthogonal unit vectors",
             first.file.display(),
             g0.orientation
         );
     }
+    // Text fields round the cosines; a unit normal keeps a lone slice's
+    // thickness exact.
+    let normal = normal.map(|x| x / len);
     for (ii, inst) in instances.iter().enumerate() {
         if (inst.rows, inst.columns) != (rows, columns) {
             bail!(
@@ -391,10 +402,17 @@ pub fn read(path: &Path, series: Option<&str>) -> Result<(Volume, Vec<PathBuf>)>
     let decoded: Vec<Vec<f32>> = instances
         .par_iter()
         .map(|inst| {
-            let d = inst
-                .object
-                .decode_pixel_data()
-                .map_err(|e| anyhow!("{}: cannot decode pixel data ({e})", inst.file.display()))?;
+            let d = inst.object.decode_pixel_data().map_err(|e| {
+                let uid = inst.object.meta().transfer_syntax();
+                let name = TransferSyntaxRegistry
+                    .get(uid)
+                    .map(|t| t.name())
+                    .unwrap_or(uid);
+                anyhow!(
+                    "{}: cannot decode its {name} ({uid}) pixel data ({e})",
+                    inst.file.display()
+                )
+            })?;
             let v: Vec<f32> = d
                 .to_vec()
                 .map_err(|e| anyhow!("{}: cannot convert pixel data ({e})", inst.file.display()))?;

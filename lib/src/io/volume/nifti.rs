@@ -335,8 +335,13 @@ pub fn read(path: &Path) -> Result<Volume> {
             .iter_mut()
             .for_each(|v| *v = (*v as f64 * slope + inter) as f32);
     }
-    let spacing = [1, 2, 3].map(|a| h.pixdim[a] * h.unit);
     let affine = affine(&h);
+    // The voxel size is the affine's where there is one (it places the
+    // voxels in the world; pixdim may disagree), else pixdim's.
+    let spacing = match &affine {
+        Some(a) => crate::geom::affine::spacing(a),
+        None => [1, 2, 3].map(|a| h.pixdim[a] * h.unit),
+    };
     if let Some(a) = &affine {
         if crate::geom::affine::det3(a) == 0.0 {
             let form = if h.sform_code > 0 { "sform" } else { "qform" };

@@ -113,7 +113,11 @@ fn bad_scans_get_one_line_naming_the_file_and_the_problem() {
             "bad_gaps",
             &["slice_2.dcm and", "2.0000 mm apart", "others 1.0000 mm"],
         ),
-        ("j2k.dcm", &["JPEG 2000", "1.2.840.10008.1.2.4.90"]),
+        // A JPEG 2000 stream that is not one (the fixture's dummy fragment).
+        (
+            "j2k.dcm",
+            &["cannot decode", "JPEG 2000", "1.2.840.10008.1.2.4.90"],
+        ),
         (
             "bad_zero_pixdim.nii",
             &["pixdim[2] = 0", "positive voxel size"],
@@ -127,6 +131,28 @@ fn bad_scans_get_one_line_naming_the_file_and_the_problem() {
             assert!(e.contains(p), "{name}: {e:?} lacks {p:?}");
         }
     }
+}
+
+#[test]
+fn a_syntax_without_a_decoder_is_named() {
+    // j2k.dcm relabelled JPEG-LS Lossless (a UID of the same length), which
+    // this build does not decode.
+    let bytes = std::fs::read(scans().join("j2k.dcm")).unwrap();
+    let (from, to) = (b"1.2.840.10008.1.2.4.90", b"1.2.840.10008.1.2.4.80");
+    let at = bytes.windows(from.len()).position(|w| w == from).unwrap();
+    let mut b = bytes.clone();
+    b[at..at + to.len()].copy_from_slice(to);
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("jls.dcm");
+    std::fs::write(&p, b).unwrap();
+    let e = read_volume(&p, &ReadOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("jls.dcm") && e.contains("JPEG-LS") && e.contains("1.2.840.10008.1.2.4.80"),
+        "{e}"
+    );
+    assert!(e.contains("cannot be decoded by this build"), "{e}");
 }
 
 #[test]
