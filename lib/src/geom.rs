@@ -152,6 +152,29 @@ pub mod affine {
         )
     }
 
+    /// The map of grid-frame points (node positions) to world points as
+    /// one affine: [`grid_to_world`] folded into a matrix. The identity for
+    /// the grid frame's own affine.
+    pub fn world_from_grid(a: &Affine, spacing: [f64; 3], origin: [f64; 3]) -> Affine {
+        if *a == grid(spacing, origin) {
+            let mut id = [[0.0; 4]; 4];
+            (0..4).for_each(|i| id[i][i] = 1.0);
+            return id;
+        }
+        let mut w = [[0.0; 4]; 4];
+        w[3][3] = 1.0;
+        for r in 0..3 {
+            for c in 0..3 {
+                w[r][c] = a[r][c] / spacing[c];
+            }
+            w[r][3] = a[r][3]
+                - (0..3)
+                    .map(|c| a[r][c] * (origin[c] / spacing[c] + 0.5))
+                    .sum::<f64>();
+        }
+        w
+    }
+
     /// The affine of a level whose voxels are `scale` scan voxels wide:
     /// level voxel index `q` covers scan indices `scale*q .. scale*q+scale-1`,
     /// so its centre is scan index `scale*q + (scale-1)/2`.

@@ -396,3 +396,94 @@ fn a_series_is_picked_by_uid_and_spacing_overrides_warn() {
     let col0 = (a[0] * a[0] + a[4] * a[4] + a[8] * a[8]).sqrt();
     assert!((col0 - 1e-3).abs() < 1e-12 && a[4].abs() > 1e-4, "{a:?}");
 }
+
+/// Pixel count and mean colour of the object in a rendered frame.
+fn object_pixels(png: &std::path::Path) -> (usize, [f64; 3]) {
+    let img = image::open(png).unwrap().to_rgb8();
+    let bg = *img.get_pixel(0, 0);
+    let mut n = 0;
+    let mut sum = [0.0; 3];
+    for p in img.pixels() {
+        let d: i32 = (0..3).map(|c| (p[c] as i32 - bg[c] as i32).abs()).sum();
+        if d > 10 {
+            n += 1;
+            for c in 0..3 {
+                sum[c] += p[c] as f64;
+            }
+        }
+    }
+    (n, sum.map(|s| s / n as f64))
+}
+
+#[test]
+fn renders_follow_the_world_frame_and_survive_a_mirror() {
+    let t = TestDir::new("scans-render");
+    // vol_qform's world frame is its grid with z reversed (qfac = -1): a
+    // mirror. The generator's ellipsoid is symmetric about its mid-slice,
+    // so in world coordinates it must look as the sform copy does in its
+    // (unmirrored) grid frame; inside-out faces would shade it dark.
+    for (input, name) in [(scan("vol.nii.gz"), "n"), (scan("vol_qform.nii.gz"), "q")] {
+        let (l, h) = (t.arg(&format!("{name}.h5")), t.arg(&format!("{name}h.h5")));
+        run(
+            "vx-segment",
+            &[&input, "-o", &l, "--seed", "10,8,6", "--classes", "2", "-q"],
+        )
+        .ok();
+        run(
+            "vx-pyramid",
+            &[
+                &l,
+                "-o",
+                &h,
+                "--levels",
+                "1",
+                "--fixed",
+                "bottom:z:1mm",
+                "--loaded",
+                "none",
+                "-q",
+            ],
+        )
+        .ok();
+        for (frame, extra) in [("world", None), ("grid", Some("--grid-frame"))] {
+            let dir = t.arg(&format!("{name}_{frame}"));
+            let mut a = vec![h.as_str(), "--mode", "surface", "-o", dir.as_str(), "-q"];
+            a.extend(extra);
+            run("vx-render", &a).ok();
+        }
+    }
+    let px = |d: &str| object_pixels(&t.join(&format!("{d}/frame_00001.png")));
+    let (n_grid, q_world, q_grid) = (px("n_grid"), px("q_world"), px("q_grid"));
+    let close = |a: (usize, [f64; 3]), b: (usize, [f64; 3])| {
+        (a.0 as f64 - b.0 as f64).abs() < 0.01 * b.0 as f64
+            && (0..3).all(|c| (a.1[c] - b.1[c]).abs() < 2.0)
+    };
+    assert!(
+        close(q_world, n_grid),
+        "mirrored world {q_world:?} vs {n_grid:?}"
+    );
+    // The supports (world-inferior end) are drawn at the bottom of the
+    // world view and, the grid being upside down, at the top of q's grid
+    // view.
+    let w = support_row(&t.join("q_world/frame_00001.png"));
+    let g = support_row(&t.join("q_grid/frame_00001.png"));
+    assert!(
+        w > 0.6 && g < 0.4,
+        "supports at {w:.2} (world) and {g:.2} (grid) of the height; {q_grid:?}"
+    );
+}
+
+/// Mean row, as a fraction of the height, of the blue support markers.
+fn support_row(png: &std::path::Path) -> f64 {
+    let img = image::open(png).unwrap().to_rgb8();
+    let (mut n, mut sum) = (0.0, 0.0);
+    for (_, y, p) in img.enumerate_pixels() {
+        let [r, g, b] = p.0.map(|v| v as i32);
+        if b > r + 80 && b > g + 40 {
+            n += 1.0;
+            sum += y as f64;
+        }
+    }
+    assert!(n > 0.0, "{}: no support markers", png.display());
+    sum / n / img.height() as f64
+}

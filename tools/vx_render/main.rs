@@ -73,6 +73,10 @@ struct Args {
     /// Vertical field of view, degrees.
     #[arg(long, default_value_t = 30.0, value_parser = voxsim_cli::between(1.0, 170.0))]
     fov: f64,
+    /// Render in the grid frame (array axes) instead of the scan's world
+    /// frame (its affine: RAS+, so z is superior on an oriented scan).
+    #[arg(long)]
+    grid_frame: bool,
     /// Look-at point x,y,z in metres (default: centre of the trajectory's box).
     #[arg(long, value_name = "X,Y,Z", allow_negative_numbers = true, value_parser = voxsim_cli::vec3)]
     target: Option<[f64; 3]>,

@@ -68,6 +68,19 @@ pub fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
             );
         }
     }
+    // The scan's world frame (unchanged for a scan without an orientation).
+    let world = voxsim::geom::affine::world_from_grid(
+        &hierarchy.affine,
+        hierarchy.spacing,
+        hierarchy.origin,
+    );
+    let identity = std::array::from_fn(|r| std::array::from_fn(|c| f64::from(u8::from(r == c))));
+    let world_view =
+        (!args.grid_frame && world != identity).then(|| render::world_level(level, &world));
+    let (level, turn) = match &world_view {
+        Some((l, lin)) => (l, Some(*lin)),
+        None => (level, None),
+    };
     let n_frames = reader.as_ref().map(|r| r.n_frames()).unwrap_or(1);
     let selection = if args.trajectory.is_some() {
         render::parse_frames(&args.frames, n_frames)
@@ -83,7 +96,15 @@ pub fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     // `None` = the rest shape.
     let load = |i: usize| -> anyhow::Result<Option<voxsim::model::Frame>> {
         match &reader {
-            Some(r) => Ok(Some(r.frame(i)?)),
+            Some(r) => {
+                let mut f = r.frame(i)?;
+                if let Some(m) = turn {
+                    for u in f.displacement.iter_mut() {
+                        *u = std::array::from_fn(|k| (0..3).map(|c| m[k][c] * u[c]).sum());
+                    }
+                }
+                Ok(Some(f))
+            }
             None => Ok(None),
         }
     };

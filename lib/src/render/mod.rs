@@ -260,6 +260,17 @@ impl Topology {
                 }
             }
         }
+        // A mirrored mesh (a scan's world frame with a reflection) winds
+        // every face the other way: reverse the quads so their normals
+        // still point outwards.
+        let e0 = &level.elements[0];
+        let p = |c: usize| level.nodes[e0[c] as usize];
+        let d = |c: usize| camera::sub(p(c), p(0));
+        if camera::dot(camera::cross(d(1), d(3)), d(4)) < 0.0 {
+            for q in face_nodes.iter_mut() {
+                q.swap(1, 3);
+            }
+        }
         let sorted_edges = |pairs: &mut Vec<[u32; 2]>| {
             pairs.sort_unstable();
             pairs.dedup();
@@ -339,6 +350,18 @@ pub fn deformed(level: &Level, displacement: Option<&[[f64; 3]]>) -> Vec<[f64; 3
             .collect(),
         None => level.nodes.clone(),
     }
+}
+
+/// `level` and a displacement map in world coordinates: nodes through
+/// `world` (grid frame to world, [`crate::geom::affine::world_from_grid`]),
+/// and the linear part that turns a frame's displacements.
+pub fn world_level(level: &Level, world: &crate::geom::affine::Affine) -> (Level, [[f64; 3]; 3]) {
+    let lin: [[f64; 3]; 3] = std::array::from_fn(|r| std::array::from_fn(|c| world[r][c]));
+    let mut out = level.clone();
+    for p in out.nodes.iter_mut() {
+        *p = crate::geom::affine::apply(world, *p);
+    }
+    (out, lin)
 }
 
 /// Bounding box of the body over every frame (for the camera fit and the

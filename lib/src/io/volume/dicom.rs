@@ -448,6 +448,8 @@ pub fn read(path: &Path, series: Option<&str>) -> Result<(Volume, Vec<PathBuf>)>
         affine[k][3] = lps_to_ras[k] * p0[k];
     }
     affine[3][3] = 1.0;
+    // Negated zeros print as -0; store plain zeros.
+    affine = affine.map(|row| row.map(|x| x + 0.0));
     let dz = dot(step, step).sqrt();
     let volume = Volume {
         data,

@@ -327,6 +327,7 @@ pub fn read(path: &Path) -> Result<Volume> {
             a[r][3] = flip[r] * origin[r] * unit;
         }
         a[3][3] = 1.0;
+        let a = a.map(|row| row.map(|x| x + 0.0)); // no negated zeros
         let s = crate::geom::affine::spacing(&a);
         if s.iter().any(|x| !(x.is_finite() && *x > 0.0)) {
             return Err(err(format!(
