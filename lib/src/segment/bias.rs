@@ -129,20 +129,21 @@ pub fn correct(
     let mut cs = centres.to_vec();
     let (mut lo, mut hi) = (1.0f64, 1.0f64);
     let plane = ny * nx;
+    // Every other voxel along each axis, and sparser on large volumes
+    // (about 250,000 samples): a smooth field of 20 terms needs no more.
+    let stride = ((orig.len() as f64 / 250_000.0).cbrt().round() as usize).max(2);
     for round in 0..ROUNDS {
         let c = cs.len();
         // Normal equations, one plane per work item, summed in plane order.
         let parts: Vec<(Vec<f64>, Vec<f64>, usize)> = (0..nz)
             .into_par_iter()
-            .filter(|z| z % 2 == 0 || nz < 4)
+            .filter(|z| z % stride == 0 || nz < 2 * stride)
             .map(|z| {
                 let (mut ata, mut atb) = (vec![0.0; m * m], vec![0.0; m]);
                 let (mut d2, mut u, mut phi) = (vec![0.0; c], vec![0.0; c], vec![0.0; m]);
                 let mut used = 0usize;
-                // Every other voxel along y and x (and z, below): a smooth
-                // field of 20 terms needs no more.
-                for y in (0..ny).step_by(2) {
-                    for x in (0..nx).step_by(2) {
+                for y in (0..ny).step_by(stride) {
+                    for x in (0..nx).step_by(stride) {
                         let i = z * plane + y * nx + x;
                         let v = image[i] as f64;
                         fcm::memberships_with(v, &cs, &mut d2, &mut u);
@@ -194,16 +195,34 @@ pub fn correct(
             break;
         };
         let coef = chol.solve(&atb);
-        // log b at every voxel (parallel over planes); geometric mean 1.
+        // log b at every voxel (parallel over planes), the polynomial
+        // evaluated separably: its (x, y) coefficients for the plane, its x
+        // coefficients for the row, then 4 terms a voxel.
         let mut logb = vec![0.0f64; orig.len()];
+        let scaled = |i: usize, n: usize| {
+            if n > 1 {
+                2.0 * i as f64 / (n - 1) as f64 - 1.0
+            } else {
+                0.0
+            }
+        };
         logb.par_chunks_mut(plane.max(1))
             .enumerate()
             .for_each(|(z, out)| {
-                let mut phi = vec![0.0; m];
+                let w = scaled(z, nz);
+                let mut q = [[0.0f64; DEGREE + 1]; DEGREE + 1];
+                for (k, [a, b, cz]) in ex.iter().enumerate() {
+                    q[*a][*b] += coef[k] * w.powi(*cz as i32);
+                }
                 for y in 0..ny {
+                    let v = scaled(y, ny);
+                    let mut r = [0.0f64; DEGREE + 1];
+                    for (ra, qa) in r.iter_mut().zip(&q) {
+                        *ra = qa.iter().rev().fold(0.0, |acc, qb| acc * v + qb);
+                    }
                     for x in 0..nx {
-                        basis_into(z, y, x, dims, &ex, &mut phi);
-                        out[y * nx + x] = phi.iter().zip(coef.iter()).map(|(p, c)| p * c).sum();
+                        let u = scaled(x, nx);
+                        out[y * nx + x] = r.iter().rev().fold(0.0, |acc, ra| acc * u + ra);
                     }
                 }
             });
@@ -220,15 +239,27 @@ pub fn correct(
         } else {
             f64::NEG_INFINITY
         };
-        lo = f64::INFINITY;
-        hi = f64::NEG_INFINITY;
-        for (l, o) in logb.iter_mut().zip(&orig) {
-            *l = (*l - mean).exp();
-            if *o as f64 > tissue {
-                lo = lo.min(*l);
-                hi = hi.max(*l);
-            }
-        }
+        // Per plane, then combined: min and max do not depend on the order.
+        let (plo, phi_) = logb
+            .par_chunks_mut(plane.max(1))
+            .zip(orig.par_chunks(plane.max(1)))
+            .map(|(ls, os)| {
+                let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+                for (l, o) in ls.iter_mut().zip(os) {
+                    *l = (*l - mean).exp();
+                    if *o as f64 > tissue {
+                        lo = lo.min(*l);
+                        hi = hi.max(*l);
+                    }
+                }
+                (lo, hi)
+            })
+            .reduce(
+                || (f64::INFINITY, f64::NEG_INFINITY),
+                |a, b| (a.0.min(b.0), a.1.max(b.1)),
+            );
+        lo = plo;
+        hi = phi_;
         image
             .par_iter_mut()
             .zip(orig.par_iter().zip(logb.par_iter()))

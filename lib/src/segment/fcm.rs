@@ -328,7 +328,21 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
         .map(|i| (-0.5 * (i as f64 + 0.5) * EDGE_RANGE / EDGE_TABLE as f64).exp() as f32)
         .collect();
     let scale = (EDGE_TABLE as f64 / EDGE_RANGE) / (sigma * sigma).max(f64::MIN_POSITIVE);
-    let planes: Vec<&[f32]> = u.chunks(n).collect();
+    let c = u.len() / n;
+    // Memberships voxel by voxel ([z][y][x][class]): a neighbour's classes
+    // then share one cache line instead of lying in c planes apart.
+    let mut interleaved = vec![0.0f32; n * c];
+    interleaved
+        .par_chunks_mut(CHUNK * c)
+        .enumerate()
+        .for_each(|(j, out)| {
+            for (local, v) in out.chunks_mut(c).enumerate() {
+                for (k, vk) in v.iter_mut().enumerate() {
+                    *vk = u[k * n + j * CHUNK + local];
+                }
+            }
+        });
+    let ui = &interleaved;
     // Flat offsets of the 26 neighbours of an interior voxel.
     let offsets = super::components::neighbour_offsets(ny * nx, nx);
     plane_chunks(h, n)
@@ -336,7 +350,8 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
         .enumerate()
         .for_each(|(j, mut out)| {
             let len = out.first().map_or(0, |p| p.len());
-            let mut nb: Vec<(usize, f32)> = Vec::with_capacity(26);
+            let mut nb = [(0usize, 0.0f32); 26];
+            let mut acc = vec![0.0f32; c];
             let first = j * CHUNK;
             let (mut z, mut y, mut xx) = (first / (ny * nx), (first / nx) % ny, first % nx);
             for local in 0..len {
@@ -352,7 +367,7 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
                         }
                     }
                 }
-                nb.clear();
+                let mut count = 0;
                 let xi = x[i] as f64;
                 let weight = |q: usize| {
                     let d = x[q] as f64 - xi;
@@ -364,7 +379,8 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
                 if interior {
                     for o in offsets {
                         let q = (i as isize + o) as usize;
-                        nb.push((q, weight(q)));
+                        nb[count] = (q, weight(q));
+                        count += 1;
                     }
                 } else {
                     for dz in -1isize..=1 {
@@ -383,23 +399,33 @@ fn edge_sums(x: &[f32], u: &[f32], h: &mut [f32], dims: [usize; 3], sigma: f64) 
                                     continue;
                                 }
                                 let q = (zz as usize * ny + yy as usize) * nx + xn as usize;
-                                nb.push((q, weight(q)));
+                                nb[count] = (q, weight(q));
+                                count += 1;
                             }
                         }
                     }
                 }
+                let nb = &mut nb[..count];
                 let mut wsum: f32 = nb.iter().map(|(_, w)| *w).sum();
                 if wsum <= 0.0 {
                     nb.iter_mut().for_each(|(_, w)| *w = 1.0);
                     wsum = nb.len() as f32;
                 }
-                let inv = if wsum > 0.0 { 1.0 / wsum } else { 0.0 };
-                for (hk, uk) in out.iter_mut().zip(&planes) {
-                    hk[local] = if wsum > 0.0 {
-                        nb.iter().map(|(q, w)| w * uk[*q]).sum::<f32>() * inv
-                    } else {
-                        uk[i]
-                    };
+                if wsum > 0.0 {
+                    let inv = 1.0 / wsum;
+                    acc.iter_mut().for_each(|a| *a = 0.0);
+                    for (q, w) in nb.iter() {
+                        for (a, uq) in acc.iter_mut().zip(&ui[q * c..q * c + c]) {
+                            *a += w * uq;
+                        }
+                    }
+                    for (hk, a) in out.iter_mut().zip(&acc) {
+                        hk[local] = a * inv;
+                    }
+                } else {
+                    for (k, hk) in out.iter_mut().enumerate() {
+                        hk[local] = ui[i * c + k];
+                    }
                 }
             }
         });
