@@ -14,6 +14,15 @@ fn scan(name: &str) -> String {
         .to_string()
 }
 
+/// Segment the fixtures' ellipsoid (two classes, seed at its centre).
+fn segment_ellipsoid(input: &str, out: &str) {
+    run(
+        "vx-segment",
+        &[input, "-o", out, "--seed", "10,8,6", "--classes", "2", "-q"],
+    )
+    .ok();
+}
+
 fn read_h5(path: &std::path::Path) -> hdf5::File {
     hdf5::File::open(path).unwrap()
 }
@@ -38,20 +47,7 @@ fn one_object_from_the_dicom_nifti_and_nrrd_copies() {
         "vol.nrrd",
     ] {
         let out = t.join(&format!("{name}.h5"));
-        run(
-            "vx-segment",
-            &[
-                &scan(name),
-                "-o",
-                out.to_str().unwrap(),
-                "--seed",
-                "10,8,6",
-                "--classes",
-                "2",
-                "-q",
-            ],
-        )
-        .ok();
+        segment_ellipsoid(&scan(name), out.to_str().unwrap());
         results.push((name, mask_and_affine(&out)));
     }
     let (first, (m0, a0)) = &results[0];
@@ -116,20 +112,7 @@ fn an_lps_to_ras_flip_moves_the_bottom_selector_to_the_other_end() {
     .unwrap();
     std::fs::copy(scan("vol.raw"), t.join("vol.raw")).unwrap();
     for (input, out) in [(scan("vol.nhdr"), "lps.h5"), (t.arg("ras.nhdr"), "ras.h5")] {
-        run(
-            "vx-segment",
-            &[
-                &input,
-                "-o",
-                &t.arg(out),
-                "--seed",
-                "10,8,6",
-                "--classes",
-                "2",
-                "-q",
-            ],
-        )
-        .ok();
+        segment_ellipsoid(&input, &t.arg(out));
     }
     // World x is mostly along grid x (the row direction turns 30 degrees).
     let (lo_lps, hi_lps) = fixed_node_grid(&t, "lps.h5", "bottom:x:0.5mm", 0);
@@ -142,20 +125,7 @@ fn an_lps_to_ras_flip_moves_the_bottom_selector_to_the_other_end() {
         (scan("vol.nii.gz"), "n.h5"),
         (scan("vol_qform.nii.gz"), "q.h5"),
     ] {
-        run(
-            "vx-segment",
-            &[
-                &input,
-                "-o",
-                &t.arg(out),
-                "--seed",
-                "10,8,6",
-                "--classes",
-                "2",
-                "-q",
-            ],
-        )
-        .ok();
+        segment_ellipsoid(&input, &t.arg(out));
     }
     let (_, hi_n) = fixed_node_grid(&t, "n.h5", "bottom:z:1mm", 2);
     let (lo_q, _) = fixed_node_grid(&t, "q.h5", "bottom:z:1mm", 2);
@@ -424,11 +394,7 @@ fn renders_follow_the_world_frame_and_survive_a_mirror() {
     // (unmirrored) grid frame; inside-out faces would shade it dark.
     for (input, name) in [(scan("vol.nii.gz"), "n"), (scan("vol_qform.nii.gz"), "q")] {
         let (l, h) = (t.arg(&format!("{name}.h5")), t.arg(&format!("{name}h.h5")));
-        run(
-            "vx-segment",
-            &[&input, "-o", &l, "--seed", "10,8,6", "--classes", "2", "-q"],
-        )
-        .ok();
+        segment_ellipsoid(&input, &l);
         run(
             "vx-pyramid",
             &[
