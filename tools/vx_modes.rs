@@ -20,7 +20,9 @@ bmat = G, mode 3: OP = (K - sigma M)^-1 M with a sparse Cholesky of K - sigma M)
 voxsim/system, and write voxsim/modes: eigenvalues (rad^2/s^2), omega, frequencies_hz, M-normalized vectors \
 (zero at fixed DOFs) and residuals ||K phi - lambda M phi|| / ||K phi||. A body without fixed nodes has 6 \
 zero-frequency rigid-body modes; the default shift is then slightly negative. --region limits the modes to \
-the elements inside a box (or a node set), with the region's boundary nodes held fixed (local deformation).\n\n\
+the elements inside a box (or a node set), with the region's boundary nodes held fixed (local deformation); \
+the box is in world coordinates (the scan's orientation, the system's world_from_grid attribute, as \
+vx-pyramid's selectors are; the grid frame for a scan without one).\n\n\
 --solver mg computes the lowest k modes of a held body without factoring the fine K: LOBPCG (Knyazev & \
 Neymeyr 2003) preconditioned by one geometric multigrid V-cycle over the voxel lattice, started from the \
 eigenvectors of a Galerkin coarse level; the file's method attribute says which solver ran."

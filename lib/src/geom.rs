@@ -113,6 +113,14 @@ mod tests {
 pub mod affine {
     pub type Affine = [[f64; 4]; 4];
 
+    /// The identity: world and grid frame coincide.
+    pub const IDENTITY: Affine = [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ];
+
     /// The scan grid's own frame: axis-aligned, voxel (0,0,0)'s outer
     /// corner at `origin`; what a file without an orientation gets.
     pub fn grid(spacing: [f64; 3], origin: [f64; 3]) -> Affine {
@@ -157,9 +165,7 @@ pub mod affine {
     /// the grid frame's own affine.
     pub fn world_from_grid(a: &Affine, spacing: [f64; 3], origin: [f64; 3]) -> Affine {
         if *a == grid(spacing, origin) {
-            let mut id = [[0.0; 4]; 4];
-            (0..4).for_each(|i| id[i][i] = 1.0);
-            return id;
+            return IDENTITY;
         }
         let mut w = [[0.0; 4]; 4];
         w[3][3] = 1.0;

@@ -190,6 +190,10 @@ pub struct FemSystem {
     /// Per loaded node, its share of the loaded surface, m^2 (see
     /// [`Level::load_weights`]; empty: the load is spread evenly).
     pub load_weights: Vec<f64>,
+    /// Grid-frame node positions to world RAS+ metres (the hierarchy's
+    /// orientation, [`crate::geom::affine::world_from_grid`]; the identity
+    /// for a scan without one). Region boxes are in world coordinates.
+    pub world_from_grid: crate::geom::affine::Affine,
 }
 
 /// The fraction of a total force each of `n` loaded nodes carries: by its

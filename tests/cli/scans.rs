@@ -453,3 +453,86 @@ fn support_row(png: &std::path::Path) -> f64 {
     assert!(n > 0.0, "{}: no support markers", png.display());
     sum / n / img.height() as f64
 }
+
+#[test]
+fn a_region_box_is_a_world_box() {
+    let t = TestDir::new("scans-region");
+    // The LPS NRRD and the same data relabelled RAS: world x runs the other
+    // way along the grid in the two.
+    let header = std::fs::read_to_string(scan("vol.nhdr")).unwrap();
+    std::fs::write(
+        t.join("ras.nhdr"),
+        header.replace(
+            "space: left-posterior-superior",
+            "space: right-anterior-superior",
+        ),
+    )
+    .unwrap();
+    std::fs::copy(scan("vol.raw"), t.join("vol.raw")).unwrap();
+    let mut regions = Vec::new();
+    for (input, name) in [(scan("vol.nhdr"), "lps"), (t.arg("ras.nhdr"), "ras")] {
+        let (l, h, s, m) = (
+            t.arg(&format!("{name}.h5")),
+            t.arg(&format!("{name}_h.h5")),
+            t.arg(&format!("{name}_s.h5")),
+            t.arg(&format!("{name}_m.h5")),
+        );
+        segment_ellipsoid(&input, &l);
+        run(
+            "vx-pyramid",
+            &[
+                &l,
+                "-o",
+                &h,
+                "--levels",
+                "1",
+                "--fixed",
+                "bottom:z:1mm",
+                "--loaded",
+                "none",
+                "-q",
+            ],
+        )
+        .ok();
+        run("vx-assemble", &[&h, "--level", "1", "-o", &s, "-q"]).ok();
+        // The world x of the ellipsoid's centre, voxel (9.5, 7.5, 5.5).
+        let a: Vec<f64> = read_h5(&t.join(&format!("{name}.h5")))
+            .attr("affine")
+            .unwrap()
+            .read_raw()
+            .unwrap();
+        let cx = a[0] * 9.5 + a[1] * 7.5 + a[2] * 5.5 + a[3];
+        let bx = format!("{cx},-1,-1,1,1,1");
+        run(
+            "vx-modes",
+            &[&s, "--modes", "2", "--region", &bx, "-o", &m, "-q"],
+        )
+        .ok();
+        let nodes: Vec<u32> = read_h5(&t.join(&format!("{name}_m.h5")))
+            .dataset("region_nodes")
+            .unwrap()
+            .read_raw()
+            .unwrap();
+        let n: usize = read_h5(&t.join(&format!("{name}_s.h5")))
+            .dataset("nodes")
+            .unwrap()
+            .shape()[0];
+        regions.push((nodes, n));
+    }
+    let (a, n) = &regions[0];
+    let (b, _) = &regions[1];
+    let both = a.iter().filter(|x| b.binary_search(x).is_ok()).count();
+    // Each box holds about half the body, and the two halves are opposite.
+    assert!(
+        a.len() > n / 4 && b.len() > n / 4,
+        "{} and {} of {n} nodes",
+        a.len(),
+        b.len()
+    );
+    assert!(
+        both < a.len() / 5,
+        "{both} nodes in both halves ({} and {})",
+        a.len(),
+        b.len()
+    );
+}

@@ -153,7 +153,7 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     };
     let t = std::time::Instant::now();
     let composite = args.fem.coarse_material == CoarseMaterial::Galerkin && level.scale > 1;
-    let (system, timings) = if composite {
+    let (mut system, timings) = if composite {
         let Some(scan) = hierarchy.level(1) else {
             bail!(
                 "{}: --coarse-material galerkin condenses level {} from the scan voxels, but the hierarchy has no level 1; add 1 to vx-pyramid --levels, or use --coarse-material fraction",
@@ -176,6 +176,11 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         timings.pattern,
         timings.values,
         t.elapsed().as_secs_f64()
+    );
+    system.world_from_grid = voxsim::geom::affine::world_from_grid(
+        &hierarchy.affine,
+        hierarchy.spacing,
+        hierarchy.origin,
     );
     if system.fixed_dofs.is_empty() {
         log::warn!("level {}: no fixed nodes: static solves will refuse this system (modes need a negative --sigma)", s.level);

@@ -387,6 +387,7 @@ pub(crate) mod testing {
             fixed_dofs: vec![0, 1, 2],
             loaded_nodes: vec![n as u32 - 1],
             load_weights: Vec::new(),
+            world_from_grid: crate::geom::affine::IDENTITY,
         }
     }
 }

@@ -94,8 +94,10 @@ fn region_constraints(system: &FemSystem, region: &Region) -> Result<(Vec<u32>, 
     let mut inside = vec![false; n];
     match region {
         Region::Box { min, max } => {
+            // In world coordinates, as vx-pyramid's selectors are.
             for (i, p) in system.nodes.iter().enumerate() {
-                inside[i] = (0..3).all(|c| p[c] >= min[c] && p[c] <= max[c]);
+                let w = crate::geom::affine::apply(&system.world_from_grid, *p);
+                inside[i] = (0..3).all(|c| w[c] >= min[c] && w[c] <= max[c]);
             }
         }
         Region::Nodes(list) => {

@@ -414,6 +414,7 @@ pub fn assemble_timed(
         fixed_dofs,
         loaded_nodes: level.loaded_nodes.clone(),
         load_weights: level.load_weights.clone(),
+        world_from_grid: crate::geom::affine::IDENTITY,
     };
     Ok((
         system,

@@ -64,6 +64,12 @@ pub fn write(path: &Path, s: &FemSystem, prov: &Provenance) -> Result<()> {
     write_f64s_attr(f, "voxel_size", &s.voxel_size)?;
     write_f64_attr(f, "alpha", s.alpha)?;
     write_f64_attr(f, "beta", s.beta)?;
+    let flat: Vec<f64> = s.world_from_grid.iter().flatten().copied().collect();
+    f.new_attr::<f64>()
+        .shape([4, 4])
+        .create("world_from_grid")
+        .and_then(|a| a.write_raw(&flat))
+        .map_err(|e| anyhow::anyhow!("cannot write attribute world_from_grid: {e}"))?;
     if let [m] = s.materials.as_slice() {
         write_f64_attr(f, "youngs_modulus", m.youngs_modulus)?;
         write_f64_attr(f, "poisson_ratio", m.poisson_ratio)?;
@@ -333,6 +339,20 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
     let fixed_nodes = check_nodes("fixed_nodes")?;
     let loaded_nodes = check_nodes("loaded_nodes")?;
     let load_weights = super::hierarchy::load_weights(r, "", loaded_nodes.len())?;
+    let world_from_grid = if r.has_attr("/", "world_from_grid") {
+        let v = r.attr_f64s("/", "world_from_grid", Some(16))?;
+        let a: crate::geom::affine::Affine =
+            std::array::from_fn(|i| std::array::from_fn(|j| v[4 * i + j]));
+        if a[3] != [0.0, 0.0, 0.0, 1.0] || crate::geom::affine::det3(&a) == 0.0 {
+            return Err(r.err(
+                "attribute world_from_grid: expected an invertible affine with last row 0 0 0 1"
+                    .to_string(),
+            ));
+        }
+        a
+    } else {
+        crate::geom::affine::IDENTITY
+    };
     Ok(FemSystem {
         level,
         voxel_size,
@@ -348,5 +368,6 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
         fixed_dofs,
         loaded_nodes,
         load_weights,
+        world_from_grid,
     })
 }
