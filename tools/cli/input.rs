@@ -69,10 +69,7 @@ pub fn read(inputs: &[PathBuf], args: &VolumeArgs) -> Result<Input> {
             series: args.series.clone(),
         };
         volume::read_volume(&inputs[0], &opts).map_err(|e| {
-            // A directory of several series: say how to choose.
-            if e.to_string()
-                .contains("choose one by its SeriesInstanceUID")
-            {
+            if e.downcast_ref::<volume::dicom::SeveralSeries>().is_some() {
                 anyhow::anyhow!("{e} (give --series UID)")
             } else {
                 e

@@ -103,10 +103,29 @@ fn grouped(
         .or_else(|| floats(obj, tag))
 }
 
-fn open(file: &Path) -> Result<Instance> {
+/// A directory holding several series, none of them chosen: the tools
+/// add how to choose.
+#[derive(Debug)]
+pub struct SeveralSeries(pub String);
+
+impl std::fmt::Display for SeveralSeries {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for SeveralSeries {}
+
+/// One DICOM file's geometry and data; `None` for a file without pixel
+/// data (a DICOMDIR, a structured report, a presentation state: scanner
+/// exports put them beside the images).
+fn open(file: &Path) -> Result<Option<Instance>> {
     let err = |m: String| anyhow!("{}: {m}", file.display());
     let object = dicom_object::open_file(file)
         .map_err(|e| err(format!("not a readable DICOM file ({e})")))?;
+    if object.get(tags::PIXEL_DATA).is_none() {
+        return Ok(None);
+    }
     let uid = object.meta().transfer_syntax().to_string();
     match TransferSyntaxRegistry.get(&uid) {
         Some(ts) if ts.can_decode_all() => {}
@@ -120,9 +139,6 @@ fn open(file: &Path) -> Result<Instance> {
         None => return Err(err(format!("unknown transfer syntax {uid}"))),
     }
     let obj: &InMemDicomObject = &object;
-    if obj.get(tags::PIXEL_DATA).is_none() {
-        return Err(err("holds no pixel data (0x7FE0,0x0010)".into()));
-    }
     let int = |tag: Tag, what: &str| -> Result<usize> {
         obj.get(tag)
             .and_then(|e| e.to_int::<i64>().ok())
@@ -218,7 +234,7 @@ fn open(file: &Path) -> Result<Instance> {
             .and_then(|v| v.first().copied())
             .filter(|x| x.is_finite() && *x > 0.0)
         });
-    Ok(Instance {
+    Ok(Some(Instance {
         file: file.to_path_buf(),
         series: text(obj, tags::SERIES_INSTANCE_UID).unwrap_or_default(),
         description: text(obj, tags::SERIES_DESCRIPTION).unwrap_or_default(),
@@ -227,7 +243,7 @@ fn open(file: &Path) -> Result<Instance> {
         frames,
         stated_gap,
         object,
-    })
+    }))
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -258,7 +274,22 @@ pub fn read(path: &Path, series: Option<&str>) -> Result<(Volume, Vec<PathBuf>)>
     } else {
         vec![path.to_path_buf()]
     };
-    let mut instances: Vec<Instance> = files.par_iter().map(|f| open(f)).collect::<Result<_>>()?;
+    let opened: Vec<Option<Instance>> = files.par_iter().map(|f| open(f)).collect::<Result<_>>()?;
+    let skipped = opened.iter().filter(|o| o.is_none()).count();
+    let mut instances: Vec<Instance> = opened.into_iter().flatten().collect();
+    if instances.is_empty() {
+        bail!(
+            "{}: no DICOM image: none of its {} DICOM file(s) holds pixel data (0x7FE0,0x0010)",
+            path.display(),
+            files.len()
+        );
+    }
+    if skipped > 0 {
+        log::info!(
+            "{}: skipped {skipped} DICOM file(s) without pixel data (DICOMDIR, reports, presentation states)",
+            path.display()
+        );
+    }
 
     // One series: the only one, or the chosen one.
     let mut by_series: BTreeMap<String, (String, usize)> = BTreeMap::new();
@@ -286,12 +317,15 @@ pub fn read(path: &Path, series: Option<&str>) -> Result<(Volume, Vec<PathBuf>)>
             }
             instances.retain(|i| i.series == uid);
         }
-        None if by_series.len() > 1 => bail!(
-            "{}: holds {} series; choose one by its SeriesInstanceUID: {}",
-            path.display(),
-            by_series.len(),
-            list()
-        ),
+        None if by_series.len() > 1 => {
+            return Err(SeveralSeries(format!(
+                "{}: holds {} series; choose one by its SeriesInstanceUID: {}",
+                path.display(),
+                by_series.len(),
+                list()
+            ))
+            .into())
+        }
         None => {}
     }
 

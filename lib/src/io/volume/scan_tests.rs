@@ -156,6 +156,31 @@ fn a_syntax_without_a_decoder_is_named() {
 }
 
 #[test]
+fn files_without_pixel_data_beside_a_series_are_skipped() {
+    // A scanner export holds a DICOMDIR or a report beside the images:
+    // one of the series' files without its pixel data stands for those.
+    let dir = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(scans().join("ct_series")).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();
+    }
+    let mut report = dicom_object::open_file(scans().join("ct_series/img_00.dcm")).unwrap();
+    assert!(report.remove_element(dicom_dictionary_std::tags::PIXEL_DATA));
+    report.write_to_file(dir.path().join("report.dcm")).unwrap();
+    let (v, files) = read_volume(dir.path(), &ReadOptions::default()).unwrap();
+    assert_eq!(v.data, base_volume());
+    assert_eq!(files.len(), 12, "the report is not an input of the volume");
+    // Alone, it is no image.
+    let e = read_volume(&dir.path().join("report.dcm"), &ReadOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("report.dcm") && e.contains("holds pixel data"),
+        "{e}"
+    );
+}
+
+#[test]
 fn a_series_is_chosen_by_uid() {
     let dir = scans().join("bad_mixed");
     let e = read("bad_mixed").unwrap_err().to_string();
