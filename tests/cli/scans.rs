@@ -23,6 +23,17 @@ fn segment_ellipsoid(input: &str, out: &str) {
     .ok();
 }
 
+/// Level 1 of `labels` with `fixed` supports and no load.
+fn pyramid_level1(labels: &str, out: &str, fixed: &str) {
+    run(
+        "vx-pyramid",
+        &[
+            labels, "-o", out, "--levels", "1", "--fixed", fixed, "--loaded", "none", "-q",
+        ],
+    )
+    .ok();
+}
+
 fn read_h5(path: &std::path::Path) -> hdf5::File {
     hdf5::File::open(path).unwrap()
 }
@@ -395,22 +406,7 @@ fn renders_follow_the_world_frame_and_survive_a_mirror() {
     for (input, name) in [(scan("vol.nii.gz"), "n"), (scan("vol_qform.nii.gz"), "q")] {
         let (l, h) = (t.arg(&format!("{name}.h5")), t.arg(&format!("{name}h.h5")));
         segment_ellipsoid(&input, &l);
-        run(
-            "vx-pyramid",
-            &[
-                &l,
-                "-o",
-                &h,
-                "--levels",
-                "1",
-                "--fixed",
-                "bottom:z:1mm",
-                "--loaded",
-                "none",
-                "-q",
-            ],
-        )
-        .ok();
+        pyramid_level1(&l, &h, "bottom:z:1mm");
         for (frame, extra) in [("world", None), ("grid", Some("--grid-frame"))] {
             let dir = t.arg(&format!("{name}_{frame}"));
             let mut a = vec![h.as_str(), "--mode", "surface", "-o", dir.as_str(), "-q"];
@@ -478,22 +474,7 @@ fn a_region_box_is_a_world_box() {
             t.arg(&format!("{name}_m.h5")),
         );
         segment_ellipsoid(&input, &l);
-        run(
-            "vx-pyramid",
-            &[
-                &l,
-                "-o",
-                &h,
-                "--levels",
-                "1",
-                "--fixed",
-                "bottom:z:1mm",
-                "--loaded",
-                "none",
-                "-q",
-            ],
-        )
-        .ok();
+        pyramid_level1(&l, &h, "bottom:z:1mm");
         run("vx-assemble", &[&h, "--level", "1", "-o", &s, "-q"]).ok();
         // The world x of the ellipsoid's centre, voxel (9.5, 7.5, 5.5).
         let a: Vec<f64> = read_h5(&t.join(&format!("{name}.h5")))
