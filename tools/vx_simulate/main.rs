@@ -89,7 +89,7 @@ struct Args {
     max_iter: usize,
     /// mg, direct integration: earlier solutions kept to start each step's
     /// solve from their best combination (Fischer 1998); 0 turns it off.
-    /// Default 48, fewer where they would take more than 512 MiB.
+    /// Default 256, fewer where they would take more than 1 GiB.
     #[arg(long)]
     projection: Option<usize>,
     #[command(

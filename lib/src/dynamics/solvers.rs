@@ -99,12 +99,13 @@ impl Default for IterativeSettings {
 }
 
 /// Memory the default solution space may take.
-const PROJECTION_BYTES: usize = 512 << 20;
+const PROJECTION_BYTES: usize = 1 << 30;
 
 /// Corrections a solution space keeps by default for `ndof` DOFs:
-/// [`DEFAULT_CAPACITY`], fewer where two vectors each would exceed 512 MiB.
+/// [`DEFAULT_CAPACITY`], fewer where they would exceed 1 GiB. The space
+/// grows one vector per solve up to that.
 pub fn projection_capacity(ndof: usize) -> usize {
-    DEFAULT_CAPACITY.min(PROJECTION_BYTES / (16 * ndof.max(1)))
+    DEFAULT_CAPACITY.min(PROJECTION_BYTES / (8 * ndof.max(1)))
 }
 
 /// Supernodal sparse Cholesky with the mesh's nested-dissection ordering

@@ -260,7 +260,7 @@ pub struct SolveStats {
     pub seconds: f64,
 }
 
-const CHUNK: usize = 4096;
+pub(crate) const CHUNK: usize = 4096;
 
 /// Deterministic pseudo-random numbers in [-0.5, 0.5) from a 64-bit linear
 /// congruential generator: start vectors and test data.

@@ -2,115 +2,233 @@
 //! of the previous solutions (Fischer 1998, "Projection techniques for
 //! iterative solution of Ax = b with successive right-hand sides").
 //!
-//! A time integrator solves with the same A = a K + b M at every step, and
-//! its solutions lie close to the span of the earlier ones: a step load's
-//! response is carried by the low modes, which a few dozen solutions span
-//! well. The space keeps an A-orthonormal basis Q of the last corrections
-//! with A Q beside it. A solve projects the error of the caller's guess
-//! onto Q, x0 = x_g + Q Q^T (b - A x_g), which is the A-norm best point in
-//! x_g + span(Q), runs PCG from x0 to the same tolerance on ||b|| as
-//! without a space, and adds the correction x - x0 to Q. The answer meets
-//! the same residual test; only the start differs.
+//! A time integrator solves with the same A = a K + b M at every step. The
+//! space keeps an A-orthonormal basis Q of the earlier solves' corrections;
+//! once it holds a vector, a solve starts from x0 = Q Q^T b, the A-norm
+//! best point in span(Q), instead of the caller's guess. Every solution so
+//! far lies in that span (each is its start plus its correction), so the
+//! earlier ones and any combination of them cost no iterations. PCG then
+//! runs from x0 with its true residual b - A x0 to the same tolerance on
+//! ||b|| as without a space, and the correction x - x0, A-orthogonalized
+//! against Q with its image A (x - x0) applied afresh, joins Q. The answer
+//! meets the same residual test; only the start differs.
+//!
+//! Both passes over Q a solve makes (Q^T b, then Q c) are shared with the
+//! orthogonalization of the previous solve's correction, which joins the
+//! basis at the start of the next solve: the cost that grows with the
+//! space is two reads of Q per solve.
+//!
+//! Why the images are applied and not taken from the PCG recursion
+//! (A d = r0 - r): for a small correction the recursion's drift is of the
+//! size of d's image itself, the basis then loses A-orthogonality, and a
+//! start built from it was measured to diverge a Newmark run.
+//!
+//! A full space drops the vector that has carried the least of the recent
+//! solutions: q_i^T b is the A-inner product of q_i with the solution, so
+//! its square is the solution's A-energy along q_i, and each vector keeps a
+//! decaying sum of it. On a Newmark run each step's new direction is small
+//! but needed later, so no rule keeps the iterations down once vectors are
+//! dropped (measured on the level-2 phantom: 1-2 PCG iterations a step
+//! while the space fills, rising to 11 after). The default capacity is set
+//! by memory, not by a fixed count, for that reason.
 
-use std::collections::VecDeque;
 use std::time::Instant;
 
 use anyhow::Result;
 use rayon::prelude::*;
 
-use super::{axpy, dot, MgSolver, SolveStats};
+use super::{dot, MgSolver, SolveStats, CHUNK};
 
-/// Corrections kept by default: two vectors of the fine DOFs each.
-pub const DEFAULT_CAPACITY: usize = 48;
+/// Most vectors a default space keeps (one vector of the fine DOFs each).
+pub const DEFAULT_CAPACITY: usize = 256;
 
-/// The last corrections of one matrix's solves, A-orthonormal.
+/// Per-solve decay of the energy scores: about the last ten solves count.
+const ENERGY_DECAY: f64 = 0.9;
+
+/// The earlier corrections of one matrix's solves, A-orthonormal.
 #[derive(Debug, Default)]
 pub struct SolutionSpace {
     capacity: usize,
-    /// (q, A q), oldest first.
-    basis: VecDeque<(Vec<f64>, Vec<f64>)>,
+    /// q_i, in the order they were added, the dropped ones left out.
+    basis: Vec<Vec<f64>>,
+    /// Per basis vector: the solutions' A-energy along it, decayed per solve.
+    energy: Vec<f64>,
+    /// The last solve's correction d and its image A d, joined to the
+    /// basis by the next solve.
+    pending: Option<(Vec<f64>, Vec<f64>)>,
+}
+
+/// (Q^T u, Q^T v) in one pass over the rows: fixed row chunks, their
+/// partial sums added in order (the same bits for any thread count).
+fn basis_dots(basis: &[Vec<f64>], u: &[f64], v: Option<&[f64]>) -> (Vec<f64>, Vec<f64>) {
+    let k = basis.len();
+    let parts: Vec<(Vec<f64>, Vec<f64>)> = (0..u.len().div_ceil(CHUNK))
+        .into_par_iter()
+        .map(|c| {
+            let rows = c * CHUNK..((c + 1) * CHUNK).min(u.len());
+            let (mut pu, mut pv) = (Vec::with_capacity(k), Vec::with_capacity(k));
+            for q in basis {
+                let q = &q[rows.clone()];
+                pu.push(q.iter().zip(&u[rows.clone()]).map(|(a, b)| a * b).sum());
+                if let Some(v) = v {
+                    pv.push(q.iter().zip(&v[rows.clone()]).map(|(a, b)| a * b).sum());
+                }
+            }
+            (pu, pv)
+        })
+        .collect();
+    let (mut cu, mut cv) = (vec![0.0; k], vec![0.0; if v.is_some() { k } else { 0 }]);
+    for (pu, pv) in &parts {
+        cu.iter_mut().zip(pu).for_each(|(o, p)| *o += p);
+        cv.iter_mut().zip(pv).for_each(|(o, p)| *o += p);
+    }
+    (cu, cv)
+}
+
+/// x = Q cx + sx d and, when `orth` is given as (cd, s), d = (d - Q cd) s,
+/// in one pass over the rows.
+fn combine(
+    basis: &[Vec<f64>],
+    cx: &[f64],
+    sx: f64,
+    x: &mut [f64],
+    d: Option<(&mut [f64], &[f64], f64)>,
+) {
+    let (d, cd, s) = match d {
+        Some((d, cd, s)) => (Some(d), cd, s),
+        None => (None, &[][..], 0.0),
+    };
+    let body = |ci: usize, xc: &mut [f64], mut dc: Option<&mut [f64]>| {
+        let rows = ci * CHUNK..ci * CHUNK + xc.len();
+        match dc.as_deref() {
+            Some(dc) => xc.iter_mut().zip(dc).for_each(|(x, d)| *x = sx * d),
+            None => xc.iter_mut().for_each(|x| *x = 0.0),
+        }
+        for (i, q) in basis.iter().enumerate() {
+            let q = &q[rows.clone()];
+            let wx = cx[i];
+            match dc.as_deref_mut() {
+                Some(dc) => {
+                    let wd = cd[i];
+                    xc.iter_mut()
+                        .zip(dc.iter_mut())
+                        .zip(q)
+                        .for_each(|((x, d), q)| {
+                            *x += wx * q;
+                            *d -= wd * q;
+                        });
+                }
+                None => xc.iter_mut().zip(q).for_each(|(x, q)| *x += wx * q),
+            }
+        }
+        if let Some(dc) = dc {
+            dc.iter_mut().for_each(|d| *d *= s);
+        }
+    };
+    match d {
+        Some(d) => x
+            .par_chunks_mut(CHUNK)
+            .zip(d.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each(|(ci, (xc, dc))| body(ci, xc, Some(dc))),
+        None => x
+            .par_chunks_mut(CHUNK)
+            .enumerate()
+            .for_each(|(ci, xc)| body(ci, xc, None)),
+    }
 }
 
 impl SolutionSpace {
     pub fn new(capacity: usize) -> Self {
         SolutionSpace {
             capacity,
-            basis: VecDeque::with_capacity(capacity),
+            basis: Vec::with_capacity(capacity.min(64)),
+            energy: Vec::with_capacity(capacity.min(64)),
+            pending: None,
         }
     }
 
+    /// Vectors the next solve starts from (at most the capacity).
     pub fn len(&self) -> usize {
-        self.basis.len()
+        (self.basis.len() + self.pending.is_some() as usize).min(self.capacity)
     }
 
     pub fn is_empty(&self) -> bool {
-        self.basis.is_empty()
+        self.len() == 0
     }
 
     /// Solve A x = rhs with `solver` (whose A must be this space's), x
-    /// holding the caller's guess on entry.
+    /// holding the caller's guess on entry (used while the space is empty).
     pub fn solve(&mut self, solver: &MgSolver, rhs: &[f64], x: &mut [f64]) -> Result<SolveStats> {
         let t0 = Instant::now();
+        if !self.basis.is_empty() || self.pending.is_some() {
+            self.start_from_span(rhs, x);
+        }
         let Some((mut r, bnorm)) = solver.start(rhs, x)? else {
             return Ok(SolveStats {
                 seconds: t0.elapsed().as_secs_f64(),
                 ..Default::default()
             });
         };
-        // Classical Gram-Schmidt against an A-orthonormal basis: the
-        // coefficients are q_i^T r, independent of each other.
-        let coef: Vec<f64> = self.basis.iter().map(|(q, _)| dot(q, &r)).collect();
-        for ((q, aq), &c) in self.basis.iter().zip(&coef) {
-            axpy(c, q, x);
-            axpy(-c, aq, &mut r);
-        }
         let x0 = x.to_vec();
-        let r0 = r.clone();
         let mut stats = solver.pcg(x, &mut r, bnorm)?;
+        drop(r);
         if stats.iterations > 0 && self.capacity > 0 {
-            // The correction and its image: A (x - x0) = r0 - r.
-            let mut d: Vec<f64> = x.par_iter().zip(&x0).map(|(a, b)| a - b).collect();
-            let mut ad: Vec<f64> = r0.par_iter().zip(&r).map(|(a, b)| a - b).collect();
-            drop((x0, r0));
-            self.add(&mut d, &mut ad);
+            let d: Vec<f64> = x.par_iter().zip(&x0).map(|(a, b)| a - b).collect();
+            drop(x0);
+            let mut ad = vec![0.0; d.len()];
+            solver.apply_fine(&d, &mut ad);
+            self.pending = Some((d, ad));
         }
         stats.seconds = t0.elapsed().as_secs_f64();
         Ok(stats)
     }
 
-    /// A-orthogonalize (d, A d) against the basis (a second pass when the
-    /// first cancelled most of it: "twice is enough"), normalize and keep
-    /// it, dropping the oldest vector when full.
-    fn add(&mut self, d: &mut Vec<f64>, ad: &mut Vec<f64>) {
-        let before = dot(d, ad);
-        if before.is_nan() || before <= 0.0 {
-            return;
+    /// x = the A-norm best point for rhs in the span of the basis and the
+    /// pending correction, which joins the basis A-orthonormalized (the
+    /// vector of least energy dropped when full). The basis vectors vanish
+    /// at the fixed DOFs, so Q^T rhs needs no mask.
+    fn start_from_span(&mut self, rhs: &[f64], x: &mut [f64]) {
+        let pending = self.pending.take();
+        let (cb, cd) = basis_dots(&self.basis, rhs, pending.as_ref().map(|(_, ad)| &ad[..]));
+        for (e, &c) in self.energy.iter_mut().zip(&cb) {
+            *e = ENERGY_DECAY * *e + c * c;
         }
-        let mut norm2 = before;
-        for _ in 0..2 {
-            let coef: Vec<f64> = self.basis.iter().map(|(_, aq)| dot(aq, d)).collect();
-            for ((q, aq), &c) in self.basis.iter().zip(&coef) {
-                axpy(-c, q, d);
-                axpy(-c, aq, ad);
+        // With A-orthonormal q_i: cd_i = q_i^T A d, and d - Q cd has the
+        // energy d^T A d - |cd|^2 and the coefficient
+        // gamma = (d^T b - cd . cb) / sqrt(that) for rhs.
+        let joined = pending.and_then(|(d, ad)| {
+            let before = dot(&d, &ad);
+            let left = before - cd.iter().map(|c| c * c).sum::<f64>();
+            // A direction already (nearly) in the span adds nothing but noise.
+            (before.is_finite() && left.is_finite() && left > 1e-12 * before).then(|| {
+                let s = left.sqrt();
+                let gamma =
+                    (dot(&d, rhs) - cd.iter().zip(&cb).map(|(a, b)| a * b).sum::<f64>()) / s;
+                (d, left, s, gamma)
+            })
+        });
+        match joined {
+            None => combine(&self.basis, &cb, 0.0, x, None),
+            Some((mut d, left, s, gamma)) => {
+                // x = Q cb + gamma q_new, q_new = (d - Q cd) / s.
+                let g = gamma / s;
+                let cx: Vec<f64> = cb.iter().zip(&cd).map(|(b, c)| b - g * c).collect();
+                combine(&self.basis, &cx, g, x, Some((&mut d, &cd, 1.0 / s)));
+                if self.basis.len() == self.capacity {
+                    // The first of equal minima, so the choice is deterministic.
+                    let mut weakest = 0;
+                    for (i, &e) in self.energy.iter().enumerate() {
+                        if e < self.energy[weakest] {
+                            weakest = i;
+                        }
+                    }
+                    self.basis.remove(weakest);
+                    self.energy.remove(weakest);
+                }
+                self.basis.push(d);
+                self.energy.push(ENERGY_DECAY * left + gamma * gamma);
             }
-            let after = dot(d, ad);
-            let cancelled = after < 0.25 * norm2;
-            norm2 = after;
-            if !cancelled {
-                break;
-            }
         }
-        // A direction already (nearly) in the span adds nothing but noise.
-        if norm2.is_nan() || norm2 <= 1e-20 * before {
-            return;
-        }
-        let s = 1.0 / norm2.sqrt();
-        d.par_iter_mut().for_each(|v| *v *= s);
-        ad.par_iter_mut().for_each(|v| *v *= s);
-        if self.basis.len() == self.capacity {
-            self.basis.pop_front();
-        }
-        self.basis
-            .push_back((std::mem::take(d), std::mem::take(ad)));
     }
 }

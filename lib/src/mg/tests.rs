@@ -487,6 +487,56 @@ fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
 }
 
 #[test]
+fn a_full_space_keeps_the_direction_that_carries_the_solutions() {
+    use super::projection::SolutionSpace;
+    let sys = block([8, 6, 10], true);
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(300)).unwrap());
+    let solver = MgSolver::new(hier, 1.0, 4e6, 1e-10, 100).unwrap();
+    let f = top_load(&sys);
+    let n = sys.ndof();
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    // Small changes of one large load, as a time step sees them: more
+    // solves than the space holds.
+    let mut space = SolutionSpace::new(3);
+    let mut x = vec![0.0; n];
+    space.solve(&solver, &f, &mut x).unwrap();
+    for seed in 40..48 {
+        let g = crate::mg::pseudo_random(n, seed);
+        let scale = 1e-3 * norm(&f) / norm(&g);
+        let b: Vec<f64> = (0..n)
+            .map(|d| {
+                if hier_free(&sys, d) {
+                    f[d] + scale * g[d]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let stats = space.solve(&solver, &b, &mut x).unwrap();
+        // Every answer meets the residual test on its true residual.
+        let mut ax = vec![0.0; n];
+        solver.apply_fine(&x, &mut ax);
+        let r: Vec<f64> = b.iter().zip(&ax).map(|(b, a)| b - a).collect();
+        assert!(
+            norm(&r) <= 1.0001e-10 * norm(&b),
+            "residual {:e}",
+            norm(&r) / norm(&b)
+        );
+        assert!(stats.iterations > 0);
+        assert!(space.len() <= 3);
+    }
+    // The large load's direction was kept, though it is the oldest.
+    let f2: Vec<f64> = f.iter().map(|v| 2.0 * v).collect();
+    let stats = space.solve(&solver, &f2, &mut x).unwrap();
+    let plain = solver.solve(&f2, &mut vec![0.0; n]).unwrap().iterations;
+    assert!(
+        stats.iterations * 2 <= plain,
+        "{} iterations from the space, {plain} from zero",
+        stats.iterations
+    );
+}
+
+#[test]
 fn lobpcg_is_bit_for_bit_repeatable_for_a_thread_count() {
     // Over 2 x 8192 DOFs, so the tall-skinny products split into several
     // row chunks. (Across thread counts the start differs in its last bits:
