@@ -141,6 +141,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         labels: object.labels,
         mask: object.mask,
         membership: None,
+        bias_field: None,
         spacing: map.spacing,
         origin: [0.0; 3],
         affine: map.affine,

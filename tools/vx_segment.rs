@@ -83,7 +83,7 @@ square through them, is not the object's, and not the far half of a bridge to an
 --reference MASK (voxsim/labels .h5, NIfTI or slices on the same grid; nonzero = object) prints the Dice of \
 the result, and with -v the voxels each step removed and added and how many of those were wrong.\n\n\
 Output (voxsim/labels): /intensity, /labels, /mask, /membership (fcm; omit with --no-membership), \
-attributes spacing, origin, affine, thresholds, method."
+/bias_field (the field divided out, when one was), attributes spacing, origin, affine, thresholds, method."
 )]
 struct Args {
     /// A DICOM series directory or file, NIfTI (.nii, .nii.gz, .hdr/.img),
@@ -283,6 +283,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         labels: seg.labels,
         mask: seg.mask,
         membership: seg.membership,
+        bias_field: seg.bias_field,
         spacing,
         origin: [0.0; 3],
         affine: input.affine,

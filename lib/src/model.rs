@@ -24,6 +24,9 @@ pub struct Labels {
     pub mask: Array3<u8>,
     /// Fuzzy membership per class, `[class][z][y][x]`, when computed.
     pub membership: Option<Array4<f32>>,
+    /// The multiplicative bias field removed before classification, when
+    /// one was (what was classified is intensity / bias_field), `[z][y][x]`.
+    pub bias_field: Option<Array3<f32>>,
     /// Scan voxel size (x, y, z), metres.
     pub spacing: [f64; 3],
     /// Outer corner of voxel (0,0,0), metres.

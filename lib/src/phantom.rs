@@ -398,7 +398,8 @@ pub fn muscle(settings: &MuscleSettings) -> MusclePhantom {
         .collect();
     let [fx, fy, fz] = fov_mm();
     let amp = 0.5 * settings.bias;
-    for ((k, j, i), v) in img.indexed_iter_mut() {
+    let mut field = Array3::<f32>::ones(img.dim());
+    for (((k, j, i), v), f) in img.indexed_iter_mut().zip(field.iter_mut()) {
         let (x, y, z) = (
             (i as f64 + 0.5) * h[0] / fx,
             (j as f64 + 0.5) * h[1] / fy,
@@ -408,7 +409,8 @@ pub fn muscle(settings: &MuscleSettings) -> MusclePhantom {
             + (std::f64::consts::PI * y + ph[1]).cos() * 0.35
             + (std::f64::consts::PI * z + ph[2]).cos() * 0.15)
             * amp;
-        *v *= (1.0 + b) as f32;
+        *f = (1.0 + b) as f32;
+        *v *= *f;
     }
     // Rician noise: magnitude of a complex signal with Gaussian noise in
     // both channels.
@@ -437,6 +439,8 @@ pub fn muscle(settings: &MuscleSettings) -> MusclePhantom {
         labels,
         mask,
         membership: None,
+        // The truth keeps the field it multiplied in, for checking a fit.
+        bias_field: (settings.bias > 0.0).then_some(field),
         spacing: sp,
         origin: [0.0; 3],
         affine: crate::geom::affine::grid(sp, [0.0; 3]),

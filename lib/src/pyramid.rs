@@ -1264,6 +1264,7 @@ mod tests {
             labels,
             mask,
             membership: None,
+            bias_field: None,
             spacing: [H, 2.0 * H, 1.5 * H],
             origin: [0.01, -0.02, 0.003],
             affine: crate::geom::affine::grid([H, 2.0 * H, 1.5 * H], [0.01, -0.02, 0.003]),

@@ -235,6 +235,7 @@ pub fn voxelize(mesh: &Mesh, grid: Grid) -> Result<Labels> {
         labels: mask.clone(),
         mask,
         membership: None,
+        bias_field: None,
         spacing: [h; 3],
         origin,
         affine: crate::geom::affine::grid([h; 3], origin),

@@ -18,6 +18,7 @@ fn write_labels(path: &Path, mask: &Array3<u8>) {
         labels: mask.clone(),
         mask: mask.clone(),
         membership: None,
+        bias_field: None,
         spacing: SPACING,
         origin: ORIGIN,
         affine: voxsim::geom::affine::grid(SPACING, ORIGIN),

@@ -82,6 +82,36 @@ fn fcm_segmentation_is_accurate_and_beats_otsu() {
     assert!((l.spacing[2] - 2e-3).abs() < 1e-4, "{:?}", l.spacing);
     assert_eq!(l.method, "fcm");
     assert!(!l.thresholds.is_empty());
+    // The phantom's bias field was fitted and divided out, and the file
+    // keeps the fit: geometric mean 1, and over the tissue its log follows
+    // the field the phantom multiplied in (correlation 0.80 measured).
+    let fit = l
+        .bias_field
+        .as_ref()
+        .expect("/bias_field in the labels file");
+    let true_field = voxsim::io::labels::read(&t.join("truth.h5"))
+        .unwrap()
+        .bias_field
+        .expect("/bias_field in the phantom's truth");
+    let logs = |f: &ndarray::Array3<f32>| -> Vec<f64> {
+        f.iter()
+            .zip(l.labels.iter())
+            .filter(|(_, c)| **c > 0)
+            .map(|(b, _)| (*b as f64).ln())
+            .collect()
+    };
+    let mean_log = fit.iter().map(|b| (*b as f64).ln()).sum::<f64>() / fit.len() as f64;
+    assert!(mean_log.abs() < 1e-3, "geometric mean {}", mean_log.exp());
+    let (a, b) = (logs(fit), logs(&true_field));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (ma, mb) = (mean(&a), mean(&b));
+    let cov: f64 = a.iter().zip(&b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let var = |v: &[f64], m: f64| v.iter().map(|x| (x - m).powi(2)).sum::<f64>();
+    let corr = cov / (var(&a, ma) * var(&b, mb)).sqrt();
+    assert!(
+        corr > 0.7,
+        "correlation of the fitted and true log fields {corr}"
+    );
 }
 
 #[test]

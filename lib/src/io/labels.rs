@@ -53,6 +53,18 @@ pub fn validate(labels: &Labels, what: &str) -> Result<()> {
             bail!("{what}: dataset /labels: class {max_label} found but /membership has only {c} classes");
         }
     }
+    if let Some(b) = &labels.bias_field {
+        if b.dim() != dim {
+            bail!(
+                "{what}: dataset /bias_field: shape {:?} does not match /mask shape {:?}",
+                b.dim(),
+                dim
+            );
+        }
+        if let Some(v) = b.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+            bail!("{what}: dataset /bias_field: values must be positive and finite, found {v}");
+        }
+    }
     if let Some(v) = labels.mask.iter().find(|&&v| v > 1) {
         bail!("{what}: dataset /mask: values must be 0 or 1, found {v}");
     }
@@ -90,6 +102,9 @@ pub fn write(path: &Path, labels: &Labels, prov: &Provenance) -> Result<()> {
     write_array_parallel(&root, "mask", labels.mask.view(), Some("1"))?;
     if let Some(m) = &labels.membership {
         write_array_parallel(&root, "membership", m.view(), Some("1"))?;
+    }
+    if let Some(b) = &labels.bias_field {
+        write_array_parallel(&root, "bias_field", b.view(), Some("1"))?;
     }
     write_f64s_attr(&w.file, "spacing", &labels.spacing)?;
     write_f64s_attr(&w.file, "origin", &labels.origin)?;
@@ -142,6 +157,11 @@ pub fn read(path: &Path) -> Result<Labels> {
     } else {
         None
     };
+    let bias_field: Option<Array3<f32>> = if r.has("bias_field") {
+        Some(to_shape(r.array::<f32>("bias_field", &same)?, shape)?)
+    } else {
+        None
+    };
     let vec3 = |name: &str| -> Result<[f64; 3]> {
         let v = r.attr_f64s("/", name, Some(3))?;
         Ok([v[0], v[1], v[2]])
@@ -178,6 +198,7 @@ pub fn read(path: &Path) -> Result<Labels> {
         labels,
         mask,
         membership,
+        bias_field,
         spacing,
         origin,
         affine: r.affine_attr("/", spacing, origin)?,
@@ -209,11 +230,14 @@ mod tests {
                 }
             })
         });
+        let bias_field = with_membership
+            .then(|| Array3::from_shape_fn((nz, ny, nx), |(z, _, x)| 0.9 + 0.05 * (x + z) as f32));
         Labels {
             intensity,
             labels,
             mask,
             membership,
+            bias_field,
             spacing: [0.33e-3, 0.33e-3, 1e-3],
             origin: [0.0, -1e-3, 2e-3],
             affine: crate::geom::affine::grid([0.33e-3, 0.33e-3, 1e-3], [0.0, -1e-3, 2e-3]),
@@ -260,6 +284,14 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("spacing"));
+
+        let mut l = sample(true);
+        l.bias_field.as_mut().unwrap()[[1, 2, 3]] = 0.0;
+        let e = write(&p, &l, &Provenance::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("/bias_field") && e.contains("positive"), "{e}");
+        assert!(!p.exists());
 
         let mut l = sample(true);
         l.labels[[0, 0, 0]] = 5;

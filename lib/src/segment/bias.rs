@@ -108,6 +108,9 @@ pub struct BiasCorrection {
     /// FCM objective before and after (module docs).
     pub objective: (f64, f64),
     pub applied: bool,
+    /// The removed field b (geometric mean 1 over the volume), when applied:
+    /// the returned image is the input divided by it.
+    pub field: Option<Array3<f32>>,
 }
 
 /// Fit and remove a bias field (module docs), starting from the class
@@ -128,6 +131,7 @@ pub fn correct(
     let mut image = orig.clone();
     let mut cs = centres.to_vec();
     let (mut lo, mut hi) = (1.0f64, 1.0f64);
+    let mut field = Vec::new();
     let plane = ny * nx;
     // Every other voxel along each axis, and sparser on large volumes
     // (about 250,000 samples): a smooth field of 20 terms needs no more.
@@ -264,6 +268,7 @@ pub fn correct(
             .par_iter_mut()
             .zip(orig.par_iter().zip(logb.par_iter()))
             .for_each(|(im, (o, b))| *im = (*o as f64 / b) as f32);
+        field = logb;
         let h = Histogram::of(&image, bins);
         cs = fcm::fcm_histogram(&h, &cs, 300, 1e-7);
         after = objective(&h, &cs);
@@ -279,17 +284,23 @@ pub fn correct(
     } else {
         0.0
     };
-    let (image, centres) = if applied {
-        (Array3::from_shape_vec(dims, image)?, cs)
+    let (image, centres, field) = if applied && !field.is_empty() {
+        let field: Vec<f32> = field.iter().map(|&b| b as f32).collect();
+        (
+            Array3::from_shape_vec(dims, image)?,
+            cs,
+            Some(Array3::from_shape_vec(dims, field)?),
+        )
     } else {
-        (intensity.clone(), centres.to_vec())
+        (intensity.clone(), centres.to_vec(), None)
     };
     Ok(BiasCorrection {
         image,
         centres,
         amplitude,
         objective: (before, after),
-        applied,
+        applied: field.is_some(),
+        field,
     })
 }
 
@@ -362,6 +373,28 @@ mod tests {
         assert!(sd < 0.03, "{sd}");
         let sd0 = relative_sd(&img, &clean);
         assert!(sd0 > 3.0 * sd, "{sd0} {sd}");
+        // The returned field is what was divided out, and it is the true
+        // gain up to one scale.
+        let field = r.field.as_ref().expect("a field when applied");
+        for ((b, c), i) in field.iter().zip(r.image.iter()).zip(img.iter()) {
+            assert!(
+                (b * c - i).abs() <= 1e-5 * i.abs().max(1e-3),
+                "{b} * {c} vs {i}"
+            );
+        }
+        // Over the tissue: field / gain has a small spread.
+        let ratio: Vec<f64> = field
+            .iter()
+            .zip(gain.iter())
+            .zip(clean.iter())
+            .filter(|(_, c)| **c > 0.1)
+            .map(|((b, g), _)| *b as f64 / *g as f64)
+            .collect();
+        let mean = ratio.iter().sum::<f64>() / ratio.len() as f64;
+        let sd_field = (ratio.iter().map(|q| (q / mean - 1.0).powi(2)).sum::<f64>()
+            / ratio.len() as f64)
+            .sqrt();
+        assert!(sd_field < 0.02, "{sd_field}");
     }
 
     #[test]
@@ -369,6 +402,7 @@ mod tests {
         let (img, _, _) = two_tissues(0.0, 2);
         let r = correct(&img, &[0.05, 0.4, 0.8], 256, false).unwrap();
         assert!(!r.applied, "{:?}", r.objective);
+        assert!(r.field.is_none());
         assert_eq!(r.image, img);
         assert!(r.amplitude < 0.02, "{}", r.amplitude);
     }

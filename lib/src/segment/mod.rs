@@ -136,6 +136,9 @@ pub struct Segmentation {
     /// The bias field fit (FCM with `--bias auto|on`): peak-to-peak
     /// amplitude, FCM objective before and after, whether it was removed.
     pub bias: Option<BiasReport>,
+    /// The bias field removed before classification (the classified image
+    /// is the input divided by it), when one was.
+    pub bias_field: Option<Array3<f32>>,
 }
 
 /// What [`bias::correct`] found.
@@ -332,6 +335,7 @@ pub fn segment_with_reference(
     let h = Histogram::of(&fcm::flat(intensity), s.bins);
     let mut report = None;
     let mut corrected: Option<Array3<f32>> = None;
+    let mut bias_field: Option<Array3<f32>> = None;
     let (labels, membership, thresholds, centres, plain) = match &s.method {
         Method::Fcm => {
             let t = match s.classes {
@@ -357,6 +361,7 @@ pub fn segment_with_reference(
                     t = auto_thresholds(&hc, Some(t.len() + 1), &s.valleys);
                     centres = b.centres;
                     corrected = Some(b.image);
+                    bias_field = b.field;
                 }
             }
             let intensity = corrected.as_ref().unwrap_or(intensity);
@@ -578,6 +583,7 @@ pub fn segment_with_reference(
         centres,
         trace,
         bias: report,
+        bias_field,
     })
 }
 
