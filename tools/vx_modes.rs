@@ -4,6 +4,7 @@
 //! shift-invert mode (Lehoucq, Sorensen & Yang 1998, ARPACK Users' Guide).
 use std::path::PathBuf;
 
+use anyhow::Context as _;
 use clap::Parser;
 use voxsim::eigen::modes::{compute_modes, compute_modes_mg, MgModeSettings, ModeSettings, Region};
 use voxsim_cli::{self as app, CommonArgs, Context, RegionArg};
@@ -136,7 +137,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         };
         let spinner = ctx.spinner("modes (mg)");
         let (modes, t) = compute_modes_mg(&system, &k_rows, &settings)
-            .map_err(|e| anyhow::anyhow!("{}: {e:#}", args.input.display()))?;
+            .with_context(|| args.input.display().to_string())?;
         spinner.finish_and_clear();
         log::info!(
             "{} free DOFs, {} multigrid levels: hierarchy {:.3} s, LOBPCG {:.3} s ({} iterations, {} V-cycles)",
@@ -163,8 +164,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         region,
     };
     let spinner = ctx.spinner("modes");
-    let (modes, t) = compute_modes(&system, &settings)
-        .map_err(|e| anyhow::anyhow!("{}: {e:#}", args.input.display()))?;
+    let (modes, t) =
+        compute_modes(&system, &settings).with_context(|| args.input.display().to_string())?;
     spinner.finish_and_clear();
     log::info!(
         "{} free DOFs, sigma {:.6e}; ordering {:.3} s, symbolic {:.3} s, numeric {:.3} s, nnz(L) {}; ARPACK {:.3} s ({} iterations, {} OP x, {:.3} s in solves)",

@@ -3,6 +3,7 @@
 //! See ARCHITECTURE.md for the code map. Physics and image code never touch
 //! files; `io` owns every file layout; `app` holds what the tools share.
 
+pub mod advice;
 pub mod compare;
 pub mod dynamics;
 pub mod eigen;

@@ -364,10 +364,12 @@ pub fn check_matrix_free_k(
         norm = norm.max(scale);
     }
     if err > 1e-9 * norm {
-        bail!(
-            "K differs from the voxel-brick K that multigrid rebuilds from the elements, materials and voxel size (relative difference {:.1e}): the system was assembled by another rule (such as vx-assemble --coarse-material galerkin); use --solver direct",
+        return Err(crate::advice::Failure::new(format!(
+            "K differs from the voxel-brick K that multigrid rebuilds from the elements, materials and voxel size (relative difference {:.1e}): the system was assembled by another rule (such as vx-assemble --coarse-material galerkin); use ",
             err / norm.max(f64::MIN_POSITIVE)
-        );
+        ))
+        .setting(crate::advice::Setting::DirectSolver)
+        .into());
     }
     Ok(())
 }

@@ -11,6 +11,8 @@ use std::sync::Mutex;
 
 use anyhow::{anyhow, bail, Result};
 
+use crate::advice::{Failure, Setting::*};
+
 static ARPACK_LOCK: Mutex<()> = Mutex::new(());
 
 /// Settings of one shift-invert solve.
@@ -42,35 +44,62 @@ pub struct EigenPairs {
     pub ncv: usize,
 }
 
-/// Meaning of a dsaupd info code, with advice.
-pub fn dsaupd_message(info: i32, ncv: usize, max_iter: usize) -> String {
+/// Meaning of a dsaupd info code, with advice naming the settings.
+pub fn dsaupd_failure(info: i32, ncv: usize, max_iter: usize) -> Failure {
+    let head = |text: &str| Failure::new(format!("ARPACK dsaupd info {info}: {text}"));
     match info {
-        1 => format!(
-            "ARPACK dsaupd info 1: maximum number of iterations ({max_iter}) reached before all wanted eigenvalues converged; raise --max-iter, raise --ncv (now {ncv}), or loosen --tol"
-        ),
-        3 => format!(
-            "ARPACK dsaupd info 3: no shifts could be applied during an implicit restart; raise --ncv (now {ncv}) relative to the number of modes"
-        ),
-        -1 => "ARPACK dsaupd info -1: the problem size must be positive (no free DOFs)".into(),
-        -2 => "ARPACK dsaupd info -2: the number of modes must be positive".into(),
-        -3 => format!("ARPACK dsaupd info -3: ncv ({ncv}) must be greater than the number of modes and at most the number of free DOFs; ask for fewer modes or change --ncv"),
-        -4 => "ARPACK dsaupd info -4: the maximum number of iterations must be positive (--max-iter)".into(),
-        -7 => "ARPACK dsaupd info -7: workspace too small (internal error)".into(),
-        -8 => "ARPACK dsaupd info -8: the LAPACK tridiagonal eigen solve failed; try another --sigma or a larger --ncv".into(),
-        -9 => "ARPACK dsaupd info -9: the starting vector is zero".into(),
-        -9999 => format!("ARPACK dsaupd info -9999: could not build a Lanczos factorization; try another --sigma or a larger --ncv (now {ncv})"),
-        other => format!("ARPACK dsaupd info {other}: invalid parameter (internal error)"),
+        1 => head(&format!(
+            "maximum number of iterations ({max_iter}) reached before all wanted eigenvalues converged; raise "
+        ))
+        .setting(MaxIter)
+        .text(", raise ")
+        .setting(Ncv)
+        .text(format!(" (now {ncv}), or loosen "))
+        .setting(Tol),
+        3 => head("no shifts could be applied during an implicit restart; raise ")
+            .setting(Ncv)
+            .text(format!(" (now {ncv}) relative to the number of modes")),
+        -1 => head("the problem size must be positive (no free DOFs)"),
+        -2 => head("the number of modes must be positive"),
+        -3 => head(&format!("ncv ({ncv}) must be greater than the number of modes and at most the number of free DOFs; ask for fewer modes or change "))
+            .setting(Ncv),
+        -4 => head("the maximum number of iterations must be positive (")
+            .setting(MaxIter)
+            .text(")"),
+        -7 => head("workspace too small (internal error)"),
+        -8 => head("the LAPACK tridiagonal eigen solve failed; try another ")
+            .setting(Sigma)
+            .text(" or a larger ")
+            .setting(Ncv),
+        -9 => head("the starting vector is zero"),
+        -9999 => head("could not build a Lanczos factorization; try another ")
+            .setting(Sigma)
+            .text(" or a larger ")
+            .setting(Ncv)
+            .text(format!(" (now {ncv})")),
+        _ => head("invalid parameter (internal error)"),
     }
 }
 
-/// Meaning of a dseupd info code, with advice.
-pub fn dseupd_message(info: i32) -> String {
+/// Meaning of a dseupd info code, with advice naming the settings.
+pub fn dseupd_failure(info: i32) -> Failure {
+    let head = |text: &str| Failure::new(format!("ARPACK dseupd info {info}: {text}"));
     match info {
-        -14 => "ARPACK dseupd info -14: no eigenvalue converged to the requested accuracy; raise --max-iter or --ncv, or loosen --tol".into(),
-        -17 => "ARPACK dseupd info -17: the number of converged Ritz values changed between dsaupd and dseupd; loosen --tol or change --ncv".into(),
-        -8 => "ARPACK dseupd info -8: the LAPACK tridiagonal eigen solve failed; try another --sigma".into(),
-        -9 => "ARPACK dseupd info -9: the LAPACK dsteqr eigen solve failed; try another --sigma".into(),
-        other => format!("ARPACK dseupd info {other}: invalid parameter (internal error)"),
+        -14 => head("no eigenvalue converged to the requested accuracy; raise ")
+            .setting(MaxIter)
+            .text(" or ")
+            .setting(Ncv)
+            .text(", or loosen ")
+            .setting(Tol),
+        -17 => {
+            head("the number of converged Ritz values changed between dsaupd and dseupd; loosen ")
+                .setting(Tol)
+                .text(" or change ")
+                .setting(Ncv)
+        }
+        -8 => head("the LAPACK tridiagonal eigen solve failed; try another ").setting(Sigma),
+        -9 => head("the LAPACK dsteqr eigen solve failed; try another ").setting(Sigma),
+        _ => head("invalid parameter (internal error)"),
     }
 }
 
@@ -188,7 +217,7 @@ where
         }
     }
     if info != 0 {
-        bail!(dsaupd_message(info, ncv, params.max_iter));
+        return Err(dsaupd_failure(info, ncv, params.max_iter).into());
     }
     let iterations = iparam[2].max(0) as usize;
     let operations = iparam[8].max(0) as usize;
@@ -225,7 +254,7 @@ where
         );
     }
     if info2 != 0 {
-        bail!(dseupd_message(info2));
+        return Err(dseupd_failure(info2).into());
     }
     let nconv = (iparam[4].max(0) as usize).min(nev);
     if nconv < nev {
@@ -363,8 +392,16 @@ mod tests {
 
     #[test]
     fn info_codes_have_advice() {
-        assert!(dsaupd_message(1, 20, 300).contains("--max-iter"));
-        assert!(dsaupd_message(3, 20, 300).contains("--ncv"));
-        assert!(dseupd_message(-14).contains("--tol"));
+        use crate::advice::Setting;
+        assert_eq!(dsaupd_failure(1, 20, 300).settings(), [MaxIter, Ncv, Tol]);
+        assert!(dsaupd_failure(1, 20, 300)
+            .to_string()
+            .contains("raise max_iter"));
+        assert_eq!(dsaupd_failure(3, 20, 300).settings(), [Ncv]);
+        assert_eq!(dseupd_failure(-14).settings(), [MaxIter, Ncv, Tol]);
+        let flags = |s: Setting| format!("--{}", s.name().replace('_', "-"));
+        assert!(dsaupd_failure(1, 20, 300)
+            .render(flags)
+            .contains("raise --max-iter, raise --ncv (now 20)"));
     }
 }

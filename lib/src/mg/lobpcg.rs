@@ -16,6 +16,7 @@
 //!   with lambda_ref the largest |lambda| (the same definition as the ARPACK
 //!   path of `eigen::modes`).
 
+use crate::advice::{Failure, Setting};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -428,9 +429,20 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         }
         if iterations >= max_iter {
             let worst = residuals[..k].iter().fold(0.0f64, |a, &v| a.max(v));
-            bail!(
-                "LOBPCG did not converge: after --max-iter {max_iter} iterations the largest residual of the {k} wanted modes is {worst:.2e} (--tol {tol:.1e}); raise --max-iter, or use --solver direct if the system is small enough to factor ({n_free} free DOFs)"
-            );
+            return Err(Failure::new("LOBPCG did not converge: after ")
+                .setting(Setting::MaxIter)
+                .text(format!(
+                    " {max_iter} iterations the largest residual of the {k} wanted modes is {worst:.2e} ("
+                ))
+                .setting(Setting::Tol)
+                .text(format!(" {tol:.1e}); raise "))
+                .setting(Setting::MaxIter)
+                .text(", or use ")
+                .setting(Setting::DirectSolver)
+                .text(format!(
+                    " if the system is small enough to factor ({n_free} free DOFs)"
+                ))
+                .into());
         }
         iterations += 1;
         since_refresh += 1;

@@ -54,6 +54,7 @@ use std::time::Instant;
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
+use crate::advice::{Failure, Setting};
 use crate::fem::solver::SparseCholesky;
 use crate::model::{FemSystem, Material};
 use coarse_band::CoarseBand;
@@ -725,9 +726,11 @@ impl MgSolver {
                 self.apply(0, &p, &mut ap);
                 let pap = dot(&p, &ap);
                 if pap.is_nan() || pap <= 0.0 {
-                    bail!(
-                        "multigrid PCG broke down at iteration {it} (p^T A p = {pap:e}): the system matrix is not positive definite; check the fixed nodes, or use --solver direct"
-                    );
+                    return Err(Failure::new(format!(
+                        "multigrid PCG broke down at iteration {it} (p^T A p = {pap:e}): the system matrix is not positive definite; check the fixed nodes, or use "
+                    ))
+                    .setting(Setting::DirectSolver)
+                    .into());
                 }
                 let alpha = rz / pap;
                 axpy(alpha, &p, x);
@@ -746,12 +749,22 @@ impl MgSolver {
             }
         }
         if res.is_nan() || res > self.tol {
-            bail!(
-                "multigrid PCG did not reach --tol {:.1e} within --max-iter {} iterations (relative residual {res:.3e}): raise --max-iter, or use --solver direct if the system is small enough to factor ({} free DOFs)",
-                self.tol,
-                self.max_iter,
-                free.iter().filter(|&&f| f).count()
-            );
+            return Err(Failure::new("multigrid PCG did not reach ")
+                .setting(Setting::Tol)
+                .text(format!(" {:.1e} within ", self.tol))
+                .setting(Setting::MaxIter)
+                .text(format!(
+                    " {} iterations (relative residual {res:.3e}): raise ",
+                    self.max_iter
+                ))
+                .setting(Setting::MaxIter)
+                .text(", or use ")
+                .setting(Setting::DirectSolver)
+                .text(format!(
+                    " if the system is small enough to factor ({} free DOFs)",
+                    free.iter().filter(|&&f| f).count()
+                ))
+                .into());
         }
         Ok(SolveStats {
             iterations: it,

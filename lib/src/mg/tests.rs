@@ -315,13 +315,16 @@ fn unreachable_tolerance_fails_with_what_to_change() {
     let hier = Arc::new(MgHierarchy::new(&sys, settings(100)).unwrap());
     let solver = MgSolver::new(hier, 1.0, 0.0, 1e-14, 2).unwrap();
     let mut x = vec![0.0; sys.ndof()];
-    let err = solver
-        .solve(&top_load(&sys), &mut x)
-        .unwrap_err()
-        .to_string();
+    let err = solver.solve(&top_load(&sys), &mut x).unwrap_err();
+    let failure = err
+        .downcast_ref::<crate::advice::Failure>()
+        .expect("a typed failure");
+    use crate::advice::Setting::*;
+    assert_eq!(failure.settings(), [Tol, MaxIter, MaxIter, DirectSolver]);
+    let text = err.to_string();
     assert!(
-        err.contains("--max-iter 2") && err.contains("--solver direct"),
-        "{err}"
+        text.contains("max_iter 2 iterations") && text.contains("the direct solver"),
+        "{text}"
     );
 }
 

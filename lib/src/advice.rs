@@ -1,0 +1,131 @@
+//! Numerical failures that say what to change, in the caller's words.
+//!
+//! A solver that gives up (ARPACK, multigrid PCG, LOBPCG) names its
+//! remedies by the setting they change, not by a command-line flag: the
+//! library does not know its callers' flags. A [`Failure`] keeps its text
+//! and the settings apart; its `Display` names the settings as the
+//! library's own fields (`max_iter`, `tol`, ...), and a tool renders it
+//! with its flags through [`Failure::render`].
+
+use std::fmt;
+
+/// A solver setting a remedy changes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Setting {
+    /// The iteration (or restart) limit.
+    MaxIter,
+    /// The convergence tolerance.
+    Tol,
+    /// ARPACK's Lanczos basis size.
+    Ncv,
+    /// The shift of a shift-invert eigen solve.
+    Sigma,
+    /// Choosing the sparse direct solver instead of multigrid.
+    DirectSolver,
+}
+
+impl Setting {
+    /// The library's name of the setting.
+    pub fn name(self) -> &'static str {
+        match self {
+            Setting::MaxIter => "max_iter",
+            Setting::Tol => "tol",
+            Setting::Ncv => "ncv",
+            Setting::Sigma => "sigma",
+            Setting::DirectSolver => "the direct solver",
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+enum Part {
+    Text(String),
+    Setting(Setting),
+}
+
+/// A failure message: text with the settings it names kept apart.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Failure {
+    parts: Vec<Part>,
+}
+
+impl Failure {
+    pub fn new(text: impl Into<String>) -> Self {
+        Failure {
+            parts: vec![Part::Text(text.into())],
+        }
+    }
+
+    /// Append text.
+    pub fn text(mut self, text: impl Into<String>) -> Self {
+        self.parts.push(Part::Text(text.into()));
+        self
+    }
+
+    /// Append the name of a setting.
+    pub fn setting(mut self, s: Setting) -> Self {
+        self.parts.push(Part::Setting(s));
+        self
+    }
+
+    /// The message with each setting written as `name(setting)`.
+    pub fn render(&self, name: impl Fn(Setting) -> String) -> String {
+        self.parts
+            .iter()
+            .map(|p| match p {
+                Part::Text(t) => t.clone(),
+                Part::Setting(s) => name(*s),
+            })
+            .collect()
+    }
+
+    /// The settings it names, in order (repeats kept).
+    pub fn settings(&self) -> Vec<Setting> {
+        self.parts
+            .iter()
+            .filter_map(|p| match p {
+                Part::Setting(s) => Some(*s),
+                Part::Text(_) => None,
+            })
+            .collect()
+    }
+}
+
+impl fmt::Display for Failure {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.render(|s| s.name().to_string()))
+    }
+}
+
+impl std::error::Error for Failure {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_are_named_by_the_caller() {
+        let f = Failure::new("did not converge in ")
+            .setting(Setting::MaxIter)
+            .text(" 5 iterations: raise ")
+            .setting(Setting::MaxIter)
+            .text(" or use ")
+            .setting(Setting::DirectSolver);
+        assert_eq!(
+            f.to_string(),
+            "did not converge in max_iter 5 iterations: raise max_iter or use the direct solver"
+        );
+        let flags = f.render(|s| match s {
+            Setting::MaxIter => "--max-iter".into(),
+            _ => "--solver direct".into(),
+        });
+        assert_eq!(
+            flags,
+            "did not converge in --max-iter 5 iterations: raise --max-iter or use --solver direct"
+        );
+        assert_eq!(
+            f.settings(),
+            [Setting::MaxIter, Setting::MaxIter, Setting::DirectSolver]
+        );
+    }
+}
