@@ -29,8 +29,8 @@
 //! decaying sum of it. On a Newmark run each step's new direction is small
 //! but needed later, so no rule keeps the iterations down once vectors are
 //! dropped (measured on the level-2 phantom: 1-2 PCG iterations a step
-//! while the space fills, rising to 11 after). The default capacity is set
-//! by memory, not by a fixed count, for that reason.
+//! while the space fills, rising to 11 after). The default capacity is
+//! therefore large: 256 vectors, fewer where they would pass 1 GiB.
 
 use std::time::Instant;
 
