@@ -169,13 +169,19 @@ pub struct MgFactorizer {
 impl MgFactorizer {
     pub fn new(hier: Arc<MgHierarchy>, settings: IterativeSettings) -> Result<Self> {
         if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
-            bail!(
-                "--tol {}: expected a relative residual in (0, 1)",
-                settings.tol
-            );
+            return Err(crate::advice::Failure::new("")
+                .setting(crate::advice::Setting::Tol)
+                .text(format!(
+                    " {}: expected a relative residual in (0, 1)",
+                    settings.tol
+                ))
+                .into());
         }
         if settings.max_iter == 0 {
-            bail!("--max-iter must be at least 1");
+            return Err(crate::advice::Failure::new("")
+                .setting(crate::advice::Setting::MaxIter)
+                .text(" must be at least 1")
+                .into());
         }
         let log = Mutex::new(SolverReport {
             method: "mg".into(),

@@ -148,13 +148,19 @@ fn region_constraints(system: &FemSystem, region: &Region) -> Result<(Vec<u32>, 
 /// Compute vibration modes.
 pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Modes, ModeTimings)> {
     if !(settings.tol.is_finite() && settings.tol >= 0.0) {
-        bail!(
-            "--tol must be a non-negative number, found {}",
-            settings.tol
-        );
+        return Err(crate::advice::Failure::new("")
+            .setting(crate::advice::Setting::Tol)
+            .text(format!(
+                " must be a non-negative number, found {}",
+                settings.tol
+            ))
+            .into());
     }
     if settings.max_iter == 0 {
-        bail!("--max-iter must be at least 1");
+        return Err(crate::advice::Failure::new("")
+            .setting(crate::advice::Setting::MaxIter)
+            .text(" must be at least 1")
+            .into());
     }
     let t0 = Instant::now();
     let (region_nodes, fixed) = match &settings.region {
@@ -188,7 +194,10 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
     let sigma = match settings.sigma {
         Some(s) => {
             if !s.is_finite() {
-                bail!("--sigma must be a finite number, found {s}");
+                return Err(crate::advice::Failure::new("")
+                    .setting(crate::advice::Setting::Sigma)
+                    .text(format!(" must be a finite number, found {s}"))
+                    .into());
             }
             s
         }
@@ -210,14 +219,17 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         Ok(c) => c,
         Err(e) if e.downcast_ref::<NotPositiveDefinite>().is_some() => {
             if has_floating && sigma >= 0.0 {
-                bail!(
-                    "K - sigma M is singular with --sigma {sigma}: the body (or a piece of it) is free to move, so it has zero-frequency rigid-body modes; give a small negative shift, e.g. --sigma {:.3e}",
-                    default_sigma(&kdiag, &free.m)
-                );
+                return Err(crate::advice::Failure::new("K - sigma M is singular with ")
+                    .setting(crate::advice::Setting::Sigma)
+                    .text(format!(" {sigma}: the body (or a piece of it) is free to move, so it has zero-frequency rigid-body modes; give a small negative shift, e.g. "))
+                    .setting(crate::advice::Setting::Sigma)
+                    .text(format!(" {:.3e}", default_sigma(&kdiag, &free.m)))
+                    .into());
             }
-            bail!(
-                "K - sigma M is not positive definite with --sigma {sigma}: the shift lies at or above the lowest eigenvalue; use a smaller shift (0 for a constrained body, a small negative value for a free one)"
-            );
+            return Err(crate::advice::Failure::new("K - sigma M is not positive definite with ")
+                .setting(crate::advice::Setting::Sigma)
+                .text(format!(" {sigma}: the shift lies at or above the lowest eigenvalue; use a smaller shift (0 for a constrained body, a small negative value for a free one)"))
+                .into());
         }
         Err(e) => return Err(e),
     };
@@ -367,13 +379,19 @@ pub fn compute_modes_mg(
     settings: &MgModeSettings,
 ) -> Result<(Modes, MgModeTimings)> {
     if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
-        bail!(
-            "--tol {}: expected a residual in (0, 1) for --solver mg",
-            settings.tol
-        );
+        return Err(crate::advice::Failure::new("")
+            .setting(crate::advice::Setting::Tol)
+            .text(format!(
+                " {}: expected a residual in (0, 1) for the multigrid eigen solver",
+                settings.tol
+            ))
+            .into());
     }
     if settings.max_iter == 0 {
-        bail!("--max-iter must be at least 1");
+        return Err(crate::advice::Failure::new("")
+            .setting(crate::advice::Setting::MaxIter)
+            .text(" must be at least 1")
+            .into());
     }
     let t0 = Instant::now();
     let hier = std::sync::Arc::new(

@@ -183,9 +183,11 @@ impl FreeSystem {
     pub fn k_csr(&self) -> Result<&CsMat<f64>> {
         match &self.k {
             Stiffness::Csr(k) => Ok(k),
-            Stiffness::MatrixFree(_) => bail!(
-                "this run holds K matrix-free (--solver mg): a direct solver or the central scheme's bound needs the assembled K; use --solver direct"
-            ),
+            Stiffness::MatrixFree(_) => Err(crate::advice::Failure::new(
+                "this run holds K matrix-free (multigrid): a direct solver or the central scheme's bound needs the assembled K; use "
+            )
+            .setting(crate::advice::Setting::DirectSolver)
+            .into()),
         }
     }
 
