@@ -91,6 +91,16 @@ impl Failure {
     }
 }
 
+/// An iteration limit of at least one, or the failure naming it.
+pub fn check_max_iter(max_iter: usize) -> Result<(), Failure> {
+    if max_iter == 0 {
+        return Err(Failure::new("")
+            .setting(Setting::MaxIter)
+            .text(" must be at least 1"));
+    }
+    Ok(())
+}
+
 impl fmt::Display for Failure {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(&self.render(|s| s.name().to_string()))

@@ -45,6 +45,22 @@ fn mask_and_affine(path: &std::path::Path) -> (Vec<u8>, Vec<f64>) {
     (m, a)
 }
 
+/// `ras.nhdr` (with its `vol.raw`) in `t`: the fixture NRRD with its space
+/// relabelled from LPS to RAS, the same voxels.
+fn write_ras_copy(t: &TestDir) {
+    let header = std::fs::read_to_string(scan("vol.nhdr")).unwrap();
+    assert!(header.contains("space: left-posterior-superior"));
+    std::fs::write(
+        t.join("ras.nhdr"),
+        header.replace(
+            "space: left-posterior-superior",
+            "space: right-anterior-superior",
+        ),
+    )
+    .unwrap();
+    std::fs::copy(scan("vol.raw"), t.join("vol.raw")).unwrap();
+}
+
 #[test]
 fn one_object_from_the_dicom_nifti_and_nrrd_copies() {
     let t = TestDir::new("scans-same");
@@ -111,17 +127,7 @@ fn fixed_node_grid(t: &TestDir, labels: &str, selector: &str, axis: usize) -> (i
 fn an_lps_to_ras_flip_moves_the_bottom_selector_to_the_other_end() {
     let t = TestDir::new("scans-flip");
     // The same NRRD, its space relabelled RAS: x and y point the other way.
-    let header = std::fs::read_to_string(scan("vol.nhdr")).unwrap();
-    assert!(header.contains("space: left-posterior-superior"));
-    std::fs::write(
-        t.join("ras.nhdr"),
-        header.replace(
-            "space: left-posterior-superior",
-            "space: right-anterior-superior",
-        ),
-    )
-    .unwrap();
-    std::fs::copy(scan("vol.raw"), t.join("vol.raw")).unwrap();
+    write_ras_copy(&t);
     for (input, out) in [(scan("vol.nhdr"), "lps.h5"), (t.arg("ras.nhdr"), "ras.h5")] {
         segment_ellipsoid(&input, &t.arg(out));
     }
@@ -455,16 +461,7 @@ fn a_region_box_is_a_world_box() {
     let t = TestDir::new("scans-region");
     // The LPS NRRD and the same data relabelled RAS: world x runs the other
     // way along the grid in the two.
-    let header = std::fs::read_to_string(scan("vol.nhdr")).unwrap();
-    std::fs::write(
-        t.join("ras.nhdr"),
-        header.replace(
-            "space: left-posterior-superior",
-            "space: right-anterior-superior",
-        ),
-    )
-    .unwrap();
-    std::fs::copy(scan("vol.raw"), t.join("vol.raw")).unwrap();
+    write_ras_copy(&t);
     let mut regions = Vec::new();
     for (input, name) in [(scan("vol.nhdr"), "lps"), (t.arg("ras.nhdr"), "ras")] {
         let (l, h, s, m) = (

@@ -177,12 +177,7 @@ impl MgFactorizer {
                 ))
                 .into());
         }
-        if settings.max_iter == 0 {
-            return Err(crate::advice::Failure::new("")
-                .setting(crate::advice::Setting::MaxIter)
-                .text(" must be at least 1")
-                .into());
-        }
+        crate::advice::check_max_iter(settings.max_iter)?;
         let log = Mutex::new(SolverReport {
             method: "mg".into(),
             tol: settings.tol,

@@ -156,12 +156,7 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
             ))
             .into());
     }
-    if settings.max_iter == 0 {
-        return Err(crate::advice::Failure::new("")
-            .setting(crate::advice::Setting::MaxIter)
-            .text(" must be at least 1")
-            .into());
-    }
+    crate::advice::check_max_iter(settings.max_iter)?;
     let t0 = Instant::now();
     let (region_nodes, fixed) = match &settings.region {
         Some(r) => {
@@ -387,12 +382,7 @@ pub fn compute_modes_mg(
             ))
             .into());
     }
-    if settings.max_iter == 0 {
-        return Err(crate::advice::Failure::new("")
-            .setting(crate::advice::Setting::MaxIter)
-            .text(" must be at least 1")
-            .into());
-    }
+    crate::advice::check_max_iter(settings.max_iter)?;
     let t0 = Instant::now();
     let hier = std::sync::Arc::new(
         crate::mg::MgHierarchy::new(
