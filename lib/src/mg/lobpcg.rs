@@ -113,20 +113,26 @@ fn mgram(a: MatRef<'_, f64>, mass: &[f64], b: MatRef<'_, f64>) -> Mat<f64> {
     gram_weighted(a, Some(mass), b)
 }
 
-/// out += sum of A_i C_i over the pieces, by halves of the rows in
-/// parallel; each leaf chunk of the output is formed whole (all pieces) while
-/// it is in cache.
+/// out = sum of A_i C_i over the pieces (`Accum::Replace`), or out += it
+/// (`Accum::Add`), by halves of the rows in parallel; each leaf chunk of the
+/// output is formed whole (all pieces) while it is in cache.
 fn combine_rows(
     mut out: MatMut<'_, f64>,
     pieces: &[(MatRef<'_, f64>, MatRef<'_, f64>)],
     alpha: f64,
+    accum: Accum,
 ) {
     let rows = out.nrows();
     if rows <= GEMM_ROWS {
+        let mut accum = accum;
         for (a, c) in pieces {
             if a.ncols() > 0 {
-                matmul(out.as_mut(), Accum::Add, *a, *c, alpha, Par::Seq);
+                matmul(out.as_mut(), accum, *a, *c, alpha, Par::Seq);
+                accum = Accum::Add;
             }
+        }
+        if matches!(accum, Accum::Replace) {
+            out.fill(0.0);
         }
         return;
     }
@@ -140,24 +146,36 @@ fn combine_rows(
         })
         .unzip();
     rayon::join(
-        || combine_rows(top, &tops, alpha),
-        || combine_rows(bottom, &bottoms, alpha),
+        || combine_rows(top, &tops, alpha, accum),
+        || combine_rows(bottom, &bottoms, alpha, accum),
     );
 }
 
-/// sum of A_i C_i: the blocks [A_1 A_2 ...] times the coefficients stacked
-/// in the same order.
+/// Give `m` the shape n x q, keeping its allocation: the blocks are tens
+/// of MB, and a fresh one per product cost a page fault per 4 KiB (3M
+/// faults, 9 s of system time, in a 20-mode run at the phantom's finest
+/// level). Entries are left for the caller to overwrite.
+fn reshape(m: &mut Mat<f64>, n: usize, q: usize) {
+    m.resize_with(n, q, |_, _| 0.0);
+}
+
+/// out = sum of A_i C_i: the blocks [A_1 A_2 ...] times the coefficients
+/// stacked in the same order, into out's allocation.
+fn combine_into(out: &mut Mat<f64>, pieces: &[(MatRef<'_, f64>, MatRef<'_, f64>)]) {
+    reshape(out, pieces[0].0.nrows(), pieces[0].1.ncols());
+    combine_rows(out.as_mut(), pieces, 1.0, Accum::Replace);
+}
+
+/// sum of A_i C_i in a new matrix.
 fn combine(pieces: &[(MatRef<'_, f64>, MatRef<'_, f64>)]) -> Mat<f64> {
-    let n = pieces[0].0.nrows();
-    let q = pieces[0].1.ncols();
-    let mut out = Mat::<f64>::zeros(n, q);
-    combine_rows(out.as_mut(), pieces, 1.0);
+    let mut out = Mat::<f64>::new();
+    combine_into(&mut out, pieces);
     out
 }
 
 /// A -= B C.
 fn subtract_times(a: &mut Mat<f64>, b: MatRef<'_, f64>, c: &Mat<f64>) {
-    combine_rows(a.as_mut(), &[(b, c.as_ref())], -1.0);
+    combine_rows(a.as_mut(), &[(b, c.as_ref())], -1.0, Accum::Add);
 }
 
 /// Every column of `m` as a mutable slice, in parallel.
@@ -340,11 +358,15 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
     let mut times = PhaseTimes::default();
     // Columns are independent: applied in parallel (each apply is itself
     // parallel, and its bits do not depend on the threads).
-    let apply_k = |x: MatRef<'_, f64>| -> Mat<f64> {
-        let mut y = Mat::<f64>::zeros(n, x.ncols());
-        par_columns(&mut y)
+    let apply_k_into = |x: MatRef<'_, f64>, y: &mut Mat<f64>| {
+        reshape(y, n, x.ncols());
+        par_columns(y)
             .enumerate()
             .for_each(|(j, yj)| fine.apply(1.0, 0.0, column(x, j), yj));
+    };
+    let apply_k = |x: MatRef<'_, f64>| -> Mat<f64> {
+        let mut y = Mat::<f64>::new();
+        apply_k_into(x, &mut y);
         y
     };
     // Initial Rayleigh-Ritz.
@@ -381,9 +403,12 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
     // Convergence was seen on carried images: check it on fresh ones.
     let mut confirm = false;
     let mut residuals: Vec<f64>;
+    // Work blocks kept across iterations (see `reshape`).
+    let (mut r, mut w, mut w_orth, mut kw) = (Mat::new(), Mat::new(), Mat::new(), Mat::new());
+    let (mut xp_next, mut kxp_next) = (Mat::new(), Mat::new());
     loop {
         if (since_refresh >= REFRESH || confirm) && !fresh {
-            kxp = timed(&mut times.apply, || apply_k(xp.as_ref()));
+            timed(&mut times.apply, || apply_k_into(xp.as_ref(), &mut kxp));
             h_xp = to_na(&timed(&mut times.rayleigh_ritz, || {
                 gram(xp.as_ref(), kxp.as_ref())
             }));
@@ -393,7 +418,7 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         }
         let np = xp.ncols() - nx;
         let lambda_ref = lambda.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-        let mut r = Mat::<f64>::zeros(n, nx);
+        reshape(&mut r, n, nx);
         residuals = timed(&mut times.residuals, || {
             par_columns(&mut r)
                 .enumerate()
@@ -448,25 +473,26 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         since_refresh += 1;
         fresh = false;
         // W = T R on the active columns, one V-cycle each, in parallel.
-        let mut w = Mat::<f64>::zeros(n, active.len());
+        reshape(&mut w, n, active.len());
         timed(&mut times.precondition, || {
             par_columns(&mut w)
                 .zip(active.par_iter())
                 .for_each(|(wc, &j)| prec.precondition(column(r.as_ref(), j), wc))
         });
         applications += active.len();
-        drop(r);
         // W M-orthogonal to [X, P] (classical Gram-Schmidt twice), then
         // M-orthonormal by SVQB.
-        let w = timed(&mut times.orthogonalize, || -> Result<Mat<f64>> {
+        timed(&mut times.orthogonalize, || -> Result<()> {
             for _ in 0..2 {
                 let c = mgram(xp.as_ref(), &mass, w.as_ref());
                 subtract_times(&mut w, xp.as_ref(), &c);
             }
             let q = svqb(w.as_ref(), &mass, 1e-14)?;
-            Ok(combine(&[(w.as_ref(), q.as_ref())]))
+            combine_into(&mut w_orth, &[(w.as_ref(), q.as_ref())]);
+            Ok(())
         })?;
-        let kw = timed(&mut times.apply, || apply_k(w.as_ref()));
+        std::mem::swap(&mut w, &mut w_orth);
+        timed(&mut times.apply, || apply_k_into(w.as_ref(), &mut kw));
         // Rayleigh-Ritz on S = [X, P, W].
         let nw = w.ncols();
         let nxp = nx + np;
@@ -519,14 +545,14 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         h_xp = coef.transpose() * &h * &coef;
         let coef = from_na(&coef);
         let (c_xp, c_w) = coef.as_ref().split_at_row(nxp);
-        let (xp_new, kxp_new) = timed(&mut times.update, || {
+        timed(&mut times.update, || {
             rayon::join(
-                || combine(&[(xp.as_ref(), c_xp), (w.as_ref(), c_w)]),
-                || combine(&[(kxp.as_ref(), c_xp), (kw.as_ref(), c_w)]),
+                || combine_into(&mut xp_next, &[(xp.as_ref(), c_xp), (w.as_ref(), c_w)]),
+                || combine_into(&mut kxp_next, &[(kxp.as_ref(), c_xp), (kw.as_ref(), c_w)]),
             )
         });
-        xp = xp_new;
-        kxp = kxp_new;
+        std::mem::swap(&mut xp, &mut xp_next);
+        std::mem::swap(&mut kxp, &mut kxp_next);
         lambda = vals[..nx].to_vec();
     }
     log::debug!(
