@@ -29,7 +29,7 @@ const MAX_CLASSES: usize = 64;
 /// The band runs of one coarse level.
 #[derive(Debug, Clone)]
 pub struct CoarseBand {
-    ranges: Vec<NodeRange>,
+    pub(super) ranges: Vec<NodeRange>,
     row_axis: usize,
     /// The (K, M) cell matrices of each class.
     classes: Vec<(ElementMatrix, CellMass)>,
@@ -152,7 +152,7 @@ impl CoarseBand {
 
     /// y = A x: the runs by `bands`, the other nodes by their block rows of
     /// `csr` with values `blocks` ([`BlockCsr::to_blocks`]).
-    pub fn apply(&self, bands: &[Band], csr: &BlockCsr, blocks: &[f64], x: &[f64], y: &mut [f64]) {
+    pub fn apply(&self, bands: &[Band], csr: &BlockCsr, blocks: &[f32], x: &[f64], y: &mut [f64]) {
         stencil::split_by_ranges(self.ranges.iter(), y)
             .into_par_iter()
             .zip(self.ranges.par_iter())
@@ -173,7 +173,7 @@ fn apply_range<L: Lanes>(
     lanes: L,
     bands: &[Band],
     csr: &BlockCsr,
-    blocks: &[f64],
+    blocks: &[f32],
     x: &[f64],
     range: &NodeRange,
     out: &mut [f64],

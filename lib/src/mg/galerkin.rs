@@ -274,25 +274,33 @@ impl BlockCsr {
 
     /// Values `a` (on the scalar pattern) reordered block by block, each
     /// 3x3 block row-major: the layout of [`BlockCsr::block_mul_into`].
-    pub fn to_blocks(&self, a: &[f64]) -> Vec<f64> {
-        let mut out = vec![0.0; 9 * self.block_cols.len()];
+    ///
+    /// Stored in single precision: the V-cycle reads these rows (the
+    /// coarse levels' surface nodes) from memory once per product, and
+    /// they were its largest stream (17 % of a 20-mode run's CPU time at
+    /// the phantom's finest level). Rounding each entry the same way keeps
+    /// the matrix exactly symmetric, and a 6e-8 relative perturbation of a
+    /// coarse operator leaves the V-cycle an SPD preconditioner with the
+    /// same convergence; the fine operator and every residual stay double.
+    pub fn to_blocks(&self, a: &[f64]) -> Vec<f32> {
+        let mut out = vec![0.0f32; 9 * self.block_cols.len()];
         out.par_chunks_mut(9).enumerate().for_each(|(b, v)| {
             // Block b of node i: row 3i + r holds it at 3 (b - first).
             let i = self.block_ptr.partition_point(|&p| p <= b) - 1;
             let slot = b - self.block_ptr[i];
             for r in 0..3 {
                 let start = self.indptr[3 * i + r] + 3 * slot;
-                v[3 * r..3 * r + 3].copy_from_slice(&a[start..start + 3]);
+                for c in 0..3 {
+                    v[3 * r + c] = a[start + c] as f32;
+                }
             }
         });
         out
     }
 
     /// y = A x with A's values by blocks ([`BlockCsr::to_blocks`]): each
-    /// column index and x triple read once for three rows, and each row
-    /// summed in the column order of [`BlockCsr::mul_into`], so the result
-    /// has the same bits.
-    pub fn block_mul_into(&self, blocks: &[f64], x: &[f64], y: &mut [f64]) {
+    /// column index and x triple read once for three rows.
+    pub fn block_mul_into(&self, blocks: &[f32], x: &[f64], y: &mut [f64]) {
         const NODES: usize = 512;
         y.par_chunks_mut(3 * NODES)
             .enumerate()
@@ -303,37 +311,35 @@ impl BlockCsr {
             });
     }
 
-    /// Node i's three rows of A x, values by blocks.
+    /// Node i's three rows of A x, values by blocks. Each (row, block
+    /// column) pair sums on its own, so the nine sums do not wait on each
+    /// other's adds; they are added in a fixed order at the end.
     #[inline]
-    pub fn block_row(&self, i: usize, blocks: &[f64], x: &[f64]) -> [f64; 3] {
-        let (mut s0, mut s1, mut s2) = (0.0, 0.0, 0.0);
+    pub fn block_row(&self, i: usize, blocks: &[f32], x: &[f64]) -> [f64; 3] {
+        let mut acc = [[0.0f64; 3]; 3];
         for p in self.block_ptr[i]..self.block_ptr[i + 1] {
             let j = 3 * self.block_cols[p] as usize;
-            let (x0, x1, x2) = (x[j], x[j + 1], x[j + 2]);
+            let xs = [x[j], x[j + 1], x[j + 2]];
             let v = &blocks[9 * p..9 * p + 9];
-            s0 += v[0] * x0;
-            s0 += v[1] * x1;
-            s0 += v[2] * x2;
-            s1 += v[3] * x0;
-            s1 += v[4] * x1;
-            s1 += v[5] * x2;
-            s2 += v[6] * x0;
-            s2 += v[7] * x1;
-            s2 += v[8] * x2;
+            for (r, sums) in acc.iter_mut().enumerate() {
+                for (c, sum) in sums.iter_mut().enumerate() {
+                    *sum += v[3 * r + c] as f64 * xs[c];
+                }
+            }
         }
-        [s0, s1, s2]
+        acc.map(|[a, b, c]| a + b + c)
     }
 
     /// The diagonal 3x3 block of each node from values by blocks
     /// ([`BlockCsr::to_blocks`]).
-    pub fn diagonal_blocks(&self, blocks: &[f64]) -> Vec<[f64; 9]> {
+    pub fn diagonal_blocks(&self, blocks: &[f32]) -> Vec<[f64; 9]> {
         (0..self.block_ptr.len() - 1)
             .map(|i| {
                 let row = self.block_ptr[i]..self.block_ptr[i + 1];
                 match self.block_cols[row.clone()].binary_search(&(i as u32)) {
                     Ok(p) => {
                         let p = row.start + p;
-                        blocks[9 * p..9 * p + 9].try_into().expect("9 values")
+                        std::array::from_fn(|q| blocks[9 * p + q] as f64)
                     }
                     Err(_) => [0.0; 9],
                 }

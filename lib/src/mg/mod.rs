@@ -230,7 +230,7 @@ struct ShiftedLevel {
     values: Vec<f64>,
     /// The same values by node blocks (`BlockCsr::to_blocks`), for the
     /// cycle's products.
-    blocks: Vec<f64>,
+    blocks: Vec<f32>,
     /// Coarse levels: the bands of the interior runs.
     bands: Vec<Band>,
     /// The smoother's D: each node's 3x3 diagonal block (rows and columns

@@ -175,10 +175,19 @@ fn coarse_operators_of_a_free_body_keep_the_rigid_modes() {
                 .collect();
             let mut y = vec![0.0; n];
             csr.mul_into(&csr.k, &x, &mut y);
-            // The block layout the cycle uses gives the same bits.
+            // The block layout the cycle uses is the same matrix with each
+            // entry rounded to single precision.
+            let rounded: Vec<f64> = csr.k.iter().map(|&v| v as f32 as f64).collect();
+            let mut want = vec![0.0; n];
+            csr.mul_into(&rounded, &x, &mut want);
             let mut yb = vec![0.0; n];
             csr.block_mul_into(&csr.to_blocks(&csr.k), &x, &mut yb);
-            assert!(y.iter().zip(&yb).all(|(a, b)| a.to_bits() == b.to_bits()));
+            let wmax = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = yb
+                .iter()
+                .zip(&want)
+                .fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+            assert!(err <= 1e-13 * wmax.max(1.0), "block rows off by {err:e}");
             let xmax = x.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             let ymax = y.iter().fold(0.0f64, |m, v| m.max(v.abs()));
             assert!(
@@ -659,18 +668,33 @@ fn coarse_band_rows_equal_the_assembled_galerkin_rows() {
         for l in 1..hier.n_levels() {
             let csr = &hier.coarse[l - 1];
             let x = pseudo_random(csr.n(), l as u64);
+            let values = csr.combine(a, b);
             let mut want = vec![0.0; csr.n()];
-            csr.mul_into(&csr.combine(a, b), &x, &mut want);
+            csr.mul_into(&values, &x, &mut want);
+            // The rows outside the band hold single-precision values
+            // (`BlockCsr::to_blocks`): those of the rounded matrix.
+            let rounded: Vec<f64> = values.iter().map(|&v| v as f32 as f64).collect();
+            let mut want_rounded = vec![0.0; csr.n()];
+            csr.mul_into(&rounded, &x, &mut want_rounded);
+            let mut in_band = vec![false; csr.n()];
+            for range in &hier.coarse_bands[l - 1].ranges {
+                for run in &range.runs {
+                    let first = 3 * run.first as usize;
+                    in_band[first..first + 3 * run.len as usize].fill(true);
+                }
+            }
             let mut got = vec![0.0; csr.n()];
             solver.apply_level(l, &x, &mut got);
             let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let err = got
-                .iter()
-                .zip(&want)
-                .fold(0.0f64, |m, (g, w)| m.max((g - w).abs()));
+            let err = |reference: &[f64], band: bool| {
+                (0..csr.n())
+                    .filter(|&i| in_band[i] == band)
+                    .fold(0.0f64, |m, i| m.max((got[i] - reference[i]).abs()))
+            };
+            let (err_band, err_rest) = (err(&want, true), err(&want_rounded, false));
             assert!(
-                err <= 1e-12 * scale,
-                "level {l}, shift ({a}, {b}): error {err:e} of {scale:e}"
+                err_band <= 1e-12 * scale && err_rest <= 1e-12 * scale,
+                "level {l}, shift ({a}, {b}): error {err_band:e} in the band, {err_rest:e} outside, of {scale:e}"
             );
         }
     }
