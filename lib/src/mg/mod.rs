@@ -10,7 +10,8 @@
 //!   matrix per material, no CSR of the fine K); Galerkin P^T A P on the
 //!   coarse levels, assembled sparse once per system from cell matrices
 //!   ([`galerkin`]), their interior rows applied as bands like the fine
-//!   level's ([`coarse_band`]). K and M are kept apart, so `a K + b M` for any shift
+//!   level's ([`coarse_band`]), the other rows by 3x3 blocks stored in
+//!   single precision (exactly symmetric; vectors and sums stay double). K and M are kept apart, so `a K + b M` for any shift
 //!   (Newmark's K_eff, the paper's K*) costs no new setup but the
 //!   smoother's eigenvalue estimate and the coarsest factor.
 //! - Smoother: Chebyshev polynomial in D^-1 A, D the 3x3 diagonal block
