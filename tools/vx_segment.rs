@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, bail};
 use clap::{Parser, ValueEnum};
-use voxsim::io::volume;
 use voxsim::segment::{self, BiasMode, Method, Opening, Selection, SpatialWeights};
 use voxsim_cli::input::{self, VolumeArgs};
 use voxsim_cli::{self as app, CommonArgs, Context};
@@ -191,8 +190,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
 
     // Read.
     let input = input::read(&args.inputs, &args.volume)?;
-    let (vol, input_files, spacing) = (input.volume, input.files, input.spacing);
-    let refs: Vec<&Path> = input_files.iter().map(|p| p.as_path()).collect();
+    let refs: Vec<&Path> = input.files.iter().map(|p| p.as_path()).collect();
     let prov = ctx.provenance(&refs)?;
 
     let settings = segment::Settings {
@@ -220,57 +218,15 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         membership: !args.no_membership,
         ..Default::default()
     };
-    // The grid is checked here, where both file names are known.
-    let reference = match &args.reference {
-        Some(p) => {
-            let r = volume::read_mask(p)?;
-            if r.dim() != vol.data.dim() {
-                let (a, b) = (r.dim(), vol.data.dim());
-                bail!(
-                    "{}: the reference mask has {}x{}x{} voxels, the volume {}x{}x{} ({})",
-                    p.display(),
-                    a.2,
-                    a.1,
-                    a.0,
-                    b.2,
-                    b.1,
-                    b.0,
-                    args.inputs[0].display()
-                );
-            }
-            Some(r)
-        }
-        None => None,
-    };
+    let reference = (args.reference.as_ref())
+        .map(|p| input::read_reference(p, input.volume.data.dim(), &args.inputs[0]))
+        .transpose()?;
     let spin = ctx.spinner("segment");
-    let seg = segment::segment_with_reference(&vol.data, &settings, reference.as_ref())
+    let seg = segment::segment_with_reference(&input.volume.data, &settings, reference.as_ref())
         .map_err(|e| anyhow!("{}: {e}", args.inputs[0].display()))?;
     spin.finish_and_clear();
-    if let Some(b) = seg.bias {
-        log::info!(
-            "bias field: peak-to-peak {:.1} %, FCM objective {:.4} -> {:.4}: {}",
-            100.0 * b.amplitude,
-            b.objective.0,
-            b.objective.1,
-            if b.applied {
-                "removed"
-            } else {
-                "left (no drift)"
-            }
-        );
-    }
-    for step in &seg.trace {
-        match (step.removed_in_reference, step.added_outside_reference) {
-            (Some(wr), Some(wa)) => log::info!(
-                "{:<24} {:>9} voxels  removed {:>8} ({:>8} in the reference)  added {:>8} ({:>8} outside it)",
-                step.name, step.voxels, step.removed, wr, step.added, wa
-            ),
-            _ => log::info!(
-                "{:<24} {:>9} voxels  removed {:>8}  added {:>8}",
-                step.name, step.voxels, step.removed, step.added
-            ),
-        }
-    }
+    seg.bias.iter().for_each(|b| log::info!("{b}"));
+    seg.trace.iter().for_each(|step| log::info!("{step}"));
     let voxels = seg.mask.iter().filter(|v| **v != 0).count();
     let dice = reference.as_ref().map(|r| segment::dice(&seg.mask, r));
     log::info!(
@@ -278,35 +234,13 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         seg.thresholds,
         seg.centres
     );
-    let labels = voxsim::model::Labels {
-        intensity: vol.data,
-        labels: seg.labels,
-        mask: seg.mask,
-        membership: seg.membership,
-        bias_field: seg.bias_field,
-        spacing,
-        origin: [0.0; 3],
-        affine: input.affine,
-        label_names: Vec::new(),
-        thresholds: seg.thresholds.clone(),
-        method: match method {
-            Method::Fcm => "fcm",
-            Method::Otsu => "otsu",
-            Method::Threshold { .. } => "threshold",
-        }
-        .into(),
-    };
+    let (classes, thresholds) = (seg.centres.len(), seg.thresholds.clone());
+    let labels = seg.into_labels(input.volume.data, input.spacing, input.affine, &method);
     voxsim::io::labels::write(&args.output, &labels, &prov)?;
     if !ctx.common.quiet {
-        println!("classes {}", seg.centres.len());
-        println!(
-            "thresholds {}",
-            seg.thresholds
-                .iter()
-                .map(|t| format!("{t:.4}"))
-                .collect::<Vec<_>>()
-                .join(",")
-        );
+        println!("classes {classes}");
+        let listed: Vec<String> = thresholds.iter().map(|t| format!("{t:.4}")).collect();
+        println!("thresholds {}", listed.join(","));
         println!("object_voxels {voxels}");
         if let Some(d) = dice {
             println!("dice {d:.4}");

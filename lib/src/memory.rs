@@ -13,17 +13,23 @@ pub fn available() -> Option<u64> {
             let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
             Some(kb * 1024)
         });
-    let mut lim = libc::rlimit {
-        rlim_cur: 0,
-        rlim_max: 0,
-    };
-    // SAFETY: getrlimit only writes the struct it is given.
-    let rc = unsafe { libc::getrlimit(libc::RLIMIT_AS, &mut lim) };
-    let address_space = (rc == 0 && lim.rlim_cur != libc::RLIM_INFINITY).then_some(lim.rlim_cur);
+    let address_space = std::fs::read_to_string("/proc/self/limits")
+        .ok()
+        .and_then(|text| address_space_limit(&text));
     match (meminfo, address_space) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     }
+}
+
+/// The soft address-space limit in bytes from the text of
+/// /proc/self/limits ("Max address space  SOFT  HARD  bytes"); None when
+/// unlimited or absent.
+fn address_space_limit(limits: &str) -> Option<u64> {
+    let line = limits
+        .lines()
+        .find(|l| l.starts_with("Max address space"))?;
+    line.split_whitespace().nth(3)?.parse().ok()
 }
 
 /// Human-readable size (binary units).
@@ -81,5 +87,23 @@ mod tests {
         assert!(e.starts_with("dataset /x: needs 1.0 EiB"), "{e}");
         assert!(check_fits(None, "y").is_err());
         assert!(check_fits(Some(1024), "z").is_ok());
+    }
+
+    #[test]
+    fn the_address_space_limit_is_read_from_the_limits_table() {
+        let table = |soft: &str| {
+            format!(
+                "Limit                     Soft Limit           Hard Limit           Units     \n\
+                 Max cpu time              unlimited            unlimited            seconds   \n\
+                 Max address space         {soft:<21}unlimited            bytes     \n\
+                 Max file locks            unlimited            unlimited            locks     \n"
+            )
+        };
+        assert_eq!(address_space_limit(&table("2147483648")), Some(2 << 30));
+        assert_eq!(address_space_limit(&table("unlimited")), None);
+        assert_eq!(address_space_limit("Max cpu time 1 1 seconds\n"), None);
+        // This process's own table parses (a number or unlimited).
+        let own = std::fs::read_to_string("/proc/self/limits").unwrap();
+        assert!(own.lines().any(|l| l.starts_with("Max address space")));
     }
 }

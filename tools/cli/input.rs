@@ -1,7 +1,7 @@
 //! The volume input of vx-segment and vx-labels: its arguments, reading,
 //! and the rule for the voxel size and orientation.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 use clap::ValueEnum;
@@ -113,4 +113,29 @@ pub fn read(inputs: &[PathBuf], args: &VolumeArgs) -> Result<Input> {
         spacing,
         affine,
     })
+}
+
+/// A reference mask (`--reference`) that must lie on the grid of the
+/// volume read from `volume_file`, `[z][y][x]` dimensions `dims`.
+pub fn read_reference(
+    path: &Path,
+    dims: (usize, usize, usize),
+    volume_file: &Path,
+) -> Result<ndarray::Array3<u8>> {
+    let r = volume::read_mask(path)?;
+    if r.dim() != dims {
+        let (a, b) = (r.dim(), dims);
+        bail!(
+            "{}: the reference mask has {}x{}x{} voxels, the volume {}x{}x{} ({})",
+            path.display(),
+            a.2,
+            a.1,
+            a.0,
+            b.2,
+            b.1,
+            b.0,
+            volume_file.display()
+        );
+    }
+    Ok(r)
 }

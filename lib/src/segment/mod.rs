@@ -38,6 +38,17 @@ pub enum Method {
     Threshold { low: f64, high: f64 },
 }
 
+impl Method {
+    /// The name stored as the labels file's `method` attribute.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Fcm => "fcm",
+            Method::Otsu => "otsu",
+            Method::Threshold { .. } => "threshold",
+        }
+    }
+}
+
 /// Whether a bias field is removed before FCM ([`bias`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BiasMode {
@@ -147,6 +158,74 @@ pub struct BiasReport {
     pub amplitude: f64,
     pub objective: (f64, f64),
     pub applied: bool,
+}
+
+impl std::fmt::Display for BiasReport {
+    /// One line for the log: the amplitude, the objective and the outcome.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "bias field: peak-to-peak {:.1} %, FCM objective {:.4} -> {:.4}: {}",
+            100.0 * self.amplitude,
+            self.objective.0,
+            self.objective.1,
+            if self.applied {
+                "removed"
+            } else {
+                "left (no drift)"
+            }
+        )
+    }
+}
+
+impl std::fmt::Display for Step {
+    /// One line for the log: the step's voxel counts, with the reference's
+    /// verdict when there was one.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let Step {
+            name,
+            voxels,
+            removed,
+            added,
+            ..
+        } = self;
+        match (self.removed_in_reference, self.added_outside_reference) {
+            (Some(wr), Some(wa)) => write!(
+                f,
+                "{name:<24} {voxels:>9} voxels  removed {removed:>8} ({wr:>8} in the reference)  added {added:>8} ({wa:>8} outside it)"
+            ),
+            _ => write!(
+                f,
+                "{name:<24} {voxels:>9} voxels  removed {removed:>8}  added {added:>8}"
+            ),
+        }
+    }
+}
+
+impl Segmentation {
+    /// The voxsim/labels content of this result on `intensity` (the input,
+    /// not the bias-corrected image).
+    pub fn into_labels(
+        self,
+        intensity: Array3<f32>,
+        spacing: [f64; 3],
+        affine: crate::geom::affine::Affine,
+        method: &Method,
+    ) -> crate::model::Labels {
+        crate::model::Labels {
+            intensity,
+            labels: self.labels,
+            mask: self.mask,
+            membership: self.membership,
+            bias_field: self.bias_field,
+            spacing,
+            origin: [0.0; 3],
+            affine,
+            label_names: Vec::new(),
+            thresholds: self.thresholds,
+            method: method.name().into(),
+        }
+    }
 }
 
 /// The voxels one step of the object extraction removed and added, and,
