@@ -101,6 +101,17 @@ pub fn check_max_iter(max_iter: usize) -> Result<(), Failure> {
     Ok(())
 }
 
+/// A relative tolerance in (0, 1), or the failure naming it; `what` says
+/// which residual it bounds.
+pub fn check_unit_tol(tol: f64, what: &str) -> Result<(), Failure> {
+    if !(tol.is_finite() && tol > 0.0 && tol < 1.0) {
+        return Err(Failure::new("")
+            .setting(Setting::Tol)
+            .text(format!(" {tol}: expected {what} in (0, 1)")));
+    }
+    Ok(())
+}
+
 impl fmt::Display for Failure {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(&self.render(|s| s.name().to_string()))

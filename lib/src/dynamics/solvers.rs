@@ -168,15 +168,7 @@ pub struct MgFactorizer {
 
 impl MgFactorizer {
     pub fn new(hier: Arc<MgHierarchy>, settings: IterativeSettings) -> Result<Self> {
-        if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
-            return Err(crate::advice::Failure::new("")
-                .setting(crate::advice::Setting::Tol)
-                .text(format!(
-                    " {}: expected a relative residual in (0, 1)",
-                    settings.tol
-                ))
-                .into());
-        }
+        crate::advice::check_unit_tol(settings.tol, "a relative residual")?;
         crate::advice::check_max_iter(settings.max_iter)?;
         let log = Mutex::new(SolverReport {
             method: "mg".into(),

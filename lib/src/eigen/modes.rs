@@ -373,15 +373,8 @@ pub fn compute_modes_mg(
     k_rows: &[(usize, Vec<(usize, f64)>)],
     settings: &MgModeSettings,
 ) -> Result<(Modes, MgModeTimings)> {
-    if !(settings.tol.is_finite() && settings.tol > 0.0 && settings.tol < 1.0) {
-        return Err(crate::advice::Failure::new("")
-            .setting(crate::advice::Setting::Tol)
-            .text(format!(
-                " {}: expected a residual in (0, 1) for the multigrid eigen solver",
-                settings.tol
-            ))
-            .into());
-    }
+    crate::advice::check_unit_tol(settings.tol, "a residual")
+        .map_err(|f| f.text(" for the multigrid eigen solver"))?;
     crate::advice::check_max_iter(settings.max_iter)?;
     let t0 = Instant::now();
     let hier = std::sync::Arc::new(
