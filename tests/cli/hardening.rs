@@ -950,6 +950,10 @@ fn write_report(path: &Path, table: &str) {
 // ---------------------------------------------------------------------------
 // Signals
 
+/// A chair run this long (8 s, 0.3 GiB of frames) is still writing when it
+/// is interrupted, and passes vx-simulate's free-disk check on a small disk.
+const LONG_RUN_FRAMES: &str = "100000";
+
 /// Start `tool` in `dir`, wait until its temporary output appears, send
 /// `signal`, and return its exit status and what it left in `dir`.
 fn interrupt(tool: &str, args: &[&str], dir: &Path, signal: i32) -> (Option<i32>, Vec<String>) {
@@ -993,7 +997,7 @@ fn signals_remove_temporary_outputs() {
     let simulate: &[&str] = &[
         "chair_springs.h5",
         "--frames",
-        "2000000",
+        LONG_RUN_FRAMES,
         "-o",
         "drop.h5",
         "--threads=1",
@@ -1040,7 +1044,7 @@ fn a_stale_temporary_of_a_killed_run_is_removed_by_the_next() {
         &[
             "chair_springs.h5",
             "--frames",
-            "2000000",
+            LONG_RUN_FRAMES,
             "-o",
             "drop.h5",
             "--threads=1",
