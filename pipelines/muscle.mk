@@ -101,7 +101,9 @@ FEM_MODES ?= 20
 # Linear solver of vx-modes and vx-simulate: auto is multigrid above 100,000
 # free DOFs (levels 1 and 2 of a real scan), the sparse Cholesky below.
 MUSCLE_SOLVER ?= auto
-MUSCLE_ASSEMBLE_OPTS ?= --material $(MUSCLE_MATERIAL) --alpha 8
+# The incompatible-modes brick: a coarse level in bending stays close to the
+# fine one (the trilinear brick locks; docs/formats.md, vx-assemble --help).
+MUSCLE_ASSEMBLE_OPTS ?= --material $(MUSCLE_MATERIAL) --alpha 8 --element incompatible-modes
 $(MUSCLE_OUT)/system_%.h5: $(MUSCLE_HIERARCHY) $(MUSCLE_MATERIAL) $$(call settings,$(MUSCLE_OUT)/.settings/assemble,ASSEMBLE MUSCLE_ASSEMBLE_OPTS) | tools
 	$(MT) $(ASSEMBLE) $< --level $* -o $@ $(MUSCLE_ASSEMBLE_OPTS)
 

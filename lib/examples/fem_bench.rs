@@ -196,6 +196,7 @@ fn main() -> anyhow::Result<()> {
                 let table = MaterialTable {
                     materials: sys.materials.clone(),
                     fallback: None,
+                    element: sys.element,
                 };
                 cases.push((path.to_string(), level, table));
                 i += 1;

@@ -186,6 +186,9 @@ pub struct FemSystem {
     pub alpha: f64,
     /// Rayleigh damping beta in s.
     pub beta: f64,
+    /// The brick K was assembled from (the matrix-free multigrid rebuilds
+    /// the same element matrices from it).
+    pub element: crate::fem::element::ElementKind,
     pub fixed_nodes: Vec<u32>,
     /// Sorted DOF indices held at zero displacement.
     pub fixed_dofs: Vec<u32>,

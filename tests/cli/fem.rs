@@ -257,3 +257,97 @@ fn assemble_bad_inputs() {
     assert!(!dir.join("s.h5").exists());
     assert!(leftovers(&dir.path).is_empty());
 }
+
+/// Mean x displacement of a system's loaded nodes in a static run.
+fn loaded_mean_x(system: &str, trajectory: &str) -> f64 {
+    let sys = voxsim::io::system::read(std::path::Path::new(system)).unwrap();
+    let traj = voxsim::io::trajectory::read(std::path::Path::new(trajectory)).unwrap();
+    let u = &traj.frames[0].displacement;
+    sys.loaded_nodes
+        .iter()
+        .map(|&n| u[n as usize][0])
+        .sum::<f64>()
+        / sys.loaded_nodes.len() as f64
+}
+
+#[test]
+fn the_incompatible_modes_brick_bends_like_the_fine_level_and_mg_agrees() {
+    let dir = TestDir::new("fem-element");
+    let hier = write_hierarchy(&dir);
+    // A 4 x 4 x 8 mm column clamped at its foot, pushed sideways at its
+    // top: bending, where the trilinear brick locks on the coarse level.
+    let mut mean = std::collections::HashMap::new();
+    for element in ["trilinear", "incompatible-modes"] {
+        for level in ["1", "2"] {
+            let sys = dir.arg(&format!("{element}_{level}.h5"));
+            run(
+                "vx-assemble",
+                &[&hier, "--level", level, "-o", &sys, "--element", element],
+            )
+            .ok();
+            let f = hdf5::File::open(&sys).unwrap();
+            let attr: hdf5::types::VarLenUnicode =
+                f.attr("element").unwrap().read_scalar().unwrap();
+            assert_eq!(attr.as_str(), element);
+            let out = dir.arg(&format!("{element}_{level}_static.h5"));
+            run(
+                "vx-simulate",
+                &[
+                    &sys, "--method", "static", "--force", "0.01,0,0", "--solver", "direct", "-o",
+                    &out,
+                ],
+            )
+            .ok();
+            mean.insert((element, level), loaded_mean_x(&sys, &out));
+        }
+    }
+    let rel = |e: &str| (mean[&(e, "2")] - mean[&(e, "1")]).abs() / mean[&(e, "1")];
+    // Softer on both levels, and the coarse level nearer the fine one.
+    for level in ["1", "2"] {
+        assert!(
+            mean[&("incompatible-modes", level)] > mean[&("trilinear", level)],
+            "{mean:?}"
+        );
+    }
+    assert!(
+        rel("incompatible-modes") < 0.5 * rel("trilinear"),
+        "{mean:?}"
+    );
+    // The matrix-free multigrid builds the same element from the file.
+    let sys = dir.arg("incompatible-modes_1.h5");
+    let mg = dir.arg("mg.h5");
+    run(
+        "vx-simulate",
+        &[
+            &sys, "--method", "static", "--force", "0.01,0,0", "--solver", "mg", "--tol", "1e-12",
+            "-o", &mg,
+        ],
+    )
+    .ok();
+    let (a, b) = (loaded_mean_x(&sys, &mg), mean[&("incompatible-modes", "1")]);
+    assert!((a - b).abs() <= 1e-9 * b.abs(), "mg {a} vs direct {b}");
+    // An element the reader does not know is a one-line error.
+    let bad = dir.join("bad.h5");
+    std::fs::copy(&sys, &bad).unwrap();
+    {
+        let f = hdf5::File::open_rw(&bad).unwrap();
+        f.delete_attr("element").unwrap();
+        let v: hdf5::types::VarLenUnicode = "hex20".parse().unwrap();
+        f.new_attr::<hdf5::types::VarLenUnicode>()
+            .create("element")
+            .unwrap()
+            .write_scalar(&v)
+            .unwrap();
+    }
+    run(
+        "vx-simulate",
+        &[
+            &bad.display().to_string(),
+            "--method",
+            "static",
+            "-o",
+            &dir.arg("x.h5"),
+        ],
+    )
+    .one_line_error(&["bad.h5", "element", "incompatible-modes", "hex20"]);
+}

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{anyhow, bail, Context as _};
 use clap::Parser;
 use voxsim::fem::assemble::assemble_timed;
+use voxsim::fem::element::ElementKind;
 use voxsim::fem::material::{skeletal_muscle, MaterialTable};
 use voxsim_cli::{self as app, CommonArgs, Context};
 
@@ -79,6 +80,27 @@ struct FemArgs {
     /// full material (full).
     #[arg(long, value_enum, default_value_t = CoarseMaterial::Fraction)]
     coarse_material: CoarseMaterial,
+    /// The brick: trilinear (the paper's), or trilinear with Wilson's 9
+    /// incompatible modes condensed out (incompatible-modes), which does
+    /// not lock in bending, so coarse levels stay close to fine ones. Both
+    /// are 24x24 on the 8 corners, with the same mass and centre stress.
+    #[arg(long, value_enum, default_value_t = Element::Trilinear)]
+    element: Element,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
+enum Element {
+    Trilinear,
+    IncompatibleModes,
+}
+
+impl From<Element> for ElementKind {
+    fn from(e: Element) -> Self {
+        match e {
+            Element::Trilinear => ElementKind::Trilinear,
+            Element::IncompatibleModes => ElementKind::IncompatibleModes,
+        }
+    }
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
@@ -131,7 +153,10 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             voxsim_cli::usage_bail!("{name} must be a non-negative number, found {v}");
         }
     }
-    let table = material_table(&args.fem)?;
+    let table = MaterialTable {
+        element: args.fem.element.into(),
+        ..material_table(&args.fem)?
+    };
     let mut inputs = vec![s.input.as_path()];
     if let Some(p) = &args.fem.material {
         inputs.push(p.as_path());

@@ -383,6 +383,7 @@ pub(crate) mod testing {
             mass: vec![m; ndof],
             alpha,
             beta,
+            element: Default::default(),
             fixed_nodes: vec![0],
             fixed_dofs: vec![0, 1, 2],
             loaded_nodes: vec![n as u32 - 1],

@@ -15,7 +15,7 @@ use anyhow::{bail, Result};
 use rayon::prelude::*;
 use sprs::CsMat;
 
-use super::element::{brick_stiffness, ElementMatrix};
+use super::element::ElementMatrix;
 use crate::model::{FemSystem, Level, Material};
 
 pub use super::material::MaterialTable;
@@ -362,7 +362,11 @@ pub fn assemble_timed(
     let t1 = std::time::Instant::now();
     let matrices: Vec<Box<ElementMatrix>> = materials
         .iter()
-        .map(|m| brick_stiffness(h, m.youngs_modulus, m.poisson_ratio))
+        .map(|m| {
+            table
+                .element
+                .stiffness(h, m.youngs_modulus, m.poisson_ratio)
+        })
         .collect();
     let mut values = vec![0.0; pattern.nnz()];
     pattern.fill_stiffness_into(&level.elements, &element_material, &matrices, &mut values);
@@ -410,6 +414,7 @@ pub fn assemble_timed(
         mass,
         alpha,
         beta,
+        element: table.element,
         fixed_nodes,
         fixed_dofs,
         loaded_nodes: level.loaded_nodes.clone(),
@@ -599,6 +604,7 @@ mod tests {
         let table = MaterialTable {
             materials: vec![steel(), soft],
             fallback: None,
+            element: Default::default(),
         };
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
@@ -635,6 +641,7 @@ mod tests {
                 ..steel()
             }],
             fallback: None,
+            element: Default::default(),
         };
         let err = assemble(&level, &table, 0.0, 0.0).unwrap_err().to_string();
         assert!(err.contains("label 1"), "{err}");

@@ -17,7 +17,7 @@ use anyhow::{bail, Result};
 use rayon::prelude::*;
 
 use super::assemble::MaterialTable;
-use super::element::{brick_stiffness, ElementMatrix, CORNERS};
+use super::element::{ElementMatrix, CORNERS};
 use crate::mg::galerkin::add_wtxw;
 use crate::model::Level;
 use crate::pyramid::trilinear_weights;
@@ -79,7 +79,11 @@ pub fn composite_elements(
     let matrices: Vec<Box<ElementMatrix>> = table
         .materials
         .iter()
-        .map(|m| brick_stiffness(scan.voxel_size, m.youngs_modulus, m.poisson_ratio))
+        .map(|m| {
+            table
+                .element
+                .stiffness(scan.voxel_size, m.youngs_modulus, m.poisson_ratio)
+        })
         .collect();
     let scan_volume: f64 = scan.voxel_size.iter().product();
     // W per offset p: w[a][b] = weight of coarse corner b at scan corner a.
@@ -122,6 +126,7 @@ pub fn composite_elements(
 mod tests {
     use super::*;
     use crate::fem::assemble::box_level;
+    use crate::fem::element::brick_stiffness;
     use crate::model::Material;
 
     const H: [f64; 3] = [1e-3, 2e-3, 1.5e-3];

@@ -70,6 +70,45 @@ pub fn strain_matrix(grad: &[[f64; 3]; 8]) -> [[f64; 24]; 6] {
     b
 }
 
+/// Which brick a system is built of. Both are 24x24 on the 8 corners with
+/// the same lumped mass and centre stress; they differ in how stiff a
+/// coarse voxel is in bending.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ElementKind {
+    /// The trilinear brick of the paper: exact for constant strain, but a
+    /// voxel in bending shears too (shear locking), so coarse levels come
+    /// out too stiff.
+    #[default]
+    Trilinear,
+    /// The trilinear brick with Wilson's 9 incompatible modes condensed
+    /// out ([`brick_stiffness_incompatible`]).
+    IncompatibleModes,
+}
+
+impl ElementKind {
+    /// The name in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            ElementKind::Trilinear => "trilinear",
+            ElementKind::IncompatibleModes => "incompatible-modes",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        [ElementKind::Trilinear, ElementKind::IncompatibleModes]
+            .into_iter()
+            .find(|k| k.name() == name)
+    }
+
+    /// The element stiffness of a box with edges `h`.
+    pub fn stiffness(self, h: [f64; 3], youngs: f64, poisson: f64) -> Box<ElementMatrix> {
+        match self {
+            ElementKind::Trilinear => brick_stiffness(h, youngs, poisson),
+            ElementKind::IncompatibleModes => brick_stiffness_incompatible(h, youngs, poisson),
+        }
+    }
+}
+
 /// A 24x24 element matrix, row-major.
 pub type ElementMatrix = [[f64; 24]; 24];
 
@@ -109,6 +148,75 @@ pub fn brick_stiffness(h: [f64; 3], youngs: f64, poisson: f64) -> Box<ElementMat
         }
     }
     // Symmetrize exactly (removes rounding asymmetry of the sum).
+    for i in 0..24 {
+        for j in 0..i {
+            let m = 0.5 * (ke[i][j] + ke[j][i]);
+            ke[i][j] = m;
+            ke[j][i] = m;
+        }
+    }
+    ke
+}
+
+/// Strains (6 x 9) of the 9 incompatible modes (1 - xi_k^2) e_i of Wilson
+/// et al. (1973) at natural coordinates `xi`, mode `3 * i + k`: component
+/// i, bubble along axis k. On a box the Jacobian is constant, so Taylor et
+/// al.'s (1976) centre-Jacobian correction changes nothing and the modes'
+/// strains integrate to zero (the patch test holds).
+fn incompatible_strain_matrix(h: [f64; 3], xi: [f64; 3]) -> [[f64; 9]; 6] {
+    let mut b = [[0.0; 9]; 6];
+    for i in 0..3 {
+        for k in 0..3 {
+            // d/dx_k of (1 - xi_k^2): -2 xi_k * 2 / h_k.
+            let g = -4.0 * xi[k] / h[k];
+            let col = 3 * i + k;
+            // Voigt row of the strain (i, k): normal, or engineering shear.
+            let row = match (i, k) {
+                (a, b) if a == b => a,
+                (1, 2) | (2, 1) => 3,
+                (0, 2) | (2, 0) => 4,
+                _ => 5,
+            };
+            b[row][col] = g;
+        }
+    }
+    b
+}
+
+/// The box element with the 9 incompatible modes of Wilson et al. (1973)
+/// condensed out, K = K_uu - K_ua K_aa^-1 K_au (2x2x2 Gauss, exact here):
+/// still a 24x24 matrix on the 8 corners, but a box under pure bending
+/// deforms with no parasitic shear, where the trilinear brick locks.
+pub fn brick_stiffness_incompatible(h: [f64; 3], youngs: f64, poisson: f64) -> Box<ElementMatrix> {
+    let d = elasticity_matrix(youngs, poisson);
+    let g = 1.0 / 3f64.sqrt();
+    let det_j = h[0] * h[1] * h[2] / 8.0;
+    let mut kua = nalgebra::SMatrix::<f64, 24, 9>::zeros();
+    let mut kaa = nalgebra::SMatrix::<f64, 9, 9>::zeros();
+    let dm = nalgebra::SMatrix::<f64, 6, 6>::from_fn(|i, j| d[i][j]);
+    for gz in [-g, g] {
+        for gy in [-g, g] {
+            for gx in [-g, g] {
+                let b = strain_matrix(&shape_gradients(h, [gx, gy, gz]));
+                let bi = incompatible_strain_matrix(h, [gx, gy, gz]);
+                let bm = nalgebra::SMatrix::<f64, 6, 24>::from_fn(|i, j| b[i][j]);
+                let bim = nalgebra::SMatrix::<f64, 6, 9>::from_fn(|i, j| bi[i][j]);
+                kua += bm.transpose() * dm * bim * det_j;
+                kaa += bim.transpose() * dm * bim * det_j;
+            }
+        }
+    }
+    let kaa_inv = kaa
+        .cholesky()
+        .expect("the incompatible modes' stiffness of a box is positive definite")
+        .inverse();
+    let correction = kua * kaa_inv * kua.transpose();
+    let mut ke = brick_stiffness(h, youngs, poisson);
+    for i in 0..24 {
+        for j in 0..24 {
+            ke[i][j] -= correction[(i, j)];
+        }
+    }
     for i in 0..24 {
         for j in 0..i {
             let m = 0.5 * (ke[i][j] + ke[j][i]);
@@ -222,6 +330,106 @@ mod tests {
             "7th eigenvalue should be clearly positive: {ev:?}"
         );
         assert!(ev.iter().all(|&v| v > -1e-10 * max));
+    }
+
+    #[test]
+    fn incompatible_modes_element_is_symmetric_psd_with_six_rigid_modes() {
+        let ke = brick_stiffness_incompatible([1e-3, 1.5e-3, 0.8e-3], 10e3, 0.45);
+        let m = to_dmatrix(&ke);
+        assert!((&m - m.transpose()).amax() <= 1e-14 * m.amax());
+        let mut ev: Vec<f64> = m
+            .clone()
+            .symmetric_eigen()
+            .eigenvalues
+            .iter()
+            .copied()
+            .collect();
+        ev.sort_by(|a, b| a.total_cmp(b));
+        let max = ev[23];
+        assert_eq!(
+            ev.iter().filter(|&&v| v.abs() < 1e-10 * max).count(),
+            6,
+            "{ev:?}"
+        );
+        assert!(ev[6] > 1e-4 * max && ev[0] > -1e-10 * max, "{ev:?}");
+        // Softer than the trilinear brick, never stiffer: K_tri - K_inc is
+        // K_ua K_aa^-1 K_au, positive semi-definite.
+        let diff = to_dmatrix(&brick_stiffness([1e-3, 1.5e-3, 0.8e-3], 10e3, 0.45)) - m;
+        let dmin = diff.symmetric_eigen().eigenvalues.min();
+        assert!(dmin > -1e-10 * max, "{dmin}");
+    }
+
+    /// Nodal values of the displacement field `f` at the corners of a box
+    /// centred on the origin.
+    fn nodal(h: [f64; 3], f: impl Fn([f64; 3]) -> [f64; 3]) -> [f64; 24] {
+        let mut u = [0.0; 24];
+        for (a, c) in CORNERS.iter().enumerate() {
+            let x = [0, 1, 2].map(|i| (c[i] as f64 - 0.5) * h[i]);
+            u[3 * a..3 * a + 3].copy_from_slice(&f(x));
+        }
+        u
+    }
+
+    fn energy(ke: &ElementMatrix, u: &[f64; 24]) -> f64 {
+        0.5 * (0..24)
+            .map(|i| u[i] * (0..24).map(|j| ke[i][j] * u[j]).sum::<f64>())
+            .sum::<f64>()
+    }
+
+    #[test]
+    fn incompatible_modes_pass_the_patch_test() {
+        // A linear field (constant strain) does not excite the modes: the
+        // nodal forces equal the trilinear brick's to rounding.
+        let h = [2e-3, 1e-3, 3e-3];
+        let (tri, inc) = (
+            brick_stiffness(h, 7e4, 0.3),
+            brick_stiffness_incompatible(h, 7e4, 0.3),
+        );
+        let u = nodal(h, |x| {
+            [
+                1e-3 * x[0] + 2e-3 * x[1] - 1e-3 * x[2],
+                -3e-3 * x[0] + 5e-4 * x[1] + 2e-3 * x[2],
+                4e-4 * x[0] - 1e-3 * x[1] + 3e-3 * x[2],
+            ]
+        });
+        let scale = tri[0][0] * 1e-5;
+        for i in 0..24 {
+            let (a, b): (f64, f64) = (
+                (0..24).map(|j| tri[i][j] * u[j]).sum(),
+                (0..24).map(|j| inc[i][j] * u[j]).sum(),
+            );
+            assert!((a - b).abs() <= 1e-12 * scale, "row {i}: {a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn incompatible_modes_bend_without_shear_locking() {
+        // Pure bending about y at Poisson's ratio 0: u_x = kappa x z with
+        // u_z = -kappa x^2 / 2, whose nodal values are u_x = kappa x z and
+        // a uniform u_z. Exact strain energy: E kappa^2 I / 2 per length,
+        // I = h_y h_z^3 / 12. The trilinear brick adds a parasitic shear
+        // strain kappa x; the incompatible modes carry the missing x^2.
+        let (h, e, kappa) = ([4e-3, 1e-3, 1e-3], 2e5, 3.0);
+        let u = nodal(h, |x| [kappa * x[0] * x[2], 0.0, 0.0]);
+        let exact = e * kappa * kappa * h[1] * h[2].powi(3) / 12.0 / 2.0 * h[0];
+        let inc = energy(&brick_stiffness_incompatible(h, e, 0.0), &u);
+        let tri = energy(&brick_stiffness(h, e, 0.0), &u);
+        assert!((inc - exact).abs() <= 1e-12 * exact, "{inc} vs {exact}");
+        // Trilinear: + G kappa^2 h_x^3 h_y h_z / 24 of shear, 8x here.
+        let shear = e / 2.0 * kappa * kappa * h[0].powi(3) * h[1] * h[2] / 24.0;
+        assert!(
+            (tri - exact - shear).abs() <= 1e-12 * exact,
+            "{tri} vs {}",
+            exact + shear
+        );
+    }
+
+    #[test]
+    fn element_kinds_round_trip_their_names() {
+        for k in [ElementKind::Trilinear, ElementKind::IncompatibleModes] {
+            assert_eq!(ElementKind::from_name(k.name()), Some(k));
+        }
+        assert_eq!(ElementKind::from_name("hex20"), None);
     }
 
     #[test]

@@ -14,6 +14,7 @@
 use anyhow::{bail, Result};
 use serde::Deserialize;
 
+use super::element::ElementKind;
 use crate::model::Material;
 
 /// Relaxed human skeletal muscle, the default material. Young's modulus
@@ -38,6 +39,8 @@ pub struct MaterialTable {
     pub materials: Vec<Material>,
     /// Index into `materials` used for labels without their own entry.
     pub fallback: Option<usize>,
+    /// The brick every element is built of.
+    pub element: ElementKind,
 }
 
 impl MaterialTable {
@@ -46,6 +49,7 @@ impl MaterialTable {
         MaterialTable {
             materials: vec![material],
             fallback: Some(0),
+            element: ElementKind::Trilinear,
         }
     }
 
@@ -122,6 +126,7 @@ impl MaterialTable {
         let table = MaterialTable {
             materials,
             fallback,
+            element: ElementKind::Trilinear,
         };
         table.validate()?;
         Ok(table)

@@ -8,9 +8,10 @@ use sprs::CsMat;
 
 use super::{
     ensure_group, open, write_array_parallel, write_f64_attr, write_f64s_attr, write_rows,
-    write_str_list_attr, write_u64_attr, write_u64s_attr, write_vec, H5Reader, H5Writer,
-    Provenance, SYSTEM,
+    write_str_attr, write_str_list_attr, write_u64_attr, write_u64s_attr, write_vec, H5Reader,
+    H5Writer, Provenance, SYSTEM,
 };
+use crate::fem::element::ElementKind;
 use crate::model::{FemSystem, Material};
 
 /// Write a sparse CSR matrix as a group with `indptr`, `indices`, `data` and
@@ -64,6 +65,7 @@ pub fn write(path: &Path, s: &FemSystem, prov: &Provenance) -> Result<()> {
     write_f64s_attr(f, "voxel_size", &s.voxel_size)?;
     write_f64_attr(f, "alpha", s.alpha)?;
     write_f64_attr(f, "beta", s.beta)?;
+    write_str_attr(f, "element", s.element.name())?;
     let flat: Vec<f64> = s.world_from_grid.iter().flatten().copied().collect();
     f.new_attr::<f64>()
         .shape([4, 4])
@@ -353,6 +355,18 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
     } else {
         crate::geom::affine::IDENTITY
     };
+    // Files written before the attribute (or by other programs) are of
+    // the trilinear brick.
+    let element = if r.has_attr("/", "element") {
+        let name = r.attr_str("/", "element")?;
+        ElementKind::from_name(&name).ok_or_else(|| {
+            r.err(format!(
+                "root attribute element: expected \"trilinear\" or \"incompatible-modes\", found {name:?}"
+            ))
+        })?
+    } else {
+        ElementKind::Trilinear
+    };
     Ok(FemSystem {
         level,
         voxel_size,
@@ -364,6 +378,7 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
         mass,
         alpha,
         beta,
+        element,
         fixed_nodes,
         fixed_dofs,
         loaded_nodes,

@@ -15,7 +15,7 @@ use anyhow::{bail, Result};
 use rayon::prelude::*;
 
 use super::stencil::{self, Band, Lanes, NodeRange};
-use crate::fem::element::{brick_stiffness, ElementMatrix};
+use crate::fem::element::ElementMatrix;
 use crate::model::FemSystem;
 
 /// A node range of an apply: its runs (the band of `stencil`) and, for the
@@ -83,7 +83,10 @@ impl ElementOperator {
         let matrices: Vec<Box<ElementMatrix>> = sys
             .materials
             .iter()
-            .map(|m| brick_stiffness(sys.voxel_size, m.youngs_modulus, m.poisson_ratio))
+            .map(|m| {
+                sys.element
+                    .stiffness(sys.voxel_size, m.youngs_modulus, m.poisson_ratio)
+            })
             .collect();
         if let Some(n) = sys
             .elements
@@ -316,6 +319,7 @@ impl ElementOperator {
 mod tests {
     use super::*;
     use crate::fem::assemble::{assemble, box_level, MaterialTable};
+    use crate::fem::element::{brick_stiffness, ElementKind};
     use crate::model::Material;
 
     fn material(label: u8, e: f64) -> Material {
@@ -332,6 +336,10 @@ mod tests {
     /// inner surfaces too), clamped at z = 0; with two materials split at
     /// x = 4. Nodes z slowest, x fastest, as the hierarchy numbers them.
     fn holed_block(two_materials: bool) -> (FemSystem, MaterialTable) {
+        holed_block_of(two_materials, ElementKind::Trilinear)
+    }
+
+    fn holed_block_of(two_materials: bool, element: ElementKind) -> (FemSystem, MaterialTable) {
         let mut voxels = Vec::new();
         for k in 0..7 {
             for j in 0..8 {
@@ -354,9 +362,13 @@ mod tests {
             MaterialTable {
                 materials: vec![material(1, 1e4), material(2, 7e5)],
                 fallback: None,
+                element,
             }
         } else {
-            MaterialTable::homogeneous(material(1, 3e4))
+            MaterialTable {
+                element,
+                ..MaterialTable::homogeneous(material(1, 3e4))
+            }
         };
         let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
         (sys, table)
@@ -416,7 +428,12 @@ mod tests {
     }
 
     fn check_against_csr(two_materials: bool) {
-        let (sys, _) = holed_block(two_materials);
+        check_against_csr_of(two_materials, ElementKind::Trilinear);
+    }
+
+    fn check_against_csr_of(two_materials: bool, element: ElementKind) {
+        let (sys, _) = holed_block_of(two_materials, element);
+        assert_eq!(sys.element, element);
         let op = ElementOperator::new(&sys).unwrap();
         // Both paths are exercised: the band on interior rows of one
         // material, the element sum on the surfaces and the interface.
@@ -577,6 +594,11 @@ mod tests {
     #[test]
     fn matrix_free_apply_equals_assembled_k_two_materials() {
         check_against_csr(true);
+    }
+
+    #[test]
+    fn matrix_free_apply_equals_assembled_k_of_incompatible_modes() {
+        check_against_csr_of(true, ElementKind::IncompatibleModes);
     }
 
     #[test]

@@ -652,6 +652,7 @@ fn coarse_band_rows_equal_the_assembled_galerkin_rows() {
     let table = MaterialTable {
         materials: vec![soft, stiff],
         fallback: None,
+        element: Default::default(),
     };
     let sys = assemble(&level, &table, 0.0, 0.0).unwrap();
     let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
