@@ -1,5 +1,7 @@
 //! vx-assemble (FEM) and vx-modes.
 
+use std::path::Path;
+
 use crate::util::*;
 use voxsim::fem::assemble::{assemble, box_level, MaterialTable};
 use voxsim::model::Material;
@@ -350,4 +352,144 @@ fn the_incompatible_modes_brick_bends_like_the_fine_level_and_mg_agrees() {
         ],
     )
     .one_line_error(&["bad.h5", "element", "incompatible-modes", "hex20"]);
+}
+
+/// Issue 18's static targets on the phantom as `make muscle` builds it
+/// (segmented slices, its supports, loads, material and brick): every coarse level's
+/// loaded-surface mean displacement against the finest level's, at most
+/// 10 % off at level 4 and 20 % at level 8, shrinking from level 16 on.
+#[test]
+fn coarse_levels_predict_the_finest_static_response() {
+    let d = TestDir::new("mg-levels");
+    let t = "--threads=2";
+    // The pipeline's segmentation of the noisy slices (the ground truth's
+    // smoother surface lets the trilinear brick pass too).
+    let phantom = run(
+        "vx-phantom",
+        &[
+            "muscle",
+            "-o",
+            &d.arg("slices"),
+            "--truth",
+            &d.arg("truth.h5"),
+            t,
+        ],
+    )
+    .ok()
+    .stdout();
+    let field = |name: &str| -> String {
+        phantom
+            .lines()
+            .find_map(|l| l.strip_prefix(name))
+            .unwrap_or_else(|| panic!("vx-phantom printed no {name}: {phantom}"))
+            .trim()
+            .to_string()
+    };
+    let (spacing, seed) = (field("spacing "), field("seed "));
+    run(
+        "vx-segment",
+        &[
+            &d.arg("slices"),
+            "-o",
+            &d.arg("labels.h5"),
+            "--spacing",
+            &spacing,
+            "--seed",
+            &seed,
+            t,
+        ],
+    )
+    .ok();
+    run(
+        "vx-pyramid",
+        &[
+            &d.arg("labels.h5"),
+            "-o",
+            &d.arg("hierarchy.h5"),
+            "--levels",
+            "1,2,4,8,16",
+            "--fixed",
+            "bottom:long:4mm",
+            "--loaded",
+            "top:long:4mm",
+            t,
+        ],
+    )
+    .ok();
+    let material = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/muscle-material.toml");
+    let levels = ["16", "8", "4", "2", "1"];
+    for level in levels {
+        let sys = d.arg(&format!("system_{level}.h5"));
+        run(
+            "vx-assemble",
+            &[
+                &d.arg("hierarchy.h5"),
+                "--level",
+                level,
+                "-o",
+                &sys,
+                "--material",
+                &material.display().to_string(),
+                "--element",
+                "incompatible-modes",
+                t,
+            ],
+        )
+        .ok();
+        let out = d.arg(&format!("static_{level}.h5"));
+        run(
+            "vx-simulate",
+            &[
+                &sys, "--method", "static", "--force", "0,0,1000", "--solver", "auto", "-o", &out,
+                t,
+            ],
+        )
+        .ok();
+    }
+    // vx-compare's measures, as the pipeline's summary reads them: each
+    // level refined to a reference level.
+    let compare = |reference: &str, candidates: &[&str]| -> Vec<(f64, f64)> {
+        let json = d.arg(&format!("compare_{reference}.json"));
+        let mut args = vec![d.arg(&format!("static_{reference}.h5"))];
+        args.extend(candidates.iter().map(|l| d.arg(&format!("static_{l}.h5"))));
+        args.extend([
+            "--hierarchy".into(),
+            d.arg("hierarchy.h5"),
+            "--table".into(),
+            "--json".into(),
+            json.clone(),
+        ]);
+        let args: Vec<&str> = args.iter().map(|a| a.as_str()).collect();
+        run("vx-compare", &args).ok();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        v["candidates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| {
+                (
+                    c["loaded_mean_m"].as_f64().unwrap(),
+                    c["max_rel_l2"].as_f64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    let rows = compare("1", &levels);
+    let fine = rows[4].0;
+    let error: Vec<f64> = rows.iter().map(|r| (r.0 - fine).abs() / fine).collect();
+    let (_, l2_8_vs_2) = compare("2", &["8"])[0];
+    eprintln!(
+        "levels 16 8 4 2 1 against 1: loaded mean {rows:?}, relative error {error:?}; level 8 against 2: {l2_8_vs_2}"
+    );
+    assert!(error[2] <= 0.10, "level 4 off by {:.3}", error[2]);
+    assert!(error[1] <= 0.20, "level 8 off by {:.3}", error[1]);
+    assert!(
+        error[..4].windows(2).all(|e| e[1] < e[0]),
+        "not monotone: {error:?}"
+    );
+    assert!(
+        l2_8_vs_2 <= 0.15,
+        "level 8 refined against level 2: {l2_8_vs_2:.3}"
+    );
 }
