@@ -354,10 +354,13 @@ fn the_incompatible_modes_brick_bends_like_the_fine_level_and_mg_agrees() {
     .one_line_error(&["bad.h5", "element", "incompatible-modes", "hex20"]);
 }
 
-/// Issue 18's static targets on the phantom as `make muscle` builds it
-/// (segmented slices, its supports, loads, material and brick): every coarse level's
-/// loaded-surface mean displacement against the finest level's, at most
-/// 10 % off at level 4 and 20 % at level 8, shrinking from level 16 on.
+/// Issue 18's targets on the phantom as `make muscle` builds it (segmented
+/// slices, its supports, loads, material and brick), in vx-compare's
+/// measures: each level's loaded-surface mean displacement at most 10 % off
+/// level 1's at level 4 and 20 % at level 8, shrinking from level 16 on;
+/// level 8 refined against a level-2 run within 15 % relative L2; the first
+/// 6 frequencies of level 8 within 10 % of level 1's. The trilinear brick
+/// misses the first (10.8 % at level 4).
 #[test]
 fn coarse_levels_predict_the_finest_static_response() {
     let d = TestDir::new("mg-levels");
@@ -492,4 +495,27 @@ fn coarse_levels_predict_the_finest_static_response() {
         l2_8_vs_2 <= 0.15,
         "level 8 refined against level 2: {l2_8_vs_2:.3}"
     );
+    // The first 6 frequencies of level 8 within 10 % of level 1's.
+    let freqs = |level: &str| -> Vec<f64> {
+        let out = d.arg(&format!("modes_{level}.h5"));
+        let sys = d.arg(&format!("system_{level}.h5"));
+        run(
+            "vx-modes",
+            &[&sys, "--modes", "6", "--solver", "auto", "-o", &out, t],
+        )
+        .ok();
+        let m = voxsim::io::modes::read(Path::new(&out)).unwrap();
+        m.eigenvalues
+            .iter()
+            .map(|l| l.sqrt() / std::f64::consts::TAU)
+            .collect()
+    };
+    let (coarse, fine) = (freqs("8"), freqs("1"));
+    let worst = coarse
+        .iter()
+        .zip(&fine)
+        .map(|(c, f)| (c - f).abs() / f)
+        .fold(0.0f64, f64::max);
+    eprintln!("frequencies, Hz: level 8 {coarse:?}, level 1 {fine:?}");
+    assert!(worst <= 0.10, "level 8 frequencies off by {worst:.3}");
 }
