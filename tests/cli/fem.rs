@@ -380,15 +380,10 @@ fn coarse_levels_predict_the_finest_static_response() {
     )
     .ok()
     .stdout();
-    let field = |name: &str| -> String {
-        phantom
-            .lines()
-            .find_map(|l| l.strip_prefix(name))
-            .unwrap_or_else(|| panic!("vx-phantom printed no {name}: {phantom}"))
-            .trim()
-            .to_string()
-    };
-    let (spacing, seed) = (field("spacing "), field("seed "));
+    let (spacing, seed) = (
+        stdout_value(&phantom, "spacing"),
+        stdout_value(&phantom, "seed"),
+    );
     run(
         "vx-segment",
         &[

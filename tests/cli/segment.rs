@@ -22,14 +22,6 @@ fn dice(a: &ndarray::ArrayD<u8>, b: &ndarray::ArrayD<u8>) -> f64 {
     2.0 * i as f64 / s as f64
 }
 
-fn stdout_value(out: &str, key: &str) -> String {
-    out.lines()
-        .find_map(|l| l.strip_prefix(&format!("{key} ")))
-        .unwrap_or_else(|| panic!("no {key} in {out}"))
-        .trim()
-        .to_string()
-}
-
 /// A half-size phantom (70x110x36) with its truth file; returns (spacing, seed).
 fn phantom(t: &TestDir) -> (String, String) {
     phantom_with(t, &[])

@@ -191,3 +191,13 @@ pub fn leftovers(dir: &Path) -> Vec<String> {
         .filter(|n| n.contains(".tmp"))
         .collect()
 }
+
+/// The value after `key ` on its line of a tool's output (vx-phantom's
+/// `spacing` and `seed`).
+pub fn stdout_value(out: &str, key: &str) -> String {
+    out.lines()
+        .find_map(|l| l.strip_prefix(&format!("{key} ")))
+        .unwrap_or_else(|| panic!("no {key} in {out}"))
+        .trim()
+        .to_string()
+}
