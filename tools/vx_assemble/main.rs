@@ -84,23 +84,15 @@ struct FemArgs {
     /// incompatible modes condensed out (incompatible-modes), which does
     /// not lock in bending, so coarse levels stay close to fine ones. Both
     /// are 24x24 on the 8 corners, with the same mass and centre stress.
-    #[arg(long, value_enum, default_value_t = Element::Trilinear)]
-    element: Element,
+    #[arg(long, default_value = "trilinear", value_parser = element_parser())]
+    element: ElementKind,
 }
 
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
-enum Element {
-    Trilinear,
-    IncompatibleModes,
-}
-
-impl From<Element> for ElementKind {
-    fn from(e: Element) -> Self {
-        match e {
-            Element::Trilinear => ElementKind::Trilinear,
-            Element::IncompatibleModes => ElementKind::IncompatibleModes,
-        }
-    }
+/// The library's element names, each mapped back to its kind.
+fn element_parser() -> impl clap::builder::TypedValueParser<Value = ElementKind> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(ElementKind::ALL.map(ElementKind::name))
+        .map(|name| ElementKind::from_name(&name).expect("a listed element name"))
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq)]
@@ -154,7 +146,7 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         }
     }
     let table = MaterialTable {
-        element: args.fem.element.into(),
+        element: args.fem.element,
         ..material_table(&args.fem)?
     };
     let mut inputs = vec![s.input.as_path()];

@@ -86,6 +86,9 @@ pub enum ElementKind {
 }
 
 impl ElementKind {
+    /// Every kind, in the order names are listed to users.
+    pub const ALL: [ElementKind; 2] = [ElementKind::Trilinear, ElementKind::IncompatibleModes];
+
     /// The name in files and on the command line.
     pub fn name(self) -> &'static str {
         match self {
@@ -95,9 +98,7 @@ impl ElementKind {
     }
 
     pub fn from_name(name: &str) -> Option<Self> {
-        [ElementKind::Trilinear, ElementKind::IncompatibleModes]
-            .into_iter()
-            .find(|k| k.name() == name)
+        Self::ALL.into_iter().find(|k| k.name() == name)
     }
 
     /// The element stiffness of a box with edges `h`.
@@ -147,7 +148,12 @@ pub fn brick_stiffness(h: [f64; 3], youngs: f64, poisson: f64) -> Box<ElementMat
             }
         }
     }
-    // Symmetrize exactly (removes rounding asymmetry of the sum).
+    symmetrize(&mut ke);
+    ke
+}
+
+/// Make `ke` exactly symmetric (removes the rounding asymmetry of its sums).
+fn symmetrize(ke: &mut ElementMatrix) {
     for i in 0..24 {
         for j in 0..i {
             let m = 0.5 * (ke[i][j] + ke[j][i]);
@@ -155,7 +161,6 @@ pub fn brick_stiffness(h: [f64; 3], youngs: f64, poisson: f64) -> Box<ElementMat
             ke[j][i] = m;
         }
     }
-    ke
 }
 
 /// Strains (6 x 9) of the 9 incompatible modes (1 - xi_k^2) e_i of Wilson
@@ -217,13 +222,7 @@ pub fn brick_stiffness_incompatible(h: [f64; 3], youngs: f64, poisson: f64) -> B
             ke[i][j] -= correction[(i, j)];
         }
     }
-    for i in 0..24 {
-        for j in 0..i {
-            let m = 0.5 * (ke[i][j] + ke[j][i]);
-            ke[i][j] = m;
-            ke[j][i] = m;
-        }
-    }
+    symmetrize(&mut ke);
     ke
 }
 
@@ -426,7 +425,7 @@ mod tests {
 
     #[test]
     fn element_kinds_round_trip_their_names() {
-        for k in [ElementKind::Trilinear, ElementKind::IncompatibleModes] {
+        for k in ElementKind::ALL {
             assert_eq!(ElementKind::from_name(k.name()), Some(k));
         }
         assert_eq!(ElementKind::from_name("hex20"), None);

@@ -360,8 +360,13 @@ fn read_parts(r: &H5Reader) -> Result<FemSystem> {
     let element = if r.has_attr("/", "element") {
         let name = r.attr_str("/", "element")?;
         ElementKind::from_name(&name).ok_or_else(|| {
+            let known: Vec<String> = ElementKind::ALL
+                .iter()
+                .map(|k| format!("{:?}", k.name()))
+                .collect();
             r.err(format!(
-                "root attribute element: expected \"trilinear\" or \"incompatible-modes\", found {name:?}"
+                "root attribute element: expected {}, found {name:?}",
+                known.join(" or ")
             ))
         })?
     } else {
