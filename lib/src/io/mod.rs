@@ -1071,6 +1071,28 @@ fn check_attribute_message(d: &[u8]) -> std::result::Result<(), String> {
     if !(1..=2).contains(&ds_version) || rank > 32 {
         return Err(format!("dataspace version {ds_version} rank {rank}"));
     }
+    // HDF5 reads datatype size x elements bytes of value after the
+    // dataspace without checking them against the message (a flipped high
+    // byte of a string's size crashed it).
+    let dims_at = ds_at + if ds_version == 1 { 8 } else { 4 };
+    let rank = rank as usize;
+    if dims_at + 8 * rank > ds_at + space {
+        return Err("its dataspace is shorter than its rank".into());
+    }
+    let elements = (0..rank).try_fold(1u64, |n, i| {
+        let at = dims_at + 8 * i;
+        n.checked_mul(u64::from_le_bytes(d[at..at + 8].try_into().unwrap()))
+    });
+    let element_size = u32::from_le_bytes(d[dt_at + 4..dt_at + 8].try_into().unwrap()) as u64;
+    let value_at = (ds_at + pad(space, version)) as u64;
+    let fits = elements
+        .and_then(|n| n.checked_mul(element_size))
+        .is_some_and(|bytes| element_size > 0 && value_at + bytes <= d.len() as u64);
+    if !fits {
+        return Err(format!(
+            "its value ({element_size}-byte elements) does not fit the message"
+        ));
+    }
     Ok(())
 }
 
