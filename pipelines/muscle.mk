@@ -130,6 +130,12 @@ DYN_FORCE ?= 0,0,1000
 DYN_LOCAL_LEVELS ?= 8 4 2
 DYN_FINE ?= 2
 DYN_SIM_FLAGS ?= --scenario $(MUSCLE_CONFIG)
+# Direct integration: Newmark's average acceleration, second order and
+# without numerical damping, at the scenario's accuracy step (dt from the
+# level's modes; vx-simulate prints the estimated time-discretization
+# error). DYN_SCHEME=seed is the paper's eqs. 15-18: first order, it damps
+# the response it does not resolve (docs/dynamics.md, "Time step").
+DYN_SCHEME ?= newmark
 
 force_vec = $(shell echo "$(FORCE_DIR)" | awk -F, -v f=$(1) '{printf "%.9g,%.9g,%.9g", $$1*f, $$2*f, $$3*f}')
 
@@ -140,8 +146,8 @@ ifeq ($(METHOD),modal)
 $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
 	$(MT) $(SIMULATE) $< --method modal --modes $(word 2,$^) --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
 else
-$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
-	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
+$(MUSCLE_OUT)/global_s$(DYN_COARSE).h5: $(MUSCLE_OUT)/system_$(DYN_COARSE).h5 $(MUSCLE_OUT)/modes_$(DYN_COARSE).h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/global,SIMULATE METHOD DYN_FORCE DYN_SCHEME DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method direct --scheme $(DYN_SCHEME) --modes $(word 2,$^) --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
 endif
 
 $(MUSCLE_OUT)/local_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_OUT)/modes_region_%.h5 \
@@ -154,8 +160,8 @@ $(MUSCLE_OUT)/refined_s%.h5: $(MUSCLE_OUT)/global_s$(DYN_COARSE).h5 $(MUSCLE_HIE
 		$(MUSCLE_OUT)/system_%.h5 $$(call settings,$(MUSCLE_OUT)/.settings/refine,REFINE) | tools
 	$(MT) $(REFINE) $< --hierarchy $(word 2,$^) --to $* --system $(word 3,$^) -o $@
 
-$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/direct,SIMULATE DYN_FORCE DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
-	$(MT) $(SIMULATE) $< --method direct --scheme seed --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
+$(MUSCLE_OUT)/direct_s%.h5: $(MUSCLE_OUT)/system_%.h5 $(MUSCLE_OUT)/modes_%.h5 $(MUSCLE_CONFIG) $$(call settings,$(MUSCLE_OUT)/.settings/direct,SIMULATE DYN_FORCE DYN_SCHEME DYN_SIM_FLAGS MUSCLE_SOLVER) | tools
+	$(MT) $(SIMULATE) $< --method direct --scheme $(DYN_SCHEME) --modes $(word 2,$^) --force $(DYN_FORCE) --solver $(MUSCLE_SOLVER) $(DYN_SIM_FLAGS) -o $@
 
 $(MUSCLE_OUT)/compare_s$(DYN_FINE).txt: $(MUSCLE_OUT)/direct_s$(DYN_FINE).h5 \
 		$(MUSCLE_OUT)/refined_s$(DYN_FINE).h5 $$(call settings,$(MUSCLE_OUT)/.settings/compare,COMPARE) | tools

@@ -33,6 +33,22 @@ for s in "$out"/springs.h5; do
   echo '```'
   echo
 done
+# How each direct run chose its step, and the scheme's estimated
+# time-discretization error there (docs/dynamics.md, "Time step").
+steps=""
+for t in "$out"/global_s*.h5 "$out"/direct_s*.h5; do
+  [ -f "$t" ] || continue
+  line=$("$info" "$t" | sed -n 's#^  /:\(dt\|scheme\|time_step_rule\|time_step_modes\|time_step_error_estimate\) = #\1=#p' | tr '\n' ' ')
+  steps="$steps$(basename "$t"): $line"$'\n'
+done
+if [ -n "$steps" ]; then
+  echo "## Time steps of the direct runs"
+  echo
+  echo '```'
+  printf '%s' "$steps"
+  echo '```'
+  echo
+fi
 for c in "$out"/compare_*.txt; do
   [ -f "$c" ] || continue
   echo "## Refined coarse vs simulated fine: $(basename "$c")"

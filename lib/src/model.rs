@@ -309,6 +309,25 @@ pub struct SpringSystem {
     pub loaded_nodes: Vec<u32>,
 }
 
+/// How a run's time step was chosen (trajectory attributes).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TimeStepReport {
+    /// s.
+    pub dt: f64,
+    /// "given" (seconds from the flag, the scenario or the default) or
+    /// "accuracy" (from the modes).
+    pub rule: String,
+    /// The accuracy rule's omega dt bound, the modes it resolved and their
+    /// share of the loads' static displacement (NaN for modal runs, which
+    /// resolve every mode).
+    pub omega_dt: Option<f64>,
+    pub modes: usize,
+    pub covered: f64,
+    /// Estimated time-discretization error of the scheme (relative, max
+    /// over frames, mass norm over the given modes).
+    pub error_estimate: Option<f64>,
+}
+
 /// Vibration modes (schema `voxsim/modes`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Modes {

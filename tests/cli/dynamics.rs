@@ -415,3 +415,111 @@ fn refine_is_exact_for_linear_fields_and_identity_on_the_same_level() {
     .one_line_error(&["--to 4", "levels"]);
     assert!(!d.join("x.h5").exists());
 }
+
+/// Issue 18's accuracy step: `--dt accuracy` fits the step to the frame
+/// interval from the modes, the run records it, and the printed estimate
+/// of the scheme's time-discretization error matches the error measured
+/// against modal superposition with every mode (exact in time for a step
+/// load), for Newmark and for the seed scheme.
+#[test]
+fn the_accuracy_step_and_its_error_estimate_match_an_exact_modal_run() {
+    let d = TestDir::new("simulate-accuracy");
+    let sys = write_block(&d, "sys.h5");
+    let modes = d.arg("m.h5");
+    // 48 free nodes: 144 DOFs; 140 modes leave out only a trace of the
+    // response (with 60, the error of the unresolved rest is missing from
+    // the estimate: 1.7 % against 2.2 % measured).
+    run("vx-modes", &[&sys, "-o", &modes, "--modes", "140"]).ok();
+    let common = [
+        "--force",
+        "0.01,0,0.02",
+        "--duration",
+        "0.05",
+        "--frame-interval",
+        "0.0025",
+    ];
+    let exact = d.arg("exact.h5");
+    let mut args = vec![
+        &sys[..],
+        "--method",
+        "modal",
+        "--modes",
+        &modes,
+        "--dt",
+        "1e-4",
+    ];
+    args.extend(common);
+    args.extend(["-o", &exact]);
+    run("vx-simulate", &args).ok();
+    let measured_and_estimated = |scheme: &str, dt: &str, out: &str| -> (f64, f64, String) {
+        let path = d.arg(out);
+        let mut args = vec![&sys[..], "--scheme", scheme, "--modes", &modes, "--dt", dt];
+        args.extend(common);
+        args.extend(["-o", &path]);
+        let r = run("vx-simulate", &args).ok();
+        let text = r.stdout();
+        let estimate: f64 = text
+            .split("at this step: ")
+            .nth(1)
+            .and_then(|s| s.split(" %").next())
+            .unwrap_or_else(|| panic!("no estimate in {text}"))
+            .parse()
+            .unwrap();
+        let cmp = run("vx-compare", &[&exact, &path, "--table"]).ok().stdout();
+        let row: Vec<&str> = cmp.lines().nth(1).unwrap().split('\t').collect();
+        (row[2].parse::<f64>().unwrap(), estimate / 100.0, text)
+    };
+    let (measured, estimate, text) = measured_and_estimated("newmark", "accuracy", "nm.h5");
+    assert!(text.contains("for accuracy: omega dt <= 0.2"), "{text}");
+    let t = read(&d.arg("nm.h5"));
+    assert_eq!(t.frames.len(), 21);
+    assert!(t
+        .frames
+        .iter()
+        .enumerate()
+        .all(|(i, f)| (f.time - 0.0025 * i as f64).abs() < 1e-12));
+    let f = hdf5::File::open(d.arg("nm.h5")).unwrap();
+    let rule: hdf5::types::VarLenUnicode = f.attr("time_step_rule").unwrap().read_scalar().unwrap();
+    assert_eq!(rule.as_str(), "accuracy");
+    let dt: f64 = f.attr("dt").unwrap().read_scalar().unwrap();
+    // 0.2 / (2 pi 123.3 Hz) = 2.58e-4 s for mode 2 (the rule's last),
+    // fitted to 10 steps per frame.
+    assert!(
+        dt <= 2.6e-4 && (0.0025 / dt - (0.0025 / dt).round()).abs() < 1e-9,
+        "{dt}"
+    );
+    let recorded: f64 = f
+        .attr("time_step_error_estimate")
+        .unwrap()
+        .read_scalar()
+        .unwrap();
+    assert!((recorded - estimate).abs() < 1e-4, "{recorded} {estimate}");
+    for (m, e) in [
+        (measured, estimate),
+        (
+            measured_and_estimated("seed", "1e-4", "seed.h5").0,
+            measured_and_estimated("seed", "1e-4", "seed.h5").1,
+        ),
+    ] {
+        assert!(m > 1e-3, "a visible error: {m}");
+        eprintln!("estimate {e} against measured {m}");
+        assert!(
+            (e - m).abs() < 0.15 * m,
+            "estimate {e} against measured {m}"
+        );
+    }
+    // The rule needs the modes.
+    run(
+        "vx-simulate",
+        &[
+            &sys,
+            "--dt",
+            "accuracy",
+            "--force",
+            "0,0,1",
+            "-o",
+            &d.arg("x.h5"),
+        ],
+    )
+    .usage_error(&["--modes"]);
+}

@@ -4,6 +4,7 @@ use anyhow::Context as _;
 use voxsim::dynamics::direct::{self, Output, Scheme};
 use voxsim::dynamics::scenario::{Overrides, Scenario};
 use voxsim::dynamics::solvers::{self, IterativeSettings, SolverKind};
+use voxsim::dynamics::timestep;
 use voxsim::dynamics::{FrameSink, LoadSet};
 use voxsim::io::trajectory::TrajectoryWriter;
 use voxsim::model::{Frame, Precision, StressField, TrajectoryHeader};
@@ -35,6 +36,7 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
         dt: s.dt,
         duration: s.duration,
         frame_every: s.frame_every,
+        frame_interval: s.frame_interval,
         force: args.force,
     })?;
     if args.alpha.is_some() {
@@ -50,9 +52,13 @@ fn load_scenario(args: &Args) -> anyhow::Result<Scenario> {
 pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let s = &args.shared;
     let method = args.method.name();
+    if args.method == Method::Static && args.modes.is_some() {
+        voxsim_cli::usage_bail!(
+            "--modes applies to --method modal and direct (found --method static)"
+        );
+    }
     if args.method != Method::Modal {
         for (flag, given) in [
-            ("--modes", args.modes.is_some()),
             ("--static-correction", args.static_correction),
             ("--region", args.region),
             ("--base", args.base.is_some()),
@@ -77,7 +83,12 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     if args.method == Method::Modal && args.modes.is_none() {
         voxsim_cli::usage_bail!("--method modal needs --modes MODES.h5 (from vx-modes)");
     }
-    let sc = load_scenario(args)?;
+    let mut sc = load_scenario(args)?;
+    if sc.accuracy.is_some() && args.method != Method::Static && args.modes.is_none() {
+        voxsim_cli::usage_bail!(
+            "dt = accuracy (--dt or the scenario) chooses the step from the modes the loads excite: give --modes MODES.h5 (vx-modes of this system), or dt in seconds"
+        );
+    }
     // K is read only for the direct solver; multigrid checks some of its
     // rows against the matrix-free K.
     let (mut sys, k_rows) = voxsim::io::system::read_without_stiffness(&s.input, 256)?;
@@ -120,12 +131,6 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
         precision,
         with_velocity: s.with_velocity,
     };
-    let frames = if args.method == Method::Static {
-        1
-    } else {
-        sc.steps() / sc.frame_every.max(1) + 1
-    };
-    voxsim::io::trajectory::check_space(&s.output, &header, frames)?;
     let iterative = IterativeSettings {
         tol: args.tol,
         max_iter: args.max_iter,
@@ -146,6 +151,39 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             "no loads, gravity or initial motion: the body stays at rest (give --force FX,FY,FZ)"
         );
     }
+    let modes = match &args.modes {
+        Some(p) => Some(modal::ModesInput::read(p, &sys, &free, &s.input)?),
+        None => None,
+    };
+    let step = if args.method == Method::Static {
+        None
+    } else {
+        let direct_scheme = (args.method == Method::Direct).then_some(scheme);
+        let basis = modes.as_ref().map(|m| &m.basis);
+        let plan = timestep::plan(
+            &free,
+            basis,
+            &loads,
+            &mut sc,
+            direct_scheme,
+            solver.factorizer(),
+        )
+        .with_context(|| match &modes {
+            Some(m) => format!("{} (modes {})", s.input.display(), m.path.display()),
+            None => s.input.display().to_string(),
+        })?;
+        print!("{}", plan.summary());
+        for w in plan.warnings() {
+            log::warn!("{w}");
+        }
+        Some(plan.report)
+    };
+    let frames = if args.method == Method::Static {
+        1
+    } else {
+        sc.steps() / sc.frame_every.max(1) + 1
+    };
+    voxsim::io::trajectory::check_space(&s.output, &header, frames)?;
     let mut inputs: Vec<&std::path::Path> = vec![&s.input];
     for p in [&s.scenario, &args.modes, &args.base, &args.hierarchy]
         .into_iter()
@@ -157,6 +195,9 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     let factorizer = solver.factorizer();
     let mut writer = TrajectoryWriter::create_with(&s.output, &header, &prov, s.write_options()?)?;
     writer.set_geometry(&sys.nodes, &sys.elements)?;
+    if let Some(step) = &step {
+        writer.set_time_step(step)?;
+    }
     let mut sink = WriterSink(writer);
     let stress_fn =
         |u: &[[f64; 3]]| voxsim::fem::element::von_mises_per_element(&sys, u.as_flattened());
@@ -178,9 +219,14 @@ pub fn simulate(args: &Args, ctx: &Context) -> anyhow::Result<()> {
             direct::simulate(&free, &loads, &sc, scheme, factorizer, out, &mut sink)
                 .with_context(|| s.input.display().to_string())?,
         ),
-        Method::Modal => Some(modal::run(
-            args, &sys, &free, &loads, &sc, factorizer, out, &mut sink,
-        )?),
+        Method::Modal => {
+            let modes = modes.as_ref().ok_or_else(|| {
+                voxsim_cli::usage_err!("--method modal needs --modes MODES.h5 (from vx-modes)")
+            })?;
+            Some(modal::run(
+                args, &sys, &free, modes, &loads, &sc, factorizer, out, &mut sink,
+            )?)
+        }
     };
     bar.finish_and_clear();
     let report = solver.report();

@@ -8,9 +8,43 @@ use voxsim::dynamics::direct::Output;
 use voxsim::dynamics::modal::{self, ModalBasis, ModalSettings};
 use voxsim::dynamics::scenario::Scenario;
 use voxsim::dynamics::{Factorizer, FrameSink, FreeSystem, LoadSet, RunStats};
-use voxsim::model::{FemSystem, Trajectory};
+use voxsim::model::{FemSystem, Modes, Trajectory};
 
 use crate::Args;
+
+/// The modes of --modes read, and mapped on the free system.
+pub struct ModesInput {
+    pub path: PathBuf,
+    pub modes: Modes,
+    pub basis: ModalBasis,
+}
+
+impl ModesInput {
+    /// Read `path`, checked to be of the system's level.
+    pub fn read(
+        path: &std::path::Path,
+        sys: &FemSystem,
+        free: &FreeSystem,
+        system_path: &std::path::Path,
+    ) -> anyhow::Result<Self> {
+        let modes = voxsim::io::modes::read(path)?;
+        if modes.level != sys.level {
+            bail!(
+                "{}: modes of level {}, but {} is level {}",
+                path.display(),
+                modes.level,
+                system_path.display(),
+                sys.level
+            );
+        }
+        let basis = ModalBasis::new(&modes, free).with_context(|| path.display().to_string())?;
+        Ok(ModesInput {
+            path: path.to_path_buf(),
+            modes,
+            basis,
+        })
+    }
+}
 
 /// Superpose the modes of --modes under the loads.
 #[allow(clippy::too_many_arguments)]
@@ -18,6 +52,7 @@ pub fn run(
     args: &Args,
     sys: &FemSystem,
     free: &FreeSystem,
+    input: &ModesInput,
     loads: &LoadSet,
     sc: &Scenario,
     factorizer: &dyn Factorizer,
@@ -25,26 +60,13 @@ pub fn run(
     sink: &mut dyn FrameSink,
 ) -> anyhow::Result<RunStats> {
     let s = &args.shared;
-    let modes_path = args.modes.as_ref().ok_or_else(|| {
-        voxsim_cli::usage_err!("--method modal needs --modes MODES.h5 (from vx-modes)")
-    })?;
-    let modes = voxsim::io::modes::read(modes_path)?;
-    if args.region && modes.region_nodes.is_none() {
+    if args.region && input.modes.region_nodes.is_none() {
         voxsim_cli::usage_bail!(
             "--region: {} holds modes of the whole mesh; compute region modes with vx-modes --region",
-            modes_path.display()
+            input.path.display()
         );
     }
-    if modes.level != sys.level {
-        bail!(
-            "{}: modes of level {}, but {} is level {}",
-            modes_path.display(),
-            modes.level,
-            s.input.display(),
-            sys.level
-        );
-    }
-    let basis = ModalBasis::new(&modes, free).with_context(|| modes_path.display().to_string())?;
+    let basis = &input.basis;
     let base_traj = match &args.base {
         Some(p) => Some(load_base(p, sys, args.hierarchy.as_ref())?),
         None => None,
@@ -60,7 +82,7 @@ pub fn run(
         .as_ref()
         .map(|f| f as &(dyn Fn(f64) -> Vec<[f64; 3]> + Sync));
     modal::simulate(
-        free, &basis, loads, sc, settings, factorizer, base, out, sink,
+        free, basis, loads, sc, settings, factorizer, base, out, sink,
     )
     .with_context(|| s.input.display().to_string())
 }

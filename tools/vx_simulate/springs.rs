@@ -62,10 +62,15 @@ pub struct SpringArgs {
 
 impl SpringArgs {
     /// The flags as scenario values (they override the file's).
-    fn as_scenario(&self, shared: &SimShared) -> SpringScenario {
-        SpringScenario {
+    fn as_scenario(&self, shared: &SimShared) -> Result<SpringScenario> {
+        if shared.frame_interval.is_some() {
+            voxsim_cli::usage_bail!(
+                "--frame-interval applies to FEM systems; a mass-spring lattice takes --frames (4 ms apart) or --frame-every"
+            );
+        }
+        Ok(SpringScenario {
             scheme: shared.scheme.clone(),
-            dt: shared.dt,
+            dt: shared.dt_seconds()?,
             duration: shared.duration,
             frame_every: shared.frame_every,
             frames: self.frames,
@@ -80,7 +85,7 @@ impl SpringArgs {
             restitution: self.restitution,
             friction: self.friction,
             ground: self.ground.map(|g| matches!(g, Switch::On)),
-        }
+        })
     }
 }
 
@@ -106,7 +111,7 @@ fn explain(e: anyhow::Error, flags: &SpringScenario, file: Option<&Path>) -> any
 /// Simulate the lattice in `shared.input` and write the trajectory.
 pub fn run(shared: &SimShared, args: &SpringArgs, ctx: &Context) -> Result<()> {
     let file = shared.scenario.as_deref();
-    let flags = args.as_scenario(shared);
+    let flags = args.as_scenario(shared)?;
     let request = match file {
         Some(p) => SpringScenario::read(p)?.overlay(&flags),
         None => flags.clone(),

@@ -510,10 +510,11 @@ mod tests {
     fn scenario(dt: f64, duration: f64, every: usize, force: Option<[f64; 3]>) -> Scenario {
         Scenario::default()
             .with_overrides(&Overrides {
-                dt: Some(dt),
+                dt: Some(crate::dynamics::scenario::StepSpec::Seconds(dt)),
                 duration: Some(duration),
                 frame_every: Some(every),
                 force,
+                ..Default::default()
             })
             .unwrap()
     }

@@ -13,6 +13,7 @@ pub mod modal;
 pub mod muscle;
 pub mod scenario;
 pub mod solvers;
+pub mod timestep;
 
 use anyhow::{bail, Result};
 use rayon::prelude::*;
@@ -348,7 +349,38 @@ pub fn static_frame(
 #[cfg(test)]
 pub(crate) mod testing {
     //! Small systems with known answers.
+    use super::FreeSystem;
     use crate::model::{FemSystem, Material};
+
+    /// All modes of a small free system by a dense symmetric eigensolve.
+    pub fn all_modes(fs: &FreeSystem) -> crate::model::Modes {
+        let n = fs.n();
+        let mut d = nalgebra::DMatrix::<f64>::zeros(n, n);
+        for (v, (i, j)) in fs.k_csr().unwrap().iter() {
+            d[(i, j)] = v / (fs.m[i] * fs.m[j]).sqrt();
+        }
+        let eig = d.symmetric_eigen();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        let ndof = 3 * fs.n_nodes;
+        let mut vectors = ndarray::Array2::zeros((n, ndof));
+        for (r, &c) in order.iter().enumerate() {
+            for f in 0..n {
+                vectors[[r, fs.free[f]]] = eig.eigenvectors[(f, c)] / fs.m[f].sqrt();
+            }
+        }
+        crate::model::Modes {
+            level: 1,
+            eigenvalues: order.iter().map(|&c| eig.eigenvalues[c]).collect(),
+            vectors,
+            residuals: vec![0.0; n],
+            sigma: 0.0,
+            region_nodes: None,
+            iterations: 0,
+            operations: 0,
+            method: "dense".into(),
+        }
+    }
 
     /// A chain of `n` masses along x (3 DOFs per node, spring in every
     /// component) fixed at node 0, loaded at the last node: a 1-D bar.

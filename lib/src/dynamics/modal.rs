@@ -489,48 +489,18 @@ pub fn simulate(
 mod tests {
     use super::super::direct::{self, Scheme};
     use super::super::scenario::{Law, Load, Overrides};
-    use super::super::testing::chain;
+    use super::super::testing::{all_modes, chain};
     use super::super::{no_stress, DenseCholesky};
     use super::*;
-    use ndarray::Array2;
-
-    /// All modes of a small free system by a dense symmetric eigensolve.
-    fn all_modes(fs: &FreeSystem) -> Modes {
-        let n = fs.n();
-        let mut d = nalgebra::DMatrix::<f64>::zeros(n, n);
-        for (v, (i, j)) in fs.k_csr().unwrap().iter() {
-            d[(i, j)] = v / (fs.m[i] * fs.m[j]).sqrt();
-        }
-        let eig = d.symmetric_eigen();
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
-        let ndof = 3 * fs.n_nodes;
-        let mut vectors = Array2::zeros((n, ndof));
-        for (r, &c) in order.iter().enumerate() {
-            for f in 0..n {
-                vectors[[r, fs.free[f]]] = eig.eigenvectors[(f, c)] / fs.m[f].sqrt();
-            }
-        }
-        Modes {
-            level: 1,
-            eigenvalues: order.iter().map(|&c| eig.eigenvalues[c]).collect(),
-            vectors,
-            residuals: vec![0.0; n],
-            sigma: 0.0,
-            region_nodes: None,
-            iterations: 0,
-            operations: 0,
-            method: "dense".into(),
-        }
-    }
 
     fn scenario(dt: f64, duration: f64, every: usize, force: Option<[f64; 3]>) -> Scenario {
         Scenario::default()
             .with_overrides(&Overrides {
-                dt: Some(dt),
+                dt: Some(crate::dynamics::scenario::StepSpec::Seconds(dt)),
                 duration: Some(duration),
                 frame_every: Some(every),
                 force,
+                ..Default::default()
             })
             .unwrap()
     }

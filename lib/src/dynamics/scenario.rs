@@ -15,10 +15,16 @@ use super::muscle::MuscleParams;
 pub struct Scenario {
     /// Simulated time, s.
     pub duration: f64,
-    /// Time step, s.
+    /// Time step, s (a placeholder until [`Scenario::set_accuracy_dt`]
+    /// when `accuracy` is set).
     pub dt: f64,
-    /// Write every n-th step as a frame (frame 0 is the initial state).
+    /// Write every n-th step as a frame (frame 0 is the initial state);
+    /// derived from `frame_interval` when that is given.
     pub frame_every: usize,
+    /// Time between frames, s: frames independent of the step.
+    pub frame_interval: Option<f64>,
+    /// Choose dt from the modes the loads excite (`dt = "accuracy"`).
+    pub accuracy: Option<AccuracyRule>,
     /// Gravity acceleration (x, y, z), m/s^2, applied as the body force M g.
     pub gravity: [f64; 3],
     /// Rayleigh damping override (alpha 1/s, beta s); `None` keeps the
@@ -170,12 +176,43 @@ impl Law {
     }
 }
 
+/// How dt is chosen for accuracy (docs/dynamics.md, "Time step"): the
+/// lowest modes that together carry `share` of the loads' static
+/// displacement (squared mass norm) are resolved with `omega dt <= omega_dt`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AccuracyRule {
+    pub omega_dt: f64,
+    pub share: f64,
+    /// Then halve the step until the scheme's estimated
+    /// time-discretization error is at most this (relative; direct
+    /// integration only).
+    pub time_error: Option<f64>,
+}
+
+impl Default for AccuracyRule {
+    fn default() -> Self {
+        AccuracyRule {
+            omega_dt: 0.2,
+            share: 0.9,
+            time_error: None,
+        }
+    }
+}
+
+/// A time step as given: seconds, or chosen for accuracy from the modes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum StepSpec {
+    Seconds(f64),
+    Accuracy,
+}
+
 /// Values given on the command line; each replaces the file's value.
 #[derive(Debug, Clone, Default)]
 pub struct Overrides {
-    pub dt: Option<f64>,
+    pub dt: Option<StepSpec>,
     pub duration: Option<f64>,
     pub frame_every: Option<usize>,
+    pub frame_interval: Option<f64>,
     /// A step load (total N on the loaded nodes from t = 0) replacing the
     /// file's loads.
     pub force: Option<[f64; 3]>,
@@ -188,6 +225,8 @@ impl Default for Scenario {
             duration: 0.21,
             dt: 1e-3,
             frame_every: 10,
+            frame_interval: None,
+            accuracy: None,
             gravity: [0.0; 3],
             alpha: None,
             beta: None,
@@ -203,26 +242,76 @@ impl Scenario {
         let raw: RawScenario =
             toml::from_str(text).map_err(|e| anyhow!("{origin}: {}", one_line(&e.to_string())))?;
         raw.into_scenario()
-            .and_then(|s| s.validate().map(|()| s))
+            .and_then(|mut s| s.fit_frames().map(|()| s))
             .with_context(|| origin.to_string())
     }
 
     /// Apply command-line values, then validate.
     pub fn with_overrides(mut self, o: &Overrides) -> Result<Self> {
-        if let Some(dt) = o.dt {
-            self.dt = dt;
+        match o.dt {
+            Some(StepSpec::Seconds(dt)) => {
+                self.dt = dt;
+                self.accuracy = None;
+            }
+            Some(StepSpec::Accuracy) => {
+                self.accuracy.get_or_insert_with(AccuracyRule::default);
+            }
+            None => {}
         }
         if let Some(d) = o.duration {
             self.duration = d;
         }
         if let Some(n) = o.frame_every {
             self.frame_every = n;
+            self.frame_interval = None;
+        }
+        if let Some(fi) = o.frame_interval {
+            self.frame_interval = Some(fi);
         }
         if let Some(f) = o.force {
             self.loads = vec![Load::step_total(f)];
         }
-        self.validate()?;
+        self.fit_frames()?;
         Ok(self)
+    }
+
+    /// Validate, and derive `frame_every` from `frame_interval` (which must
+    /// then be a whole number of steps of a given dt).
+    fn fit_frames(&mut self) -> Result<()> {
+        self.validate()?;
+        let Some(fi) = self.frame_interval else {
+            return Ok(());
+        };
+        if self.accuracy.is_some() {
+            // Placeholder until the step is chosen.
+            return self.set_accuracy_dt(self.dt.min(fi));
+        }
+        let n = (fi / self.dt).round().max(1.0);
+        if (n * self.dt - fi).abs() > 1e-9 * fi {
+            bail!(
+                "frame_interval (--frame-interval) {fi} s: expected a whole number of time steps of dt = {} s (or dt = \"accuracy\", which fits the step to the frames)",
+                self.dt
+            );
+        }
+        self.frame_every = n as usize;
+        Ok(())
+    }
+
+    /// Use the longest step not above `dt_max` that divides the frame
+    /// interval (when one is given; else `dt_max` itself).
+    pub fn set_accuracy_dt(&mut self, dt_max: f64) -> Result<()> {
+        if !(dt_max.is_finite() && dt_max > 0.0) {
+            bail!("time step for accuracy: expected a positive step, found {dt_max} s");
+        }
+        match self.frame_interval {
+            Some(fi) => {
+                let n = (fi / dt_max * (1.0 - 1e-12)).ceil().max(1.0);
+                self.dt = fi / n;
+                self.frame_every = n as usize;
+            }
+            None => self.dt = dt_max,
+        }
+        self.validate()
     }
 
     /// Check ranges; messages name the option / key.
@@ -241,6 +330,24 @@ impl Scenario {
         }
         if self.frame_every == 0 {
             bail!("frame_every (--frame-every): expected at least 1, found 0");
+        }
+        if let Some(fi) = self.frame_interval {
+            if !(fi.is_finite() && fi > 0.0) {
+                bail!("frame_interval (--frame-interval): expected a positive time in seconds, found {fi}");
+            }
+        }
+        if let Some(r) = self.accuracy {
+            if !(r.omega_dt.is_finite() && r.omega_dt > 0.0 && r.omega_dt <= 2.0) {
+                bail!(
+                    "omega_dt: expected a number in (0, 2] (radians per step), found {}",
+                    r.omega_dt
+                );
+            }
+            if let Some(e) = r.time_error {
+                if !(e.is_finite() && e > 0.0 && e < 1.0) {
+                    bail!("time_error: expected a relative error in (0, 1), found {e}");
+                }
+            }
         }
         if self.steps() > 100_000_000 {
             bail!(
@@ -309,13 +416,24 @@ fn one_line(s: &str) -> String {
 #[serde(deny_unknown_fields)]
 struct RawScenario {
     duration: Option<f64>,
-    dt: Option<f64>,
+    dt: Option<RawDt>,
     frame_every: Option<usize>,
+    frame_interval: Option<f64>,
+    omega_dt: Option<f64>,
+    time_error: Option<f64>,
     gravity: Option<[f64; 3]>,
     damping: Option<RawDamping>,
     initial: Option<RawInitial>,
     #[serde(default)]
     load: Vec<RawLoad>,
+}
+
+/// `dt = 1e-4` or `dt = "accuracy"`.
+#[derive(Deserialize, Debug)]
+#[serde(untagged)]
+enum RawDt {
+    Seconds(f64),
+    Word(String),
 }
 
 #[derive(Deserialize, Debug, Default)]
@@ -393,10 +511,38 @@ impl RawScenario {
                     .with_context(|| format!("[[load]] number {}", i + 1))
             })
             .collect::<Result<Vec<_>>>()?;
+        if self.frame_every.is_some() && self.frame_interval.is_some() {
+            bail!("frame_every and frame_interval: give one (frames every n steps, or every so many seconds)");
+        }
+        let (dt, accuracy) = match self.dt {
+            None => (d.dt, None),
+            Some(RawDt::Seconds(dt)) => (dt, None),
+            Some(RawDt::Word(w)) if w == "accuracy" => (
+                d.dt,
+                Some(AccuracyRule {
+                    omega_dt: self.omega_dt.unwrap_or(AccuracyRule::default().omega_dt),
+                    time_error: self.time_error,
+                    ..AccuracyRule::default()
+                }),
+            ),
+            Some(RawDt::Word(w)) => {
+                bail!("dt: expected a time step in seconds or \"accuracy\", found {w:?}")
+            }
+        };
+        for (key, given) in [
+            ("omega_dt", self.omega_dt.is_some()),
+            ("time_error", self.time_error.is_some()),
+        ] {
+            if given && accuracy.is_none() {
+                bail!("{key}: applies to dt = \"accuracy\" only");
+            }
+        }
         let s = Scenario {
             duration: self.duration.unwrap_or(d.duration),
-            dt: self.dt.unwrap_or(d.dt),
+            dt,
             frame_every: self.frame_every.unwrap_or(d.frame_every),
+            frame_interval: self.frame_interval,
+            accuracy,
             gravity: self.gravity.unwrap_or(d.gravity),
             alpha: damping.alpha,
             beta: damping.beta,
@@ -741,7 +887,7 @@ mod tests {
         )
         .unwrap();
         let o = Overrides {
-            dt: Some(0.002),
+            dt: Some(StepSpec::Seconds(0.002)),
             force: Some([0.0, 0.0, 500.0]),
             ..Default::default()
         };
@@ -750,9 +896,48 @@ mod tests {
         assert_eq!(s.loads, vec![Load::step_total([0.0, 0.0, 500.0])]);
         assert!(Scenario::default()
             .with_overrides(&Overrides {
-                dt: Some(-1.0),
+                dt: Some(StepSpec::Seconds(-1.0)),
                 ..Default::default()
             })
             .is_err());
+    }
+
+    #[test]
+    fn frame_interval_fixes_frame_times_whatever_the_step() {
+        let s = Scenario::from_toml("dt = 2.5e-4\nframe_interval = 0.01\n", "s").unwrap();
+        assert_eq!((s.frame_every, s.steps()), (40, 840));
+        let e = Scenario::from_toml("dt = 3e-3\nframe_interval = 0.01\n", "s").unwrap_err();
+        assert!(format!("{e:#}").contains("whole number"), "{e:#}");
+        let e = Scenario::from_toml("frame_every = 5\nframe_interval = 0.01\n", "s").unwrap_err();
+        assert!(format!("{e:#}").contains("give one"), "{e:#}");
+        // The accuracy step is the longest one below the bound that divides
+        // the frame interval: 0.01 / 0.0003 = 33.3, so 34 steps per frame.
+        let mut s = Scenario::from_toml(
+            "dt = \"accuracy\"\nomega_dt = 0.1\nframe_interval = 0.01\n",
+            "s",
+        )
+        .unwrap();
+        assert_eq!(s.accuracy.unwrap().omega_dt, 0.1);
+        s.set_accuracy_dt(3e-4).unwrap();
+        assert_eq!(s.frame_every, 34);
+        assert!((s.dt - 0.01 / 34.0).abs() < 1e-18 && s.dt <= 3e-4);
+        assert_eq!(s.steps(), 21 * 34);
+        // A flag's number replaces the file's rule.
+        let s = s
+            .with_overrides(&Overrides {
+                dt: Some(StepSpec::Seconds(1e-3)),
+                ..Default::default()
+            })
+            .unwrap();
+        assert_eq!((s.accuracy, s.frame_every), (None, 10));
+        for bad in [
+            "dt = \"fast\"\n",
+            "omega_dt = 0.2\n",
+            "time_error = 0.05\n",
+            "dt = \"accuracy\"\nomega_dt = 3\n",
+            "dt = \"accuracy\"\ntime_error = 2\n",
+        ] {
+            assert!(Scenario::from_toml(bad, "s").is_err(), "{bad}");
+        }
     }
 }

@@ -282,6 +282,27 @@ impl TrajectoryWriter {
         Ok(())
     }
 
+    /// Record how the time step was chosen: `dt` (s), `time_step_rule`
+    /// ("given" or "accuracy"), the accuracy rule's `omega_dt`, resolved
+    /// modes and their share of the static displacement, and the estimated
+    /// time-discretization error.
+    pub fn set_time_step(&mut self, step: &crate::model::TimeStepReport) -> Result<()> {
+        let f = &self.out.file;
+        super::write_f64_attr(f, "dt", step.dt)?;
+        write_str_attr(f, "time_step_rule", &step.rule)?;
+        if let Some(w) = step.omega_dt {
+            super::write_f64_attr(f, "time_step_omega_dt", w)?;
+            write_u64_attr(f, "time_step_modes", step.modes as u64)?;
+            if step.covered.is_finite() {
+                super::write_f64_attr(f, "time_step_displacement_share", step.covered)?;
+            }
+        }
+        if let Some(e) = step.error_estimate {
+            super::write_f64_attr(f, "time_step_error_estimate", e)?;
+        }
+        Ok(())
+    }
+
     /// Store the rest geometry (for the XDMF sidecar and self-contained files).
     pub fn set_geometry(&mut self, nodes: &[[f64; 3]], elements: &[[u32; 8]]) -> Result<()> {
         if nodes.len() != self.header.n_nodes || elements.len() != self.header.n_elements {
