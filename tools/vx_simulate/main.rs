@@ -32,6 +32,9 @@ acceleration, the default; seed: the paper's eqs. 15-18; central: explicit, refu
 its stability limit); --method modal superposes the modes of --modes (closed form for step \
 loads from rest, exact piecewise-linear recurrence otherwise; --static-correction adds the \
 truncated modes' static part; region modes animate only their region on top of --base).\n\n\
+Time step: a direct run given --modes prints its scheme's estimated time-discretization error; \
+--dt accuracy (or dt = \"accuracy\" in the scenario) chooses the step from those modes, fitted to \
+--frame-interval (docs/dynamics.md, \"Time step\").\n\n\
 Loads: --force FX,FY,FZ is a step of that total force (N) on the loaded nodes from t = 0; a \
 --scenario TOML file gives ramps, sinusoids, tables, Stern's muscle force, gravity, damping and \
 initial conditions (docs/formats.md). Flags override the file.\n\n\
@@ -50,7 +53,9 @@ struct Args {
     /// the scenario's loads.
     #[arg(long, value_name = "FX,FY,FZ", allow_hyphen_values = true, value_parser = voxsim_cli::vec3)]
     force: Option<[f64; 3]>,
-    /// voxsim/modes file for --method modal.
+    /// voxsim/modes file of this system: the modes --method modal
+    /// superposes; for --method direct, the modes the time step is chosen
+    /// from (--dt accuracy) and its error estimated over.
     #[arg(long, value_name = "MODES")]
     modes: Option<PathBuf>,
     /// Add the mode-acceleration static correction for truncated modes.

@@ -31,7 +31,7 @@ pub struct SimShared {
     #[arg(long)]
     pub scheme: Option<String>,
     /// Time step, s, or `accuracy` (FEM with --modes: resolve the modes
-    /// that carry 90 % of the loads' static strain energy with omega dt <=
+    /// that carry 90 % of the loads' static displacement with omega dt <=
     /// 0.2, fitted to the frame interval; docs/dynamics.md) [default: FEM
     /// 1e-3 (or the scenario's); springs: the scheme's recommended stable
     /// step, shortened to divide the 4 ms frame interval].
