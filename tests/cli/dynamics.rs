@@ -522,4 +522,21 @@ fn the_accuracy_step_and_its_error_estimate_match_an_exact_modal_run() {
         ],
     )
     .usage_error(&["--modes"]);
+    // A given dt must divide the frame interval.
+    run(
+        "vx-simulate",
+        &[
+            &sys,
+            "--dt",
+            "3e-4",
+            "--frame-interval",
+            "0.001",
+            "--force",
+            "0,0,1",
+            "-o",
+            &d.arg("x.h5"),
+        ],
+    )
+    .one_line_error(&["frame_interval", "whole number"]);
+    assert!(!d.join("x.h5").exists());
 }

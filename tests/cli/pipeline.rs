@@ -52,6 +52,8 @@ fn demo_pipelines_run_and_rerun_incrementally() {
         "frequency",
         "refined_s2",
         "render/global_s8.gif",
+        "Time steps of the direct runs",
+        "time_step_rule=\"accuracy\"",
     ] {
         assert!(
             summary.contains(needle),

@@ -31,6 +31,12 @@
 //! dropped (measured on the level-2 phantom: 1-2 PCG iterations a step
 //! while the space fills, rising to 11 after). The default capacity is
 //! therefore large: 256 vectors, fewer where they would pass 1 GiB.
+//!
+//! The basis stays in f64 although its two reads per solve are a large
+//! part of a Newmark step's cost: stored in f32, the earlier solutions lie
+//! in its span only to 1e-7, and a 1e-8 solve needs iterations again
+//! (measured at the phantom's level 1: 2,860 PCG iterations over 210 steps
+//! against 377).
 
 use std::time::Instant;
 
