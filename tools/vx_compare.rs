@@ -59,6 +59,17 @@ fn try_main(args: Args, _ctx: &Context) -> anyhow::Result<()> {
         Some(h) => Some(voxsim::io::hierarchy::read(h)?),
         None => None,
     };
+    // A run whose step dominates its error compares time steps, not models.
+    for path in std::iter::once(&args.reference).chain(&args.candidates) {
+        let step = voxsim::io::trajectory::read_time_step(path)?;
+        if let Some(e) = step.and_then(|s| s.error_estimate).filter(|&e| e > 0.05) {
+            log::warn!(
+                "{}: its scheme's estimated time-discretization error is {:.0} % (time_step_error_estimate): differences up to that size measure the time step, not the model",
+                path.display(),
+                100.0 * e
+            );
+        }
+    }
     let mut rows = Vec::new();
     for path in &args.candidates {
         let mut cand = voxsim::io::trajectory::read(path)?;

@@ -102,6 +102,10 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     };
     let mut writer = TrajectoryWriter::create(&args.output, &header, &prov)?;
     writer.set_geometry(&level.nodes, &level.elements)?;
+    // The frames keep their times, so the coarse run's step is theirs.
+    if let Some(step) = voxsim::io::trajectory::read_time_step(&args.input)? {
+        writer.set_time_step(&step)?;
+    }
     let bar = ctx.progress(reader.n_frames() as u64, "refine");
     for i in 0..reader.n_frames() {
         let mut frame = reader.frame(i)?;

@@ -465,8 +465,12 @@ fn the_accuracy_step_and_its_error_estimate_match_an_exact_modal_run() {
             .unwrap_or_else(|| panic!("no estimate in {text}"))
             .parse()
             .unwrap();
-        let cmp = run("vx-compare", &[&exact, &path, "--table"]).ok().stdout();
-        let row: Vec<&str> = cmp.lines().nth(1).unwrap().split('\t').collect();
+        let cmp = run("vx-compare", &[&exact, &path, "--table"]).ok();
+        // vx-compare warns where the step dominates a run's error (> 5 %).
+        let warned = cmp.stderr().contains("measure the time step");
+        assert_eq!(warned, estimate > 5.0, "{}", cmp.stderr());
+        let table = cmp.stdout();
+        let row: Vec<&str> = table.lines().nth(1).unwrap().split('\t').collect();
         (row[2].parse::<f64>().unwrap(), estimate / 100.0, text)
     };
     let (measured, estimate, text) = measured_and_estimated("newmark", "accuracy", "nm.h5");

@@ -800,6 +800,36 @@ pub fn read_header(path: &Path) -> Result<TrajectoryHeader> {
     Ok(TrajectoryReader::open(path)?.header)
 }
 
+/// How the trajectory's time step was chosen ([`TrajectoryWriter::set_time_step`]);
+/// None for files without a `dt` attribute (static runs, older files).
+pub fn read_time_step(path: &Path) -> Result<Option<crate::model::TimeStepReport>> {
+    let r = open(path, TRAJECTORY)?;
+    if !r.has_attr("/", "dt") {
+        return Ok(None);
+    }
+    let opt_f64 = |name: &str| -> Result<Option<f64>> {
+        r.has_attr("/", name)
+            .then(|| r.attr_f64("/", name))
+            .transpose()
+    };
+    Ok(Some(crate::model::TimeStepReport {
+        dt: r.attr_f64("/", "dt")?,
+        rule: if r.has_attr("/", "time_step_rule") {
+            r.attr_str("/", "time_step_rule")?
+        } else {
+            "given".into()
+        },
+        omega_dt: opt_f64("time_step_omega_dt")?,
+        modes: if r.has_attr("/", "time_step_modes") {
+            r.attr_u64("/", "time_step_modes")? as usize
+        } else {
+            0
+        },
+        covered: opt_f64("time_step_displacement_share")?.unwrap_or(f64::NAN),
+        error_estimate: opt_f64("time_step_error_estimate")?,
+    }))
+}
+
 /// Number of frames.
 pub fn n_frames(path: &Path) -> Result<usize> {
     Ok(TrajectoryReader::open(path)?.n_frames())
