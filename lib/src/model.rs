@@ -328,6 +328,20 @@ pub struct TimeStepReport {
     pub error_estimate: Option<f64>,
 }
 
+impl TimeStepReport {
+    /// A step chosen by the accuracy rule (no estimate yet).
+    pub fn accuracy(dt: f64, omega_dt: f64, modes: usize, covered: f64) -> Self {
+        TimeStepReport {
+            dt,
+            rule: "accuracy".into(),
+            omega_dt: Some(omega_dt),
+            modes,
+            covered,
+            error_estimate: None,
+        }
+    }
+}
+
 /// Vibration modes (schema `voxsim/modes`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Modes {

@@ -92,33 +92,20 @@ pub fn plan(
                 bail!("no mode with a positive frequency to choose dt = \"accuracy\" from; give dt in seconds");
             }
             sc.set_accuracy_dt(rule.omega_dt / omega)?;
-            plan.report = TimeStepReport {
-                dt: sc.dt,
-                rule: "accuracy".into(),
-                omega_dt: Some(rule.omega_dt),
-                modes: basis.k(),
-                covered: f64::NAN,
-                error_estimate: None,
-            };
+            plan.report = TimeStepReport::accuracy(sc.dt, rule.omega_dt, basis.k(), f64::NAN);
         }
         plan.steps = sc.steps();
         plan.frame_every = sc.frame_every;
         return Ok(plan);
     };
-    let ml = ModalLoads::new(sys, basis, loads, sc, factorizer)?;
+    let mut ml = ModalLoads::new(sys, basis, loads);
     if let Some(rule) = sc.accuracy {
+        ml.compute_shares(sys, basis, loads, sc, factorizer)?;
         let choice = ml.choose_dt(rule)?;
         sc.set_accuracy_dt(choice.dt_max)?;
         plan.energy_covered = ml.energy_fraction[..choice.modes].iter().sum();
         plan.choice = Some(choice);
-        plan.report = TimeStepReport {
-            dt: sc.dt,
-            rule: "accuracy".into(),
-            omega_dt: Some(rule.omega_dt),
-            modes: choice.modes,
-            covered: choice.covered,
-            error_estimate: None,
-        };
+        plan.report = TimeStepReport::accuracy(sc.dt, rule.omega_dt, choice.modes, choice.covered);
     }
     let error = match sc.accuracy.and_then(|r| r.time_error) {
         Some(target) => {
@@ -239,18 +226,32 @@ pub struct StepChoice {
 }
 
 impl ModalLoads {
-    /// Project the loads (and a static pre-deformation's force) of `sc` on
-    /// `basis`; the static compliance takes one solve with K.
-    pub fn new(
+    /// Project the loads on `basis`; the shares stay empty until
+    /// [`ModalLoads::compute_shares`] (the estimate does not need them).
+    pub fn new(sys: &FreeSystem, basis: &ModalBasis, loads: &LoadSet) -> Self {
+        ModalLoads {
+            omega: basis.omega.clone(),
+            shapes: loads.shapes.iter().map(|f| basis.project(f)).collect(),
+            laws: loads.laws.clone(),
+            energy_fraction: Vec::new(),
+            displacement_fraction: Vec::new(),
+            alpha: sys.alpha,
+            beta: sys.beta,
+        }
+    }
+
+    /// Each mode's share of the static response to the loads of `sc` at
+    /// their largest magnitudes (and a static pre-deformation's force):
+    /// one solve with K.
+    pub fn compute_shares(
+        &mut self,
         sys: &FreeSystem,
         basis: &ModalBasis,
         loads: &LoadSet,
         sc: &Scenario,
         factorizer: &dyn Factorizer,
-    ) -> Result<Self> {
-        let shapes: Vec<Vec<f64>> = loads.shapes.iter().map(|f| basis.project(f)).collect();
-        // The loads at their largest magnitudes (sampled at up to 100,000
-        // instants of the run), plus the pluck force: what deforms the body.
+    ) -> Result<()> {
+        // The loads sampled at up to 100,000 instants of the run.
         let samples = sc.steps().clamp(1, 100_000);
         let mut f = vec![0.0; sys.n()];
         for (shape, law) in loads.shapes.iter().zip(&loads.laws) {
@@ -278,39 +279,23 @@ impl ModalLoads {
             (0.0, 0.0)
         };
         let p = basis.project(&f);
-        let energy_fraction = basis
-            .omega
-            .iter()
-            .zip(&p)
-            .map(|(&w, &p)| {
-                if compliance > 0.0 && w > 0.0 {
-                    p * p / (w * w) / compliance
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        let displacement_fraction = basis
-            .omega
-            .iter()
-            .zip(&p)
-            .map(|(&w, &p)| {
-                if mass_norm2 > 0.0 && w > 0.0 {
-                    p * p / w.powi(4) / mass_norm2
-                } else {
-                    0.0
-                }
-            })
-            .collect();
-        Ok(ModalLoads {
-            displacement_fraction,
-            omega: basis.omega.clone(),
-            shapes,
-            laws: loads.laws.clone(),
-            energy_fraction,
-            alpha: sys.alpha,
-            beta: sys.beta,
-        })
+        // (phi_i^T F)^2 / omega_i^power of the total.
+        let shares = |power: i32, total: f64| -> Vec<f64> {
+            self.omega
+                .iter()
+                .zip(&p)
+                .map(|(&w, &p)| {
+                    if total > 0.0 && w > 0.0 {
+                        p * p / w.powi(power) / total
+                    } else {
+                        0.0
+                    }
+                })
+                .collect()
+        };
+        self.energy_fraction = shares(2, compliance);
+        self.displacement_fraction = shares(4, mass_norm2);
+        Ok(())
     }
 
     /// The accuracy rule: resolve the lowest modes carrying `rule.share`
@@ -480,7 +465,9 @@ mod tests {
             })
             .unwrap();
         let loads = LoadSet::new(&fs, &sc).unwrap();
-        let ml = ModalLoads::new(&fs, &basis, &loads, &sc, &DenseCholesky).unwrap();
+        let mut ml = ModalLoads::new(&fs, &basis, &loads);
+        ml.compute_shares(&fs, &basis, &loads, &sc, &DenseCholesky)
+            .unwrap();
         (fs, ml, sc)
     }
 
