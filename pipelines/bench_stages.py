@@ -226,6 +226,23 @@ def root_attr(path, name):
     return float(p.stdout) if p.returncode == 0 else None
 
 
+def slow_mode(ctx, record, sysf, level):
+    """The V-cycle's slowest error on a system (lib/examples/mg_slow_mode):
+    its convergence factor and how many nodes hold half of its energy."""
+    exe = os.path.join(ctx["examples"], "mg_slow_mode")
+    if not os.path.exists(exe):
+        return None
+    p = subprocess.run([exe, sysf], capture_output=True, text=True, env=dict(os.environ, RAYON_NUM_THREADS="2"))
+    objs = list(json_objects(p.stdout)) if p.returncode == 0 else []
+    if not objs:
+        record("mg_slow_mode.failed", p.returncode, "", level, note=p.stderr.strip()[-300:])
+        return None
+    o = objs[0]
+    record("mg_slow_mode.factor", o["factor"], "", level, note="stationary V-cycle A-norm reduction of its slowest error")
+    record("mg_slow_mode.nodes_half_energy", o["nodes_half_energy"], "", level, note="fewest fine nodes holding half of that error's energy")
+    return o
+
+
 def large_case(ctx, record, run_timed, scale, fit_exponent, levels):
     """The muscle phantom at --scale SCALE (0.5: 280x440x142, its finest
     level ~2.8M DOF): setup plus one static mg solve, its peak RSS and PCG
@@ -255,6 +272,7 @@ def large_case(ctx, record, run_timed, scale, fit_exponent, levels):
     record("large.static_mg.peak_rss", rss, "MiB")
     if out["iterations"] is not None:
         record("large.static_mg.iterations", out["iterations"], "")
+    out["slow_mode"] = slow_mode(ctx, record, sysf, "large")
     # Growth from the phantom's levels 4, 2, 1 to this case.
     xs, ys, its = [], [], []
     for s in (4, 2, 1):
@@ -342,6 +360,7 @@ def run(ctx, record, run_timed, run_records, fit_exponent):
             sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "--solver", "mg", "-o", w(ctx, f"static_mg_{s}.h5")] + q, runs)
             row["static_mg_s"], row["static_mg_rss"] = sec, rss
             record("static_solve_mg", sec, "s", level=s)
+            row["slow_mode"] = slow_mode(ctx, record, sysf, s)
             record("static_solve_mg.peak_rss", rss, "MiB", level=s)
             record("ratio.static_direct_over_mg", row["static_s"] / sec, "", level=s)
             sec, rss, _ = run_timed([tool(ctx, "vx-modes"), sysf, "--modes", "20", "--solver", "mg", "-o", w(ctx, f"modes_mg_{s}.h5")] + q, r)
@@ -489,6 +508,14 @@ def report(result, t):
                 f"Static 1000 N by mg, whole process (read, hierarchy, one PCG solve to 1e-8): {big['static_mg_s']:.1f} s, peak RSS {big['static_mg_rss']:.0f} MiB (issue target: within 8 GB), "
                 f"{big['iterations'] or 0:.0f} PCG iterations against {its} at levels 4, 2, 1 (growth {100 * big.get('iteration_growth', float('nan')):.0f} %, target at most 30 %); "
                 f"time ~ nodes^{big.get('exponent', float('nan')):.2f} over levels 4, 2, 1 and this case (target at most 1.15)."]
+        modes = [(str(lv), t["levels"].get(lv, {}).get("slow_mode")) for lv in (4, 2, 1)] + [("large", big.get("slow_mode"))]
+        modes = [(lv, o) for lv, o in modes if o]
+        if modes:
+            out += ["", "Where the V-cycle is weak (lib/examples/mg_slow_mode: the cycle run as a stationary iteration, its slowest error after 30 steps; "
+                    "a clamped block gives a factor under 0.3):", "",
+                    "| level | convergence factor | nodes holding half its energy | node holding most (grid index) |", "|---|---|---|---|"]
+            for lv, o in modes:
+                out.append(f"| {lv} | {o['factor']:.2f} | {o['nodes_half_energy']} of {o['nodes']:,} | {o['top_node_grid']} |")
     out += ["", "## Where the FEM time goes, per level (in-library, 2 threads)", "",
             "| voxel size | free DOF | nnz(K) | assembly s | ordering s | symbolic s | numeric s | nnz(L) | factor GFLOP | GFLOP/s | one solve s | 20 modes s | of which solves s | OP x |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -253,6 +253,41 @@ pub struct MgSolver {
     pub setup_seconds: f64,
 }
 
+/// The V-cycle's slowest error, from [`MgSolver::slowest_error`].
+#[derive(Debug, Clone)]
+pub struct SlowError {
+    /// A-norm reduction of the last stationary step: approaches the
+    /// cycle's convergence factor from below.
+    pub factor: f64,
+    /// The error, A-normalized (full DOF vector).
+    pub error: Vec<f64>,
+    /// Its energy e_i^T (A e)_i per fine node (sums to 1).
+    pub node_energy: Vec<f64>,
+}
+
+impl SlowError {
+    /// The fewest nodes that hold `fraction` of the energy, largest first.
+    pub fn nodes_holding(&self, fraction: f64) -> Vec<usize> {
+        let mut order: Vec<usize> = (0..self.node_energy.len()).collect();
+        order.sort_by(|&a, &b| {
+            self.node_energy[b]
+                .total_cmp(&self.node_energy[a])
+                .then(a.cmp(&b))
+        });
+        let total: f64 = self.node_energy.iter().sum();
+        let mut acc = 0.0;
+        let mut out = Vec::new();
+        for k in order {
+            if acc >= fraction * total {
+                break;
+            }
+            acc += self.node_energy[k];
+            out.push(k);
+        }
+        out
+    }
+}
+
 /// What one solve did.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct SolveStats {
@@ -661,6 +696,49 @@ impl MgSolver {
     /// z = B r, one V-cycle on the fine level (full DOF vectors).
     pub fn precondition(&self, r: &[f64], z: &mut [f64]) {
         self.vcycle(0, r, z);
+    }
+
+    /// The error the V-cycle reduces least: `iterations` steps of the
+    /// stationary iteration e <- (I - B A) e from a fixed start, each
+    /// normalized in the A norm. Where PCG needs more iterations than the
+    /// bulk of the lattice explains, this says where the cycle is weak.
+    pub fn slowest_error(&self, iterations: usize) -> SlowError {
+        let n = self.ndof(0);
+        let free = &self.hier.fine.free;
+        let mut e: Vec<f64> = pseudo_random(n, 7)
+            .into_iter()
+            .zip(free)
+            .map(|(v, &f)| if f { v } else { 0.0 })
+            .collect();
+        let (mut ae, mut z) = (vec![0.0; n], vec![0.0; n]);
+        let mut factor = 0.0;
+        for it in 0..=iterations {
+            self.apply(0, &e, &mut ae);
+            let norm = dot(&e, &ae).sqrt();
+            if norm == 0.0 || !norm.is_finite() {
+                break;
+            }
+            if it > 0 {
+                // The previous e had A norm 1.
+                factor = norm;
+            }
+            e.iter_mut().chain(ae.iter_mut()).for_each(|v| *v /= norm);
+            if it == iterations {
+                break;
+            }
+            self.precondition(&ae, &mut z);
+            axpy(-1.0, &z, &mut e);
+        }
+        let node_energy = e
+            .chunks_exact(3)
+            .zip(ae.chunks_exact(3))
+            .map(|(e, a)| e[0] * a[0] + e[1] * a[1] + e[2] * a[2])
+            .collect();
+        SlowError {
+            factor,
+            error: e,
+            node_energy,
+        }
     }
 
     /// Solve (a K + b M) x = rhs on the full DOF vectors (zero at fixed

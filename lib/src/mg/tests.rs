@@ -58,22 +58,23 @@ fn top_load(sys: &FemSystem) -> Vec<f64> {
     f
 }
 
+/// Keep the voxels (and their elements) of a box level that `keep` picks.
+fn keep_voxels(level: &mut crate::model::Level, keep: impl Fn(&[i32; 3]) -> bool) {
+    let kept: Vec<bool> = level.voxels.iter().map(&keep).collect();
+    let mut k = kept.iter();
+    level.voxels.retain(|_| *k.next().unwrap());
+    let mut k = kept.iter();
+    level.elements.retain(|_| *k.next().unwrap());
+    level.material.truncate(level.elements.len());
+    level.intensity.truncate(level.elements.len());
+}
+
 /// A fork clamped at z = 0: two prongs two cells wide on a base two cells
 /// tall, a one-cell slot between them (x = 2, z >= 2), so coarse nodes at
 /// the slot are doubled.
 pub(super) fn fork() -> FemSystem {
     let mut level = box_level([5, 2, 8], [1e-3; 3]);
-    let keep: Vec<bool> = level
-        .voxels
-        .iter()
-        .map(|v| !(v[0] == 2 && v[2] >= 2))
-        .collect();
-    let mut k = keep.iter();
-    level.voxels.retain(|_| *k.next().unwrap());
-    let mut k = keep.iter();
-    level.elements.retain(|_| *k.next().unwrap());
-    level.material.truncate(level.elements.len());
-    level.intensity.truncate(level.elements.len());
+    keep_voxels(&mut level, |v| !(v[0] == 2 && v[2] >= 2));
     level.fixed_nodes = (0..level.nodes.len() as u32)
         .filter(|&n| level.node_grid[n as usize][2] == 0)
         .collect();
@@ -740,4 +741,56 @@ fn the_smoothed_interval_follows_the_poisson_ratio() {
     let own = iterations(MgSettings::for_materials(&sys.materials));
     let generic = iterations(MgSettings::default());
     assert!(own < generic, "{own} iterations against {generic}");
+}
+
+/// A clamped 8^3 block, with or without a one-voxel column six voxels
+/// tall standing on a corner of its top.
+fn block_with_spike(spike: bool) -> FemSystem {
+    let mut level = box_level([8, 8, 14], [1e-3; 3]);
+    keep_voxels(&mut level, |v| {
+        v[2] < 8 || (spike && v[0] == 0 && v[1] == 0)
+    });
+    // The box's empty upper nodes are fixed with the clamped base.
+    let mut used = vec![false; level.nodes.len()];
+    level
+        .elements
+        .iter()
+        .flatten()
+        .for_each(|&n| used[n as usize] = true);
+    level.fixed_nodes = (0..level.nodes.len() as u32)
+        .filter(|&n| level.node_grid[n as usize][2] == 0 || !used[n as usize])
+        .collect();
+    assemble(&level, &MaterialTable::homogeneous(material(1e5)), 0.0, 0.0).unwrap()
+}
+
+#[test]
+fn the_slowest_error_of_the_cycle_sits_on_a_slender_spike() {
+    let slow = |spike| {
+        let sys = block_with_spike(spike);
+        let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
+        let solver = MgSolver::new(hier, 1.0, 0.0, 1e-8, 100).unwrap();
+        (sys, solver.slowest_error(40))
+    };
+    let (_, plain) = slow(false);
+    let (sys, spiked) = slow(true);
+    assert!(
+        plain.factor < 0.3,
+        "factor {:.3} on the plain block",
+        plain.factor
+    );
+    // Measured 0.82: the column's bending is a low-energy error that the
+    // smoother barely touches and the coarse trilinear cells represent
+    // too stiffly.
+    assert!(
+        spiked.factor > 0.6,
+        "factor {:.3} with the spike",
+        spiked.factor
+    );
+    let on_spike = spiked
+        .nodes_holding(0.5)
+        .iter()
+        .all(|&n| sys.nodes[n][2] > 8e-3 - 1e-9);
+    assert!(on_spike, "half the slow error's energy is not on the spike");
+    let total: f64 = spiked.node_energy.iter().sum();
+    assert!((total - 1.0).abs() < 1e-9, "energy sums to {total}");
 }
