@@ -491,8 +491,8 @@ fn central(
 
 #[cfg(test)]
 mod tests {
-    use super::super::scenario::{Initial, Overrides};
-    use super::super::testing::chain;
+    use super::super::scenario::Initial;
+    use super::super::testing::{chain, scenario};
     use super::super::{no_stress, static_solve, DenseCholesky};
     use super::*;
 
@@ -505,18 +505,6 @@ mod tests {
         };
         simulate(sys, &loads, sc, scheme, &DenseCholesky, out, &mut frames)?;
         Ok(frames)
-    }
-
-    fn scenario(dt: f64, duration: f64, every: usize, force: Option<[f64; 3]>) -> Scenario {
-        Scenario::default()
-            .with_overrides(&Overrides {
-                dt: Some(crate::dynamics::scenario::StepSpec::Seconds(dt)),
-                duration: Some(duration),
-                frame_every: Some(every),
-                force,
-                ..Default::default()
-            })
-            .unwrap()
     }
 
     fn total(e: &Energy) -> f64 {

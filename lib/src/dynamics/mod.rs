@@ -382,6 +382,25 @@ pub(crate) mod testing {
         }
     }
 
+    /// A scenario of `dt` steps over `duration`, a frame every `every`
+    /// steps, with an optional constant force on the loaded nodes.
+    pub fn scenario(
+        dt: f64,
+        duration: f64,
+        every: usize,
+        force: Option<[f64; 3]>,
+    ) -> super::scenario::Scenario {
+        super::scenario::Scenario::default()
+            .with_overrides(&super::scenario::Overrides {
+                dt: Some(super::scenario::StepSpec::Seconds(dt)),
+                duration: Some(duration),
+                frame_every: Some(every),
+                force,
+                ..Default::default()
+            })
+            .unwrap()
+    }
+
     /// A chain of `n` masses along x (3 DOFs per node, spring in every
     /// component) fixed at node 0, loaded at the last node: a 1-D bar.
     pub fn chain(n: usize, k: f64, m: f64, alpha: f64, beta: f64) -> FemSystem {

@@ -488,22 +488,10 @@ pub fn simulate(
 #[cfg(test)]
 mod tests {
     use super::super::direct::{self, Scheme};
-    use super::super::scenario::{Law, Load, Overrides};
-    use super::super::testing::{all_modes, chain};
+    use super::super::scenario::{Law, Load};
+    use super::super::testing::{all_modes, chain, scenario};
     use super::super::{no_stress, DenseCholesky};
     use super::*;
-
-    fn scenario(dt: f64, duration: f64, every: usize, force: Option<[f64; 3]>) -> Scenario {
-        Scenario::default()
-            .with_overrides(&Overrides {
-                dt: Some(crate::dynamics::scenario::StepSpec::Seconds(dt)),
-                duration: Some(duration),
-                frame_every: Some(every),
-                force,
-                ..Default::default()
-            })
-            .unwrap()
-    }
 
     fn out() -> Output<'static> {
         Output {

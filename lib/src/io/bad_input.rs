@@ -65,12 +65,7 @@ pub(crate) fn check_reader<T>(
 
     let shape = copy_with(good, "bad-shape.h5", |f| {
         f.unlink(victim).unwrap();
-        let (parent, name) = victim.rsplit_once('/').unwrap_or(("", victim));
-        let g = if parent.is_empty() {
-            f.as_group().unwrap()
-        } else {
-            f.group(parent).unwrap()
-        };
+        let (g, name) = parent_of(f, victim);
         g.new_dataset::<f64>().shape((2, 7)).create(name).unwrap();
     });
     expect_err(&shape, &[victim.trim_start_matches('/')]);
@@ -80,12 +75,7 @@ pub(crate) fn check_reader<T>(
         let shape = ds.shape();
         drop(ds);
         f.unlink(victim).unwrap();
-        let (parent, name) = victim.rsplit_once('/').unwrap_or(("", victim));
-        let g = if parent.is_empty() {
-            f.as_group().unwrap()
-        } else {
-            f.group(parent).unwrap()
-        };
+        let (g, name) = parent_of(f, victim);
         g.new_dataset_builder()
             .empty::<hdf5::types::VarLenUnicode>()
             .shape(shape)
@@ -137,4 +127,15 @@ fn trajectory_reader_refuses_bad_files() {
     )
     .unwrap();
     check_reader(&p, TRAJECTORY, "displacement", trajectory::read);
+}
+
+/// The group holding dataset `path` of `f`, and the dataset's own name.
+fn parent_of<'a>(f: &hdf5::File, path: &'a str) -> (hdf5::Group, &'a str) {
+    let (parent, name) = path.rsplit_once('/').unwrap_or(("", path));
+    let g = if parent.is_empty() {
+        f.as_group().unwrap()
+    } else {
+        f.group(parent).unwrap()
+    };
+    (g, name)
 }
