@@ -83,7 +83,8 @@ impl Factorizer for DenseCholesky {
 // ---------------------------------------------------------------------------
 // The reduced system
 
-/// y = A x for a CSR matrix, rows in parallel.
+/// y = A x for a CSR matrix, rows in parallel. Kept beside sprs: its
+/// `mul_acc_mat_vec_csr` runs on one thread and gives the same bits.
 pub fn csr_mul_into(a: &CsMat<f64>, x: &[f64], y: &mut [f64]) {
     let ip = a.indptr();
     let ip = ip.raw_storage();
