@@ -232,14 +232,25 @@ def slow_mode(ctx, record, sysf, level):
     exe = os.path.join(ctx["examples"], "mg_slow_mode")
     if not os.path.exists(exe):
         return None
-    p = subprocess.run([exe, sysf], capture_output=True, text=True, env=dict(os.environ, RAYON_NUM_THREADS="2"))
-    objs = list(json_objects(p.stdout)) if p.returncode == 0 else []
-    if not objs:
-        record("mg_slow_mode.failed", p.returncode, "", level, note=p.stderr.strip()[-300:])
+
+    def run(extra):
+        p = subprocess.run([exe, sysf] + extra, capture_output=True, text=True, env=dict(os.environ, RAYON_NUM_THREADS="2"))
+        objs = list(json_objects(p.stdout)) if p.returncode == 0 else []
+        if not objs:
+            record("mg_slow_mode.failed", p.returncode, "", level, note=p.stderr.strip()[-300:])
+            return None
+        return objs[0]
+
+    o = run([])
+    if o is None:
         return None
-    o = objs[0]
     record("mg_slow_mode.factor", o["factor"], "", level, note="stationary V-cycle A-norm reduction of its slowest error")
     record("mg_slow_mode.nodes_half_energy", o["nodes_half_energy"], "", level, note="fewest fine nodes holding half of that error's energy")
+    record("mg_slow_mode.patch_nodes", o.get("patch_nodes", 0), "", level, note="fine nodes in the patch smoother's slender-feature patches")
+    plain = run(["--thin", "0"])
+    if plain is not None:
+        o["factor_no_patches"] = plain["factor"]
+        record("mg_slow_mode.factor_no_patches", plain["factor"], "", level, note="the same without the patch smoother")
     return o
 
 
@@ -513,9 +524,11 @@ def report(result, t):
         if modes:
             out += ["", "Where the V-cycle is weak (lib/examples/mg_slow_mode: the cycle run as a stationary iteration, its slowest error after 30 steps; "
                     "a clamped block gives a factor under 0.3):", "",
-                    "| level | convergence factor | nodes holding half its energy | node holding most (grid index) |", "|---|---|---|---|"]
+                    "| level | convergence factor | without patches | fine nodes in patches | nodes holding half its energy | node holding most (grid index) |", "|---|---|---|---|---|---|"]
             for lv, o in modes:
-                out.append(f"| {lv} | {o['factor']:.2f} | {o['nodes_half_energy']} of {o['nodes']:,} | {o['top_node_grid']} |")
+                plain = o.get("factor_no_patches")
+                plain = f"{plain:.2f}" if plain is not None else "-"
+                out.append(f"| {lv} | {o['factor']:.2f} | {plain} | {o.get('patch_nodes', 0):,} | {o['nodes_half_energy']} of {o['nodes']:,} | {o['top_node_grid']} |")
     out += ["", "## Where the FEM time goes, per level (in-library, 2 threads)", "",
             "| voxel size | free DOF | nnz(K) | assembly s | ordering s | symbolic s | numeric s | nnz(L) | factor GFLOP | GFLOP/s | one solve s | 20 modes s | of which solves s | OP x |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -1,6 +1,6 @@
 //! Multigrid benchmark: where a V-cycle's time goes, on a system file.
 //!
-//! Usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S]
+//! Usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S] [--thin F]
 //!
 //! Prints one JSON object: hierarchy setup, per-level DOFs, the median
 //! time of a fine-level apply, a smoother sweep, the transfers, the
@@ -33,8 +33,15 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let path = args
         .first()
-        .ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S]"))?;
+        .ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S] [--thin F]"))?;
     let opt = |name: &str, default: usize| -> usize {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    };
+    let opt_f64 = |name: &str, default: f64| -> f64 {
         args.iter()
             .position(|a| a == name)
             .and_then(|i| args.get(i + 1))
@@ -50,13 +57,9 @@ fn main() -> anyhow::Result<()> {
     let settings = MgSettings {
         degree: opt("--degree", base.degree),
         coarsest_dofs: opt("--coarsest", base.coarsest_dofs),
-        lower: args
-            .iter()
-            .position(|a| a == "--lower")
-            .and_then(|i| args.get(i + 1))
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(base.lower),
+        lower: opt_f64("--lower", base.lower),
         lanczos_steps: opt("--lanczos", base.lanczos_steps),
+        thin_fraction: opt_f64("--thin", base.thin_fraction),
     };
     let t = Instant::now();
     let hier = Arc::new(MgHierarchy::new(&sys, settings)?);

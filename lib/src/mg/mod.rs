@@ -46,6 +46,7 @@ pub mod galerkin;
 pub mod grid;
 pub mod lobpcg;
 pub mod operator;
+pub mod patch;
 pub mod projection;
 mod stencil;
 
@@ -79,6 +80,9 @@ pub struct MgSettings {
     pub lower: f64,
     /// Lanczos steps of that estimate.
     pub lanczos_steps: usize,
+    /// Fine cells whose coarse neighbourhood holds less than this fraction
+    /// of fine voxels get exact patch solves ([`patch`]); 0 turns them off.
+    pub thin_fraction: f64,
 }
 
 impl Default for MgSettings {
@@ -89,6 +93,10 @@ impl Default for MgSettings {
             degree: 3,
             lower: lower_for_poisson_ratio(0.3),
             lanczos_steps: 12,
+            // Measured on the phantom at full and half voxel size
+            // (docs/dynamics.md): 0.35 takes most of the slow features
+            // while the patches hold under 2 % of the nodes.
+            thin_fraction: 0.35,
         }
     }
 }
@@ -129,6 +137,8 @@ pub struct MgHierarchy {
     coarse_bands: Vec<CoarseBand>,
     /// Active DOFs of each coarse level (reached by some free fine DOF).
     active: Vec<Vec<bool>>,
+    /// Fine cells on slender features ([`patch::thin_cells`]).
+    thin: Vec<bool>,
     pub settings: MgSettings,
     pub setup_seconds: f64,
 }
@@ -163,6 +173,7 @@ impl MgHierarchy {
         let mut coarse = Vec::new();
         let mut coarse_bands = Vec::new();
         let mut active = Vec::new();
+        let mut thin = vec![false; grids[0].n_cells()];
         let mut cells: Option<galerkin::CellMatrices> = None;
         loop {
             let g = grids.last().expect("at least the fine grid");
@@ -175,7 +186,10 @@ impl MgHierarchy {
                 break;
             }
             let next = match &cells {
-                None => galerkin::first_coarse_cells(&fine, g, &cg, &parent),
+                None => {
+                    thin = patch::thin_cells(g, &cg, &parent, settings.thin_fraction);
+                    galerkin::first_coarse_cells(&fine, g, &cg, &parent)
+                }
                 Some(c) => galerkin::next_coarse_cells(c, g, &cg, &parent),
             };
             let csr = galerkin::assemble(&cg, &next);
@@ -194,6 +208,7 @@ impl MgHierarchy {
             coarse,
             coarse_bands,
             active,
+            thin,
             settings,
             setup_seconds: t0.elapsed().as_secs_f64(),
         })
@@ -248,6 +263,8 @@ pub struct MgSolver {
     b: f64,
     levels: Vec<ShiftedLevel>,
     coarsest: Option<SparseCholesky>,
+    /// Exact solves on the fine level's slender parts, if any.
+    patches: Option<patch::Patches>,
     pub tol: f64,
     pub max_iter: usize,
     pub setup_seconds: f64,
@@ -405,6 +422,7 @@ impl MgSolver {
             b,
             levels,
             coarsest: None,
+            patches: patch::Patches::new(&hier.fine, &hier.thin, a, b)?,
             tol,
             max_iter,
             setup_seconds: 0.0,
@@ -434,6 +452,13 @@ impl MgSolver {
         }
         solver.setup_seconds = t0.elapsed().as_secs_f64();
         Ok(solver)
+    }
+
+    /// Patches of the fine level and the nodes they hold.
+    pub fn patch_counts(&self) -> (usize, usize) {
+        self.patches
+            .as_ref()
+            .map_or((0, 0), |p| (p.n_patches(), p.n_nodes()))
     }
 
     pub fn hierarchy(&self) -> &Arc<MgHierarchy> {
@@ -678,6 +703,10 @@ impl MgSolver {
         let n = b.len();
         let mut r = vec![0.0; n];
         self.smooth(l, b, x, &mut r, true, true);
+        let patches = if l == 0 { self.patches.as_ref() } else { None };
+        if let Some(pt) = patches {
+            pt.correct_with_residual(&self.hier.fine, self.a, self.b, x, &mut r);
+        }
         let p = &self.hier.prolongations[l];
         let nc = 3 * p.n_coarse;
         let mut rc = vec![0.0; nc];
@@ -690,6 +719,9 @@ impl MgSolver {
             &self.hier.active[l - 1]
         };
         p.prolong_add(&xc, x, Some(mask));
+        if let Some(pt) = patches {
+            pt.correct(&self.hier.fine, self.a, self.b, b, x);
+        }
         self.smooth(l, b, x, &mut r, false, false);
     }
 

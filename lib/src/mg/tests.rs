@@ -767,7 +767,12 @@ fn block_with_spike(spike: bool) -> FemSystem {
 fn the_slowest_error_of_the_cycle_sits_on_a_slender_spike() {
     let slow = |spike| {
         let sys = block_with_spike(spike);
-        let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
+        // The cycle without the patch smoother, which takes this error.
+        let plain = MgSettings {
+            thin_fraction: 0.0,
+            ..settings(200)
+        };
+        let hier = Arc::new(MgHierarchy::new(&sys, plain).unwrap());
         let solver = MgSolver::new(hier, 1.0, 0.0, 1e-8, 100).unwrap();
         (sys, solver.slowest_error(40))
     };
@@ -793,4 +798,79 @@ fn the_slowest_error_of_the_cycle_sits_on_a_slender_spike() {
     assert!(on_spike, "half the slow error's energy is not on the spike");
     let total: f64 = spiked.node_energy.iter().sum();
     assert!((total - 1.0).abs() < 1e-9, "energy sums to {total}");
+}
+
+#[test]
+fn patches_on_the_spike_take_its_slow_error() {
+    let sys = block_with_spike(true);
+    let slow = |thin_fraction| {
+        let s = MgSettings {
+            thin_fraction,
+            ..settings(200)
+        };
+        let hier = Arc::new(MgHierarchy::new(&sys, s).unwrap());
+        let thin: Vec<usize> = (0..hier.thin.len()).filter(|&c| hier.thin[c]).collect();
+        let solver = MgSolver::new(hier.clone(), 1.0, 0.0, 1e-8, 100).unwrap();
+        (thin, solver.patch_counts(), solver.slowest_error(40).factor)
+    };
+    let (none, counts, plain) = slow(0.0);
+    assert!(none.is_empty() && counts == (0, 0));
+    let (thin, (patches, nodes), patched) = slow(MgSettings::default().thin_fraction);
+    // Measured 0.82 without, 0.22 with: the spike's 6 cells and the block
+    // corner under it are solved exactly, and the rest of the block is
+    // left to the cycle.
+    assert!(plain > 0.6, "factor {plain:.3} without patches");
+    assert!(patched < 0.3, "factor {patched:.3} with patches");
+    let cells = sys.elements.len();
+    let spike_cells: Vec<usize> = (0..cells)
+        .filter(|&e| {
+            sys.elements[e]
+                .iter()
+                .all(|&n| sys.nodes[n as usize][2] > 8e-3 - 1e-9)
+        })
+        .collect();
+    assert_eq!(spike_cells.len(), 6);
+    assert!(
+        spike_cells.iter().all(|c| thin.contains(c)),
+        "spike cells not all thin"
+    );
+    assert!(
+        thin.len() < cells / 5,
+        "{} of {cells} cells thin",
+        thin.len()
+    );
+    assert!(
+        patches >= 1 && nodes < sys.nodes.len() / 5,
+        "{patches} patches, {nodes} nodes"
+    );
+}
+
+#[test]
+fn the_patched_cycle_stays_a_symmetric_positive_preconditioner() {
+    let sys = block_with_spike(true);
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
+    // Plain and shifted (Newmark's K + c M) operators.
+    for b in [0.0, 4e6] {
+        let solver = MgSolver::new(hier.clone(), 1.0, b, 1e-8, 100).unwrap();
+        assert!(solver.patch_counts().0 >= 1, "no patches");
+        let free = |v: Vec<f64>| -> Vec<f64> {
+            v.into_iter()
+                .enumerate()
+                .map(|(d, x)| if hier_free(&sys, d) { x } else { 0.0 })
+                .collect()
+        };
+        let r1 = free(crate::mg::pseudo_random(sys.ndof(), 3));
+        let r2 = free(crate::mg::pseudo_random(sys.ndof(), 5));
+        let (mut z1, mut z2) = (vec![0.0; sys.ndof()], vec![0.0; sys.ndof()]);
+        solver.precondition(&r1, &mut z1);
+        solver.precondition(&r2, &mut z2);
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let (a, c) = (dot(&r2, &z1), dot(&r1, &z2));
+        let scale = (dot(&r1, &z1) * dot(&r2, &z2)).sqrt();
+        assert!(
+            (a - c).abs() <= 1e-12 * scale,
+            "r2.Br1 {a:e} vs r1.Br2 {c:e}"
+        );
+        assert!(dot(&r1, &z1) > 0.0 && dot(&r2, &z2) > 0.0);
+    }
 }
