@@ -113,7 +113,7 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
         fill_holes: !args.no_fill,
     };
     let object = labelmap::object(&map.volume.data, &settings)
-        .map_err(|e| anyhow!("{}: {e}", args.input.display()))?;
+        .map_err(|e| e.context(args.input.display().to_string()))?;
     let label_names: Vec<(u8, String)> = object
         .chosen
         .iter()

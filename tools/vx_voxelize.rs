@@ -58,8 +58,8 @@ fn try_main(args: Args, ctx: &Context) -> anyhow::Result<()> {
     };
     let prov = ctx.provenance(&[&args.input])?;
     let mesh = voxsim::io::mesh::read(&args.input, args.unit)?;
-    let labels = voxelize::voxelize(&mesh, grid)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", args.input.display()))?;
+    let labels =
+        voxelize::voxelize(&mesh, grid).map_err(|e| e.context(args.input.display().to_string()))?;
     voxsim::io::labels::write(&args.output, &labels, &prov)?;
     if !ctx.common.quiet {
         let [nx, ny, nz] = labels.dims_xyz();

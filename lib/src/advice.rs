@@ -22,17 +22,27 @@ pub enum Setting {
     Sigma,
     /// Choosing the sparse direct solver instead of multigrid.
     DirectSolver,
+    /// Any other setting, by its name in snake case (`fill`, `dt`,
+    /// `voxel_size`); a tool writes the flag that sets it.
+    Field(&'static str),
+    /// A setting with the value a remedy picks (`scheme`, `implicit`).
+    Choice(&'static str, &'static str),
+    /// A scenario file's key that a tool's flag can also set
+    /// (`frame_interval`); tools name both.
+    Key(&'static str),
 }
 
 impl Setting {
     /// The library's name of the setting.
-    pub fn name(self) -> &'static str {
+    pub fn name(self) -> String {
         match self {
-            Setting::MaxIter => "max_iter",
-            Setting::Tol => "tol",
-            Setting::Ncv => "ncv",
-            Setting::Sigma => "sigma",
-            Setting::DirectSolver => "the direct solver",
+            Setting::MaxIter => "max_iter".into(),
+            Setting::Tol => "tol".into(),
+            Setting::Ncv => "ncv".into(),
+            Setting::Sigma => "sigma".into(),
+            Setting::DirectSolver => "the direct solver".into(),
+            Setting::Field(name) | Setting::Key(name) => name.into(),
+            Setting::Choice(name, value) => format!("{name} = {value}"),
         }
     }
 }
@@ -66,6 +76,20 @@ impl Failure {
     pub fn setting(mut self, s: Setting) -> Self {
         self.parts.push(Part::Setting(s));
         self
+    }
+
+    /// An error's message to extend, its settings kept when it is a
+    /// [`Failure`].
+    pub fn from_error(e: &anyhow::Error) -> Self {
+        match e.downcast_ref::<Failure>() {
+            Some(f) if e.chain().count() == 1 => f.clone(),
+            _ => Failure::new(format!("{e:#}")),
+        }
+    }
+
+    /// A failure that starts with a setting's name: "`field` `text`".
+    pub fn of(field: &'static str, text: impl Into<String>) -> Self {
+        Failure::new("").setting(Setting::Field(field)).text(text)
     }
 
     /// The message with each setting written as `name(setting)`.
@@ -114,7 +138,7 @@ pub fn check_unit_tol(tol: f64, what: &str) -> Result<(), Failure> {
 
 impl fmt::Display for Failure {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.render(|s| s.name().to_string()))
+        f.write_str(&self.render(Setting::name))
     }
 }
 
@@ -123,6 +147,28 @@ impl std::error::Error for Failure {}
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn named_settings_and_extended_errors_keep_their_parts() {
+        let f = Failure::of("voxel_size", ": too small; try ")
+            .setting(Setting::Choice("scheme", "implicit"))
+            .text(" or ")
+            .setting(Setting::Key("frame_interval"));
+        assert_eq!(
+            f.to_string(),
+            "voxel_size: too small; try scheme = implicit or frame_interval"
+        );
+        let e = anyhow::Error::from(f.clone());
+        let extended = Failure::from_error(&e).text(" (more)");
+        assert_eq!(extended.settings(), f.settings());
+        assert_eq!(extended.to_string(), format!("{f} (more)"));
+        // Context is text: the chain is written out whole.
+        let wrapped = e.context("file.h5");
+        assert!(Failure::from_error(&wrapped).settings().is_empty());
+        assert!(Failure::from_error(&wrapped)
+            .to_string()
+            .starts_with("file.h5: voxel_size"));
+    }
 
     #[test]
     fn settings_are_named_by_the_caller() {

@@ -23,6 +23,7 @@
 use std::fmt;
 use std::str::FromStr;
 
+use crate::advice::{Failure, Setting};
 use anyhow::{anyhow, bail, Result};
 use rayon::prelude::*;
 
@@ -477,10 +478,21 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
     }
     if let Coarsen::Fill(fill) = settings.coarsen {
         if !(fill > 0.0 && fill <= 1.0) {
-            bail!("--fill must be in (0, 1], found {fill}");
+            bail!(Failure::of(
+                "fill",
+                format!(" must be in (0, 1], found {fill}")
+            ));
         }
         if settings.region == Region::Faces {
-            bail!("--fill keeps only well-filled coarse voxels, so the scan's faces need not lie in any: use --region nodes with --fill, or drop --fill");
+            bail!(Failure::of(
+                "fill",
+                " keeps only well-filled coarse voxels, so the scan's faces need not lie in any: use "
+            )
+            .setting(Setting::Choice("region", "nodes"))
+            .text(" with ")
+            .setting(Setting::Field("fill"))
+            .text(", or drop ")
+            .setting(Setting::Field("fill")));
         }
     }
     // Scan occupancy, linear x-fastest, same as the [z][y][x] arrays.
@@ -493,17 +505,21 @@ pub fn build(labels: &Labels, settings: &PyramidSettings) -> Result<(Hierarchy, 
     scales.sort_unstable();
     scales.dedup();
     if scales.is_empty() {
-        bail!("--levels: expected at least one level");
+        bail!(Failure::of("levels", ": expected at least one level"));
     }
     let largest = nx.max(ny).max(nz);
     for &s in &scales {
         if s == 0 {
-            bail!("--levels: voxel sizes must be at least 1, found 0");
+            bail!(Failure::of(
+                "levels",
+                ": voxel sizes must be at least 1, found 0"
+            ));
         }
         if s as usize > largest {
-            bail!(
-                "--levels: level {s} is coarser than the volume ({nx}x{ny}x{nz} voxels): use levels of at most {largest}"
-            );
+            bail!(Failure::of(
+                "levels",
+                format!(": level {s} is coarser than the volume ({nx}x{ny}x{nz} voxels): use levels of at most {largest}")
+            ));
         }
     }
 
@@ -733,10 +749,15 @@ fn build_level(
         .map(|&c| c > 0 && c as f64 >= need - 1e-9)
         .collect();
     if !cocc.iter().any(|&o| o) {
-        bail!(
-            "level {s}: no voxel of size {s} is at least {need:.0} of {} scan voxels full (--fill); lower --fill or drop level {s} from --levels",
+        bail!(Failure::new(format!(
+            "level {s}: no voxel of size {s} is at least {need:.0} of {} scan voxels full (",
             su * su * su
-        );
+        ))
+        .setting(Setting::Field("fill"))
+        .text("); lower ")
+        .setting(Setting::Field("fill"))
+        .text(format!(" or drop level {s} from "))
+        .setting(Setting::Field("levels")));
     }
     let (dropped, pieces) = if settings.keep_all {
         (0, 0)
@@ -1034,12 +1055,14 @@ pub fn support_nodes(level: &Level, faces: &[Face]) -> Result<Vec<u32>> {
         }
         fixed.sort_unstable();
         if !non_collinear(level, &fixed) {
-            bail!(
-                "level {}: the support touches only {} collinear node(s), so the level would be free to rotate; widen --fixed or drop level {}",
+            bail!(Failure::new(format!(
+                "level {}: the support touches only {} collinear node(s), so the level would be free to rotate; widen ",
                 level.scale,
                 fixed.len(),
-                level.scale
-            );
+            ))
+            .setting(Setting::Field("fixed"))
+            .text(format!(" or drop level {} from ", level.scale))
+            .setting(Setting::Field("levels")));
         }
     }
     Ok(fixed)
@@ -1752,7 +1775,10 @@ mod tests {
         assert!(c.fixed_nodes.is_empty());
         s.coarsen = Coarsen::Fill(0.6);
         let err = build(&l, &s).unwrap_err().to_string();
-        assert!(err.contains("level 2") && err.contains("--fill"), "{err}");
+        assert!(
+            err.contains("level 2") && err.contains("lower fill"),
+            "{err}"
+        );
     }
 
     fn err_of(r: Result<(Hierarchy, PyramidReport)>) -> String {

@@ -11,6 +11,7 @@
 //! irrational fraction of a voxel so they miss mesh edges and vertices
 //! that lie on grid planes (every shared edge is then crossed once).
 
+use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use ndarray::Array3;
 use rayon::prelude::*;
@@ -190,13 +191,19 @@ pub fn grid_for(mesh: &Mesh, grid: Grid) -> Result<([f64; 3], f64, [usize; 3])> 
     let h = match grid {
         Grid::VoxelSize(h) => {
             if !(h.is_finite() && h > 0.0) {
-                bail!("--voxel-size: expected a positive length in metres, found {h}");
+                bail!(Failure::of(
+                    "voxel_size",
+                    format!(": expected a positive length in metres, found {h}")
+                ));
             }
             h
         }
         Grid::Resolution(n) => {
             if n == 0 {
-                bail!("--resolution: expected at least 1 voxel, found 0");
+                bail!(Failure::of(
+                    "resolution",
+                    ": expected at least 1 voxel, found 0"
+                ));
             }
             longest / n as f64
         }
@@ -212,7 +219,14 @@ pub fn grid_for(mesh: &Mesh, grid: Grid) -> Result<([f64; 3], f64, [usize; 3])> 
     }
     let total = dims.iter().map(|&d| d as f64).product::<f64>();
     if total > 2e9 {
-        bail!("the grid of {}x{}x{} voxels is too large (choose a coarser --voxel-size or --resolution)", dims[0], dims[1], dims[2]);
+        bail!(Failure::new(format!(
+            "the grid of {}x{}x{} voxels is too large (choose a coarser ",
+            dims[0], dims[1], dims[2]
+        ))
+        .setting(Setting::Field("voxel_size"))
+        .text(" or ")
+        .setting(Setting::Field("resolution"))
+        .text(")"));
     }
     Ok((origin, h, dims))
 }
@@ -228,7 +242,11 @@ pub fn voxelize(mesh: &Mesh, grid: Grid) -> Result<Labels> {
     }
     let mask = counts.mapv(|c| u8::from(c >= 2));
     if mask.iter().all(|v| *v == 0) {
-        bail!("no voxel centre lies inside the mesh (is it closed? try a finer --resolution)");
+        bail!(
+            Failure::new("no voxel centre lies inside the mesh (is it closed? try a finer ")
+                .setting(Setting::Field("resolution"))
+                .text(")")
+        );
     }
     Ok(Labels {
         intensity: mask.mapv(f32::from),

@@ -11,6 +11,10 @@ pub fn flag_of(s: Setting) -> String {
         Setting::Ncv => "--ncv",
         Setting::Sigma => "--sigma",
         Setting::DirectSolver => "--solver direct",
+        // The tools' flags are the settings' field names, kebab-cased.
+        Setting::Field(name) => return format!("--{}", name.replace('_', "-")),
+        Setting::Choice(name, value) => return format!("--{} {value}", name.replace('_', "-")),
+        Setting::Key(name) => return format!("{name} (--{})", name.replace('_', "-")),
     }
     .to_string()
 }
@@ -47,6 +51,14 @@ mod tests {
         assert_eq!(
             with_flags(&e),
             "system.h5: did not converge: raise --max-iter or use --solver direct"
+        );
+        let named = Failure::of("voxel_size", " 0: expected a positive length; or use ")
+            .setting(Setting::Choice("scheme", "implicit"))
+            .text(", ")
+            .setting(Setting::Key("frame_interval"));
+        assert_eq!(
+            with_flags(&anyhow::Error::from(named)),
+            "--voxel-size 0: expected a positive length; or use --scheme implicit, frame_interval (--frame-interval)"
         );
         // Other errors print as before.
         let plain = anyhow::anyhow!("bad").context("f.h5");

@@ -182,7 +182,7 @@ fn run_fem(args: &Args, ctx: &Context) -> anyhow::Result<()> {
     } else {
         assemble_timed(level, &table, args.fem.alpha, args.fem.beta)
     }
-    .map_err(|e| anyhow::anyhow!("{}: level {}: {e}", s.input.display(), s.level))?;
+    .with_context(|| format!("{}: level {}", s.input.display(), s.level))?;
     log::info!(
         "level {}: {} nodes, {} elements, {} DOFs, nnz(K) = {}; pattern {:.3} s, values {:.3} s, total {:.3} s",
         s.level,

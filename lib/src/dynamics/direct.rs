@@ -26,6 +26,7 @@
 //! `sum (dv^T M dv + delta^T K delta) / 2` (delta = u_n+1 - u_n, dv =
 //! v_n+1 - v_n) as `numerical_loss`, so its balance closes too.
 
+use crate::advice::{Failure, Setting};
 use std::time::Instant;
 
 use anyhow::{bail, Result};
@@ -50,7 +51,10 @@ impl Scheme {
             "seed" => Ok(Scheme::Seed),
             "central" => Ok(Scheme::Central),
             other => {
-                bail!("--scheme {other}: expected one of newmark, seed, central for an FEM system")
+                bail!(Failure::of(
+                    "scheme",
+                    format!(" {other}: expected one of newmark, seed, central for an FEM system")
+                ))
             }
         }
     }
@@ -420,12 +424,21 @@ fn central(
     let (limit, w) = central_stable_dt(sys)?;
     let dt = sc.dt;
     if dt > limit {
-        bail!(
-            "--dt {dt:.4e} s exceeds the central-difference stability limit {limit:.4e} s \
-             (2/omega_max with omega_max = {w:.4e} rad/s{}): use --dt {:.3e} or smaller, or --scheme newmark",
-            if sys.beta > 0.0 { ", reduced for beta damping" } else { "" },
-            0.95 * limit
-        );
+        bail!(Failure::of(
+            "dt",
+            format!(
+                " {dt:.4e} s exceeds the central-difference stability limit {limit:.4e} s \
+                 (2/omega_max with omega_max = {w:.4e} rad/s{}): use ",
+                if sys.beta > 0.0 {
+                    ", reduced for beta damping"
+                } else {
+                    ""
+                },
+            )
+        )
+        .setting(Setting::Field("dt"))
+        .text(format!(" {:.3e} or smaller, or ", 0.95 * limit))
+        .setting(Setting::Choice("scheme", "newmark")));
     }
     let n = sys.n();
     let mut scratch = vec![0.0; n];
@@ -480,7 +493,10 @@ fn central(
         std::mem::swap(&mut f, &mut f_new);
         if step % sc.frame_every == 0 {
             if !u.iter().all(|x| x.is_finite()) {
-                bail!("central difference diverged at t = {t:.4e} s (dt {dt:.3e} s): use a smaller --dt");
+                bail!(Failure::new(format!(
+                    "central difference diverged at t = {t:.4e} s (dt {dt:.3e} s): use a smaller "
+                ))
+                .setting(Setting::Field("dt")));
             }
             em.emit(t, &u, &v, work, loss)?;
         }
@@ -701,7 +717,7 @@ mod tests {
         .unwrap_err();
         let msg = format!("{e:#}");
         assert!(
-            msg.contains("stability limit") && msg.contains("--dt"),
+            msg.contains("stability limit") && msg.contains("use dt "),
             "{msg}"
         );
         let dt = 0.5 * limit;

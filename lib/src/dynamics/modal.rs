@@ -27,6 +27,7 @@
 
 use std::time::Instant;
 
+use crate::advice::Failure;
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
@@ -390,11 +391,14 @@ pub fn simulate(
         if let Some(base) = base {
             let b = base(t);
             if b.len() != displacement.len() {
-                bail!(
-                    "--base: trajectory has {} nodes, the system {}",
-                    b.len(),
-                    displacement.len()
-                );
+                bail!(Failure::of(
+                    "base",
+                    format!(
+                        ": trajectory has {} nodes, the system {}",
+                        b.len(),
+                        displacement.len()
+                    )
+                ));
             }
             for (d, b) in displacement.iter_mut().zip(&b) {
                 d[0] += b[0];

@@ -5,6 +5,7 @@
 //! file; tool flags override file values ([`Overrides`]). The layout is
 //! documented in docs/formats.md ("Scenario files (TOML)").
 
+use crate::advice::{Failure, Setting};
 use anyhow::{anyhow, bail, Context as _, Result};
 use serde::Deserialize;
 
@@ -288,10 +289,10 @@ impl Scenario {
         }
         let n = (fi / self.dt).round().max(1.0);
         if (n * self.dt - fi).abs() > 1e-9 * fi {
-            bail!(
-                "frame_interval (--frame-interval) {fi} s: expected a whole number of time steps of dt = {} s (or dt = \"accuracy\", which fits the step to the frames)",
+            bail!(Failure::new("").setting(Setting::Key("frame_interval")).text(format!(
+                " {fi} s: expected a whole number of time steps of dt = {} s (or dt = \"accuracy\", which fits the step to the frames)",
                 self.dt
-            );
+            )));
         }
         self.frame_every = n as usize;
         Ok(())
@@ -317,23 +318,29 @@ impl Scenario {
     /// Check ranges; messages name the option / key.
     pub fn validate(&self) -> Result<()> {
         if !(self.dt.is_finite() && self.dt > 0.0) {
-            bail!(
-                "dt (--dt): expected a positive time step in seconds, found {}",
+            bail!(Failure::new("").setting(Setting::Key("dt")).text(format!(
+                ": expected a positive time step in seconds, found {}",
                 self.dt
-            );
+            )));
         }
         if !(self.duration.is_finite() && self.duration >= 0.0) {
-            bail!(
-                "duration (--duration): expected a non-negative time in seconds, found {}",
-                self.duration
-            );
+            bail!(Failure::new("")
+                .setting(Setting::Key("duration"))
+                .text(format!(
+                    ": expected a non-negative time in seconds, found {}",
+                    self.duration
+                )));
         }
         if self.frame_every == 0 {
-            bail!("frame_every (--frame-every): expected at least 1, found 0");
+            bail!(Failure::new("")
+                .setting(Setting::Key("frame_every"))
+                .text(": expected at least 1, found 0"));
         }
         if let Some(fi) = self.frame_interval {
             if !(fi.is_finite() && fi > 0.0) {
-                bail!("frame_interval (--frame-interval): expected a positive time in seconds, found {fi}");
+                bail!(Failure::new("")
+                    .setting(Setting::Key("frame_interval"))
+                    .text(format!(": expected a positive time in seconds, found {fi}")));
             }
         }
         if let Some(r) = self.accuracy {
@@ -350,10 +357,13 @@ impl Scenario {
             }
         }
         if self.steps() > 100_000_000 {
-            bail!(
-                "duration / dt = {} steps is too many: raise --dt or shorten --duration",
+            bail!(Failure::new(format!(
+                "duration / dt = {} steps is too many: raise ",
                 self.steps()
-            );
+            ))
+            .setting(Setting::Key("dt"))
+            .text(" or shorten ")
+            .setting(Setting::Key("duration")));
         }
         for (name, v) in [("damping.alpha", self.alpha), ("damping.beta", self.beta)] {
             if let Some(v) = v {

@@ -51,7 +51,7 @@ impl SolverKind {
         let need = direct_factor_bytes(sys)?;
         let fits = available.is_none_or(|a| need <= a / 2);
         log::info!(
-            "--solver auto, {n_free} free DOFs and one matrix for every step: the sparse Cholesky needs about {}, {} of memory available, so {}",
+            "solver auto, {n_free} free DOFs and one matrix for every step: the sparse Cholesky needs about {}, {} of memory available, so {}",
             crate::memory::format_bytes(need),
             available.map_or("an unknown amount".to_string(), crate::memory::format_bytes),
             if fits { "direct (one factor for all steps)" } else { "mg" }
@@ -395,7 +395,7 @@ mod tests {
         let free = FreeSystem::new(&sys, None, None).unwrap();
         let k = free.k_csr().unwrap();
         let refused = SparseCholesky::factor_within(k, &free.ordering, Some(need - 1));
-        assert!(refused.is_err_and(|e| e.to_string().contains("--solver mg")));
+        assert!(refused.is_err_and(|e| e.to_string().contains("use solver = mg")));
         let auto = SolverKind::Auto;
         assert_eq!(auto.resolve(n_free), SolverKind::Mg);
         let pick = |avail| auto.resolve_for_many_solves(&sys, avail).unwrap();

@@ -405,12 +405,14 @@ impl ModalLoads {
                 return Ok(error);
             }
             if 2 * sc.steps() > max_steps {
-                bail!(
-                    "time_error {target}: {} would need more than {max_steps} steps (at dt = {:.3e} s the estimated error is {:.1} %); allow a larger time_error, shorten the duration, or use --method modal (exact in time)",
+                bail!(crate::advice::Failure::new(format!(
+                    "time_error {target}: {} would need more than {max_steps} steps (at dt = {:.3e} s the estimated error is {:.1} %); allow a larger time_error, shorten the duration, or use ",
                     scheme.name(),
                     sc.dt,
                     100.0 * error
-                );
+                ))
+                .setting(crate::advice::Setting::Choice("method", "modal"))
+                .text(" (exact in time)"));
             }
             sc.set_accuracy_dt(sc.dt / 2.0)?;
         }

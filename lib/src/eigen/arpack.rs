@@ -258,10 +258,15 @@ where
     }
     let nconv = (iparam[4].max(0) as usize).min(nev);
     if nconv < nev {
-        bail!(
-            "ARPACK converged only {nconv} of {nev} modes; raise --max-iter (now {}) or --ncv (now {ncv}), or loosen --tol",
-            params.max_iter
-        );
+        return Err(Failure::new(format!(
+            "ARPACK converged only {nconv} of {nev} modes; raise "
+        ))
+        .setting(MaxIter)
+        .text(format!(" (now {}) or ", params.max_iter))
+        .setting(Ncv)
+        .text(format!(" (now {ncv}), or loosen "))
+        .setting(Tol)
+        .into());
     }
     let mut order: Vec<usize> = (0..nev).collect();
     order.sort_by(|&a, &b| d[a].total_cmp(&d[b]));

@@ -12,6 +12,7 @@ use anyhow::{bail, Result};
 use ndarray::Array2;
 
 use super::arpack::{shift_invert, ShiftInvertParams};
+use crate::advice::{Failure, Setting};
 use crate::fem::free::FreeSystem;
 use crate::fem::solver::{floating_dofs, FactorTimings, NotPositiveDefinite};
 use crate::model::{FemSystem, Modes};
@@ -126,7 +127,11 @@ fn region_constraints(system: &FemSystem, region: &Region) -> Result<(Vec<u32>, 
         }
     }
     if count == 0 {
-        bail!("the region contains no whole element: enlarge the --region box or node set");
+        bail!(
+            Failure::new("the region contains no whole element: enlarge the ")
+                .setting(Setting::Field("region"))
+                .text(" box or node set")
+        );
     }
     let region_nodes: Vec<u32> = (0..n as u32).filter(|&i| in_sub[i as usize]).collect();
     let mut fixed: Vec<u32> = Vec::new();
@@ -148,8 +153,8 @@ fn region_constraints(system: &FemSystem, region: &Region) -> Result<(Vec<u32>, 
 /// Compute vibration modes.
 pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Modes, ModeTimings)> {
     if !(settings.tol.is_finite() && settings.tol >= 0.0) {
-        return Err(crate::advice::Failure::new("")
-            .setting(crate::advice::Setting::Tol)
+        return Err(Failure::new("")
+            .setting(Setting::Tol)
             .text(format!(
                 " must be a non-negative number, found {}",
                 settings.tol
@@ -169,7 +174,11 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
     let mut kf = free.take_k_csr()?;
     let n = free.n();
     if n == 0 {
-        bail!("every DOF is fixed: no modes to compute (check the fixed nodes or the --region)");
+        bail!(Failure::new(
+            "every DOF is fixed: no modes to compute (check the fixed nodes or the "
+        )
+        .setting(Setting::Field("region"))
+        .text(")"));
     }
     // A piece of the free problem floats when none of its rows couples to a
     // fixed DOF (outside a region everything is fixed, so only the animated
@@ -189,8 +198,8 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
     let sigma = match settings.sigma {
         Some(s) => {
             if !s.is_finite() {
-                return Err(crate::advice::Failure::new("")
-                    .setting(crate::advice::Setting::Sigma)
+                return Err(Failure::new("")
+                    .setting(Setting::Sigma)
                     .text(format!(" must be a finite number, found {s}"))
                     .into());
             }
@@ -214,15 +223,15 @@ pub fn compute_modes(system: &FemSystem, settings: &ModeSettings) -> Result<(Mod
         Ok(c) => c,
         Err(e) if e.downcast_ref::<NotPositiveDefinite>().is_some() => {
             if has_floating && sigma >= 0.0 {
-                return Err(crate::advice::Failure::new("K - sigma M is singular with ")
-                    .setting(crate::advice::Setting::Sigma)
+                return Err(Failure::new("K - sigma M is singular with ")
+                    .setting(Setting::Sigma)
                     .text(format!(" {sigma}: the body (or a piece of it) is free to move, so it has zero-frequency rigid-body modes; give a small negative shift, e.g. "))
-                    .setting(crate::advice::Setting::Sigma)
+                    .setting(Setting::Sigma)
                     .text(format!(" {:.3e}", default_sigma(&kdiag, &free.m)))
                     .into());
             }
-            return Err(crate::advice::Failure::new("K - sigma M is not positive definite with ")
-                .setting(crate::advice::Setting::Sigma)
+            return Err(Failure::new("K - sigma M is not positive definite with ")
+                .setting(Setting::Sigma)
                 .text(format!(" {sigma}: the shift lies at or above the lowest eigenvalue; use a smaller shift (0 for a constrained body, a small negative value for a free one)"))
                 .into());
         }
@@ -383,7 +392,10 @@ pub fn compute_modes_mg(
             crate::mg::MgSettings::for_materials(&system.materials),
         )
         .map_err(|e| {
-            anyhow::anyhow!("{e} (for a free body's rigid-body modes use --solver direct)")
+            Failure::from_error(&e)
+                .text(" (for a free body's rigid-body modes use ")
+                .setting(Setting::DirectSolver)
+                .text(")")
         })?,
     );
     crate::dynamics::solvers::check_matrix_free_k(&hier, k_rows)?;

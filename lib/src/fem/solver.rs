@@ -114,13 +114,14 @@ impl SparseCholesky {
         let need = 8 * chol.nnz_l() as u64 + 16 * a.nnz() as u64;
         if let Some(avail) = available {
             if need > avail {
-                bail!(
-                    "the sparse Cholesky factor of these {} free DOFs needs about {:.1} GB ({} values of L), but {:.1} GB of memory are available: use --solver mg",
+                bail!(crate::advice::Failure::new(format!(
+                    "the sparse Cholesky factor of these {} free DOFs needs about {:.1} GB ({} values of L), but {:.1} GB of memory are available: use ",
                     a.rows(),
                     need as f64 / 1e9,
                     chol.nnz_l(),
                     avail as f64 / 1e9
-                );
+                ))
+                .setting(crate::advice::Setting::Choice("solver", "mg")));
             }
         }
         chol.refactor(a)?;
@@ -584,7 +585,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            err.contains("needs about") && err.contains("available") && err.contains("--solver mg"),
+            err.contains("needs about")
+                && err.contains("available")
+                && err.contains("use solver = mg"),
             "{err}"
         );
     }

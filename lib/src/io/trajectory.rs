@@ -15,6 +15,7 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::advice::{Failure, Setting};
 use anyhow::{anyhow, bail, Result};
 use hdf5::Dataset;
 use ndarray::{s, Array1, Array2, Array3, ArrayView2, ArrayView3};
@@ -465,8 +466,12 @@ fn check_frame_finite(dest: &str, t: usize, frame: &Frame, precision: Precision)
         bail!("{dest}: frame {t} has time {at}; refusing to write a non-finite result");
     }
     let diverged = |what: &str, i: usize, v: f64| {
-        anyhow!(
-            "{dest}: frame {t} (t = {at:.6e} s) has {what} {v} at node {i}: the simulation diverged; use a smaller --dt or check the input's stiffness, mass and loads"
+        anyhow::Error::from(
+            Failure::new(format!(
+                "{dest}: frame {t} (t = {at:.6e} s) has {what} {v} at node {i}: the simulation diverged; use a smaller "
+            ))
+            .setting(Setting::Field("dt"))
+            .text(" or check the input's stiffness, mass and loads"),
         )
     };
     for (i, u) in frame.displacement.iter().enumerate() {
@@ -485,7 +490,11 @@ fn check_frame_finite(dest: &str, t: usize, frame: &Frame, precision: Precision)
         .enumerate()
         .find(|(_, v)| !stored_finite(v))
     {
-        bail!("{dest}: frame {t} (t = {at:.6e} s) has stress {v} in element {e}: the simulation diverged; use a smaller --dt or check the input");
+        bail!(Failure::new(format!(
+            "{dest}: frame {t} (t = {at:.6e} s) has stress {v} in element {e}: the simulation diverged; use a smaller "
+        ))
+        .setting(Setting::Field("dt"))
+        .text(" or check the input"));
     }
     let en = frame.energy;
     for (name, v) in [
@@ -497,7 +506,11 @@ fn check_frame_finite(dest: &str, t: usize, frame: &Frame, precision: Precision)
         ("numerical_loss", en.numerical_loss),
     ] {
         if !v.is_finite() {
-            bail!("{dest}: frame {t} (t = {at:.6e} s) has {name} energy {v}: the simulation diverged; use a smaller --dt or check the input");
+            bail!(Failure::new(format!(
+                "{dest}: frame {t} (t = {at:.6e} s) has {name} energy {v}: the simulation diverged; use a smaller "
+            ))
+            .setting(Setting::Field("dt"))
+            .text(" or check the input"));
         }
     }
     Ok(())

@@ -15,6 +15,7 @@
 //! edges, so a level coarsens only the axes whose edge is within sqrt(2)
 //! of the shortest (semi-coarsening) until the cells are near cubes.
 
+use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
@@ -63,9 +64,11 @@ impl Grid {
                 let t = (p[c] - lo[c]) / h[c];
                 let r = t.round();
                 if !(r.is_finite() && (t - r).abs() < 1e-6 && r <= MAX_INDEX as f64) {
-                    bail!(
-                        "node {n} at {p:?} is not on the voxel lattice of spacing {h:?}: multigrid needs a voxel mesh (use --solver direct)"
-                    );
+                    bail!(Failure::new(format!(
+                        "node {n} at {p:?} is not on the voxel lattice of spacing {h:?}: multigrid needs a voxel mesh (use "
+                    ))
+                    .setting(Setting::DirectSolver)
+                    .text(")"));
                 }
                 g[c] = r as i32;
             }
@@ -88,9 +91,11 @@ impl Grid {
                     base[2] + VTK_HEX_CORNERS[a][2],
                 ];
                 if g != want {
-                    bail!(
-                        "element {e} is not a lattice cell in VTK_HEXAHEDRON order (corner {a} at lattice {g:?}, expected {want:?}): multigrid needs a voxel mesh (use --solver direct)"
-                    );
+                    bail!(Failure::new(format!(
+                        "element {e} is not a lattice cell in VTK_HEXAHEDRON order (corner {a} at lattice {g:?}, expected {want:?}): multigrid needs a voxel mesh (use "
+                    ))
+                    .setting(Setting::DirectSolver)
+                    .text(")"));
                 }
             }
             cells.push(base);

@@ -17,6 +17,7 @@ pub mod surface;
 pub mod volume;
 pub mod wireframe;
 
+use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
@@ -390,12 +391,14 @@ pub fn trajectory_bbox<'a>(
 pub fn check_frame(level: &Level, frame: &FrameInput) -> Result<()> {
     if let Some(u) = frame.displacement {
         if u.len() != level.nodes.len() {
-            bail!(
-                "frame has {} node displacements but level {} has {} nodes (render the trajectory's own level with --level)",
+            bail!(Failure::new(format!(
+                "frame has {} node displacements but level {} has {} nodes (render the trajectory's own level with ",
                 u.len(),
                 level.scale,
                 level.nodes.len()
-            );
+            ))
+            .setting(Setting::Field("level"))
+            .text(")"));
         }
     }
     if let Some(v) = frame.values {

@@ -21,6 +21,7 @@ pub mod morphology;
 pub mod otsu;
 pub mod reconstruct;
 
+use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use ndarray::{Array3, Array4};
 
@@ -403,12 +404,18 @@ pub fn segment_with_reference(
     }
     if let Some(c) = s.classes {
         if !(2..=32).contains(&c) {
-            bail!("--classes: expected 2..32, found {c}");
+            bail!(Failure::of(
+                "classes",
+                format!(": expected 2..32, found {c}")
+            ));
         }
     }
     if let Selection::Seed([x, y, z]) = s.selection {
         if x >= nx || y >= ny || z >= nz {
-            bail!("--seed {x},{y},{z}: outside the volume of {nx}x{ny}x{nz} voxels");
+            bail!(Failure::of(
+                "seed",
+                format!(" {x},{y},{z}: outside the volume of {nx}x{ny}x{nz} voxels")
+            ));
         }
     }
     let h = Histogram::of(&fcm::flat(intensity), s.bins);
@@ -422,7 +429,13 @@ pub fn segment_with_reference(
                 None => auto_count_thresholds(intensity, &h, &s.valleys),
             };
             if t.is_empty() {
-                bail!("no histogram valley found: the volume has a single intensity class (give --classes N or use --method threshold)");
+                bail!(Failure::new(
+                    "no histogram valley found: the volume has a single intensity class (give "
+                )
+                .setting(Setting::Field("classes"))
+                .text(" N or use ")
+                .setting(Setting::Choice("method", "threshold"))
+                .text(")"));
             }
             let init = fcm::initial_centres(&h, &t);
             let mut centres = fcm::fcm_histogram(&h, &init, 300, 1e-7);
@@ -471,7 +484,11 @@ pub fn segment_with_reference(
         }
         Method::Threshold { low, high } => {
             if !(low.is_finite() && high.is_finite() && low < high) {
-                bail!("--low/--high: expected finite low < high, found {low} and {high}");
+                bail!(Failure::of("low", "/")
+                    .setting(Setting::Field("high"))
+                    .text(format!(
+                        ": expected finite low < high, found {low} and {high}"
+                    )));
             }
             let t = vec![*low, *high];
             let labels = intensity.mapv(|v| {
@@ -500,29 +517,42 @@ pub fn segment_with_reference(
         Selection::Seed([x, y, z]) => {
             let class = labels[[*z, *y, *x]];
             if matches!(s.method, Method::Threshold { .. }) && class != 1 {
-                bail!(
-                    "--seed {x},{y},{z}: the voxel (intensity {}) is outside the object window [--low, --high]",
-                    intensity[[*z, *y, *x]]
-                );
+                bail!(Failure::of(
+                    "seed",
+                    format!(
+                        " {x},{y},{z}: the voxel (intensity {}) is outside the object window [",
+                        intensity[[*z, *y, *x]]
+                    )
+                )
+                .setting(Setting::Field("low"))
+                .text(", ")
+                .setting(Setting::Field("high"))
+                .text("]"));
             }
             let chosen: Vec<bool> = (0..classes).map(|k| k == class as usize).collect();
             (chosen, Some([*z, *y, *x]))
         }
         Selection::Class(k) => {
             if *k >= classes {
-                bail!(
-                    "--class {k}: only {classes} classes (0..{}) were found",
-                    classes - 1
-                );
+                bail!(Failure::of(
+                    "class",
+                    format!(
+                        " {k}: only {classes} classes (0..{}) were found",
+                        classes - 1
+                    )
+                ));
             }
             ((0..classes).map(|j| j == *k).collect(), None)
         }
         Selection::Range(lo, hi) => {
             let chosen: Vec<bool> = centres.iter().map(|c| c >= lo && c <= hi).collect();
             if !chosen.iter().any(|c| *c) {
-                bail!(
-                    "--range {lo},{hi}: no class centre lies in the range (centres {centres:.4?})"
-                );
+                bail!(Failure::of(
+                    "range",
+                    format!(
+                        " {lo},{hi}: no class centre lies in the range (centres {centres:.4?})"
+                    )
+                ));
             }
             (chosen, None)
         }
@@ -556,14 +586,23 @@ pub fn segment_with_reference(
     let closed = morphology::close(&raw, s.close_radius);
     trace.push(Step::between("closing", Some(&raw), &closed, reference));
     let not_at_seed = |p: [usize; 3]| {
-        anyhow::anyhow!(
-            "--seed {},{},{}: the voxel is not part of the object after morphological cleaning (pick a voxel deeper inside, or lower --open)",
-            p[2],
-            p[1],
-            p[0]
+        anyhow::Error::from(
+            Failure::of(
+                "seed",
+                format!(
+                    " {},{},{}: the voxel is not part of the object after morphological cleaning (pick a voxel deeper inside, or lower ",
+                    p[2], p[1], p[0]
+                ),
+            )
+            .setting(Setting::Field("open"))
+            .text(")"),
         )
     };
-    let empty = "the selected object is empty after morphological cleaning (lower --open)";
+    let empty = || {
+        Failure::new("the selected object is empty after morphological cleaning (lower ")
+            .setting(Setting::Field("open"))
+            .text(")")
+    };
     let mut mask = if s.opening == Opening::Reconstruct && s.open_radius > 0 {
         let first = chosen.iter().position(|c| *c).unwrap_or(0) as u8;
         let last = chosen.iter().rposition(|c| *c).unwrap_or(0) as u8;
@@ -599,7 +638,7 @@ pub fn segment_with_reference(
         let Some(rec) = rec else {
             match seed {
                 Some(p) => return Err(not_at_seed(p)),
-                None => bail!("{empty}"),
+                None => bail!(empty()),
             }
         };
         log::debug!(
@@ -639,7 +678,7 @@ pub fn segment_with_reference(
             }
         }
         let Some(kept) = components::keep_component(&opened, seed) else {
-            bail!("{empty}");
+            bail!(empty());
         };
         trace.push(Step::between("component", Some(&opened), &kept, reference));
         kept
@@ -802,7 +841,7 @@ mod tests {
         assert!(segment(&p.truth.intensity, &s)
             .unwrap_err()
             .to_string()
-            .contains("--class"));
+            .contains("class 40: only"));
         let flat = Array3::<f32>::from_elem((4, 4, 4), 1.0);
         assert!(segment(&flat, &Settings::default()).is_err());
     }

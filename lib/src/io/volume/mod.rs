@@ -13,6 +13,7 @@ use std::cmp::Ordering;
 use std::io::Read as _;
 use std::path::{Path, PathBuf};
 
+use crate::advice::{Failure, Setting};
 use anyhow::{anyhow, bail, Context as _, Result};
 use ndarray::Array3;
 
@@ -336,19 +337,26 @@ pub fn read_raw(path: &Path, dims: [usize; 3], dtype: Dtype, big_endian: bool) -
         .with_context(|| format!("{}: cannot read raw volume", path.display()))?;
     let n = dims.iter().product::<usize>();
     if n == 0 {
-        bail!("{}: --dims {:?} holds no voxels", path.display(), dims);
+        bail!(Failure::new(format!("{}: ", path.display()))
+            .setting(Setting::Field("dims"))
+            .text(format!(" {dims:?} holds no voxels")));
     }
     let want = n * dtype.size();
     if bytes.len() != want {
-        bail!(
-            "{}: --dims {}x{}x{} of {:?} needs {want} bytes but the file has {} (check --dims and --dtype)",
-            path.display(),
-            dims[0],
-            dims[1],
-            dims[2],
-            dtype,
-            bytes.len()
-        );
+        bail!(Failure::new(format!("{}: ", path.display()))
+            .setting(Setting::Field("dims"))
+            .text(format!(
+                " {}x{}x{} of {:?} needs {want} bytes but the file has {} (check ",
+                dims[0],
+                dims[1],
+                dims[2],
+                dtype,
+                bytes.len()
+            ))
+            .setting(Setting::Field("dims"))
+            .text(" and ")
+            .setting(Setting::Field("dtype"))
+            .text(")"));
     }
     let values = decode(&bytes, dtype, big_endian);
     let data = Array3::from_shape_vec((dims[2], dims[1], dims[0]), values)?;

@@ -149,10 +149,13 @@ impl FrameSpec {
     /// in block order, the spring energies in the system's spring order.
     pub(super) fn finish(&self, step: usize, bufs: FrameView, dissipated: f64) -> Result<Frame> {
         if bufs.finite.iter().any(|f| !f) {
-            bail!(
-                "simulation diverged (non-finite position or velocity) at step {step}, t = {:.6} s: reduce --dt or use --scheme implicit",
+            bail!(Failure::new(format!(
+                "simulation diverged (non-finite position or velocity) at step {step}, t = {:.6} s: reduce ",
                 step as f64 * self.dt
-            );
+            ))
+            .setting(Setting::Field("dt"))
+            .text(" or use ")
+            .setting(Setting::Choice("scheme", "implicit")));
         }
         Ok(Frame {
             time: step as f64 * self.dt,

@@ -156,12 +156,13 @@ pub(super) fn implicit_step(
                 break;
             }
             if its >= settings.cg_max_iterations {
-                bail!(
-                    "implicit step {step}: conjugate gradients did not converge in {} iterations (relative residual {:.3e} > {:.1e}); reduce --dt",
+                bail!(Failure::new(format!(
+                    "implicit step {step}: conjugate gradients did not converge in {} iterations (relative residual {:.3e} > {:.1e}); reduce ",
                     settings.cg_max_iterations,
                     dotv(r, r, par).sqrt() / rhs_norm,
                     settings.cg_tolerance
-                );
+                ))
+                .setting(Setting::Field("dt")));
             }
             its += 1;
             apply_g(model, &jac, p, wbuf, ap);
@@ -177,7 +178,10 @@ pub(super) fn implicit_step(
             }
             let pap = dotv(p, ap, par);
             if !(pap.is_finite() && pap > 0.0) {
-                bail!("implicit step {step}: system matrix not positive definite or non-finite (p.Ap = {pap:e}); reduce --dt");
+                bail!(Failure::new(format!(
+                    "implicit step {step}: system matrix not positive definite or non-finite (p.Ap = {pap:e}); reduce "
+                ))
+                .setting(Setting::Field("dt")));
             }
             let alpha = rz / pap;
             for i in 0..n {

@@ -42,6 +42,7 @@
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering as AtomicOrdering};
 
+use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
@@ -312,7 +313,7 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
     }
     if let Scheme::Midpoint(n) = s.scheme {
         if n == 0 {
-            bail!("--substeps must be at least 1");
+            bail!(Failure::of("substeps", " must be at least 1"));
         }
     }
     if let Some(g) = &s.ground {
@@ -342,14 +343,18 @@ fn check_settings(sys: &SpringSystem, s: &SimSettings) -> Result<f64> {
             ),
             _ => "the euler scheme (omega_max^2 dt^2 + 2 b dt < 4)".to_string(),
         };
-        bail!(
-            "time step dt = {:e} s is above the stability limit {:.4e} s of {} (omega_max = {:.4e} rad/s, the bound on the lattice's highest frequency); use --dt at most {:.4e}, more --substeps, or --scheme implicit",
+        bail!(Failure::new(format!(
+            "time step dt = {:e} s is above the stability limit {:.4e} s of {} (omega_max = {:.4e} rad/s, the bound on the lattice's highest frequency); use ",
             s.dt,
             limit,
             what,
             w2.sqrt(),
-            limit
-        );
+        ))
+        .setting(Setting::Field("dt"))
+        .text(format!(" at most {limit:.4e}, more "))
+        .setting(Setting::Field("substeps"))
+        .text(", or ")
+        .setting(Setting::Choice("scheme", "implicit")));
     }
     Ok(limit)
 }
