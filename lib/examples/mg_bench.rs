@@ -29,25 +29,22 @@ fn peak_rss_mib() -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// The value after `name` in `args`, or `default`.
+fn option<T: std::str::FromStr>(args: &[String], name: &str, default: T) -> T {
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let path = args
         .first()
         .ok_or_else(|| anyhow::anyhow!("usage: mg_bench SYSTEM.h5 [--reps N] [--degree D] [--lower L] [--coarsest C] [--lanczos S] [--thin F]"))?;
-    let opt = |name: &str, default: usize| -> usize {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(default)
-    };
-    let opt_f64 = |name: &str, default: f64| -> f64 {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(default)
-    };
+    let opt = |name: &str, default: usize| option(&args, name, default);
+    let opt_f64 = |name: &str, default: f64| option(&args, name, default);
     let reps = opt("--reps", 7);
     let t = Instant::now();
     let mut sys = voxsim::io::system::read(std::path::Path::new(path))?;

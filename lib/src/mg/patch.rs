@@ -216,8 +216,8 @@ impl Patches {
     }
 
     /// dx on the patch DOFs = A_pp^-1 r_p per patch (zero elsewhere is
-    /// the caller's), added to x and returned in `dx`.
-    fn solve_into(&self, r: &[f64], x: &mut [f64], dx: &mut [f64]) {
+    /// the caller's), added to x and, when asked, written to `dx`.
+    fn solve_into(&self, r: &[f64], x: &mut [f64], mut dx: Option<&mut [f64]>) {
         let parts: Vec<Vec<f64>> = self
             .patches
             .par_iter()
@@ -237,7 +237,9 @@ impl Patches {
         for (p, v) in self.patches.iter().zip(parts) {
             for (&d, dv) in p.dofs.iter().zip(v) {
                 x[d as usize] += dv;
-                dx[d as usize] = dv;
+                if let Some(dx) = dx.as_deref_mut() {
+                    dx[d as usize] = dv;
+                }
             }
         }
     }
@@ -253,7 +255,7 @@ impl Patches {
         r: &mut [f64],
     ) {
         let mut dx = vec![0.0; x.len()];
-        self.solve_into(r, x, &mut dx);
+        self.solve_into(r, x, Some(&mut dx));
         let rows = rows_of(op, a, b, &dx, &self.reach);
         for (&v, row) in self.reach.iter().zip(rows) {
             for c in 0..3 {
@@ -273,8 +275,7 @@ impl Patches {
                 r[d] = rhs[d] - row[c];
             }
         }
-        let mut dx = vec![0.0; x.len()];
-        self.solve_into(&r, x, &mut dx);
+        self.solve_into(&r, x, None);
     }
 }
 
