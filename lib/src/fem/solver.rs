@@ -260,13 +260,28 @@ impl SparseCholesky {
 
     /// Solve for `k` right-hand sides stored column after column in `rhs`.
     pub fn solve_many_in_place(&self, rhs: &mut [f64], k: usize) {
+        self.solve_many_in_place_with(rhs, k, par());
+    }
+
+    /// One right-hand side without faer's threads: for many small factors
+    /// solved at once from a rayon loop, where nested parallelism would
+    /// only wait in barriers.
+    pub fn solve_in_place_sequential(&self, rhs: &mut [f64]) {
+        assert_eq!(
+            rhs.len(),
+            self.n,
+            "right-hand side length must match the matrix"
+        );
+        self.solve_many_in_place_with(rhs, 1, Par::Seq);
+    }
+
+    fn solve_many_in_place_with(&self, rhs: &mut [f64], k: usize, par: Par) {
         assert_eq!(rhs.len(), self.n * k);
         assert_eq!(
             self.l_values.len(),
             self.symbolic.len_val(),
             "analysed but not factored: call refactor before solving"
         );
-        let par = par();
         let req = self.symbolic.solve_in_place_scratch::<f64>(k, par);
         let mut mem = MemBuffer::new(req);
         let llt = LltRef::new(&self.symbolic, &self.l_values);

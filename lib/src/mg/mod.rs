@@ -94,9 +94,9 @@ impl Default for MgSettings {
             lower: lower_for_poisson_ratio(0.3),
             lanczos_steps: 12,
             // Measured on the phantom at full and half voxel size
-            // (docs/dynamics.md): 0.35 takes most of the slow features
-            // while the patches hold under 2 % of the nodes.
-            thin_fraction: 0.35,
+            // (docs/dynamics.md): 0.5 also takes the fingers a few voxels
+            // across, with the patches holding about 5 % of the nodes.
+            thin_fraction: 0.5,
         }
     }
 }
@@ -385,8 +385,28 @@ pub(crate) fn factor_coarse(m: &sprs::CsMat<f64>) -> Result<SparseCholesky> {
 }
 
 impl MgSolver {
-    /// Prepare the V-cycle for `a K + b M` (a > 0, b >= 0).
+    /// Prepare the V-cycle for `a K + b M` (a > 0, b >= 0), with the
+    /// patch stage where the settings flag slender cells.
     pub fn new(hier: Arc<MgHierarchy>, a: f64, b: f64, tol: f64, max_iter: usize) -> Result<Self> {
+        Self::build(hier, a, b, tol, max_iter, true)
+    }
+
+    /// The V-cycle without the patch stage: the eigensolver's
+    /// preconditioner. LOBPCG's iterations are set by the gaps of the
+    /// spectrum, not by the cycle's slowest error (the same count with and
+    /// without patches on the phantom), so the patches would only cost.
+    pub fn without_patches(hier: Arc<MgHierarchy>, a: f64, b: f64) -> Result<Self> {
+        Self::build(hier, a, b, 1e-8, 1, false)
+    }
+
+    fn build(
+        hier: Arc<MgHierarchy>,
+        a: f64,
+        b: f64,
+        tol: f64,
+        max_iter: usize,
+        with_patches: bool,
+    ) -> Result<Self> {
         if !(a.is_finite() && a > 0.0 && b.is_finite() && b >= 0.0) {
             bail!("multigrid needs a K + b M with a > 0 and b >= 0, found a = {a}, b = {b}");
         }
@@ -422,7 +442,11 @@ impl MgSolver {
             b,
             levels,
             coarsest: None,
-            patches: patch::Patches::new(&hier.fine, &hier.thin, a, b)?,
+            patches: if with_patches {
+                patch::Patches::new(&hier.fine, &hier.thin, a, b)?
+            } else {
+                None
+            },
             tol,
             max_iter,
             setup_seconds: 0.0,

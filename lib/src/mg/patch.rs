@@ -8,8 +8,11 @@
 //! correction reaches it badly. A fine cell lies on such a feature when
 //! the 3x3x3 block of first-coarse-level cells around its parent holds
 //! fewer than [`MgSettings::thin_fraction`](super::MgSettings) fine voxels
-//! per place (a flat surface holds about a half, an edge a quarter, a
-//! corner an eighth, a column one voxel thick about a thirtieth).
+//! per place (a flat surface holds about a half, an edge 44 %, a corner
+//! 30 %, a column one voxel thick a few per cent). At the default of a
+//! half, faces whose coarse cells are partly filled count too: the
+//! patches then also take the surface layer where the coarse cells
+//! overhang the object, and the fingers a few voxels across.
 //!
 //! The free nodes of those cells form patches: groups that share no
 //! element with each other, so one patch's solve does not change another
@@ -87,6 +90,8 @@ pub struct Patches {
 
 /// Patches above this many DOFs are factored sparse.
 const DENSE_LIMIT: usize = 90;
+/// Patches above this many DOFs are solved with faer's threads too.
+const PARALLEL_LIMIT: usize = 20_000;
 
 impl Patches {
     /// Group the free nodes of the `thin` fine cells and factor each
@@ -229,7 +234,9 @@ impl Patches {
                         ch.solve_mut(&mut col);
                         v = col.data.into();
                     }
-                    Factor::Sparse(ch) => ch.solve_in_place(&mut v),
+                    // One large patch can hold most of the patch DOFs.
+                    Factor::Sparse(ch) if v.len() > PARALLEL_LIMIT => ch.solve_in_place(&mut v),
+                    Factor::Sparse(ch) => ch.solve_in_place_sequential(&mut v),
                 }
                 v
             })
@@ -288,16 +295,29 @@ fn rows_of(op: &ElementOperator, a: f64, b: f64, x: &[f64], nodes: &[u32]) -> Ve
             let mut out = [0.0; 3];
             for &(e, c) in op.node_elements(v) {
                 let el = &op.elements[e as usize];
-                let ke = &op.matrices[op.element_material[e as usize] as usize];
+                // The element's displacements, gathered once: most elements
+                // around a patch's reach carry none and are skipped.
+                let mut xe = [0.0; 24];
                 for (q, &w) in el.iter().enumerate() {
-                    for s in 0..3 {
-                        let xv = x[3 * w as usize + s];
-                        if xv != 0.0 {
-                            for (r, o) in out.iter_mut().enumerate() {
-                                *o += ke[3 * c as usize + r][3 * q + s] * xv;
-                            }
+                    xe[3 * q..3 * q + 3].copy_from_slice(&x[3 * w as usize..3 * w as usize + 3]);
+                }
+                if xe.iter().all(|&xv| xv == 0.0) {
+                    continue;
+                }
+                let ke = &op.matrices[op.element_material[e as usize] as usize];
+                // Four partial sums per row: independent chains the
+                // compiler turns into vector FMAs, summed in a fixed order.
+                let mut acc = [[0.0f64; 4]; 3];
+                for (r, acc_r) in acc.iter_mut().enumerate() {
+                    let row = &ke[3 * c as usize + r];
+                    for (k4, x4) in row.chunks_exact(4).zip(xe.chunks_exact(4)) {
+                        for l in 0..4 {
+                            acc_r[l] += k4[l] * x4[l];
                         }
                     }
+                }
+                for (o, a4) in out.iter_mut().zip(&acc) {
+                    *o += (a4[0] + a4[1]) + (a4[2] + a4[3]);
                 }
             }
             for (r, o) in out.iter_mut().enumerate() {

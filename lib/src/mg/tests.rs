@@ -815,34 +815,58 @@ fn patches_on_the_spike_take_its_slow_error() {
     };
     let (none, counts, plain) = slow(0.0);
     assert!(none.is_empty() && counts == (0, 0));
-    let (thin, (patches, nodes), patched) = slow(MgSettings::default().thin_fraction);
-    // Measured 0.82 without, 0.22 with: the spike's 6 cells and the block
-    // corner under it are solved exactly, and the rest of the block is
-    // left to the cycle.
+    // Measured 0.82 without patches.
     assert!(plain > 0.6, "factor {plain:.3} without patches");
-    assert!(patched < 0.3, "factor {patched:.3} with patches");
     let cells = sys.elements.len();
-    let spike_cells: Vec<usize> = (0..cells)
-        .filter(|&e| {
-            sys.elements[e]
-                .iter()
-                .all(|&n| sys.nodes[n as usize][2] > 8e-3 - 1e-9)
-        })
-        .collect();
+    let corner = |e: usize| {
+        let mut lo = [f64::INFINITY; 3];
+        for &n in &sys.elements[e] {
+            for c in 0..3 {
+                lo[c] = lo[c].min(sys.nodes[n as usize][c]);
+            }
+        }
+        lo.map(|x| (x / 1e-3).round() as i64)
+    };
+    let spike_cells: Vec<usize> = (0..cells).filter(|&e| corner(e)[2] >= 8).collect();
     assert_eq!(spike_cells.len(), 6);
-    assert!(
-        spike_cells.iter().all(|c| thin.contains(c)),
-        "spike cells not all thin"
-    );
-    assert!(
-        thin.len() < cells / 5,
-        "{} of {cells} cells thin",
-        thin.len()
-    );
-    assert!(
-        patches >= 1 && nodes < sys.nodes.len() / 5,
-        "{patches} patches, {nodes} nodes"
-    );
+    // Cells two voxels or more inside the 8^3 block: their parents' 27
+    // coarse neighbours are all full, so no threshold calls them thin.
+    let deep: Vec<usize> = (0..cells)
+        .filter(|&e| corner(e).iter().all(|&i| (2..=5).contains(&i)))
+        .collect();
+    assert_eq!(deep.len(), 64);
+    // 0.35 takes the spike's 6 cells and the block corner under it and
+    // leaves the rest of the block to the cycle (measured 0.22); the
+    // default 0.5 also takes the block's faces where the coarse cells
+    // overhang it.
+    for fraction in [0.35, MgSettings::default().thin_fraction] {
+        let (thin, (patches, nodes), patched) = slow(fraction);
+        assert!(
+            patched < 0.3,
+            "factor {patched:.3} with patches at {fraction}"
+        );
+        assert!(
+            spike_cells.iter().all(|c| thin.contains(c)),
+            "spike cells not all thin at {fraction}"
+        );
+        assert!(
+            deep.iter().all(|c| !thin.contains(c)),
+            "a cell deep inside the block is thin at {fraction}"
+        );
+        assert!(patches >= 1, "no patches at {fraction}");
+        if fraction == 0.35 {
+            assert!(
+                thin.len() < cells / 5,
+                "{} of {cells} cells thin",
+                thin.len()
+            );
+            assert!(nodes < sys.nodes.len() / 5, "{nodes} patch nodes");
+        }
+    }
+    // The eigensolver's cycle has no patch stage.
+    let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
+    let bare = MgSolver::without_patches(hier, 1.0, 0.0).unwrap();
+    assert_eq!(bare.patch_counts(), (0, 0));
 }
 
 #[test]
