@@ -22,6 +22,32 @@ pub mod hex {
         out
     };
 
+    /// Local VTK corners of each face, ordered counter-clockwise from outside.
+    pub const FACES: [[usize; 4]; 6] = [
+        [0, 4, 7, 3],
+        [1, 2, 6, 5],
+        [0, 1, 5, 4],
+        [3, 7, 6, 2],
+        [0, 3, 2, 1],
+        [4, 5, 6, 7],
+    ];
+
+    /// The 12 edges of a VTK hexahedron (local corner pairs).
+    pub const EDGES: [[usize; 2]; 12] = [
+        [0, 1],
+        [1, 2],
+        [2, 3],
+        [3, 0],
+        [4, 5],
+        [5, 6],
+        [6, 7],
+        [7, 4],
+        [0, 4],
+        [1, 5],
+        [2, 6],
+        [3, 7],
+    ];
+
     /// Trilinear shape-function weights of the 8 corners at local
     /// coordinates `l` in [0,1]^3 (outside it they extrapolate linearly):
     /// per corner the product over x, y, z of `l` or `1 - l`, in that order.

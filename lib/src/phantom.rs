@@ -18,6 +18,7 @@
 
 use ndarray::Array3;
 
+use crate::geom::hex;
 use crate::model::Labels;
 
 /// Tissue labels of the ground truth.
@@ -469,26 +470,13 @@ impl Mesh {
     /// Append a closed axis-aligned box [lo, hi] with outward-facing triangles.
     pub fn add_box(&mut self, lo: [f64; 3], hi: [f64; 3]) {
         let base = self.vertices.len() as u32;
-        for c in 0..8u32 {
-            let p = [
-                if c & 1 == 0 { lo[0] } else { hi[0] },
-                if c & 2 == 0 { lo[1] } else { hi[1] },
-                if c & 4 == 0 { lo[2] } else { hi[2] },
-            ];
+        for c in hex::CORNERS {
+            let p = [0, 1, 2].map(|a| if c[a] == 0 { lo[a] } else { hi[a] });
             self.vertices.push(p);
         }
-        // Faces as corner quads (bit 1=x, 2=y, 4=z), outward CCW.
-        const QUADS: [[u32; 4]; 6] = [
-            [0, 2, 3, 1],
-            [4, 5, 7, 6],
-            [0, 1, 5, 4],
-            [2, 6, 7, 3],
-            [0, 4, 6, 2],
-            [1, 3, 7, 5],
-        ];
-        for q in QUADS {
-            self.triangles.push([base + q[0], base + q[1], base + q[2]]);
-            self.triangles.push([base + q[0], base + q[2], base + q[3]]);
+        for q in hex::FACES.map(|q| q.map(|c| base + c as u32)) {
+            self.triangles.push([q[0], q[1], q[2]]);
+            self.triangles.push([q[0], q[2], q[3]]);
         }
     }
 }

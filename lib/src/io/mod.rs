@@ -44,36 +44,23 @@ pub struct Schema {
     pub minor: u32,
 }
 
-pub const LABELS: Schema = Schema {
-    name: "voxsim/labels",
-    major: 1,
-    minor: 0,
-};
-pub const HIERARCHY: Schema = Schema {
-    name: "voxsim/hierarchy",
-    major: 1,
-    minor: 0,
-};
-pub const SYSTEM: Schema = Schema {
-    name: "voxsim/system",
-    major: 1,
-    minor: 0,
-};
-pub const SPRINGS: Schema = Schema {
-    name: "voxsim/springs",
-    major: 1,
-    minor: 0,
-};
-pub const MODES: Schema = Schema {
-    name: "voxsim/modes",
-    major: 1,
-    minor: 0,
-};
-pub const TRAJECTORY: Schema = Schema {
-    name: "voxsim/trajectory",
-    major: 1,
-    minor: 0,
-};
+impl Schema {
+    /// Version 1.0 of the schema `name`.
+    const fn v1_0(name: &'static str) -> Self {
+        Schema {
+            name,
+            major: 1,
+            minor: 0,
+        }
+    }
+}
+
+pub const LABELS: Schema = Schema::v1_0("voxsim/labels");
+pub const HIERARCHY: Schema = Schema::v1_0("voxsim/hierarchy");
+pub const SYSTEM: Schema = Schema::v1_0("voxsim/system");
+pub const SPRINGS: Schema = Schema::v1_0("voxsim/springs");
+pub const MODES: Schema = Schema::v1_0("voxsim/modes");
+pub const TRAJECTORY: Schema = Schema::v1_0("voxsim/trajectory");
 
 /// Every schema this version knows.
 pub const ALL_SCHEMAS: [Schema; 6] = [LABELS, HIERARCHY, SYSTEM, SPRINGS, MODES, TRAJECTORY];

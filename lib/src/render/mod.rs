@@ -21,6 +21,7 @@ use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
+use crate::geom::hex;
 use crate::model::Level;
 pub use camera::{BBox, Camera, CameraSpec};
 pub use colormap::{ColorMap, Range};
@@ -148,32 +149,6 @@ pub struct Topology {
 
 pub const NONE: u32 = u32::MAX;
 
-/// Local VTK corners of each face, ordered counter-clockwise from outside.
-pub const FACE_CORNERS: [[usize; 4]; 6] = [
-    [0, 4, 7, 3],
-    [1, 2, 6, 5],
-    [0, 1, 5, 4],
-    [3, 7, 6, 2],
-    [0, 3, 2, 1],
-    [4, 5, 6, 7],
-];
-
-/// The 12 edges of a VTK hexahedron (local corner pairs).
-pub const HEX_EDGES: [[usize; 2]; 12] = [
-    [0, 1],
-    [1, 2],
-    [2, 3],
-    [3, 0],
-    [4, 5],
-    [5, 6],
-    [6, 7],
-    [7, 4],
-    [0, 4],
-    [1, 5],
-    [2, 6],
-    [3, 7],
-];
-
 impl Topology {
     /// Check the level and derive faces, neighbours and edges.
     pub fn new(level: &Level) -> Result<Topology> {
@@ -257,7 +232,7 @@ impl Topology {
                 if nb == NONE {
                     faces.push((e as u32, f as u8));
                     let el = &level.elements[e];
-                    face_nodes.push(FACE_CORNERS[f].map(|c| el[c]));
+                    face_nodes.push(hex::FACES[f].map(|c| el[c]));
                 }
             }
         }
@@ -280,7 +255,7 @@ impl Topology {
             .elements
             .iter()
             .flat_map(|el| {
-                HEX_EDGES
+                hex::EDGES
                     .iter()
                     .map(move |&[a, b]| [el[a].min(el[b]), el[a].max(el[b])])
             })
