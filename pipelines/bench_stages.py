@@ -219,10 +219,16 @@ def peers(ctx, record, sysf, s, row):
             record(f"ratio.{peer[5:]}_over_mg", row[peer] / row[mine], "", level=s)
 
 
-def root_attr(path, name):
+def h5py_python(ctx):
+    """The python that has h5py: the bench's venv (a fresh machine's own
+    python3 has none), else this one."""
+    return ctx.get("peers_python") or sys.executable
+
+
+def root_attr(ctx, path, name):
     """A root attribute of an HDF5 file, by h5py in the bench's venv."""
     code = "import sys, h5py; print(h5py.File(sys.argv[1], 'r').attrs[sys.argv[2]])"
-    p = subprocess.run([sys.executable, "-c", code, path, name], capture_output=True, text=True)
+    p = subprocess.run([h5py_python(ctx), "-c", code, path, name], capture_output=True, text=True)
     return float(p.stdout) if p.returncode == 0 else None
 
 
@@ -272,10 +278,10 @@ def large_case(ctx, record, run_timed, scale, fit_exponent, levels):
     record("large.assemble.peak_rss", rss, "MiB")
     static = d("static_mg.h5")
     sec, rss, _ = run_timed([tool(ctx, "vx-simulate"), sysf, "--method", "static", "--force", "0,0,1000", "--solver", "mg", "-o", static] + q, 1)
-    out.update(static_mg_s=sec, static_mg_rss=rss, iterations=root_attr(static, "solver_iterations"))
+    out.update(static_mg_s=sec, static_mg_rss=rss, iterations=root_attr(ctx, static, "solver_iterations"))
     free = None
     code = "import sys, h5py; f = h5py.File(sys.argv[1], 'r'); print(3 * len(f['nodes']) - len(f['fixed_dofs']))"
-    pf = subprocess.run([sys.executable, "-c", code, sysf], capture_output=True, text=True)
+    pf = subprocess.run([h5py_python(ctx), "-c", code, sysf], capture_output=True, text=True)
     if pf.returncode == 0:
         free = int(pf.stdout)
     out["free_dofs"] = free
@@ -291,13 +297,13 @@ def large_case(ctx, record, run_timed, scale, fit_exponent, levels):
         f = w(ctx, f"static_mg_{s}.h5")
         if "static_mg_s" in row and os.path.exists(f):
             code = "import sys, h5py; f = h5py.File(sys.argv[1], 'r'); print(f.attrs['n_nodes'])"
-            pn = subprocess.run([sys.executable, "-c", code, f], capture_output=True, text=True)
+            pn = subprocess.run([h5py_python(ctx), "-c", code, f], capture_output=True, text=True)
             if pn.returncode == 0:
                 xs.append(float(pn.stdout))
                 ys.append(row["static_mg_s"])
-                its.append(root_attr(f, "solver_iterations"))
+                its.append(root_attr(ctx, f, "solver_iterations"))
     code = "import sys, h5py; print(h5py.File(sys.argv[1], 'r').attrs['n_nodes'])"
-    pn = subprocess.run([sys.executable, "-c", code, static], capture_output=True, text=True)
+    pn = subprocess.run([h5py_python(ctx), "-c", code, static], capture_output=True, text=True)
     if pn.returncode == 0 and xs:
         xs.append(float(pn.stdout))
         ys.append(sec)
