@@ -416,10 +416,7 @@ impl H5Writer {
             .create(guard.path())
             .map_err(|e| anyhow!("{}: cannot create HDF5 file: {e}", dest.display()))?;
         write_str_attr(&file, "schema", schema.name)?;
-        file.new_attr::<u32>()
-            .shape(2)
-            .create("schema_version")?
-            .write(&[schema.major, schema.minor])?;
+        write_array_attr(&file, "schema_version", &[schema.major, schema.minor])?;
         prov.write(&file)?;
         Ok(H5Writer { file, guard })
     }
@@ -713,46 +710,58 @@ pub fn write_str_list_attr(loc: &Location, name: &str, values: &[String]) -> Res
         .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
 }
 
-pub fn write_f64_attr(loc: &Location, name: &str, value: f64) -> Result<()> {
-    loc.new_attr::<f64>()
+/// A scalar attribute of any HDF5 type.
+pub fn write_scalar_attr<T: H5Type>(loc: &Location, name: &str, value: T) -> Result<()> {
+    loc.new_attr::<T>()
         .create(name)
         .and_then(|a| a.write_scalar(&value))
         .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
 }
 
-pub fn write_f64s_attr(loc: &Location, name: &str, values: &[f64]) -> Result<()> {
-    loc.new_attr::<f64>()
+/// A one-dimensional attribute of any HDF5 type.
+pub fn write_array_attr<T: H5Type>(loc: &Location, name: &str, values: &[T]) -> Result<()> {
+    loc.new_attr::<T>()
         .shape(values.len())
         .create(name)
         .and_then(|a| a.write(values))
+        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+}
+
+pub fn write_f64_attr(loc: &Location, name: &str, value: f64) -> Result<()> {
+    write_scalar_attr(loc, name, value)
+}
+
+pub fn write_f64s_attr(loc: &Location, name: &str, values: &[f64]) -> Result<()> {
+    write_array_attr(loc, name, values)
+}
+
+/// A 4x4 f64 attribute (row-major).
+pub fn write_matrix4_attr(
+    loc: &Location,
+    name: &str,
+    m: &crate::geom::affine::Affine,
+) -> Result<()> {
+    let flat: Vec<f64> = m.iter().flatten().copied().collect();
+    loc.new_attr::<f64>()
+        .shape([4, 4])
+        .create(name)
+        .and_then(|at| at.write_raw(&flat))
         .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
 }
 
 /// A voxel-to-world affine as a 4x4 f64 attribute `affine` (row-major,
 /// metres) with its `affine_units`.
 pub fn write_affine_attr(loc: &Location, a: &crate::geom::affine::Affine) -> Result<()> {
-    let flat: Vec<f64> = a.iter().flatten().copied().collect();
-    loc.new_attr::<f64>()
-        .shape([4, 4])
-        .create("affine")
-        .and_then(|at| at.write_raw(&flat))
-        .map_err(|e| anyhow!("cannot write attribute affine: {e}"))?;
+    write_matrix4_attr(loc, "affine", a)?;
     write_str_attr(loc, "affine_units", "m")
 }
 
 pub fn write_u64s_attr(loc: &Location, name: &str, values: &[u64]) -> Result<()> {
-    loc.new_attr::<u64>()
-        .shape(values.len())
-        .create(name)
-        .and_then(|a| a.write(values))
-        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+    write_array_attr(loc, name, values)
 }
 
 pub fn write_u64_attr(loc: &Location, name: &str, value: u64) -> Result<()> {
-    loc.new_attr::<u64>()
-        .create(name)
-        .and_then(|a| a.write_scalar(&value))
-        .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
+    write_scalar_attr(loc, name, value)
 }
 
 // ---------------------------------------------------------------------------

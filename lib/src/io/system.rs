@@ -7,9 +7,9 @@ use ndarray::ArrayView;
 use sprs::CsMat;
 
 use super::{
-    ensure_group, open, write_array_parallel, write_f64_attr, write_f64s_attr, write_rows,
-    write_str_attr, write_str_list_attr, write_u64_attr, write_u64s_attr, write_vec, H5Reader,
-    H5Writer, Provenance, SYSTEM,
+    ensure_group, open, write_array_parallel, write_f64_attr, write_f64s_attr, write_matrix4_attr,
+    write_rows, write_str_attr, write_str_list_attr, write_u64_attr, write_u64s_attr, write_vec,
+    H5Reader, H5Writer, Provenance, SYSTEM,
 };
 use crate::fem::element::ElementKind;
 use crate::model::{FemSystem, Material};
@@ -66,12 +66,7 @@ pub fn write(path: &Path, s: &FemSystem, prov: &Provenance) -> Result<()> {
     write_f64_attr(f, "alpha", s.alpha)?;
     write_f64_attr(f, "beta", s.beta)?;
     write_str_attr(f, "element", s.element.name())?;
-    let flat: Vec<f64> = s.world_from_grid.iter().flatten().copied().collect();
-    f.new_attr::<f64>()
-        .shape([4, 4])
-        .create("world_from_grid")
-        .and_then(|a| a.write_raw(&flat))
-        .map_err(|e| anyhow::anyhow!("cannot write attribute world_from_grid: {e}"))?;
+    write_matrix4_attr(f, "world_from_grid", &s.world_from_grid)?;
     if let [m] = s.materials.as_slice() {
         write_f64_attr(f, "youngs_modulus", m.youngs_modulus)?;
         write_f64_attr(f, "poisson_ratio", m.poisson_ratio)?;
