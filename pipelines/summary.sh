@@ -7,32 +7,28 @@ echo "# voxsim $name run"
 echo
 echo "Made $(date -u +%Y-%m-%dT%H:%M:%SZ) by \`make $name\`. Every file's own history: \`vx-info FILE\`."
 echo
+# A section: heading $1, then the output of the command that follows, fenced.
+section() {
+  echo "## $1"
+  echo
+  echo '```'
+  shift
+  "$@"
+  echo '```'
+  echo
+}
+# vx-info's summary of a file, without its header line.
+info_summary() { "$info" "$1" | sed -n '/^summary:/,$p' | tail -n +2; }
 if [ -f "$out/hierarchy.h5" ]; then
-  echo "## Hierarchy (the paper's Table 1)"
-  echo
-  echo '```'
-  "$info" "$out/hierarchy.h5" | sed -n '/^summary:/,$p' | tail -n +2
-  echo '```'
-  echo
+  section "Hierarchy (the paper's Table 1)" info_summary "$out/hierarchy.h5"
 fi
 for m in "$out"/modes_*.h5; do
   [ -f "$m" ] || continue
-  echo "## Modes: $(basename "$m")"
-  echo
-  echo '```'
-  "$info" "$m" | sed -n '/^summary:/,$p' | tail -n +2
-  echo '```'
-  echo
+  section "Modes: $(basename "$m")" info_summary "$m"
 done
-for s in "$out"/springs.h5; do
-  [ -f "$s" ] || continue
-  echo "## Lattice"
-  echo
-  echo '```'
-  "$info" "$s" | sed -n '/^summary:/,$p' | tail -n +2
-  echo '```'
-  echo
-done
+if [ -f "$out/springs.h5" ]; then
+  section "Lattice" info_summary "$out/springs.h5"
+fi
 # How each direct run chose its step, and the scheme's estimated
 # time-discretization error there (docs/dynamics.md, "Time step").
 steps=""
@@ -42,21 +38,11 @@ for t in "$out"/global_s*.h5 "$out"/direct_s*.h5; do
   steps="$steps$(basename "$t"): $line"$'\n'
 done
 if [ -n "$steps" ]; then
-  echo "## Time steps of the direct runs"
-  echo
-  echo '```'
-  printf '%s' "$steps"
-  echo '```'
-  echo
+  section "Time steps of the direct runs" printf '%s' "$steps"
 fi
 for c in "$out"/compare_*.txt; do
   [ -f "$c" ] || continue
-  echo "## Refined coarse vs simulated fine: $(basename "$c")"
-  echo
-  echo '```'
-  cat "$c"
-  echo '```'
-  echo
+  section "Refined coarse vs simulated fine: $(basename "$c")" cat "$c"
 done
 if [ -f "$out/timings.tsv" ]; then
   # timings.tsv grows with every run; the latest run of each stage (a
