@@ -727,6 +727,8 @@ pub fn write_array_attr<T: H5Type>(loc: &Location, name: &str, values: &[T]) -> 
         .map_err(|e| anyhow!("cannot write attribute {name}: {e}"))
 }
 
+// The typed writers fix the stored HDF5 type where the layout names it (a
+// bare integer literal given to the generic ones would be stored as i32).
 pub fn write_f64_attr(loc: &Location, name: &str, value: f64) -> Result<()> {
     write_scalar_attr(loc, name, value)
 }
