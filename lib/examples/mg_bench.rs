@@ -98,6 +98,12 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let mut z = vec![0.0; n];
     let vcycle = time(&mut || solver.precondition(&x, &mut z));
+    // The eigensolver's cycle: no patches, the fine smoother in f32.
+    let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+    let mut y32 = vec![0.0f32; n];
+    let apply_f32 = time(&mut || hier.fine.apply_f32(1.0, 0.0, &x32, &mut y32));
+    let eigen_cycle = MgSolver::without_patches(hier.clone(), 1.0, 0.0)?;
+    let vcycle_eigen = time(&mut || eigen_cycle.precondition(&x, &mut z));
     let (mut restrict, mut prolong) = (0.0, 0.0);
     if let Some(p) = hier.prolongations.first() {
         let mut xc = vec![0.0; 3 * p.n_coarse];
@@ -129,7 +135,7 @@ fn main() -> anyhow::Result<()> {
     // node-element lists, mass and masks.
     let flops_apply = 2.0 * 72.0 * (8 * hier.fine.elements.len()) as f64;
     println!(
-        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"level_apply_s\": {:?}, \"band_nodes\": {:?}, \"level_nodes\": {:?}, \"lambda_max\": {:?}, \"vcycle_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
+        "{{\"bench\": \"mg\", \"system\": {:?}, \"free_dofs\": {}, \"level_dofs\": {:?}, \"degree\": {}, \"lower\": {}, \"read_s\": {:.3}, \"setup_s\": {:.4}, \"shift_setup_s\": {:.4}, \"apply_s\": {:.5}, \"apply_gflops\": {:.2}, \"level_apply_s\": {:?}, \"band_nodes\": {:?}, \"level_nodes\": {:?}, \"lambda_max\": {:?}, \"vcycle_s\": {:.5}, \"apply_f32_s\": {:.5}, \"vcycle_eigen_s\": {:.5}, \"restrict_s\": {:.5}, \"prolong_s\": {:.5}, \"static_solve_s\": {:.3}, \"iterations\": {}, \"residual\": {:.3e}, \"peak_rss_mib\": {:.0}}}",
         path,
         hier.free_dofs().len(),
         hier.level_dofs(),
@@ -150,6 +156,8 @@ fn main() -> anyhow::Result<()> {
             .map(|l| solver.lambda_max(l))
             .collect::<Vec<_>>(),
         vcycle,
+        apply_f32,
+        vcycle_eigen,
         restrict,
         prolong,
         solve,

@@ -169,7 +169,7 @@ impl CoarseBand {
 }
 
 #[inline(always)]
-fn apply_range<L: Lanes>(
+fn apply_range<L: Lanes<S = f64>>(
     lanes: L,
     bands: &[Band],
     csr: &BlockCsr,
@@ -186,6 +186,6 @@ fn apply_range<L: Lanes>(
     for run in &range.runs {
         let s = 3 * (run.first as usize - lo);
         let len = 3 * run.len as usize;
-        bands[run.material as usize].apply(lanes, run, x, &mut out[s..s + len]);
+        bands[run.material as usize].apply::<L, 24>(lanes, run, x, &mut out[s..s + len]);
     }
 }

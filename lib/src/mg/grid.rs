@@ -19,6 +19,7 @@ use crate::advice::{Failure, Setting};
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
+use super::stencil::Real;
 use crate::model::VTK_HEX_CORNERS;
 
 /// Cells and nodes of one level on an integer lattice (index 0 at the
@@ -379,7 +380,7 @@ impl Prolongation {
 
     /// fine += P coarse (DOF vectors, 3 per node); `fine_free[d]` false
     /// keeps DOF d at zero.
-    pub fn prolong_add(&self, coarse: &[f64], fine: &mut [f64], fine_free: Option<&[bool]>) {
+    pub fn prolong_add<S: Real>(&self, coarse: &[f64], fine: &mut [S], fine_free: Option<&[bool]>) {
         fine.par_chunks_mut(3 * 512)
             .enumerate()
             .for_each(|(c, chunk)| {
@@ -393,7 +394,7 @@ impl Prolongation {
                     }
                     for d in 0..3 {
                         if fine_free.is_none_or(|fr| fr[3 * f + d]) {
-                            v[d] += acc[d];
+                            v[d] += S::from_f64(acc[d]);
                         }
                     }
                 }
@@ -401,7 +402,7 @@ impl Prolongation {
     }
 
     /// coarse = P^T fine.
-    pub fn restrict(&self, fine: &[f64], coarse: &mut [f64]) {
+    pub fn restrict<S: Real>(&self, fine: &[S], coarse: &mut [f64]) {
         coarse
             .par_chunks_mut(3 * 512)
             .enumerate()
@@ -413,7 +414,7 @@ impl Prolongation {
                         let f = self.t_idx[p] as usize;
                         let wt = self.t_w[p];
                         for d in 0..3 {
-                            acc[d] += wt * fine[3 * f + d];
+                            acc[d] += wt * fine[3 * f + d].to_f64();
                         }
                     }
                     v.copy_from_slice(&acc);

@@ -64,6 +64,7 @@ use galerkin::BlockCsr;
 use grid::{Grid, Prolongation};
 pub use operator::ElementOperator;
 use stencil::Band;
+pub use stencil::Real;
 
 /// Free DOFs above which `--solver auto` picks multigrid.
 pub const AUTO_THRESHOLD_DOFS: usize = 100_000;
@@ -265,6 +266,9 @@ pub struct MgSolver {
     coarsest: Option<SparseCholesky>,
     /// Exact solves on the fine level's slender parts, if any.
     patches: Option<patch::Patches>,
+    /// The fine level's smoother D^-1 in single precision, when the fine
+    /// level is smoothed in f32 ([`MgSolver::without_patches`]).
+    fine_dinv32: Option<Vec<[f32; 9]>>,
     pub tol: f64,
     pub max_iter: usize,
     pub setup_seconds: f64,
@@ -391,12 +395,28 @@ impl MgSolver {
         Self::build(hier, a, b, tol, max_iter, true)
     }
 
-    /// The V-cycle without the patch stage: the eigensolver's
-    /// preconditioner. LOBPCG's iterations are set by the gaps of the
-    /// spectrum, not by the cycle's slowest error (the same count with and
-    /// without patches on the phantom), so the patches would only cost.
+    /// The V-cycle without the patch stage, its fine level smoothed in
+    /// single precision: the eigensolver's preconditioner. LOBPCG's
+    /// iterations are set by the gaps of the spectrum, not by the cycle's
+    /// slowest error (the same count with and without patches on the
+    /// phantom), so the patches would only cost; and a preconditioner only
+    /// has to be close to A^-1, so the fine smoother, most of a cycle's
+    /// time and memory traffic, runs in f32 (twice the lanes, half the
+    /// bytes). Residuals, coarse levels and all of LOBPCG stay in f64.
     pub fn without_patches(hier: Arc<MgHierarchy>, a: f64, b: f64) -> Result<Self> {
-        Self::build(hier, a, b, 1e-8, 1, false)
+        let mut solver = Self::build(hier, a, b, 1e-8, 1, false)?;
+        if solver.levels.len() > 1 {
+            let t0 = Instant::now();
+            solver.fine_dinv32 = Some(
+                solver.levels[0]
+                    .dinv
+                    .iter()
+                    .map(|d| d.map(|v| v as f32))
+                    .collect(),
+            );
+            solver.setup_seconds += t0.elapsed().as_secs_f64();
+        }
+        Ok(solver)
     }
 
     fn build(
@@ -447,6 +467,7 @@ impl MgSolver {
             } else {
                 None
             },
+            fine_dinv32: None,
             tol,
             max_iter,
             setup_seconds: 0.0,
@@ -632,76 +653,80 @@ impl MgSolver {
         zero_start: bool,
         want_residual: bool,
     ) {
-        let n = b.len();
         let lv = &self.levels[l];
-        let upper = 1.1 * lv.lambda_max;
-        let lower = self.hier.settings.lower * lv.lambda_max;
-        let theta = 0.5 * (upper + lower);
-        let delta = 0.5 * (upper - lower);
-        let sigma = theta / delta;
-        let mut rho = 1.0 / sigma;
-        let mut ad = vec![0.0; n];
-        if zero_start {
-            r.copy_from_slice(b);
-        } else {
-            self.apply(l, x, &mut ad);
-            r.par_iter_mut()
-                .zip(b.par_iter().zip(ad.par_iter()))
-                .for_each(|(r, (b, a))| *r = b - a);
+        let smoother = Chebyshev {
+            dinv: &lv.dinv,
+            lambda_max: lv.lambda_max,
+            lower: self.hier.settings.lower,
+            degree: self.hier.settings.degree,
+        };
+        smoother.run(
+            |x: &[f64], y: &mut [f64]| self.apply(l, x, y),
+            b,
+            x,
+            r,
+            zero_start,
+            want_residual,
+        );
+    }
+
+    /// `smooth` on the fine level in single precision.
+    fn smooth_fine_f32(
+        &self,
+        dinv: &[[f32; 9]],
+        b: &[f32],
+        x: &mut [f32],
+        r: &mut [f32],
+        zero_start: bool,
+        want_residual: bool,
+    ) {
+        let smoother = Chebyshev {
+            dinv,
+            lambda_max: self.levels[0].lambda_max,
+            lower: self.hier.settings.lower,
+            degree: self.hier.settings.degree,
+        };
+        smoother.run(
+            |x: &[f32], y: &mut [f32]| self.hier.fine.apply_f32(self.a, self.b, x, y),
+            b,
+            x,
+            r,
+            zero_start,
+            want_residual,
+        );
+    }
+
+    /// One V-cycle from the fine level with its smoother in f32, the
+    /// coarse levels as `vcycle`: x = B b. b is scaled to a largest entry
+    /// of 1 first, so no entry of it leaves f32's range.
+    fn vcycle_fine_f32(&self, dinv: &[[f32; 9]], b: &[f64], x: &mut [f64]) {
+        let n = b.len();
+        let scale = b.par_iter().map(|v| v.abs()).reduce(|| 0.0, f64::max);
+        if scale == 0.0 {
+            x.fill(0.0);
+            return;
         }
-        // The first step; x += d as x = 0 + d when starting from zero.
-        let mut d = vec![0.0; n];
-        d.par_chunks_mut(3 * NODE_CHUNK)
-            .zip(x.par_chunks_mut(3 * NODE_CHUNK))
-            .zip(
-                r.par_chunks(3 * NODE_CHUNK)
-                    .zip(lv.dinv.par_chunks(NODE_CHUNK)),
-            )
-            .for_each(|((d, x), (r, dinv))| {
-                for (k, di) in dinv.iter().enumerate() {
-                    let z = block_mul(di, &r[3 * k..3 * k + 3]);
-                    for c in 0..3 {
-                        let i = 3 * k + c;
-                        d[i] = z[c] / theta;
-                        x[i] = if zero_start { 0.0 } else { x[i] } + d[i];
-                    }
-                }
-            });
-        let degree = self.hier.settings.degree.max(1);
-        for i in 1..=degree {
-            if i == degree && !want_residual {
-                break;
-            }
-            self.apply(l, &d, &mut ad);
-            if i == degree {
-                axpy(-1.0, &ad, r);
-                break;
-            }
-            let rho_new = 1.0 / (2.0 * sigma - rho);
-            let (c1, c2) = (rho_new * rho, 2.0 * rho_new / delta);
-            // r -= A d, the next direction, and x += it, in one pass.
-            d.par_chunks_mut(3 * NODE_CHUNK)
-                .zip(x.par_chunks_mut(3 * NODE_CHUNK))
-                .zip(
-                    r.par_chunks_mut(3 * NODE_CHUNK)
-                        .zip(ad.par_chunks(3 * NODE_CHUNK)),
-                )
-                .zip(lv.dinv.par_chunks(NODE_CHUNK))
-                .for_each(|(((d, x), (r, ad)), dinv)| {
-                    for i in 0..r.len() {
-                        r[i] -= ad[i];
-                    }
-                    for (k, di) in dinv.iter().enumerate() {
-                        let z = block_mul(di, &r[3 * k..3 * k + 3]);
-                        for c in 0..3 {
-                            let i = 3 * k + c;
-                            d[i] = c1 * d[i] + c2 * z[c];
-                            x[i] += d[i];
-                        }
-                    }
-                });
-            rho = rho_new;
+        if !scale.is_finite() {
+            // Let the double-precision cycle carry the NaN to the caller's check.
+            return self.vcycle(0, b, x);
         }
+        let b32: Vec<f32> = b.par_iter().map(|v| (v / scale) as f32).collect();
+        let mut x32 = vec![0.0f32; n];
+        let mut r32 = vec![0.0f32; n];
+        self.smooth_fine_f32(dinv, &b32, &mut x32, &mut r32, true, true);
+        let p = &self.hier.prolongations[0];
+        let nc = 3 * p.n_coarse;
+        let mut rc = vec![0.0; nc];
+        p.restrict(&r32, &mut rc);
+        drop(r32);
+        let mut xc = vec![0.0; nc];
+        self.vcycle(1, &rc, &mut xc);
+        p.prolong_add(&xc, &mut x32, Some(&self.hier.fine.free));
+        let mut r32 = vec![0.0f32; n];
+        self.smooth_fine_f32(dinv, &b32, &mut x32, &mut r32, false, false);
+        x.par_iter_mut()
+            .zip(x32.par_iter())
+            .for_each(|(x, v)| *x = scale * *v as f64);
     }
 
     /// One V-cycle from level l: x = B_l b (x starts at zero).
@@ -751,7 +776,10 @@ impl MgSolver {
 
     /// z = B r, one V-cycle on the fine level (full DOF vectors).
     pub fn precondition(&self, r: &[f64], z: &mut [f64]) {
-        self.vcycle(0, r, z);
+        match &self.fine_dinv32 {
+            Some(dinv) => self.vcycle_fine_f32(dinv, r, z),
+            None => self.vcycle(0, r, z),
+        }
     }
 
     /// The error the V-cycle reduces least: `iterations` steps of the
@@ -912,8 +940,109 @@ impl MgSolver {
 /// Nodes per task of the smoother's node-block loops.
 const NODE_CHUNK: usize = 1024;
 
+/// Chebyshev polynomial in D^-1 A on [lower, 1.1] x lambda_max, in the
+/// scalars of its D^-1 (f64, or f32 on the eigensolver's fine level).
+struct Chebyshev<'a, S> {
+    dinv: &'a [[S; 9]],
+    lambda_max: f64,
+    /// Lower end as a fraction of lambda_max.
+    lower: f64,
+    degree: usize,
+}
+
+impl<S: Real> Chebyshev<'_, S> {
+    /// Smooth A x = b, `apply` giving y = A x. With `zero_start` x is
+    /// taken as zero. With `want_residual` r holds b - A x on return.
+    fn run(
+        &self,
+        apply: impl Fn(&[S], &mut [S]),
+        b: &[S],
+        x: &mut [S],
+        r: &mut [S],
+        zero_start: bool,
+        want_residual: bool,
+    ) {
+        let n = b.len();
+        let upper = 1.1 * self.lambda_max;
+        let lower = self.lower * self.lambda_max;
+        let theta = 0.5 * (upper + lower);
+        let delta = 0.5 * (upper - lower);
+        let sigma = theta / delta;
+        let mut rho = 1.0 / sigma;
+        let zero = S::ZERO;
+        let mut ad = vec![zero; n];
+        if zero_start {
+            r.copy_from_slice(b);
+        } else {
+            apply(x, &mut ad);
+            r.par_iter_mut()
+                .zip(b.par_iter().zip(ad.par_iter()))
+                .for_each(|(r, (b, a))| *r = *b - *a);
+        }
+        // The first step; x += d as x = 0 + d when starting from zero.
+        let theta_s = S::from_f64(theta);
+        let mut d = vec![zero; n];
+        d.par_chunks_mut(3 * NODE_CHUNK)
+            .zip(x.par_chunks_mut(3 * NODE_CHUNK))
+            .zip(
+                r.par_chunks(3 * NODE_CHUNK)
+                    .zip(self.dinv.par_chunks(NODE_CHUNK)),
+            )
+            .for_each(|((d, x), (r, dinv))| {
+                for (k, di) in dinv.iter().enumerate() {
+                    let z = block_mul(di, &r[3 * k..3 * k + 3]);
+                    for c in 0..3 {
+                        let i = 3 * k + c;
+                        d[i] = z[c] / theta_s;
+                        x[i] = if zero_start { zero } else { x[i] } + d[i];
+                    }
+                }
+            });
+        let degree = self.degree.max(1);
+        for i in 1..=degree {
+            if i == degree && !want_residual {
+                break;
+            }
+            apply(&d, &mut ad);
+            if i == degree {
+                r.par_chunks_mut(CHUNK)
+                    .zip(ad.par_chunks(CHUNK))
+                    .for_each(|(r, a)| r.iter_mut().zip(a).for_each(|(r, a)| *r -= *a));
+                break;
+            }
+            let rho_new = 1.0 / (2.0 * sigma - rho);
+            let (c1, c2) = (
+                S::from_f64(rho_new * rho),
+                S::from_f64(2.0 * rho_new / delta),
+            );
+            // r -= A d, the next direction, and x += it, in one pass.
+            d.par_chunks_mut(3 * NODE_CHUNK)
+                .zip(x.par_chunks_mut(3 * NODE_CHUNK))
+                .zip(
+                    r.par_chunks_mut(3 * NODE_CHUNK)
+                        .zip(ad.par_chunks(3 * NODE_CHUNK)),
+                )
+                .zip(self.dinv.par_chunks(NODE_CHUNK))
+                .for_each(|(((d, x), (r, ad)), dinv)| {
+                    for i in 0..r.len() {
+                        r[i] -= ad[i];
+                    }
+                    for (k, di) in dinv.iter().enumerate() {
+                        let z = block_mul(di, &r[3 * k..3 * k + 3]);
+                        for c in 0..3 {
+                            let i = 3 * k + c;
+                            d[i] = c1 * d[i] + c2 * z[c];
+                            x[i] += d[i];
+                        }
+                    }
+                });
+            rho = rho_new;
+        }
+    }
+}
+
 /// A 3x3 row-major block times a 3-vector.
-fn block_mul(b: &[f64; 9], x: &[f64]) -> [f64; 3] {
+fn block_mul<S: Real>(b: &[S; 9], x: &[S]) -> [S; 3] {
     [
         b[0] * x[0] + b[1] * x[1] + b[2] * x[2],
         b[3] * x[0] + b[4] * x[1] + b[5] * x[2],

@@ -14,7 +14,7 @@
 use anyhow::{bail, Result};
 use rayon::prelude::*;
 
-use super::stencil::{self, Band, Lanes, NodeRange};
+use super::stencil::{self, Band, Band32, BandOf, Lanes, NodeRange, Real};
 use crate::fem::element::ElementMatrix;
 use crate::model::FemSystem;
 
@@ -48,6 +48,12 @@ pub struct ElementOperator {
     row_axis: usize,
     /// One band per material.
     bands: Vec<Band>,
+    /// The element matrices and bands rounded to single precision, for
+    /// [`ElementOperator::apply_f32`]. Boxed as `matrices` is, so one
+    /// kernel takes either.
+    #[allow(clippy::vec_box)]
+    matrices32: Vec<Box<[[f32; 24]; 24]>>,
+    bands32: Vec<Band32>,
 }
 
 impl ElementOperator {
@@ -116,12 +122,24 @@ impl ElementOperator {
             ranges: Vec::new(),
             row_axis: 0,
             bands: Vec::new(),
+            matrices32: Vec::new(),
+            bands32: Vec::new(),
         };
         op.row_axis = stencil::row_axis(op.n_nodes, &|n| op.interior(n));
         op.bands = op
             .matrices
             .iter()
             .map(|ke| Band::new(ke, op.row_axis))
+            .collect();
+        op.bands32 = op
+            .matrices
+            .iter()
+            .map(|ke| Band32::new(ke, op.row_axis))
+            .collect();
+        op.matrices32 = op
+            .matrices
+            .iter()
+            .map(|ke| Box::new(ke.map(|row| row.map(|v| v as f32))))
             .collect();
         op.ranges = op.node_ranges(stencil::range_count(n_nodes));
         Ok(op)
@@ -215,32 +233,103 @@ impl ElementOperator {
         #[cfg(target_arch = "x86_64")]
         if let Some(simd) = pulp::x86::V3::try_new() {
             let lanes = stencil::Avx2(simd);
-            return simd.vectorize(|| self.apply_range_with(lanes, a, b, x, range, out));
+            return simd.vectorize(|| {
+                self.apply_range_with::<_, 12, 24>(
+                    lanes,
+                    &self.matrices,
+                    &self.bands,
+                    a,
+                    b,
+                    x,
+                    range,
+                    out,
+                )
+            });
         }
-        self.apply_range_with(stencil::Plain, a, b, x, range, out)
+        self.apply_range_plain(a, b, x, range, out)
     }
 
+    /// `apply_range` without FMA.
+    fn apply_range_plain(&self, a: f64, b: f64, x: &[f64], range: &ElementRange, out: &mut [f64]) {
+        self.apply_range_with::<_, 12, 24>(
+            stencil::Plain,
+            &self.matrices,
+            &self.bands,
+            a,
+            b,
+            x,
+            range,
+            out,
+        )
+    }
+
+    /// y = a K x + b M x in single precision (the element matrices, the
+    /// band and the sums rounded to f32), the same rules as `apply`: the
+    /// eigensolver's smoother, where the rounding only makes the
+    /// preconditioner a little different.
+    pub fn apply_f32(&self, a: f64, b: f64, x: &[f32], y: &mut [f32]) {
+        assert_eq!(x.len(), self.ndof());
+        assert_eq!(y.len(), self.ndof());
+        stencil::split_by_ranges(self.ranges.iter().map(|r| &r.nodes), y)
+            .into_par_iter()
+            .zip(self.ranges.par_iter())
+            .for_each(|(out, range)| {
+                #[cfg(target_arch = "x86_64")]
+                if let Some(simd) = pulp::x86::V3::try_new() {
+                    let lanes = stencil::Avx2F32(simd);
+                    return simd.vectorize(|| {
+                        self.apply_range_with::<_, 24, 48>(
+                            lanes,
+                            &self.matrices32,
+                            &self.bands32,
+                            a,
+                            b,
+                            x,
+                            range,
+                            out,
+                        )
+                    });
+                }
+                self.apply_range_with::<_, 24, 48>(
+                    stencil::Plain32,
+                    &self.matrices32,
+                    &self.bands32,
+                    a,
+                    b,
+                    x,
+                    range,
+                    out,
+                )
+            });
+    }
+
+    /// One range in the precision of `lanes`, with that precision's element
+    /// matrices and bands (B outputs per block, P per pass).
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
-    fn apply_range_with<L: Lanes>(
+    fn apply_range_with<L: Lanes, const B: usize, const P: usize>(
         &self,
         lanes: L,
+        matrices: &[Box<[[L::S; 24]; 24]>],
+        bands: &[BandOf<L::S, B>],
         a: f64,
         b: f64,
-        x: &[f64],
+        x: &[L::S],
         range: &ElementRange,
-        out: &mut [f64],
+        out: &mut [L::S],
     ) {
+        let zero = L::S::ZERO;
         let lo = range.nodes.start as u32;
         for &n in &range.nodes.rest {
             let s = 3 * (n - lo) as usize;
-            out[s..s + 3].fill(0.0);
+            out[s..s + 3].fill(zero);
         }
         // The rest: each node sums, in ascending element order, its cells'
         // K_e rows of its corner times the cells' displacements.
         for &(e, mask) in &range.rest_elements {
             let el = &self.elements[e as usize];
-            let ke = &self.matrices[self.element_material[e as usize] as usize];
-            let mut ue = [0.0; 24];
+            let ke = &matrices[self.element_material[e as usize] as usize];
+            let mut ue = [zero; 24];
             for (q, &nb) in el.iter().enumerate() {
                 let s = 3 * nb as usize;
                 ue[3 * q..3 * q + 3].copy_from_slice(&x[s..s + 3]);
@@ -257,15 +346,16 @@ impl ElementOperator {
         for run in &range.nodes.runs {
             let s = 3 * (run.first - lo) as usize;
             let len = 3 * run.len as usize;
-            self.bands[run.material as usize].apply(lanes, run, x, &mut out[s..s + len]);
+            bands[run.material as usize].apply::<L, P>(lanes, run, x, &mut out[s..s + len]);
         }
         let first = 3 * range.nodes.start;
+        let (a, b) = (L::S::from_f64(a), L::S::from_f64(b));
         for (i, v) in out.iter_mut().enumerate() {
             let d = first + i;
             *v = if self.free[d] {
-                a * *v + b * self.mass[d] * x[d]
+                a * *v + b * L::S::from_f64(self.mass[d]) * x[d]
             } else {
-                0.0
+                zero
             };
         }
     }
@@ -471,7 +561,7 @@ mod tests {
             for r in &op.ranges {
                 let out = &mut y[3 * r.nodes.start..3 * r.nodes.end];
                 if plain {
-                    op.apply_range_with(stencil::Plain, 1.3, 7.0, &x, r, out);
+                    op.apply_range_plain(1.3, 7.0, &x, r, out);
                 } else {
                     op.apply_range(1.3, 7.0, &x, r, out);
                 }
@@ -582,6 +672,73 @@ mod tests {
                 let band = Band::new(&ke, axis);
                 assert_eq!(band.terms(), 75);
                 assert_eq!(band.nonzeros(), 153);
+            }
+        }
+    }
+
+    /// max |a - b| over max |b|.
+    fn relative_gap(a: &[f64], b: &[f64]) -> f64 {
+        let norm = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let diff = a
+            .iter()
+            .zip(b)
+            .fold(0.0f64, |m, (p, q)| m.max((p - q).abs()));
+        diff / norm
+    }
+
+    #[test]
+    fn the_single_precision_band_reads_past_no_end() {
+        // Runs are cut so that double-precision passes (24 outputs) stay
+        // inside x; single-precision passes are 48 long, and the last one
+        // of a run ending at x's end must read zero padding, not panic.
+        let ke = brick_stiffness([1e-3, 1.2e-3, 0.9e-3], 1e5, 0.45);
+        let band = Band::new(&ke, 0);
+        let band32 = Band32::new(&ke, 0);
+        for len in [1u32, 5, 8, 9, 17, 23] {
+            // Neighbour rows 40 nodes apart, the last one at x's end for
+            // the double-precision passes.
+            let lines: [u32; 9] = std::array::from_fn(|l| 2 + 40 * l as u32);
+            let passes = (3 * len as usize).div_ceil(24);
+            let n = 3 * lines[8] as usize - 5 + 24 * passes + 10;
+            let x: Vec<f64> = (0..n).map(|i| ((i * 37) % 11) as f64 - 5.0).collect();
+            let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            let run = stencil::Run {
+                first: 1,
+                len,
+                material: 0,
+                lines,
+            };
+            let mut y = vec![0.0; 3 * len as usize];
+            band.apply::<_, 24>(stencil::Plain, &run, &x, &mut y);
+            let mut y32 = vec![0.0f32; 3 * len as usize];
+            band32.apply::<_, 48>(stencil::Plain32, &run, &x32, &mut y32);
+            let y32: Vec<f64> = y32.iter().map(|&v| v as f64).collect();
+            let gap = relative_gap(&y32, &y);
+            assert!(gap <= 1e-6, "run of {len}: {gap:e}");
+        }
+    }
+
+    #[test]
+    fn single_precision_apply_equals_double_to_its_rounding() {
+        for element in [ElementKind::Trilinear, ElementKind::IncompatibleModes] {
+            let (sys, _) = holed_block_of(true, element);
+            let op = ElementOperator::new(&sys).unwrap();
+            assert!(op.band_nodes() > 0);
+            let x = free_random(&sys, 11);
+            let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
+            let mut y = vec![0.0; sys.ndof()];
+            op.apply(0.8, 30.0, &x, &mut y);
+            let mut y32 = vec![0.0f32; sys.ndof()];
+            op.apply_f32(0.8, 30.0, &x32, &mut y32);
+            let y32: Vec<f64> = y32.iter().map(|&v| v as f64).collect();
+            let gap = relative_gap(&y32, &y);
+            // f32's unit roundoff is 6e-8; a row sums about 80 terms.
+            assert!(gap <= 2e-6, "{element:?}: {gap:e}");
+            assert!(gap > 0.0, "f32 rounding must show");
+            for (d, v) in y32.iter().enumerate() {
+                if !op.free[d] {
+                    assert_eq!(*v, 0.0);
+                }
             }
         }
     }

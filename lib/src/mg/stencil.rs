@@ -25,15 +25,21 @@
 use crate::fem::element::ElementMatrix;
 use crate::geom::hex::CORNERS;
 
-/// Outputs computed together: 4 nodes of 3 DOFs (a multiple of 3 and of
-/// the vector width).
+/// Outputs computed together in double precision: 4 nodes of 3 DOFs (a
+/// multiple of 3 and of the vector width). A block is 3 vectors whatever
+/// the precision, so single precision's 8 lanes take 8 nodes.
 const BLOCK: usize = 12;
 /// Band half-width in DOFs: 3 for the neighbour along the row plus 2
 /// between components.
 const HALF: usize = 5;
 const DIAGONALS: usize = 2 * HALF + 1;
-/// Outputs of one pass (two blocks).
+/// Outputs of one double-precision pass (two blocks). Runs are cut so that
+/// these passes stay inside x; single precision's longer passes pad the
+/// last window instead.
 const PAIR: usize = 2 * BLOCK;
+/// Vectors per block, and accumulators per pass.
+const BLOCK_VECTORS: usize = 3;
+const PASS_VECTORS: usize = 2 * BLOCK_VECTORS;
 
 /// Consecutive interior nodes along the row axis with one material.
 #[derive(Debug, Clone)]
@@ -47,12 +53,18 @@ pub(super) struct Run {
 }
 
 /// The band coefficients of one material's stencil: per neighbour row,
-/// its diagonals with a nonzero coefficient (75 of the 99).
+/// its diagonals with a nonzero coefficient (75 of the 99), for blocks of
+/// `B` outputs in scalars `S`.
 #[derive(Debug, Clone)]
-pub(super) struct Band {
+pub(super) struct BandOf<S, const B: usize> {
     /// (neighbour row, diagonal k = d + HALF, coefficients by output).
-    terms: Vec<(usize, usize, [f64; BLOCK])>,
+    terms: Vec<(usize, usize, [S; B])>,
 }
+
+/// The double-precision band (the operator's own).
+pub(super) type Band = BandOf<f64, BLOCK>;
+/// The single-precision band of the eigensolver's smoother.
+pub(super) type Band32 = BandOf<f32, 24>;
 
 /// Stencil entries below this fraction of the largest are the rounding
 /// noise of the 8 cells' sum where the entry cancels exactly (the
@@ -83,10 +95,10 @@ fn offset(axis: usize, l: usize, along: i32) -> [i32; 3] {
     o
 }
 
-impl Band {
+impl<S: Real, const B: usize> BandOf<S, B> {
     /// The band of a node surrounded by 8 cells of element matrix `ke`,
-    /// with rows along `axis`.
-    pub fn new(ke: &ElementMatrix, axis: usize) -> Band {
+    /// with rows along `axis` (summed in double precision, then rounded).
+    pub fn new(ke: &ElementMatrix, axis: usize) -> Self {
         // 3x3 block per neighbour: the sum over the 8 cells, in corner
         // order, of K_e's block between the node's corner and the
         // neighbour's.
@@ -110,7 +122,7 @@ impl Band {
         for l in 0..9 {
             for k in 0..DIAGONALS {
                 let d = k as i32 - HALF as i32;
-                let mut coef = [0.0; BLOCK];
+                let mut coef = [S::ZERO; B];
                 for (j, c) in coef.iter_mut().enumerate() {
                     let r = (j % 3) as i32;
                     // x index 3 (line + i + along) + col against output 3 i + r.
@@ -119,16 +131,16 @@ impl Band {
                     if (-1..=1).contains(&along) {
                         let v = blocks[slot(offset(axis, l, along))][r as usize][col as usize];
                         if v.abs() > NOISE * largest {
-                            *c = v;
+                            *c = S::from_f64(v);
                         }
                     }
                 }
-                if coef.iter().any(|&c| c != 0.0) {
+                if coef.iter().any(|&c| c != S::ZERO) {
                     terms.push((l, k, coef));
                 }
             }
         }
-        Band { terms }
+        BandOf { terms }
     }
 
     /// Band diagonals kept.
@@ -143,109 +155,243 @@ impl Band {
     pub fn nonzeros(&self) -> usize {
         self.terms
             .iter()
-            .map(|(_, _, c)| c[..3].iter().filter(|&&v| v != 0.0).count())
+            .map(|(_, _, c)| c[..3].iter().filter(|&&v| v != S::ZERO).count())
             .sum()
     }
 
-    /// K x on the run's nodes into `out` (3 * len values). Every output
-    /// sums its terms in the same order, whatever the run or thread.
+    /// K x on the run's nodes into `out` (3 * len values), `P` = 2 B
+    /// outputs per pass. Every output sums its terms in the same order,
+    /// whatever the run or thread.
     #[inline(always)]
-    pub fn apply<L: Lanes>(&self, lanes: L, run: &Run, x: &[f64], out: &mut [f64]) {
+    pub fn apply<L: Lanes<S = S>, const P: usize>(
+        &self,
+        lanes: L,
+        run: &Run,
+        x: &[S],
+        out: &mut [S],
+    ) {
         debug_assert_eq!(out.len(), 3 * run.len as usize);
+        debug_assert!(B == BLOCK_VECTORS * L::W && P == 2 * B);
         let bases = run.lines.map(|b| 3 * b as usize - HALF);
-        // Two blocks at a time: six independent sums hide the latency, and
-        // each coefficient vector serves both.
-        for (pass, out) in out.chunks_mut(PAIR).enumerate() {
-            let j0 = pass * PAIR;
-            let mut acc = [lanes.zero(); PAIR / 4];
-            for &(l, k, ref coef) in &self.terms {
-                let w: &[f64; PAIR] = x[bases[l] + j0 + k..bases[l] + j0 + k + PAIR]
-                    .try_into()
-                    .expect("window length");
-                for v in 0..BLOCK / 4 {
-                    let c = lanes.load(coef, 4 * v);
-                    acc[v] = lanes.mul_add(c, lanes.load(w, 4 * v), acc[v]);
-                    let u = v + BLOCK / 4;
-                    acc[u] = lanes.mul_add(c, lanes.load(w, 4 * u), acc[u]);
-                }
-            }
-            for (o, v) in out.chunks_mut(4).zip(acc) {
-                o.copy_from_slice(&lanes.to_array(v)[..o.len()]);
+        let (first_base, last_base) = (
+            bases.iter().copied().min().unwrap_or(0),
+            bases.iter().copied().max().unwrap_or(0),
+        );
+        for (pass, out) in out.chunks_mut(P).enumerate() {
+            let j0 = pass * P;
+            let acc = if last_base + j0 + DIAGONALS - 1 + P <= x.len() {
+                self.pass::<L, P>(lanes, x, bases.map(|b| b + j0))
+            } else {
+                // A pass longer than the runs were cut for (single
+                // precision's) reads past the end of x: it reads a
+                // zero-padded copy instead (those outputs are dropped).
+                let from = first_base + j0;
+                let mut padded = x[from..].to_vec();
+                padded.resize(last_base + j0 + DIAGONALS - 1 + P - from, S::ZERO);
+                self.pass::<L, P>(lanes, &padded, bases.map(|b| b + j0 - from))
+            };
+            for (o, v) in out.chunks_mut(L::W).zip(acc) {
+                lanes.store(v, o);
             }
         }
     }
+
+    /// The sums of one pass, its window on neighbour row l starting at
+    /// x[starts[l]]. Two blocks at a time: six independent sums hide the
+    /// latency, and each coefficient vector serves both.
+    #[inline(always)]
+    fn pass<L: Lanes<S = S>, const P: usize>(
+        &self,
+        lanes: L,
+        x: &[S],
+        starts: [usize; 9],
+    ) -> [L::V; PASS_VECTORS] {
+        let mut acc = [lanes.zero(); PASS_VECTORS];
+        for &(l, k, ref coef) in &self.terms {
+            let w: &[S; P] = x[starts[l] + k..starts[l] + k + P]
+                .try_into()
+                .expect("window length");
+            for v in 0..BLOCK_VECTORS {
+                let c = lanes.load(coef, L::W * v);
+                acc[v] = lanes.mul_add(c, lanes.load(w, L::W * v), acc[v]);
+                let u = v + BLOCK_VECTORS;
+                acc[u] = lanes.mul_add(c, lanes.load(w, L::W * u), acc[u]);
+            }
+        }
+        acc
+    }
 }
 
-/// Four f64 lanes: fused multiply-adds on AVX2 + FMA ([`Avx2`]), plain
-/// ones otherwise ([`Plain`]). The kernels are written once over this; a
-/// lane's bits depend on which of the two runs, nothing else.
-pub(super) trait Lanes: Copy {
-    type V: Copy;
-    fn zero(self) -> Self::V;
-    /// s[i..i + 4].
-    fn load(self, s: &[f64], i: usize) -> Self::V;
-    /// a * b + c.
-    fn mul_add(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
-    fn to_array(self, v: Self::V) -> [f64; 4];
+/// The scalars of the kernels: f64, and f32 for the eigensolver's
+/// smoother (half the memory traffic and twice the lanes).
+pub trait Real:
+    Copy
+    + Send
+    + Sync
+    + PartialEq
+    + std::fmt::Debug
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::SubAssign
+    + 'static
+{
+    const ZERO: Self;
+    fn from_f64(v: f64) -> Self;
+    fn to_f64(self) -> f64;
 }
 
-#[derive(Clone, Copy)]
-pub(super) struct Plain;
-
-impl Lanes for Plain {
-    type V = [f64; 4];
+impl Real for f64 {
+    const ZERO: f64 = 0.0;
     #[inline(always)]
-    fn zero(self) -> [f64; 4] {
-        [0.0; 4]
-    }
-    #[inline(always)]
-    fn load(self, s: &[f64], i: usize) -> [f64; 4] {
-        s[i..i + 4].try_into().expect("4 lanes")
-    }
-    #[inline(always)]
-    fn mul_add(self, a: [f64; 4], b: [f64; 4], c: [f64; 4]) -> [f64; 4] {
-        std::array::from_fn(|t| a[t] * b[t] + c[t])
-    }
-    #[inline(always)]
-    fn to_array(self, v: [f64; 4]) -> [f64; 4] {
+    fn from_f64(v: f64) -> f64 {
         v
     }
-}
-
-#[cfg(target_arch = "x86_64")]
-#[derive(Clone, Copy)]
-pub(super) struct Avx2(pub pulp::x86::V3);
-
-#[cfg(target_arch = "x86_64")]
-impl Lanes for Avx2 {
-    type V = pulp::f64x4;
     #[inline(always)]
-    fn zero(self) -> pulp::f64x4 {
-        self.0.splat_f64x4(0.0)
-    }
-    #[inline(always)]
-    fn load(self, s: &[f64], i: usize) -> pulp::f64x4 {
-        pulp::cast(Plain.load(s, i))
-    }
-    #[inline(always)]
-    fn mul_add(self, a: pulp::f64x4, b: pulp::f64x4, c: pulp::f64x4) -> pulp::f64x4 {
-        self.0.mul_add_f64x4(a, b, c)
-    }
-    #[inline(always)]
-    fn to_array(self, v: pulp::f64x4) -> [f64; 4] {
-        pulp::cast(v)
+    fn to_f64(self) -> f64 {
+        self
     }
 }
 
-/// a . b over 24 values: four lane sums, then (s0 + s1) + (s2 + s3).
+impl Real for f32 {
+    const ZERO: f32 = 0.0;
+    #[inline(always)]
+    fn from_f64(v: f64) -> f32 {
+        v as f32
+    }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+}
+
+/// W lanes of scalar S: fused multiply-adds on AVX2 + FMA ([`Avx2`],
+/// [`Avx2F32`]), plain ones otherwise ([`Plain`], [`Plain32`]). The kernels
+/// are written once over this; a lane's bits depend on which kind runs,
+/// nothing else.
+pub(super) trait Lanes: Copy {
+    type S: Real;
+    type V: Copy;
+    const W: usize;
+    fn zero(self) -> Self::V;
+    /// s[i..i + W].
+    fn load(self, s: &[Self::S], i: usize) -> Self::V;
+    /// a * b + c.
+    fn mul_add(self, a: Self::V, b: Self::V, c: Self::V) -> Self::V;
+    /// The first out.len() (at most W) lanes into out.
+    fn store(self, v: Self::V, out: &mut [Self::S]);
+    /// The lanes' sum by pairs: (s0 + s1) + (s2 + s3), and so on.
+    fn sum(self, v: Self::V) -> Self::S;
+}
+
+/// Sum by pairs of N (a power of two) values: (s0 + s1) + (s2 + s3), ...
 #[inline(always)]
-pub(super) fn dot24<L: Lanes>(lanes: L, a: &[f64; 24], b: &[f64; 24]) -> f64 {
+fn pairwise<S: Real, const N: usize>(mut s: [S; N]) -> S {
+    let mut m = N;
+    while m > 1 {
+        for i in 0..m / 2 {
+            s[i] = s[2 * i] + s[2 * i + 1];
+        }
+        m /= 2;
+    }
+    s[0]
+}
+
+/// Plain lanes of `N` scalars.
+macro_rules! plain_lanes {
+    ($name:ident, $s:ty, $n:literal) => {
+        #[derive(Clone, Copy)]
+        pub(super) struct $name;
+
+        impl Lanes for $name {
+            type S = $s;
+            type V = [$s; $n];
+            const W: usize = $n;
+            #[inline(always)]
+            fn zero(self) -> [$s; $n] {
+                [0.0; $n]
+            }
+            #[inline(always)]
+            fn load(self, s: &[$s], i: usize) -> [$s; $n] {
+                s[i..i + $n].try_into().expect("lanes")
+            }
+            #[inline(always)]
+            fn mul_add(self, a: [$s; $n], b: [$s; $n], c: [$s; $n]) -> [$s; $n] {
+                std::array::from_fn(|t| a[t] * b[t] + c[t])
+            }
+            #[inline(always)]
+            fn store(self, v: [$s; $n], out: &mut [$s]) {
+                let k = out.len();
+                out.copy_from_slice(&v[..k]);
+            }
+            #[inline(always)]
+            fn sum(self, v: [$s; $n]) -> $s {
+                pairwise(v)
+            }
+        }
+    };
+}
+
+plain_lanes!(Plain, f64, 4);
+plain_lanes!(Plain32, f32, 8);
+
+/// AVX2 + FMA lanes over pulp's vector type `$v`.
+macro_rules! avx2_lanes {
+    ($name:ident, $plain:ident, $s:ty, $n:literal, $v:ty, $splat:ident, $fma:ident) => {
+        #[cfg(target_arch = "x86_64")]
+        #[derive(Clone, Copy)]
+        pub(super) struct $name(pub pulp::x86::V3);
+
+        #[cfg(target_arch = "x86_64")]
+        impl Lanes for $name {
+            type S = $s;
+            type V = $v;
+            const W: usize = $n;
+            #[inline(always)]
+            fn zero(self) -> $v {
+                self.0.$splat(0.0)
+            }
+            #[inline(always)]
+            fn load(self, s: &[$s], i: usize) -> $v {
+                pulp::cast($plain.load(s, i))
+            }
+            #[inline(always)]
+            fn mul_add(self, a: $v, b: $v, c: $v) -> $v {
+                self.0.$fma(a, b, c)
+            }
+            #[inline(always)]
+            fn store(self, v: $v, out: &mut [$s]) {
+                $plain.store(pulp::cast(v), out)
+            }
+            #[inline(always)]
+            fn sum(self, v: $v) -> $s {
+                $plain.sum(pulp::cast(v))
+            }
+        }
+    };
+}
+
+avx2_lanes!(Avx2, Plain, f64, 4, pulp::f64x4, splat_f64x4, mul_add_f64x4);
+avx2_lanes!(
+    Avx2F32,
+    Plain32,
+    f32,
+    8,
+    pulp::f32x8,
+    splat_f32x8,
+    mul_add_f32x8
+);
+
+/// a . b over 24 values: lane sums, then the lanes by pairs.
+#[inline(always)]
+pub(super) fn dot24<L: Lanes>(lanes: L, a: &[L::S; 24], b: &[L::S; 24]) -> L::S {
     let mut acc = lanes.zero();
-    for i in (0..24).step_by(4) {
+    for i in (0..24).step_by(L::W) {
         acc = lanes.mul_add(lanes.load(a, i), lanes.load(b, i), acc);
     }
-    let s = lanes.to_array(acc);
-    (s[0] + s[1]) + (s[2] + s[3])
+    lanes.sum(acc)
 }
 
 /// The 27 neighbours (by slot) of the node with `cells` (element, local
@@ -339,10 +485,10 @@ pub(super) fn node_ranges(
 
 /// y (3 values a node) cut into the ranges' slices, in order, so that
 /// each task writes its own.
-pub(super) fn split_by_ranges<'r, 'y>(
+pub(super) fn split_by_ranges<'r, 'y, S>(
     ranges: impl Iterator<Item = &'r NodeRange>,
-    y: &'y mut [f64],
-) -> Vec<&'y mut [f64]> {
+    y: &'y mut [S],
+) -> Vec<&'y mut [S]> {
     let mut parts = Vec::new();
     let mut rest = y;
     for r in ranges {
