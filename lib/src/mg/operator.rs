@@ -27,6 +27,9 @@ struct ElementRange {
     rest_elements: Vec<(u32, u8)>,
 }
 
+/// The element matrices and bands of one precision.
+type Kernels<'a, S, const B: usize> = (&'a [Box<[[S; 24]; 24]>], &'a [BandOf<S, B>]);
+
 /// K and the lumped M of a voxel mesh without an assembled K.
 #[derive(Debug, Clone)]
 pub struct ElementOperator {
@@ -230,37 +233,22 @@ impl ElementOperator {
 
     /// One range of an apply: `out` is y on the range's nodes.
     fn apply_range(&self, a: f64, b: f64, x: &[f64], range: &ElementRange, out: &mut [f64]) {
+        let kernels = (&self.matrices[..], &self.bands[..]);
         #[cfg(target_arch = "x86_64")]
         if let Some(simd) = pulp::x86::V3::try_new() {
             let lanes = stencil::Avx2(simd);
             return simd.vectorize(|| {
-                self.apply_range_with::<_, 12, 24>(
-                    lanes,
-                    &self.matrices,
-                    &self.bands,
-                    a,
-                    b,
-                    x,
-                    range,
-                    out,
-                )
+                self.apply_range_with::<_, 12, 24>(lanes, kernels, a, b, x, range, out)
             });
         }
-        self.apply_range_plain(a, b, x, range, out)
+        self.apply_range_with::<_, 12, 24>(stencil::Plain, kernels, a, b, x, range, out)
     }
 
     /// `apply_range` without FMA.
+    #[cfg(test)]
     fn apply_range_plain(&self, a: f64, b: f64, x: &[f64], range: &ElementRange, out: &mut [f64]) {
-        self.apply_range_with::<_, 12, 24>(
-            stencil::Plain,
-            &self.matrices,
-            &self.bands,
-            a,
-            b,
-            x,
-            range,
-            out,
-        )
+        let kernels = (&self.matrices[..], &self.bands[..]);
+        self.apply_range_with::<_, 12, 24>(stencil::Plain, kernels, a, b, x, range, out)
     }
 
     /// y = a K x + b M x in single precision (the element matrices, the
@@ -270,6 +258,7 @@ impl ElementOperator {
     pub fn apply_f32(&self, a: f64, b: f64, x: &[f32], y: &mut [f32]) {
         assert_eq!(x.len(), self.ndof());
         assert_eq!(y.len(), self.ndof());
+        let kernels = (&self.matrices32[..], &self.bands32[..]);
         stencil::split_by_ranges(self.ranges.iter().map(|r| &r.nodes), y)
             .into_par_iter()
             .zip(self.ranges.par_iter())
@@ -278,28 +267,10 @@ impl ElementOperator {
                 if let Some(simd) = pulp::x86::V3::try_new() {
                     let lanes = stencil::Avx2F32(simd);
                     return simd.vectorize(|| {
-                        self.apply_range_with::<_, 24, 48>(
-                            lanes,
-                            &self.matrices32,
-                            &self.bands32,
-                            a,
-                            b,
-                            x,
-                            range,
-                            out,
-                        )
+                        self.apply_range_with::<_, 24, 48>(lanes, kernels, a, b, x, range, out)
                     });
                 }
-                self.apply_range_with::<_, 24, 48>(
-                    stencil::Plain32,
-                    &self.matrices32,
-                    &self.bands32,
-                    a,
-                    b,
-                    x,
-                    range,
-                    out,
-                )
+                self.apply_range_with::<_, 24, 48>(stencil::Plain32, kernels, a, b, x, range, out)
             });
     }
 
@@ -310,8 +281,7 @@ impl ElementOperator {
     fn apply_range_with<L: Lanes, const B: usize, const P: usize>(
         &self,
         lanes: L,
-        matrices: &[Box<[[L::S; 24]; 24]>],
-        bands: &[BandOf<L::S, B>],
+        (matrices, bands): Kernels<'_, L::S, B>,
         a: f64,
         b: f64,
         x: &[L::S],
