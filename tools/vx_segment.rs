@@ -78,7 +78,8 @@ the seed (else the largest), and its interior holes filled. --opening reconstruc
 what the opening removed where it belongs to that component: not partial-volume shells (runs no wider than \
 the cube between a darker and a brighter class), not voxels whose intensity, alone or averaged over a 3x3 \
 square through them, is not the object's, and not the far half of a bridge to another component of at least \
-1 % of the object's size.\n\n\
+1 % of the object's size. Where the opening removed the seed's own voxel (a part thinner than the cube), \
+the object is the opened part nearest to the seed through the closed mask.\n\n\
 --reference MASK (voxsim/labels .h5, NIfTI or slices on the same grid; nonzero = object) prints the Dice of \
 the result, and with -v the voxels each step removed and added and how many of those were wrong.\n\n\
 Output (voxsim/labels): /intensity, /labels, /mask, /membership (fcm; omit with --no-membership), \

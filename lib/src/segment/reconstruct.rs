@@ -162,10 +162,11 @@ fn is_mixture(
 }
 
 /// Opening of `closed` by a (2r+1)^3 cube with reconstruction (module
-/// docs): the component of the opened mask holding `seed` (else the
-/// largest), plus the removed voxels that are not mixtures and are nearer
-/// to it than to any other opened component. None when the opening leaves
-/// nothing (or nothing at the seed).
+/// docs): the component of the opened mask holding `seed` (the nearest
+/// one through the closed mask where the opening removed the seed's voxel;
+/// without a seed the largest), plus the removed voxels that are not
+/// mixtures and are nearer to it than to any other opened component. None
+/// when the opening leaves nothing (or nothing the seed reaches).
 pub fn open_reconstruct(
     closed: &Array3<u8>,
     classes: &Classes,
@@ -175,7 +176,7 @@ pub fn open_reconstruct(
     let opened = super::morphology::open(closed, r);
     let (ids, sizes) = components::label26(&opened);
     let core = match seed {
-        Some(p) => ids[p],
+        Some(p) => nearest_component(closed, &ids, p),
         None => sizes
             .iter()
             .enumerate()
@@ -282,6 +283,58 @@ pub fn open_reconstruct(
     })
 }
 
+/// The opened component of the seed voxel; where the opening removed the
+/// seed itself (it sits in a part thinner than the opening's cube), the
+/// one nearest to it through the closed mask (26-connected steps; among
+/// those reached in the same step, the lowest flat index). 0 when none is
+/// reachable.
+fn nearest_component(closed: &Array3<u8>, ids: &Array3<u32>, seed: [usize; 3]) -> u32 {
+    if ids[seed] != 0 || closed[seed] == 0 {
+        return ids[seed];
+    }
+    let (nz, ny, nx) = closed.dim();
+    let mut seen = Array3::<bool>::from_elem((nz, ny, nx), false);
+    seen[seed] = true;
+    let mut frontier = vec![seed];
+    while !frontier.is_empty() {
+        let mut next = Vec::new();
+        let mut found: Option<([usize; 3], u32)> = None;
+        for &[z, y, x] in &frontier {
+            for dz in -1isize..=1 {
+                for dy in -1isize..=1 {
+                    for dx in -1isize..=1 {
+                        let q = [z as isize + dz, y as isize + dy, x as isize + dx];
+                        if q.iter().any(|&c| c < 0)
+                            || q[0] >= nz as isize
+                            || q[1] >= ny as isize
+                            || q[2] >= nx as isize
+                        {
+                            continue;
+                        }
+                        let q = q.map(|c| c as usize);
+                        if seen[q] || closed[q] == 0 {
+                            continue;
+                        }
+                        seen[q] = true;
+                        if ids[q] != 0 {
+                            if found.is_none_or(|(f, _)| q < f) {
+                                found = Some((q, ids[q]));
+                            }
+                        } else {
+                            next.push(q);
+                        }
+                    }
+                }
+            }
+        }
+        if let Some((_, id)) = found {
+            return id;
+        }
+        frontier = next;
+    }
+    0
+}
+
 /// The result of [`open_reconstruct`] and its counts.
 #[derive(Debug, Clone)]
 pub struct Reconstruction {
@@ -375,6 +428,26 @@ mod tests {
         let r = run(&mask, &dark, [4, 4, 4]).unwrap();
         assert!(r.mask.slice(s![9, .., ..]).iter().all(|v| *v == 1));
         assert_eq!(r.mixtures, 0);
+    }
+
+    #[test]
+    fn a_seed_the_opening_removed_takes_the_nearest_opened_part() {
+        // Two 7^3 blocks, the seed at the far end of a thin fin on the
+        // first: the opening removes the seed, the first block is the
+        // object, the second (farther along the mask) is not.
+        let mut m = Array3::<u8>::zeros((9, 9, 40));
+        m.slice_mut(s![1..8, 1..8, 1..8]).fill(1);
+        m.slice_mut(s![1..8, 1..8, 30..37]).fill(1);
+        m.slice_mut(s![4, 4, 8..20]).fill(1);
+        m.slice_mut(s![4, 4, 20..30]).fill(1);
+        let r = run(&m, &m, [4, 4, 12]).unwrap();
+        assert_eq!(r.opened[[4, 4, 12]], 0);
+        assert!(r.mask.slice(s![1..8, 1..8, 1..8]).iter().all(|v| *v == 1));
+        assert!(r.mask.slice(s![1..8, 1..8, 30..37]).iter().all(|v| *v == 0));
+        // Nearer the second block, the seed picks it.
+        let r = run(&m, &m, [4, 4, 26]).unwrap();
+        assert!(r.mask.slice(s![1..8, 1..8, 30..37]).iter().all(|v| *v == 1));
+        assert!(r.mask.slice(s![1..8, 1..8, 1..8]).iter().all(|v| *v == 0));
     }
 
     #[test]
