@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::galerkin::{BlockCsr, CellMass, CellMatrices};
 use super::grid::Grid;
-use super::stencil::{self, Band, Lanes, NodeRange};
+use super::stencil::{self, Band, NodeRange, WideLanes};
 use crate::fem::element::ElementMatrix;
 
 /// Class of a cell whose matrices no class shares.
@@ -169,7 +169,7 @@ impl CoarseBand {
 }
 
 #[inline(always)]
-fn apply_range<L: Lanes<S = f64>>(
+fn apply_range<L: WideLanes>(
     lanes: L,
     bands: &[Band],
     csr: &BlockCsr,
@@ -181,7 +181,7 @@ fn apply_range<L: Lanes<S = f64>>(
     let lo = range.start;
     for &n in &range.rest {
         let s = 3 * (n as usize - lo);
-        out[s..s + 3].copy_from_slice(&csr.block_row(n as usize, blocks, x));
+        out[s..s + 3].copy_from_slice(&csr.block_row(lanes, n as usize, blocks, x));
     }
     for run in &range.runs {
         let s = 3 * (run.first as usize - lo);

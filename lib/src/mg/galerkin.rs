@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 use super::grid::{child_weights, Grid};
 use super::operator::ElementOperator;
+use super::stencil::{self, WideLanes};
 use crate::fem::element::ElementMatrix;
 
 /// Per component, the 8x8 coupling of a cell's corner masses.
@@ -273,7 +274,9 @@ impl BlockCsr {
     }
 
     /// Values `a` (on the scalar pattern) reordered block by block, each
-    /// 3x3 block row-major: the layout of [`BlockCsr::block_mul_into`].
+    /// 3x3 block row-major: the layout of [`BlockCsr::block_mul_into`];
+    /// one zero after the last block, so a block row read as 4 lanes stays
+    /// inside.
     ///
     /// Stored in single precision: the V-cycle reads these rows (the
     /// coarse levels' surface nodes) from memory once per product, and
@@ -295,6 +298,7 @@ impl BlockCsr {
                 }
             }
         });
+        out.push(0.0);
         out
     }
 
@@ -305,29 +309,51 @@ impl BlockCsr {
         y.par_chunks_mut(3 * NODES)
             .enumerate()
             .for_each(|(c, chunk)| {
-                for (k, yn) in chunk.chunks_exact_mut(3).enumerate() {
-                    yn.copy_from_slice(&self.block_row(c * NODES + k, blocks, x));
+                #[cfg(target_arch = "x86_64")]
+                if let Some(simd) = pulp::x86::V3::try_new() {
+                    let lanes = stencil::Avx2(simd);
+                    return simd.vectorize(|| self.block_rows(lanes, c * NODES, blocks, x, chunk));
                 }
+                self.block_rows(stencil::Plain, c * NODES, blocks, x, chunk)
             });
     }
 
-    /// Node i's three rows of A x, values by blocks. Each (row, block
-    /// column) pair sums on its own, so the nine sums do not wait on each
-    /// other's adds; they are added in a fixed order at the end.
-    #[inline]
-    pub fn block_row(&self, i: usize, blocks: &[f32], x: &[f64]) -> [f64; 3] {
-        let mut acc = [[0.0f64; 3]; 3];
+    /// The rows of nodes first.. into `out` (3 values a node).
+    #[inline(always)]
+    fn block_rows<L: WideLanes>(
+        &self,
+        lanes: L,
+        first: usize,
+        blocks: &[f32],
+        x: &[f64],
+        out: &mut [f64],
+    ) {
+        for (k, yn) in out.chunks_exact_mut(3).enumerate() {
+            yn.copy_from_slice(&self.block_row(lanes, first + k, blocks, x));
+        }
+    }
+
+    /// Node i's three rows of A x, values by blocks. Per block, each of
+    /// its rows is one 4-lane multiply-add against (x_j, 0): the fourth
+    /// lane reads the next value of `blocks` (finite, times zero), and the
+    /// lanes are summed by pairs at the end, in a fixed order.
+    #[inline(always)]
+    pub(super) fn block_row<L: WideLanes>(
+        &self,
+        lanes: L,
+        i: usize,
+        blocks: &[f32],
+        x: &[f64],
+    ) -> [f64; 3] {
+        let mut acc = [lanes.zero(); 3];
         for p in self.block_ptr[i]..self.block_ptr[i + 1] {
             let j = 3 * self.block_cols[p] as usize;
-            let xs = [x[j], x[j + 1], x[j + 2]];
-            let v = &blocks[9 * p..9 * p + 9];
-            for (r, sums) in acc.iter_mut().enumerate() {
-                for (c, sum) in sums.iter_mut().enumerate() {
-                    *sum += v[3 * r + c] as f64 * xs[c];
-                }
+            let xs = lanes.load(&[x[j], x[j + 1], x[j + 2], 0.0], 0);
+            for (r, a) in acc.iter_mut().enumerate() {
+                *a = lanes.mul_add(lanes.load_f32(blocks, 9 * p + 3 * r), xs, *a);
             }
         }
-        acc.map(|[a, b, c]| a + b + c)
+        acc.map(|a| lanes.sum(a))
     }
 
     /// The diagonal 3x3 block of each node from values by blocks

@@ -286,6 +286,29 @@ pub(super) trait Lanes: Copy {
     fn sum(self, v: Self::V) -> Self::S;
 }
 
+/// f64 lanes that also load 4 f32 values, widened: the coarse levels'
+/// block rows, stored in single precision.
+pub(super) trait WideLanes: Lanes<S = f64> {
+    /// s[i..i + 4] as f64.
+    fn load_f32(self, s: &[f32], i: usize) -> Self::V;
+}
+
+impl WideLanes for Plain {
+    #[inline(always)]
+    fn load_f32(self, s: &[f32], i: usize) -> [f64; 4] {
+        std::array::from_fn(|t| s[i + t] as f64)
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+impl WideLanes for Avx2 {
+    #[inline(always)]
+    fn load_f32(self, s: &[f32], i: usize) -> pulp::f64x4 {
+        let v: [f32; 4] = s[i..i + 4].try_into().expect("4 lanes");
+        self.0.convert_f32x4_to_f64x4(pulp::cast(v))
+    }
+}
+
 /// Sum by pairs of N (a power of two) values: (s0 + s1) + (s2 + s3), ...
 #[inline(always)]
 fn pairwise<S: Real, const N: usize>(mut s: [S; N]) -> S {
