@@ -654,13 +654,7 @@ impl MgSolver {
         want_residual: bool,
     ) {
         let lv = &self.levels[l];
-        let smoother = Chebyshev {
-            dinv: &lv.dinv,
-            lambda_max: lv.lambda_max,
-            lower: self.hier.settings.lower,
-            degree: self.hier.settings.degree,
-        };
-        smoother.run(
+        self.chebyshev(l, &lv.dinv).run(
             |x: &[f64], y: &mut [f64]| self.apply(l, x, y),
             b,
             x,
@@ -670,30 +664,15 @@ impl MgSolver {
         );
     }
 
-    /// `smooth` on the fine level in single precision.
-    fn smooth_fine_f32(
-        &self,
-        dinv: &[[f32; 9]],
-        b: &[f32],
-        x: &mut [f32],
-        r: &mut [f32],
-        zero_start: bool,
-        want_residual: bool,
-    ) {
-        let smoother = Chebyshev {
+    /// Level l's Chebyshev smoother with D^-1 `dinv` (f64, or the fine
+    /// level's in f32).
+    fn chebyshev<'a, S>(&self, l: usize, dinv: &'a [[S; 9]]) -> Chebyshev<'a, S> {
+        Chebyshev {
             dinv,
-            lambda_max: self.levels[0].lambda_max,
+            lambda_max: self.levels[l].lambda_max,
             lower: self.hier.settings.lower,
             degree: self.hier.settings.degree,
-        };
-        smoother.run(
-            |x: &[f32], y: &mut [f32]| self.hier.fine.apply_f32(self.a, self.b, x, y),
-            b,
-            x,
-            r,
-            zero_start,
-            want_residual,
-        );
+        }
     }
 
     /// One V-cycle from the fine level with its smoother in f32, the
@@ -713,17 +692,17 @@ impl MgSolver {
         let b32: Vec<f32> = b.par_iter().map(|v| (v / scale) as f32).collect();
         let mut x32 = vec![0.0f32; n];
         let mut r32 = vec![0.0f32; n];
-        self.smooth_fine_f32(dinv, &b32, &mut x32, &mut r32, true, true);
+        let smoother = self.chebyshev(0, dinv);
+        let apply = |x: &[f32], y: &mut [f32]| self.hier.fine.apply_f32(self.a, self.b, x, y);
+        smoother.run(apply, &b32, &mut x32, &mut r32, true, true);
         let p = &self.hier.prolongations[0];
         let nc = 3 * p.n_coarse;
         let mut rc = vec![0.0; nc];
         p.restrict(&r32, &mut rc);
-        drop(r32);
         let mut xc = vec![0.0; nc];
         self.vcycle(1, &rc, &mut xc);
         p.prolong_add(&xc, &mut x32, Some(&self.hier.fine.free));
-        let mut r32 = vec![0.0f32; n];
-        self.smooth_fine_f32(dinv, &b32, &mut x32, &mut r32, false, false);
+        smoother.run(apply, &b32, &mut x32, &mut r32, false, false);
         x.par_iter_mut()
             .zip(x32.par_iter())
             .for_each(|(x, v)| *x = scale * *v as f64);

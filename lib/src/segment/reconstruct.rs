@@ -229,29 +229,14 @@ pub fn open_reconstruct(
         next.clear();
         for &p in &frontier {
             let side = owner[p];
-            for dz in -1isize..=1 {
-                for dy in -1isize..=1 {
-                    for dx in -1isize..=1 {
-                        let q = [p[0] as isize + dz, p[1] as isize + dy, p[2] as isize + dx];
-                        if q[0] < 0
-                            || q[1] < 0
-                            || q[2] < 0
-                            || q[0] >= nz as isize
-                            || q[1] >= ny as isize
-                            || q[2] >= nx as isize
-                        {
-                            continue;
-                        }
-                        let q = [q[0] as usize, q[1] as usize, q[2] as usize];
-                        if owner[q] != 0 {
-                            continue;
-                        }
-                        if reached[q] == 0 {
-                            next.push(q);
-                        }
-                        reached[q] |= side;
-                    }
+            for q in neighbours26(p, (nz, ny, nx)) {
+                if owner[q] != 0 {
+                    continue;
                 }
+                if reached[q] == 0 {
+                    next.push(q);
+                }
+                reached[q] |= side;
             }
         }
         for &q in &next {
@@ -283,6 +268,22 @@ pub fn open_reconstruct(
     })
 }
 
+/// The 26 neighbours of p inside a volume of `dims`, z slowest.
+fn neighbours26(
+    p: [usize; 3],
+    (nz, ny, nx): (usize, usize, usize),
+) -> impl Iterator<Item = [usize; 3]> {
+    let lo = |c: usize| c.saturating_sub(1);
+    let hi = |c: usize, n: usize| (c + 1).min(n - 1);
+    (lo(p[0])..=hi(p[0], nz)).flat_map(move |z| {
+        (lo(p[1])..=hi(p[1], ny)).flat_map(move |y| {
+            (lo(p[2])..=hi(p[2], nx))
+                .map(move |x| [z, y, x])
+                .filter(move |q| *q != p)
+        })
+    })
+}
+
 /// The opened component of the seed voxel; where the opening removed the
 /// seed itself (it sits in a part thinner than the opening's cube), the
 /// one nearest to it through the closed mask (26-connected steps; among
@@ -292,38 +293,24 @@ fn nearest_component(closed: &Array3<u8>, ids: &Array3<u32>, seed: [usize; 3]) -
     if ids[seed] != 0 || closed[seed] == 0 {
         return ids[seed];
     }
-    let (nz, ny, nx) = closed.dim();
-    let mut seen = Array3::<bool>::from_elem((nz, ny, nx), false);
+    let mut seen = Array3::<bool>::from_elem(closed.dim(), false);
     seen[seed] = true;
     let mut frontier = vec![seed];
     while !frontier.is_empty() {
         let mut next = Vec::new();
         let mut found: Option<([usize; 3], u32)> = None;
-        for &[z, y, x] in &frontier {
-            for dz in -1isize..=1 {
-                for dy in -1isize..=1 {
-                    for dx in -1isize..=1 {
-                        let q = [z as isize + dz, y as isize + dy, x as isize + dx];
-                        if q.iter().any(|&c| c < 0)
-                            || q[0] >= nz as isize
-                            || q[1] >= ny as isize
-                            || q[2] >= nx as isize
-                        {
-                            continue;
-                        }
-                        let q = q.map(|c| c as usize);
-                        if seen[q] || closed[q] == 0 {
-                            continue;
-                        }
-                        seen[q] = true;
-                        if ids[q] != 0 {
-                            if found.is_none_or(|(f, _)| q < f) {
-                                found = Some((q, ids[q]));
-                            }
-                        } else {
-                            next.push(q);
-                        }
+        for &p in &frontier {
+            for q in neighbours26(p, closed.dim()) {
+                if seen[q] || closed[q] == 0 {
+                    continue;
+                }
+                seen[q] = true;
+                if ids[q] != 0 {
+                    if found.is_none_or(|(f, _)| q < f) {
+                        found = Some((q, ids[q]));
                     }
+                } else {
+                    next.push(q);
                 }
             }
         }
