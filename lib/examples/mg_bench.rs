@@ -57,6 +57,7 @@ fn main() -> anyhow::Result<()> {
         lower: opt_f64("--lower", base.lower),
         lanczos_steps: opt("--lanczos", base.lanczos_steps),
         thin_fraction: opt_f64("--thin", base.thin_fraction),
+        ..base
     };
     let t = Instant::now();
     let hier = Arc::new(MgHierarchy::new(&sys, settings)?);
@@ -102,7 +103,7 @@ fn main() -> anyhow::Result<()> {
     let x32: Vec<f32> = x.iter().map(|&v| v as f32).collect();
     let mut y32 = vec![0.0f32; n];
     let apply_f32 = time(&mut || hier.fine.apply_f32(1.0, 0.0, &x32, &mut y32));
-    let eigen_cycle = MgSolver::without_patches(hier.clone(), 1.0, 0.0)?;
+    let eigen_cycle = MgSolver::single_precision(hier.clone(), 1.0, 0.0, 1e-8, 1)?;
     let vcycle_eigen = time(&mut || eigen_cycle.precondition(&x, &mut z));
     let (mut restrict, mut prolong) = (0.0, 0.0);
     if let Some(p) = hier.prolongations.first() {

@@ -240,6 +240,9 @@ pub struct SolverReport {
     /// Seconds in the solves and in the per-shift setup.
     pub seconds: f64,
     pub setup_seconds: f64,
+    /// Of `seconds`, the solution space's share: each solve's start from
+    /// the earlier solutions and the joining of its correction (mg).
+    pub projection_seconds: f64,
 }
 
 impl SolverReport {
@@ -247,13 +250,14 @@ impl SolverReport {
     pub fn mg_summary(&self) -> Option<String> {
         (self.method == "mg").then(|| {
             format!(
-                "mg: {} solves, {} PCG iterations (at most {} in one), largest relative residual {:.2e}; setup {:.3} s, solves {:.3} s",
+                "mg: {} solves, {} PCG iterations (at most {} in one), largest relative residual {:.2e}; setup {:.3} s, solves {:.3} s (of which the solution space {:.3} s)",
                 self.solves,
                 self.iterations,
                 self.max_iterations,
                 self.residual,
                 self.setup_seconds,
-                self.seconds
+                self.seconds,
+                self.projection_seconds
             )
         })
     }

@@ -227,6 +227,7 @@ impl Factorized for MgFactor<'_> {
         log.max_iterations = log.max_iterations.max(stats.iterations);
         log.residual = log.residual.max(stats.relative_residual);
         log.seconds += stats.seconds;
+        log.projection_seconds += stats.projection_seconds;
         Ok(())
     }
 }
@@ -237,7 +238,7 @@ impl Factorizer for MgFactorizer {
         if free != sys.free {
             bail!("the multigrid hierarchy and the free system number the free DOFs differently");
         }
-        let solver = MgSolver::new(
+        let solver = MgSolver::for_shift(
             self.hier.clone(),
             k,
             m,

@@ -349,7 +349,7 @@ pub fn lowest_modes(hier: Arc<MgHierarchy>, settings: LobpcgSettings) -> Result<
         bail!("cannot compute {k} modes of a system with {n_free} free DOFs");
     }
     let t_start = Instant::now();
-    let prec = MgSolver::without_patches(hier.clone(), 1.0, 0.0)?;
+    let prec = MgSolver::single_precision(hier.clone(), 1.0, 0.0, 1e-8, 1)?;
     log::debug!("LOBPCG: V-cycle set up in {:.2} s", prec.setup_seconds);
     let fine = &hier.fine;
     let mass: Vec<f64> = (0..n)

@@ -84,6 +84,10 @@ pub struct MgSettings {
     /// Fine cells whose coarse neighbourhood holds less than this fraction
     /// of fine voxels get exact patch solves ([`patch`]); 0 turns them off.
     pub thin_fraction: f64,
+    /// Shifted systems (K + c M, c > 0: the time integrators') of at most
+    /// this many fine DOFs use the cheaper cycle without patches
+    /// ([`MgSolver::single_precision`]); larger ones the patched cycle.
+    pub patched_shifted_dofs: usize,
 }
 
 impl Default for MgSettings {
@@ -98,6 +102,13 @@ impl Default for MgSettings {
             // (docs/dynamics.md): 0.5 also takes the fingers a few voxels
             // across, with the patches holding about 5 % of the nodes.
             thin_fraction: 0.5,
+            // Newmark, 1 ms steps: at the phantom's level 1 (0.37M DOFs)
+            // the unpatched f32 cycle took 377 PCG iterations against
+            // 342 and was a quarter faster; at the `--scale 0.5` phantom's
+            // (2.8M DOFs) 345 against 183, and 12 % slower. The unpatched
+            // cycle's slowest error grows with the lattice (0.67 -> 0.89
+            // between them), the patches' share of the work does not.
+            patched_shifted_dofs: 1_000_000,
         }
     }
 }
@@ -267,7 +278,7 @@ pub struct MgSolver {
     /// Exact solves on the fine level's slender parts, if any.
     patches: Option<patch::Patches>,
     /// The fine level's smoother D^-1 in single precision, when the fine
-    /// level is smoothed in f32 ([`MgSolver::without_patches`]).
+    /// level is smoothed in f32 ([`MgSolver::single_precision`]).
     fine_dinv32: Option<Vec<[f32; 9]>>,
     pub tol: f64,
     pub max_iter: usize,
@@ -316,6 +327,9 @@ pub struct SolveStats {
     /// Final ||b - A x|| / ||b||.
     pub relative_residual: f64,
     pub seconds: f64,
+    /// Of `seconds`, the time spent starting from and adding to a
+    /// solution space (zero for a plain solve).
+    pub projection_seconds: f64,
 }
 
 pub(crate) const CHUNK: usize = 4096;
@@ -352,9 +366,26 @@ pub fn dot(a: &[f64], b: &[f64]) -> f64 {
     let parts: Vec<f64> = a
         .par_chunks(CHUNK)
         .zip(b.par_chunks(CHUNK))
-        .map(|(x, y)| x.iter().zip(y).map(|(p, q)| p * q).sum::<f64>())
+        .map(|(x, y)| dot_serial(x, y))
         .collect();
     parts.iter().sum()
+}
+
+/// Sum of a[i] * b[i] on one thread, in eight running sums combined in a
+/// fixed order. One running sum would chain every add on the one before
+/// (an add's latency per entry, about a quarter of the memory's speed);
+/// eight independent ones vectorize and keep up with memory.
+pub(crate) fn dot_serial(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let split = a.len() / 8 * 8;
+    let mut s = [0.0f64; 8];
+    for (x, y) in a[..split].chunks_exact(8).zip(b[..split].chunks_exact(8)) {
+        for k in 0..8 {
+            s[k] += x[k] * y[k];
+        }
+    }
+    let tail: f64 = a[split..].iter().zip(&b[split..]).map(|(x, y)| x * y).sum();
+    ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7])) + tail
 }
 
 /// y += alpha x.
@@ -396,15 +427,23 @@ impl MgSolver {
     }
 
     /// The V-cycle without the patch stage, its fine level smoothed in
-    /// single precision: the eigensolver's preconditioner. LOBPCG's
-    /// iterations are set by the gaps of the spectrum, not by the cycle's
-    /// slowest error (the same count with and without patches on the
-    /// phantom), so the patches would only cost; and a preconditioner only
-    /// has to be close to A^-1, so the fine smoother, most of a cycle's
-    /// time and memory traffic, runs in f32 (twice the lanes, half the
-    /// bytes). Residuals, coarse levels and all of LOBPCG stay in f64.
-    pub fn without_patches(hier: Arc<MgHierarchy>, a: f64, b: f64) -> Result<Self> {
-        let mut solver = Self::build(hier, a, b, 1e-8, 1, false)?;
+    /// single precision: the eigensolver's preconditioner (`max_iter` 1),
+    /// and the time integrators' on systems up to
+    /// [`MgSettings::patched_shifted_dofs`]. LOBPCG's iterations are set
+    /// by the gaps of the spectrum, not by the cycle's slowest error (the
+    /// same count with and without patches on the phantom), so the patches
+    /// would only cost; and a preconditioner only has to be close to
+    /// A^-1, so the fine smoother, most of a cycle's time and memory
+    /// traffic, runs in f32 (twice the lanes, half the bytes). Residuals,
+    /// coarse levels, PCG and all of LOBPCG stay in f64.
+    pub fn single_precision(
+        hier: Arc<MgHierarchy>,
+        a: f64,
+        b: f64,
+        tol: f64,
+        max_iter: usize,
+    ) -> Result<Self> {
+        let mut solver = Self::build(hier, a, b, tol, max_iter, false)?;
         if solver.levels.len() > 1 {
             let t0 = Instant::now();
             solver.fine_dinv32 = Some(
@@ -417,6 +456,23 @@ impl MgSolver {
             solver.setup_seconds += t0.elapsed().as_secs_f64();
         }
         Ok(solver)
+    }
+
+    /// The cycle for a K + b M with b > 0, the time integrators' solves
+    /// ([`MgSettings::patched_shifted_dofs`] says which), or the patched
+    /// one of [`MgSolver::new`] for b = 0.
+    pub fn for_shift(
+        hier: Arc<MgHierarchy>,
+        a: f64,
+        b: f64,
+        tol: f64,
+        max_iter: usize,
+    ) -> Result<Self> {
+        if b > 0.0 && hier.fine.ndof() <= hier.settings.patched_shifted_dofs {
+            Self::single_precision(hier, a, b, tol, max_iter)
+        } else {
+            Self::new(hier, a, b, tol, max_iter)
+        }
     }
 
     fn build(
@@ -911,7 +967,7 @@ impl MgSolver {
         Ok(SolveStats {
             iterations: it,
             relative_residual: res,
-            seconds: 0.0,
+            ..Default::default()
         })
     }
 }

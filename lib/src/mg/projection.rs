@@ -43,7 +43,7 @@ use std::time::Instant;
 use anyhow::Result;
 use rayon::prelude::*;
 
-use super::{dot, MgSolver, SolveStats, CHUNK};
+use super::{dot, dot_serial, MgSolver, SolveStats, CHUNK};
 
 /// Most vectors a default space keeps (one vector of the fine DOFs each).
 pub const DEFAULT_CAPACITY: usize = 256;
@@ -64,6 +64,102 @@ pub struct SolutionSpace {
     pending: Option<(Vec<f64>, Vec<f64>)>,
 }
 
+/// Basis vectors a pass over the rows takes at once: one read of a row
+/// chunk of u (or x and d) serves four of them, and the four running sums
+/// per vector are independent. Taking them one at a time measured half
+/// the memory speed on the phantom's level 1 (a Newmark run's basis
+/// passes 12 GB/s against 25 GB/s).
+const GROUP: usize = 4;
+
+/// The four vectors of a group, cut to `rows`.
+fn group_rows<'a>(group: &'a [Vec<f64>], rows: &std::ops::Range<usize>) -> [&'a [f64]; GROUP] {
+    std::array::from_fn(|j| &group[j][rows.clone()])
+}
+
+/// q_j . u for the four q_j, each in four running sums combined in a
+/// fixed order.
+fn dot_group(q: [&[f64]; GROUP], u: &[f64]) -> [f64; GROUP] {
+    let split = u.len() / 4 * 4;
+    let mut s = [[0.0f64; 4]; GROUP];
+    for r in (0..split).step_by(4) {
+        let u = &u[r..r + 4];
+        for (s, q) in s.iter_mut().zip(&q) {
+            let q = &q[r..r + 4];
+            for k in 0..4 {
+                s[k] += q[k] * u[k];
+            }
+        }
+    }
+    std::array::from_fn(|j| {
+        let tail: f64 = q[j][split..]
+            .iter()
+            .zip(&u[split..])
+            .map(|(a, b)| a * b)
+            .sum();
+        ((s[j][0] + s[j][2]) + (s[j][1] + s[j][3])) + tail
+    })
+}
+
+/// q_j . u and q_j . v for the four q_j, each q read once for both.
+fn dot_group_pair(q: [&[f64]; GROUP], u: &[f64], v: &[f64]) -> ([f64; GROUP], [f64; GROUP]) {
+    let split = u.len() / 2 * 2;
+    let (mut su, mut sv) = ([[0.0f64; 2]; GROUP], [[0.0f64; 2]; GROUP]);
+    for r in (0..split).step_by(2) {
+        let (u, v) = (&u[r..r + 2], &v[r..r + 2]);
+        for j in 0..GROUP {
+            let q = &q[j][r..r + 2];
+            for k in 0..2 {
+                su[j][k] += q[k] * u[k];
+                sv[j][k] += q[k] * v[k];
+            }
+        }
+    }
+    let finish = |s: &[[f64; 2]; GROUP], w: &[f64]| -> [f64; GROUP] {
+        std::array::from_fn(|j| {
+            let tail: f64 = q[j][split..]
+                .iter()
+                .zip(&w[split..])
+                .map(|(a, b)| a * b)
+                .sum();
+            (s[j][0] + s[j][1]) + tail
+        })
+    };
+    (finish(&su, u), finish(&sv, v))
+}
+
+/// Q^T u (and Q^T v, when given) on one row chunk, pushed to `pu` (`pv`).
+fn chunk_dots(
+    basis: &[Vec<f64>],
+    rows: &std::ops::Range<usize>,
+    (u, pu): (&[f64], &mut Vec<f64>),
+    v: Option<(&[f64], &mut Vec<f64>)>,
+) {
+    let u = &u[rows.clone()];
+    let mut groups = basis.chunks_exact(GROUP);
+    match v {
+        None => {
+            for group in &mut groups {
+                pu.extend(dot_group(group_rows(group, rows), u));
+            }
+            for q in groups.remainder() {
+                pu.push(dot_serial(&q[rows.clone()], u));
+            }
+        }
+        Some((v, pv)) => {
+            let v = &v[rows.clone()];
+            for group in &mut groups {
+                let (a, b) = dot_group_pair(group_rows(group, rows), u, v);
+                pu.extend(a);
+                pv.extend(b);
+            }
+            for q in groups.remainder() {
+                pu.push(dot_serial(&q[rows.clone()], u));
+                pv.push(dot_serial(&q[rows.clone()], v));
+            }
+        }
+    }
+}
+
 /// (Q^T u, Q^T v) in one pass over the rows: fixed row chunks, their
 /// partial sums added in order (the same bits for any thread count).
 fn basis_dots(basis: &[Vec<f64>], u: &[f64], v: Option<&[f64]>) -> (Vec<f64>, Vec<f64>) {
@@ -73,13 +169,7 @@ fn basis_dots(basis: &[Vec<f64>], u: &[f64], v: Option<&[f64]>) -> (Vec<f64>, Ve
         .map(|c| {
             let rows = c * CHUNK..((c + 1) * CHUNK).min(u.len());
             let (mut pu, mut pv) = (Vec::with_capacity(k), Vec::with_capacity(k));
-            for q in basis {
-                let q = &q[rows.clone()];
-                pu.push(q.iter().zip(&u[rows.clone()]).map(|(a, b)| a * b).sum());
-                if let Some(v) = v {
-                    pv.push(q.iter().zip(&v[rows.clone()]).map(|(a, b)| a * b).sum());
-                }
-            }
+            chunk_dots(basis, &rows, (u, &mut pu), v.map(|v| (v, &mut pv)));
             (pu, pv)
         })
         .collect();
@@ -91,6 +181,37 @@ fn basis_dots(basis: &[Vec<f64>], u: &[f64], v: Option<&[f64]>) -> (Vec<f64>, Ve
     (cu, cv)
 }
 
+/// y += Q w on one row chunk and, when given, z += Q v, each group of
+/// four basis vectors read once for both.
+fn chunk_combine(
+    basis: &[Vec<f64>],
+    rows: &std::ops::Range<usize>,
+    (y, w): (&mut [f64], &[f64]),
+    mut z: Option<(&mut [f64], &[f64])>,
+) {
+    let add = |y: &mut [f64], w: &[f64], q: &[&[f64]; GROUP]| {
+        for (r, y) in y.iter_mut().enumerate() {
+            *y += (w[0] * q[0][r] + w[1] * q[1][r]) + (w[2] * q[2][r] + w[3] * q[3][r]);
+        }
+    };
+    let full = basis.len() / GROUP * GROUP;
+    for (g, group) in basis[..full].chunks_exact(GROUP).enumerate() {
+        let q = group_rows(group, rows);
+        let at = g * GROUP..(g + 1) * GROUP;
+        add(y, &w[at.clone()], &q);
+        if let Some((z, v)) = z.as_mut() {
+            add(z, &v[at], &q);
+        }
+    }
+    for (i, q) in basis.iter().enumerate().skip(full) {
+        let q = &q[rows.clone()];
+        y.iter_mut().zip(q).for_each(|(y, q)| *y += w[i] * q);
+        if let Some((z, v)) = z.as_mut() {
+            z.iter_mut().zip(q).for_each(|(z, q)| *z += v[i] * q);
+        }
+    }
+}
+
 /// x = Q cx + sx d and, when `orth` is given as (cd, s), d = (d - Q cd) s,
 /// in one pass over the rows.
 fn combine(
@@ -100,47 +221,24 @@ fn combine(
     x: &mut [f64],
     d: Option<(&mut [f64], &[f64], f64)>,
 ) {
-    let (d, cd, s) = match d {
-        Some((d, cd, s)) => (Some(d), cd, s),
-        None => (None, &[][..], 0.0),
-    };
-    let body = |ci: usize, xc: &mut [f64], mut dc: Option<&mut [f64]>| {
-        let rows = ci * CHUNK..ci * CHUNK + xc.len();
-        match dc.as_deref() {
-            Some(dc) => xc.iter_mut().zip(dc).for_each(|(x, d)| *x = sx * d),
-            None => xc.iter_mut().for_each(|x| *x = 0.0),
-        }
-        for (i, q) in basis.iter().enumerate() {
-            let q = &q[rows.clone()];
-            let wx = cx[i];
-            match dc.as_deref_mut() {
-                Some(dc) => {
-                    let wd = cd[i];
-                    xc.iter_mut()
-                        .zip(dc.iter_mut())
-                        .zip(q)
-                        .for_each(|((x, d), q)| {
-                            *x += wx * q;
-                            *d -= wd * q;
-                        });
-                }
-                None => xc.iter_mut().zip(q).for_each(|(x, q)| *x += wx * q),
-            }
-        }
-        if let Some(dc) = dc {
-            dc.iter_mut().for_each(|d| *d *= s);
-        }
-    };
     match d {
-        Some(d) => x
-            .par_chunks_mut(CHUNK)
-            .zip(d.par_chunks_mut(CHUNK))
-            .enumerate()
-            .for_each(|(ci, (xc, dc))| body(ci, xc, Some(dc))),
-        None => x
-            .par_chunks_mut(CHUNK)
-            .enumerate()
-            .for_each(|(ci, xc)| body(ci, xc, None)),
+        Some((d, cd, s)) => {
+            let minus_cd: Vec<f64> = cd.iter().map(|c| -c).collect();
+            x.par_chunks_mut(CHUNK)
+                .zip(d.par_chunks_mut(CHUNK))
+                .enumerate()
+                .for_each(|(ci, (xc, dc))| {
+                    let rows = ci * CHUNK..ci * CHUNK + xc.len();
+                    xc.iter_mut().zip(dc.iter()).for_each(|(x, d)| *x = sx * d);
+                    chunk_combine(basis, &rows, (xc, cx), Some((&mut *dc, &minus_cd)));
+                    dc.iter_mut().for_each(|d| *d *= s);
+                })
+        }
+        None => x.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, xc)| {
+            let rows = ci * CHUNK..ci * CHUNK + xc.len();
+            xc.iter_mut().for_each(|x| *x = 0.0);
+            chunk_combine(basis, &rows, (xc, cx), None);
+        }),
     }
 }
 
@@ -170,9 +268,11 @@ impl SolutionSpace {
         if !self.basis.is_empty() || self.pending.is_some() {
             self.start_from_span(rhs, x);
         }
+        let mut projection_seconds = t0.elapsed().as_secs_f64();
         let Some((mut r, bnorm)) = solver.start(rhs, x)? else {
             return Ok(SolveStats {
                 seconds: t0.elapsed().as_secs_f64(),
+                projection_seconds,
                 ..Default::default()
             });
         };
@@ -180,12 +280,15 @@ impl SolutionSpace {
         let mut stats = solver.pcg(x, &mut r, bnorm)?;
         drop(r);
         if stats.iterations > 0 && self.capacity > 0 {
+            let t1 = Instant::now();
             let d: Vec<f64> = x.par_iter().zip(&x0).map(|(a, b)| a - b).collect();
             drop(x0);
             let mut ad = vec![0.0; d.len()];
             solver.apply_fine(&d, &mut ad);
             self.pending = Some((d, ad));
+            projection_seconds += t1.elapsed().as_secs_f64();
         }
+        stats.projection_seconds = projection_seconds;
         stats.seconds = t0.elapsed().as_secs_f64();
         Ok(stats)
     }

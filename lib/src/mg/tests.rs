@@ -224,7 +224,7 @@ fn mg_pcg_matches_the_direct_solve() {
     assert!(err <= 1e-7 * norm, "relative error {:e}", err / norm);
     // A shifted operator (Newmark's K + c M) too.
     let c = 4.0 / (1e-3f64 * 1e-3);
-    let shifted = MgSolver::new(hier, 1.0, c, 1e-10, 100).unwrap();
+    let shifted = MgSolver::new(hier.clone(), 1.0, c, 1e-10, 100).unwrap();
     let mut y = vec![0.0; sys.ndof()];
     shifted.solve(&f, &mut y).unwrap();
     let mut ay = vec![0.0; sys.ndof()];
@@ -239,6 +239,24 @@ fn mg_pcg_matches_the_direct_solve() {
         .sqrt();
     let fnorm = f.iter().map(|v| v * v).sum::<f64>().sqrt();
     assert!(r <= 1e-10 * fnorm * 1.0001);
+    // The time integrators' cycle, its fine smoother in f32, reaches the
+    // same tolerance on the same answer (PCG itself stays in f64).
+    let single = MgSolver::single_precision(hier, 1.0, c, 1e-10, 100).unwrap();
+    let mut z = vec![0.0; sys.ndof()];
+    let stats = single.solve(&f, &mut z).unwrap();
+    assert!(stats.relative_residual <= 1e-10);
+    let diff = z
+        .iter()
+        .zip(&y)
+        .map(|(a, b)| (a - b).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    let ynorm = y.iter().map(|v| v * v).sum::<f64>().sqrt();
+    assert!(
+        diff <= 1e-8 * ynorm,
+        "relative difference {:e}",
+        diff / ynorm
+    );
 }
 
 fn hier_free(sys: &FemSystem, d: usize) -> bool {
@@ -460,7 +478,8 @@ fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
             .collect()
     };
     let g = random_free(11);
-    let mut space = SolutionSpace::new(4);
+    // Six: a full group of four basis vectors and a remainder on one pass.
+    let mut space = SolutionSpace::new(6);
     let solve_both = |space: &mut SolutionSpace, b: &[f64]| {
         let mut plain = vec![0.0; n];
         let plain_stats = solver.solve(b, &mut plain).unwrap();
@@ -493,10 +512,10 @@ fn projected_solves_reach_the_same_answer_and_reuse_earlier_ones() {
     assert!(plain_mix > 3);
     assert!(projected_mix <= 1, "{projected_mix} iterations");
     // The capacity bounds the space.
-    for seed in 20..26 {
+    for seed in 20..28 {
         solve_both(&mut space, &random_free(seed));
     }
-    assert_eq!(space.len(), 4);
+    assert_eq!(space.len(), 6);
 }
 
 #[test]
@@ -865,7 +884,7 @@ fn patches_on_the_spike_take_its_slow_error() {
     }
     // The eigensolver's cycle has no patch stage.
     let hier = Arc::new(MgHierarchy::new(&sys, settings(200)).unwrap());
-    let bare = MgSolver::without_patches(hier, 1.0, 0.0).unwrap();
+    let bare = MgSolver::single_precision(hier, 1.0, 0.0, 1e-8, 1).unwrap();
     assert_eq!(bare.patch_counts(), (0, 0));
 }
 
