@@ -91,12 +91,7 @@ fn dot_group(q: [&[f64]; GROUP], u: &[f64]) -> [f64; GROUP] {
         }
     }
     std::array::from_fn(|j| {
-        let tail: f64 = q[j][split..]
-            .iter()
-            .zip(&u[split..])
-            .map(|(a, b)| a * b)
-            .sum();
-        ((s[j][0] + s[j][2]) + (s[j][1] + s[j][3])) + tail
+        ((s[j][0] + s[j][2]) + (s[j][1] + s[j][3])) + dot_serial(&q[j][split..], &u[split..])
     })
 }
 
@@ -115,14 +110,7 @@ fn dot_group_pair(q: [&[f64]; GROUP], u: &[f64], v: &[f64]) -> ([f64; GROUP], [f
         }
     }
     let finish = |s: &[[f64; 2]; GROUP], w: &[f64]| -> [f64; GROUP] {
-        std::array::from_fn(|j| {
-            let tail: f64 = q[j][split..]
-                .iter()
-                .zip(&w[split..])
-                .map(|(a, b)| a * b)
-                .sum();
-            (s[j][0] + s[j][1]) + tail
-        })
+        std::array::from_fn(|j| (s[j][0] + s[j][1]) + dot_serial(&q[j][split..], &w[split..]))
     };
     (finish(&su, u), finish(&sv, v))
 }
