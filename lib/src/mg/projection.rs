@@ -66,9 +66,9 @@ pub struct SolutionSpace {
 
 /// Basis vectors a pass over the rows takes at once: one read of a row
 /// chunk of u (or x and d) serves four of them, and the four running sums
-/// per vector are independent. Taking them one at a time measured half
-/// the memory speed on the phantom's level 1 (a Newmark run's basis
-/// passes 12 GB/s against 25 GB/s).
+/// per vector are independent. Taking them one at a time, with one
+/// running sum, a Newmark run's basis passes on the phantom's level 1
+/// read 12-14 GB/s; four at a time 16-23 GB/s.
 const GROUP: usize = 4;
 
 /// The four vectors of a group, cut to `rows`.
