@@ -72,14 +72,13 @@ neighbourhood term (--spatial iterations; --spatial-weights edge weights each of
 intensity similarity, on a scale of the image noise, so that a sheet one voxel thick keeps its class while an \
 isolated noisy voxel still takes its neighbours'); labels are the class of maximum membership. Method otsu: \
 multi-level Otsu thresholds with the same class count (baseline). Method threshold: the window [--low, --high] (class 1).\n\n\
-The object: the class of --seed x,y,z (voxel indices), or --class K, or the classes whose centre lies in \
---range LO,HI; closed and opened with a (2r+1)^3 cube, restricted to the 26-connected component holding \
-the seed (else the largest), and its interior holes filled. --opening reconstruct (default) then gives back \
-what the opening removed where it belongs to that component: not partial-volume shells (runs no wider than \
-the cube between a darker and a brighter class), not voxels whose intensity, alone or averaged over a 3x3 \
-square through them, is not the object's, and not the far half of a bridge to another component of at least \
-1 % of the object's size. Where the opening removed the seed's own voxel (a part thinner than the cube), \
-the object is the opened part nearest to the seed through the closed mask.\n\n\
+The object: the class of --seed x,y,z (voxel indices), or --class K, or the classes whose centre lies in --range LO,HI; \
+closed and opened with a (2r+1)^3 cube, restricted to the 26-connected component holding the seed (else the largest), and \
+its interior holes filled. --opening reconstruct (default) then gives back what the opening removed where it belongs to \
+that component: not partial-volume shells (runs no wider than the cube between a darker and a brighter class), not voxels \
+whose intensity, alone or averaged over a 3x3 square through them, is not the object's, and not the far half of a bridge \
+to another component of at least 1 % of the object's size. Where the opening removed the seed's own voxel (a part thinner \
+than the cube), the object is the opened part nearest to the seed through the closed mask.\n\n\
 --reference MASK (voxsim/labels .h5, NIfTI or slices on the same grid; nonzero = object) prints the Dice of \
 the result, and with -v the voxels each step removed and added and how many of those were wrong.\n\n\
 Output (voxsim/labels): /intensity, /labels, /mask, /membership (fcm; omit with --no-membership), \
